@@ -1,0 +1,52 @@
+"""The exception hierarchy of `faster`, rooted at :class:`FasterError`.
+
+The Rust core reports every failure through one error enum; the binding maps each variant to one
+of these classes (``rust/faster-py/src/lib.rs``, ``to_pyerr``). Argument errors are also
+``ValueError``s (and dtype/type errors ``TypeError``s), so code that catches the builtin classes
+keeps working.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "FasterError",
+    "InvalidArgumentError",
+    "ShapeError",
+    "DTypeError",
+    "NonFiniteError",
+    "BufferFullError",
+    "StateError",
+    "ConcurrencyError",
+]
+
+
+class FasterError(Exception):
+    """Base class of every error raised by `faster`."""
+
+
+class InvalidArgumentError(FasterError, ValueError):
+    """An argument is out of range or inconsistent (H < 1, delay >= H, rho outside [0, 1], ...)."""
+
+
+class ShapeError(InvalidArgumentError):
+    """An array has the wrong shape or length."""
+
+
+class DTypeError(InvalidArgumentError, TypeError):
+    """An array has the wrong dtype, is not C-contiguous or writable, or is not an array."""
+
+
+class NonFiniteError(InvalidArgumentError):
+    """A value that must be finite is NaN or infinite (e.g. a diverged velocity)."""
+
+
+class BufferFullError(FasterError):
+    """The action buffer has no room until its consumer takes (the put is not stored)."""
+
+
+class StateError(FasterError, RuntimeError):
+    """An operation is not allowed in the object's current state (e.g. a finished run)."""
+
+
+class ConcurrencyError(FasterError, RuntimeError):
+    """A single-producer / single-consumer object was used from a second thread."""

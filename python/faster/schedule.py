@@ -1,0 +1,61 @@
+"""Timestep schedules: the Horizon-Aware Schedule (paper eq. 5 / supp2) and the constant one.
+
+Both are the Rust core's ``faster._core.Schedule``; this module gives them their public names
+and turns the training-batch inputs of Alg. 1 into the typed arrays the core takes.
+
+Conventions: ``tau = 1`` is noise, ``tau = 0`` the clean action; step ``j = 1..N`` starts at
+``rho^j = (N - j + 1) / N``. See ``faster.reference`` for the same math in plain numpy.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from . import _core
+from ._arrays import batch_vector
+
+__all__ = ["HorizonAwareSchedule", "ConstantSchedule", "Schedule"]
+
+Schedule = _core.Schedule
+
+
+class _TrainingMixin:
+    def training_timesteps(self, rho: Any, delay: Any, use_has: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Per-sample local timesteps and loss mask for a training batch (Alg. 1, eq. supp3-supp4).
+
+        Args:
+            rho: global timestep per sample, floats in [0, 1], shape [B] (numpy, torch or list).
+            delay: prefix length d per sample, ints in [0, H-1], shape [B] or a scalar.
+            use_has: per-sample schedule flag (the Bernoulli(p) draw), bools [B] or a scalar;
+                rows with False get the constant schedule. Ignored by ``ConstantSchedule``.
+
+        Returns:
+            ``(tau, loss_mask)``: float32 [B, H] with 0 on each row's prefix, and bool [B, H]
+            equal to ``i >= d``.
+        """
+        rho_a = batch_vector(rho, "rho", "float")
+        b = rho_a.shape[0]
+        delay_a = batch_vector(delay, "delay", "int", size=b)
+        has_a = batch_vector(use_has, "use_has", "bool", size=b)
+        return self._training_timesteps(rho_a, delay_a, has_a)
+
+
+class HorizonAwareSchedule(_TrainingMixin, _core.Schedule):
+    """The Horizon-Aware Schedule (HAS), eq. 5 with prefix conditioning (eq. supp2).
+
+    Hit times fall from ``u0`` at the first valid index ``d`` to 0 at ``H - 1`` with shape
+    ``alpha``; ``u0=None`` takes ``(N - 1) / N`` so the first valid action is final after one
+    Euler step.
+    """
+
+    def __new__(cls, horizon: int, steps: int, alpha: float = 0.6, u0: float | None = None):
+        return super().__new__(cls, "has", horizon, steps, alpha, u0)
+
+
+class ConstantSchedule(_TrainingMixin, _core.Schedule):
+    """The conventional schedule: ``tau_i = rho`` for every non-prefix index."""
+
+    def __new__(cls, horizon: int, steps: int):
+        return super().__new__(cls, "constant", horizon, steps)

@@ -1,0 +1,74 @@
+//! The one error type of the core. The Python binding maps each variant onto the exception
+//! hierarchy rooted at `faster.FasterError`; nothing in the core panics on bad input.
+
+/// Everything that can go wrong in the core, by cause.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Error {
+    /// An argument is out of range or inconsistent with another (H < 1, delay >= H, ...).
+    #[error("{0}")]
+    InvalidArgument(String),
+    /// An array has the wrong length or shape.
+    #[error("{what}: expected {expected}, got {got}")]
+    Shape {
+        /// Which argument.
+        what: &'static str,
+        /// What it should have been.
+        expected: String,
+        /// What it was.
+        got: String,
+    },
+    /// A value that must be finite is NaN or infinite.
+    #[error("{what} contains a non-finite value (NaN or inf) at flat index {index}")]
+    NonFinite {
+        /// Which argument.
+        what: &'static str,
+        /// Flat index of the first bad value.
+        index: usize,
+    },
+    /// The action buffer's ring has no room for another action until the consumer drains it.
+    #[error("action buffer is full ({capacity} pending actions); the consumer must take() before more can be put()")]
+    BufferFull {
+        /// The buffer's capacity in steps.
+        capacity: usize,
+    },
+    /// A step lies beyond the window the consumer can hold.
+    #[error("step {step} is too far ahead: the consumer is at step {floor} and holds at most {capacity} steps")]
+    StepTooFarAhead {
+        /// The step that was put.
+        step: u64,
+        /// The consumer's current step.
+        floor: u64,
+        /// The buffer's capacity in steps.
+        capacity: usize,
+    },
+    /// An operation was called in a state where it is not allowed (a finished sampling run, ...).
+    #[error("{0}")]
+    InvalidState(String),
+}
+
+/// Result alias used throughout the core.
+pub type Result<T> = std::result::Result<T, Error>;
+
+pub(crate) fn invalid<T>(msg: impl Into<String>) -> Result<T> {
+    Err(Error::InvalidArgument(msg.into()))
+}
+
+pub(crate) fn check_len(what: &'static str, got: usize, expected: usize) -> Result<()> {
+    if got == expected {
+        Ok(())
+    } else {
+        Err(Error::Shape {
+            what,
+            expected: format!("{expected} elements"),
+            got: format!("{got}"),
+        })
+    }
+}
+
+/// Checks that every value is finite; the error names `what` and the first bad flat index.
+pub fn check_finite(what: &'static str, values: &[f32]) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(index) => Err(Error::NonFinite { what, index }),
+    }
+}

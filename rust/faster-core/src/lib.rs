@@ -1,0 +1,26 @@
+//! `faster-core`: the exact, allocation-light bookkeeping behind FASTER
+//! ("FASTER: Rethinking Real-Time Flow VLAs").
+//!
+//! * [`schedule`]: hit times (eq. 5 / supp2), local timesteps (eq. supp4), the timestep table,
+//!   finalize steps, early-stop step counts and training timesteps (Alg. 1).
+//! * [`euler`]: the per-index Euler update with prefix conditioning (eq. 3, Alg. 2).
+//! * [`sampling`]: one sampling call's plan and state: dispatch decisions and early stop (Alg. 2).
+//! * [`buffer`]: the lock-free action buffer between a receiver and a fixed-rate control thread.
+//!
+//! Flow time follows openpi: `tau = 1` is noise, `tau = 0` the clean action. No pyo3 here; the
+//! binding crate `faster-py` exposes this crate to Python as `faster._core`.
+
+#![forbid(unsafe_code)]
+#![warn(missing_docs)]
+
+pub mod buffer;
+pub mod error;
+pub mod euler;
+pub mod sampling;
+pub mod schedule;
+
+pub use buffer::{action_buffer, ActionConsumer, ActionProducer};
+pub use error::{Error, Result};
+pub use euler::{apply_prefix, euler_step};
+pub use sampling::{SamplingPlan, SamplingRun};
+pub use schedule::{Schedule, ScheduleKind, HIT_TOLERANCE};

@@ -1,0 +1,407 @@
+//! The Horizon-Aware Schedule (HAS) and the constant schedule, with action-prefix conditioning.
+//!
+//! Conventions (paper Sec. 3.1, Appendix C.1): flow time `tau = 1` is pure noise and `tau = 0`
+//! the clean action. Sampling runs `N` Euler steps; step `j = 1..=N` starts at the global
+//! progress `rho^j = (N - j + 1) / N`, and `rho^{N+1} = 0`.
+//!
+//! * Hit times (eq. supp2): with prefix length (delay) `d`,
+//!   `u_d = u0` and `u_i = (1 - ((i - d) / max(H - 1 - d, 1))^alpha) * u0` for `i in [d+1, H-1]`.
+//!   Prefix indices `i < d` are clean before sampling starts; we report their hit time as 1.
+//! * Local timesteps (eq. supp4): `tau_i = 0` for `i < d`, else `max(0, (rho - u_i) / (1 - u_i))`.
+//! * The constant schedule is the same formula with `u_i = 0` for every `i >= d`, i.e.
+//!   `tau_i = rho` beyond the prefix. One code path serves both.
+//!
+//! # The finalization rule and its tolerance
+//!
+//! Action `i >= d` is final after Euler step `j` when `tau_i^{j+1} = 0`, i.e. when
+//! `rho^{j+1} = (N - j) / N <= u_i`. Evaluated in floating point this is a trap: with the
+//! default `u0 = (N - 1) / N` the comparison at `j = 1` compares two roundings of the same
+//! rational number. We decide it in integers instead:
+//!
+//! `finalize_step(i) = clamp(N - floor(N * u_i + N * HIT_TOLERANCE), 1, N)`
+//!
+//! so a hit time within [`HIT_TOLERANCE`] (in global-time units) *above or below* a grid point
+//! `k / N` counts as lying on it. Every local timestep is computed with the same tolerance
+//! (`rho - u_i <= HIT_TOLERANCE` gives exactly 0), so the table and the finalize steps agree
+//! exactly. Consequences: action `d` is final after step 1 when `u0 = (N-1)/N`, and an index
+//! with `u_i = 0` (index `H - 1`, or any index under the constant schedule) after step `N`.
+
+use crate::error::{invalid, Error, Result};
+
+/// Hit times within this distance (global-time units) of a grid point `k / N` count as on it.
+pub const HIT_TOLERANCE: f64 = 1e-9;
+
+/// Which timestep allocation a [`Schedule`] uses across the action chunk.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ScheduleKind {
+    /// The Horizon-Aware Schedule (eq. 5 / supp2): hit times fall from `u0` at index `d`
+    /// to 0 at index `H - 1`, with shape exponent `alpha`.
+    HorizonAware {
+        /// Shape exponent of the hit-time curve.
+        alpha: f64,
+        /// Hit time of the first valid action (`u_d` in eq. supp2).
+        u0: f64,
+    },
+    /// The conventional schedule: every non-prefix action has hit time 0 (`tau_i = rho`).
+    Constant,
+}
+
+/// A timestep schedule for chunks of `horizon` actions sampled in `steps` Euler steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Schedule {
+    horizon: usize,
+    steps: usize,
+    kind: ScheduleKind,
+}
+
+impl Schedule {
+    /// The Horizon-Aware Schedule. `u0 = None` takes the paper's default `(N - 1) / N`, which
+    /// finalizes the first valid action after one step.
+    pub fn horizon_aware(horizon: usize, steps: usize, alpha: f64, u0: Option<f64>) -> Result<Self> {
+        check_sizes(horizon, steps)?;
+        if !(alpha.is_finite() && alpha > 0.0) {
+            return invalid(format!("alpha must be a finite number > 0, got {alpha}"));
+        }
+        let u0 = u0.unwrap_or((steps as f64 - 1.0) / steps as f64);
+        if steps == 1 && u0 == 0.0 {
+            // N = 1 leaves no room for a staggered schedule: (N-1)/N = 0.
+            return invalid("the Horizon-Aware Schedule needs steps >= 2 for the default u0 = (N-1)/N; pass u0 in (0, 1) explicitly");
+        }
+        if !(u0.is_finite() && u0 > 0.0 && u0 < 1.0) {
+            return invalid(format!("u0 must lie in the open interval (0, 1), got {u0}"));
+        }
+        Ok(Self { horizon, steps, kind: ScheduleKind::HorizonAware { alpha, u0 } })
+    }
+
+    /// The constant schedule (`tau_i = rho` beyond the prefix).
+    pub fn constant(horizon: usize, steps: usize) -> Result<Self> {
+        check_sizes(horizon, steps)?;
+        Ok(Self { horizon, steps, kind: ScheduleKind::Constant })
+    }
+
+    /// Prediction horizon `H`.
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    /// Number of Euler steps `N`.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// The schedule's kind and parameters.
+    pub fn kind(&self) -> ScheduleKind {
+        self.kind
+    }
+
+    /// Global progress `rho^j = (N - j + 1) / N` for `j = 1..=N+1` (so `rho^{N+1} = 0`).
+    pub fn rho(&self, j: usize) -> Result<f64> {
+        if j == 0 || j > self.steps + 1 {
+            return invalid(format!("step j must lie in 1..={}, got {j}", self.steps + 1));
+        }
+        Ok((self.steps + 1 - j) as f64 / self.steps as f64)
+    }
+
+    /// Checks that a delay (prefix length) leaves at least one action to generate: `d < H`.
+    pub fn check_delay(&self, delay: usize) -> Result<()> {
+        if delay >= self.horizon {
+            return invalid(format!(
+                "delay (prefix length) must be < horizon = {}, got {delay}",
+                self.horizon
+            ));
+        }
+        Ok(())
+    }
+
+    /// Hit time `u_i` of index `i` under delay `d` (eq. supp2); 1 for prefix indices, 0 for every
+    /// non-prefix index under the constant schedule. Caller guarantees `i < H` and `d < H`.
+    #[inline]
+    fn hit_time_unchecked(&self, i: usize, delay: usize) -> f64 {
+        if i < delay {
+            return 1.0;
+        }
+        match self.kind {
+            ScheduleKind::Constant => 0.0,
+            ScheduleKind::HorizonAware { alpha, u0 } => {
+                if i == delay {
+                    u0
+                } else {
+                    let span = (self.horizon - 1 - delay).max(1) as f64;
+                    let x = (i - delay) as f64 / span;
+                    (1.0 - x.powf(alpha)) * u0
+                }
+            }
+        }
+    }
+
+    /// Hit times `u` for every index, `[H]` (eq. supp2).
+    pub fn hit_times(&self, delay: usize) -> Result<Vec<f64>> {
+        self.check_delay(delay)?;
+        Ok((0..self.horizon).map(|i| self.hit_time_unchecked(i, delay)).collect())
+    }
+
+    /// Local timestep for hit time `u` at global progress `rho` (eq. supp4, non-prefix branch),
+    /// with the tolerance of the module docs.
+    #[inline]
+    fn tau_for(u: f64, rho: f64) -> f64 {
+        if rho - u <= HIT_TOLERANCE {
+            0.0
+        } else {
+            ((rho - u) / (1.0 - u)).min(1.0)
+        }
+    }
+
+    /// Local timesteps `tau` for every index at global progress `rho` (eq. supp4), into `out` `[H]`.
+    pub fn local_timesteps_into(&self, rho: f64, delay: usize, out: &mut [f32]) -> Result<()> {
+        check_rho(rho)?;
+        self.check_delay(delay)?;
+        crate::error::check_len("local timesteps output", out.len(), self.horizon)?;
+        for (i, t) in out.iter_mut().enumerate() {
+            *t = if i < delay { 0.0 } else { Self::tau_for(self.hit_time_unchecked(i, delay), rho) as f32 };
+        }
+        Ok(())
+    }
+
+    /// Local timesteps `tau` at global progress `rho` (eq. supp4), `[H]`.
+    pub fn local_timesteps(&self, rho: f64, delay: usize) -> Result<Vec<f32>> {
+        let mut out = vec![0.0; self.horizon];
+        self.local_timesteps_into(rho, delay, &mut out)?;
+        Ok(out)
+    }
+
+    /// The full table `tau^j` for `j = 1..=N+1`, row-major `[N+1, H]`: row `k` holds `tau^{k+1}`,
+    /// so row 0 is pure noise (1 beyond the prefix) and row `N` is all zeros.
+    pub fn timestep_table(&self, delay: usize) -> Result<Vec<f32>> {
+        self.check_delay(delay)?;
+        let h = self.horizon;
+        let mut table = vec![0.0f32; (self.steps + 1) * h];
+        for (k, row) in table.chunks_exact_mut(h).enumerate() {
+            let rho = self.rho(k + 1)?;
+            self.local_timesteps_into(rho, delay, row)?;
+        }
+        Ok(table)
+    }
+
+    /// The Euler step (1-based) after which index `i` is final; 0 for prefix indices.
+    /// Caller guarantees `i < H` and `d < H`. See the module docs for the rule.
+    #[inline]
+    fn finalize_step_unchecked(&self, i: usize, delay: usize) -> usize {
+        if i < delay {
+            return 0;
+        }
+        let n = self.steps as f64;
+        let u = self.hit_time_unchecked(i, delay);
+        // floor(N * (u + tol)) grid points lie at or below u; they are passed after step N - k.
+        let below = (n * (u + HIT_TOLERANCE)).floor().max(0.0) as usize;
+        self.steps.saturating_sub(below).clamp(1, self.steps)
+    }
+
+    /// For every index, the Euler step after which it is final (`[H]`, 0 for prefix indices).
+    pub fn finalize_steps(&self, delay: usize) -> Result<Vec<usize>> {
+        self.check_delay(delay)?;
+        Ok((0..self.horizon).map(|i| self.finalize_step_unchecked(i, delay)).collect())
+    }
+
+    /// Checks an execution horizon `s` against delay `d`: `1 <= s <= H - d`.
+    pub fn check_execution_horizon(&self, delay: usize, execution_horizon: usize) -> Result<()> {
+        self.check_delay(delay)?;
+        if execution_horizon == 0 || delay + execution_horizon > self.horizon {
+            return invalid(format!(
+                "execution horizon s must satisfy 1 <= s <= H - d = {}, got s = {execution_horizon} (d = {delay})",
+                self.horizon - delay
+            ));
+        }
+        Ok(())
+    }
+
+    /// Early stop: the number of Euler steps after which every index of the execution horizon
+    /// `[d, d + s - 1]` is final (Alg. 2, "Early stopping").
+    pub fn steps_to_finalize(&self, delay: usize, execution_horizon: usize) -> Result<usize> {
+        self.check_execution_horizon(delay, execution_horizon)?;
+        Ok((delay..delay + execution_horizon)
+            .map(|i| self.finalize_step_unchecked(i, delay))
+            .max()
+            .unwrap_or(self.steps))
+    }
+
+    /// Training timesteps for a batch (Alg. 1): for each sample `b`, given its global timestep
+    /// `rho[b]`, prefix length `delay[b]` and schedule flag `use_has[b]`, writes the local
+    /// timesteps `tau_out` `[B, H]` (0 on the prefix; HAS where the flag is set, else constant)
+    /// and the loss mask `mask_out` `[B, H]` (eq. supp3: `1(i >= d)`).
+    ///
+    /// On a constant [`Schedule`] every row is constant whatever its flag. All inputs are
+    /// validated before anything is written.
+    pub fn training_timesteps_into(
+        &self,
+        rho: &[f64],
+        delay: &[usize],
+        use_has: &[bool],
+        tau_out: &mut [f32],
+        mask_out: &mut [bool],
+    ) -> Result<()> {
+        let b = rho.len();
+        let h = self.horizon;
+        crate::error::check_len("delay", delay.len(), b)?;
+        crate::error::check_len("use_has", use_has.len(), b)?;
+        crate::error::check_len("tau output", tau_out.len(), b * h)?;
+        crate::error::check_len("loss mask output", mask_out.len(), b * h)?;
+        for (&r, &d) in rho.iter().zip(delay) {
+            check_rho(r)?;
+            self.check_delay(d)?;
+        }
+        let rows = tau_out.chunks_exact_mut(h).zip(mask_out.chunks_exact_mut(h));
+        for (((taus, masks), &r), (&d, &has)) in rows.zip(rho).zip(delay.iter().zip(use_has)) {
+            for i in 0..h {
+                masks[i] = i >= d;
+                taus[i] = if i < d {
+                    0.0
+                } else if has {
+                    Self::tau_for(self.hit_time_unchecked(i, d), r) as f32
+                } else {
+                    Self::tau_for(0.0, r) as f32
+                };
+            }
+        }
+        Ok(())
+    }
+}
+
+fn check_sizes(horizon: usize, steps: usize) -> Result<()> {
+    if horizon < 1 {
+        return invalid(format!("horizon H must be >= 1, got {horizon}"));
+    }
+    if steps < 1 {
+        return invalid(format!("steps N must be >= 1, got {steps}"));
+    }
+    Ok(())
+}
+
+fn check_rho(rho: f64) -> Result<()> {
+    if !(rho.is_finite() && (0.0..=1.0).contains(&rho)) {
+        return Err(Error::InvalidArgument(format!("rho must lie in [0, 1], got {rho}")));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn has(h: usize, n: usize) -> Schedule {
+        Schedule::horizon_aware(h, n, 0.6, None).unwrap()
+    }
+
+    #[test]
+    fn first_valid_action_is_final_after_one_step() {
+        for n in 2..=64 {
+            for h in 1..=40 {
+                for d in 0..h {
+                    let f = has(h, n).finalize_steps(d).unwrap();
+                    assert_eq!(f[d], 1, "H={h} N={n} d={d}");
+                    assert!(f[..d].iter().all(|&x| x == 0));
+                    if d < h - 1 {
+                        assert_eq!(f[h - 1], n, "last index follows the constant schedule");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn table_rows_are_pure_noise_then_clean() {
+        let s = has(50, 10);
+        let t = s.timestep_table(3).unwrap();
+        assert_eq!(t.len(), 11 * 50);
+        assert!(t[..3].iter().all(|&x| x == 0.0));
+        assert!(t[3..50].iter().all(|&x| x == 1.0));
+        assert!(t[10 * 50..].iter().all(|&x| x == 0.0));
+    }
+
+    #[test]
+    fn table_agrees_with_finalize_steps() {
+        for n in [1usize, 2, 3, 5, 10, 16] {
+            for (alpha, u0) in [(0.6, None), (1.0, None), (0.4, Some(0.55)), (1.7, Some(0.3))] {
+                if n == 1 && u0.is_none() {
+                    continue;
+                }
+                let s = Schedule::horizon_aware(17, n, alpha, u0).unwrap();
+                for d in 0..17 {
+                    let t = s.timestep_table(d).unwrap();
+                    let f = s.finalize_steps(d).unwrap();
+                    for i in d..17 {
+                        let first_zero = (1..=n).find(|&j| t[j * 17 + i] == 0.0).unwrap();
+                        assert_eq!(first_zero, f[i], "n={n} alpha={alpha} d={d} i={i}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn constant_finalizes_everything_at_step_n() {
+        let s = Schedule::constant(16, 10).unwrap();
+        let f = s.finalize_steps(4).unwrap();
+        assert_eq!(&f[..4], &[0; 4]);
+        assert!(f[4..].iter().all(|&x| x == 10));
+        assert_eq!(s.steps_to_finalize(4, 3).unwrap(), 10);
+        assert_eq!(s.local_timesteps(0.37, 2).unwrap()[5], 0.37f32);
+    }
+
+    #[test]
+    fn early_stop_counts_positions() {
+        let s = has(50, 10);
+        let f = s.finalize_steps(0).unwrap();
+        assert_eq!(s.steps_to_finalize(0, 1).unwrap(), 1);
+        assert_eq!(s.steps_to_finalize(0, 4).unwrap(), f[3]);
+        assert_eq!(s.steps_to_finalize(0, 50).unwrap(), 10);
+        assert!(s.steps_to_finalize(0, 4).unwrap() < 10);
+    }
+
+    #[test]
+    fn delay_h_minus_one_has_a_single_valid_action() {
+        let s = has(8, 10);
+        let u = s.hit_times(7).unwrap();
+        assert_eq!(u[7], 0.9);
+        assert_eq!(s.finalize_steps(7).unwrap()[7], 1);
+        assert_eq!(s.steps_to_finalize(7, 1).unwrap(), 1);
+    }
+
+    #[test]
+    fn rejects_bad_arguments() {
+        assert!(Schedule::horizon_aware(0, 10, 0.6, None).is_err());
+        assert!(Schedule::horizon_aware(5, 0, 0.6, None).is_err());
+        assert!(Schedule::horizon_aware(5, 10, 0.0, None).is_err());
+        assert!(Schedule::horizon_aware(5, 10, f64::NAN, None).is_err());
+        assert!(Schedule::horizon_aware(5, 10, 0.6, Some(1.0)).is_err());
+        assert!(Schedule::horizon_aware(5, 10, 0.6, Some(0.0)).is_err());
+        assert!(Schedule::horizon_aware(5, 1, 0.6, None).is_err());
+        assert!(Schedule::horizon_aware(5, 1, 0.6, Some(0.5)).is_ok());
+        let s = has(5, 10);
+        assert!(s.hit_times(5).is_err());
+        assert!(s.local_timesteps(1.5, 0).is_err());
+        assert!(s.local_timesteps(f64::NAN, 0).is_err());
+        assert!(s.steps_to_finalize(2, 4).is_err());
+        assert!(s.steps_to_finalize(2, 0).is_err());
+        assert!(s.rho(0).is_err());
+        assert!(s.rho(12).is_err());
+    }
+
+    #[test]
+    fn training_rows_follow_their_flags() {
+        let s = has(6, 10);
+        let rho = [0.5, 0.5, 1.0];
+        let delay = [0, 2, 5];
+        let flags = [true, false, true];
+        let mut tau = [9.0f32; 18];
+        let mut mask = [false; 18];
+        s.training_timesteps_into(&rho, &delay, &flags, &mut tau, &mut mask).unwrap();
+        assert_eq!(&tau[..6], s.local_timesteps(0.5, 0).unwrap().as_slice());
+        assert_eq!(&tau[6..12], &[0.0, 0.0, 0.5, 0.5, 0.5, 0.5]);
+        assert_eq!(&tau[12..], &[0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        assert_eq!(&mask[6..12], &[false, false, true, true, true, true]);
+        // Validation happens before any write.
+        let mut tau2 = [9.0f32; 18];
+        assert!(s.training_timesteps_into(&[0.5, 0.5, 2.0], &delay, &flags, &mut tau2, &mut mask).is_err());
+        assert!(tau2.iter().all(|&x| x == 9.0));
+    }
+}

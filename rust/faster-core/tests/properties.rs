@@ -1,0 +1,176 @@
+//! Property tests of the schedule, the sampling bookkeeping and the action buffer.
+
+use std::collections::BTreeMap;
+
+use faster_core::{action_buffer, Schedule, SamplingPlan, SamplingRun};
+use proptest::prelude::*;
+
+/// (H, N, alpha, u0 or default, d)
+fn has_config() -> impl Strategy<Value = (usize, usize, f64, Option<f64>, usize)> {
+    (1usize..64, 2usize..24, 0.05f64..2.0, prop::option::of(0.01f64..0.99))
+        .prop_flat_map(|(h, n, a, u0)| (Just(h), Just(n), Just(a), Just(u0), 0..h))
+}
+
+fn grid(n: usize) -> impl Iterator<Item = f64> {
+    (0..=4 * n).map(move |k| k as f64 / (4 * n) as f64)
+}
+
+proptest! {
+    #[test]
+    fn tau_in_unit_interval_and_monotone((h, n, alpha, u0, d) in has_config()) {
+        let s = Schedule::horizon_aware(h, n, alpha, u0).unwrap();
+        let mut prev: Option<Vec<f32>> = None;
+        for rho in grid(n) {
+            let tau = s.local_timesteps(rho, d).unwrap();
+            prop_assert!(tau.iter().all(|t| (0.0..=1.0).contains(t)));
+            prop_assert!(tau[..d].iter().all(|&t| t == 0.0));
+            // Later actions are never cleaner than earlier ones (hit times fall with the index).
+            prop_assert!(tau[d..].windows(2).all(|w| w[0] <= w[1]), "index monotone {:?}", tau);
+            if let Some(p) = &prev {
+                prop_assert!(p.iter().zip(&tau).all(|(a, b)| a <= b), "rho monotone");
+            }
+            prev = Some(tau);
+        }
+    }
+
+    #[test]
+    fn finalize_steps_match_the_table((h, n, alpha, u0, d) in has_config()) {
+        let s = Schedule::horizon_aware(h, n, alpha, u0).unwrap();
+        let table = s.timestep_table(d).unwrap();
+        let f = s.finalize_steps(d).unwrap();
+        for i in 0..h {
+            let expected = if i < d { 0 } else { (1..=n).find(|&j| table[j * h + i] == 0.0).unwrap() };
+            prop_assert_eq!(f[i], expected);
+            if i >= d {
+                // Not final one step earlier: tau^{f} > 0.
+                prop_assert!(table[(f[i] - 1) * h + i] > 0.0);
+            }
+        }
+        prop_assert!(f[d..].windows(2).all(|w| w[0] <= w[1]));
+        for sh in 1..=h - d {
+            let expect = f[d..d + sh].iter().copied().max().unwrap();
+            prop_assert_eq!(s.steps_to_finalize(d, sh).unwrap(), expect);
+        }
+    }
+
+    #[test]
+    fn default_u0_finalizes_first_action_after_one_step(h in 1usize..80, n in 2usize..40, alpha in 0.05f64..2.0, dfrac in 0.0f64..1.0) {
+        let d = ((h as f64 * dfrac) as usize).min(h - 1);
+        let s = Schedule::horizon_aware(h, n, alpha, None).unwrap();
+        let f = s.finalize_steps(d).unwrap();
+        prop_assert_eq!(f[d], 1);
+        if d < h - 1 {
+            prop_assert_eq!(f[h - 1], n);
+            for rho in grid(n) {
+                prop_assert_eq!(s.local_timesteps(rho, d).unwrap()[h - 1], rho as f32, "index H-1 follows the constant schedule");
+            }
+        }
+    }
+
+    #[test]
+    fn constant_schedule_finalizes_at_step_n(h in 1usize..80, n in 1usize..40, dfrac in 0.0f64..1.0) {
+        let d = ((h as f64 * dfrac) as usize).min(h - 1);
+        let s = Schedule::constant(h, n).unwrap();
+        let f = s.finalize_steps(d).unwrap();
+        prop_assert!(f[d..].iter().all(|&x| x == n));
+        prop_assert_eq!(s.steps_to_finalize(d, h - d).unwrap(), n);
+        prop_assert_eq!(s.steps_to_finalize(d, 1).unwrap(), n);
+    }
+
+    #[test]
+    fn a_run_dispatches_each_valid_index_once((h, n, alpha, u0, d) in has_config(), sfrac in 0.0f64..1.0) {
+        let s = Schedule::horizon_aware(h, n, alpha, u0).unwrap();
+        let sh = 1 + ((h - d - 1) as f64 * sfrac) as usize;
+        let plan = SamplingPlan::new(&s, d, Some(sh)).unwrap();
+        let f = plan.finalize_steps().to_vec();
+        let steps = plan.num_steps();
+        let mut run = SamplingRun::new(plan);
+        let mut seen = Vec::new();
+        while !run.is_done() {
+            let j = run.next_step();
+            for &i in run.advance().unwrap() {
+                prop_assert_eq!(f[i], j);
+                seen.push(i);
+            }
+        }
+        prop_assert_eq!(run.next_step() - 1, steps);
+        let expected: Vec<usize> = (d..h).filter(|&i| f[i] <= steps).collect();
+        prop_assert_eq!(&seen, &expected);
+        prop_assert!((d..d + sh).all(|i| seen.contains(&i)), "execution horizon not final");
+    }
+
+    #[test]
+    fn euler_is_exact_on_a_straight_field((h, n, alpha, u0, d) in has_config(), dim in 1usize..9, seed in any::<u64>()) {
+        let s = Schedule::horizon_aware(h, n, alpha, u0).unwrap();
+        let mut rng = seed;
+        let mut next = || { rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407); ((rng >> 33) as f32 / (1u64 << 31) as f32) * 2.0 - 1.0 };
+        let target: Vec<f32> = (0..h * dim).map(|_| next()).collect();
+        let eps: Vec<f32> = (0..h * dim).map(|_| next()).collect();
+        let v: Vec<f32> = eps.iter().zip(&target).map(|(e, a)| e - a).collect();
+        let prefix = &target[..d * dim];
+        let mut x = eps.clone();
+        faster_core::apply_prefix(&mut x, prefix, h, dim).unwrap();
+        let mut run = SamplingRun::new(SamplingPlan::new(&s, d, None).unwrap());
+        while !run.is_done() {
+            run.step(&mut x, &v, dim, Some(prefix)).unwrap();
+        }
+        for (a, b) in x.iter().zip(&target) {
+            prop_assert!((a - b).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn training_rows_match_inference_timesteps(
+        (h, n, alpha, u0, _d) in has_config(),
+        rows in prop::collection::vec((0.0f64..=1.0, 0.0f64..1.0, any::<bool>()), 1..16),
+    ) {
+        let s = Schedule::horizon_aware(h, n, alpha, u0).unwrap();
+        let rho: Vec<f64> = rows.iter().map(|r| r.0).collect();
+        let delay: Vec<usize> = rows.iter().map(|r| ((r.1 * h as f64) as usize).min(h - 1)).collect();
+        let flags: Vec<bool> = rows.iter().map(|r| r.2).collect();
+        let mut tau = vec![0.0; rows.len() * h];
+        let mut mask = vec![false; rows.len() * h];
+        s.training_timesteps_into(&rho, &delay, &flags, &mut tau, &mut mask).unwrap();
+        let c = Schedule::constant(h, n).unwrap();
+        for b in 0..rows.len() {
+            let expected = if flags[b] { s.local_timesteps(rho[b], delay[b]) } else { c.local_timesteps(rho[b], delay[b]) }.unwrap();
+            prop_assert_eq!(&tau[b * h..(b + 1) * h], expected.as_slice());
+            for i in 0..h {
+                prop_assert_eq!(mask[b * h + i], i >= delay[b]);
+            }
+        }
+    }
+
+    /// The buffer against a model: a map from step to the latest action, windowed by the floor.
+    #[test]
+    fn buffer_matches_a_model(ops in prop::collection::vec((any::<bool>(), 0u64..40, 0u8..4), 1..300)) {
+        let cap = 8;
+        let (mut tx, mut rx) = action_buffer(3, cap).unwrap();
+        let mut model: BTreeMap<u64, f32> = BTreeMap::new();
+        let mut floor = 0u64;
+        let mut queued = 0usize;
+        let mut out = [0.0f32; 3];
+        for (k, (is_put, step, adv)) in ops.into_iter().enumerate() {
+            if is_put {
+                let val = k as f32;
+                match tx.put(step, &[val; 3]) {
+                    Ok(true) => { model.insert(step, val); queued += 1; }
+                    Ok(false) => prop_assert!(step < floor),
+                    Err(faster_core::Error::StepTooFarAhead { .. }) => prop_assert!(step >= floor + cap as u64),
+                    Err(faster_core::Error::BufferFull { .. }) => prop_assert_eq!(queued, cap),
+                    Err(e) => prop_assert!(false, "unexpected {e}"),
+                }
+            } else {
+                floor += adv as u64;
+                let got = rx.take(floor, &mut out).unwrap();
+                queued = 0;
+                model.retain(|&s, _| s >= floor);
+                match model.get(&floor) {
+                    Some(&v) => { prop_assert!(got); prop_assert_eq!(out, [v; 3]); }
+                    None => prop_assert!(!got),
+                }
+                prop_assert_eq!(rx.pending(), model.len());
+            }
+        }
+    }
+}

@@ -1,0 +1,81 @@
+"""The action buffer under two real threads, and its single-thread semantics."""
+
+import threading
+
+import numpy as np
+import pytest
+
+import faster
+
+
+def test_replace_drop_and_none():
+    buf = faster.ActionBuffer(2, capacity=16)
+    assert buf.take(0) is None
+    assert buf.put(3, np.array([1, 1], np.float32))
+    assert buf.put(3, np.array([2, 2], np.float32))
+    assert buf.put_many(4, np.arange(6, dtype=np.float32).reshape(3, 2)) == 3
+    np.testing.assert_array_equal(buf.take(3), [2, 2])
+    np.testing.assert_array_equal(buf.take(6), [4, 5])
+    assert buf.pending() == 1
+    assert buf.floor() == 6
+    assert buf.take(7) is None
+
+
+def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
+    """A producer streams N actions (with rewrites) while a consumer ticks through the steps."""
+    n, dim = 5000, 7
+    buf = faster.ActionBuffer(dim, capacity=64)
+    errors = []
+    seen = {}
+    final_state = {}
+
+    def producer():
+        try:
+            for step in range(n):
+                # A first (provisional) write, then the replacement; both carry the step number.
+                for version in (0.25, 0.5):
+                    a = np.full(dim, step + version, np.float32)
+                    while True:
+                        try:
+                            buf.put(step, a)
+                            break
+                        except faster.BufferFullError:
+                            pass  # the consumer drains on its next tick
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    def consumer():
+        t = 0
+        while t < n:
+            a = buf.take(t)
+            if a is None:
+                continue
+            if not (a == a[0]).all():
+                errors.append(AssertionError(f"torn action at step {t}: {a}"))
+            if int(a[0]) != t:
+                errors.append(AssertionError(f"step {t} got the action of step {a[0]}"))
+            seen[t] = float(a[0])
+            t += 1
+        final_state["floor"] = buf.floor()
+        final_state["pending"] = buf.pending()
+
+    threads = [threading.Thread(target=producer), threading.Thread(target=consumer)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(timeout=120)
+    assert not any(th.is_alive() for th in threads), "threads did not finish"
+    assert not errors, errors[:3]
+    assert sorted(seen) == list(range(n)), "every step was delivered"
+    # Older steps are gone once the consumer has moved on: only the last step is still held.
+    assert final_state == {"floor": n - 1, "pending": 1}
+
+
+def test_older_steps_are_dropped_after_take():
+    buf = faster.ActionBuffer(1, capacity=8)
+    buf.put_many(0, np.arange(8, dtype=np.float32)[:, None])
+    assert buf.take(5) is not None
+    assert buf.pending() == 3  # steps 5, 6, 7
+    assert buf.put(4, np.zeros(1, np.float32)) is False
+    with pytest.raises(faster.InvalidArgumentError):
+        buf.take(4)

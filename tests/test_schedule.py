@@ -1,0 +1,94 @@
+"""The Rust schedule against the numpy reference (the spec), on random configurations."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import faster
+from faster import reference as ref
+
+
+@st.composite
+def configs(draw):
+    h = draw(st.integers(1, 64))
+    n = draw(st.integers(2, 20))
+    alpha = draw(st.floats(0.05, 2.0))
+    u0 = draw(st.one_of(st.none(), st.floats(0.01, 0.99)))
+    d = draw(st.integers(0, h - 1))
+    return h, n, alpha, u0, d
+
+
+@settings(max_examples=200, deadline=None)
+@given(configs())
+def test_has_matches_reference(cfg):
+    h, n, alpha, u0, d = cfg
+    s = faster.HorizonAwareSchedule(h, n, alpha=alpha, u0=u0)
+    u = ref.hit_times(h, n, alpha, u0, d)
+    np.testing.assert_allclose(s.hit_times(d), u, rtol=1e-12, atol=1e-15)
+    table = ref.timestep_table(u, n, d)
+    got = s.timestep_table(d)
+    assert got.dtype == np.float32 and got.shape == (n + 1, h)
+    np.testing.assert_allclose(got, table, rtol=1e-6, atol=1e-7)
+    f = ref.finalize_steps(table, d)
+    np.testing.assert_array_equal(s.finalize_steps(d), f)
+    for sh in {1, h - d, max(1, (h - d) // 2)}:
+        assert s.steps_to_finalize(d, sh) == ref.steps_to_finalize(f, d, sh)
+    for rho in (0.0, 0.25, 0.5, 1.0, (n - 1) / n):
+        np.testing.assert_allclose(s.local_timesteps(rho, d), ref.local_timesteps(u, rho, d), rtol=1e-6, atol=1e-7)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 64), st.integers(1, 20), st.data())
+def test_constant_matches_reference(h, n, data):
+    d = data.draw(st.integers(0, h - 1))
+    s = faster.ConstantSchedule(h, n)
+    u = ref.hit_times(h, n, delay=d, constant=True)
+    table = ref.timestep_table(u, n, d)
+    np.testing.assert_array_equal(s.timestep_table(d), table)
+    np.testing.assert_array_equal(s.finalize_steps(d), ref.finalize_steps(table, d))
+    assert set(s.finalize_steps(d)[d:]) == {n}
+
+
+@settings(max_examples=100, deadline=None)
+@given(configs(), st.integers(1, 12), st.integers(0, 2**32 - 1))
+def test_training_timesteps_match_reference(cfg, b, seed):
+    h, n, alpha, u0, _ = cfg
+    rng = np.random.default_rng(seed)
+    rho = rng.uniform(0, 1, b)
+    delay = rng.integers(0, h, b)
+    use_has = rng.uniform(size=b) < 0.5
+    s = faster.HorizonAwareSchedule(h, n, alpha=alpha, u0=u0)
+    tau, mask = s.training_timesteps(rho, delay, use_has)
+    assert tau.dtype == np.float32 and tau.shape == (b, h)
+    assert mask.dtype == np.bool_ and mask.shape == (b, h)
+    rtau, rmask = ref.training_timesteps(lambda d: ref.hit_times(h, n, alpha, u0, d), rho, delay, use_has, h)
+    np.testing.assert_allclose(tau, rtau, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(mask, rmask)
+
+
+def test_paper_defaults():
+    s = faster.HorizonAwareSchedule(50, 10)
+    assert s.u0 == pytest.approx(0.9) and s.alpha == 0.6 and s.kind == "has"
+    f = s.finalize_steps(0)
+    assert f[0] == 1 and f[-1] == 10
+    assert s.timestep_table().shape == (11, 50)
+    assert faster.ConstantSchedule(50, 10).steps_to_finalize(0, 4) == 10
+    assert s.steps_to_finalize(0, 4) < 10
+
+
+def test_training_broadcasts_scalars_and_accepts_lists():
+    s = faster.HorizonAwareSchedule(8, 10)
+    tau, mask = s.training_timesteps([0.3, 0.7], 2, True)
+    assert tau.shape == (2, 8)
+    assert (tau[:, :2] == 0).all() and (~mask[:, :2]).all() and mask[:, 2:].all()
+    c = faster.ConstantSchedule(8, 10)
+    tau_c, _ = c.training_timesteps([0.3], [1], [True])
+    np.testing.assert_array_equal(tau_c[0, 1:], np.float32(0.3))
+
+
+def test_torch_cpu_tensors_are_accepted():
+    torch = pytest.importorskip("torch")
+    s = faster.HorizonAwareSchedule(8, 10)
+    tau, _ = s.training_timesteps(torch.tensor([0.2, 0.9]), torch.tensor([0, 3]), torch.tensor([True, False]))
+    np.testing.assert_allclose(tau, s.training_timesteps([0.2, 0.9], [0, 3], [True, False])[0])
