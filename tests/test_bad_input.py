@@ -141,7 +141,8 @@ def test_buffer_bad_input():
     buf.take(2)
     with pytest.raises(faster.InvalidArgumentError, match="backwards"):
         buf.take(1)
-    assert buf.put(1, np.zeros(3, np.float32)) is False
+    buf.put(1, np.zeros(3, np.float32))  # behind the consumer: never returned
+    assert buf.take(2) is not None and buf.pending() == 2
 
 
 def test_second_producer_thread_is_an_error():

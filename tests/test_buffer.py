@@ -76,6 +76,7 @@ def test_older_steps_are_dropped_after_take():
     buf.put_many(0, np.arange(8, dtype=np.float32)[:, None])
     assert buf.take(5) is not None
     assert buf.pending() == 3  # steps 5, 6, 7
-    assert buf.put(4, np.zeros(1, np.float32)) is False
+    buf.put(4, np.zeros(1, np.float32))  # late: the consumer drops it
+    assert buf.pending() == 3
     with pytest.raises(faster.InvalidArgumentError):
         buf.take(4)

@@ -10,16 +10,20 @@
 //! 1. **Keys.** Each action is keyed by its absolute control step `t` (`u64`, below
 //!    `u64::MAX`). A later write for a step replaces an earlier one: messages travel in FIFO
 //!    order and the consumer applies them in that order.
-//! 2. **No torn actions.** A message is `[step_lo, step_hi, a_0 .. a_{D-1}]` as `u32` words,
-//!    written into one `rtrb` write chunk and published by a single `commit_all` (a release
-//!    store of the ring's tail). The consumer reads only whole committed messages, copies them
-//!    into its table, and answers `take` from that table, which no other thread touches.
+//! 2. **No torn actions.** A message is `[step_lo, step_hi, a_0 .. a_{D-1}]` as `f32` slots (the
+//!    step's two 32-bit halves stored bit for bit with `f32::from_bits`), assembled in the
+//!    producer's scratch and pushed with one `push_entire_slice`, i.e. published by a single
+//!    release store of the ring's tail. The consumer reads only whole committed messages, copies
+//!    them into its table, and answers `take` from that table, which no other thread touches.
 //! 3. **Window.** The consumer's *floor* is the last step it asked for. Its table holds steps in
-//!    `[floor, floor + capacity)`, at slot `t % capacity`; an entry is present only if the slot's
+//!    `[floor, floor + capacity)`, at slot `t & mask` of a power-of-two table of at least
+//!    `capacity` slots (so distinct steps of one window never share a slot); an entry is present only if the slot's
 //!    stored step equals `t`, so stale entries need no clearing. The floor is published through an
-//!    `AtomicU64` (relaxed: it guards no other memory). The producer refuses steps at or beyond
-//!    `floor_seen + capacity`; since `floor_seen <= floor` (the floor only grows), every message
-//!    the consumer drains fits its window. Steps below the floor are dropped on either side.
+//!    `AtomicU64` (relaxed: it guards no other memory). The producer caches the floor it last
+//!    read and reloads it only when a step fails the window check against the cache. It refuses
+//!    steps at or beyond `floor_seen + capacity`; since `floor_seen <= floor` (the floor only
+//!    grows), every message the consumer drains fits its window. Steps below the floor are
+//!    dropped on either side.
 //! 4. **Never blocks.** `put` returns [`Error::BufferFull`] instead of waiting; `take` drains what
 //!    is committed and returns. Neither allocates.
 //! 5. **One producer, one consumer.** The halves are separate values (`Send`, not `Sync`), so the
@@ -46,17 +50,26 @@ pub fn action_buffer(action_dim: usize, capacity: usize) -> Result<(ActionProduc
         .and_then(|m| m.checked_mul(capacity))
         .filter(|&w| w <= (1 << 30))
         .ok_or_else(|| Error::InvalidArgument("action_dim * capacity is too large".into()))?;
-    let (ring_tx, ring_rx) = rtrb::RingBuffer::<u32>::new(msg);
+    let (ring_tx, ring_rx) = rtrb::RingBuffer::<f32>::new(msg);
     let floor = Arc::new(AtomicU64::new(0));
-    let producer = ActionProducer { ring: ring_tx, action_dim, capacity, floor: floor.clone() };
+    let producer = ActionProducer {
+        ring: ring_tx,
+        action_dim,
+        capacity,
+        floor: floor.clone(),
+        cached_floor: 0,
+        scratch: vec![0.0; msg],
+    };
     let consumer = ActionConsumer {
         ring: ring_rx,
         action_dim,
         capacity,
         floor,
         local_floor: 0,
-        steps: vec![EMPTY; capacity],
-        actions: vec![0.0; capacity * action_dim],
+        mask: capacity.next_power_of_two() as u64 - 1,
+        steps: vec![EMPTY; capacity.next_power_of_two()],
+        actions: vec![0.0; capacity.next_power_of_two() * action_dim],
+        scratch: vec![0.0; msg],
     };
     Ok((producer, consumer))
 }
@@ -64,10 +77,14 @@ pub fn action_buffer(action_dim: usize, capacity: usize) -> Result<(ActionProduc
 /// The writing half: the thread that receives actions from the policy.
 #[derive(Debug)]
 pub struct ActionProducer {
-    ring: rtrb::Producer<u32>,
+    ring: rtrb::Producer<f32>,
     action_dim: usize,
     capacity: usize,
     floor: Arc<AtomicU64>,
+    /// The consumer's floor as last read (never ahead of the real one).
+    cached_floor: u64,
+    /// Where messages are assembled before one push (sized for a full ring).
+    scratch: Vec<f32>,
 }
 
 impl ActionProducer {
@@ -84,8 +101,10 @@ impl ActionProducer {
         self.ring.slots() / (self.action_dim + HEADER)
     }
 
-    /// Puts the action for `step`. Returns `Ok(false)` if the step is already behind the
-    /// consumer (it is dropped, as the consumer would drop it), `Ok(true)` when queued.
+    /// Puts the action for `step`. Returns `Ok(false)` if the step is known to be behind the
+    /// consumer (it is dropped), `Ok(true)` when queued. The producer knows the consumer's floor
+    /// as of its last reload (invariant 3), so a step that fell behind since is queued and then
+    /// dropped by the consumer instead: either way it is never returned by `take`.
     pub fn put(&mut self, step: u64, action: &[f32]) -> Result<bool> {
         check_len("action", action.len(), self.action_dim)?;
         self.put_many(step, action).map(|n| n > 0)
@@ -112,33 +131,29 @@ impl ActionProducer {
             .checked_add(n as u64 - 1)
             .filter(|&s| s < EMPTY)
             .ok_or_else(|| Error::InvalidArgument(format!("step {first_step} + {n} overflows")))?;
-        let floor = self.floor.load(Ordering::Relaxed);
-        let window_end = floor.saturating_add(self.capacity as u64);
-        if last >= window_end {
-            return Err(Error::StepTooFarAhead { step: last, floor, capacity: self.capacity });
+        let cap = self.capacity as u64;
+        if last >= self.cached_floor.saturating_add(cap) {
+            self.cached_floor = self.floor.load(Ordering::Relaxed);
+            if last >= self.cached_floor.saturating_add(cap) {
+                return Err(Error::StepTooFarAhead { step: last, floor: self.cached_floor, capacity: self.capacity });
+            }
         }
-        let skip = floor.saturating_sub(first_step).min(n as u64) as usize;
+        let skip = self.cached_floor.saturating_sub(first_step).min(n as u64) as usize;
         let keep = n - skip;
         if keep == 0 {
             return Ok(0);
         }
-        let words = keep * (dim + HEADER);
-        let mut chunk = self
-            .ring
-            .write_chunk(words)
-            .map_err(|_| Error::BufferFull { capacity: self.capacity })?;
-        let (a, b) = chunk.as_mut_slices();
-        let mut out = a.iter_mut().chain(b.iter_mut());
-        for (k, action) in actions.chunks_exact(dim).enumerate().skip(skip) {
-            let step = first_step + k as u64;
-            for w in [step as u32, (step >> 32) as u32].into_iter().chain(action.iter().map(|v| v.to_bits())) {
-                // The chunk has exactly `words` slots, so `next` never runs out.
-                if let Some(slot) = out.next() {
-                    *slot = w;
-                }
-            }
+        let msg = dim + HEADER;
+        let words = keep * msg;
+        for (k, (action, out)) in actions.chunks_exact(dim).skip(skip).zip(self.scratch.chunks_exact_mut(msg)).enumerate() {
+            let step = first_step + (skip + k) as u64;
+            out[0] = f32::from_bits(step as u32);
+            out[1] = f32::from_bits((step >> 32) as u32);
+            out[HEADER..].copy_from_slice(action);
         }
-        chunk.commit_all();
+        self.ring
+            .push_entire_slice(&self.scratch[..words])
+            .map_err(|_| Error::BufferFull { capacity: self.capacity })?;
         Ok(keep)
     }
 }
@@ -146,13 +161,18 @@ impl ActionProducer {
 /// The reading half: the fixed-rate control thread.
 #[derive(Debug)]
 pub struct ActionConsumer {
-    ring: rtrb::Consumer<u32>,
+    ring: rtrb::Consumer<f32>,
     action_dim: usize,
     capacity: usize,
     floor: Arc<AtomicU64>,
     local_floor: u64,
+    /// The table has `mask + 1` (a power of two >= capacity) slots; step `t` lives at `t & mask`.
+    mask: u64,
+    /// Step stored in each slot (`EMPTY` if none).
     steps: Vec<u64>,
     actions: Vec<f32>,
+    /// Where drained messages are copied before they are applied (sized for a full ring).
+    scratch: Vec<f32>,
 }
 
 impl ActionConsumer {
@@ -175,31 +195,25 @@ impl ActionConsumer {
             self.local_floor = step;
             self.floor.store(step, Ordering::Relaxed);
         }
-        let msg = self.action_dim + HEADER;
+        let dim = self.action_dim;
+        let msg = dim + HEADER;
         let n = self.ring.slots() / msg;
         if n == 0 {
             return;
         }
-        let Ok(chunk) = self.ring.read_chunk(n * msg) else { return };
-        let (a, b) = chunk.as_slices();
-        let mut words = a.iter().chain(b.iter()).copied();
-        for _ in 0..n {
-            let lo = words.next().unwrap_or(0) as u64;
-            let hi = words.next().unwrap_or(0) as u64;
-            let step = lo | (hi << 32);
+        let words = n * msg;
+        if self.ring.pop_entire_slice(&mut self.scratch[..words]).is_err() {
+            return; // unreachable: `slots()` said these words are committed
+        }
+        for m in self.scratch[..words].chunks_exact(msg) {
+            let step = u64::from(m[0].to_bits()) | (u64::from(m[1].to_bits()) << 32);
             // Invariant 3: step < floor + capacity for every message, so the slot is free or stale.
             if step >= self.local_floor && step - self.local_floor < self.capacity as u64 {
-                let slot = (step % self.capacity as u64) as usize;
+                let slot = (step & self.mask) as usize;
                 self.steps[slot] = step;
-                let row = &mut self.actions[slot * self.action_dim..(slot + 1) * self.action_dim];
-                for (dst, w) in row.iter_mut().zip(words.by_ref()) {
-                    *dst = f32::from_bits(w);
-                }
-            } else {
-                words.by_ref().take(self.action_dim).for_each(drop);
+                self.actions[slot * dim..(slot + 1) * dim].copy_from_slice(&m[HEADER..]);
             }
         }
-        chunk.commit_all();
     }
 
     /// The action for control step `step`, copied into `out` (`[D]`); `Ok(false)` if there is none.
@@ -213,7 +227,7 @@ impl ActionConsumer {
             return invalid("step u64::MAX is reserved");
         }
         self.sync(step);
-        let slot = (step % self.capacity as u64) as usize;
+        let slot = (step & self.mask) as usize;
         if self.steps[slot] != step {
             return Ok(false);
         }
@@ -245,8 +259,11 @@ mod tests {
         assert_eq!(out, [2.0, 2.0]);
         assert!(rx.take(4, &mut out).unwrap());
         assert!(rx.take(3, &mut out).is_err(), "backwards");
-        assert!(!tx.put(3, &[9.0, 9.0]).unwrap(), "stale put is dropped");
+        tx.put(3, &[9.0, 9.0]).unwrap(); // behind the consumer: dropped when drained
         assert_eq!(rx.pending(), 1);
+        assert!(tx.put(11, &[1.0, 1.0]).unwrap()); // beyond the cached window: reloads the floor (4)
+        assert!(!tx.put(3, &[9.0, 9.0]).unwrap(), "a step known to be stale is refused at once");
+        assert_eq!(rx.pending(), 2);
     }
 
     #[test]
@@ -273,7 +290,9 @@ mod tests {
         let mut out = [0.0; 2];
         rx.take(5, &mut out).unwrap();
         let actions: Vec<f32> = (0..16).map(|k| k as f32).collect();
-        assert_eq!(tx.put_many(3, &actions).unwrap(), 6);
+        // The producer has not seen the floor move to 5 yet: it queues all 8, the consumer drops 2.
+        assert_eq!(tx.put_many(3, &actions).unwrap(), 8);
+        assert_eq!(rx.pending(), 6);
         assert!(rx.take(5, &mut out).unwrap());
         assert_eq!(out, [4.0, 5.0]);
         assert!(rx.take(10, &mut out).unwrap());

@@ -174,10 +174,13 @@ impl Schedule {
     pub fn timestep_table(&self, delay: usize) -> Result<Vec<f32>> {
         self.check_delay(delay)?;
         let h = self.horizon;
+        let u = self.hit_times(delay)?;
         let mut table = vec![0.0f32; (self.steps + 1) * h];
         for (k, row) in table.chunks_exact_mut(h).enumerate() {
             let rho = self.rho(k + 1)?;
-            self.local_timesteps_into(rho, delay, row)?;
+            for (i, t) in row.iter_mut().enumerate().skip(delay) {
+                *t = Self::tau_for(u[i], rho) as f32;
+            }
         }
         Ok(table)
     }
