@@ -77,12 +77,19 @@ fn bench_ops(c: &mut Criterion) {
 /// Time for a producer thread to stream `n` actions through the buffer to a consumer that takes
 /// them in step order.
 fn two_thread_transfer(n: u64, dim: usize) -> Duration {
+    two_thread_transfer_batched(n, dim, 1)
+}
+
+/// As [`two_thread_transfer`], the producer putting `batch` consecutive actions per commit
+/// (`put_many`, as a streamed partial frame carrying several actions would).
+fn two_thread_transfer_batched(n: u64, dim: usize, batch: u64) -> Duration {
     let (mut tx, mut rx) = action_buffer(dim, 1024).unwrap();
     let start = Instant::now();
     let producer = std::thread::spawn(move || {
-        let a = vec![1.0f32; dim];
-        for step in 0..n {
-            while tx.put(step, &a).is_err() {
+        let a = vec![1.0f32; dim * batch as usize];
+        for first in (0..n).step_by(batch as usize) {
+            let k = batch.min(n - first) as usize;
+            while tx.put_many(first, &a[..k * dim]).is_err() {
                 std::hint::spin_loop();
             }
         }
@@ -149,6 +156,8 @@ fn report() {
         two_thread_transfer(100_000, d);
         let rate = median((0..7).map(|_| 500_000.0 / two_thread_transfer(500_000, d).as_secs_f64()).collect());
         println!("buffer D={d:>2}: put+take across two threads {:.1} M actions/s (target > 10 M/s)", rate / 1e6);
+        let rate = median((0..7).map(|_| 500_000.0 / two_thread_transfer_batched(500_000, d, 5).as_secs_f64()).collect());
+        println!("buffer D={d:>2}: put_many(5)+take across two threads {:.1} M actions/s", rate / 1e6);
     }
 }
 

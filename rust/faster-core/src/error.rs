@@ -67,6 +67,11 @@ pub(crate) fn check_len(what: &'static str, got: usize, expected: usize) -> Resu
 
 /// Checks that every value is finite; the error names `what` and the first bad flat index.
 pub fn check_finite(what: &'static str, values: &[f32]) -> Result<()> {
+    // A branch-free pass (vectorizes) for the common all-finite case; locate the culprit only on failure.
+    const EXP: u32 = 0x7f80_0000;
+    if values.iter().fold(0u32, |acc, v| acc | u32::from(v.to_bits() & EXP == EXP)) == 0 {
+        return Ok(());
+    }
     match values.iter().position(|v| !v.is_finite()) {
         None => Ok(()),
         Some(index) => Err(Error::NonFinite { what, index }),
