@@ -38,12 +38,5 @@ __all__ = [
     "HIT_TOLERANCE",
     "reference",
     "errors",
-    "FasterError",
-    "InvalidArgumentError",
-    "ShapeError",
-    "DTypeError",
-    "NonFiniteError",
-    "BufferFullError",
-    "StateError",
-    "ConcurrencyError",
+    *errors.__all__,
 ]
