@@ -332,8 +332,7 @@ fn euler_batch(
         }
     };
     let per = h * dim;
-    let vslice_owner = va.clone();
-    with_slice(&vslice_owner, "velocity v", |vs| {
+    with_slice(&va, "velocity v", |vs| {
         core::error::check_finite("velocity", vs).or_raise()?;
         let run = |xs: &mut [f32], ps: Option<&[f32]>| -> PyResult<()> {
             for k in 0..b {
@@ -444,8 +443,8 @@ impl SamplingRun {
     /// that became final. On error nothing changes.
     #[pyo3(signature = (x, v, prefix=None))]
     fn step<'py>(&mut self, py: Python<'py>, x: &Bound<'py, PyAny>, v: &Bound<'py, PyAny>, prefix: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyList>> {
-        let dtau = self.inner.current_dtau().or_raise()?.to_vec();
-        euler_batch(py, x, v, &dtau, prefix, Some(self.inner.plan().delay()))?;
+        let delay = self.inner.plan().delay();
+        euler_batch(py, x, v, self.inner.current_dtau().or_raise()?, prefix, Some(delay))?;
         self.advance(py)
     }
 }
