@@ -17,8 +17,8 @@
 //!    them into its table, and answers `take` from that table, which no other thread touches.
 //! 3. **Window.** The consumer's *floor* is the last step it asked for. Its table holds steps in
 //!    `[floor, floor + capacity)`, at slot `t & mask` of a power-of-two table of at least
-//!    `capacity` slots (so distinct steps of one window never share a slot); an entry is present only if the slot's
-//!    stored step equals `t`, so stale entries need no clearing. The floor is published through an
+//!    `capacity` slots (so distinct steps of one window never share a slot); an entry is present
+//!    only if the slot's stored step equals `t`, so stale entries need no clearing. The floor is published through an
 //!    `AtomicU64` (relaxed: it guards no other memory). The producer caches the floor it last
 //!    read and reloads it only when a step fails the window check against the cache. It refuses
 //!    steps at or beyond `floor_seen + capacity`; since `floor_seen <= floor` (the floor only
@@ -144,6 +144,8 @@ impl ActionProducer {
             return Ok(0);
         }
         let msg = dim + HEADER;
+        // The window check bounds the kept steps to `[floor, floor + capacity)`, so `keep <= capacity`
+        // and the messages fit the scratch (sized for `capacity` messages).
         let words = keep * msg;
         for (k, (action, out)) in actions.chunks_exact(dim).skip(skip).zip(self.scratch.chunks_exact_mut(msg)).enumerate() {
             let step = first_step + (skip + k) as u64;

@@ -473,19 +473,19 @@ impl<T> Side<T> {
 
     fn with<R>(&self, py: Python<'_>, f: impl FnOnce(&mut T) -> PyResult<R>) -> PyResult<R> {
         let me = THREAD_TOKEN.with(|t| *t);
-        match self.owner.compare_exchange(0, me, Ordering::AcqRel, Ordering::Acquire) {
-            Ok(_) => {}
-            Err(owner) if owner == me => {}
-            Err(_) => {
-                return Err(raise(
-                    py,
-                    "ConcurrencyError",
-                    format!(
-                        "the {} side of this ActionBuffer belongs to another thread: one thread may put and one may take (call release_{}() on the old thread's behalf to hand it over)",
-                        self.name, self.name
-                    ),
-                ))
-            }
+        // The owner's own calls (every control tick) take the plain load; only a claim pays the CAS.
+        let owner = self.owner.load(Ordering::Acquire);
+        let claimed = owner == me
+            || (owner == 0 && self.owner.compare_exchange(0, me, Ordering::AcqRel, Ordering::Acquire).is_ok());
+        if !claimed {
+            return Err(raise(
+                py,
+                "ConcurrencyError",
+                format!(
+                    "the {} side of this ActionBuffer belongs to another thread: one thread may put and one may take (call release_{}() on the old thread's behalf to hand it over)",
+                    self.name, self.name
+                ),
+            ));
         }
         let mut guard = self.inner.try_lock().map_err(|_| {
             raise(py, "ConcurrencyError", format!("the {} side of this ActionBuffer is in use by another thread", self.name))
