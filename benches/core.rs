@@ -52,7 +52,9 @@ fn bench_ops(c: &mut Criterion) {
         let v = vec![0.01f32; h * d];
         let prefix = vec![0.5f32; DELAY * d];
         let plan = SamplingPlan::new(&s, DELAY, None).unwrap();
-        g.bench_function("euler_step", |b| b.iter(|| euler_step(&mut x, black_box(&v), plan.dtau(3), d, Some(&prefix)).unwrap()));
+        g.bench_function("euler_step", |b| {
+            b.iter(|| euler_step(&mut x, black_box(&v), plan.dtau(3), d, Some(&prefix)).unwrap())
+        });
         g.bench_function("dispatch_advance", |b| {
             b.iter_batched(
                 || SamplingRun::new(plan.clone()),
@@ -156,7 +158,8 @@ fn report() {
         two_thread_transfer(100_000, d);
         let rate = median((0..7).map(|_| 500_000.0 / two_thread_transfer(500_000, d).as_secs_f64()).collect());
         println!("buffer D={d:>2}: put+take across two threads {:.1} M actions/s (target > 10 M/s)", rate / 1e6);
-        let rate = median((0..7).map(|_| 500_000.0 / two_thread_transfer_batched(500_000, d, 5).as_secs_f64()).collect());
+        let rate =
+            median((0..7).map(|_| 500_000.0 / two_thread_transfer_batched(500_000, d, 5).as_secs_f64()).collect());
         println!("buffer D={d:>2}: put_many(5)+take across two threads {:.1} M actions/s", rate / 1e6);
     }
 }

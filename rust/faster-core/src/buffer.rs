@@ -147,7 +147,9 @@ impl ActionProducer {
         // The window check bounds the kept steps to `[floor, floor + capacity)`, so `keep <= capacity`
         // and the messages fit the scratch (sized for `capacity` messages).
         let words = keep * msg;
-        for (k, (action, out)) in actions.chunks_exact(dim).skip(skip).zip(self.scratch.chunks_exact_mut(msg)).enumerate() {
+        for (k, (action, out)) in
+            actions.chunks_exact(dim).skip(skip).zip(self.scratch.chunks_exact_mut(msg)).enumerate()
+        {
             let step = first_step + (skip + k) as u64;
             out[0] = f32::from_bits(step as u32);
             out[1] = f32::from_bits((step >> 32) as u32);
@@ -223,7 +225,10 @@ impl ActionConsumer {
     pub fn take(&mut self, step: u64, out: &mut [f32]) -> Result<bool> {
         check_len("take output", out.len(), self.action_dim)?;
         if step < self.local_floor {
-            return invalid(format!("take({step}) went backwards: the consumer is already at step {}", self.local_floor));
+            return invalid(format!(
+                "take({step}) went backwards: the consumer is already at step {}",
+                self.local_floor
+            ));
         }
         if step == EMPTY {
             return invalid("step u64::MAX is reserved");

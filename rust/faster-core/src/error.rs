@@ -57,11 +57,7 @@ pub(crate) fn check_len(what: &'static str, got: usize, expected: usize) -> Resu
     if got == expected {
         Ok(())
     } else {
-        Err(Error::Shape {
-            what,
-            expected: format!("{expected} elements"),
-            got: format!("{got}"),
-        })
+        Err(Error::Shape { what, expected: format!("{expected} elements"), got: format!("{got}") })
     }
 }
 

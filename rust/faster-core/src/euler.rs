@@ -69,10 +69,7 @@ mod tests {
         let mut x = vec![1.0f32; 6];
         let mut v = vec![2.0f32; 6];
         v[3] = f32::NAN;
-        assert!(matches!(
-            euler_step(&mut x, &v, &[-0.1; 3], 2, None),
-            Err(crate::Error::NonFinite { index: 3, .. })
-        ));
+        assert!(matches!(euler_step(&mut x, &v, &[-0.1; 3], 2, None), Err(crate::Error::NonFinite { index: 3, .. })));
         assert!(euler_step(&mut x, &v[..4], &[-0.1; 3], 2, None).is_err());
         assert!(euler_step(&mut x, &[0.0; 6], &[-0.1; 3], 2, Some(&[1.0; 6])).is_err());
         assert!(euler_step(&mut x, &[0.0; 6], &[-0.1; 3], 2, Some(&[1.0; 3])).is_err());

@@ -105,10 +105,7 @@ impl Schedule {
     /// Checks that a delay (prefix length) leaves at least one action to generate: `d < H`.
     pub fn check_delay(&self, delay: usize) -> Result<()> {
         if delay >= self.horizon {
-            return invalid(format!(
-                "delay (prefix length) must be < horizon = {}, got {delay}",
-                self.horizon
-            ));
+            return invalid(format!("delay (prefix length) must be < horizon = {}, got {delay}", self.horizon));
         }
         Ok(())
     }

@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use faster_core::{action_buffer, Schedule, SamplingPlan, SamplingRun};
+use faster_core::{action_buffer, SamplingPlan, SamplingRun, Schedule};
 use proptest::prelude::*;
 
 /// (H, N, alpha, u0 or default, d)

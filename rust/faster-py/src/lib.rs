@@ -80,7 +80,9 @@ fn as_ndarray<'py>(obj: &Bound<'py, PyAny>, what: &str) -> PyResult<Bound<'py, P
     }
     if obj.hasattr("__array__")? {
         let np = py.import("numpy")?;
-        if let Ok(arr) = np.call_method1("asarray", (obj,)).and_then(|a| a.cast_into::<PyUntypedArray>().map_err(Into::into)) {
+        if let Ok(arr) =
+            np.call_method1("asarray", (obj,)).and_then(|a| a.cast_into::<PyUntypedArray>().map_err(Into::into))
+        {
             return Ok(arr);
         }
     }
@@ -103,7 +105,11 @@ fn f32_in<'py>(obj: &Bound<'py, PyAny>, what: &str) -> PyResult<Bound<'py, PyArr
         return Err(raise(py, "DTypeError", format!("{what} must have dtype float32, got {}", dtype_str(&arr))));
     };
     if !arr.is_c_contiguous() {
-        return Err(raise(py, "DTypeError", format!("{what} must be C-contiguous (use numpy.ascontiguousarray or tensor.contiguous())")));
+        return Err(raise(
+            py,
+            "DTypeError",
+            format!("{what} must be C-contiguous (use numpy.ascontiguousarray or tensor.contiguous())"),
+        ));
     }
     Ok(typed.clone())
 }
@@ -123,7 +129,11 @@ fn with_slice<R>(arr: &Bound<'_, PyArrayDyn<f32>>, what: &str, f: impl FnOnce(&[
     f(s)
 }
 
-fn with_slice_mut<R>(arr: &Bound<'_, PyArrayDyn<f32>>, what: &str, f: impl FnOnce(&mut [f32]) -> PyResult<R>) -> PyResult<R> {
+fn with_slice_mut<R>(
+    arr: &Bound<'_, PyArrayDyn<f32>>,
+    what: &str,
+    f: impl FnOnce(&mut [f32]) -> PyResult<R>,
+) -> PyResult<R> {
     let py = arr.py();
     let mut rw = arr
         .try_readwrite()
@@ -156,7 +166,13 @@ impl Schedule {
         let inner = match kind {
             "has" => core::Schedule::horizon_aware(h, n, alpha, u0),
             "constant" => core::Schedule::constant(h, n),
-            other => return Err(raise(py, "InvalidArgumentError", format!("schedule kind must be 'has' or 'constant', got {other:?}"))),
+            other => {
+                return Err(raise(
+                    py,
+                    "InvalidArgumentError",
+                    format!("schedule kind must be 'has' or 'constant', got {other:?}"),
+                ))
+            }
         }
         .or_raise()?;
         Ok(Self { inner })
@@ -255,11 +271,7 @@ impl Schedule {
         let h = self.inner.horizon();
         let rho = rho.as_array().to_vec();
         let b = rho.len();
-        let delay = delay
-            .as_array()
-            .iter()
-            .map(|&d| usize_arg(py, d, "delay"))
-            .collect::<PyResult<Vec<usize>>>()?;
+        let delay = delay.as_array().iter().map(|&d| usize_arg(py, d, "delay")).collect::<PyResult<Vec<usize>>>()?;
         let flags = use_has.as_array().to_vec();
         let mut tau = vec![0.0f32; b * h];
         let mut mask = vec![false; b * h];
@@ -276,7 +288,9 @@ impl Schedule {
                 self.inner.horizon(),
                 self.inner.steps()
             ),
-            core::ScheduleKind::Constant => format!("ConstantSchedule(horizon={}, steps={})", self.inner.horizon(), self.inner.steps()),
+            core::ScheduleKind::Constant => {
+                format!("ConstantSchedule(horizon={}, steps={})", self.inner.horizon(), self.inner.steps())
+            }
         }
     }
 }
@@ -341,7 +355,8 @@ fn euler_batch(
                     (Some(p), Some((_, false))) => Some(p),
                     _ => None,
                 };
-                core::euler_step(&mut xs[k * per..(k + 1) * per], &vs[k * per..(k + 1) * per], dtau, dim, p).or_raise()?;
+                core::euler_step(&mut xs[k * per..(k + 1) * per], &vs[k * per..(k + 1) * per], dtau, dim, p)
+                    .or_raise()?;
             }
             Ok(())
         };
@@ -359,7 +374,13 @@ fn euler_batch(
 /// x, v: float32 [H, D] or [B, H, D]; dtau: float32 [H]; prefix: float32 [d, D] or [B, d, D].
 #[pyfunction]
 #[pyo3(signature = (x, v, dtau, prefix=None))]
-fn euler_step(py: Python<'_>, x: &Bound<'_, PyAny>, v: &Bound<'_, PyAny>, dtau: &Bound<'_, PyAny>, prefix: Option<&Bound<'_, PyAny>>) -> PyResult<()> {
+fn euler_step(
+    py: Python<'_>,
+    x: &Bound<'_, PyAny>,
+    v: &Bound<'_, PyAny>,
+    dtau: &Bound<'_, PyAny>,
+    prefix: Option<&Bound<'_, PyAny>>,
+) -> PyResult<()> {
     let da = f32_in(dtau, "dtau")?;
     if da.ndim() != 1 {
         return Err(shape_err(py, "dtau", "[H]".into(), &shape_of(&da)));
@@ -442,7 +463,13 @@ impl SamplingRun {
     /// the same shape, holding the prefix rows (float32 [d, D] or [B, d, D]); returns the indices
     /// that became final. On error nothing changes.
     #[pyo3(signature = (x, v, prefix=None))]
-    fn step<'py>(&mut self, py: Python<'py>, x: &Bound<'py, PyAny>, v: &Bound<'py, PyAny>, prefix: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyList>> {
+    fn step<'py>(
+        &mut self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+        v: &Bound<'py, PyAny>,
+        prefix: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyList>> {
         let delay = self.inner.plan().delay();
         euler_batch(py, x, v, self.inner.current_dtau().or_raise()?, prefix, Some(delay))?;
         self.advance(py)
@@ -488,7 +515,11 @@ impl<T> Side<T> {
             ));
         }
         let mut guard = self.inner.try_lock().map_err(|_| {
-            raise(py, "ConcurrencyError", format!("the {} side of this ActionBuffer is in use by another thread", self.name))
+            raise(
+                py,
+                "ConcurrencyError",
+                format!("the {} side of this ActionBuffer is in use by another thread", self.name),
+            )
         })?;
         f(&mut guard)
     }
@@ -520,7 +551,12 @@ impl ActionBuffer {
         let dim = usize_arg(py, action_dim, "action_dim")?;
         let cap = usize_arg(py, capacity, "capacity")?;
         let (tx, rx) = core::action_buffer(dim, cap).or_raise()?;
-        Ok(Self { producer: Side::new("producer", tx), consumer: Side::new("consumer", rx), action_dim: dim, capacity: cap })
+        Ok(Self {
+            producer: Side::new("producer", tx),
+            consumer: Side::new("consumer", rx),
+            action_dim: dim,
+            capacity: cap,
+        })
     }
 
     /// Action dimension D.
