@@ -36,6 +36,7 @@ test: test-rust test-python
 bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/bench_bookkeeping.py
+	$(PY) benches/bench_ttfa.py
 
 clean:
 	rm -rf $(VENV) target

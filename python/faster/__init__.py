@@ -9,15 +9,27 @@ Public API::
     faster.euler_step(x, v, dtau, prefix=None)
     faster.reference                                       # the same math in plain numpy
     faster.FasterError and its subclasses (faster.errors)
+
+With torch (imported on first use, so the core above stays light)::
+
+    faster.StreamingSampler(velocity_fn, schedule)         # Alg. 2, streaming + early stop
+    faster.RTCSampler(velocity_fn, schedule, beta=5.0)     # inference-time RTC baseline
+    faster.load_policy(path=None, preset=None)             # -> faster.Policy
+    faster.PolicyConfig, faster.policy_config(preset, ...) # presets: tiny, default, vlm-heavy, ae-heavy
+    faster.train.train(TrainConfig(...))                   # mixed-schedule training (Alg. 1)
 """
 
 from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from . import errors, reference
 from ._core import HIT_TOLERANCE, ActionBuffer, SamplingRun, euler_step
 from ._core import __version__ as __version__
 from .errors import (
     BufferFullError,
+    CheckpointError,
     ConcurrencyError,
     DTypeError,
     FasterError,
@@ -39,4 +51,35 @@ __all__ = [
     "reference",
     "errors",
     *errors.__all__,
+    "StreamingSampler",
+    "Stream",
+    "StreamEvent",
+    "StreamReport",
+    "RTCSampler",
+    "Policy",
+    "load_policy",
+    "PolicyConfig",
+    "policy_config",
 ]
+
+# Names that need torch, loaded on first access (PEP 562).
+_LAZY = {
+    "StreamingSampler": "sampler",
+    "Stream": "sampler",
+    "StreamEvent": "sampler",
+    "StreamReport": "sampler",
+    "RTCSampler": "rtc",
+    "Policy": "policy",
+    "load_policy": "policy",
+    "PolicyConfig": "config",
+    "policy_config": "config",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'faster' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value

@@ -1,5 +1,5 @@
-"""The `faster` command. Subcommands: ``demo``, ``schedule`` (later issues add train, collect,
-rollout, eval, serve and study)."""
+"""The `faster` command. Subcommands: ``demo``, ``schedule``, ``train``, ``presets`` (later
+issues add collect, rollout, eval, serve and study)."""
 
 from __future__ import annotations
 
@@ -25,6 +25,34 @@ def _schedule(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from . import train
+
+    return train.run_cli(args)
+
+
+def _presets(args: argparse.Namespace) -> int:
+    import torch
+
+    from .config import preset_names
+    from .policy import load_policy
+    from .timing import ideal_ttfa_ratio, measure_model_timing
+
+    torch.set_num_threads(args.threads)
+    names = args.preset or preset_names()
+    print(f"torch {torch.__version__}, {args.threads} thread(s), batch 1, medians of {args.repeats} after warm-up")
+    print(f"{'preset':<10} {'arch':<7} {'backbone':>10} {'expert':>10} {'t_VLM ms':>9} {'t_AE ms':>8} "
+          f"{'t_VLM/t_AE':>10} {'ideal TTFA ratio':>17}")
+    for name in names:
+        policy = load_policy(preset=name)
+        counts = policy.model.num_parameters()
+        t = measure_model_timing(policy, repeats=args.repeats)
+        ideal = ideal_ttfa_ratio(t.t_vlm, t.t_ae, policy.config.num_steps)
+        print(f"{name:<10} {policy.config.architecture:<7} {counts['backbone']:>10,} {counts['expert']:>10,} "
+              f"{t.t_vlm * 1e3:>9.2f} {t.t_ae * 1e3:>8.2f} {t.ratio:>10.2f} {ideal:>17.2f}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="faster", description="FASTER: real-time flow VLA sampling.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -47,6 +75,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--u0", type=float, default=None)
     p.add_argument("--constant", action="store_true", help="the constant schedule instead of HAS")
     p.set_defaults(func=_schedule)
+
+    p = sub.add_parser("train", help="mixed-schedule flow-matching training (Alg. 1)")
+    from .config import add_train_arguments
+
+    add_train_arguments(p)
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("presets", help="each preset's parameter count and measured t_VLM, t_AE")
+    p.add_argument("preset", nargs="*", help="presets to measure (default: all)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 for latency)")
+    p.add_argument("--repeats", type=int, default=50)
+    p.set_defaults(func=_presets)
     return parser
 
 

@@ -17,6 +17,7 @@ __all__ = [
     "BufferFullError",
     "StateError",
     "ConcurrencyError",
+    "CheckpointError",
 ]
 
 
@@ -50,3 +51,7 @@ class StateError(FasterError, RuntimeError):
 
 class ConcurrencyError(FasterError, RuntimeError):
     """A single-producer / single-consumer object was used from a second thread."""
+
+
+class CheckpointError(FasterError):
+    """A checkpoint is missing, unreadable, or does not match its config (names what is wrong)."""

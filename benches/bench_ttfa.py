@@ -1,0 +1,116 @@
+"""Time to first action (TTFA): HAS vs the constant schedule for each preset, on this machine.
+
+    .venv/bin/python benches/bench_ttfa.py [--repeats 40] [--presets tiny default ...]   (or: make bench)
+
+For each preset (untrained weights: cost does not depend on them) it measures, with one torch
+thread, after warm-up, in alternating blocks so drift hits all alike:
+
+- t_VLM (one backbone pass) and t_AE (one expert step), batch 1 (faster.timing);
+- TTFA of ``policy.stream(obs)`` under HAS and under the constant schedule (report.ttfa: from
+  the start of the backbone pass to the first final action in hand).
+
+Ideal ratio = (t_VLM + N t_AE) / (t_VLM + t_AE) (Section 3.3); measured = median TTFA(constant) /
+median TTFA(HAS); efficiency = measured / ideal (target >= 90%: the sampler adds almost
+nothing to the model's own cost). Prints a table and writes benches/results/ttfa.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import torch  # noqa: E402
+
+from faster.config import preset_names  # noqa: E402
+from faster.policy import load_policy  # noqa: E402
+from faster.timing import ideal_ttfa_ratio, measure_model_timing  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+# HAS and constant runs alternate in blocks: drift hits both alike, and each run finds the caches
+# as a run of its own kind left them (right after ten expert steps the backbone's weights are
+# out of cache, a model-cost effect that t_VLM, measured back to back, does not include).
+BLOCK = 5
+
+
+def ttfa(policy, obs, schedule: str, noise) -> float:
+    stream = policy.stream(obs, schedule=schedule, noise=noise)
+    next(stream)
+    return stream.report.ttfa
+
+
+def bench_preset(name: str, repeats: int, warmup: int) -> dict:
+    policy = load_policy(preset=name)
+    cfg = policy.config
+    obs = policy.example_observation()
+    noise = torch.randn(cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(0))
+    for _ in range(warmup):
+        ttfa(policy, obs, "has", noise)
+        ttfa(policy, obs, "constant", noise)
+    timing = measure_model_timing(policy, repeats=repeats, warmup=warmup)
+    has, const = [], []
+    for _ in range(repeats // BLOCK):
+        has += [ttfa(policy, obs, "has", noise) for _ in range(BLOCK)]
+        const += [ttfa(policy, obs, "constant", noise) for _ in range(BLOCK)]
+    t_has, t_const = statistics.median(has), statistics.median(const)
+    ideal = ideal_ttfa_ratio(timing.t_vlm, timing.t_ae, cfg.num_steps)
+    measured = t_const / t_has
+    return {"preset": name, "t_vlm": timing.t_vlm, "t_ae": timing.t_ae, "ttfa_has": t_has, "ttfa_constant": t_const,
+            "ideal": ideal, "measured": measured, "efficiency": measured / ideal,
+            "params": policy.model.num_parameters()["total"]}
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("(matplotlib not installed: no plot)")
+        return
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    xs = range(len(rows))
+    w = 0.38
+    ax.bar([x - w / 2 for x in xs], [r["ttfa_constant"] * 1e3 for r in rows], w, label="constant schedule")
+    ax.bar([x + w / 2 for x in xs], [r["ttfa_has"] * 1e3 for r in rows], w, label="HAS (FASTER)")
+    for x, r in zip(xs, rows):
+        ax.text(x, r["ttfa_constant"] * 1e3, f"{r['measured']:.2f}x\n(ideal {r['ideal']:.2f}x)", ha="center",
+                va="bottom", fontsize=8)
+    ax.set_xticks(list(xs), [r["preset"] for r in rows])
+    ax.set_ylabel("TTFA, ms (median)")
+    ax.set_title(f"Time to first action, CPU, 1 torch thread (torch {torch.__version__.split('+')[0]})")
+    ax.legend()
+    ax.margins(y=0.25)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    print(f"wrote {path}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--presets", nargs="*", default=preset_names())
+    parser.add_argument("--repeats", type=int, default=40)
+    parser.add_argument("--warmup", type=int, default=10)
+    parser.add_argument("--plot", type=Path, default=RESULTS / "ttfa.png")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    rows = [bench_preset(n, args.repeats, args.warmup) for n in args.presets]
+    print(f"TTFA, HAS vs constant (N = 10), torch {torch.__version__}, 1 thread, batch 1, medians of {args.repeats}")
+    print(f"{'preset':<10} {'params':>10} {'t_VLM ms':>9} {'t_AE ms':>8} {'TTFA HAS':>9} {'TTFA const':>10} "
+          f"{'measured':>9} {'ideal':>6} {'efficiency':>10}")
+    for r in rows:
+        print(f"{r['preset']:<10} {r['params']:>10,} {r['t_vlm'] * 1e3:>9.2f} {r['t_ae'] * 1e3:>8.2f} "
+              f"{r['ttfa_has'] * 1e3:>9.2f} {r['ttfa_constant'] * 1e3:>10.2f} {r['measured']:>8.2f}x "
+              f"{r['ideal']:>5.2f}x {r['efficiency'] * 100:>9.1f}%")
+    worst = min(r["efficiency"] for r in rows)
+    print(f"target: efficiency >= 90% for every preset -> {'met' if worst >= 0.9 else 'NOT met'} (worst {worst * 100:.1f}%)")
+    plot(rows, args.plot)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""Observations: the documented input of a policy, its validation, and its tensors.
+
+One observation is a dict::
+
+    {
+        "images": uint8 [C, S, S, 3]   # C = num_cameras RGB images, HWC ([S, S, 3] when C = 1)
+        "state":  float [state_dim]    # proprio state (and whatever task state the robot exposes)
+        "prompt": str                  # optional instruction, UTF-8 (default "")
+    }
+
+Validation names the field that is wrong: a missing key, an unknown key, a wrong shape or dtype,
+a NaN or infinite state, a prompt that is not a string. Prompts are tokenized as UTF-8 bytes
+(id = byte + 1, 0 pads) and cut at ``max_prompt_tokens`` bytes.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from .config import PolicyConfig
+from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
+
+__all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "example_observation"]
+
+OBSERVATION_KEYS = ("images", "state", "prompt")
+_REQUIRED = ("images", "state")
+
+
+def tokenize_prompt(prompt: str, max_tokens: int) -> np.ndarray:
+    """int64 [max_tokens]: UTF-8 bytes + 1, zero-padded, cut at ``max_tokens`` bytes."""
+    if not isinstance(prompt, str):
+        raise DTypeError(f"observation['prompt'] must be a str, got {type(prompt).__name__}")
+    ids = np.zeros(max_tokens, dtype=np.int64)
+    raw = np.frombuffer(prompt.encode("utf-8")[:max_tokens], dtype=np.uint8)
+    ids[: raw.size] = raw.astype(np.int64) + 1
+    return ids
+
+
+def _array(value: Any, field: str) -> np.ndarray:
+    if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor
+        value = value.detach().cpu().numpy()
+    if not isinstance(value, np.ndarray):
+        try:
+            value = np.asarray(value)
+        except Exception as exc:
+            raise DTypeError(f"observation[{field!r}] cannot be read as an array: {exc}") from None
+    if value.dtype == object or value.dtype.kind in "OVSUc":
+        raise DTypeError(f"observation[{field!r}] must be numeric, got dtype {value.dtype}")
+    return value
+
+
+def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str, np.ndarray]:
+    """Checks one observation against ``cfg`` and returns its arrays.
+
+    Returns ``{"images": uint8 [C, S, S, 3], "state": float32 [state_dim], "tokens": int64 [L]}``.
+    """
+    if not isinstance(obs, Mapping):
+        raise DTypeError(f"an observation must be a dict with keys {list(OBSERVATION_KEYS)}, got {type(obs).__name__}")
+    missing = [k for k in _REQUIRED if k not in obs]
+    if missing:
+        raise InvalidArgumentError(f"observation is missing {missing} (expected keys {list(OBSERVATION_KEYS)})")
+    unknown = sorted(str(k) for k in obs if k not in OBSERVATION_KEYS)
+    if unknown:
+        raise InvalidArgumentError(f"observation has unknown fields {unknown} (expected keys {list(OBSERVATION_KEYS)})")
+
+    c, s = cfg.num_cameras, cfg.image_size
+    images = _array(obs["images"], "images")
+    if images.dtype != np.uint8:
+        raise DTypeError(f"observation['images'] must be uint8 RGB, got dtype {images.dtype}")
+    if images.ndim == 3 and c == 1:
+        images = images[None]
+    if images.shape != (c, s, s, 3):
+        raise ShapeError(f"observation['images']: expected shape [{c}, {s}, {s}, 3] (cameras, height, width, RGB), "
+                         f"got {list(images.shape)}")
+
+    state = _array(obs["state"], "state")
+    if state.dtype.kind not in "fiu" or state.dtype.kind == "b":
+        raise DTypeError(f"observation['state'] must be float, got dtype {state.dtype}")
+    if state.shape != (cfg.state_dim,):
+        raise ShapeError(f"observation['state']: expected shape [{cfg.state_dim}], got {list(state.shape)}")
+    state = state.astype(np.float32)
+    if not np.isfinite(state).all():
+        bad = np.flatnonzero(~np.isfinite(state)).tolist()
+        raise NonFiniteError(f"observation['state'] holds NaN or inf at {bad}")
+
+    tokens = tokenize_prompt(obs.get("prompt", ""), cfg.max_prompt_tokens)
+    return {"images": np.ascontiguousarray(images), "state": state, "tokens": tokens}
+
+
+def example_observation(cfg: PolicyConfig, seed: int = 0, prompt: str = "reach the target") -> dict[str, Any]:
+    """A valid observation of the right shapes (random image, zero state), for smoke tests."""
+    rng = np.random.default_rng(seed)
+    return {
+        "images": rng.integers(0, 256, size=(cfg.num_cameras, cfg.image_size, cfg.image_size, 3), dtype=np.uint8),
+        "state": np.zeros(cfg.state_dim, dtype=np.float32),
+        "prompt": prompt,
+    }

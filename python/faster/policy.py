@@ -1,0 +1,209 @@
+"""A policy: the network, its normalization, its schedules and the samplers, behind one object.
+
+    policy = faster.load_policy("checkpoints/reaction")      # or preset="default" (untrained)
+    obs = policy.example_observation()
+    for event in policy.stream(obs, delay=2, prefix=committed, horizon=5):   # FASTER
+        robot.queue(event.index, event.action)
+
+``stream`` validates everything first, then runs the backbone once (t_VLM) and yields each
+action the moment it is final (one expert step each, t_AE). Schedules: ``"has"`` (FASTER),
+``"constant"`` (the conventional sampler; with a prefix this is Training-time RTC) and ``"rtc"``
+(inference-time RTC: constant schedule + guidance toward the previous chunk, no prefix tokens).
+Actions, prefixes and states are in the robot's units; normalization is internal.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from .checkpoint import load_checkpoint
+from .config import PolicyConfig, policy_config
+from .errors import CheckpointError, InvalidArgumentError, NonFiniteError, ShapeError
+from .model import PolicyNet, PrefixCache
+from .observation import example_observation, validate_observation
+from .rtc import RTCSampler
+from .sampler import Stream, StreamingSampler, _as_tensor
+from .schedule import ConstantSchedule, HorizonAwareSchedule
+
+__all__ = ["Policy", "load_policy", "default_checkpoint_path", "SCHEDULES"]
+
+SCHEDULES = ("has", "constant", "rtc")
+
+
+def default_checkpoint_path() -> Path:
+    """Where the checkpoint that ships with the package lives (``faster/checkpoints/default``)."""
+    return Path(__file__).resolve().parent / "checkpoints" / "default"
+
+
+class Policy:
+    """A :class:`~faster.model.PolicyNet` ready to act: see the module docstring."""
+
+    def __init__(self, model: PolicyNet, device: str | torch.device = "cpu", meta: dict[str, Any] | None = None,
+                 rtc_beta: float = 5.0):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval().requires_grad_(False)
+        self.meta = dict(meta or {})
+        cfg = model.cfg
+        self._schedules = {
+            "has": HorizonAwareSchedule(cfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0),
+            "constant": ConstantSchedule(cfg.horizon, cfg.num_steps),
+        }
+        self.rtc_beta = rtc_beta
+
+    @property
+    def config(self) -> PolicyConfig:
+        return self.model.cfg
+
+    def schedule(self, kind: str = "has"):
+        if kind == "rtc":
+            kind = "constant"
+        if kind not in self._schedules:
+            raise InvalidArgumentError(f"schedule must be one of {list(SCHEDULES)}, got {kind!r}")
+        return self._schedules[kind]
+
+    def example_observation(self, seed: int = 0) -> dict[str, Any]:
+        return example_observation(self.config, seed=seed)
+
+    # --------------------------------------------------------------------------- building blocks
+    def encode(self, observation: Mapping[str, Any], grad_ready: bool = False) -> PrefixCache:
+        """The backbone pass for one observation (batch 1). ``grad_ready``: no inference mode
+        (RTC differentiates the expert through the cache)."""
+        arrays = validate_observation(observation, self.config)
+        return self._encode(arrays, grad_ready)
+
+    def _encode(self, arrays: dict[str, np.ndarray], grad_ready: bool) -> PrefixCache:
+        dev = self.device
+        images = torch.from_numpy(arrays["images"]).unsqueeze(0).to(dev)
+        tokens = torch.from_numpy(arrays["tokens"]).unsqueeze(0).to(dev)
+        state = torch.from_numpy(arrays["state"]).unsqueeze(0).to(dev)
+        ctx = torch.no_grad() if grad_ready else torch.inference_mode()
+        with ctx:
+            return self.model.encode(images, tokens, self.model.normalize_state(state))
+
+    def velocity_fn(self, cache: PrefixCache, grad_ready: bool = False):
+        """``velocity_fn(x [H, D] or [B, H, D], tau [H] or [B, H])`` on normalized actions."""
+        model = self.model
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            single = x.ndim == 2
+            xb, tb = (x.unsqueeze(0), tau.unsqueeze(0)) if single else (x, tau)
+            if grad_ready:
+                v = model.velocity(cache, xb, tb)
+            else:
+                with torch.inference_mode():
+                    v = model.velocity(cache, xb, tb)
+            return v[0] if single else v
+
+        return velocity
+
+    def _prefix(self, prefix: Any, delay: int, schedule: str) -> torch.Tensor | None:
+        cfg = self.config
+        if prefix is None:
+            return None
+        p = _as_tensor(prefix, "prefix").detach().to(torch.float32)
+        if p.ndim != 2 or p.shape[1] != cfg.action_dim:
+            raise ShapeError(f"prefix: expected shape [{delay}, {cfg.action_dim}], got {list(p.shape)}")
+        if schedule != "rtc" and p.shape[0] != delay:
+            raise ShapeError(f"prefix: its length {p.shape[0]} must equal the delay {delay} "
+                             f"(expected shape [{delay}, {cfg.action_dim}])")
+        if not bool(torch.isfinite(p).all()):
+            raise NonFiniteError("prefix holds NaN or inf")
+        return self.model.normalize_actions(p.to(self.device))
+
+    def _noise(self, noise: Any, seed: int | None) -> torch.Tensor:
+        cfg = self.config
+        if noise is not None:
+            n = _as_tensor(noise, "noise")
+            if tuple(n.shape) != (cfg.horizon, cfg.action_dim):
+                raise ShapeError(f"noise: expected shape [{cfg.horizon}, {cfg.action_dim}], got {list(n.shape)}")
+            return n if (n.device == self.device and n.dtype == torch.float32) else n.to(self.device, torch.float32)
+        gen = None if seed is None else torch.Generator().manual_seed(int(seed))
+        return torch.randn(cfg.horizon, cfg.action_dim, generator=gen).to(self.device)
+
+    # ------------------------------------------------------------------------------------- API
+    def stream(self, observation: Mapping[str, Any], delay: int = 0, prefix: Any = None, horizon: int | None = None,
+               schedule: str = "has", *, noise: Any = None, seed: int | None = None) -> Stream:
+        """Runs the backbone once, then streams the chunk's actions as they become final.
+
+        ``delay`` d and ``prefix`` [d, D] (the actions the robot executes during inference):
+        prefix conditioning, Appendix C. ``horizon`` s: early stop once [d, d + s - 1] is final.
+        Each event's ``action`` is in robot units; ``stream.report`` has TTFA, per-step times,
+        NFE and the backbone time (``encode_time``).
+        """
+        t0 = time.perf_counter()  # TTFA counts from here: checks, backbone, first expert step
+        if schedule not in SCHEDULES:
+            raise InvalidArgumentError(f"schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
+        cfg = self.config
+        if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or not 0 <= delay < cfg.horizon:
+            raise InvalidArgumentError(f"delay must be an int in [0, {cfg.horizon - 1}] (horizon {cfg.horizon}), got {delay!r}")
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
+                                    or not 1 <= horizon <= cfg.horizon - delay):
+            raise InvalidArgumentError(f"horizon (execution horizon s) must be an int in [1, {cfg.horizon - delay}] "
+                                       f"for delay {delay}, got {horizon!r}")
+        arrays = validate_observation(observation, cfg)
+        prefix_n = self._prefix(prefix, int(delay), schedule)
+        if prefix_n is None and delay > 0:
+            raise InvalidArgumentError(f"delay={delay} needs prefix: the {delay} actions executed during inference")
+        noise_t = self._noise(noise, seed)
+        mean = self.model.action_mean.cpu().numpy()
+        std = self.model.action_std.cpu().numpy()
+
+        def unnormalize(a: np.ndarray) -> np.ndarray:
+            return (a * std + mean).astype(np.float32)
+
+        # The sampler is set up (and checks its inputs) before the backbone runs; its velocity
+        # function reads the cache through a slot that the backbone pass fills.
+        slot: dict[str, Any] = {}
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            return slot["fn"](x, tau)
+
+        grad_ready = schedule == "rtc"
+        if schedule == "rtc":
+            sampler = RTCSampler(velocity, self._schedules["constant"], beta=self.rtc_beta)
+        else:
+            sampler = StreamingSampler(velocity, self._schedules[schedule])
+        stream = sampler.stream(noise_t, int(delay), prefix_n, horizon, start_time=t0, action_map=unnormalize)
+        t_enc = time.perf_counter()
+        slot["fn"] = self.velocity_fn(self._encode(arrays, grad_ready), grad_ready)
+        stream.report.encode_time = time.perf_counter() - t_enc
+        return stream
+
+    def infer(self, observation: Mapping[str, Any], delay: int = 0, prefix: Any = None, schedule: str = "has", *,
+              noise: Any = None, seed: int | None = None) -> np.ndarray:
+        """The whole chunk, float32 [H, D] in robot units (all N steps; the prefix rows hold the prefix)."""
+        stream = self.stream(observation, delay, prefix, None, schedule, noise=noise, seed=seed)
+        stream.run()
+        return stream.chunk()
+
+
+def load_policy(path: str | Path | None = None, preset: str | None = None, device: str | torch.device = "cpu",
+                **config_overrides: Any) -> Policy:
+    """A ready policy.
+
+    ``path``: a checkpoint directory (``config.json`` + ``model.safetensors``); None with no
+    preset: the checkpoint that ships with the package. ``preset``: an untrained network of that
+    preset (for benchmarks and tests), with ``config_overrides`` (e.g. ``action_dim=7``).
+    """
+    if path is not None and preset is not None:
+        raise InvalidArgumentError("pass either path or preset, not both")
+    if preset is not None:
+        cfg = policy_config(preset, **config_overrides)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            net = PolicyNet(cfg)
+        return Policy(net, device=device, meta={"untrained": True})
+    if config_overrides:
+        raise InvalidArgumentError(f"config overrides {sorted(config_overrides)} apply only with preset=...")
+    if path is None:
+        path = default_checkpoint_path()
+        if not (Path(path) / "config.json").is_file():
+            raise CheckpointError(f"no default checkpoint ships with this build yet (looked in {path}); "
+                                  "train one with `faster train` and pass its directory, or use preset=...")
+    model, meta = load_checkpoint(path, device=device)
+    return Policy(model, device=device, meta=meta)

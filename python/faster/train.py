@@ -1,0 +1,350 @@
+"""Mixed-schedule flow-matching training with action-prefix conditioning (Alg. 1).
+
+Per sample: a global time rho (``rho_dist``: "uniform" as the paper writes it, or "beta" =
+Beta(1.5, 1) * 0.999 + 0.001 as the official code draws it), a prefix length
+``d ~ U{0..max_delay}`` (inclusive, as the paper and LeRobot; clipped to H - 1), and the
+schedule ``HAS with probability mix_p, else constant``. The Rust core turns these into local
+timesteps tau [B, H] (eq. supp4, prefix tau = 0) and the loss mask ``i >= d`` (eq. supp3);
+the loss is eq. supp5: the squared velocity error on the non-prefix tokens, averaged per sample
+over those tokens (and the action dimensions), then over the batch.
+
+``mix_p = 0`` is the Training-time RTC baseline; ``mix_p = 0, max_delay = 0`` the plain model.
+
+Optimization: AdamW, linear warm-up, cosine (or constant) learning rate, grad-norm clipping,
+an EMA of the weights (what the checkpoint ships), periodic validation, checkpoints and exact
+resume (model, EMA, optimizer, RNG streams). Seeded: the same config gives the same run.
+
+One process on a CPU or a GPU, or several under torchrun (DistributedDataParallel; gloo on CPU,
+nccl on GPUs): ``torchrun --nproc_per_node 2 -m faster.train --data DIR --out DIR``. Each rank
+draws its own batches of ``batch_size``; rank 0 validates, logs and saves.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from safetensors.torch import load_file, save_file
+
+from .checkpoint import CONFIG_FILE, save_checkpoint
+from .config import PolicyConfig, TrainConfig, config_from_args, policy_config
+from .data import ChunkLoader, EpisodeDataset, synthetic_episodes
+from .errors import CheckpointError, InvalidArgumentError
+from .model import PolicyNet
+from .schedule import HorizonAwareSchedule
+
+__all__ = ["TrainConfig", "train", "flow_matching_loss", "draw_training_times", "main"]
+
+STATE_FILE = "train_state.safetensors"
+STATE_JSON = "train_state.json"
+
+
+# ------------------------------------------------------------------------------------ the loss
+def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, horizon: int) -> dict[str, np.ndarray]:
+    """Alg. 1's per-sample draws: rho [B], delay d [B], use_has [B]."""
+    if cfg.rho_dist == "beta":
+        rho = rng.beta(1.5, 1.0, size=batch) * 0.999 + 0.001
+    else:
+        rho = rng.uniform(0.0, 1.0, size=batch)
+    d = rng.integers(0, min(cfg.max_delay, horizon - 1) + 1, size=batch)
+    use_has = rng.random(batch) < cfg.mix_p
+    return {"rho": rho, "delay": d, "use_has": use_has}
+
+
+def flow_matching_loss(model, batch: dict[str, torch.Tensor], tau: torch.Tensor, mask: torch.Tensor,
+                       eps: torch.Tensor, net: PolicyNet) -> torch.Tensor:
+    """Eq. supp5. ``model`` is ``net`` or its DDP wrapper; ``batch`` holds unnormalized tensors;
+    tau [B, H] (0 on the prefix), mask [B, H] (i >= d), eps [B, H, D] ~ N(0, I)."""
+    actions = net.normalize_actions(batch["actions"])
+    state = net.normalize_state(batch["state"])
+    t = tau.unsqueeze(-1)
+    x = t * eps + (1.0 - t) * actions  # the prefix (tau = 0) is the clean action
+    v = model(batch["images"], batch["tokens"], state, x, tau)
+    err = (v - (eps - actions)).pow(2).mean(-1)  # [B, H]
+    m = mask.to(err.dtype)
+    return ((err * m).sum(-1) / m.sum(-1).clamp_min(1.0)).mean()
+
+
+# ----------------------------------------------------------------------------------- training
+class _Dist:
+    def __init__(self) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+        self.enabled = self.world > 1
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _device(cfg: TrainConfig, dd: _Dist) -> torch.device:
+    name = cfg.device
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and dd.enabled:
+        return torch.device("cuda", dd.local_rank)
+    return torch.device(name)
+
+
+def _lr_factor(step: int, cfg: TrainConfig) -> float:
+    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    if cfg.lr_schedule == "constant":
+        return 1.0
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    progress = min(1.0, (step - cfg.warmup_steps) / span)
+    return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def _load_data(cfg: TrainConfig) -> EpisodeDataset:
+    if cfg.data == "synthetic":
+        pc = policy_config(cfg.preset, **cfg.model)
+        eps = synthetic_episodes(cfg.synthetic_episodes, state_dim=pc.state_dim, action_dim=pc.action_dim,
+                                 image_size=pc.image_size, num_cameras=pc.num_cameras, seed=cfg.seed)
+        return EpisodeDataset(eps, meta={"task": "synthetic-reach"})
+    return EpisodeDataset.load(cfg.data)
+
+
+def _to_tensors(batch: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in batch.items()}
+
+
+class _Trainer:
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.dd = _Dist()
+        if self.dd.enabled and not dist.is_initialized():
+            backend = "nccl" if (cfg.device in ("auto", "cuda") and torch.cuda.is_available()) else "gloo"
+            dist.init_process_group(backend=backend)
+        if cfg.num_threads:
+            torch.set_num_threads(cfg.num_threads)
+        self.device = _device(cfg, self.dd)
+        if self.device.type == "cuda":
+            torch.cuda.set_device(self.device)
+        data = _load_data(cfg)
+        self.train_data, self.val_data = data.split(cfg.val_fraction)
+        overrides = dict(cfg.model)
+        overrides.update(num_cameras=data.num_cameras, image_size=data.image_size, state_dim=data.state_dim,
+                         action_dim=data.action_dim, num_steps=cfg.num_steps, alpha=cfg.alpha, u0=cfg.u0)
+        self.pcfg: PolicyConfig = policy_config(cfg.preset, **overrides)
+        torch.manual_seed(cfg.seed)
+        self.net = PolicyNet(self.pcfg)
+        self.net.set_normalization(**data.normalization())
+        self.net.to(self.device)
+        self.model = self.net
+        if self.dd.enabled:
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.model = torch.nn.parallel.DistributedDataParallel(self.net, device_ids=ids)
+        decay, no_decay = [], []
+        for name, p in self.net.named_parameters():
+            (no_decay if p.ndim < 2 or name.endswith("_pos") or "null_time" in name else decay).append(p)
+        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                                      {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95))
+        self.ema = {k: p.detach().clone() for k, p in self.net.named_parameters()} if cfg.ema_decay > 0 else None
+        self.schedule = HorizonAwareSchedule(self.pcfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0)
+        rank_seed = cfg.seed + 7919 * self.dd.rank
+        self.loader = ChunkLoader(self.train_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=rank_seed)
+        self.draw_rng = np.random.default_rng(rank_seed + 1)
+        self.noise_gen = torch.Generator().manual_seed(rank_seed + 2)
+        self.step = 0
+        self.history: list[dict[str, float]] = []
+        self._val = self._make_val_set()
+
+    # -- validation set: fixed chunks, noise and times, evaluated under both schedules
+    def _make_val_set(self) -> list[dict[str, Any]]:
+        cfg = self.cfg
+        loader = ChunkLoader(self.val_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=cfg.seed + 104729)
+        rng = np.random.default_rng(cfg.seed + 15485863)
+        gen = torch.Generator().manual_seed(cfg.seed + 3)
+        out = []
+        for _ in range(cfg.val_batches):
+            batch = loader.sample(cfg.batch_size)
+            draws = draw_training_times(rng, cfg.batch_size, cfg, self.pcfg.horizon)
+            eps = torch.randn(cfg.batch_size, self.pcfg.horizon, self.pcfg.action_dim, generator=gen)
+            out.append({"batch": batch, "draws": draws, "eps": eps})
+        return out
+
+    def _timesteps(self, draws: dict[str, np.ndarray], use_has: np.ndarray | None = None):
+        tau, mask = self.schedule.training_timesteps(draws["rho"], draws["delay"],
+                                                     draws["use_has"] if use_has is None else use_has)
+        return torch.from_numpy(tau).to(self.device), torch.from_numpy(mask).to(self.device)
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        backup = None
+        if self.ema is not None:
+            backup = {k: p.detach().clone() for k, p in self.net.named_parameters()}
+            for k, p in self.net.named_parameters():
+                p.copy_(self.ema[k])
+        self.net.eval()
+        result = {}
+        for name, flag in (("val_has", True), ("val_constant", False)):
+            losses = []
+            for item in self._val:
+                b = len(item["draws"]["rho"])
+                tau, mask = self._timesteps(item["draws"], np.full(b, flag))
+                batch = _to_tensors(item["batch"], self.device)
+                losses.append(float(flow_matching_loss(self.net, batch, tau, mask, item["eps"].to(self.device), self.net)))
+            result[name] = float(np.mean(losses))
+        self.net.train()
+        if backup is not None:
+            for k, p in self.net.named_parameters():
+                p.copy_(backup[k])
+        return result
+
+    def train_step(self) -> float:
+        cfg = self.cfg
+        batch = _to_tensors(self.loader.sample(cfg.batch_size), self.device)
+        draws = draw_training_times(self.draw_rng, cfg.batch_size, cfg, self.pcfg.horizon)
+        tau, mask = self._timesteps(draws)
+        eps = torch.randn(cfg.batch_size, self.pcfg.horizon, self.pcfg.action_dim, generator=self.noise_gen).to(self.device)
+        for group in self.opt.param_groups:
+            group["lr"] = cfg.lr * _lr_factor(self.step, cfg)
+        loss = flow_matching_loss(self.model, batch, tau, mask, eps, self.net)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
+        self.opt.step()
+        if self.ema is not None:
+            decay = min(cfg.ema_decay, (1 + self.step) / (10 + self.step))
+            with torch.no_grad():
+                for k, p in self.net.named_parameters():
+                    self.ema[k].lerp_(p.detach(), 1.0 - decay)
+        self.step += 1
+        value = float(loss.detach())
+        if not math.isfinite(value):
+            raise InvalidArgumentError(f"the training loss became {value} at step {self.step}; lower lr or check the data")
+        return value
+
+    # -- checkpoints
+    def shipped_state(self) -> dict[str, torch.Tensor]:
+        sd = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        if self.ema is not None:
+            sd.update({k: v.detach().clone() for k, v in self.ema.items()})
+        return sd
+
+    def save(self, meta: dict[str, Any]) -> None:
+        out = Path(self.cfg.out)
+        save_checkpoint(out, self.net, meta=meta, state_dict=self.shipped_state())
+        tensors: dict[str, torch.Tensor] = {}
+        for k, v in self.net.state_dict().items():
+            tensors[f"model/{k}"] = v.detach().cpu().contiguous()
+        if self.ema is not None:
+            for k, v in self.ema.items():
+                tensors[f"ema/{k}"] = v.detach().cpu().contiguous()
+        names = {id(p): k for k, p in self.net.named_parameters()}
+        for group in self.opt.param_groups:
+            for p in group["params"]:
+                for key, value in self.opt.state.get(p, {}).items():
+                    tensors[f"opt/{names[id(p)]}/{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
+        tensors["rng/noise"] = self.noise_gen.get_state()
+        save_file(tensors, str(out / (STATE_FILE + ".tmp")))
+        (out / (STATE_FILE + ".tmp")).replace(out / STATE_FILE)
+        doc = {"step": self.step, "loader_rng": self.loader.rng.bit_generator.state,
+               "draw_rng": self.draw_rng.bit_generator.state, "history": self.history,
+               "train_config": self.cfg.to_dict(), "world_size": self.dd.world}
+        (out / (STATE_JSON + ".tmp")).write_text(json.dumps(doc))
+        (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
+
+    def load(self) -> bool:
+        out = Path(self.cfg.out)
+        if not (out / STATE_FILE).is_file() or not (out / STATE_JSON).is_file():
+            return False
+        doc = json.loads((out / STATE_JSON).read_text())
+        saved = doc.get("train_config", {})
+        for key in ("preset", "model", "batch_size", "mix_p", "max_delay", "alpha", "u0", "num_steps", "seed"):
+            if saved.get(key) != getattr(self.cfg, key):
+                raise CheckpointError(f"cannot resume {out}: {key} was {saved.get(key)!r}, now {getattr(self.cfg, key)!r}")
+        tensors = load_file(str(out / STATE_FILE))
+        self.net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model/")})
+        if self.ema is not None:
+            for k in self.ema:
+                self.ema[k].copy_(tensors[f"ema/{k}"])
+        params = dict(self.net.named_parameters())
+        for key, value in tensors.items():
+            if key.startswith("opt/"):
+                _, name, field_name = key.split("/", 2)
+                state = self.opt.state[params[name]]
+                state[field_name] = value.to(self.device) if field_name != "step" else value
+        self.noise_gen.set_state(tensors["rng/noise"])
+        self.loader.rng.bit_generator.state = doc["loader_rng"]
+        self.draw_rng.bit_generator.state = doc["draw_rng"]
+        self.step = int(doc["step"])
+        self.history = list(doc.get("history", []))
+        return True
+
+
+def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Runs (or resumes) a training run; returns {"history", "final", "out", "steps", "seconds"}."""
+    from tqdm import tqdm
+
+    tr = _Trainer(cfg)
+    dd = tr.dd
+    if cfg.resume and tr.load() and dd.main:
+        print(f"resumed {cfg.out} at step {tr.step}", file=sys.stderr)
+    meta = dict(meta or {})
+    meta.update(train_config=cfg.to_dict(), parameters=tr.net.num_parameters(), world_size=dd.world,
+                episodes={"train": len(tr.train_data), "val": len(tr.val_data)})
+    bar = tqdm(total=cfg.steps, initial=tr.step, disable=not (cfg.progress and dd.main), desc="train",
+               dynamic_ncols=True)
+    started = time.perf_counter()
+    recent: list[float] = []
+    if tr.step == 0 and dd.main:
+        tr.history.append({"step": 0, **tr.validate()})
+    while tr.step < cfg.steps:
+        loss = tr.train_step()
+        recent.append(loss)
+        bar.update(1)
+        if tr.step % cfg.log_every == 0 or tr.step == cfg.steps:
+            bar.set_postfix(loss=f"{np.mean(recent):.4f}", lr=f"{tr.opt.param_groups[0]['lr']:.2e}")
+        if dd.main and (tr.step % cfg.val_every == 0 or tr.step == cfg.steps):
+            entry = {"step": tr.step, "train": float(np.mean(recent)), **tr.validate()}
+            recent = []
+            tr.history.append(entry)
+            bar.write(f"step {tr.step}: train {entry['train']:.4f}  val(HAS) {entry['val_has']:.4f}  "
+                      f"val(constant) {entry['val_constant']:.4f}")
+        if dd.main and (tr.step % cfg.save_every == 0 or tr.step == cfg.steps):
+            tr.save({**meta, "history": tr.history, "step": tr.step})
+    bar.close()
+    if dd.enabled:
+        dist.barrier()
+    seconds = time.perf_counter() - started
+    result = {"history": tr.history, "final": tr.history[-1] if tr.history else {}, "out": cfg.out,
+              "steps": tr.step, "seconds": seconds, "rank": dd.rank, "world_size": dd.world}
+    if dd.enabled:
+        dist.destroy_process_group()
+    return result
+
+
+def run_cli(args) -> int:
+    cfg = config_from_args(args)
+    result = train(cfg, meta={"command": " ".join(sys.argv)})
+    if result["rank"] == 0:
+        final = result["final"]
+        print(f"trained {result['steps']} steps in {result['seconds']:.1f} s -> {Path(cfg.out) / CONFIG_FILE}; "
+              f"val(HAS) {final.get('val_has', float('nan')):.4f} val(constant) {final.get('val_constant', float('nan')):.4f}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m faster.train`` (what torchrun launches): the same flags as ``faster train``."""
+    import argparse
+
+    from .config import add_train_arguments
+
+    parser = argparse.ArgumentParser(prog="faster.train", description=__doc__.split("\n\n")[0])
+    add_train_arguments(parser)
+    return run_cli(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,300 @@
+"""The torch policy: model shapes, the read-only cache, per-token time, checkpoints, the policy
+wrapper (stream / infer / RTC) and its input validation."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import faster  # noqa: E402
+from faster.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from faster.config import PRESETS, PolicyConfig, policy_config  # noqa: E402
+from faster.errors import (  # noqa: E402
+    CheckpointError,
+    DTypeError,
+    FasterError,
+    InvalidArgumentError,
+    NonFiniteError,
+    ShapeError,
+)
+from faster.model import PolicyNet  # noqa: E402
+from faster.policy import default_checkpoint_path, load_policy  # noqa: E402
+from faster.rtc import guidance_weight, prefix_weights  # noqa: E402
+
+
+def randomize_modulation(net: PolicyNet, seed: int = 0) -> PolicyNet:
+    """adaLN-Zero starts with zero modulation, which hides tau; give it random weights."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        net.modulation.weight.copy_(torch.randn(net.modulation.weight.shape, generator=g) * 0.2)
+        net.modulation.bias.copy_(torch.randn(net.modulation.bias.shape, generator=g) * 0.2)
+    return net
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    policy = load_policy(preset="tiny")
+    randomize_modulation(policy.model)
+    return policy
+
+
+def batch_inputs(cfg: PolicyConfig, b: int = 2, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), generator=g, dtype=torch.uint8)
+    tokens = torch.randint(0, 257, (b, cfg.max_prompt_tokens), generator=g)
+    state = torch.randn(b, cfg.state_dim, generator=g)
+    x = torch.randn(b, cfg.horizon, cfg.action_dim, generator=g)
+    tau = torch.rand(b, cfg.horizon, generator=g)
+    return images, tokens, state, x, tau
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_every_preset_builds_and_maps_shapes(preset):
+    cfg = policy_config(preset, num_cameras=2)
+    net = PolicyNet(cfg).eval()
+    images, tokens, state, x, tau = batch_inputs(cfg)
+    with torch.no_grad():
+        cache = net.encode(images, tokens, state)
+        v = net.velocity(cache, x, tau)
+    assert v.shape == x.shape and torch.isfinite(v).all()
+    counts = net.num_parameters()
+    assert counts["total"] == sum(p.numel() for p in net.parameters())
+    if cfg.architecture == "cached":
+        assert len(cache.kv) == cfg.expert_depth
+        assert cache.kv[0][0].shape == (2, cfg.num_heads, cfg.prefix_tokens, cfg.head_dim)
+    else:
+        assert cache.tokens.shape == (2, cfg.prefix_tokens, cfg.width)
+
+
+@pytest.mark.parametrize("preset", ["tiny", "ae-heavy"])
+def test_expert_steps_read_the_cache_and_never_write_it(preset):
+    cfg = policy_config(preset)
+    net = randomize_modulation(PolicyNet(cfg).eval())
+    images, tokens, state, x, tau = batch_inputs(cfg)
+    with torch.no_grad():
+        cache = net.encode(images, tokens, state)
+        before = [t.clone() for kv in cache.kv for t in kv] + ([cache.tokens.clone()] if cache.tokens is not None else [])
+        v1 = net.velocity(cache, x, tau)
+        for _ in range(3):
+            net.velocity(cache, torch.randn_like(x), torch.rand_like(tau))
+        v2 = net.velocity(cache, x, tau)
+        after = [t for kv in cache.kv for t in kv] + ([cache.tokens] if cache.tokens is not None else [])
+        fresh = net.velocity(net.encode(images, tokens, state), x, tau)
+    for a, b in zip(before, after):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    torch.testing.assert_close(v1, v2, rtol=0, atol=0)
+    torch.testing.assert_close(v1, fresh)
+
+
+def test_flow_time_enters_per_token():
+    cfg = policy_config("tiny")
+    net = randomize_modulation(PolicyNet(cfg).eval())
+    images, tokens, state, x, tau = batch_inputs(cfg, b=1)
+    with torch.no_grad():
+        cache = net.encode(images, tokens, state)
+        v = net.velocity(cache, x, tau)
+        tau2 = tau.clone()
+        tau2[0, 3] = 1.0 - tau2[0, 3]
+        v2 = net.velocity(cache, x, tau2)
+    changed = (v - v2).abs().amax(-1)[0]
+    assert changed[3] > 1e-3  # the token whose time changed moves most
+    assert int(changed.argmax()) == 3
+
+
+def test_batch_one_cache_broadcasts():
+    cfg = policy_config("tiny")
+    net = randomize_modulation(PolicyNet(cfg).eval())
+    images, tokens, state, x, tau = batch_inputs(cfg, b=1)
+    with torch.no_grad():
+        cache = net.encode(images, tokens, state)
+        xb, taub = x.expand(3, -1, -1), tau.expand(3, -1)
+        vb = net.velocity(cache, xb, taub)
+        v = net.velocity(cache, x, tau)
+    torch.testing.assert_close(vb, v.expand(3, -1, -1), rtol=1e-5, atol=1e-6)
+
+
+def test_config_validation_and_json_round_trip():
+    cfg = policy_config("default", state_dim=9, action_dim=7)
+    assert PolicyConfig.from_dict(json.loads(cfg.to_json())) == cfg
+    with pytest.raises(InvalidArgumentError, match="unknown preset"):
+        policy_config("huge")
+    with pytest.raises(InvalidArgumentError, match="unknown fields"):
+        PolicyConfig.from_dict({**cfg.to_dict(), "colour": 1})
+    with pytest.raises(InvalidArgumentError, match="image_size"):
+        policy_config("tiny", image_size=60)
+    with pytest.raises(InvalidArgumentError, match="expert_kv_layers"):
+        policy_config("tiny", expert_kv_layers=(0, 5))
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def test_checkpoint_round_trip_gives_the_same_actions(tmp_path, tiny):
+    save_checkpoint(tmp_path / "ck", tiny.model, meta={"note": "test"})
+    loaded = load_policy(tmp_path / "ck")
+    assert loaded.meta == {"note": "test"} and loaded.config == tiny.config
+    obs = tiny.example_observation()
+    noise = torch.randn(tiny.config.horizon, tiny.config.action_dim)
+    np.testing.assert_array_equal(tiny.infer(obs, noise=noise), loaded.infer(obs, noise=noise))
+
+
+def test_checkpoint_errors_name_what_is_wrong(tmp_path, tiny):
+    with pytest.raises(CheckpointError, match="not a directory"):
+        load_checkpoint(tmp_path / "nothing")
+    ck = save_checkpoint(tmp_path / "ck", tiny.model)
+    doc = json.loads((ck / "config.json").read_text())
+    doc["policy"]["width"] = 96  # the weights no longer fit the config
+    (ck / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match=r"has shape .* the config expects"):
+        load_checkpoint(ck)
+    doc["policy"]["colour"] = "red"
+    (ck / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="colour"):
+        load_checkpoint(ck)
+    (ck / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        load_checkpoint(ck)
+    ck2 = save_checkpoint(tmp_path / "ck2", tiny.model)
+    (ck2 / "model.safetensors").write_bytes(b"\x00" * 20)
+    with pytest.raises(CheckpointError, match="safetensors"):
+        load_checkpoint(ck2)
+    save_checkpoint(tmp_path / "ck4", tiny.model, state_dict={k: v for k, v in tiny.model.state_dict().items()
+                                                               if not k.startswith("action_out")})
+    with pytest.raises(CheckpointError, match="missing tensors"):
+        load_checkpoint(tmp_path / "ck4")
+
+
+def test_default_checkpoint_or_a_clear_error():
+    if (default_checkpoint_path() / "config.json").is_file():
+        assert isinstance(load_policy(), faster.Policy)
+    else:
+        with pytest.raises(CheckpointError, match="no default checkpoint"):
+            load_policy()
+    with pytest.raises(InvalidArgumentError):
+        load_policy("x", preset="tiny")
+
+
+# ---------------------------------------------------------------------------------- policy
+@pytest.mark.parametrize("schedule", ["has", "constant"])
+def test_policy_stream_yields_final_actions_in_robot_units(tiny, schedule):
+    cfg = tiny.config
+    obs = tiny.example_observation()
+    d, s = 2, 3
+    prefix = np.arange(d * cfg.action_dim, dtype=np.float32).reshape(d, cfg.action_dim)
+    noise = torch.randn(cfg.horizon, cfg.action_dim)
+    stream = tiny.stream(obs, delay=d, prefix=prefix, horizon=s, schedule=schedule, noise=noise)
+    events = list(stream)
+    sched = tiny.schedule(schedule)
+    stop = sched.steps_to_finalize(d, s)
+    finalize = sched.finalize_steps(d)
+    assert [e.index for e in events] == [i for i in range(d, cfg.horizon) if finalize[i] <= stop]
+    assert stream.report.nfe == stop and stream.report.encode_time > 0
+    assert stream.report.ttfa >= stream.report.encode_time
+    chunk = stream.chunk()
+    np.testing.assert_allclose(chunk[:d], prefix, rtol=1e-6, atol=1e-5)  # robot units, through normalization
+    for e in events:
+        assert e.action.shape == (cfg.action_dim,) and e.action.dtype == np.float32
+        np.testing.assert_array_equal(e.action, chunk[e.index])
+
+
+def test_policy_stream_matches_a_bare_sampler_on_the_model(tiny):
+    cfg = tiny.config
+    obs = tiny.example_observation(seed=3)
+    noise = torch.randn(cfg.horizon, cfg.action_dim)
+    chunk = tiny.infer(obs, noise=noise)
+    cache = tiny.encode(obs)
+    bare = faster.StreamingSampler(tiny.velocity_fn(cache), tiny.schedule("has")).stream(noise)
+    bare.run()
+    raw = bare.chunk()
+    expect = raw * tiny.model.action_std.numpy() + tiny.model.action_mean.numpy()
+    np.testing.assert_allclose(chunk, expect, rtol=1e-5, atol=1e-6)
+
+
+def test_rtc_weights_and_guidance():
+    w = prefix_weights(3, 4, 12)
+    assert (w[:3] == 1).all() and (w[8:] == 0).all()
+    assert (np.diff(w[2:9]) <= 0).all() and 0 < w[3] < 1
+    assert guidance_weight(1.0) == 5.0 and guidance_weight(0.0) == 0.0
+    assert 0 < guidance_weight(0.3) <= 5.0
+
+
+def test_rtc_pulls_the_overlap_toward_the_previous_chunk(tiny):
+    cfg = tiny.config
+    obs = tiny.example_observation()
+    d, s = 2, 3
+    noise = torch.randn(cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(1))
+    target = np.full((cfg.horizon - s, cfg.action_dim), 0.7, dtype=np.float32)
+    plain = tiny.infer(obs, schedule="constant", noise=noise)
+    stream = tiny.stream(obs, delay=d, prefix=target, horizon=s, schedule="rtc", noise=noise)
+    events = list(stream)
+    assert [e.index for e in events] == list(range(d, cfg.horizon))
+    assert {e.step for e in events} == {cfg.num_steps}
+    guided = stream.chunk()
+    err_plain = np.abs(plain[:d] - 0.7).mean()
+    err_rtc = np.abs(guided[:d] - 0.7).mean()
+    assert err_rtc < 0.5 * err_plain
+
+
+def test_nan_from_the_model_is_caught_not_streamed(tiny, monkeypatch):
+    calls = {"n": 0}
+    real = tiny.model.velocity
+
+    def broken(cache, x, tau):
+        calls["n"] += 1
+        v = real(cache, x, tau)
+        return v * float("nan") if calls["n"] == 2 else v
+
+    monkeypatch.setattr(tiny.model, "velocity", broken)
+    got = []
+    with pytest.raises(NonFiniteError, match="step 2"):
+        for e in tiny.stream(tiny.example_observation()):
+            got.append(e)
+    assert [e.step for e in got] == [1]
+
+
+BAD_OBSERVATIONS = [
+    (lambda o: o.pop("state"), InvalidArgumentError, "missing"),
+    (lambda o: o.pop("images"), InvalidArgumentError, "missing"),
+    (lambda o: o.update(extra=1), InvalidArgumentError, "unknown fields"),
+    (lambda o: o.update(images=np.zeros((1, 32, 32, 3), np.uint8)), ShapeError, "images"),
+    (lambda o: o.update(images=o["images"].astype(np.float32)), DTypeError, "images"),
+    (lambda o: o.update(state=np.full(o["state"].shape, np.nan, np.float32)), NonFiniteError, "state"),
+    (lambda o: o.update(state=np.zeros(3, np.float32)), ShapeError, "state"),
+    (lambda o: o.update(state=np.array(["a"] * o["state"].shape[0])), DTypeError, "state"),
+    (lambda o: o.update(prompt=5), DTypeError, "prompt"),
+]
+
+
+@pytest.mark.parametrize("mutate,error,field", BAD_OBSERVATIONS)
+def test_bad_observations_raise_a_named_faster_error(tiny, mutate, error, field):
+    obs = tiny.example_observation()
+    mutate(obs)
+    with pytest.raises(error, match=field):
+        tiny.stream(obs)
+    with pytest.raises(FasterError):
+        tiny.infer(obs)
+
+
+def test_bad_stream_arguments(tiny):
+    cfg = tiny.config
+    obs = tiny.example_observation()
+    with pytest.raises(ShapeError, match="delay"):
+        tiny.stream(obs, delay=2, prefix=np.zeros((3, cfg.action_dim), np.float32))
+    with pytest.raises(ShapeError, match="prefix"):
+        tiny.stream(obs, delay=2, prefix=np.zeros((2, cfg.action_dim + 1), np.float32))
+    with pytest.raises(InvalidArgumentError, match="prefix"):
+        tiny.stream(obs, delay=2)
+    with pytest.raises(NonFiniteError, match="prefix"):
+        tiny.stream(obs, delay=1, prefix=np.full((1, cfg.action_dim), np.inf, np.float32))
+    with pytest.raises(InvalidArgumentError, match="delay"):
+        tiny.stream(obs, delay=cfg.horizon, prefix=np.zeros((cfg.horizon, cfg.action_dim), np.float32))
+    with pytest.raises(InvalidArgumentError, match="horizon"):
+        tiny.stream(obs, horizon=cfg.horizon + 1)
+    with pytest.raises(InvalidArgumentError, match="horizon"):
+        tiny.stream(obs, delay=1, prefix=np.zeros((1, cfg.action_dim), np.float32), horizon=cfg.horizon)
+    with pytest.raises(InvalidArgumentError, match="schedule"):
+        tiny.stream(obs, schedule="fast")
+    with pytest.raises(ShapeError, match="noise"):
+        tiny.stream(obs, noise=torch.zeros(3, 3))

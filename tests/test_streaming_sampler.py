@@ -1,0 +1,214 @@
+"""StreamingSampler on an exact velocity field: what streams, when, and what never does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import faster  # noqa: E402
+from faster import ConstantSchedule, HorizonAwareSchedule, StreamingSampler  # noqa: E402
+from faster.errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError, StateError  # noqa: E402
+
+H, D, N = 12, 3, 10
+
+
+def exact_field(target: torch.Tensor, calls: list | None = None):
+    """The exact flow to a point mass: v = (x - target) / tau (0 where tau = 0)."""
+
+    def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        if calls is not None:
+            calls.append(tau.clone())
+        t = tau.unsqueeze(-1)
+        return torch.where(t > 0, (x - target) / t.clamp_min(1e-12), torch.zeros_like(x))
+
+    return velocity
+
+
+def schedules():
+    return [HorizonAwareSchedule(H, N), HorizonAwareSchedule(H, N, alpha=1.0), ConstantSchedule(H, N)]
+
+
+@pytest.mark.parametrize("update", ["auto", "torch"])
+@pytest.mark.parametrize("sched", schedules(), ids=lambda s: f"{s.kind}-{s.alpha}")
+@pytest.mark.parametrize("delay", [0, 3])
+def test_streams_the_target_in_order_at_the_scheduled_step(sched, delay, update):
+    gen = torch.Generator().manual_seed(delay)
+    target = torch.randn(H, D, generator=gen)
+    noise = torch.randn(H, D, generator=gen)
+    prefix = target[:delay].clone() + 0.25  # any committed actions: they must come back as given
+    calls: list = []
+    sampler = StreamingSampler(exact_field(target, calls), sched, update=update)
+    stream = sampler.stream(noise, delay=delay, prefix=prefix if delay else None)
+    events = list(stream)
+    finalize = sched.finalize_steps(delay)
+
+    assert [e.index for e in events] == list(range(delay, H))
+    for e in events:
+        assert e.step == finalize[e.index]
+        assert e.action.dtype == np.float32 and e.action.shape == (D,)
+        np.testing.assert_allclose(e.action, target[e.index].numpy(), atol=2e-5)
+    assert [e.step for e in events] == sorted(e.step for e in events)
+    times = [e.time for e in events]
+    assert times == sorted(times) and stream.report.ttfa == times[0]
+    assert len(calls) == N == stream.report.nfe == len(stream.report.step_times)
+    assert not stream.report.early_stopped
+    chunk = stream.chunk()
+    np.testing.assert_array_equal(chunk[:delay], prefix.numpy())
+    if sched.kind == "constant":
+        assert {e.step for e in events} == {N}
+    else:
+        assert events[0].step == 1  # the first action is out after one velocity call
+
+
+def test_velocity_fn_gets_the_schedule_taus_once_per_step():
+    sched = HorizonAwareSchedule(H, N)
+    calls: list = []
+    target = torch.zeros(H, D)
+    list(StreamingSampler(exact_field(target, calls), sched).stream(torch.randn(H, D), delay=2, prefix=torch.zeros(2, D)))
+    table = sched.timestep_table(2)
+    assert len(calls) == N
+    for j, tau in enumerate(calls):
+        assert tau.dtype == torch.float32 and tau.shape == (H,)
+        np.testing.assert_array_equal(tau.numpy(), table[j])
+
+
+@pytest.mark.parametrize("delay,s", [(0, 1), (0, 4), (2, 3), (4, 8)])
+def test_early_stop_after_steps_to_finalize(delay, s):
+    sched = HorizonAwareSchedule(H, N)
+    target = torch.randn(H, D)
+    calls: list = []
+    stream = StreamingSampler(exact_field(target, calls), sched).stream(
+        torch.randn(H, D), delay=delay, prefix=target[:delay], horizon=s)
+    events = list(stream)
+    stop = sched.steps_to_finalize(delay, s)
+    assert len(calls) == stop == stream.report.nfe
+    finalize = sched.finalize_steps(delay)
+    expect = [i for i in range(delay, H) if finalize[i] <= stop]
+    assert [e.index for e in events] == expect
+    assert set(range(delay, delay + s)) <= {e.index for e in events}
+    assert stream.report.early_stopped == (stop < N)
+    for e in events:
+        np.testing.assert_allclose(e.action, target[e.index].numpy(), atol=2e-5)
+
+
+def test_constant_schedule_yields_nothing_before_the_last_step():
+    target = torch.randn(H, D)
+    calls: list = []
+    stream = StreamingSampler(exact_field(target, calls), ConstantSchedule(H, N)).stream(torch.randn(H, D))
+    first = next(stream)
+    assert len(calls) == N and first.step == N and first.index == 0
+
+
+def test_batch_streams_rows_together():
+    b = 4
+    target = torch.randn(b, H, D)
+    calls: list = []
+    stream = StreamingSampler(exact_field(target, calls), HorizonAwareSchedule(H, N)).stream(
+        torch.randn(b, H, D), delay=1, prefix=target[:, :1])
+    events = list(stream)
+    assert calls[0].shape == (b, H)
+    assert all(e.action.shape == (b, D) for e in events)
+    for e in events:
+        np.testing.assert_allclose(e.action, target[:, e.index].numpy(), atol=2e-5)
+
+
+def test_rust_and_torch_updates_agree_and_noise_is_not_written():
+    sched = HorizonAwareSchedule(H, N)
+    noise = torch.randn(H, D)
+    kept = noise.clone()
+
+    def field(x, tau):  # a non-trivial field: depends on x and tau per index
+        return torch.sin(3 * x) + tau.unsqueeze(-1)
+
+    a = StreamingSampler(field, sched, update="rust").stream(noise, delay=2, prefix=torch.ones(2, D))
+    b = StreamingSampler(field, sched, update="torch").stream(noise, delay=2, prefix=torch.ones(2, D))
+    ea, eb = list(a), list(b)
+    assert [(e.index, e.step) for e in ea] == [(e.index, e.step) for e in eb]
+    for x, y in zip(ea, eb):
+        np.testing.assert_allclose(x.action, y.action, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(noise, kept, rtol=0, atol=0)
+
+
+def test_numpy_noise_is_accepted():
+    target = torch.randn(H, D)
+    events = list(StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N)).stream(np.random.randn(H, D)))
+    assert len(events) == H
+
+
+@pytest.mark.parametrize("bad_step", [1, 4])
+def test_nan_from_the_model_is_reported_and_never_streamed(bad_step):
+    target = torch.randn(H, D)
+    good = exact_field(target)
+    step = {"j": 0}
+
+    def field(x, tau):
+        step["j"] += 1
+        v = good(x, tau)
+        if step["j"] == bad_step:
+            v = v.clone()
+            v[H - 1, 0] = float("nan")
+        return v
+
+    got = []
+    stream = StreamingSampler(field, HorizonAwareSchedule(H, N)).stream(torch.randn(H, D))
+    with pytest.raises(NonFiniteError, match=f"step {bad_step}"):
+        for e in stream:
+            got.append(e)
+    assert all(e.step < bad_step for e in got)
+    assert all(np.isfinite(e.action).all() for e in got)
+    with pytest.raises(StateError):
+        stream.chunk()
+
+
+def test_bad_arguments_raise_named_errors():
+    sched = HorizonAwareSchedule(H, N)
+    s = StreamingSampler(exact_field(torch.zeros(H, D)), sched)
+    with pytest.raises(ShapeError, match="noise"):
+        s.stream(torch.randn(H + 1, D))
+    with pytest.raises(DTypeError, match="noise"):
+        s.stream(torch.zeros(H, D, dtype=torch.int64))
+    with pytest.raises(NonFiniteError, match="noise"):
+        s.stream(torch.full((H, D), float("inf")))
+    with pytest.raises(ShapeError, match="prefix"):
+        s.stream(torch.randn(H, D), delay=3, prefix=torch.zeros(2, D))
+    with pytest.raises(NonFiniteError, match="prefix"):
+        s.stream(torch.randn(H, D), delay=2, prefix=torch.full((2, D), float("nan")))
+    with pytest.raises(InvalidArgumentError, match="prefix"):
+        s.stream(torch.randn(H, D), delay=2)
+    with pytest.raises(InvalidArgumentError):
+        s.stream(torch.randn(H, D), delay=H, prefix=torch.zeros(H, D))
+    with pytest.raises(InvalidArgumentError):
+        s.stream(torch.randn(H, D), delay=2, prefix=torch.zeros(2, D), horizon=H - 1)
+    with pytest.raises(InvalidArgumentError):
+        s.stream(torch.randn(H, D), horizon=0)
+    with pytest.raises(InvalidArgumentError):
+        StreamingSampler(exact_field(torch.zeros(H, D)), "has")
+    with pytest.raises(InvalidArgumentError):
+        StreamingSampler(exact_field(torch.zeros(H, D)), sched, update="gpu")
+
+
+def test_bad_velocity_outputs_raise():
+    sched = HorizonAwareSchedule(H, N)
+    with pytest.raises(ShapeError, match="velocity_fn returned shape"):
+        next(StreamingSampler(lambda x, t: x[:-1], sched).stream(torch.randn(H, D)))
+    with pytest.raises(DTypeError, match="torch tensor"):
+        next(StreamingSampler(lambda x, t: x.numpy(), sched).stream(torch.randn(H, D)))
+
+
+def test_lazy_exports():
+    assert faster.StreamingSampler is StreamingSampler
+    with pytest.raises(AttributeError):
+        faster.no_such_name  # noqa: B018
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_tensors_update_on_the_device():
+    target = torch.randn(H, D, device="cuda")
+    stream = StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N)).stream(
+        torch.randn(H, D, device="cuda"), delay=2, prefix=target[:2], horizon=4)
+    events = list(stream)
+    assert events and all(isinstance(e.action, np.ndarray) for e in events)
+    for e in events:
+        np.testing.assert_allclose(e.action, target[e.index].cpu().numpy(), atol=2e-5)

@@ -1,0 +1,140 @@
+"""Training: the masked loss of eq. supp5, data on disk, learning on synthetic chunks under both
+schedules, reproducibility, exact resume, and the DDP path (gloo, 2 processes)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from faster.config import TrainConfig  # noqa: E402
+from faster.data import ChunkLoader, EpisodeDataset, synthetic_episodes, write_dataset  # noqa: E402
+from faster.errors import InvalidArgumentError  # noqa: E402
+from faster.model import PolicyNet  # noqa: E402
+from faster.config import policy_config  # noqa: E402
+from faster.policy import load_policy  # noqa: E402
+from faster.train import draw_training_times, flow_matching_loss, train  # noqa: E402
+
+
+def tiny_config(tmp_path, name="run", **kw) -> TrainConfig:
+    base = dict(data="synthetic", out=str(tmp_path / name), preset="tiny", steps=300, batch_size=32, lr=1e-3,
+                warmup_steps=20, ema_decay=0.99, val_every=100, val_batches=2, save_every=1000, seed=0,
+                num_threads=1, progress=False, synthetic_episodes=48, max_delay=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_loss_ignores_the_prefix_tokens():
+    cfg = policy_config("tiny")
+    net = PolicyNet(cfg)
+    b, h, d = 3, cfg.horizon, cfg.action_dim
+    batch = {"images": torch.zeros(b, 1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8),
+             "tokens": torch.zeros(b, cfg.max_prompt_tokens, dtype=torch.long),
+             "state": torch.zeros(b, cfg.state_dim), "actions": torch.randn(b, h, d)}
+    mask = torch.ones(b, h, dtype=torch.bool)
+    mask[:, :2] = False
+    tau = torch.rand(b, h)
+    tau[:, :2] = 0
+    eps = torch.randn(b, h, d)
+    seen = {}
+
+    def model(images, tokens, state, x, t, offset=0.0):
+        seen["x"] = x
+        v = torch.zeros_like(x)
+        v[:, :2] += offset  # a wrong velocity on the prefix only
+        return v
+
+    base = flow_matching_loss(model, batch, tau, mask, eps, net)
+    torch.testing.assert_close(seen["x"][:, :2], batch["actions"][:, :2])  # tau = 0: the clean action
+    worse = flow_matching_loss(lambda *a: model(*a, offset=100.0), batch, tau, mask, eps, net)
+    assert float(base) == float(worse)
+    target = (eps - batch["actions"]).pow(2).mean(-1)[:, 2:].mean()
+    torch.testing.assert_close(base, target)
+
+
+def test_training_draws_follow_the_config():
+    rng = np.random.default_rng(0)
+    cfg = TrainConfig(data="synthetic", out="x", mix_p=0.5, max_delay=4, rho_dist="uniform")
+    draws = draw_training_times(rng, 20000, cfg, horizon=16)
+    assert set(np.unique(draws["delay"])) == set(range(5))  # U{0..d_max}, inclusive
+    assert abs(draws["use_has"].mean() - 0.5) < 0.02
+    assert 0 <= draws["rho"].min() and draws["rho"].max() <= 1 and abs(draws["rho"].mean() - 0.5) < 0.02
+    none = draw_training_times(rng, 1000, TrainConfig(data="s", out="x", mix_p=0.0), horizon=16)
+    assert not none["use_has"].any()
+    with pytest.raises(InvalidArgumentError, match="mix_p"):
+        TrainConfig(data="s", out="x", mix_p=1.5)
+
+
+def test_dataset_round_trip_and_chunks(tmp_path):
+    eps = synthetic_episodes(3, state_dim=6, action_dim=4, image_size=32, length=10, seed=1)
+    write_dataset(tmp_path / "ds", eps, meta={"task": "toy"})
+    ds = EpisodeDataset.load(tmp_path / "ds")
+    assert len(ds) == 3 and ds.meta == {"task": "toy"} and ds.action_dim == 4
+    np.testing.assert_array_equal(ds.episodes[1].actions, eps[1].actions)
+    loader = ChunkLoader(ds, horizon=6, max_prompt_tokens=8, seed=0)
+    chunk = loader.chunk(0, 7)  # runs past the end: the last action repeats
+    np.testing.assert_array_equal(chunk["actions"][:3], eps[0].actions[7:10])
+    np.testing.assert_array_equal(chunk["actions"][3:], np.repeat(eps[0].actions[-1:], 3, axis=0))
+    batch = loader.sample(5)
+    assert batch["images"].shape == (5, 1, 32, 32, 3) and batch["actions"].shape == (5, 6, 4)
+    train_ds, val_ds = ds.split(0.3)
+    assert len(train_ds) == 2 and len(val_ds) == 1
+
+
+@pytest.mark.parametrize("mix_p", [0.5, 0.0])
+def test_tiny_preset_learns_synthetic_chunks(tmp_path, mix_p):
+    result = train(tiny_config(tmp_path, mix_p=mix_p))
+    first, last = result["history"][0], result["history"][-1]
+    assert first["step"] == 0 and last["step"] == 300
+    for key in ("val_has", "val_constant"):  # the loss falls clearly under both schedules
+        assert last[key] < 0.5 * first[key], (key, first, last)
+    # The trained policy samples the demonstrated chunk far better than the untrained one.
+    policy = load_policy(result["out"])
+    ds = EpisodeDataset(synthetic_episodes(4, seed=99, state_dim=policy.config.state_dim,
+                                           action_dim=policy.config.action_dim))
+    untrained = load_policy(preset="tiny", state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
+    untrained.model.load_state_dict({**untrained.model.state_dict(),
+                                     **{k: v for k, v in policy.model.state_dict().items() if "_mean" in k or "_std" in k}})
+    errs = {"trained": [], "untrained": []}
+    for ep in ds.episodes:
+        obs = {"images": ep.images[0], "state": ep.state[0], "prompt": ep.prompt}
+        truth = ep.actions[: policy.config.horizon]
+        for name, p in (("trained", policy), ("untrained", untrained)):
+            errs[name].append(np.abs(p.infer(obs, seed=0) - truth).mean())
+    assert np.mean(errs["trained"]) < 0.5 * np.mean(errs["untrained"]), errs
+
+
+def test_same_seed_same_run_and_exact_resume(tmp_path):
+    kw = dict(steps=12, lr_schedule="constant", warmup_steps=0, val_every=6, save_every=6, synthetic_episodes=8,
+              batch_size=8)
+    a = train(tiny_config(tmp_path, "a", **kw))
+    b = train(tiny_config(tmp_path, "b", **kw))
+    assert a["history"] == b["history"]
+    half = train(tiny_config(tmp_path, "c", **{**kw, "steps": 6}))
+    assert half["steps"] == 6
+    resumed = train(tiny_config(tmp_path, "c", **{**kw, "resume": True}))
+    assert resumed["steps"] == 12
+    assert resumed["history"][-1] == a["history"][-1]
+    pa, pc = load_policy(a["out"]), load_policy(resumed["out"])
+    for (k, va), (_, vc) in zip(pa.model.state_dict().items(), pc.model.state_dict().items()):
+        torch.testing.assert_close(va, vc, rtol=0, atol=0, msg=k)
+
+
+def test_ddp_two_processes_on_gloo(tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "faster.train", "--data", "synthetic", "--out", str(out), "--preset", "tiny", "--steps", "6",
+           "--batch-size", "4", "--val-every", "3", "--val-batches", "1", "--synthetic-episodes", "6",
+           "--num-threads", "1", "--no-progress", "--device", "cpu"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    state = json.loads((out / "train_state.json").read_text())
+    assert state["world_size"] == 2 and state["step"] == 6
+    assert load_policy(out).config.preset == "tiny"
