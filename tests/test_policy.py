@@ -128,6 +128,12 @@ def test_config_validation_and_json_round_trip():
         policy_config("tiny", image_size=60)
     with pytest.raises(InvalidArgumentError, match="expert_kv_layers"):
         policy_config("tiny", expert_kv_layers=(0, 5))
+    with pytest.raises(InvalidArgumentError, match="time_embed_dim"):
+        policy_config("tiny", time_embed_dim=33)
+    with pytest.raises(InvalidArgumentError, match="width"):
+        policy_config("tiny", width=10**6)
+    with pytest.raises(InvalidArgumentError, match="mlp_ratio"):
+        policy_config("tiny", mlp_ratio=float("inf"))
 
 
 # ----------------------------------------------------------------------------- checkpoints
@@ -164,6 +170,10 @@ def test_checkpoint_errors_name_what_is_wrong(tmp_path, tiny):
                                                                if not k.startswith("action_out")})
     with pytest.raises(CheckpointError, match="missing tensors"):
         load_checkpoint(tmp_path / "ck4")
+    zero_std = {**tiny.model.state_dict(), "action_std": torch.zeros(tiny.config.action_dim)}
+    save_checkpoint(tmp_path / "ck5", tiny.model, state_dict=zero_std)
+    with pytest.raises(CheckpointError, match="action_std"):
+        load_checkpoint(tmp_path / "ck5")
 
 
 def test_default_checkpoint_or_a_clear_error():
@@ -298,3 +308,50 @@ def test_bad_stream_arguments(tiny):
         tiny.stream(obs, schedule="fast")
     with pytest.raises(ShapeError, match="noise"):
         tiny.stream(obs, noise=torch.zeros(3, 3))
+
+
+def test_rtc_works_inside_inference_mode(tiny):
+    cfg = tiny.config
+    obs = tiny.example_observation()
+    target = np.zeros((cfg.horizon - 2, cfg.action_dim), np.float32)
+    noise = torch.randn(cfg.horizon, cfg.action_dim)
+    outside = tiny.stream(obs, delay=1, prefix=target, horizon=2, schedule="rtc", noise=noise)
+    outside.run()
+    with torch.inference_mode():
+        inside = tiny.stream(obs, delay=1, prefix=target, horizon=2, schedule="rtc", noise=noise)
+        inside.run()
+    np.testing.assert_allclose(inside.chunk(), outside.chunk(), rtol=1e-6, atol=1e-6)
+
+
+def test_chunk_marks_rows_past_an_early_stop_as_not_final(tiny):
+    cfg = tiny.config
+    stream = tiny.stream(tiny.example_observation(), horizon=2)
+    events = stream.run()
+    chunk = stream.chunk()
+    final = {e.index for e in events}
+    for i in range(cfg.horizon):
+        assert np.isnan(chunk[i]).all() == (i not in final)
+
+
+def test_bfloat16_state_and_masked_arrays(tiny):
+    obs = tiny.example_observation()
+    obs["state"] = torch.zeros(tiny.config.state_dim, dtype=torch.bfloat16)
+    assert tiny.infer(obs, seed=0).shape == (tiny.config.horizon, tiny.config.action_dim)
+    obs["state"] = np.ma.masked_array(np.zeros(tiny.config.state_dim, np.float32))
+    with pytest.raises(DTypeError, match="masked"):
+        tiny.stream(obs)
+    obs["state"] = np.zeros(tiny.config.state_dim, dtype=bool)
+    with pytest.raises(DTypeError, match="state"):
+        tiny.stream(obs)
+
+
+def test_warns_once_past_the_trained_delay(tiny):
+    policy = faster.Policy(tiny.model, meta={"train_config": {"max_delay": 1}})
+    prefix = np.zeros((2, policy.config.action_dim), np.float32)
+    with pytest.warns(UserWarning, match="trained with"):
+        policy.stream(policy.example_observation(), delay=2, prefix=prefix)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy.stream(policy.example_observation(), delay=2, prefix=prefix)

@@ -119,8 +119,10 @@ def test_same_seed_same_run_and_exact_resume(tmp_path):
     half = train(tiny_config(tmp_path, "c", **{**kw, "steps": 6}))
     assert half["steps"] == 6
     resumed = train(tiny_config(tmp_path, "c", **{**kw, "resume": True}))
-    assert resumed["steps"] == 12
-    assert resumed["history"][-1] == a["history"][-1]
+    assert resumed["resumed_from"] == 6 and resumed["steps"] == 12 and a["resumed_from"] is None
+    assert resumed["history"] == a["history"]  # including the train loss averaged across the resume
+    with pytest.raises(Exception, match="cannot resume"):
+        train(tiny_config(tmp_path, "c", **{**kw, "resume": True, "steps": 14, "mix_p": 0.0}))
     pa, pc = load_policy(a["out"]), load_policy(resumed["out"])
     for (k, va), (_, vc) in zip(pa.model.state_dict().items(), pc.model.state_dict().items()):
         torch.testing.assert_close(va, vc, rtol=0, atol=0, msg=k)
@@ -138,3 +140,25 @@ def test_ddp_two_processes_on_gloo(tmp_path):
     state = json.loads((out / "train_state.json").read_text())
     assert state["world_size"] == 2 and state["step"] == 6
     assert load_policy(out).config.preset == "tiny"
+    rngs = [json.loads((out / f"train_rng.rank{r}.json").read_text()) for r in (0, 1)]
+    assert rngs[0]["loader_rng"] != rngs[1]["loader_rng"]  # each rank draws its own batches
+    # Resume both ranks from their own streams.
+    steps = cmd.index("--steps") + 1
+    resume = cmd[:steps] + ["9"] + cmd[steps + 1:] + ["--resume"]
+    proc = subprocess.run(resume, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert json.loads((out / "train_state.json").read_text())["step"] == 9
+    assert "resumed" in proc.stderr
+
+
+def test_trains_from_a_dataset_directory(tmp_path):
+    eps = synthetic_episodes(6, state_dim=5, action_dim=3, image_size=32, length=12, seed=2)
+    write_dataset(tmp_path / "ds", eps, meta={"task": "toy"})
+    result = train(tiny_config(tmp_path, data=str(tmp_path / "ds"), steps=5, batch_size=4, val_every=5))
+    policy = load_policy(result["out"])
+    cfg = policy.config
+    assert (cfg.state_dim, cfg.action_dim, cfg.image_size) == (5, 3, 32)
+    norm = EpisodeDataset.load(tmp_path / "ds").normalization()
+    np.testing.assert_allclose(policy.model.action_mean.numpy(), norm["action_mean"], rtol=1e-6)
+    obs = {"images": eps[0].images[0], "state": eps[0].state[0], "prompt": eps[0].prompt}
+    assert policy.infer(obs, seed=0).shape == (cfg.horizon, 3)

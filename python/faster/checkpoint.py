@@ -38,14 +38,20 @@ def save_checkpoint(path: str | Path, model: PolicyNet, meta: dict[str, Any] | N
                     state_dict: dict[str, torch.Tensor] | None = None) -> Path:
     """Writes ``model`` (or ``state_dict``, e.g. EMA weights) and its config to directory ``path``."""
     out = Path(path)
+    if meta is not None and not isinstance(meta, dict):
+        raise CheckpointError(f"checkpoint meta must be a dict, got {type(meta).__name__}")
+    try:
+        doc_text = json.dumps({"format": FORMAT, "version": VERSION, "policy": model.cfg.to_dict(), "meta": meta or {}},
+                              indent=2, sort_keys=True)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"checkpoint meta is not JSON-serializable: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().cpu().contiguous() for k, v in (state_dict or model.state_dict()).items()}
     tmp = out / (WEIGHTS_FILE + ".tmp")
     save_file(tensors, str(tmp), metadata={"format": FORMAT, "version": str(VERSION)})
     tmp.replace(out / WEIGHTS_FILE)
-    doc = {"format": FORMAT, "version": VERSION, "policy": model.cfg.to_dict(), "meta": meta or {}}
     tmpc = out / (CONFIG_FILE + ".tmp")
-    tmpc.write_text(json.dumps(doc, indent=2, sort_keys=True))
+    tmpc.write_text(doc_text)
     tmpc.replace(out / CONFIG_FILE)
     return out
 
@@ -72,7 +78,10 @@ def read_config(path: str | Path) -> tuple[PolicyConfig, dict[str, Any]]:
         cfg = PolicyConfig.from_dict(doc["policy"])
     except (FasterError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{cfg_path}: bad 'policy' config: {exc}") from None
-    return cfg, dict(doc.get("meta") or {})
+    meta = doc.get("meta") or {}
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{cfg_path}: 'meta' must be an object, got {type(meta).__name__}")
+    return cfg, dict(meta)
 
 
 def check_state_dict(model: PolicyNet, tensors: dict[str, torch.Tensor], source: str) -> None:
@@ -93,6 +102,8 @@ def check_state_dict(model: PolicyNet, tensors: dict[str, torch.Tensor], source:
             problems.append(f"{name!r} has dtype {got.dtype}, expected {want.dtype}")
         elif got.is_floating_point() and not bool(torch.isfinite(got).all()):
             problems.append(f"{name!r} holds NaN or inf")
+        elif name.endswith("_std") and not bool((got > 0).all()):
+            problems.append(f"{name!r} (a normalization scale) must be > 0 everywhere")
     if problems:
         raise CheckpointError(f"{source} does not match its config: " + "; ".join(problems))
 
@@ -107,7 +118,10 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
         tensors = load_file(str(weights))
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"{weights}: not a readable safetensors file ({exc})") from None
-    model = PolicyNet(cfg)
+    try:
+        model = PolicyNet(cfg)
+    except (RuntimeError, ValueError, OverflowError, MemoryError) as exc:
+        raise CheckpointError(f"{path}: cannot build the network of its config: {exc}") from None
     check_state_dict(model, tensors, str(weights))
     model.load_state_dict(tensors)
     return model.to(device).eval(), meta

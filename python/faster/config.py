@@ -71,16 +71,26 @@ class PolicyConfig:
                 raise InvalidArgumentError(f"PolicyConfig: {what}")
 
         need(self.architecture in ("cached", "joint"), f"architecture must be 'cached' or 'joint', got {self.architecture!r}")
-        for name in ("num_cameras", "image_size", "state_dim", "action_dim", "horizon", "max_prompt_tokens",
-                     "width", "depth", "num_heads", "head_dim", "expert_width", "time_embed_dim", "num_steps"):
+        def is_int(value: Any) -> bool:
+            return isinstance(value, int) and not isinstance(value, bool)
+
+        # Upper bounds keep a hostile or mistyped config from allocating an absurd network.
+        for name, cap in (("num_cameras", 16), ("image_size", 1024), ("state_dim", 4096), ("action_dim", 1024),
+                          ("horizon", 1024), ("max_prompt_tokens", 4096), ("width", 8192), ("depth", 128),
+                          ("num_heads", 128), ("head_dim", 1024), ("expert_width", 8192), ("expert_depth", 128),
+                          ("time_embed_dim", 8192), ("num_steps", 1000)):
             value = getattr(self, name)
-            need(isinstance(value, int) and not isinstance(value, bool) and value >= 1, f"{name} must be an int >= 1, got {value!r}")
+            need(is_int(value) and 1 <= value <= cap, f"{name} must be an int in [1, {cap}], got {value!r}")
         need(self.horizon >= 2, f"horizon must be >= 2, got {self.horizon}")
+        need(self.time_embed_dim % 2 == 0, f"time_embed_dim must be even (sin and cos halves), got {self.time_embed_dim}")
+        need(len(self.stem_channels) >= 1 and all(is_int(c) and 1 <= c <= 8192 for c in self.stem_channels),
+             f"stem_channels must be ints in [1, 8192], got {self.stem_channels}")
         stride = 2 ** (len(self.stem_channels) + 1)
         need(self.image_size % stride == 0, f"image_size {self.image_size} must be a multiple of {stride} (the stem's stride)")
-        need(self.mlp_ratio > 0, "mlp_ratio must be > 0")
-        need(0 < self.alpha <= 1, f"alpha must be in (0, 1], got {self.alpha}")
-        need(self.u0 is None or 0 <= self.u0 < 1, f"u0 must be in [0, 1), got {self.u0}")
+        need(isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 64, f"mlp_ratio must be in (0, 64], got {self.mlp_ratio}")
+        need(isinstance(self.alpha, (int, float)) and 0 < self.alpha <= 1, f"alpha must be in (0, 1], got {self.alpha}")
+        need(self.u0 is None or (isinstance(self.u0, (int, float)) and 0 <= self.u0 < 1), f"u0 must be in [0, 1), got {self.u0}")
+        need(isinstance(self.extra, dict), "extra must be a dict")
         if self.architecture == "joint":
             need(self.expert_width == self.width and self.expert_depth == self.depth,
                  "a 'joint' model is one transformer: expert_width/expert_depth must equal width/depth")
@@ -209,6 +219,12 @@ class TrainConfig:
         need(self.lr_schedule in ("cosine", "constant"), f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         need(0.0 <= self.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {self.ema_decay}")
         need(self.lr > 0 and self.grad_clip > 0, "lr and grad_clip must be > 0")
+        need(min(self.log_every, self.val_every, self.save_every, self.val_batches) >= 1,
+             "log_every, val_every, save_every and val_batches must be >= 1")
+        need(0.0 <= self.min_lr_ratio <= 1.0, f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
+        need(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        need(self.warmup_steps >= 0 and self.weight_decay >= 0, "warmup_steps and weight_decay must be >= 0")
+        need(self.synthetic_episodes >= 2, "synthetic_episodes must be >= 2 (one is held out for validation)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -25,6 +25,7 @@ from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
 __all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "example_observation"]
 
 OBSERVATION_KEYS = ("images", "state", "prompt")
+_NUMPY_FLOATS = ()  # filled below once torch is known to be importable
 _REQUIRED = ("images", "state")
 
 
@@ -40,7 +41,12 @@ def tokenize_prompt(prompt: str, max_tokens: int) -> np.ndarray:
 
 def _array(value: Any, field: str) -> np.ndarray:
     if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor
-        value = value.detach().cpu().numpy()
+        value = value.detach().cpu()
+        if value.is_floating_point() and value.dtype not in _NUMPY_FLOATS:  # bfloat16 has no numpy dtype
+            value = value.float()
+        value = value.numpy()
+    if isinstance(value, np.ma.MaskedArray):
+        raise DTypeError(f"observation[{field!r}] is a masked array; fill or drop the masked values first")
     if not isinstance(value, np.ndarray):
         try:
             value = np.asarray(value)
@@ -76,8 +82,8 @@ def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str,
                          f"got {list(images.shape)}")
 
     state = _array(obs["state"], "state")
-    if state.dtype.kind not in "fiu" or state.dtype.kind == "b":
-        raise DTypeError(f"observation['state'] must be float, got dtype {state.dtype}")
+    if state.dtype.kind not in "fiu":  # bool ("b") is not a state
+        raise DTypeError(f"observation['state'] must be numeric (float or int), got dtype {state.dtype}")
     if state.shape != (cfg.state_dim,):
         raise ShapeError(f"observation['state']: expected shape [{cfg.state_dim}], got {list(state.shape)}")
     state = state.astype(np.float32)
@@ -97,3 +103,11 @@ def example_observation(cfg: PolicyConfig, seed: int = 0, prompt: str = "reach t
         "state": np.zeros(cfg.state_dim, dtype=np.float32),
         "prompt": prompt,
     }
+
+
+try:  # torch is optional for this module; with it, name the dtypes numpy can hold
+    import torch as _torch
+
+    _NUMPY_FLOATS = (_torch.float16, _torch.float32, _torch.float64)
+except ImportError:  # pragma: no cover
+    pass

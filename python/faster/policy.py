@@ -15,6 +15,7 @@ Actions, prefixes and states are in the robot's units; normalization is internal
 from __future__ import annotations
 
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -54,6 +55,10 @@ class Policy:
             "constant": ConstantSchedule(cfg.horizon, cfg.num_steps),
         }
         self.rtc_beta = rtc_beta
+        train_cfg = self.meta.get("train_config") if isinstance(self.meta.get("train_config"), dict) else {}
+        #: The largest prefix length d the checkpoint was trained with (None: unknown).
+        self.max_trained_delay: int | None = train_cfg.get("max_delay")
+        self._warned_delay = False
 
     @property
     def config(self) -> PolicyConfig:
@@ -81,8 +86,10 @@ class Policy:
         images = torch.from_numpy(arrays["images"]).unsqueeze(0).to(dev)
         tokens = torch.from_numpy(arrays["tokens"]).unsqueeze(0).to(dev)
         state = torch.from_numpy(arrays["state"]).unsqueeze(0).to(dev)
-        ctx = torch.no_grad() if grad_ready else torch.inference_mode()
-        with ctx:
+        if grad_ready:  # plain tensors (not inference tensors) so RTC can differentiate through the expert
+            with torch.inference_mode(False), torch.no_grad():
+                return self.model.encode(images.clone(), tokens.clone(), self.model.normalize_state(state.clone()))
+        with torch.inference_mode():
             return self.model.encode(images, tokens, self.model.normalize_state(state))
 
     def velocity_fn(self, cache: PrefixCache, grad_ready: bool = False):
@@ -145,6 +152,11 @@ class Policy:
                                     or not 1 <= horizon <= cfg.horizon - delay):
             raise InvalidArgumentError(f"horizon (execution horizon s) must be an int in [1, {cfg.horizon - delay}] "
                                        f"for delay {delay}, got {horizon!r}")
+        if (schedule != "rtc" and self.max_trained_delay is not None and delay > self.max_trained_delay
+                and not self._warned_delay):
+            self._warned_delay = True
+            warnings.warn(f"delay {delay} exceeds the largest prefix this policy was trained with "
+                          f"({self.max_trained_delay}); its actions are out of distribution", stacklevel=2)
         arrays = validate_observation(observation, cfg)
         prefix_n = self._prefix(prefix, int(delay), schedule)
         if prefix_n is None and delay > 0:

@@ -92,16 +92,18 @@ class RTCSampler:
             raise NonFiniteError("prefix holds NaN or inf")
         w = prefix_weights(delay, s, h)
         w[y.shape[0]:] = 0.0
-        target = torch.zeros(h, y.shape[1])
-        target[: y.shape[0]] = y
         device = noise_t.device
-        target = target.to(device)
-        weights = torch.from_numpy(w).to(device).unsqueeze(-1)
+        with torch.inference_mode(False):  # plain tensors: the guidance differentiates through them
+            target = torch.zeros(h, y.shape[1], device=device)
+            target[: y.shape[0]] = y.clone().to(device)
+            weights = torch.from_numpy(w).to(device).unsqueeze(-1)
         base, beta = self.velocity_fn, self.beta
 
         def guided(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            with torch.enable_grad():
-                xg = x.detach().requires_grad_(True)
+            # Works even inside a caller's torch.inference_mode(): RTC needs autograd.
+            with torch.inference_mode(False), torch.enable_grad():
+                xg = x.detach().clone().requires_grad_(True)
+                tau = tau.clone()  # not an inference tensor: it is saved for the backward pass
                 v = base(xg, tau)
                 x0 = xg - tau.unsqueeze(-1) * v
                 err = (target - x0) * weights

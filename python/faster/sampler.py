@@ -102,9 +102,8 @@ class Stream(Iterator[StreamEvent]):
     def chunk(self) -> np.ndarray:
         """The whole chunk after the stream ended: float32 [H, D] (or [B, H, D]).
 
-        Rows past an early stop are not final; read only rows ``delay`` .. ``delay + s - 1``
-        (or every row without early stop). The prefix rows hold the prefix. ``action_map``
-        applies, as to the events.
+        Rows that are not final (after an early stop) are NaN, so they cannot be executed by
+        mistake; the prefix rows hold the prefix. ``action_map`` applies, as to the events.
         """
         if not self.report.finished:
             raise StateError("the stream has not finished; iterate it to the end first")
@@ -135,7 +134,8 @@ class StreamingSampler:
     Args:
         velocity_fn: ``velocity_fn(actions, tau) -> velocity``: actions float32 [H, D] (or
             [B, H, D]), tau float32 [H] (or [B, H]) on the same device; returns the velocity,
-            same shape as actions. Called exactly once per Euler step.
+            same shape as actions. Called exactly once per Euler step. ``actions`` is the
+            sampler's live buffer: read it, never write to it.
         schedule: a ``HorizonAwareSchedule`` or ``ConstantSchedule`` of horizon H.
         update: where the Euler update runs: ``"auto"`` (Rust, in place, for CPU tensors; torch
             on the tensor's device otherwise), ``"rust"`` (CPU only) or ``"torch"``.
@@ -177,6 +177,8 @@ class StreamingSampler:
         d = delay
         if isinstance(d, bool) or not isinstance(d, (int, np.integer)):
             raise InvalidArgumentError(f"delay must be an int, got {type(delay).__name__}")
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))):
+            raise InvalidArgumentError(f"horizon (execution horizon s) must be an int or None, got {horizon!r}")
         run = _core.SamplingRun(self.schedule, int(d), horizon)  # checks 0 <= d < H and s
         d = int(d)
         dim = noise_t.shape[-1]
@@ -201,6 +203,8 @@ class StreamingSampler:
             raise InvalidArgumentError(f"delay={d} needs the {d} committed actions as prefix ([{d}, {dim}])")
 
         first = d if emit_from is None else int(emit_from)
+        if not d <= first < h:
+            raise InvalidArgumentError(f"emit_from must be in [{d}, {h - 1}], got {emit_from}")
         report = StreamReport(num_steps=run.num_steps, num_steps_full=self.schedule.steps)
         on_cpu = device.type == "cpu" and self.update != "torch"
         if self.update == "rust" and device.type != "cpu":
@@ -273,6 +277,9 @@ class StreamingSampler:
 
         def chunk() -> np.ndarray:
             rows = x_np.copy() if on_cpu else x.cpu().numpy()
-            return rows if action_map is None else action_map(rows)
+            rows = rows if action_map is None else action_map(rows)
+            not_final = run.finalize_steps() > report.nfe  # prefix rows (0) hold the given prefix
+            rows[..., not_final, :] = np.nan  # never hand out an action that is not final
+            return rows
 
         return Stream(steps(), report, {"chunk": chunk})

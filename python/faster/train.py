@@ -21,11 +21,13 @@ draws its own batches of ``batch_size``; rank 0 validates, logs and saves.
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 import os
 import sys
 import time
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -124,7 +126,7 @@ class _Trainer:
         self.dd = _Dist()
         if self.dd.enabled and not dist.is_initialized():
             backend = "nccl" if (cfg.device in ("auto", "cuda") and torch.cuda.is_available()) else "gloo"
-            dist.init_process_group(backend=backend)
+            dist.init_process_group(backend=backend, timeout=timedelta(minutes=30))
         if cfg.num_threads:
             torch.set_num_threads(cfg.num_threads)
         self.device = _device(cfg, self.dd)
@@ -156,6 +158,8 @@ class _Trainer:
         self.draw_rng = np.random.default_rng(rank_seed + 1)
         self.noise_gen = torch.Generator().manual_seed(rank_seed + 2)
         self.step = 0
+        self.resumed_from: int | None = None
+        self.recent: list[float] = []  # train losses since the last validation
         self.history: list[dict[str, float]] = []
         self._val = self._make_val_set()
 
@@ -210,6 +214,15 @@ class _Trainer:
         for group in self.opt.param_groups:
             group["lr"] = cfg.lr * _lr_factor(self.step, cfg)
         loss = flow_matching_loss(self.model, batch, tau, mask, eps, self.net)
+        value = float(loss.detach())
+        finite = math.isfinite(value)
+        if self.dd.enabled:  # every rank stops together, before any weight is touched
+            flag = torch.tensor([1.0 if finite else 0.0], device=self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+            finite = bool(flag.item() == 1.0)
+        if not finite:
+            raise InvalidArgumentError(f"the training loss became {value} at step {self.step + 1} (on some rank); "
+                                       "nothing was updated; lower lr or check the data")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
@@ -220,9 +233,7 @@ class _Trainer:
                 for k, p in self.net.named_parameters():
                     self.ema[k].lerp_(p.detach(), 1.0 - decay)
         self.step += 1
-        value = float(loss.detach())
-        if not math.isfinite(value):
-            raise InvalidArgumentError(f"the training loss became {value} at step {self.step}; lower lr or check the data")
+        self.recent.append(value)
         return value
 
     # -- checkpoints
@@ -232,7 +243,22 @@ class _Trainer:
             sd.update({k: v.detach().clone() for k, v in self.ema.items()})
         return sd
 
+    def _rng_path(self, rank: int) -> Path:
+        return Path(self.cfg.out) / f"train_rng.rank{rank}.json"
+
+    def save_rng(self) -> None:
+        """Every rank's own random streams (each rank draws its own batches)."""
+        out = Path(self.cfg.out)
+        out.mkdir(parents=True, exist_ok=True)
+        doc = {"step": self.step, "loader_rng": self.loader.rng.bit_generator.state,
+               "draw_rng": self.draw_rng.bit_generator.state,
+               "noise_rng": base64.b64encode(self.noise_gen.get_state().numpy().tobytes()).decode()}
+        path = self._rng_path(self.dd.rank)
+        path.with_suffix(".tmp").write_text(json.dumps(doc))
+        path.with_suffix(".tmp").replace(path)
+
     def save(self, meta: dict[str, Any]) -> None:
+        """Rank 0: the shipped checkpoint (EMA weights) and the exact training state."""
         out = Path(self.cfg.out)
         save_checkpoint(out, self.net, meta=meta, state_dict=self.shipped_state())
         tensors: dict[str, torch.Tensor] = {}
@@ -246,14 +272,17 @@ class _Trainer:
             for p in group["params"]:
                 for key, value in self.opt.state.get(p, {}).items():
                     tensors[f"opt/{names[id(p)]}/{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
-        tensors["rng/noise"] = self.noise_gen.get_state()
         save_file(tensors, str(out / (STATE_FILE + ".tmp")))
         (out / (STATE_FILE + ".tmp")).replace(out / STATE_FILE)
-        doc = {"step": self.step, "loader_rng": self.loader.rng.bit_generator.state,
-               "draw_rng": self.draw_rng.bit_generator.state, "history": self.history,
+        doc = {"step": self.step, "history": self.history, "recent": self.recent,
                "train_config": self.cfg.to_dict(), "world_size": self.dd.world}
         (out / (STATE_JSON + ".tmp")).write_text(json.dumps(doc))
         (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
+
+    # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
+    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "max_delay", "alpha", "u0", "num_steps",
+                    "rho_dist", "seed", "lr", "min_lr_ratio", "lr_schedule", "warmup_steps", "weight_decay",
+                    "grad_clip", "ema_decay", "synthetic_episodes", "val_fraction")
 
     def load(self) -> bool:
         out = Path(self.cfg.out)
@@ -261,9 +290,17 @@ class _Trainer:
             return False
         doc = json.loads((out / STATE_JSON).read_text())
         saved = doc.get("train_config", {})
-        for key in ("preset", "model", "batch_size", "mix_p", "max_delay", "alpha", "u0", "num_steps", "seed"):
+        for key in self.RESUME_FIXED:
             if saved.get(key) != getattr(self.cfg, key):
                 raise CheckpointError(f"cannot resume {out}: {key} was {saved.get(key)!r}, now {getattr(self.cfg, key)!r}")
+        if doc.get("world_size") != self.dd.world:
+            raise CheckpointError(f"cannot resume {out}: it ran on {doc.get('world_size')} process(es), now {self.dd.world}")
+        rng_path = self._rng_path(self.dd.rank)
+        if not rng_path.is_file():
+            raise CheckpointError(f"cannot resume {out}: {rng_path.name} is missing")
+        rng = json.loads(rng_path.read_text())
+        if rng.get("step") != doc["step"]:
+            raise CheckpointError(f"cannot resume {out}: {rng_path.name} is from step {rng.get('step')}, the state from {doc['step']}")
         tensors = load_file(str(out / STATE_FILE))
         self.net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model/")})
         if self.ema is not None:
@@ -275,11 +312,14 @@ class _Trainer:
                 _, name, field_name = key.split("/", 2)
                 state = self.opt.state[params[name]]
                 state[field_name] = value.to(self.device) if field_name != "step" else value
-        self.noise_gen.set_state(tensors["rng/noise"])
-        self.loader.rng.bit_generator.state = doc["loader_rng"]
-        self.draw_rng.bit_generator.state = doc["draw_rng"]
+        noise = np.frombuffer(base64.b64decode(rng["noise_rng"]), dtype=np.uint8).copy()
+        self.noise_gen.set_state(torch.from_numpy(noise))
+        self.loader.rng.bit_generator.state = rng["loader_rng"]
+        self.draw_rng.bit_generator.state = rng["draw_rng"]
         self.step = int(doc["step"])
+        self.resumed_from = self.step
         self.history = list(doc.get("history", []))
+        self.recent = list(doc.get("recent", []))
         return True
 
 
@@ -297,29 +337,30 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
     bar = tqdm(total=cfg.steps, initial=tr.step, disable=not (cfg.progress and dd.main), desc="train",
                dynamic_ncols=True)
     started = time.perf_counter()
-    recent: list[float] = []
     if tr.step == 0 and dd.main:
         tr.history.append({"step": 0, **tr.validate()})
     while tr.step < cfg.steps:
-        loss = tr.train_step()
-        recent.append(loss)
+        tr.train_step()
         bar.update(1)
         if tr.step % cfg.log_every == 0 or tr.step == cfg.steps:
-            bar.set_postfix(loss=f"{np.mean(recent):.4f}", lr=f"{tr.opt.param_groups[0]['lr']:.2e}")
+            bar.set_postfix(loss=f"{np.mean(tr.recent):.4f}", lr=f"{tr.opt.param_groups[0]['lr']:.2e}")
         if dd.main and (tr.step % cfg.val_every == 0 or tr.step == cfg.steps):
-            entry = {"step": tr.step, "train": float(np.mean(recent)), **tr.validate()}
-            recent = []
+            entry = {"step": tr.step, "train": float(np.mean(tr.recent)), **tr.validate()}
+            tr.recent = []
             tr.history.append(entry)
             bar.write(f"step {tr.step}: train {entry['train']:.4f}  val(HAS) {entry['val_has']:.4f}  "
                       f"val(constant) {entry['val_constant']:.4f}")
-        if dd.main and (tr.step % cfg.save_every == 0 or tr.step == cfg.steps):
-            tr.save({**meta, "history": tr.history, "step": tr.step})
+        if tr.step % cfg.save_every == 0 or tr.step == cfg.steps:
+            tr.save_rng()
+            if dd.main:
+                tr.save({**meta, "history": tr.history, "step": tr.step})
     bar.close()
     if dd.enabled:
         dist.barrier()
     seconds = time.perf_counter() - started
     result = {"history": tr.history, "final": tr.history[-1] if tr.history else {}, "out": cfg.out,
-              "steps": tr.step, "seconds": seconds, "rank": dd.rank, "world_size": dd.world}
+              "steps": tr.step, "seconds": seconds, "rank": dd.rank, "world_size": dd.world,
+              "resumed_from": tr.resumed_from}
     if dd.enabled:
         dist.destroy_process_group()
     return result
