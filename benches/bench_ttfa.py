@@ -5,13 +5,14 @@
 For each preset (untrained weights: cost does not depend on them) it measures, with one torch
 thread, after warm-up, in alternating blocks so drift hits all alike:
 
-- t_VLM (one backbone pass) and t_AE (one expert step), batch 1 (faster.timing);
+- t_VLM (one backbone pass) and t_AE (one expert step), batch 1 (faster.timing), in every round;
 - TTFA of ``policy.stream(obs)`` under HAS and under the constant schedule (report.ttfa: from
   the start of the backbone pass to the first final action in hand).
 
 Ideal ratio = (t_VLM + N t_AE) / (t_VLM + t_AE) (Section 3.3); measured = median TTFA(constant) /
-median TTFA(HAS); efficiency = measured / ideal (target >= 90%: the sampler adds almost
-nothing to the model's own cost). Prints a table and writes benches/results/ttfa.png.
+median TTFA(HAS); efficiency = measured / ideal per round, median over rounds (target >= 90%:
+the sampler adds almost nothing to the model's own cost). Prints a table and writes
+benches/results/ttfa.png.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def ttfa(policy, obs, schedule: str, noise) -> float:
     return stream.report.ttfa
 
 
-def bench_preset(name: str, repeats: int, warmup: int) -> dict:
+def bench_preset(name: str, repeats: int, warmup: int, rounds: int) -> dict:
     policy = load_policy(preset=name)
     cfg = policy.config
     obs = policy.example_observation()
@@ -50,16 +51,23 @@ def bench_preset(name: str, repeats: int, warmup: int) -> dict:
     for _ in range(warmup):
         ttfa(policy, obs, "has", noise)
         ttfa(policy, obs, "constant", noise)
-    timing = measure_model_timing(policy, repeats=repeats, warmup=warmup)
-    has, const = [], []
-    for _ in range(repeats // BLOCK):
-        has += [ttfa(policy, obs, "has", noise) for _ in range(BLOCK)]
-        const += [ttfa(policy, obs, "constant", noise) for _ in range(BLOCK)]
-    t_has, t_const = statistics.median(has), statistics.median(const)
-    ideal = ideal_ttfa_ratio(timing.t_vlm, timing.t_ae, cfg.num_steps)
-    measured = t_const / t_has
-    return {"preset": name, "t_vlm": timing.t_vlm, "t_ae": timing.t_ae, "ttfa_has": t_has, "ttfa_constant": t_const,
-            "ideal": ideal, "measured": measured, "efficiency": measured / ideal,
+    per_round = []
+    has_all, const_all, vlm_all, ae_all = [], [], [], []
+    for _ in range(rounds):  # each round measures everything, so a noisy spell hits one round whole
+        timing = measure_model_timing(policy, repeats=repeats, warmup=2)
+        has, const = [], []
+        for _ in range(max(1, repeats // BLOCK)):
+            has += [ttfa(policy, obs, "has", noise) for _ in range(BLOCK)]
+            const += [ttfa(policy, obs, "constant", noise) for _ in range(BLOCK)]
+        t_has, t_const = statistics.median(has), statistics.median(const)
+        ideal = ideal_ttfa_ratio(timing.t_vlm, timing.t_ae, cfg.num_steps)
+        per_round.append((t_const / t_has) / ideal)
+        has_all.append(t_has), const_all.append(t_const), vlm_all.append(timing.t_vlm), ae_all.append(timing.t_ae)
+    med = statistics.median
+    t_vlm, t_ae, t_has, t_const = med(vlm_all), med(ae_all), med(has_all), med(const_all)
+    return {"preset": name, "t_vlm": t_vlm, "t_ae": t_ae, "ttfa_has": t_has, "ttfa_constant": t_const,
+            "ideal": ideal_ttfa_ratio(t_vlm, t_ae, cfg.num_steps), "measured": t_const / t_has,
+            "efficiency": med(per_round), "efficiency_range": (min(per_round), max(per_round)),
             "params": policy.model.num_parameters()["total"]}
 
 
@@ -94,19 +102,22 @@ def plot(rows: list[dict], path: Path) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", nargs="*", default=preset_names())
-    parser.add_argument("--repeats", type=int, default=40)
+    parser.add_argument("--repeats", type=int, default=20, help="samples per kind per round")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds; efficiency is the median over rounds")
     parser.add_argument("--warmup", type=int, default=10)
     parser.add_argument("--plot", type=Path, default=RESULTS / "ttfa.png")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    rows = [bench_preset(n, args.repeats, args.warmup) for n in args.presets]
-    print(f"TTFA, HAS vs constant (N = 10), torch {torch.__version__}, 1 thread, batch 1, medians of {args.repeats}")
+    rows = [bench_preset(n, args.repeats, args.warmup, args.rounds) for n in args.presets]
+    print(f"TTFA, HAS vs constant (N = 10), torch {torch.__version__}, 1 thread, batch 1, "
+          f"{args.rounds} rounds x {args.repeats} samples; efficiency = median over rounds (min-max)")
     print(f"{'preset':<10} {'params':>10} {'t_VLM ms':>9} {'t_AE ms':>8} {'TTFA HAS':>9} {'TTFA const':>10} "
-          f"{'measured':>9} {'ideal':>6} {'efficiency':>10}")
+          f"{'measured':>9} {'ideal':>6} {'efficiency':>10} {'(min-max)':>13}")
     for r in rows:
         print(f"{r['preset']:<10} {r['params']:>10,} {r['t_vlm'] * 1e3:>9.2f} {r['t_ae'] * 1e3:>8.2f} "
               f"{r['ttfa_has'] * 1e3:>9.2f} {r['ttfa_constant'] * 1e3:>10.2f} {r['measured']:>8.2f}x "
-              f"{r['ideal']:>5.2f}x {r['efficiency'] * 100:>9.1f}%")
+              f"{r['ideal']:>5.2f}x {r['efficiency'] * 100:>9.1f}% "
+              f"({r['efficiency_range'][0] * 100:.0f}-{r['efficiency_range'][1] * 100:.0f}%)")
     worst = min(r["efficiency"] for r in rows)
     print(f"target: efficiency >= 90% for every preset -> {'met' if worst >= 0.9 else 'NOT met'} (worst {worst * 100:.1f}%)")
     plot(rows, args.plot)

@@ -26,6 +26,14 @@ from .errors import InvalidArgumentError
 __all__ = ["PolicyConfig", "TrainConfig", "PRESETS", "policy_config", "preset_names", "add_train_arguments"]
 
 
+def _checker(owner: str):
+    def need(ok: bool, what: str) -> None:
+        if not ok:
+            raise InvalidArgumentError(f"{owner}: {what}")
+
+    return need
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     """Everything needed to rebuild a policy network (saved as JSON next to its weights).
@@ -66,9 +74,7 @@ class PolicyConfig:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        def need(ok: bool, what: str) -> None:
-            if not ok:
-                raise InvalidArgumentError(f"PolicyConfig: {what}")
+        need = _checker("PolicyConfig")
 
         need(self.architecture in ("cached", "joint"), f"architecture must be 'cached' or 'joint', got {self.architecture!r}")
         def is_int(value: Any) -> bool:
@@ -208,9 +214,7 @@ class TrainConfig:
     synthetic_episodes: int = 64
 
     def __post_init__(self) -> None:
-        def need(ok: bool, what: str) -> None:
-            if not ok:
-                raise InvalidArgumentError(f"TrainConfig: {what}")
+        need = _checker("TrainConfig")
 
         need(self.steps >= 1 and self.batch_size >= 1, "steps and batch_size must be >= 1")
         need(0.0 <= self.mix_p <= 1.0, f"mix_p must be in [0, 1], got {self.mix_p}")

@@ -19,6 +19,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from . import _core
 from .config import PolicyConfig
 from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
 
@@ -27,6 +28,8 @@ __all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "examp
 OBSERVATION_KEYS = ("images", "state", "prompt")
 _NUMPY_FLOATS = ()  # filled below once torch is known to be importable
 _REQUIRED = ("images", "state")
+_KEYSET = frozenset(OBSERVATION_KEYS)
+_TOKEN_CACHE: dict[tuple[str, int], np.ndarray] = {}  # prompts repeat from call to call
 
 
 def tokenize_prompt(prompt: str, max_tokens: int) -> np.ndarray:
@@ -40,6 +43,8 @@ def tokenize_prompt(prompt: str, max_tokens: int) -> np.ndarray:
 
 
 def _array(value: Any, field: str) -> np.ndarray:
+    if type(value) is np.ndarray and value.dtype.kind in "uif":  # the common case, fast
+        return value
     if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor
         value = value.detach().cpu()
         if value.is_floating_point() and value.dtype not in _NUMPY_FLOATS:  # bfloat16 has no numpy dtype
@@ -62,13 +67,13 @@ def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str,
 
     Returns ``{"images": uint8 [C, S, S, 3], "state": float32 [state_dim], "tokens": int64 [L]}``.
     """
-    if not isinstance(obs, Mapping):
+    if not isinstance(obs, dict) and not isinstance(obs, Mapping):
         raise DTypeError(f"an observation must be a dict with keys {list(OBSERVATION_KEYS)}, got {type(obs).__name__}")
-    missing = [k for k in _REQUIRED if k not in obs]
-    if missing:
+    if "images" not in obs or "state" not in obs:
+        missing = [k for k in _REQUIRED if k not in obs]
         raise InvalidArgumentError(f"observation is missing {missing} (expected keys {list(OBSERVATION_KEYS)})")
-    unknown = sorted(str(k) for k in obs if k not in OBSERVATION_KEYS)
-    if unknown:
+    if len(obs) > 2 and not obs.keys() <= _KEYSET:
+        unknown = sorted(str(k) for k in obs if k not in _KEYSET)
         raise InvalidArgumentError(f"observation has unknown fields {unknown} (expected keys {list(OBSERVATION_KEYS)})")
 
     c, s = cfg.num_cameras, cfg.image_size
@@ -86,13 +91,24 @@ def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str,
         raise DTypeError(f"observation['state'] must be numeric (float or int), got dtype {state.dtype}")
     if state.shape != (cfg.state_dim,):
         raise ShapeError(f"observation['state']: expected shape [{cfg.state_dim}], got {list(state.shape)}")
-    state = state.astype(np.float32)
-    if not np.isfinite(state).all():
+    state = np.ascontiguousarray(state, dtype=np.float32)
+    try:
+        _core.check_finite(state, "observation['state']")
+    except NonFiniteError:
         bad = np.flatnonzero(~np.isfinite(state)).tolist()
         raise NonFiniteError(f"observation['state'] holds NaN or inf at {bad}")
 
-    tokens = tokenize_prompt(obs.get("prompt", ""), cfg.max_prompt_tokens)
-    return {"images": np.ascontiguousarray(images), "state": state, "tokens": tokens}
+    prompt = obs.get("prompt", "")
+    key = (prompt, cfg.max_prompt_tokens)
+    tokens = _TOKEN_CACHE.get(key) if isinstance(prompt, str) else None
+    if tokens is None:
+        tokens = tokenize_prompt(prompt, cfg.max_prompt_tokens)
+        if len(_TOKEN_CACHE) >= 256:
+            _TOKEN_CACHE.clear()
+        _TOKEN_CACHE[key] = tokens
+    if not images.flags.c_contiguous:
+        images = np.ascontiguousarray(images)
+    return {"images": images, "state": state, "tokens": tokens}
 
 
 def example_observation(cfg: PolicyConfig, seed: int = 0, prompt: str = "reach the target") -> dict[str, Any]:

@@ -71,6 +71,15 @@ class Policy:
             raise InvalidArgumentError(f"schedule must be one of {list(SCHEDULES)}, got {kind!r}")
         return self._schedules[kind]
 
+    def _action_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """The action normalization as float32 numpy (cached until the buffers change)."""
+        m, sd = self.model.action_mean, self.model.action_std
+        key = (m.data_ptr(), m._version, sd.data_ptr(), sd._version)
+        if getattr(self, "_stats_key", None) != key:
+            self._stats = (m.detach().cpu().numpy().astype(np.float32), sd.detach().cpu().numpy().astype(np.float32))
+            self._stats_key = key
+        return self._stats
+
     def example_observation(self, seed: int = 0) -> dict[str, Any]:
         return example_observation(self.config, seed=seed)
 
@@ -162,11 +171,12 @@ class Policy:
         if prefix_n is None and delay > 0:
             raise InvalidArgumentError(f"delay={delay} needs prefix: the {delay} actions executed during inference")
         noise_t = self._noise(noise, seed)
-        mean = self.model.action_mean.cpu().numpy()
-        std = self.model.action_std.cpu().numpy()
+        mean, std = self._action_stats()
 
-        def unnormalize(a: np.ndarray) -> np.ndarray:
-            return (a * std + mean).astype(np.float32)
+        def unnormalize(a: np.ndarray) -> np.ndarray:  # a: a view of the sampler's buffer
+            out = np.multiply(a, std)
+            out += mean
+            return out
 
         # The sampler is set up (and checks its inputs) before the backbone runs; its velocity
         # function reads the cache through a slot that the backbone pass fills.

@@ -123,8 +123,12 @@ def _as_tensor(value: Any, name: str) -> torch.Tensor:
 
 
 def _all_finite(t: torch.Tensor) -> bool:
-    if t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64):
-        return bool(np.isfinite(t.detach().numpy()).all())  # a few us cheaper than torch's
+    if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():
+        try:  # the Rust check: ~1 us where numpy's or torch's cost 15-30 us on a cold cache
+            _core.check_finite(t.detach().numpy())
+        except NonFiniteError:
+            return False
+        return True
     return bool(torch.isfinite(t).all())
 
 
@@ -165,7 +169,8 @@ class StreamingSampler:
             horizon: execution horizon s; stop after the step that finalizes [d, d + s - 1].
             start_time: ``time.perf_counter()`` at which the call began (default: now).
             emit_from: first index to yield (default ``delay``; the RTC baseline passes its d).
-            action_map: applied to each yielded action (a policy un-normalizes with it).
+            action_map: applied to each yielded action (a policy un-normalizes with it): it
+                gets a view of the live buffer and must return a new float32 array.
         """
         t0 = time.perf_counter() if start_time is None else start_time
         h = self.schedule.horizon
@@ -216,16 +221,19 @@ class StreamingSampler:
         velocity_fn = self.velocity_fn
         shape = tuple(x.shape)
 
-        def tau_tensor() -> torch.Tensor:
-            tau = torch.from_numpy(run.tau())
-            if device.type != "cpu":
-                tau = tau.to(device, non_blocking=True)
+        # tau^j for every step at once (row j - 1), moved to the device once per call.
+        table = torch.from_numpy(self.schedule.timestep_table(d))
+        if device.type != "cpu":
+            table = table.to(device, non_blocking=True)
+
+        def tau_tensor(step: int) -> torch.Tensor:
+            tau = table[step - 1]
             return tau.expand(shape[0], h) if batched else tau
 
         def check_velocity(v: Any, step: int) -> torch.Tensor:
             if not isinstance(v, torch.Tensor):
                 raise DTypeError(f"velocity_fn must return a torch tensor, got {type(v).__name__}")
-            if tuple(v.shape) != shape:
+            if v.shape != shape:
                 raise ShapeError(f"velocity_fn returned shape {list(v.shape)} at step {step}; expected {list(shape)}")
             if v.device != device:
                 raise DTypeError(f"velocity_fn returned a tensor on {v.device}; the actions are on {device}")
@@ -239,9 +247,8 @@ class StreamingSampler:
                     continue
                 if rows is None:
                     rows = x.cpu().numpy()
-                action = np.array(rows[..., i, :], dtype=np.float32, copy=True)
-                if action_map is not None:
-                    action = action_map(action)
+                row = rows[..., i, :]
+                action = row.copy() if action_map is None else action_map(row)
                 if report.ttfa is None:
                     report.ttfa = now
                 yield StreamEvent(index=i, action=action, step=step, time=now)
@@ -251,7 +258,7 @@ class StreamingSampler:
                 while not run.done:
                     step = run.next_step
                     t_step = time.perf_counter()
-                    v = check_velocity(velocity_fn(x, tau_tensor()), step)
+                    v = check_velocity(velocity_fn(x, tau_tensor(step)), step)
                     report.nfe += 1
                     if on_cpu:
                         try:
@@ -276,7 +283,7 @@ class StreamingSampler:
                 report.finished = run.done
 
         def chunk() -> np.ndarray:
-            rows = x_np.copy() if on_cpu else x.cpu().numpy()
+            rows = x.detach().cpu().numpy().copy()  # a copy also where x.cpu() is x itself
             rows = rows if action_map is None else action_map(rows)
             not_final = run.finalize_steps() > report.nfe  # prefix rows (0) hold the given prefix
             rows[..., not_final, :] = np.nan  # never hand out an action that is not final

@@ -390,6 +390,20 @@ fn euler_step(
     euler_batch(py, x, v, &dt, prefix, None)
 }
 
+/// Raises NonFiniteError (naming `what` and the first bad flat index) unless every value of the
+/// C-contiguous float32 array `x` is finite. A few hundred ns where numpy's isfinite costs us.
+#[pyfunction]
+#[pyo3(signature = (x, what="array"))]
+fn check_finite(x: &Bound<'_, PyAny>, what: &str) -> PyResult<()> {
+    let xa = f32_in(x, what)?;
+    with_slice(&xa, what, |xs| {
+        if let Err(core::Error::NonFinite { index, .. }) = core::error::check_finite("array", xs) {
+            return Err(raise(x.py(), "NonFiniteError", format!("{what} holds NaN or inf (first at flat index {index})")));
+        }
+        Ok(())
+    })
+}
+
 /// The state of one sampling call (Alg. 2): the timesteps to feed the network at each step, the
 /// Euler update, which actions become final after each step, and the early stop.
 #[pyclass(module = "faster._core")]
@@ -638,6 +652,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<SamplingRun>()?;
     m.add_class::<ActionBuffer>()?;
     m.add_function(wrap_pyfunction!(euler_step, m)?)?;
+    m.add_function(wrap_pyfunction!(check_finite, m)?)?;
     m.add("HIT_TOLERANCE", core::HIT_TOLERANCE)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
