@@ -1,5 +1,5 @@
-"""The `faster` command. Subcommands: ``demo``, ``schedule``, ``train``, ``presets`` (later
-issues add collect, rollout, eval, serve and study)."""
+"""The `faster` command. Subcommands: ``demo``, ``schedule``, ``train``, ``presets``, ``collect``,
+``rollout``, ``sim view`` (later issues add eval, serve and study)."""
 
 from __future__ import annotations
 
@@ -53,6 +53,47 @@ def _presets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _collect(args: argparse.Namespace) -> int:
+    from .sim.rollout import collect
+
+    result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
+                     progress=not args.no_progress)
+    print(f"wrote {result['episodes']} expert episodes ({result['tried']} tried, expert mean score "
+          f"{result['expert_mean']:.3f}) to {result['out']}")
+    return 0
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    from .sim.rollout import rollout, write_json
+
+    policy = None
+    if not args.expert:
+        from .policy import load_policy
+
+        policy = load_policy(args.checkpoint)
+    result = rollout(args.task, args.episodes, seed=args.seed, policy=policy, execution_horizon=args.execution_horizon,
+                     schedule=args.schedule, progress=not args.no_progress)
+    lo, hi = result["score_ci"]
+    print(f"{args.task} {result['agent']}: score {result['score_mean']:.3f} (95% CI {lo:.3f}-{hi:.3f}) "
+          f"over {args.episodes} episodes from seed {args.seed}")
+    if args.json:
+        write_json(result, args.json)
+    return 0
+
+
+def _sim_view(args: argparse.Namespace) -> int:
+    from .sim.rollout import write_video
+
+    policy = None
+    if args.checkpoint:
+        from .policy import load_policy
+
+        policy = load_policy(args.checkpoint)
+    path = write_video(args.task, args.seed, args.out, size=args.size, camera=args.camera, policy=policy)
+    print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="faster", description="FASTER: real-time flow VLA sampling.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -81,6 +122,39 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_train_arguments(p)
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("collect", help="scripted-expert demonstrations in the trainer's episode format")
+    p.add_argument("--task", choices=["reaction", "pick"], required=True)
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--out", required=True, help="dataset directory")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_collect)
+
+    p = sub.add_parser("rollout", help="the expert or a policy, synchronous, no latency; scores with a CI")
+    p.add_argument("--task", choices=["reaction", "pick"], required=True)
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--expert", action="store_true", help="the scripted expert")
+    who.add_argument("--checkpoint", help="a policy checkpoint directory")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--execution-horizon", type=int, default=4, help="actions executed per chunk")
+    p.add_argument("--schedule", choices=["has", "constant"], default="has")
+    p.add_argument("--json", help="write score_mean, score_ci and per-episode scores here")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_rollout)
+
+    p = sub.add_parser("sim", help="the simulator: `faster sim view` writes a GIF of an episode")
+    simsub = p.add_subparsers(dest="sim_command", required=True)
+    v = simsub.add_parser("view", help="render one episode (the expert's, or a policy's) to a GIF")
+    v.add_argument("--task", choices=["reaction", "pick"], required=True)
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--out", required=True, help="output .gif")
+    v.add_argument("--size", type=int, default=240)
+    v.add_argument("--camera", default="main", choices=["main", "side"])
+    v.add_argument("--checkpoint", help="a policy checkpoint (default: the scripted expert)")
+    v.set_defaults(func=_sim_view)
 
     p = sub.add_parser("presets", help="each preset's parameter count and measured t_VLM, t_AE")
     p.add_argument("preset", nargs="*", help="presets to measure (default: all)")

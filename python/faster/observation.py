@@ -6,6 +6,7 @@ One observation is a dict::
         "images": uint8 [C, S, S, 3]   # C = num_cameras RGB images, HWC ([S, S, 3] when C = 1)
         "state":  float [state_dim]    # proprio state (and whatever task state the robot exposes)
         "prompt": str                  # optional instruction, UTF-8 (default "")
+        "time":   float                # optional capture time, seconds (metadata; not a model input)
     }
 
 Validation names the field that is wrong: a missing key, an unknown key, a wrong shape or dtype,
@@ -25,7 +26,7 @@ from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
 
 __all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "example_observation"]
 
-OBSERVATION_KEYS = ("images", "state", "prompt")
+OBSERVATION_KEYS = ("images", "state", "prompt", "time")
 _NUMPY_FLOATS = ()  # filled below once torch is known to be importable
 _REQUIRED = ("images", "state")
 _KEYSET = frozenset(OBSERVATION_KEYS)

@@ -1,0 +1,33 @@
+"""The MuJoCo arm: a Franka Panda at a fixed 30 Hz control rate, two tasks and their experts.
+
+    env = faster.sim.make("reaction")        # or "pick"
+    obs = env.reset(seed=3)                  # {"images", "state", "prompt", "time"}
+    info = env.step(env.expert_action(obs), obs_time=obs["time"])
+
+Headless rendering uses ``MUJOCO_GL=egl`` unless the variable is already set (``osmesa`` also
+works); it must be set before mujoco is first imported.
+"""
+
+from __future__ import annotations
+
+from .arm import ACTION_DIM, CONTROL_HZ, STATE_DIM, SUBSTEPS, ArmEnv, EpisodeInfo, ExecutedAction
+
+__all__ = ["make", "TASKS", "ArmEnv", "EpisodeInfo", "ExecutedAction", "ACTION_DIM", "STATE_DIM", "CONTROL_HZ",
+           "SUBSTEPS"]
+
+TASKS = ("reaction", "pick")
+
+
+def make(task: str, image_size: int = 64, cameras: tuple[str, ...] = ("main",), render: bool = True) -> ArmEnv:
+    """A task environment (``reaction`` or ``pick``)."""
+    from ..errors import InvalidArgumentError
+
+    if task == "reaction":
+        from .reaction import ReactionEnv
+
+        return ReactionEnv(image_size=image_size, cameras=cameras, render=render)
+    if task == "pick":
+        from .pick import PickEnv
+
+        return PickEnv(image_size=image_size, cameras=cameras, render=render)
+    raise InvalidArgumentError(f"unknown task {task!r}; choose one of {list(TASKS)}")

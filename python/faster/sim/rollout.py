@@ -1,0 +1,146 @@
+"""Episodes in the simulator: expert demonstrations, synchronous policy rollouts, videos.
+
+- :func:`collect`: the scripted expert's episodes, written in the trainer's episode format
+  (:mod:`faster.data`) with the seeds in ``dataset.json``.
+- :func:`rollout`: a policy (or the expert) run synchronously with no latency: at every chunk
+  boundary the policy sees the current observation, and the next ``execution_horizon`` actions
+  of its chunk are executed, one per 30 Hz control period. Scores with a bootstrap CI.
+- :func:`write_video`: an episode rendered to a GIF so a person can see what the robot does.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..data import Episode, write_dataset
+from . import CONTROL_HZ, make
+
+__all__ = ["run_episode", "collect", "rollout", "bootstrap_ci", "write_video"]
+
+
+def bootstrap_ci(scores, level: float = 0.95, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap confidence interval of the mean score."""
+    x = np.asarray(scores, dtype=float)
+    if x.size == 0:
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return float(lo), float(hi)
+
+
+def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], record: bool = False,
+                frame: Callable[[], np.ndarray] | None = None) -> dict[str, Any]:
+    """One episode; ``act(observation) -> action [8]`` is called every control period."""
+    obs = env.reset(seed)
+    images, states, actions, stamps, frames = [], [], [], [], []
+    while not env.info.done:
+        action = np.asarray(act(obs), dtype=np.float32)
+        if record:
+            images.append(obs["images"])
+            states.append(obs["state"])
+            actions.append(action)
+            stamps.append(obs["time"])
+        if frame is not None:
+            frames.append(frame())
+        env.step(action, obs_time=obs["time"])
+        obs = env.observe()
+    out = {"seed": seed, "score": env.info.score, "failure": env.info.failure, "event_time": env.info.event_time,
+           "steps": len(env.executed), "details": env.info.details}
+    if record:
+        out["episode"] = Episode(images=np.stack(images), state=np.stack(states), actions=np.stack(actions),
+                                 timestamps=np.array(stamps), prompt=env.prompt, seed=seed)
+    if frame is not None:
+        out["frames"] = frames
+    return out
+
+
+def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size: int = 64, progress: bool = True,
+            min_score: float = 1.0) -> dict[str, Any]:
+    """The expert's episodes on seeds seed, seed+1, ...; keeps those scoring >= min_score."""
+    from tqdm import tqdm
+
+    env = make(task, image_size=image_size)
+    kept, scores, seeds = [], [], []
+    s = seed
+    bar = tqdm(total=episodes, desc=f"collect {task}", disable=not progress)
+    while len(kept) < episodes:
+        result = run_episode(env, s, env.expert_action, record=True)
+        scores.append(result["score"])
+        if result["score"] >= min_score:
+            kept.append(result["episode"])
+            seeds.append(s)
+            bar.update(1)
+        s += 1
+        if s - seed > 3 * episodes + 10:
+            break
+    bar.close()
+    env.close()
+    meta = {"task": task, "expert": "scripted", "seeds": seeds, "expert_scores_all": scores, "image_size": image_size,
+            "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"}
+    write_dataset(out, kept, fps=CONTROL_HZ, meta=meta)
+    return {"out": str(out), "episodes": len(kept), "tried": len(scores), "expert_mean": float(np.mean(scores))}
+
+
+def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_horizon: int = 4,
+            schedule: str = "has", progress: bool = True, image_size: int = 64) -> dict[str, Any]:
+    """Scores of the expert (policy None) or of a policy run synchronously with no latency."""
+    from tqdm import tqdm
+
+    env = make(task, image_size=image_size if policy is None else policy.config.image_size)
+    results = []
+    for k in tqdm(range(episodes), desc=f"rollout {task}", disable=not progress):
+        if policy is None:
+            act = env.expert_action
+        else:
+            queue: list[np.ndarray] = []
+
+            def act(obs, queue=queue):
+                if not queue:
+                    chunk = policy.infer({k_: obs[k_] for k_ in ("images", "state", "prompt")}, schedule=schedule,
+                                         seed=len(env.executed))
+                    queue.extend(chunk[:execution_horizon])
+                return queue.pop(0)
+
+        r = run_episode(env, seed + k, act)
+        results.append({key: r[key] for key in ("seed", "score", "failure", "event_time", "steps")})
+    env.close()
+    scores = [r["score"] for r in results]
+    return {"task": task, "agent": "expert" if policy is None else "policy", "episodes": episodes, "seed": seed,
+            "execution_horizon": None if policy is None else execution_horizon,
+            "score_mean": float(np.mean(scores)), "score_ci": list(bootstrap_ci(scores)), "scores": scores,
+            "episodes_detail": results}
+
+
+def write_video(task: str, seed: int, path: str | Path, size: int = 240, camera: str = "main", policy=None,
+                execution_horizon: int = 4, fps: float = 15.0) -> Path:
+    """Renders one episode (the expert's, or a policy's) to an animated GIF (every other frame)."""
+    from PIL import Image
+
+    env = make(task)
+    frame = lambda: env.render(camera, size)  # noqa: E731
+    if policy is None:
+        act = env.expert_action
+    else:
+        queue: list[np.ndarray] = []
+
+        def act(obs):
+            if not queue:
+                queue.extend(policy.infer({k: obs[k] for k in ("images", "state", "prompt")})[:execution_horizon])
+            return queue.pop(0)
+
+    result = run_episode(env, seed, act, frame=frame)
+    frames = [Image.fromarray(f) for f in result["frames"][::2]]
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    env.close()
+    return path
+
+
+def write_json(result: dict[str, Any], path: str | Path) -> None:
+    Path(path).write_text(json.dumps(result, indent=2, default=float))

@@ -1,0 +1,118 @@
+"""The MuJoCo arm: assets, determinism, experts, rendering, bad actions, the collector."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+pytest.importorskip("torch")
+
+import faster.sim as sim  # noqa: E402
+from faster.data import ChunkLoader, EpisodeDataset  # noqa: E402
+from faster.errors import NonFiniteError, ShapeError  # noqa: E402
+from faster.sim.assets import ASSET_FILES, franka_assets_dir  # noqa: E402
+from faster.sim.rollout import bootstrap_ci, collect, run_episode  # noqa: E402
+
+
+@pytest.fixture(scope="module", params=sim.TASKS)
+def env(request):
+    e = sim.make(request.param)
+    yield e
+    e.close()
+
+
+def test_asset_files_exist_and_compile():
+    root = franka_assets_dir()
+    assert all((root / f).is_file() for f in ASSET_FILES)
+    for task in sim.TASKS:
+        from faster.sim.scene import build_model
+
+        m = build_model(task)
+        assert m.opt.timestep == pytest.approx(1 / 600) and m.nu == (7 if task == "reaction" else 9)
+
+
+def test_observation_shapes_and_rendering(env):
+    obs = env.reset(3)
+    assert set(obs) == {"images", "state", "prompt", "time"}
+    assert obs["images"].shape == (1, 64, 64, 3) and obs["images"].dtype == np.uint8
+    assert obs["images"].std() > 5  # not a constant image
+    assert obs["state"].shape == (sim.STATE_DIM,) and obs["state"].dtype == np.float32
+    env.step(env.expert_action(obs), obs_time=obs["time"])
+    assert env.observe()["time"] == pytest.approx(1 / sim.CONTROL_HZ)
+
+
+def test_a_seeded_episode_is_bit_for_bit_repeatable(env):
+    def trace():
+        obs = env.reset(11)
+        states, images = [], []
+        for _ in range(45):
+            env.step(env.expert_action(obs), obs_time=obs["time"])
+            obs = env.observe()
+            states.append(obs["state"])
+            images.append(obs["images"])
+        return np.stack(states), np.stack(images)
+
+    s1, i1 = trace()
+    s2, i2 = trace()
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(i1, i2)
+    assert np.abs(s1[-1] - s1[0]).max() > 0.01  # something moved
+
+
+@pytest.mark.parametrize("task,seeds", [("reaction", [1, 2, 4]), ("pick", [0, 1])])
+def test_the_expert_solves_fixed_seeds(task, seeds):
+    env = sim.make(task, render=False)
+    for seed in seeds:
+        result = run_episode(env, seed, env.expert_action)
+        assert result["score"] == 1.0, (task, seed, result["details"])
+        assert result["failure"] is None
+    assert all(a.obs_time is not None and a.obs_time <= a.time + 1e-9 for a in env.executed)
+
+
+def test_reaction_records_the_launch_and_scores_a_miss_as_zero():
+    env = sim.make("reaction", render=False)
+    obs = env.reset(5)
+    hold = env.hold_action()
+    while not env.info.done:  # never move: the ball flies past
+        env.step(hold, obs_time=obs["time"])
+        obs = env.observe()
+    assert env.info.event_time is not None and 0.6 <= env.info.event_time <= 1.6
+    assert env.info.score == 0.0 and env.info.details["hit_time"] is None
+
+
+def test_bad_actions(env):
+    obs = env.reset(0)
+    with pytest.raises(ShapeError, match="action"):
+        env.step(np.zeros(7))
+    with pytest.raises(NonFiniteError, match="action"):
+        env.step(np.full(8, np.nan))
+    info = env.step(np.full(8, 100.0), obs_time=obs["time"])  # far outside the limits: clipped
+    assert info.details["clipped"] == 8 and not info.done
+    assert (env.executed[-1].action <= env.action_high + 1e-6).all()
+
+
+def test_instability_ends_the_episode_with_a_recorded_failure():
+    env = sim.make("pick", render=False)
+    env.reset(0)
+    env.data.qvel[:] = np.nan  # inject a blown-up state
+    info = env.step(env.hold_action())
+    assert info.done and info.failure == "unstable" and info.score == 0.0
+
+
+def test_collector_writes_episodes_the_trainer_reads(tmp_path):
+    result = collect("reaction", 2, tmp_path / "ds", seed=1, progress=False)
+    assert result["episodes"] == 2
+    ds = EpisodeDataset.load(tmp_path / "ds")
+    assert ds.state_dim == sim.STATE_DIM and ds.action_dim == sim.ACTION_DIM and ds.image_size == 64
+    assert ds.meta["task"] == "reaction" and len(ds.meta["seeds"]) == 2
+    batch = ChunkLoader(ds, horizon=16, max_prompt_tokens=16).sample(4)
+    assert batch["actions"].shape == (4, 16, sim.ACTION_DIM)
+    ep = ds.episodes[0]
+    np.testing.assert_allclose(np.diff(ep.timestamps), 1 / sim.CONTROL_HZ, atol=1e-9)
+
+
+def test_bootstrap_ci_brackets_the_mean():
+    lo, hi = bootstrap_ci([0, 1, 1, 0.5, 1, 1, 0, 1])
+    assert lo < np.mean([0, 1, 1, 0.5, 1, 1, 0, 1]) < hi
+    assert bootstrap_ci([1.0] * 5) == (1.0, 1.0)
