@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test test-rust test-python bench develop venv clean
+.PHONY: demo test test-rust test-python bench develop venv clean data policies
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,25 @@ bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/bench_bookkeeping.py
 	$(PY) benches/bench_ttfa.py
+
+# The demonstrations and the shipped policies (python/faster/checkpoints), exactly as committed.
+# About 15 minutes of collection and 6 x ~15 minutes of training on a 2-core CPU.
+FASTER := $(VENV)/bin/faster
+CKPT := python/faster/checkpoints
+TRAIN := --preset default --steps 3000 --batch-size 32 --horizon 24 --save-dtype float16 --seed 0 --no-progress
+
+data: develop
+	$(FASTER) collect --task reaction --episodes 160 --seed 0 --out data/reaction
+	$(FASTER) collect --task pick --episodes 100 --seed 0 --out data/pick
+	$(FASTER) collect --task reaction --episodes 20 --seed 50000 --out data/reaction-heldout
+	$(FASTER) collect --task pick --episodes 20 --seed 50000 --out data/pick-heldout
+
+policies: data
+	for task in reaction pick; do \
+	  $(FASTER) train --data data/$$task --out $(CKPT)/$$task/faster $(TRAIN) --mix-p 0.5 --max-delay 10; \
+	  $(FASTER) train --data data/$$task --out $(CKPT)/$$task/rtc-train $(TRAIN) --mix-p 0 --max-delay 10; \
+	  $(FASTER) train --data data/$$task --out $(CKPT)/$$task/plain $(TRAIN) --mix-p 0 --max-delay 0; \
+	done
 
 clean:
 	rm -rf $(VENV) target

@@ -355,3 +355,15 @@ def test_warns_once_past_the_trained_delay(tiny):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         policy.stream(policy.example_observation(), delay=2, prefix=prefix)
+
+
+def test_half_precision_checkpoint_loads_as_float32(tmp_path, tiny):
+    ck = save_checkpoint(tmp_path / "half", tiny.model, dtype=torch.float16)
+    full = save_checkpoint(tmp_path / "full", tiny.model)
+    assert (ck / "model.safetensors").stat().st_size < 0.6 * (full / "model.safetensors").stat().st_size
+    loaded = load_policy(ck)
+    assert all(p.dtype == torch.float32 for p in loaded.model.state_dict().values())
+    torch.testing.assert_close(loaded.model.action_std, tiny.model.action_std, rtol=0, atol=0)
+    obs = tiny.example_observation()
+    noise = torch.randn(tiny.config.horizon, tiny.config.action_dim)
+    np.testing.assert_allclose(loaded.infer(obs, noise=noise), tiny.infer(obs, noise=noise), atol=0.05)

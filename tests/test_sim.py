@@ -116,3 +116,13 @@ def test_bootstrap_ci_brackets_the_mean():
     lo, hi = bootstrap_ci([0, 1, 1, 0.5, 1, 1, 0, 1])
     assert lo < np.mean([0, 1, 1, 0.5, 1, 1, 0, 1]) < hi
     assert bootstrap_ci([1.0] * 5) == (1.0, 1.0)
+
+
+def test_parallel_collection_gives_the_same_dataset(tmp_path):
+    collect("reaction", 2, tmp_path / "one", seed=4, progress=False)
+    collect("reaction", 2, tmp_path / "two", seed=4, progress=False, workers=2)
+    a, b = EpisodeDataset.load(tmp_path / "one"), EpisodeDataset.load(tmp_path / "two")
+    assert a.meta["seeds"] == b.meta["seeds"]
+    for x, y in zip(a.episodes, b.episodes):
+        np.testing.assert_array_equal(x.actions, y.actions)
+        np.testing.assert_array_equal(x.images, y.images)

@@ -34,9 +34,17 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 
 
+_STATS = ("state_mean", "state_std", "action_mean", "action_std")
+_HALF = (torch.float16, torch.bfloat16)
+
+
 def save_checkpoint(path: str | Path, model: PolicyNet, meta: dict[str, Any] | None = None,
-                    state_dict: dict[str, torch.Tensor] | None = None) -> Path:
-    """Writes ``model`` (or ``state_dict``, e.g. EMA weights) and its config to directory ``path``."""
+                    state_dict: dict[str, torch.Tensor] | None = None, dtype: torch.dtype = torch.float32) -> Path:
+    """Writes ``model`` (or ``state_dict``, e.g. EMA weights) and its config to directory ``path``.
+
+    ``dtype=torch.float16`` (or bfloat16) stores the weights at half size; the normalization
+    statistics stay float32 and loading casts everything back to float32.
+    """
     out = Path(path)
     if meta is not None and not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint meta must be a dict, got {type(meta).__name__}")
@@ -46,7 +54,12 @@ def save_checkpoint(path: str | Path, model: PolicyNet, meta: dict[str, Any] | N
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint meta is not JSON-serializable: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in (state_dict or model.state_dict()).items()}
+    tensors = {}
+    for k, v in (state_dict or model.state_dict()).items():
+        v = v.detach().cpu()
+        if dtype != torch.float32 and v.is_floating_point() and k not in _STATS:
+            v = v.to(dtype)
+        tensors[k] = v.contiguous()
     tmp = out / (WEIGHTS_FILE + ".tmp")
     save_file(tensors, str(tmp), metadata={"format": FORMAT, "version": str(VERSION)})
     tmp.replace(out / WEIGHTS_FILE)
@@ -98,7 +111,7 @@ def check_state_dict(model: PolicyNet, tensors: dict[str, torch.Tensor], source:
         want, got = expected[name], tensors[name]
         if tuple(got.shape) != tuple(want.shape):
             problems.append(f"{name!r} has shape {list(got.shape)}, the config expects {list(want.shape)}")
-        elif got.dtype != want.dtype:
+        elif got.dtype != want.dtype and not (got.dtype in _HALF and want.dtype == torch.float32 and name not in _STATS):
             problems.append(f"{name!r} has dtype {got.dtype}, expected {want.dtype}")
         elif got.is_floating_point() and not bool(torch.isfinite(got).all()):
             problems.append(f"{name!r} holds NaN or inf")
@@ -123,5 +136,5 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     except (RuntimeError, ValueError, OverflowError, MemoryError) as exc:
         raise CheckpointError(f"{path}: cannot build the network of its config: {exc}") from None
     check_state_dict(model, tensors, str(weights))
-    model.load_state_dict(tensors)
+    model.load_state_dict({k: (v.float() if v.dtype in _HALF else v) for k, v in tensors.items()})
     return model.to(device).eval(), meta

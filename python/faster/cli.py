@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -57,7 +58,7 @@ def _collect(args: argparse.Namespace) -> int:
     from .sim.rollout import collect
 
     result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, workers=args.workers)
     print(f"wrote {result['episodes']} expert episodes ({result['tried']} tried, expert mean score "
           f"{result['expert_mean']:.3f}) to {result['out']}")
     return 0
@@ -91,6 +92,24 @@ def _sim_view(args: argparse.Namespace) -> int:
         policy = load_policy(args.checkpoint)
     path = write_video(args.task, args.seed, args.out, size=args.size, camera=args.camera, policy=policy)
     print(f"wrote {path}")
+    return 0
+
+
+def _openloop(args: argparse.Namespace) -> int:
+    import json
+
+    from .data import EpisodeDataset
+    from .openloop import format_table, open_loop_errors, plot_errors
+    from .policy import load_policy
+
+    policy = load_policy(args.checkpoint)
+    result = open_loop_errors(policy, EpisodeDataset.load(args.data), chunks=args.chunks, seed=args.seed)
+    print(f"open-loop MAE per action index, {args.chunks} chunks of {args.data}, same noise for both schedules")
+    print(format_table(result))
+    if args.plot:
+        print(f"wrote {plot_errors(result, args.plot)}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
 
 
@@ -129,6 +148,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="dataset directory")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--workers", type=int, default=1, help="parallel processes (same result)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_collect)
 
@@ -155,6 +175,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--camera", default="main", choices=["main", "side"])
     v.add_argument("--checkpoint", help="a policy checkpoint (default: the scripted expert)")
     v.set_defaults(func=_sim_view)
+
+    p = sub.add_parser("openloop", help="open-loop error per action index, HAS vs constant, on held-out demos")
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--data", required=True, help="a held-out dataset directory")
+    p.add_argument("--chunks", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plot", help="write a PNG here")
+    p.add_argument("--json", help="write the numbers here")
+    p.set_defaults(func=_openloop)
 
     p = sub.add_parser("presets", help="each preset's parameter count and measured t_VLM, t_AE")
     p.add_argument("preset", nargs="*", help="presets to measure (default: all)")

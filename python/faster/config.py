@@ -56,14 +56,14 @@ class PolicyConfig:
     horizon: int = 16
     max_prompt_tokens: int = 16
     # backbone (the "VLM")
-    width: int = 192
+    width: int = 128
     depth: int = 4
-    num_heads: int = 6
+    num_heads: int = 4
     head_dim: int = 32
     mlp_ratio: float = 4.0
     stem_channels: tuple[int, ...] = (32, 64, 128)
     # action expert; expert layer k attends to backbone layer expert_kv_layers[k] ("cached")
-    expert_width: int = 96
+    expert_width: int = 64
     expert_depth: int = 4
     expert_kv_layers: tuple[int, ...] = (0, 1, 2, 3)
     time_embed_dim: int = 64
@@ -152,9 +152,10 @@ PRESETS: dict[str, dict[str, Any]] = {
     # For tests and CI: trains in seconds.
     "tiny": dict(width=64, depth=2, num_heads=2, head_dim=32, mlp_ratio=2.0, stem_channels=(8, 16, 32),
                  expert_width=32, expert_depth=2, expert_kv_layers=(0, 1), time_embed_dim=32, horizon=8),
-    # Learns the simulation tasks on a 2-core CPU (DESIGN.md section 3: ~2.4M + 0.9M parameters).
-    "default": dict(width=192, depth=4, num_heads=6, head_dim=32, mlp_ratio=4.0, stem_channels=(32, 64, 128),
-                    expert_width=96, expert_depth=4, expert_kv_layers=(0, 1, 2, 3), time_embed_dim=64),
+    # Learns the simulation tasks on a 2-core CPU; small enough that six shipped checkpoints stay
+    # under 20 MB in float16 (~0.9M backbone + 0.4M expert parameters).
+    "default": dict(width=128, depth=4, num_heads=4, head_dim=32, mlp_ratio=4.0, stem_channels=(32, 64, 128),
+                    expert_width=64, expert_depth=4, expert_kv_layers=(0, 1, 2, 3), time_embed_dim=64),
     # pi0.5-like cost split: a deep, wide backbone and a light expert on every 5th layer (t_VLM/t_AE ~ 9).
     "vlm-heavy": dict(width=256, depth=10, num_heads=8, head_dim=32, mlp_ratio=4.0, stem_channels=(32, 64, 128),
                       expert_width=96, expert_depth=2, expert_kv_layers=(4, 9), time_embed_dim=64),
@@ -212,6 +213,7 @@ class TrainConfig:
     resume: bool = False
     progress: bool = True
     synthetic_episodes: int = 64
+    save_dtype: str = "float32"  # "float16" halves the shipped checkpoint (normalization stays float32)
 
     def __post_init__(self) -> None:
         need = _checker("TrainConfig")
@@ -229,6 +231,7 @@ class TrainConfig:
         need(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")
         need(self.warmup_steps >= 0 and self.weight_decay >= 0, "warmup_steps and weight_decay must be >= 0")
         need(self.synthetic_episodes >= 2, "synthetic_episodes must be >= 2 (one is held out for validation)")
+        need(self.save_dtype in ("float32", "float16", "bfloat16"), f"save_dtype must be float32, float16 or bfloat16, got {self.save_dtype!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

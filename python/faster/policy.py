@@ -31,14 +31,35 @@ from .rtc import RTCSampler
 from .sampler import Stream, StreamingSampler, _as_tensor
 from .schedule import ConstantSchedule, HorizonAwareSchedule
 
-__all__ = ["Policy", "load_policy", "default_checkpoint_path", "SCHEDULES"]
+__all__ = ["Policy", "load_policy", "default_checkpoint_path", "shipped_checkpoints", "SCHEDULES"]
 
 SCHEDULES = ("has", "constant", "rtc")
 
 
+CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"
+DEFAULT_CHECKPOINT = "reaction/faster"
+
+
 def default_checkpoint_path() -> Path:
-    """Where the checkpoint that ships with the package lives (``faster/checkpoints/default``)."""
-    return Path(__file__).resolve().parent / "checkpoints" / "default"
+    """Where the default shipped checkpoint lives (``faster/checkpoints/reaction/faster``)."""
+    return CHECKPOINTS / DEFAULT_CHECKPOINT
+
+
+def shipped_checkpoints() -> list[str]:
+    """Names of the checkpoints that ship with the package (``task/variant``)."""
+    return sorted(str(p.parent.relative_to(CHECKPOINTS)) for p in CHECKPOINTS.glob("*/*/config.json"))
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A directory, or a shipped name: ``reaction`` (= ``reaction/faster``), ``pick/rtc-train``, ..."""
+    p = Path(path)
+    if p.is_dir():
+        return p
+    name = str(path)
+    for candidate in (CHECKPOINTS / name, CHECKPOINTS / name / "faster"):
+        if (candidate / "config.json").is_file():
+            return candidate
+    return p
 
 
 class Policy:
@@ -208,8 +229,9 @@ def load_policy(path: str | Path | None = None, preset: str | None = None, devic
                 **config_overrides: Any) -> Policy:
     """A ready policy.
 
-    ``path``: a checkpoint directory (``config.json`` + ``model.safetensors``); None with no
-    preset: the checkpoint that ships with the package. ``preset``: an untrained network of that
+    ``path``: a checkpoint directory (``config.json`` + ``model.safetensors``) or the name of a
+    shipped one (``"reaction"``, ``"pick"``, ``"reaction/rtc-train"``, ...: ``shipped_checkpoints()``);
+    None with no preset: the default shipped checkpoint (``reaction/faster``). ``preset``: an untrained network of that
     preset (for benchmarks and tests), with ``config_overrides`` (e.g. ``action_dim=7``).
     """
     if path is not None and preset is not None:
@@ -227,5 +249,5 @@ def load_policy(path: str | Path | None = None, preset: str | None = None, devic
         if not (Path(path) / "config.json").is_file():
             raise CheckpointError(f"no default checkpoint ships with this build yet (looked in {path}); "
                                   "train one with `faster train` and pass its directory, or use preset=...")
-    model, meta = load_checkpoint(path, device=device)
+    model, meta = load_checkpoint(resolve_checkpoint(path), device=device)
     return Policy(model, device=device, meta=meta)

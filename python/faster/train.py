@@ -260,7 +260,8 @@ class _Trainer:
     def save(self, meta: dict[str, Any]) -> None:
         """Rank 0: the shipped checkpoint (EMA weights) and the exact training state."""
         out = Path(self.cfg.out)
-        save_checkpoint(out, self.net, meta=meta, state_dict=self.shipped_state())
+        save_checkpoint(out, self.net, meta=meta, state_dict=self.shipped_state(),
+                        dtype=getattr(torch, self.cfg.save_dtype))
         tensors: dict[str, torch.Tensor] = {}
         for k, v in self.net.state_dict().items():
             tensors[f"model/{k}"] = v.detach().cpu().contiguous()

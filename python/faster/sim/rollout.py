@@ -59,30 +59,49 @@ def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], rec
     return out
 
 
+def _collect_seeds(args) -> list[tuple[int, float, Any]]:
+    task, seeds, image_size = args
+    env = make(task, image_size=image_size)
+    out = []
+    for s in seeds:
+        r = run_episode(env, s, env.expert_action, record=True)
+        out.append((s, r["score"], r["episode"]))
+    env.close()
+    return out
+
+
 def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size: int = 64, progress: bool = True,
-            min_score: float = 1.0) -> dict[str, Any]:
-    """The expert's episodes on seeds seed, seed+1, ...; keeps those scoring >= min_score."""
+            min_score: float = 1.0, workers: int = 1) -> dict[str, Any]:
+    """The expert's episodes on seeds seed, seed+1, ...; keeps the first ``episodes`` of them
+    (in seed order) that score >= min_score. ``workers`` > 1 runs seeds in parallel processes
+    (the result is the same)."""
     from tqdm import tqdm
 
-    env = make(task, image_size=image_size)
-    kept, scores, seeds = [], [], []
-    s = seed
+    kept: list[tuple[int, Any]] = []
+    scores: list[float] = []
+    next_seed = seed
     bar = tqdm(total=episodes, desc=f"collect {task}", disable=not progress)
-    while len(kept) < episodes:
-        result = run_episode(env, s, env.expert_action, record=True)
-        scores.append(result["score"])
-        if result["score"] >= min_score:
-            kept.append(result["episode"])
-            seeds.append(s)
-            bar.update(1)
-        s += 1
-        if s - seed > 3 * episodes + 10:
-            break
+    while len(kept) < episodes and next_seed - seed < 3 * episodes + 10:
+        batch = list(range(next_seed, next_seed + max(workers, int(1.1 * (episodes - len(kept))) + 1)))
+        next_seed = batch[-1] + 1
+        if workers > 1:
+            import multiprocessing as mp
+
+            chunks = [(task, batch[k::workers], image_size) for k in range(workers)]
+            with mp.get_context("spawn").Pool(workers) as pool:
+                results = sorted((r for part in pool.map(_collect_seeds, chunks) for r in part), key=lambda r: r[0])
+        else:
+            results = _collect_seeds((task, batch, image_size))
+        for s, score, ep in results:
+            scores.append(score)
+            if score >= min_score and len(kept) < episodes:
+                kept.append((s, ep))
+                bar.update(1)
     bar.close()
-    env.close()
+    seeds = [s for s, _ in kept]
     meta = {"task": task, "expert": "scripted", "seeds": seeds, "expert_scores_all": scores, "image_size": image_size,
             "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"}
-    write_dataset(out, kept, fps=CONTROL_HZ, meta=meta)
+    write_dataset(out, [ep for _, ep in kept], fps=CONTROL_HZ, meta=meta)
     return {"out": str(out), "episodes": len(kept), "tried": len(scores), "expert_mean": float(np.mean(scores))}
 
 
