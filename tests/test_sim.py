@@ -126,3 +126,13 @@ def test_parallel_collection_gives_the_same_dataset(tmp_path):
     for x, y in zip(a.episodes, b.episodes):
         np.testing.assert_array_equal(x.actions, y.actions)
         np.testing.assert_array_equal(x.images, y.images)
+
+
+def test_a_policy_runs_in_the_loop_synchronously():
+    from faster.policy import load_policy
+    from faster.sim.rollout import rollout
+
+    policy = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM)
+    result = rollout("reaction", 1, seed=3, policy=policy, execution_horizon=4, progress=False)
+    assert result["agent"] == "policy" and len(result["scores"]) == 1
+    assert result["episodes_detail"][0]["steps"] > 10 and result["episodes_detail"][0]["failure"] is None

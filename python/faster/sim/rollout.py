@@ -19,7 +19,7 @@ import numpy as np
 from ..data import Episode, write_dataset
 from . import CONTROL_HZ, make
 
-__all__ = ["run_episode", "collect", "rollout", "bootstrap_ci", "write_video"]
+__all__ = ["run_episode", "synchronous_actor", "collect", "rollout", "bootstrap_ci", "write_video"]
 
 
 def bootstrap_ci(scores, level: float = 0.95, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -31,6 +31,22 @@ def bootstrap_ci(scores, level: float = 0.95, resamples: int = 2000, seed: int =
     means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(1)
     lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
     return float(lo), float(hi)
+
+
+def synchronous_actor(policy, execution_horizon: int, schedule: str = "has") -> Callable[[dict[str, Any]], np.ndarray]:
+    """Synchronous inference with no latency: a new chunk from the current observation whenever
+    the last one's first ``execution_horizon`` actions are used up (noise seeded by the step)."""
+    queue: list[np.ndarray] = []
+    calls = [0]
+
+    def act(obs: dict[str, Any]) -> np.ndarray:
+        if not queue:
+            chunk = policy.infer({k: obs[k] for k in ("images", "state", "prompt")}, schedule=schedule, seed=calls[0])
+            calls[0] += 1
+            queue.extend(chunk[:execution_horizon])
+        return queue.pop(0)
+
+    return act
 
 
 def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], record: bool = False,
@@ -113,18 +129,7 @@ def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_hori
     env = make(task, image_size=image_size if policy is None else policy.config.image_size)
     results = []
     for k in tqdm(range(episodes), desc=f"rollout {task}", disable=not progress):
-        if policy is None:
-            act = env.expert_action
-        else:
-            queue: list[np.ndarray] = []
-
-            def act(obs, queue=queue):
-                if not queue:
-                    chunk = policy.infer({k_: obs[k_] for k_ in ("images", "state", "prompt")}, schedule=schedule,
-                                         seed=len(env.executed))
-                    queue.extend(chunk[:execution_horizon])
-                return queue.pop(0)
-
+        act = env.expert_action if policy is None else synchronous_actor(policy, execution_horizon, schedule)
         r = run_episode(env, seed + k, act)
         results.append({key: r[key] for key in ("seed", "score", "failure", "event_time", "steps")})
     env.close()
@@ -142,16 +147,7 @@ def write_video(task: str, seed: int, path: str | Path, size: int = 240, camera:
 
     env = make(task)
     frame = lambda: env.render(camera, size)  # noqa: E731
-    if policy is None:
-        act = env.expert_action
-    else:
-        queue: list[np.ndarray] = []
-
-        def act(obs):
-            if not queue:
-                queue.extend(policy.infer({k: obs[k] for k in ("images", "state", "prompt")})[:execution_horizon])
-            return queue.pop(0)
-
+    act = env.expert_action if policy is None else synchronous_actor(policy, execution_horizon)
     result = run_episode(env, seed, act, frame=frame)
     frames = [Image.fromarray(f) for f in result["frames"][::2]]
     path = Path(path)
