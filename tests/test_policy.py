@@ -367,3 +367,24 @@ def test_half_precision_checkpoint_loads_as_float32(tmp_path, tiny):
     obs = tiny.example_observation()
     noise = torch.randn(tiny.config.horizon, tiny.config.action_dim)
     np.testing.assert_allclose(loaded.infer(obs, noise=noise), tiny.infer(obs, noise=noise), atol=0.05)
+
+
+def test_relative_actions_come_back_in_robot_units():
+    policy = load_policy(preset="tiny", relative_action_dims=3)
+    obs = policy.example_observation()
+    obs["state"] = np.linspace(-1, 1, policy.config.state_dim).astype(np.float32)
+    d = 2
+    prefix = np.arange(d * policy.config.action_dim, dtype=np.float32).reshape(d, -1) / 10
+    stream = policy.stream(obs, delay=d, prefix=prefix, noise=torch.zeros(policy.config.horizon, policy.config.action_dim))
+    stream.run()
+    np.testing.assert_allclose(stream.chunk()[:d], prefix, atol=1e-5)
+    # the same model output, read against a shifted state, shifts exactly the relative dims
+    noise = torch.randn(policy.config.horizon, policy.config.action_dim)
+    cache_free = policy.infer(obs, noise=noise)
+    shifted = dict(obs, state=obs["state"].copy())
+    shifted["state"][:3] += 0.5
+    policy.model.state_proj.weight.data[:, :3] = 0  # make the network blind to the shift
+    a, b = policy.infer(obs, noise=noise), policy.infer(shifted, noise=noise)
+    np.testing.assert_allclose(b[:, :3] - a[:, :3], 0.5, atol=1e-5)
+    np.testing.assert_allclose(b[:, 3:], a[:, 3:], atol=1e-5)
+    assert cache_free.shape == a.shape

@@ -162,3 +162,12 @@ def test_trains_from_a_dataset_directory(tmp_path):
     np.testing.assert_allclose(policy.model.action_mean.numpy(), norm["action_mean"], rtol=1e-6)
     obs = {"images": eps[0].images[0], "state": eps[0].state[0], "prompt": eps[0].prompt}
     assert policy.infer(obs, seed=0).shape == (cfg.horizon, 3)
+
+
+def test_relative_chunks_subtract_the_state_at_their_start():
+    eps = synthetic_episodes(2, state_dim=6, action_dim=4, image_size=32, length=10, seed=3)
+    ds = EpisodeDataset(eps)
+    rel = ChunkLoader(ds, horizon=5, max_prompt_tokens=4, relative_dims=2).chunk(1, 3)
+    ab = ChunkLoader(ds, horizon=5, max_prompt_tokens=4).chunk(1, 3)
+    np.testing.assert_allclose(rel["actions"][:, :2], ab["actions"][:, :2] - eps[1].state[3, :2], rtol=1e-6)
+    np.testing.assert_array_equal(rel["actions"][:, 2:], ab["actions"][:, 2:])

@@ -55,6 +55,9 @@ class PolicyConfig:
     action_dim: int = 8
     horizon: int = 16
     max_prompt_tokens: int = 16
+    # The first k action dims are offsets from the first k state dims (relative joint actions, as
+    # the paper converts its data); the policy adds the observed state back. 0 = absolute actions.
+    relative_action_dims: int = 0
     # backbone (the "VLM")
     width: int = 128
     depth: int = 4
@@ -88,6 +91,8 @@ class PolicyConfig:
             value = getattr(self, name)
             need(is_int(value) and 1 <= value <= cap, f"{name} must be an int in [1, {cap}], got {value!r}")
         need(self.horizon >= 2, f"horizon must be >= 2, got {self.horizon}")
+        need(is_int(self.relative_action_dims) and 0 <= self.relative_action_dims <= min(self.action_dim, self.state_dim),
+             f"relative_action_dims must be in [0, min(action_dim, state_dim)], got {self.relative_action_dims}")
         need(self.time_embed_dim % 2 == 0, f"time_embed_dim must be even (sin and cos halves), got {self.time_embed_dim}")
         need(len(self.stem_channels) >= 1 and all(is_int(c) and 1 <= c <= 8192 for c in self.stem_channels),
              f"stem_channels must be ints in [1, 8192], got {self.stem_channels}")
@@ -256,9 +261,13 @@ def add_train_arguments(parser) -> None:
         else:
             parser.add_argument(flag, type=type(value), default=value)
     parser.add_argument("--horizon", type=int, default=None, help="chunk length H (default: the preset's)")
+    parser.add_argument("--relative-action-dims", type=int, default=0,
+                        help="predict the first k action dims as offsets from the first k state dims")
 
 
 def config_from_args(args) -> TrainConfig:
     values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "model"}
     model = {} if args.horizon is None else {"horizon": args.horizon}
+    if getattr(args, "relative_action_dims", 0):
+        model["relative_action_dims"] = args.relative_action_dims
     return TrainConfig(model=model, **values)

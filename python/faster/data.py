@@ -147,9 +147,11 @@ class ChunkLoader:
     ``state`` float32 [B, state_dim] and ``actions`` float32 [B, H, action_dim] (unnormalized).
     """
 
-    def __init__(self, dataset: EpisodeDataset, horizon: int, max_prompt_tokens: int, seed: int = 0):
+    def __init__(self, dataset: EpisodeDataset, horizon: int, max_prompt_tokens: int, seed: int = 0,
+                 relative_dims: int = 0):
         self.dataset = dataset
         self.horizon = horizon
+        self.relative_dims = relative_dims  # chunks' first k dims relative to the state at their start
         self.rng = np.random.default_rng(seed)
         lengths = np.array([e.length for e in dataset.episodes])
         self._starts = np.concatenate([[0], np.cumsum(lengths)])
@@ -161,7 +163,20 @@ class ChunkLoader:
     def chunk(self, episode: int, t: int) -> dict[str, np.ndarray]:
         ep = self.dataset.episodes[episode]
         idx = np.minimum(np.arange(t, t + self.horizon), ep.length - 1)
-        return {"images": ep.images[t], "tokens": self._tokens[episode], "state": ep.state[t], "actions": ep.actions[idx]}
+        actions = ep.actions[idx]
+        if self.relative_dims:
+            actions = actions.copy()
+            actions[:, : self.relative_dims] -= ep.state[t, : self.relative_dims]
+        return {"images": ep.images[t], "tokens": self._tokens[episode], "state": ep.state[t], "actions": actions}
+
+    def action_normalization(self, samples: int = 4096, seed: int = 0) -> dict[str, np.ndarray]:
+        """Mean and std of the chunks' actions as this loader yields them (relative or absolute)."""
+        rng, self.rng = self.rng, np.random.default_rng(seed)
+        try:
+            actions = self.sample(samples)["actions"].reshape(-1, self.dataset.action_dim)
+        finally:
+            self.rng = rng
+        return {"action_mean": actions.mean(0), "action_std": actions.std(0)}
 
     def sample(self, batch_size: int) -> dict[str, np.ndarray]:
         flat = self.rng.integers(0, len(self), size=batch_size)

@@ -138,7 +138,7 @@ class Policy:
 
         return velocity
 
-    def _prefix(self, prefix: Any, delay: int, schedule: str) -> torch.Tensor | None:
+    def _prefix(self, prefix: Any, delay: int, schedule: str, state: np.ndarray) -> torch.Tensor | None:
         cfg = self.config
         if prefix is None:
             return None
@@ -150,6 +150,10 @@ class Policy:
                              f"(expected shape [{delay}, {cfg.action_dim}])")
         if not bool(torch.isfinite(p).all()):
             raise NonFiniteError("prefix holds NaN or inf")
+        k = cfg.relative_action_dims
+        if k:  # robot units -> the model's offsets from the observed state
+            p = p.clone()
+            p[:, :k] -= torch.from_numpy(state[:k])
         return self.model.normalize_actions(p.to(self.device))
 
     def _noise(self, noise: Any, seed: int | None) -> torch.Tensor:
@@ -188,15 +192,20 @@ class Policy:
             warnings.warn(f"delay {delay} exceeds the largest prefix this policy was trained with "
                           f"({self.max_trained_delay}); its actions are out of distribution", stacklevel=2)
         arrays = validate_observation(observation, cfg)
-        prefix_n = self._prefix(prefix, int(delay), schedule)
+        prefix_n = self._prefix(prefix, int(delay), schedule, arrays["state"])
         if prefix_n is None and delay > 0:
             raise InvalidArgumentError(f"delay={delay} needs prefix: the {delay} actions executed during inference")
         noise_t = self._noise(noise, seed)
         mean, std = self._action_stats()
 
+        k = cfg.relative_action_dims
+        offset = arrays["state"][:k]
+
         def unnormalize(a: np.ndarray) -> np.ndarray:  # a: a view of the sampler's buffer
             out = np.multiply(a, std)
             out += mean
+            if k:  # offsets from the observed state -> robot units
+                out[..., :k] += offset
             return out
 
         # The sampler is set up (and checks its inputs) before the backbone runs; its velocity

@@ -140,7 +140,12 @@ class _Trainer:
         self.pcfg: PolicyConfig = policy_config(cfg.preset, **overrides)
         torch.manual_seed(cfg.seed)
         self.net = PolicyNet(self.pcfg)
-        self.net.set_normalization(**data.normalization())
+        stats = data.normalization()
+        k = self.pcfg.relative_action_dims
+        if k:  # normalize the relative actions the model is trained on
+            stats.update(ChunkLoader(data, self.pcfg.horizon, self.pcfg.max_prompt_tokens,
+                                     relative_dims=k).action_normalization(seed=cfg.seed))
+        self.net.set_normalization(**stats)
         self.net.to(self.device)
         self.model = self.net
         if self.dd.enabled:
@@ -154,7 +159,8 @@ class _Trainer:
         self.ema = {k: p.detach().clone() for k, p in self.net.named_parameters()} if cfg.ema_decay > 0 else None
         self.schedule = HorizonAwareSchedule(self.pcfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0)
         rank_seed = cfg.seed + 7919 * self.dd.rank
-        self.loader = ChunkLoader(self.train_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=rank_seed)
+        self.loader = ChunkLoader(self.train_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=rank_seed,
+                                  relative_dims=self.pcfg.relative_action_dims)
         self.draw_rng = np.random.default_rng(rank_seed + 1)
         self.noise_gen = torch.Generator().manual_seed(rank_seed + 2)
         self.step = 0
@@ -166,7 +172,8 @@ class _Trainer:
     # -- validation set: fixed chunks, noise and times, evaluated under both schedules
     def _make_val_set(self) -> list[dict[str, Any]]:
         cfg = self.cfg
-        loader = ChunkLoader(self.val_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=cfg.seed + 104729)
+        loader = ChunkLoader(self.val_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=cfg.seed + 104729,
+                             relative_dims=self.pcfg.relative_action_dims)
         rng = np.random.default_rng(cfg.seed + 15485863)
         gen = torch.Generator().manual_seed(cfg.seed + 3)
         out = []
