@@ -67,7 +67,22 @@ def test_the_expert_solves_fixed_seeds(task, seeds):
         result = run_episode(env, seed, env.expert_action)
         assert result["score"] == 1.0, (task, seed, result["details"])
         assert result["failure"] is None
-    assert all(a.obs_time is not None and a.obs_time <= a.time + 1e-9 for a in env.executed)
+        assert all(a.obs_time is not None and a.obs_time <= a.time + 1e-9 for a in env.executed)
+
+
+def test_the_event_time_is_when_the_ball_starts_to_move():
+    env = sim.make("reaction", render=False)
+    for seed in range(12):
+        obs = env.reset(seed)
+        seen = []
+        while not env.info.done and len(seen) < 2:
+            env.step(env.hold_action(), obs_time=obs["time"])
+            obs = env.observe()
+            event = env.info.event_time
+            if event is not None and obs["time"] > event:
+                seen.append(obs["state"][18])
+        # every observation captured strictly after the event shows the ball in flight
+        assert seen and seen[0] < -0.5, (seed, env.info.event_time, seen)
 
 
 def test_reaction_records_the_launch_and_scores_a_miss_as_zero():
@@ -95,9 +110,18 @@ def test_bad_actions(env):
 def test_instability_ends_the_episode_with_a_recorded_failure():
     env = sim.make("pick", render=False)
     env.reset(0)
+    for _ in range(3):
+        env.step(env.hold_action())
+    before = env.time
+    q = env.state()[:7].copy()
     env.data.qvel[:] = np.nan  # inject a blown-up state
     info = env.step(env.hold_action())
     assert info.done and info.failure == "unstable" and info.score == 0.0
+    assert env.time >= before and np.isfinite(env.state()).all()  # no jump back to t = 0
+    np.testing.assert_allclose(env.state()[:7], q, atol=1e-6)
+    n = len(env.executed)
+    env.step(np.full(8, 100.0))  # nothing runs (or is recorded) after the end
+    assert len(env.executed) == n
 
 
 def test_collector_writes_episodes_the_trainer_reads(tmp_path):

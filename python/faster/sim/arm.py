@@ -119,15 +119,18 @@ class ArmEnv:
             raise ShapeError(f"action: expected shape [{ACTION_DIM}] (7 joint targets + gripper), got {list(a.shape)}")
         if not np.isfinite(a).all():
             raise NonFiniteError(f"action holds NaN or inf at {np.flatnonzero(~np.isfinite(a)).tolist()}")
+        if self.info.done:  # nothing runs after the end (and nothing is recorded)
+            return self.info
         clipped = np.clip(a, self.action_low, self.action_high)
         self.info.details["clipped"] = int(np.sum(clipped != a))
-        if self.info.done:
-            return self.info
         self.executed.append(ExecutedAction(self.time, clipped.astype(np.float32), obs_time))
         self.data.ctrl[:7] = clipped[:7]
         if self.has_gripper:
             self.data.ctrl[7:9] = clipped[7]
         bad_before = self._instability_count()
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        good = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, good, spec)  # the last good state
         for _ in range(SUBSTEPS):
             self.before_substep()
             mujoco.mj_step(self.model, self.data)
@@ -135,7 +138,14 @@ class ArmEnv:
             if self._instability_count() != bad_before or not (np.isfinite(self.data.qpos).all()
                                                                 and np.isfinite(self.data.qvel).all()):
                 self.info.done, self.info.failure, self.info.score = True, "unstable", 0.0
-                mujoco.mj_resetData(self.model, self.data)
+                # Back to the state before this control period: time and pose never jump backwards
+                # to the model's defaults, and the arm is reported where it last was.
+                mujoco.mj_setState(self.model, self.data, good, spec)
+                d = self.data
+                d.qvel[~np.isfinite(d.qvel)] = 0.0  # (the period may have started bad already)
+                bad = ~np.isfinite(d.qpos)
+                d.qpos[bad] = self.model.qpos0[bad]
+                mujoco.mj_forward(self.model, self.data)
                 return self.info
             self.after_substep()
         self.update_score()

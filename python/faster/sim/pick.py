@@ -64,25 +64,31 @@ class PickEnv(ArmEnv):
         return np.concatenate([p, [np.sin(4 * yaw), np.cos(4 * yaw), 0.0]])
 
     def after_substep(self) -> None:
-        d, m = self.data, self.model
-        if not self.touched:
-            for k in range(d.ncon):
-                c = d.contact[k]
-                geoms = (int(c.geom1), int(c.geom2))
-                if self.cube_geom in geoms:
-                    other = geoms[1] if geoms[0] == self.cube_geom else geoms[0]
-                    if int(m.geom_bodyid[other]) in self.finger_bodies:
-                        self.touched = True
-                        break
+        d = self.data
+        if not self.touched and self._held():
+            self.touched = True
         if d.qpos[self.cube_qpos + 2] > CUBE_HALF + 0.04:
             self.lifted = True
+
+    def _held(self) -> bool:
+        d, m = self.data, self.model
+        for k in range(d.ncon):
+            c = d.contact[k]
+            geoms = (int(c.geom1), int(c.geom2))
+            if self.cube_geom in geoms:
+                other = geoms[1] if geoms[0] == self.cube_geom else geoms[0]
+                if int(m.geom_bodyid[other]) in self.finger_bodies:
+                    return True
+        return False
 
     def update_score(self) -> None:
         p = self.data.qpos[self.cube_qpos:self.cube_qpos + 3]
         moved = np.linalg.norm(p[:2] - self.spawn[:2]) > 0.01
         grasp = 1.0 if self.lifted else (0.5 if (self.touched or moved) else 0.0)
         dx, dy = p[0] - BIN_CENTER[0], p[1] - BIN_CENTER[1]
-        inside = abs(dx) < BIN_INNER / 2 and abs(dy) < BIN_INNER / 2 and p[2] < 0.05
+        speed = float(np.linalg.norm(self.data.qvel[self.cube_dof:self.cube_dof + 3]))
+        inside = (abs(dx) < BIN_INNER / 2 and abs(dy) < BIN_INNER / 2 and p[2] < 0.05
+                  and not self._held() and speed < 0.05)  # resting there, let go
         near = np.hypot(dx, dy) < 0.12
         place = 1.0 if inside else (0.5 if near else 0.0)
         self.info.score = 0.5 * (grasp + place)

@@ -9,8 +9,8 @@ and it is visible in the camera.
 Score per episode (as the paper's): 0 a miss (the paddle never touches the ball), 0.5 a weak
 return (touched, but the ball lands short of the line x = 1.0 m or goes backwards), 1 a good
 return (lands beyond the line). The launch time is recorded as the episode's event time
-(``info.event_time``): the reaction time is the time from it to the first executed action whose
-observation was captured after it.
+(``info.event_time``, the physics step at which the ball starts to move): the reaction time is
+the time from it to the first executed action whose observation was captured strictly after it.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ class ReactionEnv(ArmEnv):
         self.launched = False
         self.hit_time: float | None = None
         self.landing_x: float | None = None
-        self.info.event_time = self.launch_time
+        self.info.event_time = None  # set at the physics step that launches the ball
         self.info.details.update(target=target.tolist(), flight=flight)
         self._hold_ball()
         # the expert's memory
@@ -79,6 +79,7 @@ class ReactionEnv(ArmEnv):
             if self.time + 1e-12 >= self.launch_time:
                 self.launched = True
                 self.data.qvel[self.ball_dof:self.ball_dof + 3] = self.launch_velocity
+                self.info.event_time = self.time  # when the ball really starts to move
             else:
                 self._hold_ball()
 

@@ -56,14 +56,15 @@ def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], rec
     images, states, actions, stamps, frames = [], [], [], [], []
     while not env.info.done:
         action = np.asarray(act(obs), dtype=np.float32)
-        if record:
-            images.append(obs["images"])
-            states.append(obs["state"])
-            actions.append(action)
-            stamps.append(obs["time"])
         if frame is not None:
             frames.append(frame())
+        executed = len(env.executed)
         env.step(action, obs_time=obs["time"])
+        if record and len(env.executed) > executed:  # label with what ran (clipped), not what was asked
+            images.append(obs["images"])
+            states.append(obs["state"])
+            actions.append(env.executed[-1].action)
+            stamps.append(obs["time"])
         obs = env.observe()
     out = {"seed": seed, "score": env.info.score, "failure": env.info.failure, "event_time": env.info.event_time,
            "steps": len(env.executed), "details": env.info.details}
@@ -145,7 +146,7 @@ def write_video(task: str, seed: int, path: str | Path, size: int = 240, camera:
     """Renders one episode (the expert's, or a policy's) to an animated GIF (every other frame)."""
     from PIL import Image
 
-    env = make(task)
+    env = make(task, image_size=64 if policy is None else policy.config.image_size)
     frame = lambda: env.render(camera, size)  # noqa: E731
     act = env.expert_action if policy is None else synchronous_actor(policy, execution_horizon)
     result = run_episode(env, seed, act, frame=frame)
