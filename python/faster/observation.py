@@ -27,7 +27,6 @@ from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
 __all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "example_observation"]
 
 OBSERVATION_KEYS = ("images", "state", "prompt", "time")
-_NUMPY_FLOATS = ()  # filled below once torch is known to be importable
 _REQUIRED = ("images", "state")
 _KEYSET = frozenset(OBSERVATION_KEYS)
 _TOKEN_CACHE: dict[tuple[str, int], np.ndarray] = {}  # prompts repeat from call to call
@@ -48,9 +47,10 @@ def _array(value: Any, field: str) -> np.ndarray:
         return value
     if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor
         value = value.detach().cpu()
-        if value.is_floating_point() and value.dtype not in _NUMPY_FLOATS:  # bfloat16 has no numpy dtype
-            value = value.float()
-        value = value.numpy()
+        try:
+            value = value.numpy()
+        except TypeError:  # bfloat16 and friends have no numpy dtype
+            value = value.float().numpy()
     if isinstance(value, np.ma.MaskedArray):
         raise DTypeError(f"observation[{field!r}] is a masked array; fill or drop the masked values first")
     if not isinstance(value, np.ndarray):
@@ -121,10 +121,3 @@ def example_observation(cfg: PolicyConfig, seed: int = 0, prompt: str = "reach t
         "prompt": prompt,
     }
 
-
-try:  # torch is optional for this module; with it, name the dtypes numpy can hold
-    import torch as _torch
-
-    _NUMPY_FLOATS = (_torch.float16, _torch.float32, _torch.float64)
-except ImportError:  # pragma: no cover
-    pass

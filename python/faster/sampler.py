@@ -215,9 +215,9 @@ class StreamingSampler:
         if self.update == "rust" and device.type != "cpu":
             raise InvalidArgumentError(f"update='rust' needs CPU tensors; the noise is on {device}")
         x_np = x.numpy() if on_cpu else None
-        prefix_np = None if prefix_t is None else (prefix_t.cpu().numpy() if d > 0 else None)
         if d == 0:
-            prefix_np, prefix_t = None, None
+            prefix_t = None  # an empty prefix holds nothing
+        prefix_np = None if prefix_t is None else prefix_t.cpu().numpy()
         velocity_fn = self.velocity_fn
         shape = tuple(x.shape)
 
