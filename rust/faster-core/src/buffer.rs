@@ -242,6 +242,23 @@ impl ActionConsumer {
         Ok(true)
     }
 
+    /// The action held for `step` (at or after the floor), copied into `out`, without moving the
+    /// floor: what a client reads to send as the prefix of its next request. `Ok(false)` if
+    /// there is none (or `step` is below the floor).
+    pub fn peek(&mut self, step: u64, out: &mut [f32]) -> Result<bool> {
+        check_len("peek output", out.len(), self.action_dim)?;
+        if step == EMPTY {
+            return invalid("step u64::MAX is reserved");
+        }
+        self.sync(self.local_floor);
+        let slot = (step & self.mask) as usize;
+        if step < self.local_floor || self.steps[slot] != step {
+            return Ok(false);
+        }
+        out.copy_from_slice(&self.actions[slot * self.action_dim..(slot + 1) * self.action_dim]);
+        Ok(true)
+    }
+
     /// Drains the ring and counts the actions held for the floor step and later.
     pub fn pending(&mut self) -> usize {
         self.sync(self.local_floor);
@@ -253,6 +270,24 @@ impl ActionConsumer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn peek_reads_without_moving_the_floor() {
+        let (mut tx, mut rx) = action_buffer(2, 8).unwrap();
+        let mut out = [0.0; 2];
+        tx.put_many(3, &[1.0, 1.5, 2.0, 2.5]).unwrap(); // steps 3 and 4
+        assert!(rx.peek(4, &mut out).unwrap());
+        assert_eq!(out, [2.0, 2.5]);
+        assert!(!rx.peek(5, &mut out).unwrap());
+        assert_eq!(rx.floor(), 0);
+        assert!(rx.take(3, &mut out).unwrap()); // still there for take
+        assert_eq!(out, [1.0, 1.5]);
+        assert!(!rx.peek(2, &mut out).unwrap()); // below the floor
+        tx.put(4, &[9.0, 9.5]).unwrap(); // a later write replaces what peek sees
+        assert!(rx.peek(4, &mut out).unwrap());
+        assert_eq!(out, [9.0, 9.5]);
+        assert!(rx.peek(4, &mut [0.0; 3]).is_err());
+    }
 
     #[test]
     fn later_write_replaces_and_older_steps_drop() {

@@ -557,6 +557,25 @@ fn step_arg(py: Python<'_>, step: i64) -> PyResult<u64> {
     u64::try_from(step).map_err(|_| raise(py, "InvalidArgumentError", format!("step must be >= 0, got {step}")))
 }
 
+impl ActionBuffer {
+    /// A fresh [D] array filled by `read` (take or peek) on the consumer side, or None.
+    fn read_step<'py>(
+        &self,
+        py: Python<'py>,
+        step: i64,
+        read: impl FnOnce(&mut core::ActionConsumer, u64, &mut [f32]) -> core::Result<bool>,
+    ) -> PyResult<Option<Bound<'py, PyArray1<f32>>>> {
+        let step = step_arg(py, step)?;
+        let out = PyArray1::<f32>::zeros(py, self.action_dim, false);
+        let found = {
+            let mut rw = out.readwrite();
+            let s = rw.as_slice_mut().map_err(|e| raise(py, "DTypeError", e.to_string()))?;
+            self.consumer.with(py, |c| read(c, step, s).or_raise())?
+        };
+        Ok(found.then_some(out))
+    }
+}
+
 #[pymethods]
 impl ActionBuffer {
     #[new]
@@ -612,14 +631,12 @@ impl ActionBuffer {
     /// Consumer side: the action for control step `step` (float32 [D]), or None if there is none.
     /// Never blocks. Entries for earlier steps are dropped; steps must not go backwards.
     fn take<'py>(&self, py: Python<'py>, step: i64) -> PyResult<Option<Bound<'py, PyArray1<f32>>>> {
-        let step = step_arg(py, step)?;
-        let out = PyArray1::<f32>::zeros(py, self.action_dim, false);
-        let found = {
-            let mut rw = out.readwrite();
-            let s = rw.as_slice_mut().map_err(|e| raise(py, "DTypeError", e.to_string()))?;
-            self.consumer.with(py, |c| c.take(step, s).or_raise())?
-        };
-        Ok(found.then_some(out))
+        self.read_step(py, step, |c, step, out| c.take(step, out))
+    }
+
+    /// Consumer side: the action held for `step` (float32 [D]) without moving the floor, or None.
+    fn peek<'py>(&self, py: Python<'py>, step: i64) -> PyResult<Option<Bound<'py, PyArray1<f32>>>> {
+        self.read_step(py, step, |c, step, out| c.peek(step, out))
     }
 
     /// Consumer side: the number of actions held for the current step and later.
