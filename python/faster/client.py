@@ -1,0 +1,235 @@
+"""The robot client: a fixed-rate control loop that owns the core's action buffer.
+
+Every control tick ``k`` (time ``k * dt_ctrl``) the client
+
+1. moves the actions its inference backend has delivered by now into the
+   :class:`~faster.ActionBuffer`, keyed by absolute control step;
+2. triggers an inference when its mode says so, with the observation of this tick, the delay
+   ``d`` and, as the prefix, the ``d`` actions the buffer holds for steps ``k .. k + d - 1``
+   (the ones the robot executes while the inference runs);
+3. takes the action for step ``k`` from the buffer. If there is none, it returns None and the
+   caller holds the last commanded position; the tick is counted as a stall.
+
+Chunk index ``i`` of an inference triggered at tick ``k`` is the action for step ``k + i``
+(index 0 belongs to the observation's own tick, as in the demonstrations). An action that
+arrives after its step has passed is dropped by the buffer, so a stale action never runs, and
+only final actions are ever delivered. So ``d`` is the number of leading actions that cannot
+arrive in time, ``ceil(t_infer / dt_ctrl)``; the paper counts from the next tick,
+``floor(t_infer / dt_ctrl)``, which is one less (the same timing).
+
+Modes (DESIGN.md section 7):
+
+- ``sync``: when the plan runs out, infer and wait (holding); the chunk runs from index 0 at
+  the tick it arrives, ``s`` actions, then the next inference starts.
+- ``async`` (naive), ``rtc`` (inference-time RTC), ``ttrtc`` (Training-time RTC) and
+  ``faster``: an inference every ``s`` ticks while the robot keeps executing; the new chunk
+  takes over at index ``d``. ``async`` sends no prefix; ``rtc`` guides toward the previous
+  chunk's overlap; ``ttrtc`` and ``faster`` condition on the prefix; ``faster`` streams each
+  action when it is final and stops early once ``[d, d + s)`` are final.
+
+The backend is anything with ``submit(request)``, ``poll(now) -> [Delivery]`` and
+``busy(now)``: the virtual-clock simulation of :mod:`faster.evaluation`, or a websocket
+connection to a policy server.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from . import _core
+from .errors import InvalidArgumentError
+
+__all__ = ["MODES", "ClientConfig", "Request", "Delivery", "InferenceBackend", "RobotClient", "TickResult"]
+
+MODES = ("sync", "async", "rtc", "ttrtc", "faster")
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """``delay`` d, ``execution_horizon`` s, the control period in seconds; ``prefix_length``:
+    rows of the current plan sent with a request (default d; ``rtc`` guides over the previous
+    chunk's whole overlap, H - s rows)."""
+
+    mode: str
+    delay: int
+    execution_horizon: int
+    action_dim: int
+    dt_ctrl: float = 1.0 / 30.0
+    prefix_length: int | None = None
+
+    @property
+    def prefix_rows(self) -> int:
+        if self.mode in ("sync", "async"):
+            return 0
+        return self.delay if self.prefix_length is None else max(self.delay, self.prefix_length)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise InvalidArgumentError(f"unknown mode {self.mode!r}; choose one of {list(MODES)}")
+        if self.delay < 0 or self.execution_horizon < 1 or self.action_dim < 1:
+            raise InvalidArgumentError(f"need delay >= 0, execution_horizon >= 1, action_dim >= 1; got {self}")
+        if self.mode == "sync" and self.delay:
+            raise InvalidArgumentError("sync waits for its chunk: its delay is 0")
+        if not (math.isfinite(self.dt_ctrl) and self.dt_ctrl > 0):
+            raise InvalidArgumentError(f"dt_ctrl must be > 0, got {self.dt_ctrl}")
+
+
+@dataclass(frozen=True)
+class Request:
+    """One inference: the observation of tick ``step`` (captured at ``time``), the delay, the
+    prefix [d, D] (None for no conditioning) and the early-stop horizon (None: whole chunk)."""
+
+    id: int
+    step: int
+    time: float
+    observation: dict[str, Any]
+    delay: int
+    prefix: np.ndarray | None
+    horizon: int | None
+
+
+@dataclass(frozen=True)
+class Delivery:
+    """Final actions of a request: chunk ``indices`` with their ``actions`` [n, D]; ``done``
+    marks the request's last delivery."""
+
+    request_id: int
+    indices: np.ndarray
+    actions: np.ndarray
+    done: bool = False
+
+
+class InferenceBackend(Protocol):
+    def submit(self, request: Request) -> None: ...
+
+    def poll(self, now: float) -> list[Delivery]: ...
+
+    def busy(self, now: float) -> bool: ...
+
+
+@dataclass
+class TickResult:
+    """What one tick did: the action (None: hold, a stall) and the capture time of the
+    observation it was computed from; ``triggered``: the request started this tick, if any."""
+
+    action: np.ndarray | None
+    obs_time: float | None
+    triggered: Request | None = None
+
+
+@dataclass
+class _Stats:
+    ticks: int = 0
+    stalls: int = 0
+    requests: int = 0
+    dropped_late: int = 0  # delivered actions whose step had already passed
+    chunk_switches: list[int] = field(default_factory=list)  # ticks at which a new request's first action ran
+
+
+class RobotClient:
+    """The control loop's client side; call :meth:`tick` once per control period."""
+
+    def __init__(self, config: ClientConfig, backend: InferenceBackend, capacity: int = 4096):
+        self.config = config
+        self.backend = backend
+        self.buffer = _core.ActionBuffer(config.action_dim, capacity)
+        self.stats = _Stats()
+        self._requests: dict[int, tuple[Request, int | None]] = {}  # id -> (request, step of its index 0)
+        self._source: dict[int, tuple[float, int]] = {}  # step -> (obs time, request id) of its action
+        self._in_flight: Request | None = None
+        self._next_trigger = 0
+        self._last_request_run: int | None = None
+        self._ids = 0
+        self._step = -1
+
+    # ------------------------------------------------------------------------------- tick
+    def tick(self, step: int, observation: dict[str, Any], hold: np.ndarray | None = None) -> TickResult:
+        """One control period. ``observation`` carries ``time`` (its capture time); ``hold`` is
+        the command that keeps the robot where it is (the prefix for steps with no plan)."""
+        if step <= self._step:
+            raise InvalidArgumentError(f"tick({step}) after tick({self._step}): steps must increase")
+        self._step = step
+        cfg = self.config
+        now = step * cfg.dt_ctrl
+        self._receive(now, step)
+        triggered = None
+        if self._should_trigger(step, now):
+            triggered = self._trigger(step, observation, hold)
+            self._receive(now, step)  # a zero-latency backend answers at once
+        self.stats.ticks += 1
+        action = self.buffer.take(step)
+        source = self._source.pop(step, None)
+        for old in [s for s in self._source if s < step]:
+            del self._source[old]
+        if action is None:
+            self.stats.stalls += 1
+            return TickResult(None, None, triggered)
+        if source is not None and source[1] != self._last_request_run:
+            self._last_request_run = source[1]
+            self.stats.chunk_switches.append(step)
+        return TickResult(action, None if source is None else source[0], triggered)
+
+    # ---------------------------------------------------------------------------- internals
+    def _should_trigger(self, step: int, now: float) -> bool:
+        if self._in_flight is not None or self.backend.busy(now):
+            return False
+        if self.config.mode == "sync":
+            return self.buffer.peek(step) is None  # the plan ran out: infer and wait
+        return step >= self._next_trigger
+
+    def _trigger(self, step: int, observation: dict[str, Any], hold: np.ndarray | None) -> Request:
+        cfg = self.config
+        d = cfg.delay
+        prefix = None
+        if cfg.prefix_rows > 0:
+            rows = []
+            for t in range(step, step + cfg.prefix_rows):
+                a = self.buffer.peek(t)
+                if a is None:  # no plan for that step: the robot will hold there
+                    a = np.zeros(cfg.action_dim, np.float32) if hold is None else np.asarray(hold, np.float32)
+                rows.append(a)
+            prefix = np.stack(rows)
+        horizon = cfg.execution_horizon if cfg.mode == "faster" else None
+        request = Request(self._ids, step, float(observation.get("time", step * cfg.dt_ctrl)), observation, d, prefix,
+                          horizon)
+        self._ids += 1
+        self.stats.requests += 1
+        self._in_flight = request
+        self._requests[request.id] = (request, None)
+        self._next_trigger = step + cfg.execution_horizon
+        self.backend.submit(request)
+        return request
+
+    def _receive(self, now: float, step: int) -> None:
+        cfg = self.config
+        for delivery in self.backend.poll(now):
+            entry = self._requests.get(delivery.request_id)
+            if entry is None:
+                continue  # a reply to nothing this client is waiting for
+            request, base = entry
+            if base is None:  # sync runs its chunk from index 0 at the tick it arrives
+                base = step if cfg.mode == "sync" else request.step
+                self._requests[request.id] = (request, base)
+            idx = np.asarray(delivery.indices, dtype=np.int64)
+            keep = idx >= request.delay
+            if cfg.mode == "sync":
+                keep &= idx < cfg.execution_horizon
+            for i, a in zip(idx[keep], np.asarray(delivery.actions, np.float32)[keep]):
+                t = int(base + i)
+                if t < step:  # its step has passed: never executed late
+                    self.stats.dropped_late += 1
+                elif self.buffer.put(t, a):
+                    self._source[t] = (request.time, request.id)
+            if delivery.done:
+                del self._requests[request.id]
+                if self._in_flight is not None and self._in_flight.id == request.id:
+                    self._in_flight = None
+
+    # ------------------------------------------------------------------------------ report
+    @property
+    def stall_fraction(self) -> float:
+        return self.stats.stalls / max(1, self.stats.ticks)
