@@ -105,6 +105,22 @@ def test_flow_time_enters_per_token():
     assert int(changed.argmax()) == 3
 
 
+@pytest.mark.parametrize("preset", ["tiny", "ae-heavy"])
+def test_the_state_reaches_every_action_token_directly(preset):
+    """pi0-style: besides its prefix token, the state is added to each expert token's input."""
+    cfg = policy_config(preset)
+    net = randomize_modulation(PolicyNet(cfg).eval())
+    images, tokens, state, x, tau = batch_inputs(cfg, b=1)
+    with torch.no_grad():
+        cache = net.encode(images, tokens, state)
+        assert cache.state.shape == (1, cfg.expert_width)
+        other = net.encode(images, tokens, state + 1.0)
+        # only the direct path differs: same kv / tokens, the other state's embedding
+        mixed = type(cache)(batch=1, kv=cache.kv, tokens=cache.tokens, state=other.state)
+        v, v_mixed = net.velocity(cache, x, tau), net.velocity(mixed, x, tau)
+    assert (v - v_mixed).abs().amax(-1).min() > 1e-4  # every token moves
+
+
 def test_batch_one_cache_broadcasts():
     cfg = policy_config("tiny")
     net = randomize_modulation(PolicyNet(cfg).eval())
@@ -383,7 +399,8 @@ def test_relative_actions_come_back_in_robot_units():
     cache_free = policy.infer(obs, noise=noise)
     shifted = dict(obs, state=obs["state"].copy())
     shifted["state"][:3] += 0.5
-    policy.model.state_proj.weight.data[:, :3] = 0  # make the network blind to the shift
+    for layer in (policy.model.state_proj, policy.model.state_in):  # make the network blind to the shift
+        layer.weight.data[:, :3] = 0
     a, b = policy.infer(obs, noise=noise), policy.infer(shifted, noise=noise)
     np.testing.assert_allclose(b[:, :3] - a[:, :3], 0.5, atol=1e-5)
     np.testing.assert_allclose(b[:, 3:], a[:, 3:], atol=1e-5)

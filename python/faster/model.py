@@ -13,6 +13,10 @@ The flow time enters PER TOKEN (the vector tau of Section 3.3): sinusoid(tau_i) 
 per-token adaptive RMSNorm scale, shift and gate in every expert layer (adaLN-Zero). A prefix
 action (tau_i = 0, Appendix C) is therefore just a token whose time says "clean".
 
+The state is a prefix token (pi0.5) and is also added, through its own projection, to every
+action token's input (pi0 puts it in the expert's sequence), so an answer that is a precise
+function of the state does not have to reach the expert through attention alone.
+
 In the ``"cached"`` architecture the expert's layer k attends to the keys/values that backbone
 layer ``expert_kv_layers[k]`` computed over the prefix (the cache) and to the H action tokens;
 the cache is read, never written, so one ``encode`` serves every step. In ``"joint"`` there is no
@@ -138,6 +142,7 @@ class PrefixCache:
     batch: int
     kv: tuple[tuple[torch.Tensor, torch.Tensor], ...] = ()
     tokens: torch.Tensor | None = None
+    state: torch.Tensor | None = None  # the state's embedding for the expert tokens [B, expert_width]
 
     def expand(self, batch: int) -> PrefixCache:
         """The same cache broadcast from batch 1 to ``batch`` (views, no copy)."""
@@ -147,7 +152,8 @@ class PrefixCache:
             raise ValueError(f"cannot expand a cache of batch {self.batch} to {batch}")
         kv = tuple((k.expand(batch, -1, -1, -1), v.expand(batch, -1, -1, -1)) for k, v in self.kv)
         tokens = None if self.tokens is None else self.tokens.expand(batch, -1, -1)
-        return PrefixCache(batch=batch, kv=kv, tokens=tokens)
+        state = None if self.state is None else self.state.expand(batch, -1)
+        return PrefixCache(batch=batch, kv=kv, tokens=tokens, state=state)
 
 
 class PolicyNet(nn.Module):
@@ -186,6 +192,7 @@ class PolicyNet(nn.Module):
         depth = cfg.expert_depth
         self.expert = nn.ModuleList(ExpertBlock(ew, cfg) for _ in range(depth))
         self.action_in = nn.Linear(cfg.action_dim, ew)
+        self.state_in = nn.Linear(cfg.state_dim, ew)  # pi0-style: the state also enters every action token
         self.action_pos = nn.Parameter(torch.randn(cfg.horizon, ew) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(cfg.time_embed_dim, ew), nn.SiLU(), nn.Linear(ew, ew))
         # One projection gives every layer's (scale, shift, gate) x 2 plus the final norm's (scale, shift).
@@ -209,8 +216,9 @@ class PolicyNet(nn.Module):
     def encode(self, images: torch.Tensor, tokens: torch.Tensor, state: torch.Tensor) -> PrefixCache:
         """The backbone pass, once per chunk (t_VLM). ``state`` is already normalized."""
         h = self.embed_prefix(images, tokens, state)
+        state_embed = self.state_in(state)
         if self.cfg.architecture == "joint":
-            return PrefixCache(batch=h.shape[0], tokens=h)
+            return PrefixCache(batch=h.shape[0], tokens=h, state=state_embed)
         wanted = set(self.cfg.expert_kv_layers)
         kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         for i, block in enumerate(self.backbone):
@@ -219,7 +227,7 @@ class PolicyNet(nn.Module):
                 kv[i] = (k, v)
             if h_next is not None:
                 h = h_next
-        return PrefixCache(batch=h.shape[0], kv=tuple(kv[i] for i in self.cfg.expert_kv_layers))
+        return PrefixCache(batch=h.shape[0], kv=tuple(kv[i] for i in self.cfg.expert_kv_layers), state=state_embed)
 
     # ----------------------------------------------------------------------------------- expert
     def velocity(self, cache: PrefixCache, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
@@ -229,6 +237,8 @@ class PolicyNet(nn.Module):
         cache = cache.expand(b)
         cond = self.time_mlp(timestep_embedding(tau, cfg.time_embed_dim).to(x.dtype))  # [B, H, ew]
         h = self.action_in(x) + self.action_pos
+        if cache.state is not None:
+            h = h + cache.state.unsqueeze(1)
         if cfg.architecture == "joint":
             assert cache.tokens is not None
             p = cache.tokens.shape[1]
@@ -271,7 +281,7 @@ class PolicyNet(nn.Module):
 
     def num_parameters(self) -> dict[str, int]:
         """Parameter counts: the backbone side (stem, embeddings, backbone) and the action expert."""
-        expert_prefixes = ("expert.", "action_in.", "action_pos", "time_mlp.", "modulation.", "action_out.", "null_time")
+        expert_prefixes = ("expert.", "action_in.", "state_in.", "action_pos", "time_mlp.", "modulation.", "action_out.", "null_time")
         counts = {"backbone": 0, "expert": 0}
         for name, p in self.named_parameters():
             counts["expert" if name.startswith(expert_prefixes) else "backbone"] += p.numel()
