@@ -12,7 +12,7 @@ import faster.sim as sim  # noqa: E402
 from faster.data import ChunkLoader, EpisodeDataset  # noqa: E402
 from faster.errors import NonFiniteError, ShapeError  # noqa: E402
 from faster.sim.assets import ASSET_FILES, franka_assets_dir  # noqa: E402
-from faster.sim.rollout import bootstrap_ci, collect, run_episode  # noqa: E402
+from faster.sim.rollout import Perturbation, bootstrap_ci, collect, run_episode  # noqa: E402
 
 
 @pytest.fixture(scope="module", params=sim.TASKS)
@@ -134,6 +134,38 @@ def test_collector_writes_episodes_the_trainer_reads(tmp_path):
     assert batch["actions"].shape == (4, 16, sim.ACTION_DIM)
     ep = ds.episodes[0]
     np.testing.assert_allclose(np.diff(ep.timestamps), 1 / sim.CONTROL_HZ, atol=1e-9)
+
+
+def test_dart_labels_are_the_experts_while_perturbed_actions_run():
+    env = sim.make("reaction")
+    seed = 3
+    p = Perturbation(noise=0.02, event_lag=4)
+    r = run_episode(env, seed, env.expert_action, record=True, perturbation=p)
+    labels = r["episode"].actions
+    ran = np.stack([e.action for e in env.executed])
+    assert labels.shape == ran.shape
+    assert np.abs(labels[:, :7] - ran[:, :7]).max() > 0.01  # the executed targets were perturbed
+    # the labels are the expert's answers to the observations it saw: replay them
+    env.reset(seed)
+    replay = Perturbation(noise=0.02, event_lag=4)
+    again = run_episode(env, seed, env.expert_action, record=True, perturbation=replay)["episode"]
+    np.testing.assert_array_equal(again.actions, labels)  # deterministic for the seed
+    np.testing.assert_array_equal(labels, np.clip(labels, env.action_low, env.action_high))
+    # the event lag: right after the launch, the pre-launch command keeps running for a while
+    lag_env = sim.make("reaction")
+    lagged = run_episode(lag_env, seed, lag_env.expert_action, record=True, perturbation=Perturbation(event_lag=6))
+    launch = int(np.argmax([e.time >= lag_env.info.event_time for e in lag_env.executed]))
+    lag = int(np.random.default_rng([seed, 0xDA27]).integers(0, 7))
+    ran = np.stack([e.action for e in lag_env.executed])
+    lab = lagged["episode"].actions
+    if lag:
+        np.testing.assert_array_equal(ran[launch:launch + lag], np.repeat(ran[launch - 1:launch], lag, 0))
+        assert np.abs(lab[launch] - ran[launch]).max() > 0.05  # the expert already answers the launch
+    np.testing.assert_array_equal(ran[launch + lag:], lab[launch + lag:])
+    with pytest.raises(ValueError):
+        Perturbation(noise=-1.0)
+    env.close()
+    lag_env.close()
 
 
 def test_bootstrap_ci_brackets_the_mean():

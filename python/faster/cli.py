@@ -55,10 +55,11 @@ def _presets(args: argparse.Namespace) -> int:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from .sim.rollout import collect
+    from .sim.rollout import Perturbation, collect
 
     result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
-                     progress=not args.no_progress, workers=args.workers)
+                     progress=not args.no_progress, workers=args.workers,
+                     perturbation=Perturbation(noise=args.noise, event_lag=args.event_lag))
     print(f"wrote {result['episodes']} expert episodes ({result['tried']} tried, expert mean score "
           f"{result['expert_mean']:.3f}) to {result['out']}")
     return 0
@@ -71,7 +72,7 @@ def _rollout(args: argparse.Namespace) -> int:
     if not args.expert:
         from .policy import load_policy
 
-        policy = load_policy(args.checkpoint)
+        policy = load_policy(args.checkpoint or f"{args.task}/faster")
     result = rollout(args.task, args.episodes, seed=args.seed, policy=policy, execution_horizon=args.execution_horizon,
                      schedule=args.schedule, progress=not args.no_progress)
     lo, hi = result["score_ci"]
@@ -149,14 +150,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=1, help="parallel processes (same result)")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="DART: std (rad) of noise on the executed joint targets; labels stay the expert's")
+    p.add_argument("--event-lag", type=int, default=0,
+                   help="DART: after the launch, the old command runs U{0..N} more steps; labels stay the expert's")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_collect)
 
     p = sub.add_parser("rollout", help="the expert or a policy, synchronous, no latency; scores with a CI")
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
-    who = p.add_mutually_exclusive_group(required=True)
+    who = p.add_mutually_exclusive_group()
     who.add_argument("--expert", action="store_true", help="the scripted expert")
-    who.add_argument("--checkpoint", help="a policy checkpoint directory")
+    who.add_argument("--checkpoint", help="a checkpoint directory or shipped name (default: the shipped TASK/faster)")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--execution-horizon", type=int, default=4, help="actions executed per chunk")

@@ -121,7 +121,7 @@ class ArmEnv:
             raise NonFiniteError(f"action holds NaN or inf at {np.flatnonzero(~np.isfinite(a)).tolist()}")
         if self.info.done:  # nothing runs after the end (and nothing is recorded)
             return self.info
-        clipped = np.clip(a, self.action_low, self.action_high)
+        clipped = self.clip_action(a)
         self.info.details["clipped"] = int(np.sum(clipped != a))
         self.executed.append(ExecutedAction(self.time, clipped.astype(np.float32), obs_time))
         self.data.ctrl[:7] = clipped[:7]
@@ -152,6 +152,10 @@ class ArmEnv:
         if self.time >= self.max_time - 1e-9:
             self.info.done = True
         return self.info
+
+    def clip_action(self, action: Any) -> np.ndarray:
+        """The action clipped to the joint (and gripper) limits, as :meth:`step` executes it."""
+        return np.clip(np.asarray(action, dtype=np.float64), self.action_low, self.action_high).astype(np.float32)
 
     def _instability_count(self) -> int:
         w = self.data.warning

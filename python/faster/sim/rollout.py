@@ -1,7 +1,8 @@
 """Episodes in the simulator: expert demonstrations, synchronous policy rollouts, videos.
 
 - :func:`collect`: the scripted expert's episodes, written in the trainer's episode format
-  (:mod:`faster.data`) with the seeds in ``dataset.json``.
+  (:mod:`faster.data`) with the seeds in ``dataset.json``; optionally DART-style
+  (:class:`Perturbation`: the expert's action is the label, a perturbed one is executed).
 - :func:`rollout`: a policy (or the expert) run synchronously with no latency: at every chunk
   boundary the policy sees the current observation, and the next ``execution_horizon`` actions
   of its chunk are executed, one per 30 Hz control period. Scores with a bootstrap CI.
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -19,7 +21,58 @@ import numpy as np
 from ..data import Episode, write_dataset
 from . import CONTROL_HZ, make
 
-__all__ = ["run_episode", "synchronous_actor", "collect", "rollout", "bootstrap_ci", "write_video"]
+__all__ = ["run_episode", "synchronous_actor", "collect", "rollout", "bootstrap_ci", "write_video", "Perturbation"]
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """Noise injected while collecting demonstrations (DART, Laskey et al. 2017).
+
+    The recorded label is always the expert's own action; the executed one differs, so the data
+    show the expert correcting from states it would not visit by itself, the states a policy's
+    small errors lead to:
+
+    - ``noise``: std (rad) of Gaussian noise added to the executed arm joint targets each step;
+    - ``event_lag``: after the task's event (the reaction task's launch), the previous command
+      keeps running for U{0..event_lag} more steps, so the data hold "the ball flies and the
+      arm has not moved yet" with the expert's answer as the label.
+
+    Random draws come from the episode's seed: collection stays deterministic.
+    """
+
+    noise: float = 0.0
+    event_lag: int = 0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.noise) and self.noise >= 0):
+            raise ValueError(f"Perturbation.noise must be finite and >= 0, got {self.noise}")
+        if self.event_lag < 0:
+            raise ValueError(f"Perturbation.event_lag must be >= 0, got {self.event_lag}")
+
+    @property
+    def active(self) -> bool:
+        return self.noise > 0 or self.event_lag > 0
+
+    def executor(self, env, seed: int) -> Callable[[np.ndarray], np.ndarray]:
+        """``execute(label) -> executed action`` for one episode."""
+        rng = np.random.default_rng([seed, 0xDA27])
+        lag = int(rng.integers(0, self.event_lag + 1)) if self.event_lag else 0
+        state = {"last": None, "lag_left": None}
+
+        def execute(label: np.ndarray) -> np.ndarray:
+            out = label.copy()
+            if lag and env.info.event_time is not None:
+                if state["lag_left"] is None:
+                    state["lag_left"] = lag
+                if state["lag_left"] > 0 and state["last"] is not None:
+                    state["lag_left"] -= 1
+                    out = state["last"].copy()
+            if self.noise:
+                out[:7] += rng.normal(0.0, self.noise, 7).astype(out.dtype)
+            state["last"] = out if state["lag_left"] else label
+            return out
+
+        return execute
 
 
 def bootstrap_ci(scores, level: float = 0.95, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
@@ -50,20 +103,27 @@ def synchronous_actor(policy, execution_horizon: int, schedule: str = "has") -> 
 
 
 def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], record: bool = False,
-                frame: Callable[[], np.ndarray] | None = None) -> dict[str, Any]:
-    """One episode; ``act(observation) -> action [8]`` is called every control period."""
+                frame: Callable[[], np.ndarray] | None = None,
+                perturbation: Perturbation | None = None) -> dict[str, Any]:
+    """One episode; ``act(observation) -> action [8]`` is called every control period.
+
+    Recorded labels are what ran, clipped to the joint limits; with a ``perturbation`` they are
+    the (clipped) actions ``act`` asked for while perturbed ones run.
+    """
     obs = env.reset(seed)
+    execute = perturbation.executor(env, seed) if perturbation is not None and perturbation.active else None
     images, states, actions, stamps, frames = [], [], [], [], []
     while not env.info.done:
         action = np.asarray(act(obs), dtype=np.float32)
         if frame is not None:
             frames.append(frame())
         executed = len(env.executed)
-        env.step(action, obs_time=obs["time"])
-        if record and len(env.executed) > executed:  # label with what ran (clipped), not what was asked
+        env.step(action if execute is None else execute(action), obs_time=obs["time"])
+        if record and len(env.executed) > executed:
             images.append(obs["images"])
             states.append(obs["state"])
-            actions.append(env.executed[-1].action)
+            label = env.executed[-1].action if execute is None else env.clip_action(action)
+            actions.append(label)
             stamps.append(obs["time"])
         obs = env.observe()
     out = {"seed": seed, "score": env.info.score, "failure": env.info.failure, "event_time": env.info.event_time,
@@ -77,21 +137,21 @@ def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], rec
 
 
 def _collect_seeds(args) -> list[tuple[int, float, Any]]:
-    task, seeds, image_size = args
+    task, seeds, image_size, perturbation = args
     env = make(task, image_size=image_size)
     out = []
     for s in seeds:
-        r = run_episode(env, s, env.expert_action, record=True)
+        r = run_episode(env, s, env.expert_action, record=True, perturbation=perturbation)
         out.append((s, r["score"], r["episode"]))
     env.close()
     return out
 
 
 def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size: int = 64, progress: bool = True,
-            min_score: float = 1.0, workers: int = 1) -> dict[str, Any]:
+            min_score: float = 1.0, workers: int = 1, perturbation: Perturbation | None = None) -> dict[str, Any]:
     """The expert's episodes on seeds seed, seed+1, ...; keeps the first ``episodes`` of them
     (in seed order) that score >= min_score. ``workers`` > 1 runs seeds in parallel processes
-    (the result is the same)."""
+    (the result is the same). ``perturbation``: DART-style noise (see :class:`Perturbation`)."""
     from tqdm import tqdm
 
     kept: list[tuple[int, Any]] = []
@@ -104,11 +164,11 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size
         if workers > 1:
             import multiprocessing as mp
 
-            chunks = [(task, batch[k::workers], image_size) for k in range(workers)]
+            chunks = [(task, batch[k::workers], image_size, perturbation) for k in range(workers)]
             with mp.get_context("spawn").Pool(workers) as pool:
                 results = sorted((r for part in pool.map(_collect_seeds, chunks) for r in part), key=lambda r: r[0])
         else:
-            results = _collect_seeds((task, batch, image_size))
+            results = _collect_seeds((task, batch, image_size, perturbation))
         for s, score, ep in results:
             scores.append(score)
             if score >= min_score and len(kept) < episodes:
@@ -116,8 +176,11 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size
                 bar.update(1)
     bar.close()
     seeds = [s for s, _ in kept]
+    p = perturbation or Perturbation()
     meta = {"task": task, "expert": "scripted", "seeds": seeds, "expert_scores_all": scores, "image_size": image_size,
-            "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"}
+            "perturbation": asdict(p),
+            "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"
+                       + (f" --noise {p.noise} --event-lag {p.event_lag}" if p.active else "")}
     write_dataset(out, [ep for _, ep in kept], fps=CONTROL_HZ, meta=meta)
     return {"out": str(out), "episodes": len(kept), "tried": len(scores), "expert_mean": float(np.mean(scores))}
 
