@@ -80,9 +80,27 @@ def test_the_event_time_is_when_the_ball_starts_to_move():
             obs = env.observe()
             event = env.info.event_time
             if event is not None and obs["time"] > event:
-                seen.append(obs["state"][18])
-        # every observation captured strictly after the event shows the ball in flight
-        assert seen and seen[0] < -0.5, (seed, env.info.event_time, seen)
+                seen.append(obs["state"][20])
+        # every observation captured strictly after the event shows the ball in flight (a crossing ahead)
+        assert seen and seen[0] > 0.3, (seed, env.info.event_time, seen)
+
+
+def test_the_state_reports_the_predicted_crossing():
+    from faster.sim.reaction import PLANE_X, predict_crossing
+
+    env = sim.make("reaction", render=False)
+    obs = env.reset(2)
+    assert np.all(obs["state"][18:21] == 0)  # waiting on the launcher: no crossing
+    target = env.info.details["target"]
+    while env.info.event_time is None:
+        env.step(env.hold_action())
+    obs = env.observe()
+    hit_y, hit_z, t_cross = obs["state"][18:21]
+    # right after the launch the ballistic prediction is where the launcher aimed
+    assert abs(hit_y - target[1]) < 1e-3 and abs(hit_z - target[2]) < 1e-3
+    assert abs(t_cross - (env.info.details["flight"] - (obs["time"] - env.info.event_time))) < 1e-3
+    assert predict_crossing([PLANE_X - 0.2, 0, 0.5], [-3.0, 0, 0]) is None  # past the plane
+    assert predict_crossing([2.0, 0, 0.5], [0.2, 0, 0]) is None  # flying away
 
 
 def test_reaction_records_the_launch_and_scores_a_miss_as_zero():

@@ -14,8 +14,9 @@ A physics instability (NaN state) ends the episode with ``failure = "unstable"``
 raising.
 
 State (``STATE_DIM = 21``): 7 joint positions, 7 joint velocities, the gripper opening, and 6
-task values (reaction: the ball's position and velocity; pick: the cube's position, sin/cos of
-4 x its yaw, and 0).
+task values (reaction: the tracked ball's position and its predicted crossing of the
+interception plane, y, z and time to go; pick: the cube's position, sin/cos of 4 x its yaw,
+and 0).
 """
 
 from __future__ import annotations

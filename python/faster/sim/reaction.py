@@ -3,8 +3,13 @@
 A ball waits on a launcher 2.4 m in front of the robot. At a random time (0.6-1.6 s after the
 episode starts) it is launched from a random height and side toward a random point of the
 interception plane x = 0.55 m, arriving after 0.6-1.0 s. The robot must bring its paddle there
-and swing through it. The ball's position and velocity are in the state vector (``state[15:21]``)
-and it is visible in the camera.
+and swing through it. The ball is visible in the camera, and the state vector carries what a
+ball tracker reports (``state[15:21]``): the ball's position and its predicted crossing of the
+interception plane, ``[x, y, z, hit_y, hit_z, t_cross]`` (:func:`predict_crossing`, ballistic
+from the tracked position and velocity; zeros while the ball waits or once it has passed).
+Giving the crossing instead of the raw velocity is what lets the default policy learn the task
+on a CPU budget: with the raw velocity it must learn the ballistic extrapolation itself and
+stays near the mean pose (0.40 after 3000 steps, where the crossing version learns like pick).
 
 Score per episode (as the paper's): 0 a miss (the paddle never touches the ball), 0.5 a weak
 return (touched, but the ball lands short of the line x = 1.0 m or goes backwards), 1 a good
@@ -22,13 +27,30 @@ import numpy as np
 
 from .arm import ArmEnv
 
-__all__ = ["ReactionEnv"]
+__all__ = ["ReactionEnv", "predict_crossing"]
 
 PLANE_X = 0.55
 LINE_X = 1.0
 GRAVITY = 9.81
 LAUNCH = {"time": (0.6, 1.6), "y": (-0.25, 0.25), "z": (0.45, 0.65), "target_y": (-0.2, 0.2),
           "target_z": (0.4, 0.65), "flight": (0.6, 1.0)}
+
+
+def predict_crossing(pos, vel) -> tuple[float, float, float] | None:
+    """Where and when a ball at ``pos`` with velocity ``vel`` crosses the plane x = PLANE_X:
+    ``(hit_y, hit_z, t_cross)``, or None unless it flies toward the robot (vx < -0.5 m/s) and
+    is not more than 5 cm past the plane (then ``t_cross`` is slightly negative)."""
+    x, y, z = (float(v) for v in pos)
+    vx, vy, vz = (float(v) for v in vel)
+    if vx > -0.5 or x < PLANE_X - 0.05:
+        return None
+    t = (PLANE_X - x) / vx
+    return y + vy * t, z + vz * t - 0.5 * GRAVITY * t ** 2, t
+
+
+def _tracked(values) -> np.ndarray:
+    """The tracker's precision: float32, as the state vector stores it."""
+    return np.asarray(values, dtype=np.float32).astype(np.float64)
 
 
 class ReactionEnv(ArmEnv):
@@ -70,9 +92,15 @@ class ReactionEnv(ArmEnv):
         d.qpos[self.ball_qpos + 3:self.ball_qpos + 7] = [1, 0, 0, 0]
         d.qvel[self.ball_dof:self.ball_dof + 6] = 0
 
-    def task_state(self) -> np.ndarray:
+    def ball(self) -> tuple[np.ndarray, np.ndarray]:
+        """The tracked ball: position and velocity at the state vector's (float32) precision."""
         d = self.data
-        return np.concatenate([d.qpos[self.ball_qpos:self.ball_qpos + 3], d.qvel[self.ball_dof:self.ball_dof + 3]])
+        return _tracked(d.qpos[self.ball_qpos:self.ball_qpos + 3]), _tracked(d.qvel[self.ball_dof:self.ball_dof + 3])
+
+    def task_state(self) -> np.ndarray:
+        pos, vel = self.ball()
+        crossing = predict_crossing(pos, vel)
+        return np.concatenate([pos, crossing if crossing is not None else (0.0, 0.0, 0.0)])
 
     def before_substep(self) -> None:
         if not self.launched:
@@ -113,17 +141,15 @@ class ReactionEnv(ArmEnv):
 
     # ------------------------------------------------------------------------------ expert
     def expert_action(self, observation: dict[str, Any]) -> np.ndarray:
-        """Scripted: hold the ready pose; once the ball flies (from the state), predict where it
-        crosses the plane, move the paddle behind that point, and swing through it just before."""
-        s = observation["state"]
-        pos, vel = s[15:18].astype(float), s[18:21].astype(float)
-        t = float(observation["time"])
+        """Scripted: hold the ready pose; once the ball flies, predict where it crosses the
+        plane, move the paddle behind that point, and swing through it just before. It reads the
+        tracked ball of the moment ``observation`` was taken (call it before stepping)."""
         hold = np.concatenate([self.ready_q, [0.0]]).astype(np.float32)
-        if vel[0] > -0.5 or pos[0] < PLANE_X - 0.05:  # not (yet) flying toward us, or past the plane
+        crossing = predict_crossing(*self.ball())
+        if crossing is None:  # not (yet) flying toward us, or past the plane
             return hold if self._plan is None else self._plan["action"]
-        t_cross = (PLANE_X - pos[0]) / vel[0]
-        hit = np.array([PLANE_X, pos[1] + vel[1] * t_cross, pos[2] + vel[2] * t_cross - 0.5 * GRAVITY * t_cross ** 2])
-        hit[2] = float(np.clip(hit[2], 0.25, 0.8))
+        hit_y, hit_z, t_cross = crossing
+        hit = np.array([PLANE_X, hit_y, float(np.clip(hit_z, 0.25, 0.8))])
         if self._plan is None or np.linalg.norm(self._plan["hit"] - hit) > 0.02:  # (re)plan
             q_pre = self.solve_ik("paddle", hit - [self.pre_dx, 0, 0], z_axis=[1, 0, 0], q_init=self.ready_q)
             tilt = float(np.clip(0.3 + 1.0 * (0.55 - hit[2]), 0.2, 0.55))  # open the face more for low balls
