@@ -108,7 +108,8 @@ def _openloop(args: argparse.Namespace) -> int:
     print(f"open-loop MAE per action index, {args.chunks} chunks of {args.data}, same noise for both schedules")
     print(format_table(result))
     if args.plot:
-        print(f"wrote {plot_errors(result, args.plot)}")
+        title = f"open-loop error, {args.chunks} chunks of {Path(args.data).name}, {Path(args.checkpoint).name}"
+        print(f"wrote {plot_errors(result, args.plot, title=title)}")
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2))
     return 0
@@ -165,7 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--execution-horizon", type=int, default=4, help="actions executed per chunk")
-    p.add_argument("--schedule", choices=["has", "constant"], default="has")
+    p.add_argument("--schedule", choices=["has", "constant"], default=None,
+                   help="default: the policy's own (HAS after mixed training, constant for p = 0)")
     p.add_argument("--json", help="write score_mean, score_ci and per-episode scores here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_rollout)

@@ -79,6 +79,9 @@ class Policy:
         train_cfg = self.meta.get("train_config") if isinstance(self.meta.get("train_config"), dict) else {}
         #: The largest prefix length d the checkpoint was trained with (None: unknown).
         self.max_trained_delay: int | None = train_cfg.get("max_delay")
+        #: The schedule it was trained to sample with: "has" after mixed training (p > 0), else
+        #: "constant" (a p = 0 policy never saw HAS timesteps); "has" when unknown.
+        self.default_schedule: str = "constant" if train_cfg.get("mix_p", 0.5) == 0 else "has"
         self._warned_delay = False
 
     @property

@@ -86,9 +86,11 @@ def bootstrap_ci(scores, level: float = 0.95, resamples: int = 2000, seed: int =
     return float(lo), float(hi)
 
 
-def synchronous_actor(policy, execution_horizon: int, schedule: str = "has") -> Callable[[dict[str, Any]], np.ndarray]:
+def synchronous_actor(policy, execution_horizon: int, schedule: str | None = None) -> Callable[[dict[str, Any]], np.ndarray]:
     """Synchronous inference with no latency: a new chunk from the current observation whenever
-    the last one's first ``execution_horizon`` actions are used up (noise seeded by the step)."""
+    the last one's first ``execution_horizon`` actions are used up (noise seeded by the step).
+    ``schedule`` None: the one the policy was trained for (``policy.default_schedule``)."""
+    schedule = schedule or policy.default_schedule
     queue: list[np.ndarray] = []
     calls = [0]
 
@@ -186,8 +188,9 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size
 
 
 def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_horizon: int = 4,
-            schedule: str = "has", progress: bool = True, image_size: int = 64) -> dict[str, Any]:
-    """Scores of the expert (policy None) or of a policy run synchronously with no latency."""
+            schedule: str | None = None, progress: bool = True, image_size: int = 64) -> dict[str, Any]:
+    """Scores of the expert (policy None) or of a policy run synchronously with no latency
+    (``schedule`` None: the policy's own, HAS for mixed-trained, constant for p = 0)."""
     from tqdm import tqdm
 
     env = make(task, image_size=image_size if policy is None else policy.config.image_size)
@@ -200,6 +203,7 @@ def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_hori
     scores = [r["score"] for r in results]
     return {"task": task, "agent": "expert" if policy is None else "policy", "episodes": episodes, "seed": seed,
             "execution_horizon": None if policy is None else execution_horizon,
+            "schedule": None if policy is None else (schedule or policy.default_schedule),
             "score_mean": float(np.mean(scores)), "score_ci": list(bootstrap_ci(scores)), "scores": scores,
             "episodes_detail": results}
 
