@@ -40,23 +40,43 @@ bench: develop
 	$(PY) benches/bench_ttfa.py
 
 # The demonstrations and the shipped policies (python/faster/checkpoints), exactly as committed.
-# About 15 minutes of collection and 6 x ~15 minutes of training on a 2-core CPU.
+# About 15 minutes of collection (2 workers) and 6 x ~22 minutes of training on a 2-core CPU
+# (`make -j2 policies` trains two at a time).
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
-TRAIN := --preset default --steps 3000 --batch-size 32 --horizon 24 --save-dtype float16 --seed 0 --no-progress
+TRAIN := --preset default --steps 6000 --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 \
+	--seed 0 --num-threads 1 --no-progress
 
-data: develop
-	$(FASTER) collect --task reaction --episodes 160 --seed 0 --out data/reaction
-	$(FASTER) collect --task pick --episodes 100 --seed 0 --out data/pick
-	$(FASTER) collect --task reaction --episodes 20 --seed 50000 --out data/reaction-heldout
-	$(FASTER) collect --task pick --episodes 20 --seed 50000 --out data/pick-heldout
+# A dataset directory is made once; delete it to collect again.
+data: data/reaction data/pick data/reaction-heldout data/pick-heldout
 
-policies: data
-	for task in reaction pick; do \
-	  $(FASTER) train --data data/$$task --out $(CKPT)/$$task/faster $(TRAIN) --mix-p 0.5 --max-delay 10; \
-	  $(FASTER) train --data data/$$task --out $(CKPT)/$$task/rtc-train $(TRAIN) --mix-p 0 --max-delay 10; \
-	  $(FASTER) train --data data/$$task --out $(CKPT)/$$task/plain $(TRAIN) --mix-p 0 --max-delay 0; \
-	done
+data/reaction data/pick: | develop
+	$(FASTER) collect --task $(notdir $@) --episodes $(EPISODES_$(notdir $@)) --seed 0 --out $@ --workers 2 \
+	  $(DART_$(notdir $@))
+
+data/%-heldout: | develop
+	$(FASTER) collect --task $* --episodes 20 --seed 50000 --out $@ --workers 2
+
+EPISODES_reaction := 600
+EPISODES_pick := 200
+# DART-style demonstrations (faster.sim.rollout.Perturbation): labels stay the expert's.
+DART_reaction := --noise 0.02 --event-lag 6
+DART_pick :=
+
+# FASTER: the mixed schedule (p = 0.5) with prefixes up to d = 10; the baselines: p = 0 with
+# prefixes (Training-time RTC) and p = 0 without (the plain policy of sync / naive async / RTC).
+POLICIES := $(foreach t,reaction pick,$(CKPT)/$(t)/faster $(CKPT)/$(t)/rtc-train $(CKPT)/$(t)/plain)
+VARIANT_faster := --mix-p 0.5 --max-delay 10
+VARIANT_rtc-train := --mix-p 0 --max-delay 10
+VARIANT_plain := --mix-p 0 --max-delay 0
+
+policies: $(POLICIES)
+
+$(CKPT)/reaction/%: | data/reaction
+	$(FASTER) train --data data/reaction --out $@ $(TRAIN) $(VARIANT_$*)
+
+$(CKPT)/pick/%: | data/pick
+	$(FASTER) train --data data/pick --out $@ $(TRAIN) $(VARIANT_$*)
 
 clean:
 	rm -rf $(VENV) target

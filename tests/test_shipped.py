@@ -1,0 +1,55 @@
+"""The checkpoints that ship in python/faster/checkpoints load and act with the right shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import faster.sim as sim  # noqa: E402
+from faster.policy import load_policy, shipped_checkpoints  # noqa: E402
+
+EXPECTED = {f"{task}/{variant}" for task in ("reaction", "pick") for variant in ("faster", "rtc-train", "plain")}
+
+
+def test_the_expected_checkpoints_ship():
+    assert EXPECTED <= set(shipped_checkpoints())
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_shipped_checkpoint_acts_on_a_simulator_observation(name):
+    task = name.split("/")[0]
+    policy = load_policy(name)
+    cfg = policy.config
+    assert (cfg.state_dim, cfg.action_dim, cfg.image_size) == (sim.STATE_DIM, sim.ACTION_DIM, 64)
+    train_config = policy.meta["train_config"]
+    assert train_config["mix_p"] == (0.5 if name.endswith("faster") else 0.0)
+    assert train_config["max_delay"] == (0 if name.endswith("plain") else 10)
+    # sampled as trained: HAS after mixed training, the constant schedule for the p = 0 baselines
+    assert policy.default_schedule == ("has" if name.endswith("faster") else "constant")
+    env = sim.make(task)
+    obs = env.reset(0)
+    obs = {k: obs[k] for k in ("images", "state", "prompt")}
+    chunk = policy.infer(obs, seed=0)
+    assert chunk.shape == (cfg.horizon, sim.ACTION_DIM) and np.isfinite(chunk).all()
+    d = 3
+    events = list(policy.stream(obs, delay=d, prefix=chunk[:d], horizon=4))
+    assert [e.index for e in events][:4] == [3, 4, 5, 6] and events[0].step == 1
+    info = env.step(chunk[0])
+    assert not info.done
+    env.close()
+
+
+def test_rollout_command_runs_the_shipped_policy_and_writes_json(tmp_path):
+    import json
+
+    from faster.cli import main
+
+    out = tmp_path / "r.json"
+    assert main(["rollout", "--task", "reaction", "--episodes", "2", "--seed", "7", "--json", str(out), "--no-progress"]) == 0
+    result = json.loads(out.read_text())
+    assert result["agent"] == "policy" and len(result["scores"]) == 2
+    assert set(result["scores"]) <= {0.0, 0.5, 1.0}
+    lo, hi = result["score_ci"]
+    assert lo <= result["score_mean"] <= hi
