@@ -71,6 +71,21 @@ def test_training_draws_follow_the_config():
         TrainConfig(data="s", out="x", mix_p=1.5)
 
 
+def test_exp_delays_favour_small_d_so_the_first_indices_train():
+    rng = np.random.default_rng(0)
+    cfg = TrainConfig(data="s", out="x", max_delay=10, delay_dist="exp")
+    d = draw_training_times(rng, 40000, cfg, horizon=24)["delay"]
+    freq = np.bincount(d, minlength=11) / d.size
+    assert d.min() == 0 and d.max() == 10
+    assert np.all(np.diff(freq) < 0)  # strictly decreasing weights
+    w = np.exp(-0.4 * np.arange(11))
+    np.testing.assert_allclose(freq, w / w.sum(), atol=0.01)
+    # chunk index 0 gets a loss in about a third of the samples, not one in eleven
+    assert 0.3 < (d == 0).mean() < 0.37
+    with pytest.raises(InvalidArgumentError, match="delay_dist"):
+        TrainConfig(data="s", out="x", delay_dist="poisson")
+
+
 def test_dataset_round_trip_and_chunks(tmp_path):
     eps = synthetic_episodes(3, state_dim=6, action_dim=4, image_size=32, length=10, seed=1)
     write_dataset(tmp_path / "ds", eps, meta={"task": "toy"})

@@ -202,7 +202,8 @@ class TrainConfig:
     grad_clip: float = 1.0
     ema_decay: float = 0.999  # 0 disables the EMA
     mix_p: float = 0.5  # probability of HAS per sample (0 = Training-time RTC)
-    max_delay: int = 6  # d_max; d ~ U{0..max_delay}
+    max_delay: int = 6  # d_max; d in {0..max_delay}
+    delay_dist: str = "uniform"  # "uniform", or "exp": P(d) ~ exp(-4 d / d_max), small delays most often
     alpha: float = 0.6
     u0: float | None = None
     num_steps: int = 10  # N, fixes the default u0 = (N - 1)/N
@@ -227,6 +228,7 @@ class TrainConfig:
         need(0.0 <= self.mix_p <= 1.0, f"mix_p must be in [0, 1], got {self.mix_p}")
         need(self.max_delay >= 0, f"max_delay must be >= 0, got {self.max_delay}")
         need(self.rho_dist in ("beta", "uniform"), f"rho_dist must be 'beta' or 'uniform', got {self.rho_dist!r}")
+        need(self.delay_dist in ("uniform", "exp"), f"delay_dist must be 'uniform' or 'exp', got {self.delay_dist!r}")
         need(self.lr_schedule in ("cosine", "constant"), f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         need(0.0 <= self.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {self.ema_decay}")
         need(self.lr > 0 and self.grad_clip > 0, "lr and grad_clip must be > 0")

@@ -49,6 +49,9 @@ STATE_FILE = "train_state.safetensors"
 STATE_JSON = "train_state.json"
 
 
+_DEFAULTS = TrainConfig(data="", out="")
+
+
 # ------------------------------------------------------------------------------------ the loss
 def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, horizon: int) -> dict[str, np.ndarray]:
     """Alg. 1's per-sample draws: rho [B], delay d [B], use_has [B]."""
@@ -56,7 +59,15 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
         rho = rng.beta(1.5, 1.0, size=batch) * 0.999 + 0.001
     else:
         rho = rng.uniform(0.0, 1.0, size=batch)
-    d = rng.integers(0, min(cfg.max_delay, horizon - 1) + 1, size=batch)
+    d_max = min(cfg.max_delay, horizon - 1)
+    if cfg.delay_dist == "exp" and d_max > 0:
+        # The loss mask i >= d trains chunk index i only when d <= i: under U{0..d_max} index 0
+        # learns from 1 sample in d_max + 1. Decreasing weights keep the first indices (what a
+        # synchronous or low-latency client executes) well trained.
+        w = np.exp(-4.0 * np.arange(d_max + 1) / d_max)
+        d = rng.choice(d_max + 1, size=batch, p=w / w.sum())
+    else:
+        d = rng.integers(0, d_max + 1, size=batch)
     use_has = rng.random(batch) < cfg.mix_p
     return {"rho": rho, "delay": d, "use_has": use_has}
 
@@ -288,7 +299,8 @@ class _Trainer:
         (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
 
     # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
-    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "max_delay", "alpha", "u0", "num_steps",
+    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "max_delay", "delay_dist", "alpha", "u0",
+                    "num_steps",
                     "rho_dist", "seed", "lr", "min_lr_ratio", "lr_schedule", "warmup_steps", "weight_decay",
                     "grad_clip", "ema_decay", "synthetic_episodes", "val_fraction")
 
@@ -299,7 +311,7 @@ class _Trainer:
         doc = json.loads((out / STATE_JSON).read_text())
         saved = doc.get("train_config", {})
         for key in self.RESUME_FIXED:
-            if saved.get(key) != getattr(self.cfg, key):
+            if saved.get(key, getattr(_DEFAULTS, key)) != getattr(self.cfg, key):  # (older runs: the default)
                 raise CheckpointError(f"cannot resume {out}: {key} was {saved.get(key)!r}, now {getattr(self.cfg, key)!r}")
         if doc.get("world_size") != self.dd.world:
             raise CheckpointError(f"cannot resume {out}: it ran on {doc.get('world_size')} process(es), now {self.dd.world}")
