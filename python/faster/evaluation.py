@@ -37,15 +37,23 @@ POLICY_FOR_MODE = {"sync": "plain", "async": "plain", "rtc": "plain", "ttrtc": "
 class ModePlan:
     """What a mode runs with: ``ttfa`` (s), the client's ``delay`` (leading actions that cannot
     arrive in time, ``ceil(ttfa / dt)``), ``delay_paper`` (``floor(ttfa / dt)``, the paper's
-    count from the next tick), ``execution_horizon`` s, and the analytic ``t_infer``/``t_exec``."""
+    count from the next tick), ``execution_horizon`` s; the analytic model's ``t_infer`` is
+    the TTFA and ``t_exec = s * dt_ctrl``."""
 
     mode: str
     ttfa: float
     delay: int
     delay_paper: int
     execution_horizon: int
-    t_infer: float
-    t_exec: float
+    dt_ctrl: float
+
+    @property
+    def t_infer(self) -> float:
+        return self.ttfa
+
+    @property
+    def t_exec(self) -> float:
+        return self.execution_horizon * self.dt_ctrl
 
     @property
     def reaction_bounds(self) -> tuple[float, float]:
@@ -76,7 +84,7 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
                                       dt_ctrl=dt_ctrl, s_max=max(1, h - d))
     else:
         s = analysis.s_min(ttfa, dt_ctrl)
-    return ModePlan(mode, ttfa, d, analysis.delay(ttfa, dt_ctrl) if mode != "sync" else 0, s, ttfa, s * dt_ctrl)
+    return ModePlan(mode, ttfa, d, analysis.delay(ttfa, dt_ctrl) if mode != "sync" else 0, s, dt_ctrl)
 
 
 def _smoothness(actions: np.ndarray, switches: list[int], dt: float) -> dict[str, float]:

@@ -101,5 +101,5 @@ def measured_profile(policy, repeats: int = 30) -> LatencyProfile:
     from .timing import measure_model_timing
 
     timing = measure_model_timing(policy, repeats=repeats)
-    steps = policy.config.num_steps if hasattr(policy.config, "num_steps") else 10
+    steps = policy.config.num_steps
     return LatencyProfile("measured", t_vlm=timing.t_vlm, t_ae=timing.t_ae, t_full=timing.t_vlm + steps * timing.t_ae)
