@@ -60,7 +60,8 @@ def test_async_switches_to_the_new_chunk_at_index_d():
     assert got[:3] == [None, None, None]
     assert got[3:] == [3, 4, 5, 303, 304, 305, 603, 604, 605]
     assert [r.step for r in client.backend.requests] == [0, 3, 6, 9]
-    assert client.stats.stalls == 3 and client.stall_fraction == pytest.approx(3 / 12)
+    # the 3 start-up ticks stall in every mode; after them async never stalls
+    assert client.stats.stalls == 3 and client.stats.startup_stalls == 3 and client.stall_fraction == 0.0
     assert client.stats.chunk_switches == [3, 6, 9]
 
 
@@ -70,6 +71,8 @@ def test_sync_waits_for_its_chunk_then_runs_s_actions_from_index_0():
     # tick 0 asks, the chunk lands at t = 2.5 periods, runs at ticks 3, 4, 5; tick 6 asks again ...
     assert got == [None, None, None, 0, 1, 2, None, None, None, 600, 601, 602, None, None]
     assert [r.step for r in client.backend.requests] == [0, 6, 12]
+    # after the 3 start-up ticks, sync stalls 5 of 11: its waits are the price of sync
+    assert client.stats.startup_stalls == 3 and client.stall_fraction == pytest.approx(5 / 11)
 
 
 def test_zero_latency_sync_acts_on_the_same_tick():

@@ -1,5 +1,5 @@
 """The `faster` command. Subcommands: ``demo``, ``schedule``, ``train``, ``presets``, ``collect``,
-``rollout``, ``sim view`` (later issues add eval, serve and study)."""
+``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
 
 from __future__ import annotations
 
@@ -80,6 +80,35 @@ def _rollout(args: argparse.Namespace) -> int:
           f"over {args.episodes} episodes from seed {args.seed}")
     if args.json:
         write_json(result, args.json)
+    return 0
+
+
+def _eval(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from .evaluation import EvalConfig, evaluate, format_table, plot
+
+    torch.set_num_threads(1)  # latency: one thread (the wall clock measures this machine)
+    policies = {}
+    for item in args.policy:
+        mode, sep, ckpt = item.partition("=")
+        if not sep:
+            raise SystemExit(f"faster eval: --policy takes MODE=CHECKPOINT, got {item!r}")
+        policies[mode] = ckpt
+    cfg = EvalConfig(task=args.task, modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+                     profile=args.profile, episodes=args.episodes, seed=args.seed, delay=args.delay,
+                     execution_horizon=args.execution_horizon, network_ms=args.network_ms, clock=args.clock,
+                     policies=policies, jobs=args.jobs, progress=not args.no_progress)
+    result = evaluate(cfg)
+    print(format_table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1))
+        print(f"wrote {args.json}")
+    if args.plot:
+        print(f"wrote {plot(result, args.plot)}")
     return 0
 
 
@@ -171,6 +200,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write score_mean, score_ci and per-episode scores here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_rollout)
+
+    p = sub.add_parser("eval", help="closed loop under latency: sync, async, rtc, ttrtc, faster side by side")
+    from .client import MODES
+    from .latency import PROFILES
+
+    p.add_argument("--task", choices=["reaction", "pick"], required=True)
+    p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated, of {','.join(MODES)}")
+    p.add_argument("--profile", default="xvla-4060", choices=[*PROFILES, "measured"],
+                   help="latency on the virtual clock (measured: this machine's cost of the model)")
+    p.add_argument("--clock", choices=["virtual", "wall"], default="virtual",
+                   help="wall: the real model in real time (plans d and s from the measured cost)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--delay", type=int, default=None, help="override d (default: the paper's rule per mode)")
+    p.add_argument("--execution-horizon", type=int, default=None, help="override s (default: s_min per mode)")
+    p.add_argument("--network-ms", type=float, default=0.0, help="one-way network delay added to every reply")
+    p.add_argument("--policy", action="append", default=[], metavar="MODE=CHECKPOINT",
+                   help="another checkpoint for a mode (default: TASK/plain, TASK/rtc-train, TASK/faster)")
+    p.add_argument("--jobs", type=int, default=1, help="parallel processes (virtual clock only)")
+    p.add_argument("--json", help="write the results here (per mode under modes.<mode>)")
+    p.add_argument("--plot", help="write a PNG of reaction times and scores here")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_eval)
 
     p = sub.add_parser("sim", help="the simulator: `faster sim view` writes a GIF of an episode")
     simsub = p.add_subparsers(dest="sim_command", required=True)

@@ -125,6 +125,7 @@ class TickResult:
 class _Stats:
     ticks: int = 0
     stalls: int = 0
+    startup_stalls: int = 0  # stalls before the first action ever ran (the first inference)
     requests: int = 0
     dropped_late: int = 0  # delivered actions whose step had already passed
     chunk_switches: list[int] = field(default_factory=list)  # ticks at which a new request's first action ran
@@ -167,6 +168,8 @@ class RobotClient:
             del self._source[old]
         if action is None:
             self.stats.stalls += 1
+            if self.stats.stalls == self.stats.ticks:
+                self.stats.startup_stalls += 1
             return TickResult(None, None, triggered)
         if source is not None and source[1] != self._last_request_run:
             self._last_request_run = source[1]
@@ -232,4 +235,7 @@ class RobotClient:
     # ------------------------------------------------------------------------------ report
     @property
     def stall_fraction(self) -> float:
-        return self.stats.stalls / max(1, self.stats.ticks)
+        """Stalled ticks over all ticks, after the start-up (the ticks before the first
+        inference delivered anything, which every mode spends waiting)."""
+        s = self.stats
+        return (s.stalls - s.startup_stalls) / max(1, s.ticks - s.startup_stalls)

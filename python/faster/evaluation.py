@@ -13,22 +13,38 @@ switches) and the score with a bootstrap CI.
 Policies per mode: ``sync``, ``async`` and ``rtc`` run the plain policy (``TASK/plain``: p = 0,
 no prefix training), ``ttrtc`` the prefix-conditioned p = 0 policy (``TASK/rtc-train``),
 ``faster`` the mixed-schedule policy (``TASK/faster``).
+
+Python API::
+
+    from faster.evaluation import EvalConfig, evaluate, format_table, plot
+    result = evaluate(EvalConfig(task="reaction", profile="xvla-4060", episodes=50, jobs=2))
+    print(format_table(result)); plot(result, "eval.png")
+
+``clock="wall"`` runs the real model in real time instead (:mod:`faster.wall_clock`): d and s
+are planned from the model's cost measured on this machine, and the TTFA each request really
+took is reported next to the plan's.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from . import analysis
 from .client import MODES, ClientConfig, RobotClient
+from .errors import InvalidArgumentError
 from .latency import LatencyProfile
 from .virtual_clock import VirtualClockBackend
 
-__all__ = ["ModePlan", "plan_mode", "evaluate_mode", "POLICY_FOR_MODE"]
+__all__ = ["ModePlan", "plan_mode", "evaluate_mode", "POLICY_FOR_MODE", "EvalConfig", "evaluate", "format_table",
+           "plot", "CLOCKS", "streamed_on_time"]
+
+CLOCKS = ("virtual", "wall")
+MAX_REACTION_S = 3.0  # how long the loop runs on after the episode, to time a late reaction
 
 POLICY_FOR_MODE = {"sync": "plain", "async": "plain", "rtc": "plain", "ttrtc": "rtc-train", "faster": "faster"}
 
@@ -70,21 +86,50 @@ def _ceil(x: float) -> int:
 
 def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 / 30, delay: int | None = None,
               execution_horizon: int | None = None) -> ModePlan:
-    """d and s by the paper's rules: s = s_min(t_infer); for FASTER the smallest s whose
-    early-stopped inference (``[d, d + s)`` final) fits in s control periods."""
+    """d and s by the paper's rules: d = the first index that can arrive in time
+    (``ceil(TTFA / dt)``), s = s_min(t_infer).
+
+    For FASTER, s is the smallest whose early-stopped inference (``[d, d + s)`` final) fits in
+    s control periods (Section 3.4), and d also has to let every streamed action of
+    ``[d, d + s)`` reach the robot by its own tick: index i is final after its Euler step
+    j(i) and arrives at ``t_vlm + j(i) t_ae + network``, which must be at most ``i * dt``.
+    HAS finalizes the indices after the prefix one or two per step; when t_ae is close to dt
+    (X-VLA on a 4060) one of them can come a tick late, which with the paper's d would stall
+    the robot every chunk. So d grows from ``ceil(TTFA / dt)`` until none is late.
+    """
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
     ttfa = profile.ttfa_streaming if mode == "faster" else profile.chunk_latency(mode)
     d = 0 if mode == "sync" else (_ceil(ttfa / dt_ctrl) if delay is None else delay)
-    if execution_horizon is not None:
-        s = execution_horizon
-    elif mode == "faster":
-        h = schedule.horizon
-        s = analysis.early_stop_s_min(lambda s: profile.t_vlm + schedule.steps_to_finalize(d, s) * profile.t_ae,
-                                      dt_ctrl=dt_ctrl, s_max=max(1, h - d))
-    else:
-        s = analysis.s_min(ttfa, dt_ctrl)
+    h = schedule.horizon
+
+    def horizon_for(d: int) -> int:
+        if execution_horizon is not None:
+            return execution_horizon
+        if mode != "faster":
+            return analysis.s_min(ttfa, dt_ctrl)
+        return analysis.early_stop_s_min(lambda s: profile.t_vlm + schedule.steps_to_finalize(d, s) * profile.t_ae,
+                                         dt_ctrl=dt_ctrl, s_max=max(1, h - d))
+
+    s = horizon_for(d)
+    if mode == "faster" and delay is None:
+        for cand in range(d, h):
+            try:
+                s_c = horizon_for(cand)
+            except ValueError:
+                break
+            if all(streamed_on_time(profile, schedule, cand, s_c, dt_ctrl)):
+                d, s = cand, s_c
+                break
     return ModePlan(mode, ttfa, d, analysis.delay(ttfa, dt_ctrl) if mode != "sync" else 0, s, dt_ctrl)
+
+
+def streamed_on_time(profile: LatencyProfile, schedule, delay: int, execution_horizon: int,
+                     dt_ctrl: float = 1 / 30) -> list[bool]:
+    """For each index i of ``[d, d + s)`` of a streamed chunk: whether it arrives by tick i."""
+    steps = schedule.finalize_steps(delay)
+    arrive = profile.stream_times(steps)
+    return [bool(arrive[i] <= i * dt_ctrl + 1e-9) for i in range(delay, min(delay + execution_horizon, len(steps)))]
 
 
 def _smoothness(actions: np.ndarray, switches: list[int], dt: float) -> dict[str, float]:
@@ -98,58 +143,277 @@ def _smoothness(actions: np.ndarray, switches: list[int], dt: float) -> dict[str
 
 
 def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: LatencyProfile,
-                            dt_ctrl: float = 1 / 30) -> dict[str, Any]:
-    """One episode of ``plan.mode`` on the virtual clock; returns score, reaction time, stalls."""
+                            dt_ctrl: float = 1 / 30, clock: str = "virtual") -> dict[str, Any]:
+    """One episode of ``plan.mode``, on the virtual clock (inference takes what ``profile``
+    says) or the wall clock (the real model, in real time); returns score, reaction time,
+    stalls, smoothness and what each request cost."""
+    from .wall_clock import WallClockBackend, pace
+
     cfg = ClientConfig(plan.mode, plan.delay, plan.execution_horizon, action_dim=policy.config.action_dim,
                        dt_ctrl=dt_ctrl,
                        prefix_length=policy.config.horizon - plan.execution_horizon if plan.mode == "rtc" else None)
-    client = RobotClient(cfg, VirtualClockBackend(policy, profile, plan.mode, seed=seed))
-    obs = env.reset(seed)
-    k = 0
-    while not env.info.done:
-        hold = env.hold_action()
-        r = client.tick(k, obs, hold=hold)
-        env.step(hold if r.action is None else r.action, obs_time=r.obs_time)
-        obs = env.observe()
-        k += 1
-    event = env.info.event_time
+    if clock == "virtual":
+        backend = VirtualClockBackend(policy, profile, plan.mode, seed=seed)
+    elif clock == "wall":
+        backend = WallClockBackend(policy, plan.mode, seed=seed)
+    else:
+        raise InvalidArgumentError(f"clock must be one of {list(CLOCKS)}, got {clock!r}")
+    client = RobotClient(cfg, backend)
+    overruns = 0
     reaction = None
-    if event is not None:
-        for e in env.executed:
-            if e.obs_time is not None and e.obs_time > event:
-                reaction = e.time - event
-                break
+    reaction_after_end = False
+    try:
+        obs = env.reset(seed)
+        if clock == "wall":
+            backend.start()
+        k = 0
+        while not env.info.done:
+            if clock == "wall":
+                overruns += pace(backend, k, dt_ctrl)
+            hold = env.hold_action()
+            r = client.tick(k, obs, hold=hold)
+            env.step(hold if r.action is None else r.action, obs_time=r.obs_time)
+            obs = env.observe()
+            k += 1
+        st = client.stats
+        episode_stats = {"stall_fraction": client.stall_fraction, "ticks": st.ticks, "requests": st.requests,
+                         "dropped_late": st.dropped_late, "switches": list(st.chunk_switches)}
+        event = env.info.event_time
+        if event is not None:
+            reaction = next((e.time - event for e in env.executed if e.obs_time is not None and e.obs_time > event),
+                            None)
+        # The episode can end (the ball has passed) before a slow mode reacts. The reaction time
+        # depends only on the timing, so the loop runs on, with the last images and state, until
+        # the first action computed from an observation after the event would have run.
+        hold = env.hold_action()
+        end = k + int(round(MAX_REACTION_S / dt_ctrl))
+        while event is not None and reaction is None and k < end:
+            if clock == "wall":
+                overruns += pace(backend, k, dt_ctrl)
+            r = client.tick(k, {**obs, "time": k * dt_ctrl}, hold=hold)
+            if r.action is not None and r.obs_time is not None and r.obs_time > event:
+                reaction, reaction_after_end = k * dt_ctrl - event, True
+            k += 1
+    finally:
+        if clock == "wall":
+            backend.close()
     actions = np.stack([e.action for e in env.executed]) if env.executed else np.zeros((0, 8))
+    ttfas = [r["ttfa"] for r in backend.reports if r["ttfa"] is not None]
     return {"seed": seed, "score": env.info.score, "failure": env.info.failure, "reaction": reaction,
-            "stall_fraction": client.stall_fraction, "ticks": client.stats.ticks,
-            "requests": client.stats.requests, "dropped_late": client.stats.dropped_late,
-            **_smoothness(actions, client.stats.chunk_switches, dt_ctrl)}
+            "reaction_after_end": reaction_after_end,
+            **{k: v for k, v in episode_stats.items() if k != "switches"}, "overruns": overruns,
+            "ttfa_median": float(np.median(ttfas)) if ttfas else None,
+            **_smoothness(actions, episode_stats["switches"], dt_ctrl)}
 
 
-def evaluate_mode(task: str, plan: ModePlan, policy, profile: LatencyProfile, episodes: int, seed: int = 1000,
-                  progress: bool = True) -> dict[str, Any]:
-    """``episodes`` seeded episodes of one mode; the JSON-ready summary of Section 4.1."""
+def _episodes(task: str, plan: ModePlan, policy, profile: LatencyProfile, seeds, clock: str = "virtual",
+              progress: bool = False) -> list[dict[str, Any]]:
     from tqdm import tqdm
 
     from .sim import make
-    from .sim.rollout import bootstrap_ci
 
     env = make(task, image_size=policy.config.image_size)
-    rows = [run_closed_loop_episode(env, seed + k, plan, policy, profile)
-            for k in tqdm(range(episodes), desc=f"{task} {plan.mode}", disable=not progress)]
-    env.close()
+    try:
+        return [run_closed_loop_episode(env, seed, plan, policy, profile, clock=clock)
+                for seed in tqdm(list(seeds), desc=f"{task} {plan.mode}", disable=not progress)]
+    finally:
+        env.close()
+
+
+def summarize(plan: ModePlan, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The JSON-ready summary of one mode's episodes (Section 4.1), with the analytic model's
+    check: measured mean within 10% of E[t_react], samples inside its bounds plus one period."""
+    from .sim.rollout import bootstrap_ci
+
     scores = [r["score"] for r in rows]
     reactions = [r["reaction"] * 1e3 for r in rows if r["reaction"] is not None]
     lo, hi = plan.reaction_bounds
+    expected = plan.expected_reaction * 1e3
+    mean = float(np.mean(reactions)) if reactions else None
+    period = plan.dt_ctrl * 1e3
+    ttfas = [r["ttfa_median"] * 1e3 for r in rows if r.get("ttfa_median") is not None]
     return {
-        "ttfa_ms": plan.ttfa * 1e3, "d": plan.delay, "d_paper": plan.delay_paper, "s": plan.execution_horizon,
-        "reaction_ms": reactions,
-        "reaction_mean_ms": float(np.mean(reactions)) if reactions else None,
+        "ttfa_ms": plan.ttfa * 1e3, "ttfa_measured_ms": float(np.median(ttfas)) if ttfas else None,
+        "d": plan.delay, "d_paper": plan.delay_paper, "s": plan.execution_horizon,
+        "reaction_ms": reactions, "reaction_mean_ms": mean,
         "reaction_range_ms": [float(np.min(reactions)), float(np.max(reactions))] if reactions else None,
-        "expected_reaction_ms": plan.expected_reaction * 1e3, "reaction_bounds_ms": [lo * 1e3, hi * 1e3],
+        "expected_reaction_ms": expected, "reaction_bounds_ms": [lo * 1e3, hi * 1e3],
+        "model_check": None if mean is None else {
+            "mean_rel_err": (mean - expected) / expected if expected > 0 else None,
+            "mean_within_10pct": bool(abs(mean - expected) <= 0.1 * expected) if expected > 0 else None,
+            "range_within_bounds": bool(min(reactions) >= lo * 1e3 - 1e-6 and max(reactions) <= hi * 1e3 + period + 1e-6),
+        },
         "stall_fraction": float(np.mean([r["stall_fraction"] for r in rows])),
         "jerk_rms": float(np.mean([r["jerk_rms"] for r in rows])),
         "switch_jump": float(np.mean([r["switch_jump"] for r in rows])),
+        "overruns": int(sum(r.get("overruns", 0) for r in rows)),
         "score_mean": float(np.mean(scores)), "score_ci": list(bootstrap_ci(scores)), "scores": scores,
         "episodes": rows,
     }
+
+
+def evaluate_mode(task: str, plan: ModePlan, policy, profile: LatencyProfile, episodes: int, seed: int = 1000,
+                  progress: bool = True, clock: str = "virtual") -> dict[str, Any]:
+    """``episodes`` seeded episodes of one mode (seeds ``seed .. seed + episodes - 1``)."""
+    return summarize(plan, _episodes(task, plan, policy, profile, range(seed, seed + episodes), clock, progress))
+
+
+# ------------------------------------------------------------------------------- the study
+@dataclass(frozen=True)
+class EvalConfig:
+    """One closed-loop comparison: ``modes`` on ``task`` under latency ``profile`` (a name of
+    :data:`faster.latency.PROFILES` or ``measured``), the same ``episodes`` seeds from ``seed``
+    for every mode. ``delay`` / ``execution_horizon`` override the paper's rules for every mode;
+    ``network_ms`` adds a one-way delay to each reply; ``policies`` overrides the checkpoint
+    per mode (``{"faster": "path/to/ckpt"}``); ``jobs`` processes share the episodes (virtual
+    clock only: the wall clock needs the machine to itself)."""
+
+    task: str = "reaction"
+    modes: tuple[str, ...] = MODES
+    profile: str = "xvla-4060"
+    episodes: int = 50
+    seed: int = 1000
+    delay: int | None = None
+    execution_horizon: int | None = None
+    network_ms: float = 0.0
+    clock: str = "virtual"
+    policies: dict[str, str] = field(default_factory=dict)
+    jobs: int = 1
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        bad = [m for m in self.modes if m not in MODES]
+        if bad or not self.modes:
+            raise InvalidArgumentError(f"modes must be a non-empty subset of {list(MODES)}, got {list(self.modes)}")
+        if self.clock not in CLOCKS:
+            raise InvalidArgumentError(f"clock must be one of {list(CLOCKS)}, got {self.clock!r}")
+        if self.clock == "wall" and self.jobs != 1:
+            raise InvalidArgumentError("the wall clock runs one episode at a time (jobs=1): parallel jobs would "
+                                       "slow each other's inference")
+        if self.episodes < 1 or self.jobs < 1:
+            raise InvalidArgumentError(f"episodes and jobs must be >= 1, got {self.episodes}, {self.jobs}")
+        if not (math.isfinite(self.network_ms) and self.network_ms >= 0):
+            raise InvalidArgumentError(f"network_ms must be finite and >= 0, got {self.network_ms}")
+        unknown = set(self.policies) - set(MODES)
+        if unknown:
+            raise InvalidArgumentError(f"policies: unknown modes {sorted(unknown)}")
+
+    def checkpoint(self, mode: str) -> str:
+        return self.policies.get(mode, f"{self.task}/{POLICY_FOR_MODE[mode]}")
+
+
+_LOADED: dict[str, Any] = {}
+
+
+def _policy(name: str):
+    from .policy import load_policy
+
+    if name not in _LOADED:
+        _LOADED[name] = load_policy(name)
+    return _LOADED[name]
+
+
+def _job(args) -> tuple[str, list[dict[str, Any]]]:
+    """A slice of one mode's seeds, in a worker process with one torch thread."""
+    import torch
+
+    torch.set_num_threads(1)
+    task, mode, name, plan, profile, seeds = args
+    return mode, _episodes(task, plan, _policy(name), profile, seeds)
+
+
+def resolve_profile(cfg: EvalConfig) -> LatencyProfile:
+    """The latency profile the study runs under (``measured`` and the wall clock: this
+    machine's cost of the FASTER policy, one torch thread)."""
+    from .latency import profile as named
+
+    name = "measured" if cfg.clock == "wall" else cfg.profile
+    prof = named(name, _policy(cfg.checkpoint("faster")) if name == "measured" else None)
+    return prof.with_network(prof.network + cfg.network_ms / 1e3) if cfg.network_ms else prof
+
+
+def evaluate(cfg: EvalConfig) -> dict[str, Any]:
+    """Runs every mode of ``cfg``; returns ``{"config", "profile", "modes": {mode: summary}}``
+    (the summary of :func:`summarize`)."""
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    prof = resolve_profile(cfg)
+    plans = {m: plan_mode(m, prof, _policy(cfg.checkpoint(m)).schedule("has"), delay=None if m == "sync" else cfg.delay,
+                          execution_horizon=cfg.execution_horizon) for m in cfg.modes}
+    seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
+    rows: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.modes}
+    if cfg.jobs == 1:
+        for m in cfg.modes:
+            rows[m] = _episodes(cfg.task, plans[m], _policy(cfg.checkpoint(m)), prof, seeds, cfg.clock, cfg.progress)
+    else:
+        per = max(1, math.ceil(cfg.episodes / (2 * cfg.jobs)))  # a few slices per worker keeps them all busy
+        jobs = [(cfg.task, m, cfg.checkpoint(m), plans[m], prof, seeds[i:i + per])
+                for m in cfg.modes for i in range(0, len(seeds), per)]
+        with multiprocessing.get_context("spawn").Pool(cfg.jobs) as pool, \
+                tqdm(total=len(seeds) * len(cfg.modes), desc=f"{cfg.task} {prof.name}", disable=not cfg.progress) as bar:
+            for m, part in pool.imap(_job, jobs):  # in job order: each mode's seeds stay sorted
+                rows[m] += part
+                bar.update(len(part))
+    config = {**asdict(cfg), "modes": list(cfg.modes)}
+    return {"config": config, "profile": asdict(prof), "dt_ctrl": 1 / 30,
+            "modes": {m: {"checkpoint": cfg.checkpoint(m), **summarize(plans[m], rows[m])} for m in cfg.modes}}
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """The printed table: per mode d, s, TTFA, reaction time (measured mean and range, model
+    expectation), stalls, smoothness and the score with its CI."""
+    cfg = result["config"]
+    lines = [f"{cfg['task']}, profile {result['profile']['name']}, {cfg['clock']} clock, {cfg['episodes']} episodes "
+             f"from seed {cfg['seed']}",
+             f"{'mode':<7} {'d':>3} {'s':>3} {'TTFA ms':>8} {'react ms':>9} {'E[react]':>9} {'err':>6} "
+             f"{'range ms':>13} {'stall':>6} {'jerk':>7} {'jump':>6} {'score':>6} {'95% CI':>13}"]
+    for mode, r in result["modes"].items():
+        ttfa = r["ttfa_measured_ms"] if cfg["clock"] == "wall" and r["ttfa_measured_ms"] is not None else r["ttfa_ms"]
+        react = "-" if r["reaction_mean_ms"] is None else f"{r['reaction_mean_ms']:.1f}"
+        err = "-" if not r["model_check"] or r["model_check"]["mean_rel_err"] is None \
+            else f"{100 * r['model_check']['mean_rel_err']:+.0f}%"
+        rng = "-" if r["reaction_range_ms"] is None else f"{r['reaction_range_ms'][0]:.0f}-{r['reaction_range_ms'][1]:.0f}"
+        lo, hi = r["score_ci"]
+        lines.append(f"{mode:<7} {r['d']:>3} {r['s']:>3} {ttfa:>8.1f} {react:>9} {r['expected_reaction_ms']:>9.1f} "
+                     f"{err:>6} {rng:>13} {r['stall_fraction']:>6.3f} {r['jerk_rms']:>7.0f} {r['switch_jump']:>6.3f} "
+                     f"{r['score_mean']:>6.3f} {f'[{lo:.2f}, {hi:.2f}]':>13}")
+    return "\n".join(lines)
+
+
+def plot(result: dict[str, Any], path: str | Path) -> Path:
+    """A PNG: the reaction-time samples per mode against the model's uniform bounds and
+    expectation, and the scores with their CIs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    modes = list(result["modes"])
+    fig, (ax_r, ax_s) = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [3, 2]})
+    rng = np.random.default_rng(0)
+    for y, mode in enumerate(modes):
+        r = result["modes"][mode]
+        lo, hi = r["reaction_bounds_ms"]
+        ax_r.add_patch(plt.Rectangle((lo, y - 0.3), hi - lo, 0.6, color="#c7d7ee", zorder=0))
+        ax_r.plot([r["expected_reaction_ms"]] * 2, [y - 0.3, y + 0.3], color="#1f4e9c", lw=2, zorder=1)
+        samples = np.asarray(r["reaction_ms"])
+        ax_r.scatter(samples, y + rng.uniform(-0.2, 0.2, len(samples)), s=9, color="#d1495b", zorder=2)
+    ax_r.set_yticks(range(len(modes)), modes)
+    ax_r.set_xlabel("reaction time (ms): samples; model bounds (band) and E[t_react] (bar)")
+    ax_r.invert_yaxis()
+    means = [result["modes"][m]["score_mean"] for m in modes]
+    err = [[mu - result["modes"][m]["score_ci"][0] for mu, m in zip(means, modes)],
+           [result["modes"][m]["score_ci"][1] - mu for mu, m in zip(means, modes)]]
+    ax_s.bar(modes, means, yerr=err, capsize=4, color="#4c72b0")
+    ax_s.set_ylim(0, 1.05)
+    ax_s.set_ylabel("score (95% bootstrap CI)")
+    cfg = result["config"]
+    fig.suptitle(f"{cfg['task']}, {result['profile']['name']} ({cfg['clock']} clock), {cfg['episodes']} episodes")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,14 +1,12 @@
 """An inference backend on a virtual clock: the policy runs at once, its actions are released at
 the times a :class:`~faster.latency.LatencyProfile` says a GPU would have produced them.
 
-Request at time t (the observation's capture time):
+A request at time t (the observation's capture time) runs as :func:`faster.inference.run_request`
+says for the mode; then
 
-- ``faster``: :meth:`Policy.stream` with HAS, the prefix and early stop at ``[d, d + s)``;
-  each Euler step's newly final actions arrive at ``t + t_vlm + step * t_ae + network``;
-- ``sync`` / ``async`` / ``ttrtc``: :meth:`Policy.infer` (the constant schedule; ``ttrtc`` with
-  the prefix), the whole chunk at ``t + t_full + network``;
-- ``rtc``: inference-time RTC guided toward the prefix (the previous chunk's overlap), at
-  ``t + t_full * rtc_factor + network``.
+- ``faster``: each action the Euler step j makes final arrives at ``t + t_vlm + j * t_ae + network``;
+- ``sync``, ``async``, ``ttrtc``: the whole chunk at ``t + t_full + network``;
+- ``rtc``: the whole chunk at ``t + t_full * rtc_factor + network``.
 
 The backend is busy (no new inference can start) until the last Euler step of the request
 would have ended. Results do not depend on how fast this machine is.
@@ -22,12 +20,10 @@ from typing import Any
 import numpy as np
 
 from .client import Delivery, Request
+from .inference import run_request
 from .latency import LatencyProfile
 
 __all__ = ["VirtualClockBackend"]
-
-_OBS_KEYS = ("images", "state", "prompt")
-
 
 class VirtualClockBackend:
     def __init__(self, policy, profile: LatencyProfile, mode: str, seed: int = 0):
@@ -44,35 +40,25 @@ class VirtualClockBackend:
         return now < self._busy_until - 1e-12
 
     def submit(self, request: Request) -> None:
-        obs = {k: request.observation[k] for k in _OBS_KEYS}
         p = self.profile
-        seed = self.seed * 1_000_003 + request.id
         t0 = request.time
+        first = None
+        nfe = 0
+        for produced in run_request(self.policy, self.mode, request, seed=self.seed * 1_000_003 + request.id):
+            if produced.step is None:  # a whole chunk, all N steps
+                t = t0 + p.chunk_latency(self.mode)
+            else:
+                t = t0 + float(p.stream_times([produced.step])[0])
+            if first is None and len(produced.delivery.indices):
+                first = t - t0
+            nfe = produced.nfe
+            self._push(t, produced.delivery)
         if self.mode == "faster":
-            stream = self.policy.stream(obs, delay=request.delay, prefix=request.prefix, horizon=request.horizon,
-                                        schedule="has", seed=seed)
-            by_step: dict[int, list] = {}
-            for event in stream:
-                by_step.setdefault(event.step, []).append(event)
-            steps = sorted(by_step)
-            for n, step in enumerate(steps):
-                events = by_step[step]
-                t = t0 + float(p.stream_times([step])[0])
-                self._push(t, Delivery(request.id, np.array([e.index for e in events]),
-                                       np.stack([e.action for e in events]), done=n == len(steps) - 1))
-            finish = t0 + p.t_vlm + stream.report.nfe * p.t_ae
-            ttfa = float(p.stream_times([steps[0]])[0]) if steps else None
+            finish = p.t_vlm + nfe * p.t_ae
         else:
-            schedule = "rtc" if self.mode == "rtc" else "constant"
-            prefix = request.prefix if self.mode in ("ttrtc", "rtc") else None
-            delay = request.delay if prefix is not None else 0
-            chunk = self.policy.infer(obs, delay=delay, prefix=prefix, schedule=schedule, seed=seed)
-            latency = p.chunk_latency(self.mode)
-            self._push(t0 + latency, Delivery(request.id, np.arange(len(chunk)), chunk, done=True))
-            finish = t0 + latency - p.network
-            ttfa = latency
-        self._busy_until = finish
-        self.reports.append({"request": request.id, "step": request.step, "ttfa": ttfa, "finish": finish - t0})
+            finish = p.chunk_latency(self.mode) - p.network
+        self._busy_until = t0 + finish
+        self.reports.append({"request": request.id, "step": request.step, "ttfa": first, "finish": finish})
 
     def poll(self, now: float) -> list[Delivery]:
         out = []

@@ -1,0 +1,189 @@
+"""The evaluation harness: planning d and s, the wall-clock backend, the API, the CLI."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from faster import HorizonAwareSchedule  # noqa: E402
+from faster.client import Request  # noqa: E402
+from faster.errors import InvalidArgumentError  # noqa: E402
+from faster.evaluation import EvalConfig, plan_mode, streamed_on_time  # noqa: E402
+from faster.latency import PROFILES, LatencyProfile  # noqa: E402
+from faster.policy import load_policy  # noqa: E402
+from faster.wall_clock import WallClockBackend  # noqa: E402
+
+DT = 1 / 30
+
+
+def test_faster_plan_delays_until_every_streamed_action_reaches_its_tick():
+    sched = HorizonAwareSchedule(24, 10)
+    prof = PROFILES["xvla-4060"]  # TTFA 129.2 ms, t_ae 28.8 ms: close to a period
+    first = int(np.ceil(prof.ttfa_streaming / DT))
+    assert first == 4
+    finalize = sched.finalize_steps(first)
+    # by hand: index 5 is final after step 3, at 100.4 + 3 * 28.8 = 186.8 ms > tick 5 (166.7 ms)
+    assert finalize[5] == 3 and prof.t_vlm + 3 * prof.t_ae > 5 * DT
+    plan = plan_mode("faster", prof, sched)
+    assert plan.delay > first and plan.delay_paper == 3
+    assert all(streamed_on_time(prof, sched, plan.delay, plan.execution_horizon))
+    for d in range(first, plan.delay):  # the smallest such d
+        s = plan_mode("faster", prof, sched, delay=d).execution_horizon
+        assert not all(streamed_on_time(prof, sched, d, s))
+    # s still fits the early-stopped inference in s periods (Section 3.4)
+    steps = sched.steps_to_finalize(plan.delay, plan.execution_horizon)
+    assert prof.t_vlm + steps * prof.t_ae <= plan.execution_horizon * DT + 1e-9
+
+
+def test_faster_plan_keeps_the_first_deliverable_index_when_nothing_is_late():
+    sched = HorizonAwareSchedule(24, 10)
+    prof = PROFILES["xvla-4090"]
+    plan = plan_mode("faster", prof, sched)
+    assert plan.delay == int(np.ceil(prof.ttfa_streaming / DT)) == 2 and plan.execution_horizon == 2
+    async_plan = plan_mode("async", prof, sched)  # the paper's Table 2: d 3 (ours counts tick 0: 4), s 4
+    assert (async_plan.delay_paper, async_plan.delay, async_plan.execution_horizon) == (3, 4, 4)
+    assert plan_mode("faster", prof, sched, delay=5, execution_horizon=3).delay == 5  # overrides win
+
+
+def test_eval_config_rejects_bad_input():
+    with pytest.raises(InvalidArgumentError, match="modes"):
+        EvalConfig(modes=("sync", "warp"))
+    with pytest.raises(InvalidArgumentError, match="clock"):
+        EvalConfig(clock="sundial")
+    with pytest.raises(InvalidArgumentError, match="jobs=1"):
+        EvalConfig(clock="wall", jobs=2)
+    with pytest.raises(InvalidArgumentError, match="network_ms"):
+        EvalConfig(network_ms=float("nan"))
+    with pytest.raises(InvalidArgumentError, match="unknown modes"):
+        EvalConfig(policies={"fast": "x"})
+
+
+# ------------------------------------------------------------------------------ wall clock
+@pytest.fixture(scope="module")
+def tiny():
+    return load_policy(preset="tiny")
+
+
+def _request(policy, delay=2, horizon=3):
+    obs = dict(policy.example_observation(), time=0.0)
+    prefix = np.zeros((delay, policy.config.action_dim), np.float32)
+    return Request(id=0, step=0, time=0.0, observation=obs, delay=delay, prefix=prefix, horizon=horizon)
+
+
+def _drain(backend, deadline_s=30.0):
+    out = []
+    stop = time.monotonic() + deadline_s
+    while time.monotonic() < stop:
+        now = backend.now()
+        got = backend.poll(now)
+        out += [(now, d) for d in got]
+        if any(d.done for _, d in out):
+            return out
+    raise AssertionError("the worker never finished")
+
+
+def test_wall_clock_backend_streams_final_actions_and_is_busy_meanwhile(tiny):
+    with WallClockBackend(tiny, "faster", seed=1) as backend:
+        backend.start()
+        assert not backend.busy(backend.now())
+        backend.submit(_request(tiny))
+        assert backend.busy(backend.now())
+        got = _drain(backend)
+        indices = [int(i) for _, d in got for i in d.indices]
+        assert indices == [2, 3, 4]  # early stop: [d, d + s), each once, in order
+        assert all(np.isfinite(d.actions).all() for _, d in got)
+        assert not backend.busy(backend.now())
+        (report,) = backend.reports
+        assert 0 < report["ttfa"] <= report["finish"]
+        assert backend.poll(1e9) == []  # nothing is delivered twice
+
+
+def test_wall_clock_backend_holds_back_what_was_computed_after_now(tiny):
+    with WallClockBackend(tiny, "async", seed=1) as backend:
+        backend.start()
+        backend.submit(_request(tiny))
+        while backend.busy(backend.now()):
+            pass
+        assert backend.poll(0.0) == []  # computed after t = 0: not yet for a tick at t = 0
+        (d,) = backend.poll(backend.now())
+        assert d.done and len(d.indices) == tiny.config.horizon
+
+
+class _Broken:
+    """A fault injector: a policy whose inference raises."""
+
+    config = load_policy(preset="tiny").config
+
+    def infer(self, *a, **k):
+        raise RuntimeError("GPU fell off the bus")
+
+    stream = infer
+
+
+def test_wall_clock_backend_hands_a_failed_inference_to_the_control_loop(tiny):
+    with WallClockBackend(_Broken(), "sync") as backend:
+        backend.start()
+        backend.submit(_request(tiny, delay=0))
+        while backend.busy(backend.now()):
+            pass
+        with pytest.raises(RuntimeError, match="fell off"):
+            backend.poll(backend.now())
+        assert backend.poll(backend.now()) == []  # raised once, not again
+
+
+def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actions(tiny):
+    pytest.importorskip("mujoco")
+    import faster.sim as sim
+    from faster.evaluation import plan_mode, run_closed_loop_episode
+    from faster.latency import measured_profile
+
+    pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
+    prof = measured_profile(pol, repeats=5)
+    plan = plan_mode("faster", prof, pol.schedule("has"))
+    env = sim.make("reaction", image_size=pol.config.image_size)
+    t0 = time.perf_counter()
+    row = run_closed_loop_episode(env, 7, plan, pol, prof, clock="wall")
+    wall = time.perf_counter() - t0
+    assert wall >= (row["ticks"] - 1) * DT  # paced: it cannot run faster than the control rate
+    assert row["requests"] >= 1 and row["reaction"] is not None
+    for e in env.executed:  # an action never runs before the observation it was computed from
+        assert e.obs_time is None or e.obs_time <= e.time + 1e-9
+    env.close()
+
+
+# --------------------------------------------------------------------------- API and CLI
+def test_every_mode_end_to_end_through_the_cli_with_the_shipped_policies(tmp_path):
+    pytest.importorskip("mujoco")
+    from faster.cli import main
+
+    out, png = tmp_path / "eval.json", tmp_path / "eval.png"
+    rc = main(["eval", "--task", "reaction", "--profile", "xvla-4060", "--episodes", "1", "--seed", "1003",
+               "--json", str(out), "--plot", str(png), "--no-progress"])
+    assert rc == 0
+    result = json.loads(out.read_text())
+    assert list(result["modes"]) == ["sync", "async", "rtc", "ttrtc", "faster"]
+    for mode, r in result["modes"].items():
+        for key in ("ttfa_ms", "d", "s", "reaction_ms", "expected_reaction_ms", "stall_fraction", "score_mean",
+                    "score_ci", "jerk_rms", "switch_jump"):
+            assert key in r, (mode, key)
+        assert len(r["reaction_ms"]) == 1  # timed even when the ball has passed before a slow mode reacts
+        lo, hi = r["reaction_bounds_ms"]
+        assert lo - 1e-6 <= r["reaction_ms"][0] <= hi + 1000 / 30 + 1e-6
+    assert result["modes"]["faster"]["ttfa_ms"] == pytest.approx(129.2)
+    assert result["modes"]["async"]["ttfa_ms"] == pytest.approx(399.5)
+    assert result["modes"]["sync"]["d"] == 0
+    assert png.stat().st_size > 10_000
+
+
+def test_measured_profile_and_network_delay_enter_the_plan():
+    from faster.evaluation import resolve_profile
+
+    prof = resolve_profile(EvalConfig(task="reaction", profile="xvla-4090", network_ms=20.0))
+    assert prof.network == pytest.approx(0.020) and prof.ttfa_streaming == pytest.approx(0.0648)
+    hand = LatencyProfile("hand", t_vlm=0.010, t_ae=0.001, t_full=0.020)
+    assert plan_mode("sync", hand, HorizonAwareSchedule(24, 10)).execution_horizon == 1
