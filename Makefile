@@ -63,20 +63,32 @@ EPISODES_pick := 200
 DART_reaction := --noise 0.02 --event-lag 6
 DART_pick :=
 
-# FASTER: the mixed schedule (p = 0.5) with prefixes up to d = 10; the baselines: p = 0 with
-# prefixes (Training-time RTC) and p = 0 without (the plain policy of sync / naive async / RTC).
+# FASTER: the mixed schedule (p = 0.5) with action prefixes; the baselines: p = 0 with prefixes
+# (Training-time RTC) and p = 0 without (the plain policy of sync / naive async / RTC).
+# Reaction: prefixes up to d = 12, the largest delay of the latency profiles (X-VLA on a 4060
+# runs Training-time RTC at d = ceil(399.5 / 33.3) = 12), drawn with P(d) ~ exp(-4 d / 12): the
+# loss is masked on the prefix, so index i learns only when d <= i, and a uniform d leaves the
+# first indices (what a d = 0 robot executes) trained on 1 sample in 13. The prefix is the
+# demonstration lagged by U{0..12} steps plus noise of scale U(0, 0.3) (train.py docstring): a
+# model trained on exact prefixes followed its own stale plan in closed loop.
+# Pick keeps the first recipe (d ~ U{0..10}, exact prefixes).
 POLICIES := $(foreach t,reaction pick,$(CKPT)/$(t)/faster $(CKPT)/$(t)/rtc-train $(CKPT)/$(t)/plain)
-VARIANT_faster := --mix-p 0.5 --max-delay 10
-VARIANT_rtc-train := --mix-p 0 --max-delay 10
-VARIANT_plain := --mix-p 0 --max-delay 0
+PREFIX_reaction := --max-delay 12 --delay-dist exp --stale-prefix 12 --prefix-noise 0.3
+PREFIX_pick := --max-delay 10
+VARIANT_reaction_faster := --mix-p 0.5 $(PREFIX_reaction)
+VARIANT_reaction_rtc-train := --mix-p 0 $(PREFIX_reaction)
+VARIANT_pick_faster := --mix-p 0.5 $(PREFIX_pick)
+VARIANT_pick_rtc-train := --mix-p 0 $(PREFIX_pick)
+VARIANT_reaction_plain := --mix-p 0 --max-delay 0
+VARIANT_pick_plain := --mix-p 0 --max-delay 0
 
 policies: $(POLICIES)
 
 $(CKPT)/reaction/%: | data/reaction
-	$(FASTER) train --data data/reaction --out $@ $(TRAIN) $(VARIANT_$*)
+	$(FASTER) train --data data/reaction --out $@ $(TRAIN) $(VARIANT_reaction_$*)
 
 $(CKPT)/pick/%: | data/pick
-	$(FASTER) train --data data/pick --out $@ $(TRAIN) $(VARIANT_$*)
+	$(FASTER) train --data data/pick --out $@ $(TRAIN) $(VARIANT_pick_$*)
 
 clean:
 	rm -rf $(VENV) target

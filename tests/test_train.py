@@ -19,7 +19,7 @@ from faster.errors import InvalidArgumentError  # noqa: E402
 from faster.model import PolicyNet  # noqa: E402
 from faster.config import policy_config  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
-from faster.train import draw_training_times, flow_matching_loss, train  # noqa: E402
+from faster.train import draw_training_times, flow_matching_loss, prefix_perturbation, train  # noqa: E402
 
 
 def tiny_config(tmp_path, name="run", **kw) -> TrainConfig:
@@ -56,6 +56,68 @@ def test_loss_ignores_the_prefix_tokens():
     assert float(base) == float(worse)
     target = (eps - batch["actions"]).pow(2).mean(-1)[:, 2:].mean()
     torch.testing.assert_close(base, target)
+
+    # a perturbed prefix moves the prefix tokens only, and leaves the loss's targets alone
+    pert = prefix_perturbation(torch.Generator().manual_seed(0), TrainConfig(data="", out="", prefix_noise=1.0),
+                               (b, h, d))
+    assert pert.shape == (b, h, d) and float(pert.abs().max()) > 0
+    noisy = flow_matching_loss(model, batch, tau, mask, eps, net, pert)
+    torch.testing.assert_close(seen["x"][:, :2], batch["actions"][:, :2] + pert[:, :2])
+    torch.testing.assert_close(seen["x"][:, 2:], (tau.unsqueeze(-1) * eps + (1 - tau.unsqueeze(-1)) * batch["actions"])[:, 2:])
+    torch.testing.assert_close(noisy, base)
+
+
+def test_a_stale_prefix_is_the_demonstration_lagged_and_only_the_prefix_sees_it(tmp_path):
+    from faster.train import stale_prefix_actions
+
+    eps_ = synthetic_episodes(3, length=30, seed=1)
+    loader = ChunkLoader(EpisodeDataset(eps_), horizon=8, max_prompt_tokens=8, seed=0)
+    item = loader.chunk(1, 5, lookback=4)
+    np.testing.assert_array_equal(item["history"], eps_[1].actions[1:5])
+    np.testing.assert_array_equal(item["actions"], eps_[1].actions[5:13])
+    early = loader.chunk(1, 2, lookback=4)  # before the start: the first action repeated
+    np.testing.assert_array_equal(early["history"], eps_[1].actions[[0, 0, 0, 1]])
+    batch = {k: torch.from_numpy(np.stack([v, v])) for k, v in item.items() if k in ("history", "actions")}
+    stale = stale_prefix_actions(batch, torch.tensor([0, 3]))
+    torch.testing.assert_close(stale[0], batch["actions"][0])  # lag 0: the demonstration itself
+    torch.testing.assert_close(stale[1], torch.from_numpy(eps_[1].actions[2:10]))  # lag 3: rows t - 3 + j
+
+    cfg = policy_config("tiny", action_dim=8)
+    net = PolicyNet(cfg)
+    b, h = 2, cfg.horizon
+    full = {"images": torch.zeros(b, 1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8),
+            "tokens": torch.zeros(b, cfg.max_prompt_tokens, dtype=torch.long), "state": torch.zeros(b, cfg.state_dim),
+            "actions": torch.randn(b, h, 8)}
+    mask = torch.ones(b, h, dtype=torch.bool)
+    mask[:, :3] = False
+    tau = torch.rand(b, h)
+    tau[:, :3] = 0
+    seen = {}
+
+    def model(images, tokens, state, x, t):
+        seen["x"] = x
+        return torch.zeros_like(x)
+
+    prefix_actions = torch.randn(b, h, 8)
+    flow_matching_loss(model, full, tau, mask, torch.randn(b, h, 8), net, prefix_actions=prefix_actions)
+    torch.testing.assert_close(seen["x"][:, :3], net.normalize_actions(prefix_actions)[:, :3])
+    clean = flow_matching_loss(model, full, tau, mask, torch.zeros(b, h, 8), net)
+    x_clean = seen["x"]
+    flow_matching_loss(model, full, tau, mask, torch.zeros(b, h, 8), net, prefix_actions=prefix_actions)
+    torch.testing.assert_close(seen["x"][:, 3:], x_clean[:, 3:])  # the rest of the chunk is untouched
+    assert torch.isfinite(clean)
+
+
+def test_prefix_noise_is_an_offset_shared_by_the_rows_plus_smaller_row_noise():
+    gen = torch.Generator().manual_seed(1)
+    pert = prefix_perturbation(gen, TrainConfig(data="", out="", prefix_noise=0.5), (4000, 8, 3))
+    # per sample sigma ~ U(0, 0.5): the rows share most of their noise (offset var 1 vs row var 1/4)
+    rows = pert.numpy()
+    corr = np.corrcoef(rows[:, 0, 0], rows[:, 1, 0])[0, 1]
+    assert 0.7 < corr < 0.9  # 1 / (1 + 1/4) = 0.8
+    assert float(rows.std()) == pytest.approx(0.5 / np.sqrt(3) * np.sqrt(1.25), rel=0.05)
+    with pytest.raises(InvalidArgumentError, match="prefix_noise"):
+        TrainConfig(data="", out="", prefix_noise=-1.0)
 
 
 def test_training_draws_follow_the_config():

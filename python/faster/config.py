@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -204,6 +205,8 @@ class TrainConfig:
     mix_p: float = 0.5  # probability of HAS per sample (0 = Training-time RTC)
     max_delay: int = 6  # d_max; d in {0..max_delay}
     delay_dist: str = "uniform"  # "uniform", or "exp": P(d) ~ exp(-4 d / d_max), small delays most often
+    prefix_noise: float = 0.0  # max scale of the prefix perturbation (normalized units; train.prefix_perturbation)
+    stale_prefix: int = 0  # the prefix is the plan of L ~ U{0..stale_prefix} steps earlier (train.stale_prefix_actions)
     alpha: float = 0.6
     u0: float | None = None
     num_steps: int = 10  # N, fixes the default u0 = (N - 1)/N
@@ -228,6 +231,9 @@ class TrainConfig:
         need(0.0 <= self.mix_p <= 1.0, f"mix_p must be in [0, 1], got {self.mix_p}")
         need(self.max_delay >= 0, f"max_delay must be >= 0, got {self.max_delay}")
         need(self.rho_dist in ("beta", "uniform"), f"rho_dist must be 'beta' or 'uniform', got {self.rho_dist!r}")
+        need(math.isfinite(self.prefix_noise) and self.prefix_noise >= 0,
+             f"prefix_noise must be finite and >= 0, got {self.prefix_noise}")
+        need(self.stale_prefix >= 0, f"stale_prefix must be >= 0, got {self.stale_prefix}")
         need(self.delay_dist in ("uniform", "exp"), f"delay_dist must be 'uniform' or 'exp', got {self.delay_dist!r}")
         need(self.lr_schedule in ("cosine", "constant"), f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         need(0.0 <= self.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {self.ema_decay}")

@@ -144,7 +144,9 @@ class ChunkLoader:
     """Samples training chunks: uniform over every (episode, step) of the dataset.
 
     ``sample(batch)`` returns numpy ``images`` uint8 [B, C, S, S, 3], ``tokens`` int64 [B, L],
-    ``state`` float32 [B, state_dim] and ``actions`` float32 [B, H, action_dim] (unnormalized).
+    ``state`` float32 [B, state_dim] and ``actions`` float32 [B, H, action_dim] (unnormalized);
+    with ``lookback=K`` also ``history`` [B, K, action_dim], the K actions before the chunk (the
+    episode's first action repeated before its start), for stale-prefix training.
     """
 
     def __init__(self, dataset: EpisodeDataset, horizon: int, max_prompt_tokens: int, seed: int = 0,
@@ -160,14 +162,18 @@ class ChunkLoader:
     def __len__(self) -> int:
         return int(self._starts[-1])
 
-    def chunk(self, episode: int, t: int) -> dict[str, np.ndarray]:
+    def chunk(self, episode: int, t: int, lookback: int = 0) -> dict[str, np.ndarray]:
         ep = self.dataset.episodes[episode]
-        idx = np.minimum(np.arange(t, t + self.horizon), ep.length - 1)
+        idx = np.clip(np.arange(t - lookback, t + self.horizon), 0, ep.length - 1)
         actions = ep.actions[idx]
         if self.relative_dims:
             actions = actions.copy()
             actions[:, : self.relative_dims] -= ep.state[t, : self.relative_dims]
-        return {"images": ep.images[t], "tokens": self._tokens[episode], "state": ep.state[t], "actions": actions}
+        out = {"images": ep.images[t], "tokens": self._tokens[episode], "state": ep.state[t],
+               "actions": actions[lookback:]}
+        if lookback:
+            out["history"] = actions[:lookback]
+        return out
 
     def action_normalization(self, samples: int = 4096, seed: int = 0) -> dict[str, np.ndarray]:
         """Mean and std of the chunks' actions as this loader yields them (relative or absolute)."""
@@ -178,10 +184,10 @@ class ChunkLoader:
             self.rng = rng
         return {"action_mean": actions.mean(0), "action_std": actions.std(0)}
 
-    def sample(self, batch_size: int) -> dict[str, np.ndarray]:
+    def sample(self, batch_size: int, lookback: int = 0) -> dict[str, np.ndarray]:
         flat = self.rng.integers(0, len(self), size=batch_size)
         episodes = np.searchsorted(self._starts, flat, side="right") - 1
-        items = [self.chunk(int(e), int(f - self._starts[e])) for e, f in zip(episodes, flat)]
+        items = [self.chunk(int(e), int(f - self._starts[e]), lookback) for e, f in zip(episodes, flat)]
         return {k: np.stack([it[k] for it in items]) for k in items[0]}
 
 

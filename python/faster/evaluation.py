@@ -72,12 +72,27 @@ class ModePlan:
         return self.execution_horizon * self.dt_ctrl
 
     @property
+    def t_first(self) -> float:
+        """When, after its observation, a request's first action runs on this client: at tick
+        d (sync: the tick its chunk arrives, ``ceil(ttfa / dt)``). The paper's model counts
+        the TTFA itself; the two differ by the rounding up to a tick (and by any d the
+        streaming deadline added)."""
+        ticks = _ceil(self.ttfa / self.dt_ctrl) if self.mode == "sync" else self.delay
+        return ticks * self.dt_ctrl
+
+    @property
     def reaction_bounds(self) -> tuple[float, float]:
         return analysis.reaction_bounds(self.mode, self.t_infer, self.t_exec)
 
     @property
     def expected_reaction(self) -> float:
+        """The paper's E[t_react] (Table 1) with t_infer = the TTFA."""
         return analysis.expected_reaction_time(self.mode, self.t_infer, self.t_exec)
+
+    @property
+    def expected_reaction_client(self) -> float:
+        """The same model with t_infer = :attr:`t_first`, the tick the fresh action runs."""
+        return analysis.expected_reaction_time(self.mode, self.t_first, self.t_exec)
 
 
 def _ceil(x: float) -> int:
@@ -238,8 +253,11 @@ def summarize(plan: ModePlan, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "reaction_ms": reactions, "reaction_mean_ms": mean,
         "reaction_range_ms": [float(np.min(reactions)), float(np.max(reactions))] if reactions else None,
         "expected_reaction_ms": expected, "reaction_bounds_ms": [lo * 1e3, hi * 1e3],
+        "expected_reaction_client_ms": plan.expected_reaction_client * 1e3,
         "model_check": None if mean is None else {
             "mean_rel_err": (mean - expected) / expected if expected > 0 else None,
+            "client_mean_rel_err": (mean / (plan.expected_reaction_client * 1e3) - 1)
+            if plan.expected_reaction_client > 0 else None,
             "mean_within_10pct": bool(abs(mean - expected) <= 0.1 * expected) if expected > 0 else None,
             "range_within_bounds": bool(min(reactions) >= lo * 1e3 - 1e-6 and max(reactions) <= hi * 1e3 + period + 1e-6),
         },
@@ -362,13 +380,14 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """The printed table: per mode d, s, TTFA, reaction time (measured mean and range, model
-    expectation), stalls, smoothness and the score with its CI."""
+    """The printed table: per mode d, s, TTFA, reaction time (measured mean and range; the
+    paper's E[t_react] with the measured mean's error; E[tick], the same model at the tick the
+    first fresh action runs), stalls, smoothness and the score with its CI."""
     cfg = result["config"]
     lines = [f"{cfg['task']}, profile {result['profile']['name']}, {cfg['clock']} clock, {cfg['episodes']} episodes "
              f"from seed {cfg['seed']}",
              f"{'mode':<7} {'d':>3} {'s':>3} {'TTFA ms':>8} {'react ms':>9} {'E[react]':>9} {'err':>6} "
-             f"{'range ms':>13} {'stall':>6} {'jerk':>7} {'jump':>6} {'score':>6} {'95% CI':>13}"]
+             f"{'E[tick]':>8} {'range ms':>13} {'stall':>6} {'jerk':>7} {'jump':>6} {'score':>6} {'95% CI':>13}"]
     for mode, r in result["modes"].items():
         ttfa = r["ttfa_measured_ms"] if cfg["clock"] == "wall" and r["ttfa_measured_ms"] is not None else r["ttfa_ms"]
         react = "-" if r["reaction_mean_ms"] is None else f"{r['reaction_mean_ms']:.1f}"
@@ -377,7 +396,7 @@ def format_table(result: dict[str, Any]) -> str:
         rng = "-" if r["reaction_range_ms"] is None else f"{r['reaction_range_ms'][0]:.0f}-{r['reaction_range_ms'][1]:.0f}"
         lo, hi = r["score_ci"]
         lines.append(f"{mode:<7} {r['d']:>3} {r['s']:>3} {ttfa:>8.1f} {react:>9} {r['expected_reaction_ms']:>9.1f} "
-                     f"{err:>6} {rng:>13} {r['stall_fraction']:>6.3f} {r['jerk_rms']:>7.0f} {r['switch_jump']:>6.3f} "
+                     f"{err:>6} {r['expected_reaction_client_ms']:>8.1f} {rng:>13} {r['stall_fraction']:>6.3f} {r['jerk_rms']:>7.0f} {r['switch_jump']:>6.3f} "
                      f"{r['score_mean']:>6.3f} {f'[{lo:.2f}, {hi:.2f}]':>13}")
     return "\n".join(lines)
 

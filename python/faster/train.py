@@ -2,13 +2,27 @@
 
 Per sample: a global time rho (``rho_dist``: "uniform" as the paper writes it, or "beta" =
 Beta(1.5, 1) * 0.999 + 0.001 as the official code draws it), a prefix length
-``d ~ U{0..max_delay}`` (inclusive, as the paper and LeRobot; clipped to H - 1), and the
+``d ~ U{0..max_delay}`` (inclusive, as the paper and LeRobot; clipped to H - 1; or with
+``delay_dist = "exp"`` decreasing weights exp(-4 d / max_delay)), and the
 schedule ``HAS with probability mix_p, else constant``. The Rust core turns these into local
 timesteps tau [B, H] (eq. supp4, prefix tau = 0) and the loss mask ``i >= d`` (eq. supp3);
 the loss is eq. supp5: the squared velocity error on the non-prefix tokens, averaged per sample
 over those tokens (and the action dimensions), then over the batch.
 
 ``mix_p = 0`` is the Training-time RTC baseline; ``mix_p = 0, max_delay = 0`` the plain model.
+
+The prefix in closed loop is not the demonstration but the policy's own earlier plan. Two
+options make training see that (the targets stay the demonstration's):
+
+- ``stale_prefix = K``: the prefix lags the demonstration by L ~ U{0..K} steps (row j is the
+  action at t - L + j), like a plan that fell behind or was made before an event (a ball's
+  launch) and still holds its old course;
+- ``prefix_noise = sigma``: an offset shared by the prefix rows plus row noise, of scale
+  U(0, sigma) in normalized units.
+
+Without them a prefix-conditioned model learns that the prefix predicts the next action
+better than the observation does, and in closed loop it keeps following a stale plan (on the
+reaction task it ignored the launched ball for 20 steps at d = 5).
 
 Optimization: AdamW, linear warm-up, cosine (or constant) learning rate, grad-norm clipping,
 an EMA of the weights (what the checkpoint ships), periodic validation, checkpoints and exact
@@ -43,7 +57,8 @@ from .errors import CheckpointError, InvalidArgumentError
 from .model import PolicyNet
 from .schedule import HorizonAwareSchedule
 
-__all__ = ["TrainConfig", "train", "flow_matching_loss", "draw_training_times", "main"]
+__all__ = ["TrainConfig", "train", "flow_matching_loss", "draw_training_times", "prefix_perturbation",
+           "stale_prefix_actions", "main"]
 
 STATE_FILE = "train_state.safetensors"
 STATE_JSON = "train_state.json"
@@ -72,14 +87,49 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
     return {"rho": rho, "delay": d, "use_has": use_has}
 
 
+def prefix_perturbation(gen: torch.Generator, cfg: TrainConfig, shape) -> torch.Tensor:
+    """Noise for the prefix tokens, [B, H, D] in normalized action units: per sample a scale
+    ``sigma ~ U(0, prefix_noise)`` times (an offset shared by the prefix rows + half as much
+    noise per row).
+
+    In training the prefix is the demonstration itself, so a model can learn to continue it and
+    ignore the observation; in closed loop the prefix is the policy's own previous plan, and
+    continuing its error chunk after chunk makes the arm drift (a copycat loop). With a
+    perturbed prefix and clean targets the model learns to take the level from the
+    observation and only the shape from the prefix.
+    """
+    b, h, d = shape
+    sigma = torch.rand(b, 1, 1, generator=gen) * cfg.prefix_noise
+    return sigma * (torch.randn(b, 1, d, generator=gen) + 0.5 * torch.randn(b, h, d, generator=gen))
+
+
+def stale_prefix_actions(batch: dict[str, torch.Tensor], lag: torch.Tensor) -> torch.Tensor:
+    """The actions [B, H, D] a plan made ``lag`` [B] steps earlier would hold: row j is the
+    demonstration's action at t - lag + j (from ``batch["history"]`` for j < lag)."""
+    hist, actions = batch["history"], batch["actions"]
+    k, h = hist.shape[1], actions.shape[1]
+    seq = torch.cat([hist, actions], dim=1)  # rows t - k .. t + h - 1
+    idx = (k - lag.long()).unsqueeze(1) + torch.arange(h, device=seq.device).unsqueeze(0)  # [B, H]
+    return torch.gather(seq, 1, idx.unsqueeze(-1).expand(-1, -1, seq.shape[-1]))
+
+
 def flow_matching_loss(model, batch: dict[str, torch.Tensor], tau: torch.Tensor, mask: torch.Tensor,
-                       eps: torch.Tensor, net: PolicyNet) -> torch.Tensor:
+                       eps: torch.Tensor, net: PolicyNet, prefix_perturbation: torch.Tensor | None = None,
+                       prefix_actions: torch.Tensor | None = None) -> torch.Tensor:
     """Eq. supp5. ``model`` is ``net`` or its DDP wrapper; ``batch`` holds unnormalized tensors;
-    tau [B, H] (0 on the prefix), mask [B, H] (i >= d), eps [B, H, D] ~ N(0, I)."""
+    tau [B, H] (0 on the prefix), mask [B, H] (i >= d), eps [B, H, D] ~ N(0, I).
+    The prefix tokens hold the demonstration's actions, or ``prefix_actions`` [B, H, D]
+    (unnormalized; a stale plan, :func:`stale_prefix_actions`), plus ``prefix_perturbation``
+    [B, H, D] (normalized units); the targets stay the demonstration's."""
     actions = net.normalize_actions(batch["actions"])
     state = net.normalize_state(batch["state"])
     t = tau.unsqueeze(-1)
     x = t * eps + (1.0 - t) * actions  # the prefix (tau = 0) is the clean action
+    prefix = (~mask).unsqueeze(-1).to(x.dtype)
+    if prefix_actions is not None:
+        x = x + prefix * (net.normalize_actions(prefix_actions) - actions)
+    if prefix_perturbation is not None:
+        x = x + prefix_perturbation * prefix
     v = model(batch["images"], batch["tokens"], state, x, tau)
     err = (v - (eps - actions)).pow(2).mean(-1)  # [B, H]
     m = mask.to(err.dtype)
@@ -225,13 +275,18 @@ class _Trainer:
 
     def train_step(self) -> float:
         cfg = self.cfg
-        batch = _to_tensors(self.loader.sample(cfg.batch_size), self.device)
+        batch = _to_tensors(self.loader.sample(cfg.batch_size, lookback=cfg.stale_prefix), self.device)
         draws = draw_training_times(self.draw_rng, cfg.batch_size, cfg, self.pcfg.horizon)
         tau, mask = self._timesteps(draws)
         eps = torch.randn(cfg.batch_size, self.pcfg.horizon, self.pcfg.action_dim, generator=self.noise_gen).to(self.device)
+        pert = prefix_perturbation(self.noise_gen, cfg, eps.shape).to(self.device) if cfg.prefix_noise > 0 else None
+        stale = None
+        if cfg.stale_prefix > 0:
+            lag = torch.randint(0, cfg.stale_prefix + 1, (cfg.batch_size,), generator=self.noise_gen)
+            stale = stale_prefix_actions(batch, lag.to(self.device))
         for group in self.opt.param_groups:
             group["lr"] = cfg.lr * _lr_factor(self.step, cfg)
-        loss = flow_matching_loss(self.model, batch, tau, mask, eps, self.net)
+        loss = flow_matching_loss(self.model, batch, tau, mask, eps, self.net, pert, stale)
         value = float(loss.detach())
         finite = math.isfinite(value)
         if self.dd.enabled:  # every rank stops together, before any weight is touched
@@ -299,7 +354,8 @@ class _Trainer:
         (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
 
     # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
-    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "max_delay", "delay_dist", "alpha", "u0",
+    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "alpha",
+                    "u0",
                     "num_steps",
                     "rho_dist", "seed", "lr", "min_lr_ratio", "lr_schedule", "warmup_steps", "weight_decay",
                     "grad_clip", "ema_decay", "synthetic_episodes", "val_fraction")

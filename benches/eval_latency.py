@@ -1,0 +1,138 @@
+"""The closed-loop study under latency (issue 5): every mode, on both tasks, under the paper's GPU
+profiles, on the virtual clock.
+
+    .venv/bin/python benches/eval_latency.py [--episodes 50] [--jobs 2] [--cells reaction:xvla-4060 ...]
+
+Each cell (task, profile) is one `faster eval` run (sync, async, rtc, ttrtc, faster on the same
+seeds), saved as benches/results/eval_latency/TASK-PROFILE.json and .png. The summary is rebuilt
+from every cell on disk: it prints, per cell, FASTER's TTFA and E[t_react] factors over naive
+async next to the paper's (Table 2), whether the measured reaction times agree with the analytic
+model, and the scores; and it writes benches/results/eval_latency.json and eval_latency.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from faster import analysis  # noqa: E402
+from faster.evaluation import EvalConfig, evaluate, format_table, plot  # noqa: E402
+from faster.latency import PROFILES  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+# Pick runs under pi0.5/4060, whose Training-time RTC delay (d = 10) the pick policies were
+# trained for (d <= 10); X-VLA/4060 would need d = 12.
+CELLS = ["reaction:xvla-4060", "reaction:xvla-4090", "reaction:pi05-4060", "pick:pi05-4060"]
+DT_MS = 1000 / 30
+
+
+def paper_factors(profile: str) -> dict[str, float]:
+    """Async over FASTER, TTFA and E[t_react], with the paper's own d and s (Table 2)."""
+    p = PROFILES[profile]
+    full, ttfa = p.t_full * 1e3, p.ttfa_streaming * 1e3
+    e_async = analysis.expected_reaction_time("async", full, analysis.s_min(full, DT_MS) * DT_MS)
+    e_faster = analysis.expected_reaction_time("faster", ttfa, p.early_stop_s_min * DT_MS)
+    return {"ttfa": full / ttfa, "reaction": e_async / e_faster}
+
+
+def claims(cell: dict) -> dict:
+    m = cell["modes"]
+    task, prof = cell["config"]["task"], cell["config"]["profile"]
+    out: dict = {"task": task, "profile": prof}
+    if "faster" in m and "async" in m:
+        ours = {"ttfa": m["async"]["ttfa_ms"] / m["faster"]["ttfa_ms"],
+                "reaction": m["async"]["reaction_mean_ms"] / m["faster"]["reaction_mean_ms"],
+                "reaction_model": m["async"]["expected_reaction_ms"] / m["faster"]["expected_reaction_ms"]}
+        paper = paper_factors(prof)
+        out["factors"] = {"ours": ours, "paper": paper,
+                          "within_15pct": {k: abs(ours[k] / paper[k] - 1) <= 0.15 for k in paper}}
+    out["model_check"] = {k: r["model_check"] for k, r in m.items()}
+    scores = {k: r["score_mean"] for k, r in m.items()}
+    out["scores"] = {k: [r["score_mean"], *r["score_ci"]] for k, r in m.items()}
+    if {"faster", "async", "ttrtc"} <= set(m):
+        out["faster_at_least_async_and_ttrtc"] = scores["faster"] >= max(scores["async"], scores["ttrtc"])
+    if "sync" in m:
+        out["sync_worst"] = scores["sync"] <= min(scores.values())
+    if {"faster", "ttrtc"} <= set(m):
+        lo, hi = m["ttrtc"]["score_ci"]
+        out["faster_within_ttrtc_ci"] = lo <= scores["faster"] <= hi
+    return out
+
+
+def summary_plot(cells: list[dict], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    modes = ["sync", "async", "rtc", "ttrtc", "faster"]
+    width = 0.8 / len(modes)
+    names = [f"{c['config']['task']}\n{c['config']['profile']}" for c in cells]
+    x = np.arange(len(cells))
+    for j, mode in enumerate(modes):
+        react = [c["modes"][mode]["reaction_mean_ms"] if mode in c["modes"] else np.nan for c in cells]
+        score = [c["modes"][mode]["score_mean"] if mode in c["modes"] else np.nan for c in cells]
+        err = [[s - c["modes"][mode]["score_ci"][0] if mode in c["modes"] else 0 for s, c in zip(score, cells)],
+               [c["modes"][mode]["score_ci"][1] - s if mode in c["modes"] else 0 for s, c in zip(score, cells)]]
+        axes[0].bar(x + j * width, react, width, label=mode)
+        axes[1].bar(x + j * width, score, width, yerr=err, capsize=2, label=mode)
+    for ax, label in zip(axes, ["mean reaction time (ms)", "score (95% bootstrap CI)"]):
+        ax.set_xticks(x + 0.4 - width / 2, names, fontsize=8)
+        ax.set_ylabel(label)
+    axes[1].set_ylim(0, 1.05)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"closed loop under latency, virtual clock, {cells[0]['config']['episodes']} seeds per mode")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--cells", nargs="*", default=CELLS, help="TASK:PROFILE cells to run (default: all)")
+    parser.add_argument("--summary-only", action="store_true", help="rebuild the summary from the cells on disk")
+    args = parser.parse_args()
+    outdir = RESULTS / "eval_latency"
+    outdir.mkdir(parents=True, exist_ok=True)
+    if not args.summary_only:
+        for cell in args.cells:
+            task, prof = cell.split(":")
+            result = evaluate(EvalConfig(task=task, profile=prof, episodes=args.episodes, seed=args.seed,
+                                         jobs=args.jobs))
+            print(format_table(result), flush=True)
+            path = outdir / f"{task}-{prof}.json"
+            path.write_text(json.dumps(result, indent=1))
+            print(f"wrote {path} and {plot(result, path.with_suffix('.png'))}", flush=True)
+    order = {c: i for i, c in enumerate(CELLS)}
+    cells = sorted((json.loads(p.read_text()) for p in outdir.glob("*.json")),
+                   key=lambda c: order.get(f"{c['config']['task']}:{c['config']['profile']}", 99))
+    report = [claims(c) for c in cells]
+    print(f"\n{'cell':<20} {'TTFA x':>7} {'paper':>6} {'E[react] x':>10} {'model x':>8} {'paper':>6} "
+          f"{'model check (mean within 10%, range in bounds)':<48} {'scores: sync async rtc ttrtc faster':<36}")
+    for r in report:
+        f = r.get("factors")
+        fx = (f"{f['ours']['ttfa']:>7.2f} {f['paper']['ttfa']:>6.2f} {f['ours']['reaction']:>10.2f} "
+              f"{f['ours']['reaction_model']:>8.2f} {f['paper']['reaction']:>6.2f}") if f else " " * 42
+        checks = " ".join(f"{k}:{'y' if c and c['mean_within_10pct'] else 'n'}{'y' if c and c['range_within_bounds'] else 'n'}"
+                          for k, c in r["model_check"].items())
+        scores = " ".join(f"{v[0]:.2f}" for v in r["scores"].values())
+        print(f"{r['task'] + ':' + r['profile']:<20} {fx} {checks:<48} {scores:<36}")
+    for r in report:
+        flags = {k: v for k, v in r.items() if isinstance(v, bool)}
+        print(f"{r['task']}:{r['profile']}: {flags}")
+    (RESULTS / "eval_latency.json").write_text(json.dumps(report, indent=1))
+    print(f"wrote {RESULTS / 'eval_latency.json'} and {summary_plot(cells, RESULTS / 'eval_latency.png')}")
+
+
+if __name__ == "__main__":
+    main()
