@@ -25,7 +25,7 @@ def test_shipped_checkpoint_acts_on_a_simulator_observation(name):
     assert (cfg.state_dim, cfg.action_dim, cfg.image_size) == (sim.STATE_DIM, sim.ACTION_DIM, 64)
     train_config = policy.meta["train_config"]
     assert train_config["mix_p"] == (0.5 if name.endswith("faster") else 0.0)
-    assert train_config["max_delay"] == (0 if name.endswith("plain") else 10)
+    assert (train_config["max_delay"] == 0) == name.endswith("plain")
     # sampled as trained: HAS after mixed training, the constant schedule for the p = 0 baselines
     assert policy.default_schedule == ("has" if name.endswith("faster") else "constant")
     env = sim.make(task)
@@ -39,6 +39,24 @@ def test_shipped_checkpoint_acts_on_a_simulator_observation(name):
     info = env.step(chunk[0])
     assert not info.done
     env.close()
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_each_shipped_checkpoint_is_what_its_make_rule_trains(name):
+    """`make policies` reproduces the shipped files: the command recorded in each checkpoint is
+    the one its Makefile rule runs today."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    root = Path(__file__).resolve().parents[1]
+    target = f"python/faster/checkpoints/{name}"
+    dry = subprocess.run(["make", "-n", "-B", target], cwd=root, capture_output=True, text=True, check=True).stdout
+    (rule,) = [line.strip() for line in dry.splitlines() if " train " in line and target in line]
+    recorded = load_policy(name).meta["command"]
+    assert recorded.split() == rule.split()
 
 
 def test_rollout_command_runs_the_shipped_policy_and_writes_json(tmp_path):

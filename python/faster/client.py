@@ -15,7 +15,8 @@ Chunk index ``i`` of an inference triggered at tick ``k`` is the action for step
 arrives after its step has passed is dropped by the buffer, so a stale action never runs, and
 only final actions are ever delivered. So ``d`` is the number of leading actions that cannot
 arrive in time, ``ceil(t_infer / dt_ctrl)``; the paper counts from the next tick,
-``floor(t_infer / dt_ctrl)``, which is one less (the same timing).
+``floor(t_infer / dt_ctrl)``, one less unless t_infer is a whole number of periods (the same
+timing).
 
 Modes (DESIGN.md section 7):
 
@@ -81,7 +82,9 @@ class ClientConfig:
 @dataclass(frozen=True)
 class Request:
     """One inference: the observation of tick ``step`` (captured at ``time``), the delay, the
-    prefix [d, D] (None for no conditioning) and the early-stop horizon (None: whole chunk)."""
+    prefix [d, D] (None for no conditioning; RTC: the previous chunk's overlap) and the
+    execution horizon s (FASTER: stop early once [d, d + s) are final; RTC: where its soft
+    guidance ends; None for the other modes)."""
 
     id: int
     step: int
@@ -196,7 +199,8 @@ class RobotClient:
                     a = np.zeros(cfg.action_dim, np.float32) if hold is None else np.asarray(hold, np.float32)
                 rows.append(a)
             prefix = np.stack(rows)
-        horizon = cfg.execution_horizon if cfg.mode == "faster" else None
+        # FASTER stops early once [d, d + s) are final; RTC guides softly over the overlap after s
+        horizon = cfg.execution_horizon if cfg.mode in ("faster", "rtc") else None
         request = Request(self._ids, step, float(observation.get("time", step * cfg.dt_ctrl)), observation, d, prefix,
                           horizon)
         self._ids += 1
@@ -236,6 +240,8 @@ class RobotClient:
     @property
     def stall_fraction(self) -> float:
         """Stalled ticks over all ticks, after the start-up (the ticks before the first
-        inference delivered anything, which every mode spends waiting)."""
+        inference delivered anything, which every mode spends waiting); 1.0 if no action ran."""
         s = self.stats
+        if s.ticks and s.startup_stalls == s.ticks:
+            return 1.0  # no action ever ran: all stalled, not a perfect run
         return (s.stalls - s.startup_stalls) / max(1, s.ticks - s.startup_stalls)

@@ -28,6 +28,7 @@ took is reported next to the plan's.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,6 +91,11 @@ class ModePlan:
         return analysis.expected_reaction_time(self.mode, self.t_infer, self.t_exec)
 
     @property
+    def reaction_bounds_client(self) -> tuple[float, float]:
+        """The model's bounds with t_infer = :attr:`t_first`."""
+        return analysis.reaction_bounds(self.mode, self.t_first, self.t_exec)
+
+    @property
     def expected_reaction_client(self) -> float:
         """The same model with t_infer = :attr:`t_first`, the tick the fresh action runs."""
         return analysis.expected_reaction_time(self.mode, self.t_first, self.t_exec)
@@ -123,9 +129,13 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
             return execution_horizon
         if mode != "faster":
             return analysis.s_min(ttfa, dt_ctrl)
-        return analysis.early_stop_s_min(lambda s: profile.t_vlm + schedule.steps_to_finalize(d, s) * profile.t_ae,
-                                         dt_ctrl=dt_ctrl, s_max=max(1, h - d))
+        # the client sends the next request once the last action is in: network included
+        return analysis.early_stop_s_min(
+            lambda s: profile.t_vlm + schedule.steps_to_finalize(d, s) * profile.t_ae + profile.network,
+            dt_ctrl=dt_ctrl, s_max=max(1, h - d))
 
+    if d >= h:
+        raise ValueError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute (latency {ttfa:.3f} s)")
     s = horizon_for(d)
     if mode == "faster" and delay is None:
         for cand in range(d, h):
@@ -136,6 +146,13 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
             if all(streamed_on_time(profile, schedule, cand, s_c, dt_ctrl)):
                 d, s = cand, s_c
                 break
+        else:
+            warnings.warn(f"faster: no delay lets every streamed action of [d, d + s) reach its tick under "
+                          f"{profile.name}; the robot will stall on the late ones", stacklevel=2)
+    if mode != "sync" and d + s > h:
+        raise ValueError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: the chunk runs out before the next")
+    if mode == "sync" and s > h:
+        raise ValueError(f"sync: s = {s} exceeds the horizon {h}")
     return ModePlan(mode, ttfa, d, analysis.delay(ttfa, dt_ctrl) if mode != "sync" else 0, s, dt_ctrl)
 
 
@@ -237,12 +254,15 @@ def _episodes(task: str, plan: ModePlan, policy, profile: LatencyProfile, seeds,
 
 def summarize(plan: ModePlan, rows: list[dict[str, Any]]) -> dict[str, Any]:
     """The JSON-ready summary of one mode's episodes (Section 4.1), with the analytic model's
-    check: measured mean within 10% of E[t_react], samples inside its bounds plus one period."""
+    check: measured mean within 10% of E[t_react], samples inside its bounds plus one period;
+    both with the paper's t_infer (the TTFA) and with the tick the fresh action runs on this
+    client (``*_client``: the TTFA rounded up to a tick, and any d the streaming deadline added)."""
     from .sim.rollout import bootstrap_ci
 
     scores = [r["score"] for r in rows]
     reactions = [r["reaction"] * 1e3 for r in rows if r["reaction"] is not None]
     lo, hi = plan.reaction_bounds
+    clo, chi = plan.reaction_bounds_client
     expected = plan.expected_reaction * 1e3
     mean = float(np.mean(reactions)) if reactions else None
     period = plan.dt_ctrl * 1e3
@@ -254,12 +274,15 @@ def summarize(plan: ModePlan, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "reaction_range_ms": [float(np.min(reactions)), float(np.max(reactions))] if reactions else None,
         "expected_reaction_ms": expected, "reaction_bounds_ms": [lo * 1e3, hi * 1e3],
         "expected_reaction_client_ms": plan.expected_reaction_client * 1e3,
+        "reaction_bounds_client_ms": [clo * 1e3, chi * 1e3],
         "model_check": None if mean is None else {
             "mean_rel_err": (mean - expected) / expected if expected > 0 else None,
             "client_mean_rel_err": (mean / (plan.expected_reaction_client * 1e3) - 1)
             if plan.expected_reaction_client > 0 else None,
             "mean_within_10pct": bool(abs(mean - expected) <= 0.1 * expected) if expected > 0 else None,
             "range_within_bounds": bool(min(reactions) >= lo * 1e3 - 1e-6 and max(reactions) <= hi * 1e3 + period + 1e-6),
+            "range_within_client_bounds": bool(min(reactions) >= clo * 1e3 - 1e-6
+                                               and max(reactions) <= chi * 1e3 + period + 1e-6),
         },
         "stall_fraction": float(np.mean([r["stall_fraction"] for r in rows])),
         "jerk_rms": float(np.mean([r["jerk_rms"] for r in rows])),

@@ -6,7 +6,8 @@ One function serves every backend (the virtual clock, the wall clock, the websoc
   ``[d, d + s)``; every action is delivered the moment its Euler step makes it final;
 - ``sync`` and ``async``: :meth:`Policy.infer` with the constant schedule and no prefix;
 - ``ttrtc``: the constant schedule conditioned on the prefix (Training-time RTC);
-- ``rtc``: inference-time RTC, guided toward the prefix (the previous chunk's overlap).
+- ``rtc``: inference-time RTC, guided toward the prefix (the previous chunk's overlap), with
+  the soft weights of Black et al. between d and s.
 
 The whole-chunk modes deliver their chunk once, at the end.
 """
@@ -51,8 +52,13 @@ def run_request(policy, mode: str, request: Request, seed: int) -> Iterator[Prod
         empty = np.zeros((0, policy.config.action_dim), np.float32)
         yield Produced(Delivery(request.id, np.zeros(0, np.int64), empty, done=True), last, stream.report.nfe)
         return
-    schedule = "rtc" if mode == "rtc" else "constant"
-    prefix = request.prefix if mode in ("ttrtc", "rtc") else None
-    delay = request.delay if prefix is not None else 0
-    chunk = policy.infer(obs, delay=delay, prefix=prefix, schedule=schedule, seed=seed)
+    if mode == "rtc":  # guided toward the overlap; its soft weights end at s (no early stop)
+        stream = policy.stream(obs, delay=request.delay, prefix=request.prefix, horizon=request.horizon,
+                               schedule="rtc", seed=seed)
+        stream.run()
+        chunk = stream.chunk()
+    else:
+        prefix = request.prefix if mode == "ttrtc" else None
+        chunk = policy.infer(obs, delay=request.delay if prefix is not None else 0, prefix=prefix,
+                             schedule="constant", seed=seed)
     yield Produced(Delivery(request.id, np.arange(len(chunk)), chunk, done=True), None, policy.config.num_steps)

@@ -97,9 +97,28 @@ def profile(name: str, policy=None) -> LatencyProfile:
 
 def measured_profile(policy, repeats: int = 30) -> LatencyProfile:
     """t_VLM and t_AE of ``policy`` measured on this machine (medians, one thread is the
-    caller's choice); ``t_full`` is the unfused ``t_vlm + N t_ae``."""
+    caller's choice); ``t_full`` is the unfused ``t_vlm + N t_ae``; ``rtc_factor`` the measured
+    cost of an inference-time RTC chunk (a vector-Jacobian product per step) over a plain one."""
+    import statistics
+    import time
+
+    import numpy as np
+
     from .timing import measure_model_timing
 
     timing = measure_model_timing(policy, repeats=repeats)
-    steps = policy.config.num_steps
-    return LatencyProfile("measured", t_vlm=timing.t_vlm, t_ae=timing.t_ae, t_full=timing.t_vlm + steps * timing.t_ae)
+    cfg = policy.config
+    obs = policy.example_observation(0)
+    d = min(2, cfg.horizon - 1)
+    prefix = np.zeros((cfg.horizon // 2, cfg.action_dim), np.float32)
+    runs = {"constant": [], "rtc": []}
+    for k in range(2 + max(3, repeats // 5)):
+        for schedule, args in (("constant", {}), ("rtc", {"delay": d, "prefix": prefix})):
+            t0 = time.perf_counter()
+            policy.infer(obs, schedule=schedule, seed=k, **args)
+            if k >= 2:  # after warm-up
+                runs[schedule].append(time.perf_counter() - t0)
+    factor = statistics.median(runs["rtc"]) / statistics.median(runs["constant"])
+    steps = cfg.num_steps
+    return LatencyProfile("measured", t_vlm=timing.t_vlm, t_ae=timing.t_ae, t_full=timing.t_vlm + steps * timing.t_ae,
+                          rtc_factor=max(1.0, factor))

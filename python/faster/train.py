@@ -104,8 +104,9 @@ def prefix_perturbation(gen: torch.Generator, cfg: TrainConfig, shape) -> torch.
 
 
 def stale_prefix_actions(batch: dict[str, torch.Tensor], lag: torch.Tensor) -> torch.Tensor:
-    """The actions [B, H, D] a plan made ``lag`` [B] steps earlier would hold: row j is the
-    demonstration's action at t - lag + j (from ``batch["history"]`` for j < lag)."""
+    """The demonstration lagged by ``lag`` [B] steps, [B, H, D]: row j is its action at
+    t - lag + j (from ``batch["history"]`` for j < lag), the prefix of a plan that fell behind
+    (or was made before an event and still holds its old course)."""
     hist, actions = batch["history"], batch["actions"]
     k, h = hist.shape[1], actions.shape[1]
     seq = torch.cat([hist, actions], dim=1)  # rows t - k .. t + h - 1

@@ -80,9 +80,10 @@ class WallClockBackend:
     # ------------------------------------------------------------------------- worker
     def _work(self) -> None:
         while (request := self._jobs.get()) is not None:
-            start = self.now()
+            start = float("nan")
             first = None
             try:
+                start = self.now()
                 for produced in run_request(self.policy, self.mode, request, seed=self.seed * 1_000_003 + request.id):
                     t = self.now()
                     if first is None and len(produced.delivery.indices):
@@ -92,7 +93,7 @@ class WallClockBackend:
             except BaseException as exc:  # handed to the control loop by poll()
                 with self._lock:
                     self._error = exc
-            end = self.now()
+            end = self.now() if self._t0 is not None else start
             with self._lock:
                 self._finish = end
                 self._in_flight = False
