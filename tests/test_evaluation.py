@@ -187,3 +187,38 @@ def test_measured_profile_and_network_delay_enter_the_plan():
     assert prof.network == pytest.approx(0.020) and prof.ttfa_streaming == pytest.approx(0.0648)
     hand = LatencyProfile("hand", t_vlm=0.010, t_ae=0.001, t_full=0.020)
     assert plan_mode("sync", hand, HorizonAwareSchedule(24, 10)).execution_horizon == 1
+
+
+def test_rtc_requests_guide_softly_over_the_overlap_up_to_s(tiny):
+    from faster.client import ClientConfig, RobotClient
+    from faster.inference import run_request
+
+    h = tiny.config.horizon
+    d, s = 2, 4
+    cfg = ClientConfig("rtc", delay=d, execution_horizon=s, action_dim=tiny.config.action_dim, prefix_length=h - s)
+    assert cfg.prefix_rows == h - s  # the previous chunk's whole overlap goes with the request
+
+    class Capture:  # records the request the client builds
+        def submit(self, request):
+            self.request = request
+
+        def poll(self, now):
+            return []
+
+        def busy(self, now):
+            return False
+
+    backend = Capture()
+    RobotClient(cfg, backend).tick(0, dict(tiny.example_observation(), time=0.0))
+    req = backend.request
+    assert req.horizon == s and req.prefix.shape == (h - s, tiny.config.action_dim)
+    req = Request(id=0, step=0, time=0.0, observation=req.observation, delay=d,
+                  prefix=np.random.default_rng(0).normal(size=(h - s, tiny.config.action_dim)).astype(np.float32),
+                  horizon=s)
+    (got,) = list(run_request(tiny, "rtc", req, seed=5))
+    want = tiny.stream(req.observation, delay=d, prefix=req.prefix, horizon=s, schedule="rtc", seed=5)
+    want.run()
+    np.testing.assert_allclose(got.delivery.actions, want.chunk(), atol=1e-6)
+    hard = tiny.stream(req.observation, delay=d, prefix=req.prefix, horizon=None, schedule="rtc", seed=5)
+    hard.run()  # soft weights end at d: a different chunk after the frozen rows
+    assert not np.allclose(got.delivery.actions[d:], hard.chunk()[d:], atol=1e-4)
