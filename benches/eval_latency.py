@@ -43,7 +43,7 @@ def claims(cell: dict) -> dict:
     m = cell["modes"]
     task, prof = cell["config"]["task"], cell["config"]["profile"]
     out: dict = {"task": task, "profile": prof}
-    if "faster" in m and "async" in m:
+    if "faster" in m and "async" in m and m["faster"]["reaction_mean_ms"] and m["async"]["reaction_mean_ms"]:
         ours = {"ttfa": m["async"]["ttfa_ms"] / m["faster"]["ttfa_ms"],
                 "reaction": m["async"]["reaction_mean_ms"] / m["faster"]["reaction_mean_ms"],
                 "reaction_model": m["async"]["expected_reaction_ms"] / m["faster"]["expected_reaction_ms"]}
@@ -76,7 +76,8 @@ def summary_plot(cells: list[dict], path: Path) -> Path:
     names = [f"{c['config']['task']}\n{c['config']['profile']}" for c in cells]
     x = np.arange(len(cells))
     for j, mode in enumerate(modes):
-        react = [c["modes"][mode]["reaction_mean_ms"] if mode in c["modes"] else np.nan for c in cells]
+        react = [c["modes"][mode]["reaction_mean_ms"] if mode in c["modes"] and c["modes"][mode]["reaction_mean_ms"]
+                 is not None else np.nan for c in cells]  # pick has no event: no reaction time
         score = [c["modes"][mode]["score_mean"] if mode in c["modes"] else np.nan for c in cells]
         err = [[s - c["modes"][mode]["score_ci"][0] if mode in c["modes"] else 0 for s, c in zip(score, cells)],
                [c["modes"][mode]["score_ci"][1] - s if mode in c["modes"] else 0 for s, c in zip(score, cells)]]
@@ -123,7 +124,8 @@ def main() -> None:
         f = r.get("factors")
         fx = (f"{f['ours']['ttfa']:>7.2f} {f['paper']['ttfa']:>6.2f} {f['ours']['reaction']:>10.2f} "
               f"{f['ours']['reaction_model']:>8.2f} {f['paper']['reaction']:>6.2f}") if f else " " * 42
-        checks = " ".join(f"{k}:{'y' if c and c['mean_within_10pct'] else 'n'}{'y' if c and c['range_within_bounds'] else 'n'}"
+        checks = " ".join(f"{k}:" + ("-" if c is None else
+                                     ("y" if c["mean_within_10pct"] else "n") + ("y" if c["range_within_bounds"] else "n"))
                           for k, c in r["model_check"].items())
         scores = " ".join(f"{v[0]:.2f}" for v in r["scores"].values())
         print(f"{r['task'] + ':' + r['profile']:<20} {fx} {checks:<48} {scores:<36}")
