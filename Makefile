@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test test-rust test-python bench develop venv clean data policies
+.PHONY: demo test test-rust test-python bench develop venv clean data policies study
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -38,6 +38,12 @@ bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/bench_bookkeeping.py
 	$(PY) benches/bench_ttfa.py
+
+# The measurements in the README: synchronous scores (about 10 min) and the closed-loop study
+# under latency (about 40 min), on 2 cores.
+study: develop
+	$(PY) benches/eval_sync.py --jobs 2
+	$(PY) benches/eval_latency.py --jobs 2
 
 # The demonstrations and the shipped policies (python/faster/checkpoints), exactly as committed.
 # About 15 minutes of collection (2 workers) and 6 x ~22 minutes of training on a 2-core CPU
