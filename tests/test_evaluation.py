@@ -174,6 +174,9 @@ def test_every_mode_end_to_end_through_the_cli_with_the_shipped_policies(tmp_pat
         assert len(r["reaction_ms"]) == 1  # timed even when the ball has passed before a slow mode reacts
         lo, hi = r["reaction_bounds_ms"]
         assert lo - 1e-6 <= r["reaction_ms"][0] <= hi + 1000 / 30 + 1e-6
+        clo, chi = r["reaction_bounds_client_ms"]  # the model at the tick the fresh action runs
+        assert clo - 1e-6 <= r["reaction_ms"][0] <= chi + 1000 / 30 + 1e-6
+        assert r["model_check"]["range_within_client_bounds"]
     assert result["modes"]["faster"]["ttfa_ms"] == pytest.approx(129.2)
     assert result["modes"]["async"]["ttfa_ms"] == pytest.approx(399.5)
     assert result["modes"]["sync"]["d"] == 0
