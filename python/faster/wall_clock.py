@@ -82,23 +82,30 @@ class WallClockBackend:
         while (request := self._jobs.get()) is not None:
             start = float("nan")
             first = None
+            done = False
             try:
                 start = self.now()
                 for produced in run_request(self.policy, self.mode, request, seed=self.seed * 1_000_003 + request.id):
                     t = self.now()
                     if first is None and len(produced.delivery.indices):
                         first = t - start
-                    with self._lock:
+                    with self._lock:  # the last delivery and "not busy" become visible together
                         self._ready.append((t, produced.delivery))
+                        if produced.delivery.done:
+                            done = True
+                            self._end(request, start, first, t)
             except BaseException as exc:  # handed to the control loop by poll()
                 with self._lock:
                     self._error = exc
-            end = self.now() if self._t0 is not None else start
-            with self._lock:
-                self._finish = end
-                self._in_flight = False
-                self.reports.append({"request": request.id, "step": request.step, "ttfa": first,
-                                     "finish": end - start})
+            if not done:
+                with self._lock:
+                    self._end(request, start, first, self.now() if self._t0 is not None else start)
+
+    def _end(self, request: Request, start: float, first: float | None, end: float) -> None:
+        """Marks the request finished (call with the lock held)."""
+        self._finish = end
+        self._in_flight = False
+        self.reports.append({"request": request.id, "step": request.step, "ttfa": first, "finish": end - start})
 
 
 def pace(backend: WallClockBackend, step: int, dt_ctrl: float) -> bool:
