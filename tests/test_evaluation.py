@@ -48,6 +48,8 @@ def test_faster_plan_keeps_the_first_deliverable_index_when_nothing_is_late():
     async_plan = plan_mode("async", prof, sched)  # the paper's Table 2: d 3 (ours counts tick 0: 4), s 4
     assert (async_plan.delay_paper, async_plan.delay, async_plan.execution_horizon) == (3, 4, 4)
     assert plan_mode("faster", prof, sched, delay=5, execution_horizon=3).delay == 5  # overrides win
+    with pytest.raises(InvalidArgumentError, match="exceeds the horizon"):  # a chunk that runs out
+        plan_mode("async", prof, sched, execution_horizon=21)
 
 
 def test_eval_config_rejects_bad_input():

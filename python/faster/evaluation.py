@@ -119,7 +119,7 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
     the robot every chunk. So d grows from ``ceil(TTFA / dt)`` until none is late.
     """
     if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
+        raise InvalidArgumentError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
     ttfa = profile.ttfa_streaming if mode == "faster" else profile.chunk_latency(mode)
     d = 0 if mode == "sync" else (_ceil(ttfa / dt_ctrl) if delay is None else delay)
     h = schedule.horizon
@@ -135,7 +135,7 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
             dt_ctrl=dt_ctrl, s_max=max(1, h - d))
 
     if d >= h:
-        raise ValueError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute (latency {ttfa:.3f} s)")
+        raise InvalidArgumentError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute (latency {ttfa:.3f} s)")
     s = horizon_for(d)
     if mode == "faster" and delay is None:
         for cand in range(d, h):
@@ -150,9 +150,9 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
             warnings.warn(f"faster: no delay lets every streamed action of [d, d + s) reach its tick under "
                           f"{profile.name}; the robot will stall on the late ones", stacklevel=2)
     if mode != "sync" and d + s > h:
-        raise ValueError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: the chunk runs out before the next")
+        raise InvalidArgumentError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: the chunk runs out before the next")
     if mode == "sync" and s > h:
-        raise ValueError(f"sync: s = {s} exceeds the horizon {h}")
+        raise InvalidArgumentError(f"sync: s = {s} exceeds the horizon {h}")
     return ModePlan(mode, ttfa, d, analysis.delay(ttfa, dt_ctrl) if mode != "sync" else 0, s, dt_ctrl)
 
 
