@@ -7,7 +7,7 @@ import faster.cli
 
 
 def test_demo_prints_the_schedule_and_stream(capsys):
-    assert faster.cli.main(["demo", "--horizon", "12", "--delay", "1", "--execution-horizon", "3"]) == 0
+    assert faster.cli.main(["schedule-demo", "--horizon", "12", "--delay", "1", "--execution-horizon", "3"]) == 0
     out = capsys.readouterr().out
     grid = [line for line in out.splitlines() if line.strip().startswith("1  1.00  |")]
     # HAS: the first valid action (index 1, after one prefix action) is final after step 1.

@@ -201,7 +201,7 @@ def test_rtc_requests_guide_softly_over_the_overlap_up_to_s(tiny):
     h = tiny.config.horizon
     d, s = 2, 4
     cfg = ClientConfig("rtc", delay=d, execution_horizon=s, action_dim=tiny.config.action_dim, prefix_length=h - s)
-    assert cfg.prefix_rows == h - s  # the previous chunk's whole overlap goes with the request
+    assert cfg.prefix_rows(d) == h - s  # the previous chunk's whole overlap goes with the request
 
     class Capture:  # records the request the client builds
         def submit(self, request):

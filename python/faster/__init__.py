@@ -35,6 +35,8 @@ from .errors import (
     FasterError,
     InvalidArgumentError,
     NonFiniteError,
+    ProtocolError,
+    ServerError,
     ShapeError,
     StateError,
 )
@@ -60,6 +62,9 @@ __all__ = [
     "load_policy",
     "PolicyConfig",
     "policy_config",
+    "PolicyServer",
+    "ServerConfig",
+    "PolicyClient",
 ]
 
 # Names that need torch, loaded on first access (PEP 562).
@@ -73,6 +78,9 @@ _LAZY = {
     "load_policy": "policy",
     "PolicyConfig": "config",
     "policy_config": "config",
+    "PolicyServer": "server",
+    "ServerConfig": "server",
+    "PolicyClient": "ws_client",
 }
 
 

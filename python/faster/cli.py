@@ -1,4 +1,4 @@
-"""The `faster` command. Subcommands: ``demo``, ``schedule``, ``train``, ``presets``, ``collect``,
+"""The `faster` command. Subcommands: ``demo``, ``serve``, ``schedule-demo``, ``schedule``, ``train``, ``presets``, ``collect``,
 ``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
 
 from __future__ import annotations
@@ -11,13 +11,26 @@ from pathlib import Path
 def _demo(args: argparse.Namespace) -> int:
     from . import demo
 
-    return demo.main(horizon=args.horizon, steps=args.steps, alpha=args.alpha, delay=args.delay,
+    return demo.main(modes=tuple(m for m in args.modes.split(",") if m), episodes=args.episodes, profile=args.profile,
+                     seed=args.seed, out=args.out, video=not args.no_video, progress=not args.no_progress)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from . import server
+
+    return server.run_cli(args)
+
+
+def _schedule_demo(args: argparse.Namespace) -> int:
+    from . import schedule_demo
+
+    return schedule_demo.main(horizon=args.horizon, steps=args.steps, alpha=args.alpha, delay=args.delay,
                      execution_horizon=args.execution_horizon, action_dim=args.action_dim, seed=args.seed)
 
 
 def _schedule(args: argparse.Namespace) -> int:
     from . import ConstantSchedule, HorizonAwareSchedule
-    from .demo import grid
+    from .schedule_demo import grid
 
     sched = (ConstantSchedule(args.horizon, args.steps) if args.constant
              else HorizonAwareSchedule(args.horizon, args.steps, alpha=args.alpha, u0=args.u0))
@@ -154,12 +167,36 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--alpha", type=float, default=0.6, help="HAS shape exponent")
         p.add_argument("--delay", type=int, default=2, help="prefix length d")
 
-    p = sub.add_parser("demo", help="show a HAS schedule and a streamed sample")
+    p = sub.add_parser("demo", help="the main job: policy servers drive the MuJoCo arm in real time "
+                                    "(sync, async, FASTER), table + plot + video")
+    p.add_argument("--modes", default="sync,async,faster", help="comma-separated: sync,async,rtc,ttrtc,faster")
+    p.add_argument("--episodes", type=int, default=3, help="episodes per mode")
+    p.add_argument("--profile", default="xvla-4060", help="latency profile the servers emulate (faster.latency)")
+    p.add_argument("--seed", type=int, default=1000, help="first episode seed")
+    p.add_argument("--out", default="out/demo", help="directory for demo.json, demo.png, faster_episode.gif")
+    p.add_argument("--no-video", action="store_true", help="skip the GIF of one FASTER episode")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_demo)
+
+    p = sub.add_parser("serve", help="serve a policy over websockets (openpi-compatible chunk mode + streaming)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000, help="0 picks a free port (printed on the first line)")
+    p.add_argument("--checkpoint", default=None, help="checkpoint directory or shipped name (default reaction/faster)")
+    p.add_argument("--token", default=None, help="require this token (Authorization: Bearer / Api-Key, or ?token=)")
+    p.add_argument("--max-message-bytes", type=int, default=4 << 20)
+    p.add_argument("--ping-interval", type=float, default=20.0, help="seconds; 0 turns keep-alive pings off")
+    p.add_argument("--profile", default=None, help="pad inference to a latency profile (e.g. xvla-4060)")
+    p.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1, ...")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_serve)
+
+    p = sub.add_parser("schedule-demo", help="show a HAS schedule and a streamed sample on a synthetic field")
     common(p, 16)
     p.add_argument("--execution-horizon", type=int, default=5, help="execution horizon s (early stop)")
     p.add_argument("--action-dim", type=int, default=7)
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=_demo)
+    p.set_defaults(func=_schedule_demo)
 
     p = sub.add_parser("schedule", help="print which action is final after which step")
     common(p, 16)

@@ -29,19 +29,29 @@ Modes (DESIGN.md section 7):
   action when it is final and stops early once ``[d, d + s)`` are final.
 
 The backend is anything with ``submit(request)``, ``poll(now) -> [Delivery]`` and
-``busy(now)``: the virtual-clock simulation of :mod:`faster.evaluation`, or a websocket
-connection to a policy server.
+``busy(now)``: the virtual clock (:mod:`faster.virtual_clock`), the wall clock
+(:mod:`faster.wall_clock`) or a websocket connection to a policy server
+(:class:`faster.ws_client.WebsocketBackend`). A backend with an ``attach(sink)`` method pushes
+instead: its receiver thread calls :meth:`RobotClient.accept` the moment an action arrives,
+and so writes it into the buffer (the buffer's one producer) while the control thread takes
+from it (its one consumer). The small lock here guards only the client's bookkeeping of which
+request each step's action came from; the buffer itself is lock-free.
+
+With ``adapt_delay`` the delay of each request is the :class:`~faster.delay.DelayEstimator`'s
+estimate from the steps counted until earlier requests' actions arrived.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
 
 from . import _core
+from .delay import DelayEstimator, DelayEstimatorConfig
 from .errors import InvalidArgumentError
 
 __all__ = ["MODES", "ClientConfig", "Request", "Delivery", "InferenceBackend", "RobotClient", "TickResult"]
@@ -51,9 +61,10 @@ MODES = ("sync", "async", "rtc", "ttrtc", "faster")
 
 @dataclass(frozen=True)
 class ClientConfig:
-    """``delay`` d, ``execution_horizon`` s, the control period in seconds; ``prefix_length``:
-    rows of the current plan sent with a request (default d; ``rtc`` guides over the previous
-    chunk's whole overlap, H - s rows)."""
+    """``delay`` d (the initial one, with ``adapt_delay``), ``execution_horizon`` s, the control
+    period in seconds; ``prefix_length``: rows of the current plan sent with a request (default
+    d; ``rtc`` guides over the previous chunk's whole overlap, H - s rows); ``adapt_delay``:
+    estimate d online (None: d stays fixed; not for ``sync``, whose d is 0)."""
 
     mode: str
     delay: int
@@ -61,12 +72,13 @@ class ClientConfig:
     action_dim: int
     dt_ctrl: float = 1.0 / 30.0
     prefix_length: int | None = None
+    adapt_delay: DelayEstimatorConfig | None = None
 
-    @property
-    def prefix_rows(self) -> int:
+    def prefix_rows(self, delay: int) -> int:
+        """Rows of the plan a request with delay ``delay`` carries."""
         if self.mode in ("sync", "async"):
             return 0
-        return self.delay if self.prefix_length is None else max(self.delay, self.prefix_length)
+        return delay if self.prefix_length is None else max(delay, self.prefix_length)
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -77,6 +89,8 @@ class ClientConfig:
             raise InvalidArgumentError("sync waits for its chunk: its delay is 0")
         if not (math.isfinite(self.dt_ctrl) and self.dt_ctrl > 0):
             raise InvalidArgumentError(f"dt_ctrl must be > 0, got {self.dt_ctrl}")
+        if self.mode == "sync" and self.adapt_delay is not None:
+            raise InvalidArgumentError("sync waits for its chunk: it has no delay to estimate")
 
 
 @dataclass(frozen=True)
@@ -98,12 +112,14 @@ class Request:
 @dataclass(frozen=True)
 class Delivery:
     """Final actions of a request: chunk ``indices`` with their ``actions`` [n, D]; ``done``
-    marks the request's last delivery."""
+    marks the request's last delivery; ``failed``: the request was given up (its connection
+    was lost or it timed out): nothing more comes for it, and what came stays valid."""
 
     request_id: int
     indices: np.ndarray
     actions: np.ndarray
     done: bool = False
+    failed: bool = False
 
 
 class InferenceBackend(Protocol):
@@ -131,6 +147,8 @@ class _Stats:
     startup_stalls: int = 0  # stalls before the first action ever ran (the first inference)
     requests: int = 0
     dropped_late: int = 0  # delivered actions whose step had already passed
+    failed_requests: int = 0  # requests given up by the backend (lost connection, timeout)
+    ignored: int = 0  # deliveries for no request this client waits for (a late reply)
     chunk_switches: list[int] = field(default_factory=list)  # ticks at which a new request's first action ran
 
 
@@ -142,13 +160,25 @@ class RobotClient:
         self.backend = backend
         self.buffer = _core.ActionBuffer(config.action_dim, capacity)
         self.stats = _Stats()
+        self.estimator = None if config.adapt_delay is None else DelayEstimator(config.delay, config.adapt_delay)
+        self._lock = threading.Lock()
         self._requests: dict[int, tuple[Request, int | None]] = {}  # id -> (request, step of its index 0)
+        self._arrivals: dict[int, dict[int, int]] = {}  # id -> {j: steps until index d + j arrived}
         self._source: dict[int, tuple[float, int]] = {}  # step -> (obs time, request id) of its action
         self._in_flight: Request | None = None
         self._next_trigger = 0
         self._last_request_run: int | None = None
         self._ids = 0
         self._step = -1
+        self._taken = -1  # the last step whose action the control thread has taken (or found missing)
+        self._push = hasattr(backend, "attach")
+        if self._push:
+            backend.attach(self.accept)
+
+    @property
+    def delay(self) -> int:
+        """The delay the next request carries."""
+        return self.config.delay if self.estimator is None else self.estimator.delay
 
     # ------------------------------------------------------------------------------- tick
     def tick(self, step: int, observation: dict[str, Any], hold: np.ndarray | None = None) -> TickResult:
@@ -166,9 +196,11 @@ class RobotClient:
             self._receive(now, step)  # a zero-latency backend answers at once
         self.stats.ticks += 1
         action = self.buffer.take(step)
-        source = self._source.pop(step, None)
-        for old in [s for s in self._source if s < step]:
-            del self._source[old]
+        with self._lock:
+            self._taken = step
+            source = self._source.pop(step, None)
+            for old in [s for s in self._source if s < step]:
+                del self._source[old]
         if action is None:
             self.stats.stalls += 1
             if self.stats.stalls == self.stats.ticks:
@@ -181,7 +213,7 @@ class RobotClient:
 
     # ---------------------------------------------------------------------------- internals
     def _should_trigger(self, step: int, now: float) -> bool:
-        if self._in_flight is not None or self.backend.busy(now):
+        if self._in_flight is not None or self.backend.busy(now):  # busy: also a lost connection
             return False
         if self.config.mode == "sync":
             return self.buffer.peek(step) is None  # the plan ran out: infer and wait
@@ -189,11 +221,11 @@ class RobotClient:
 
     def _trigger(self, step: int, observation: dict[str, Any], hold: np.ndarray | None) -> Request:
         cfg = self.config
-        d = cfg.delay
+        d = self.delay
         prefix = None
-        if cfg.prefix_rows > 0:
+        if cfg.prefix_rows(d) > 0:
             rows = []
-            for t in range(step, step + cfg.prefix_rows):
+            for t in range(step, step + cfg.prefix_rows(d)):
                 a = self.buffer.peek(t)
                 if a is None:  # no plan for that step: the robot will hold there
                     a = np.zeros(cfg.action_dim, np.float32) if hold is None else np.asarray(hold, np.float32)
@@ -205,36 +237,60 @@ class RobotClient:
                           horizon)
         self._ids += 1
         self.stats.requests += 1
-        self._in_flight = request
-        self._requests[request.id] = (request, None)
+        with self._lock:
+            self._in_flight = request
+            self._requests[request.id] = (request, None)
+            self._arrivals[request.id] = {}
         self._next_trigger = step + cfg.execution_horizon
         self.backend.submit(request)
         return request
 
     def _receive(self, now: float, step: int) -> None:
+        for delivery in self.backend.poll(now):  # a pushing backend raises its errors here
+            self.accept(delivery, next_step=step)
+
+    def accept(self, delivery: Delivery, next_step: int | None = None) -> None:
+        """Writes a delivery's actions into the buffer at their absolute steps.
+
+        ``next_step``: the first step whose action the control thread has not taken yet (by
+        default the one after the last tick's). An action for an earlier step is dropped and
+        counted, never executed late; so is a delivery for a request this client no longer
+        waits for. Call from one thread only (the buffer's producer)."""
         cfg = self.config
-        for delivery in self.backend.poll(now):
+        with self._lock:
+            step = self._taken + 1 if next_step is None else next_step
             entry = self._requests.get(delivery.request_id)
-            if entry is None:
-                continue  # a reply to nothing this client is waiting for
+            if entry is None:  # a reply to nothing this client is waiting for
+                self.stats.ignored += 1
+                return
             request, base = entry
             if base is None:  # sync runs its chunk from index 0 at the tick it arrives
                 base = step if cfg.mode == "sync" else request.step
                 self._requests[request.id] = (request, base)
+            arrivals = self._arrivals[request.id]
             idx = np.asarray(delivery.indices, dtype=np.int64)
             keep = idx >= request.delay
             if cfg.mode == "sync":
                 keep &= idx < cfg.execution_horizon
             for i, a in zip(idx[keep], np.asarray(delivery.actions, np.float32)[keep]):
                 t = int(base + i)
+                j = int(i) - request.delay
+                if j < cfg.execution_horizon:
+                    arrivals.setdefault(j, step - request.step)
                 if t < step:  # its step has passed: never executed late
                     self.stats.dropped_late += 1
                 elif self.buffer.put(t, a):
                     self._source[t] = (request.time, request.id)
-            if delivery.done:
+            if delivery.failed:
+                self.stats.failed_requests += 1
+                self._next_trigger = min(self._next_trigger, step)  # ask again once the backend is back
+            if delivery.done or delivery.failed:
                 del self._requests[request.id]
+                del self._arrivals[request.id]
                 if self._in_flight is not None and self._in_flight.id == request.id:
                     self._in_flight = None
+                if self.estimator is not None and len(arrivals) == cfg.execution_horizon:
+                    self.estimator.add([arrivals[j] for j in range(cfg.execution_horizon)])
 
     # ------------------------------------------------------------------------------ report
     @property

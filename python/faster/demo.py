@@ -1,102 +1,186 @@
-"""`faster demo`: a HAS schedule and one streamed sample on a synthetic velocity field.
+"""`faster demo`: the shipped policies served over websockets drive the MuJoCo arm in real time.
 
-The velocity field is the exact flow toward a known chunk ``a`` (a smooth reaching trajectory):
-on the path ``x_tau = tau * eps + (1 - tau) * a`` the velocity is ``(x - a) / tau``, so Euler
-integration recovers ``a`` and the printout shows *when* each action is final, not model error.
-Later issues replace this with the trained policy and the MuJoCo arm.
+For each mode (sync, naive async, FASTER by default) the demo starts a policy server
+(``faster serve``, a separate process) on that mode's shipped reaction policy, and runs the
+reaction task (the ball launched at a random time) for a few episodes in wall-clock time: the
+robot client ticks at 30 Hz, its receiver thread writes the streamed actions into the Rust
+action buffer as they arrive, and the arm holds (a counted stall) whenever it has no final
+action. Our CPU model is far faster than a VLA on a consumer GPU, so the server pads its
+backbone pass and each expert step to a latency profile's durations (X-VLA on an RTX 4060 by
+default: 129 ms to the first streamed action, 400 ms for a whole chunk).
+
+It prints a table (d, s, TTFA, reaction time, stalls, score per mode; plus the per-action
+delivery latency over loopback), and writes ``demo.json``, ``demo.png`` (reaction times
+against the paper's model, scores) and ``faster_episode.gif`` (one FASTER episode) to ``--out``.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from . import ConstantSchedule, HorizonAwareSchedule, SamplingRun
+from .errors import InvalidArgumentError, ServerError
+
+__all__ = ["ServerProcess", "run_demo", "main"]
+
+DEMO_MODES = ("sync", "async", "faster")
 
 
-def synthetic_chunk(horizon: int, action_dim: int) -> np.ndarray:
-    """A smooth [H, D] trajectory (sinusoids with per-joint phase)."""
-    t = np.linspace(0.0, 1.0, horizon, dtype=np.float32)[:, None]
-    phase = np.linspace(0.0, np.pi, action_dim, dtype=np.float32)[None, :]
-    return (0.5 * np.sin(2.0 * np.pi * t + phase)).astype(np.float32)
+class ServerProcess:
+    """``faster serve`` in a child process on a free loopback port (its own interpreter, so the
+    model does not share a GIL with the control loop)."""
+
+    def __init__(self, checkpoint: str, profile: str | None = None, token: str | None = None, port: int = 0,
+                 extra: list[str] | None = None, startup_timeout: float = 120.0):
+        cmd = [sys.executable, "-m", "faster", "serve", "--host", "127.0.0.1", "--port", str(port),
+               "--checkpoint", checkpoint, "--threads", "1"]
+        if profile:
+            cmd += ["--profile", profile]
+        if token:
+            cmd += ["--token", token]
+        cmd += extra or []
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
+        line = self.proc.stdout.readline() if self.proc.stdout else ""
+        deadline = time.monotonic() + startup_timeout
+        while not line.startswith("{") and self.proc.poll() is None and time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+        if not line.startswith("{"):
+            self.kill()
+            raise ServerError("unreachable", f"`{' '.join(cmd)}` did not start (exit code {self.proc.returncode})")
+        self.info = json.loads(line)
+        self.port = int(self.info["port"])
+        self.uri = f"ws://127.0.0.1:{self.port}"
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def __enter__(self) -> ServerProcess:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
 
-def exact_velocity(target: np.ndarray):
-    """velocity_fn(x, tau) of the straight flow to ``target`` (tau = 1 noise, 0 clean)."""
+def save_gif(frames: list[np.ndarray], path: Path, fps: float) -> Path:
+    from PIL import Image
 
-    def velocity(x: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        t = np.maximum(tau, 1e-6)[:, None]
-        return ((x - target) / t).astype(np.float32)
-
-    return velocity
-
-
-def stream(schedule, target, noise, delay=0, horizon=None):
-    """Runs Alg. 2 with the Rust bookkeeping; yields (step, newly_final, seconds)."""
-    run = SamplingRun(schedule, delay=delay, horizon=horizon)
-    velocity = exact_velocity(target)
-    prefix = target[:delay].copy()
-    x = noise.copy()
-    x[:delay] = prefix
-    start = time.perf_counter()
-    while not run.done:
-        step = run.next_step
-        v = velocity(x, run.tau())
-        new = run.step(x, v, prefix)
-        yield step, new, time.perf_counter() - start, x
+    images = [Image.fromarray(f) for f in frames]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return path
 
 
-def grid(schedule, delay: int) -> str:
-    """Which action is final after which step: P prefix, # finalized at this step, = final, . noisy."""
-    f = schedule.finalize_steps(delay)
-    h = schedule.horizon
-    lines = [f"step  rho   | " + " ".join(f"{i % 10}" for i in range(h))]
-    for j in range(1, schedule.steps + 1):
-        cells = []
-        for i in range(h):
-            if i < delay:
-                cells.append("P")
-            elif f[i] == j:
-                cells.append("#")
-            elif f[i] < j:
-                cells.append("=")
-            else:
-                cells.append(".")
-        lines.append(f"{j:>4}  {schedule.rho(j):.2f}  | " + " ".join(cells))
+def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060", seed: int = 1000,
+             out: str | Path = "out/demo", video: bool = True, progress: bool = True) -> dict[str, Any]:
+    """Runs the demo (see the module); returns the result in :func:`faster.evaluation.evaluate`'s
+    layout, plus per-mode delivery latency and connection counts."""
+    import torch
+    from tqdm import tqdm
+
+    from .delay import DelayEstimatorConfig
+    from .evaluation import POLICY_FOR_MODE, plan_mode, run_closed_loop_episode, summarize
+    from .latency import profile as named_profile
+    from .policy import load_policy
+    from .sim import make
+
+    torch.set_num_threads(1)
+    bad = [m for m in modes if m not in POLICY_FOR_MODE]
+    if bad or not modes:
+        raise InvalidArgumentError(f"modes must be a non-empty subset of {list(POLICY_FOR_MODE)}, got {list(modes)}")
+    if episodes < 1:
+        raise InvalidArgumentError(f"episodes must be >= 1, got {episodes}")
+    prof = named_profile(profile_name)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(seed, seed + episodes))
+    result: dict[str, Any] = {"config": {"task": "reaction", "modes": list(modes), "profile": profile_name,
+                                         "episodes": episodes, "seed": seed, "clock": "websocket"},
+                              "profile": {"name": prof.name, "t_vlm": prof.t_vlm, "t_ae": prof.t_ae,
+                                          "t_full": prof.t_full}, "dt_ctrl": 1 / 30, "modes": {}}
+    gif = None
+    for mode in modes:
+        checkpoint = f"reaction/{POLICY_FOR_MODE[mode]}"
+        policy = load_policy(checkpoint)  # the client needs its shapes and schedule only
+        plan = plan_mode(mode, prof, policy.schedule("has"))
+        adapt = None if mode == "sync" else DelayEstimatorConfig(max_delay=policy.config.horizon - plan.execution_horizon)
+        env = make("reaction", image_size=policy.config.image_size)
+        rows = []
+        try:
+            with ServerProcess(checkpoint, profile=profile_name) as server:
+                for s in tqdm(seeds, desc=f"demo {mode} (d={plan.delay}, s={plan.execution_horizon})",
+                              disable=not progress):
+                    rows.append(run_closed_loop_episode(env, s, plan, policy, prof, server=server.uri,
+                                                        adapt_delay=adapt))
+                if video and mode == "faster":
+                    frames: list[np.ndarray] = []
+                    run_closed_loop_episode(env, seeds[0], plan, policy, prof, server=server.uri, adapt_delay=adapt,
+                                            frames=frames)
+                    gif = save_gif(frames, out / "faster_episode.gif", fps=15)
+        finally:
+            env.close()
+        summary = summarize(plan, rows)
+        lat50 = [r["delivery_latency_p50"] for r in rows if r.get("delivery_latency_p50") is not None]
+        lat99 = [r["delivery_latency_p99"] for r in rows if r.get("delivery_latency_p99") is not None]
+        summary.update({
+            "checkpoint": checkpoint,
+            "delivery_latency_p50_ms": float(np.median(lat50)) * 1e3 if lat50 else None,
+            "delivery_latency_p99_ms": float(np.max(lat99)) * 1e3 if lat99 else None,
+            "delay_final": [r["delay_final"] for r in rows],
+            "failed_requests": int(sum(r["failed_requests"] for r in rows)),
+            "ignored_replies": int(sum(r["ignored"] for r in rows)),
+        })
+        result["modes"][mode] = summary
+    result["video"] = None if gif is None else str(gif)
+    return result
+
+
+def format_network(result: dict[str, Any]) -> str:
+    lines = [f"{'mode':<7} {'delivery p50 ms':>16} {'p99 ms':>8} {'period ms':>10} {'d (estimated)':>14} "
+             f"{'failed':>7} {'late replies':>13}"]
+    for mode, r in result["modes"].items():
+        p50 = "-" if r["delivery_latency_p50_ms"] is None else f"{r['delivery_latency_p50_ms']:.2f}"
+        p99 = "-" if r["delivery_latency_p99_ms"] is None else f"{r['delivery_latency_p99_ms']:.2f}"
+        lines.append(f"{mode:<7} {p50:>16} {p99:>8} {1e3 * result['dt_ctrl']:>10.1f} "
+                     f"{','.join(map(str, r['delay_final'])):>14} {r['failed_requests']:>7} {r['ignored_replies']:>13}")
     return "\n".join(lines)
 
 
-def main(horizon: int = 16, steps: int = 10, alpha: float = 0.6, delay: int = 2, execution_horizon: int = 5,
-         action_dim: int = 7, seed: int = 0) -> int:
-    has = HorizonAwareSchedule(horizon, steps, alpha=alpha)
-    const = ConstantSchedule(horizon, steps)
-    print(f"FASTER demo: {has!r}, delay d={delay}, execution horizon s={execution_horizon}\n")
-    print("Hit times u_i (eq. supp2) and the Euler step after which each action is final:")
-    u = has.hit_times(delay)
-    f = has.finalize_steps(delay)
-    print("index      " + " ".join(f"{i:>5}" for i in range(horizon)))
-    print("u_i        " + " ".join("  pre" if i < delay else f"{u[i]:5.2f}" for i in range(horizon)))
-    print("final@step " + " ".join("    -" if i < delay else f"{f[i]:5d}" for i in range(horizon)))
-    print("\nHorizon-Aware Schedule (P prefix, # final at this step, = final, . still noisy):")
-    print(grid(has, delay))
-    print("\nConstant schedule, same chunk:")
-    print(grid(const, delay))
+def main(modes=DEMO_MODES, episodes: int = 3, profile: str = "xvla-4060", seed: int = 1000, out: str = "out/demo",
+         video: bool = True, progress: bool = True) -> int:
+    from .evaluation import format_table, plot
+    from .latency import profile as named_profile
 
-    target = synthetic_chunk(horizon, action_dim)
-    noise = np.random.default_rng(seed).standard_normal((horizon, action_dim)).astype(np.float32)
-    print(f"\nStreamed sample on a synthetic velocity field (early stop at s={execution_horizon}):")
-    print(f"{'schedule':<10} {'step':>4} {'t (us)':>8}  newly final")
-    summary = []
-    for name, sched in (("HAS", has), ("constant", const)):
-        first_step = None
-        for step, new, secs, x in stream(sched, target, noise, delay, execution_horizon):
-            print(f"{name:<10} {step:>4} {secs * 1e6:>8.0f}  {new}")
-            if new and first_step is None:
-                first_step = step
-        err = float(np.abs(x[delay:delay + execution_horizon] - target[delay:delay + execution_horizon]).max())
-        summary.append((name, first_step, step, err))
-    print(f"\n{'schedule':<10} {'steps to 1st action':>20} {'steps run (early stop)':>23} {'max |a - target|':>17}")
-    for name, first, total, err in summary:
-        print(f"{name:<10} {first:>20} {total:>23} {err:>17.2e}")
+    prof = named_profile(profile)
+    print(f"FASTER demo: the shipped reaction policies behind `faster serve` on loopback, the MuJoCo arm at 30 Hz in "
+          f"wall-clock time.\nThe server emulates the latency profile {profile} (backbone {prof.t_vlm * 1e3:.1f} ms, "
+          f"expert step {prof.t_ae * 1e3:.1f} ms, whole chunk {prof.t_full * 1e3:.1f} ms): our CPU model is faster "
+          f"than a VLA on that GPU, so each pass is padded to those durations.\n", flush=True)
+    t0 = time.perf_counter()
+    result = run_demo(modes, episodes, profile, seed, out, video, progress)
+    print(format_table(result))
+    print("\nOver the websocket (per action: finalized on the server -> in the client's buffer):")
+    print(format_network(result))
+    out_dir = Path(out)
+    (out_dir / "demo.json").write_text(json.dumps(result, indent=2, default=float))
+    png = plot(result, out_dir / "demo.png")
+    print(f"\nwrote {out_dir / 'demo.json'}, {png}" + (f", {result['video']}" if result["video"] else "")
+          + f" in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -18,6 +18,9 @@ __all__ = [
     "StateError",
     "ConcurrencyError",
     "CheckpointError",
+    "ProtocolError",
+    "ServerError",
+    "CancelledError",
 ]
 
 
@@ -55,3 +58,27 @@ class ConcurrencyError(FasterError, RuntimeError):
 
 class CheckpointError(FasterError):
     """A checkpoint is missing, unreadable, or does not match its config (names what is wrong)."""
+
+
+class ProtocolError(InvalidArgumentError):
+    """A frame or request that breaks the wire protocol (:mod:`faster.protocol`); ``code`` is
+    the error frame's code (``bad_frame``, ``bad_shape``, ...)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(message)
+        self.code = str(getattr(code, "value", code))
+        self.message = message
+
+
+class ServerError(FasterError, RuntimeError):
+    """The policy server answered with an error frame, or could not be reached; ``code`` is
+    the frame's code (``unreachable`` when there was no server)."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+class CancelledError(FasterError):
+    """A generation was cancelled (its client went away) before it finished."""

@@ -175,16 +175,30 @@ def _smoothness(actions: np.ndarray, switches: list[int], dt: float) -> dict[str
 
 
 def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: LatencyProfile,
-                            dt_ctrl: float = 1 / 30, clock: str = "virtual") -> dict[str, Any]:
+                            dt_ctrl: float = 1 / 30, clock: str = "virtual", server: str | None = None,
+                            adapt_delay=None, frames: list | None = None, frame_size: int = 200) -> dict[str, Any]:
     """One episode of ``plan.mode``, on the virtual clock (inference takes what ``profile``
     says) or the wall clock (the real model, in real time); returns score, reaction time,
-    stalls, smoothness and what each request cost."""
+    stalls, smoothness and what each request cost.
+
+    ``server``: a policy server's URI (``ws://...``): the episode runs in wall-clock time
+    against it, over a :class:`~faster.ws_client.WebsocketBackend` (``policy`` then gives
+    only the shapes; ``clock`` is ignored). ``adapt_delay``: a
+    :class:`~faster.delay.DelayEstimatorConfig` to estimate d online from ``plan.delay`` on.
+    ``frames``: a list that gets a rendered frame of every other tick (for a video)."""
     from .wall_clock import WallClockBackend, pace
 
+    h = policy.config.horizon
     cfg = ClientConfig(plan.mode, plan.delay, plan.execution_horizon, action_dim=policy.config.action_dim,
                        dt_ctrl=dt_ctrl,
-                       prefix_length=policy.config.horizon - plan.execution_horizon if plan.mode == "rtc" else None)
-    if clock == "virtual":
+                       prefix_length=h - plan.execution_horizon if plan.mode == "rtc" else None,
+                       adapt_delay=adapt_delay if plan.mode != "sync" else None)
+    if server is not None:
+        from .ws_client import WebsocketBackend
+
+        backend = WebsocketBackend(server, plan.mode, seed=seed)
+        clock = "wall"
+    elif clock == "virtual":
         backend = VirtualClockBackend(policy, profile, plan.mode, seed=seed)
     elif clock == "wall":
         backend = WallClockBackend(policy, plan.mode, seed=seed)
@@ -206,10 +220,13 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
             r = client.tick(k, obs, hold=hold)
             env.step(hold if r.action is None else r.action, obs_time=r.obs_time)
             obs = env.observe()
+            if frames is not None and k % 2 == 0:
+                frames.append(env.render("main", frame_size))
             k += 1
         st = client.stats
         episode_stats = {"stall_fraction": client.stall_fraction, "ticks": st.ticks, "requests": st.requests,
-                         "dropped_late": st.dropped_late, "switches": list(st.chunk_switches)}
+                         "dropped_late": st.dropped_late, "failed_requests": st.failed_requests,
+                         "ignored": st.ignored, "delay_final": client.delay, "switches": list(st.chunk_switches)}
         event = env.info.event_time
         if event is not None:
             reaction = next((e.time - event for e in env.executed if e.obs_time is not None and e.obs_time > event),
@@ -231,7 +248,13 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
             backend.close()
     actions = np.stack([e.action for e in env.executed]) if env.executed else np.zeros((0, 8))
     ttfas = [r["ttfa"] for r in backend.reports if r["ttfa"] is not None]
-    return {"seed": seed, "score": env.info.score, "failure": env.info.failure, "reaction": reaction,
+    extra = {}
+    if server is not None:
+        lat = backend.delivery_latency
+        extra = {"delivery_latency_p50": float(np.percentile(lat, 50)) if lat else None,
+                 "delivery_latency_p99": float(np.percentile(lat, 99)) if lat else None,
+                 "connection": dict(backend.counts)}
+    return {**extra, "seed": seed, "score": env.info.score, "failure": env.info.failure, "reaction": reaction,
             "reaction_after_end": reaction_after_end,
             **{k: v for k, v in episode_stats.items() if k != "switches"}, "overruns": overruns,
             "ttfa_median": float(np.median(ttfas)) if ttfas else None,
@@ -412,7 +435,8 @@ def format_table(result: dict[str, Any]) -> str:
              f"{'mode':<7} {'d':>3} {'s':>3} {'TTFA ms':>8} {'react ms':>9} {'E[react]':>9} {'err':>6} "
              f"{'E[tick]':>8} {'range ms':>13} {'stall':>6} {'jerk':>7} {'jump':>6} {'score':>6} {'95% CI':>13}"]
     for mode, r in result["modes"].items():
-        ttfa = r["ttfa_measured_ms"] if cfg["clock"] == "wall" and r["ttfa_measured_ms"] is not None else r["ttfa_ms"]
+        measured = cfg["clock"] != "virtual" and r["ttfa_measured_ms"] is not None
+        ttfa = r["ttfa_measured_ms"] if measured else r["ttfa_ms"]
         react = "-" if r["reaction_mean_ms"] is None else f"{r['reaction_mean_ms']:.1f}"
         err = "-" if not r["model_check"] or r["model_check"]["mean_rel_err"] is None \
             else f"{100 * r['model_check']['mean_rel_err']:+.0f}%"

@@ -24,7 +24,7 @@ import torch
 
 from .checkpoint import load_checkpoint
 from .config import PolicyConfig, policy_config
-from .errors import CheckpointError, InvalidArgumentError, NonFiniteError, ShapeError
+from .errors import CancelledError, CheckpointError, InvalidArgumentError, NonFiniteError, ShapeError
 from .model import PolicyNet, PrefixCache
 from .observation import example_observation, validate_observation
 from .rtc import RTCSampler
@@ -171,13 +171,15 @@ class Policy:
 
     # ------------------------------------------------------------------------------------- API
     def stream(self, observation: Mapping[str, Any], delay: int = 0, prefix: Any = None, horizon: int | None = None,
-               schedule: str = "has", *, noise: Any = None, seed: int | None = None) -> Stream:
+               schedule: str = "has", *, noise: Any = None, seed: int | None = None,
+               cancel: Any = None) -> Stream:
         """Runs the backbone once, then streams the chunk's actions as they become final.
 
         ``delay`` d and ``prefix`` [d, D] (the actions the robot executes during inference):
         prefix conditioning, Appendix C. ``horizon`` s: early stop once [d, d + s - 1] is final.
         Each event's ``action`` is in robot units; ``stream.report`` has TTFA, per-step times,
-        NFE and the backbone time (``encode_time``).
+        NFE and the backbone time (``encode_time``). ``cancel``: a :class:`threading.Event`;
+        once set, the next Euler step raises :class:`~faster.errors.CancelledError`.
         """
         t0 = time.perf_counter()  # TTFA counts from here: checks, backbone, first expert step
         if schedule not in SCHEDULES:
@@ -216,6 +218,8 @@ class Policy:
         slot: dict[str, Any] = {}
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            if cancel is not None and cancel.is_set():
+                raise CancelledError("the generation was cancelled")
             return slot["fn"](x, tau)
 
         grad_ready = schedule == "rtc"

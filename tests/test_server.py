@@ -1,0 +1,333 @@
+"""The websocket server and its clients: real websockets on loopback (issue 6)."""
+
+import threading
+import time
+import urllib.error
+import urllib.request
+
+import msgpack
+import numpy as np
+import pytest
+
+from faster.errors import ServerError
+from faster.latency import LatencyProfile
+from faster.policy import load_policy
+from faster.protocol import packb, unpackb
+from faster.server import PolicyServer, ServerConfig
+from faster.ws_client import PolicyClient, wire_request
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return load_policy(preset="tiny")
+
+
+@pytest.fixture(scope="module")
+def server(tiny):
+    with PolicyServer(tiny, ServerConfig(port=0, max_message_bytes=64 << 10)) as srv:
+        yield srv
+
+
+def _obs(policy, seed=0):
+    return dict(policy.example_observation(seed), time=0.0)
+
+
+def _prefix(policy, d):
+    return np.full((d, policy.config.action_dim), 0.1, np.float32)
+
+
+# ---------------------------------------------------------------------------- handshake
+def test_metadata_frame_and_healthz(server, tiny):
+    with PolicyClient(server.uri) as c:
+        m = c.metadata
+    cfg = tiny.config
+    assert (m["action_dim"], m["horizon"], m["steps"], m["control_rate"]) == (cfg.action_dim, cfg.horizon,
+                                                                              cfg.num_steps, 30.0)
+    assert m["schedule"] == tiny.default_schedule
+    spec = m["observation_spec"]
+    assert spec["images"] == {"shape": [cfg.num_cameras, cfg.image_size, cfg.image_size, 3], "dtype": "uint8",
+                              "required": True}
+    assert spec["state"]["shape"] == [cfg.state_dim] and spec["state"]["dtype"] == "float32"
+    with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=5) as r:
+        assert r.status == 200
+
+
+def test_token_auth_is_checked(tiny):
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    with PolicyServer(tiny, ServerConfig(port=0, token="s3cret")) as srv:
+        for token in (None, "wrong"):
+            with pytest.raises(ServerError) as err:
+                PolicyClient(srv.uri, token=token)
+            assert "401" in str(err.value)
+        with PolicyClient(srv.uri, token="s3cret") as c:  # Authorization: Bearer
+            assert c.infer(_obs(tiny))["valid"] == tiny.config.horizon
+        with PolicyClient(srv.uri + "/?token=s3cret") as c:
+            assert c.metadata["horizon"] == tiny.config.horizon
+        assert WebsocketClientPolicy(srv.uri, api_key="s3cret").infer(_obs(tiny))["actions"].shape[0] == tiny.config.horizon
+        with urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/healthz", timeout=5) as r:  # no token needed
+            assert r.status == 200
+        assert srv.stats.errors["unauthorized"] == 2
+
+
+# ------------------------------------------------------------------------------ chunk mode
+def test_an_unchanged_openpi_client_gets_a_chunk(server, tiny):
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    client = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    assert client.get_server_metadata()["horizon"] == tiny.config.horizon
+    obs = {k: v for k, v in _obs(tiny).items() if k != "time"}
+    reply = client.infer(obs)
+    assert reply["actions"].shape == (tiny.config.horizon, tiny.config.action_dim)
+    assert reply["actions"].dtype == np.float32 and np.isfinite(reply["actions"]).all()
+    assert reply["server_timing"]["infer_ms"] > 0
+
+
+def test_chunk_mode_returns_the_policys_chunk_and_only_final_actions(server, tiny):
+    obs = _obs(tiny)
+    with PolicyClient(server.uri) as c:
+        reply = c.infer(obs, schedule="constant", seed=7)
+        np.testing.assert_array_equal(reply["actions"], tiny.infer(obs, schedule="constant", seed=7))
+        # with an early stop the unfinished tail is cut off, never sent
+        d, s = 2, 3
+        stopped = c.infer(obs, schedule="has", delay=d, prefix=_prefix(tiny, d), horizon=s, seed=7)
+    assert stopped["timing"]["early_stopped"]
+    assert d + s <= stopped["valid"] < tiny.config.horizon
+    assert stopped["actions"].shape == (stopped["valid"], tiny.config.action_dim)
+    assert np.isfinite(stopped["actions"]).all()
+    np.testing.assert_array_equal(stopped["actions"][:d], _prefix(tiny, d))
+
+
+# ------------------------------------------------------------------------------ streaming
+def test_streaming_sends_each_final_action_with_its_index(server, tiny):
+    obs = _obs(tiny)
+    d, s = 2, 4
+    local = tiny.stream(obs, delay=d, prefix=_prefix(tiny, d), horizon=s, schedule="has", seed=3)
+    expected = {e.index: e.action for e in local}
+    with PolicyClient(server.uri) as c:
+        t0 = time.time()
+        got = list(c.stream(obs, schedule="has", delay=d, prefix=_prefix(tiny, d), horizon=s, seed=3))
+        final = c.last_final
+    indices = [i for i, _, _ in got]
+    assert indices == sorted(expected) and indices[0] == d and set(range(d, d + s)) <= set(indices)
+    for i, a, t in got:
+        np.testing.assert_array_equal(a, expected[i])
+        assert t >= t0
+    assert [t for _, _, t in got] == sorted(t for _, _, t in got)  # finalized in order of the stream
+    assert final["type"] == "final" and final["valid"] == len(got)
+    assert final["timing"]["early_stopped"] and final["timing"]["steps"] == local.report.nfe
+    assert final["timing"]["ttfa_ms"] <= final["timing"]["total_ms"]
+
+
+# ------------------------------------------------------------------------------ bad input
+def _ndarray_map(data: bytes, dtype: str, shape):
+    return {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": list(shape)}
+
+
+def _bad_frames(policy):
+    obs = _obs(policy)
+    good = wire_request(obs, 99)
+    cfg = policy.config
+
+    def with_(**fields):
+        return packb({**good, **fields})
+
+    def raw(msg):
+        return msgpack.packb(msg, use_bin_type=True)
+
+    state = np.zeros(cfg.state_dim, np.float32)
+    return {
+        "bad_frame": b"\xc1\x00 not msgpack",
+        "text_frame": "a text frame",
+        "bad_type": packb([1, 2, 3]),
+        "bad_array": raw({**{k: v for k, v in good.items() if k != "state"},
+                          "images": _ndarray_map(obs["images"].tobytes(), "|u1", obs["images"].shape),
+                          "state": _ndarray_map(b"\x00" * 8, "|O", [1])}),
+        "bad_array:shape": raw({k: v for k, v in good.items() if k not in ("images", "state")}
+                               | {"images": _ndarray_map(obs["images"].tobytes()[:-3], "|u1", obs["images"].shape),
+                                  "state": _ndarray_map(state.tobytes(), "<f4", state.shape)}),
+        "missing_field": packb({k: v for k, v in good.items() if k != "state"}),
+        "unknown_field": with_(gripper_force=1.0),
+        "bad_shape": with_(images=np.zeros((1, cfg.image_size + 1, cfg.image_size, 3), np.uint8)),
+        "non_finite": with_(state=np.full(cfg.state_dim, np.nan, np.float32)),
+        "bad_delay": with_(delay=3, action_prefix=_prefix(policy, 2)),
+        "too_large": with_(prompt="x" * (80 << 10)),
+    }
+
+
+def test_every_bad_frame_gets_an_error_frame_and_the_server_keeps_serving(server, tiny):
+    frames = _bad_frames(tiny)
+    obs = _obs(tiny)
+    with PolicyClient(server.uri) as c, PolicyClient(server.uri) as other:
+        for name, frame in frames.items():
+            before = server.stats.requests
+            reply = c.send_raw(frame)
+            assert set(reply["error"]) == {"code", "message"}, name
+            assert reply["error"]["code"] == name.split(":")[0], (name, reply)
+            assert server.stats.requests == before  # nothing of it runs
+            # the same connection and another one keep being served
+            assert c.infer(obs)["valid"] == tiny.config.horizon
+            assert other.infer(obs)["valid"] == tiny.config.horizon
+
+
+def test_the_protocol_round_trips_numpy_and_refuses_object_arrays():
+    from faster.errors import DTypeError
+
+    x = {"a": np.arange(6, dtype=np.int16).reshape(2, 3), "b": np.float64(2.5), "c": [np.zeros(0, np.float32)]}
+    y = unpackb(packb(x))
+    np.testing.assert_array_equal(y["a"], x["a"])
+    assert y["a"].dtype == np.int16 and y["a"].flags.writeable and y["b"] == 2.5 and y["c"][0].shape == (0,)
+    with pytest.raises(DTypeError):
+        packb({"a": np.array([object()])})
+    with pytest.raises(DTypeError):
+        packb({"a": np.zeros(2, np.complex64)})
+
+
+# ------------------------------------------------------------------------ queueing, faults
+SLOW = LatencyProfile("slow", t_vlm=0.05, t_ae=0.03, t_full=0.4)
+
+
+def test_a_client_that_leaves_mid_stream_cancels_its_generation(tiny):
+    with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv:
+        obs = _obs(tiny)
+        leaver = PolicyClient(srv.uri)
+        events = leaver.stream(obs, schedule="has")
+        next(events)  # the first action is out; the rest are still being denoised
+        leaver.close()
+        with PolicyClient(srv.uri) as c:
+            assert c.infer(obs, schedule="constant")["valid"] == tiny.config.horizon
+        deadline = time.monotonic() + 10
+        while srv.stats.cancelled < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert srv.stats.cancelled == 1 and srv.stats.completed == 1  # only the second request ran to the end
+
+
+def test_requests_of_several_clients_are_served_round_robin(tiny):
+    with PolicyServer(tiny, ServerConfig(port=0, max_queued=4), pad=SLOW) as srv:
+        obs = _obs(tiny)
+        a, b = PolicyClient(srv.uri), PolicyClient(srv.uri)
+        for rid in range(3):  # a pipelines three requests
+            a._ws.send(packb(wire_request(obs, rid, schedule="constant")))
+        while srv.stats.requests < 3:
+            time.sleep(0.005)
+        b._ws.send(packb(wire_request(obs, 0, schedule="constant")))
+        done_a = [unpackb(a._ws.recv(timeout=30))["finalized_at"] for _ in range(3)]
+        done_b = unpackb(b._ws.recv(timeout=30))["finalized_at"]
+        a.close(), b.close()
+    assert done_a[0] < done_b < done_a[1] < done_a[2]  # b's one request does not wait for all of a's
+
+
+def test_a_late_server_is_waited_for(tiny):
+    from faster.ws_client import WebsocketBackend
+
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    backend = WebsocketBackend(f"ws://127.0.0.1:{port}", "faster", connect_timeout=None, backoff=(0.02, 0.1))
+    try:
+        assert backend.busy(0.0) and not backend.connected
+        with pytest.raises(ServerError):
+            backend.wait_connected(0.2)
+        with PolicyServer(tiny, ServerConfig(port=port)):
+            backend.wait_connected(10)
+            assert not backend.busy(0.0) and backend.metadata["horizon"] == tiny.config.horizon
+    finally:
+        backend.close()
+
+
+def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1 / 30):
+    """A real-time robot loop over a WebsocketBackend; ``events``: {tick: callable} run before
+    that tick (kill / restart the server). Returns the client and the executed (tick, action)."""
+    from faster.client import ClientConfig, RobotClient
+    from faster.wall_clock import pace
+    from faster.ws_client import WebsocketBackend
+
+    backend = WebsocketBackend(uri_of(), mode, request_timeout=1.0, backoff=(0.02, 0.2))
+    client = RobotClient(ClientConfig(mode, d, s, policy.config.action_dim, dt_ctrl=dt), backend)
+    executed = []
+    hold = np.zeros(policy.config.action_dim, np.float32)
+    try:
+        backend.start()
+        for k in range(ticks):
+            if events and k in events:
+                events[k]()
+            pace(backend, k, dt)
+            r = client.tick(k, dict(policy.example_observation(k % 3), time=k * dt), hold=hold)
+            if r.action is not None:
+                executed.append((k, r.action))
+    finally:
+        backend.close()
+    return client, backend, executed
+
+
+def test_the_robot_holds_reconnects_and_resumes_when_the_server_restarts(tiny):
+    srv = PolicyServer(tiny, ServerConfig(port=0)).start()
+    port = srv.port
+    box = {"srv": srv}
+
+    def kill():
+        box["srv"].stop()
+
+    def restart():
+        box["srv"] = PolicyServer(tiny, ServerConfig(port=port)).start()
+
+    client, backend, executed = _run_robot(tiny, lambda: srv.uri, 150, events={40: kill, 80: restart})
+    box["srv"].stop()
+    ticks = [k for k, _ in executed]
+    assert backend.counts["connects"] == 2 and backend.counts["disconnects"] >= 1
+    assert any(k < 40 for k in ticks) and any(k > 100 for k in ticks)  # ran, then resumed after the restart
+    down = [k for k in range(50, 80) if k not in ticks]
+    assert len(down) == 30  # with no server, no plan: the arm holds ...
+    assert client.stats.stalls >= 30  # ... and every held tick is counted
+    for _, a in executed:  # only final actions ever run
+        assert np.isfinite(a).all()
+
+
+def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):
+    h = tiny.config.horizon
+    d, s = 2, 4
+    slow = LatencyProfile("slower", t_vlm=0.05, t_ae=0.01, t_full=0.16)  # 4.8 periods, planned for 2
+    with PolicyServer(tiny, ServerConfig(port=0), pad=slow) as srv:
+        client, backend, executed = _run_robot(tiny, lambda: srv.uri, 90, mode="async", d=d, s=s)
+    st = client.stats
+    assert d + s <= h
+    # a chunk arrives 5 periods after its observation: indices 2-4 come too late and are dropped,
+    # 5 to H - 1 run; the next chunk comes 5 periods later again, so the arm holds in between
+    assert st.dropped_late > 0 and st.stalls - st.startup_stalls >= 10 and client.stall_fraction > 0.2
+    assert len(executed) > 20 and backend.counts["timeouts"] == 0
+    assert all(np.isfinite(a).all() for _, a in executed)
+
+
+def test_a_reply_to_a_given_up_request_is_never_executed(tiny):
+    slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.05, t_full=0.6)
+    from faster.client import ClientConfig, RobotClient
+    from faster.ws_client import WebsocketBackend
+
+    with PolicyServer(tiny, ServerConfig(port=0), pad=slow) as srv:
+        backend = WebsocketBackend(srv.uri, "async", request_timeout=0.2)
+        client = RobotClient(ClientConfig("async", 1, 4, tiny.config.action_dim), backend)
+        try:
+            backend.start()
+            client.tick(0, _obs(tiny), hold=None)  # triggers request 0
+            deadline = time.monotonic() + 10
+            while backend.counts["ignored"] < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+        finally:
+            backend.close()
+    assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
+    assert backend.counts["ignored"] == 1  # the late chunk arrived and was dropped
+    assert client.buffer.pending() == 0 and all(client.buffer.peek(t) is None for t in range(1, 30))
+
+
+# ------------------------------------------------------------------------------ load test
+def test_eight_clients_stream_concurrently_and_nothing_is_lost_or_misordered(tiny):
+    from faster.loadtest import load_test
+
+    with PolicyServer(tiny, ServerConfig(port=0, max_queued=2)) as srv:
+        report = load_test(srv.uri, tiny, clients=8, duration=3.0)
+        sent = srv.stats.actions_sent
+    assert report["clients"] == 8 and report["errors"] == 0 and report["misordered"] == 0
+    assert report["requests"] >= 8 and all(n > 0 for n in report["requests_per_client"])
+    assert report["actions"] == sent  # every action the server sent arrived, once
