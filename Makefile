@@ -38,6 +38,7 @@ bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/bench_bookkeeping.py
 	$(PY) benches/bench_ttfa.py
+	$(PY) benches/bench_server.py
 
 # The measurements in the README: synchronous scores (about 10 min) and the closed-loop study
 # under latency (about 40 min), on 2 cores.

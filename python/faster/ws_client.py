@@ -259,7 +259,7 @@ class WebsocketBackend:
         task.add_done_callback(sent)
 
     def _on_frame(self, message: Any) -> None:
-        arrived_wall, arrived = time.time(), self.clock()
+        arrived = self.clock()
         try:
             frame = unpackb(message) if isinstance(message, (bytes, bytearray)) else None
         except ProtocolError as exc:
@@ -283,15 +283,12 @@ class WebsocketBackend:
         info["last"] = arrived
         kind = frame.get("type")
         actions = frame.get("actions")
+        indices = np.zeros(0, np.int64)
         if kind == "partial" or actions is not None:
             indices = np.asarray(frame["indices"] if kind == "partial" else np.arange(int(frame.get("valid", 0))), np.int64)
             actions = np.asarray(actions, np.float32).reshape(len(indices), -1)
             if len(indices) and info["ttfa"] is None:
                 info["ttfa"] = arrived - info["submitted"]
-            finalized = frame.get("finalized_at")
-            if finalized is not None:
-                self.delivery_latency.extend((arrived_wall - np.broadcast_to(np.asarray(finalized, np.float64),
-                                                                             len(indices))).tolist())
         if kind == "final":
             self._pending.pop(rid, None)
             self.reports.append({"request": rid, "ttfa": info["ttfa"], "finish": arrived - info["submitted"],
@@ -301,6 +298,11 @@ class WebsocketBackend:
             self._deliver(Delivery(rid, indices, actions, done=True))
         elif kind == "partial":
             self._deliver(Delivery(rid, indices, actions))
+        finalized = frame.get("finalized_at")
+        if finalized is not None and len(indices):  # finalized on the server -> in the buffer
+            in_buffer = time.time()
+            self.delivery_latency.extend((in_buffer - np.broadcast_to(np.asarray(finalized, np.float64),
+                                                                      len(indices))).tolist())
 
     async def _watchdog(self) -> None:
         while True:

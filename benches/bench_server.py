@@ -1,0 +1,115 @@
+"""Per-action delivery latency over loopback websockets, and a load test (issue 6).
+
+    .venv/bin/python benches/bench_server.py [--requests 200] [--clients 8] [--duration 30]   (or: make bench)
+
+A policy server (``faster serve``, the shipped reaction policy, one torch thread, no latency
+padding) runs in a child process. Two measurements, each per action: the server's
+``finalized_at`` (the moment its Euler step made it final) to its arrival in the client's
+Rust action buffer (the robot client's receiver thread, :class:`faster.ws_client.WebsocketBackend`),
+both on this machine's clock:
+
+1. one robot: a FASTER robot client (d = 2, s = 4) at 30 Hz, the real control loop without the
+   arm, ``--requests`` requests; p50 / p99 against the control period;
+2. load: ``--clients`` clients streaming back to back for ``--duration`` s
+   (:func:`faster.loadtest.load_test`): requests served, actions delivered, p50 / p99, and
+   whether anything was lost or misordered.
+
+Prints a table and writes benches/results/server.json and server.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+DT = 1 / 30
+
+
+def one_robot(uri: str, policy, requests: int, d: int = 2, s: int = 4) -> dict:
+    from faster.client import ClientConfig, RobotClient
+    from faster.wall_clock import pace
+    from faster.ws_client import WebsocketBackend
+
+    backend = WebsocketBackend(uri, "faster")
+    client = RobotClient(ClientConfig("faster", d, s, policy.config.action_dim, dt_ctrl=DT), backend)
+    hold = np.zeros(policy.config.action_dim, np.float32)
+    obs = dict(policy.example_observation(0))
+    try:
+        backend.start()
+        k = 0
+        while client.stats.requests < requests + 1:
+            pace(backend, k, DT)
+            client.tick(k, {**obs, "time": k * DT}, hold=hold)
+            k += 1
+    finally:
+        backend.close()
+    lat = np.asarray(backend.delivery_latency) * 1e3
+    warm = lat[s * 3:]  # the first requests' actions: warm-up
+    return {"requests": client.stats.requests, "actions": int(lat.size), "ticks": client.stats.ticks,
+            "stall_fraction": client.stall_fraction, "latency_ms": warm.tolist(),
+            "p50_ms": float(np.percentile(warm, 50)), "p99_ms": float(np.percentile(warm, 99)),
+            "max_ms": float(warm.max())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from faster.demo import ServerProcess
+    from faster.loadtest import load_test
+    from faster.policy import load_policy
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--requests", type=int, default=200)
+    p.add_argument("--clients", type=int, default=8)
+    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--out", default=str(RESULTS / "server.json"))
+    args = p.parse_args(argv)
+
+    policy = load_policy("reaction")
+    period = DT * 1e3
+    with ServerProcess("reaction") as server:
+        robot = one_robot(server.uri, policy, args.requests)
+        load = load_test(server.uri, policy, clients=args.clients, duration=args.duration)
+    print(f"per-action delivery latency over loopback (finalized on the server -> in the client's buffer), "
+          f"control period {period:.1f} ms")
+    print(f"{'run':<22} {'requests':>9} {'actions':>8} {'p50 ms':>8} {'p99 ms':>8} {'p99/period':>11} {'lost/misordered':>16}")
+    print(f"{'1 robot at 30 Hz':<22} {robot['requests']:>9} {robot['actions']:>8} {robot['p50_ms']:>8.2f} "
+          f"{robot['p99_ms']:>8.2f} {robot['p99_ms'] / period:>11.3f} {'-':>16}")
+    lost = load["misordered"] + load["errors"]
+    print(f"{f'{args.clients} clients, {args.duration:.0f} s':<22} {load['requests']:>9} {load['actions']:>8} "
+          f"{load['latency_p50_ms']:>8.2f} {load['latency_p99_ms']:>8.2f} {load['latency_p99_ms'] / period:>11.3f} "
+          f"{lost:>16}")
+    result = {"control_period_ms": period, "robot": robot, "load": load}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    lat = np.asarray(robot["latency_ms"])
+    ax.hist(lat, bins=np.linspace(0, max(period * 1.05, lat.max()), 80), color="#4c72b0")
+    ax.axvline(period, color="#d1495b", lw=2, label=f"control period {period:.1f} ms")
+    for q, style in ((50, "--"), (99, ":")):
+        ax.axvline(np.percentile(lat, q), color="k", ls=style, label=f"p{q} {np.percentile(lat, q):.2f} ms")
+    ax.set_xlabel("per-action delivery latency over loopback (ms)")
+    ax.set_ylabel("actions")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=120)
+    print(f"wrote {out} and {out.with_suffix('.png')}")
+    return 0 if lost == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
