@@ -262,27 +262,37 @@ def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1
     return client, backend, executed
 
 
-def test_the_robot_holds_reconnects_and_resumes_when_the_server_restarts(tiny):
-    srv = PolicyServer(tiny, ServerConfig(port=0)).start()
-    port = srv.port
-    box = {"srv": srv}
+def test_the_robot_holds_reconnects_and_resumes_when_the_server_is_killed_and_restarted():
+    from faster.demo import ServerProcess
 
-    def kill():
-        box["srv"].stop()
+    policy = load_policy("reaction")  # the client side needs its shapes only
+    box = {"server": ServerProcess("reaction")}
+    port = box["server"].port
+    restarted = threading.Event()
+
+    def kill():  # SIGKILL: no close frame, the socket just goes away
+        box["server"].kill()
 
     def restart():
-        box["srv"] = PolicyServer(tiny, ServerConfig(port=port)).start()
+        def run():
+            box["server"] = ServerProcess("reaction", port=port)
+            restarted.set()
 
-    client, backend, executed = _run_robot(tiny, lambda: srv.uri, 150, events={40: kill, 80: restart})
-    box["srv"].stop()
+        threading.Thread(target=run, daemon=True).start()
+
+    try:
+        client, backend, executed = _run_robot(policy, lambda: f"ws://127.0.0.1:{port}", 330, d=5, s=10,
+                                               events={40: kill, 60: restart})
+    finally:
+        box["server"].stop()
+    assert restarted.is_set()
     ticks = [k for k, _ in executed]
-    assert backend.counts["connects"] == 2 and backend.counts["disconnects"] >= 1
-    assert any(k < 40 for k in ticks) and any(k > 100 for k in ticks)  # ran, then resumed after the restart
-    down = [k for k in range(50, 80) if k not in ticks]
-    assert len(down) == 30  # with no server, no plan: the arm holds ...
-    assert client.stats.stalls >= 30  # ... and every held tick is counted
-    for _, a in executed:  # only final actions ever run
-        assert np.isfinite(a).all()
+    assert backend.counts["connects"] == 2 and backend.counts["disconnects"] == 1
+    assert any(k < 40 for k in ticks) and ticks[-1] > 300  # it ran, and resumed after the restart
+    held = [k for k in range(55, 80) if k not in ticks]
+    assert len(held) == 25  # no server, no plan: the arm holds ...
+    assert client.stats.stalls - client.stats.startup_stalls >= 25  # ... and every held tick is counted
+    assert all(np.isfinite(a).all() for _, a in executed)  # only final actions ever ran
 
 
 def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):

@@ -331,7 +331,7 @@ class WebsocketBackend:
             except Exception as exc:  # noqa: BLE001 - refused, reset, closed, 401: retry with backoff
                 self.last_error = f"{type(exc).__name__}: {exc}"
             finally:
-                if self._connected.is_set():
+                if self._connected.is_set() and not self._closing:  # lost, not closed by us
                     self.counts["disconnects"] += 1
                 self._ws = None
                 self._connected.clear()
