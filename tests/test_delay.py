@@ -69,3 +69,8 @@ def test_the_robot_client_adapts_its_delay_from_counted_steps():
     assert client.stall_fraction == 0.0  # with d = 3 every chunk is in time
     with pytest.raises(InvalidArgumentError):
         ClientConfig("sync", 0, 4, 2, adapt_delay=DelayEstimatorConfig())
+    with pytest.raises(InvalidArgumentError, match="max_delay"):  # uncapped, d could outgrow the chunk
+        RobotClient(ClientConfig("ttrtc", 1, 4, 2, adapt_delay=DelayEstimatorConfig()), Late())
+    backend = Late()
+    backend.horizon = 10  # a backend that knows H (the websocket one reads it from the metadata)
+    assert RobotClient(ClientConfig("ttrtc", 1, 4, 2, adapt_delay=DelayEstimatorConfig()), backend).estimator.config.max_delay == 6

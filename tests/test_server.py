@@ -152,6 +152,10 @@ def _bad_frames(policy):
         "non_finite": with_(state=np.full(cfg.state_dim, np.nan, np.float32)),
         "bad_delay": with_(delay=3, action_prefix=_prefix(policy, 2)),
         "too_large": with_(prompt="x" * (80 << 10)),
+        "bad_argument:schedule": with_(schedule=np.arange(3)),
+        "bad_type:stream": with_(stream=1),
+        "bad_delay:prefix": with_(delay=None, action_prefix=_prefix(policy, cfg.horizon)),
+        "bad_dtype:prompt": with_(prompt=np.zeros(3, np.float32)),
     }
 
 
@@ -202,6 +206,30 @@ def test_a_client_that_leaves_mid_stream_cancels_its_generation(tiny):
         assert srv.stats.cancelled == 1 and srv.stats.completed == 1  # only the second request ran to the end
 
 
+def test_a_stale_reply_is_never_taken_for_the_next_one(tiny):
+    with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv, PolicyClient(srv.uri) as c:
+        obs = _obs(tiny)
+        with pytest.raises(TimeoutError):
+            c.infer(obs, timeout=0.05, schedule="constant", seed=1)  # its reply comes later ...
+        reply = c.infer(obs, schedule="constant", seed=2)  # ... and is not this one's
+        assert reply["request_id"] == 1
+        np.testing.assert_array_equal(reply["actions"], tiny.infer(obs, schedule="constant", seed=2))
+
+
+def test_a_cancel_frame_stops_a_request(tiny):
+    with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv, PolicyClient(srv.uri) as c:
+        obs = _obs(tiny)
+        for rid in (0, 1):  # 1 waits behind 0
+            c._ws.send(packb(wire_request(obs, rid, schedule="constant")))
+        while srv.stats.requests < 2:
+            time.sleep(0.005)
+        c._ws.send(packb({"cancel": 1}))
+        c._ws.send(packb({"cancel": 0}))
+        assert c.infer(obs, schedule="constant")["request_id"] == 0  # PolicyClient's own ids start at 0 ...
+        # ... and no frame of the two cancelled requests came before its reply
+        assert srv.stats.cancelled == 2 and srv.stats.completed == 1
+
+
 def test_requests_of_several_clients_are_served_round_robin(tiny):
     with PolicyServer(tiny, ServerConfig(port=0, max_queued=4), pad=SLOW) as srv:
         obs = _obs(tiny)
@@ -237,26 +265,29 @@ def test_a_late_server_is_waited_for(tiny):
         backend.close()
 
 
-def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1 / 30):
+def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1 / 30, until=None, capacity=4096):
     """A real-time robot loop over a WebsocketBackend; ``events``: {tick: callable} run before
-    that tick (kill / restart the server). Returns the client and the executed (tick, action)."""
+    that tick (kill / restart the server); ``until(backend)``: after ``ticks``, run on until it
+    holds (at most 30 s more). Returns the client, the backend and the executed (tick, action)."""
     from faster.client import ClientConfig, RobotClient
     from faster.wall_clock import pace
     from faster.ws_client import WebsocketBackend
 
     backend = WebsocketBackend(uri_of(), mode, request_timeout=1.0, backoff=(0.02, 0.2))
-    client = RobotClient(ClientConfig(mode, d, s, policy.config.action_dim, dt_ctrl=dt), backend)
+    client = RobotClient(ClientConfig(mode, d, s, policy.config.action_dim, dt_ctrl=dt), backend, capacity=capacity)
     executed = []
     hold = np.zeros(policy.config.action_dim, np.float32)
     try:
         backend.start()
-        for k in range(ticks):
+        k = 0
+        while k < ticks or (until is not None and not until(backend) and k < ticks + int(30 / dt)):
             if events and k in events:
                 events[k]()
             pace(backend, k, dt)
             r = client.tick(k, dict(policy.example_observation(k % 3), time=k * dt), hold=hold)
             if r.action is not None:
                 executed.append((k, r.action))
+            k += 1
     finally:
         backend.close()
     return client, backend, executed
@@ -281,14 +312,22 @@ def test_the_robot_holds_reconnects_and_resumes_when_the_server_is_killed_and_re
         threading.Thread(target=run, daemon=True).start()
 
     try:
-        client, backend, executed = _run_robot(policy, lambda: f"ws://127.0.0.1:{port}", 330, d=5, s=10,
-                                               events={40: kill, 60: restart})
+        reconnected_at = []
+
+        def back(backend):  # run 60 ticks past the reconnection
+            if backend.counts["connects"] == 2 and not reconnected_at:
+                reconnected_at.append(backend.now())
+            return bool(reconnected_at) and backend.now() > reconnected_at[0] + 2.0
+
+        client, backend, executed = _run_robot(policy, lambda: f"ws://127.0.0.1:{port}", 120, d=5, s=10,
+                                               events={40: kill, 60: restart}, until=back)
     finally:
         box["server"].stop()
     assert restarted.is_set()
     ticks = [k for k, _ in executed]
     assert backend.counts["connects"] == 2 and backend.counts["disconnects"] == 1
-    assert any(k < 40 for k in ticks) and ticks[-1] > 300  # it ran, and resumed after the restart
+    resumed = [k for k in ticks if k * (1 / 30) > reconnected_at[0]]
+    assert any(k < 40 for k in ticks) and len(resumed) > 30  # it ran, and resumed after the restart
     held = [k for k in range(55, 80) if k not in ticks]
     assert len(held) == 25  # no server, no plan: the arm holds ...
     assert client.stats.stalls - client.stats.startup_stalls >= 25  # ... and every held tick is counted
@@ -310,25 +349,40 @@ def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):
     assert all(np.isfinite(a).all() for _, a in executed)
 
 
-def test_a_reply_to_a_given_up_request_is_never_executed(tiny):
+def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny):
     slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.05, t_full=0.6)
     from faster.client import ClientConfig, RobotClient
     from faster.ws_client import WebsocketBackend
 
+    h, dim = tiny.config.horizon, tiny.config.action_dim
     with PolicyServer(tiny, ServerConfig(port=0), pad=slow) as srv:
         backend = WebsocketBackend(srv.uri, "async", request_timeout=0.2)
-        client = RobotClient(ClientConfig("async", 1, 4, tiny.config.action_dim), backend)
+        client = RobotClient(ClientConfig("async", 1, 4, dim), backend)
         try:
             backend.start()
             client.tick(0, _obs(tiny), hold=None)  # triggers request 0
             deadline = time.monotonic() + 10
+            while srv.stats.cancelled < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
+            assert srv.stats.cancelled == 1 and srv.stats.completed == 0  # the server stopped it too
+            # fault injection: the reply to request 0 comes anyway, late
+            late = packb({"type": "final", "request_id": 0, "actions": np.ones((h, dim), np.float32), "valid": h})
+            backend._loop.call_soon_threadsafe(backend._on_frame, late)
             while backend.counts["ignored"] < 1 and time.monotonic() < deadline:
                 time.sleep(0.01)
         finally:
             backend.close()
-    assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
-    assert backend.counts["ignored"] == 1  # the late chunk arrived and was dropped
+    assert backend.counts["ignored"] == 1  # dropped: never executed as a fresh chunk
     assert client.buffer.pending() == 0 and all(client.buffer.peek(t) is None for t in range(1, 30))
+
+
+def test_a_delivery_the_buffer_refuses_gives_the_request_up_without_wedging_the_client(server, tiny):
+    # a buffer of 4 steps cannot hold a chunk that reaches 7 steps ahead: put raises
+    client, backend, executed = _run_robot(tiny, lambda: server.uri, 60, mode="async", d=1, s=4, capacity=4)
+    assert backend.counts["sink_errors"] > 0 and client.stats.failed_requests > 0
+    assert client.stats.requests > 5  # it kept asking (with backoff) instead of waiting forever
+    assert all(np.isfinite(a).all() for _, a in executed)
 
 
 # ------------------------------------------------------------------------------ load test

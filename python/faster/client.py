@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -160,7 +160,17 @@ class RobotClient:
         self.backend = backend
         self.buffer = _core.ActionBuffer(config.action_dim, capacity)
         self.stats = _Stats()
-        self.estimator = None if config.adapt_delay is None else DelayEstimator(config.delay, config.adapt_delay)
+        self.estimator = None
+        if config.adapt_delay is not None:
+            est = config.adapt_delay
+            if est.max_delay is None:  # the chunk must hold s actions after the prefix
+                horizon = getattr(backend, "horizon", None)
+                if horizon is None:
+                    raise InvalidArgumentError("adapt_delay needs max_delay (H - s) when the backend does not "
+                                               "report the policy's horizon")
+                est = replace(est, max_delay=max(0, int(horizon) - config.execution_horizon))
+            self.estimator = DelayEstimator(config.delay, est)
+        self._failures = 0  # requests given up in a row (a backoff for the next one)
         self._lock = threading.Lock()
         self._requests: dict[int, tuple[Request, int | None]] = {}  # id -> (request, step of its index 0)
         self._arrivals: dict[int, dict[int, int]] = {}  # id -> {j: steps until index d + j arrived}
@@ -195,9 +205,10 @@ class RobotClient:
             triggered = self._trigger(step, observation, hold)
             self._receive(now, step)  # a zero-latency backend answers at once
         self.stats.ticks += 1
+        with self._lock:  # from here an action for this step arriving on the receiver is late
+            self._taken = step
         action = self.buffer.take(step)
         with self._lock:
-            self._taken = step
             source = self._source.pop(step, None)
             for old in [s for s in self._source if s < step]:
                 del self._source[old]
@@ -268,29 +279,39 @@ class RobotClient:
                 base = step if cfg.mode == "sync" else request.step
                 self._requests[request.id] = (request, base)
             arrivals = self._arrivals[request.id]
-            idx = np.asarray(delivery.indices, dtype=np.int64)
-            keep = idx >= request.delay
-            if cfg.mode == "sync":
-                keep &= idx < cfg.execution_horizon
-            for i, a in zip(idx[keep], np.asarray(delivery.actions, np.float32)[keep]):
-                t = int(base + i)
-                j = int(i) - request.delay
-                if j < cfg.execution_horizon:
-                    arrivals.setdefault(j, step - request.step)
-                if t < step:  # its step has passed: never executed late
-                    self.stats.dropped_late += 1
-                elif self.buffer.put(t, a):
-                    self._source[t] = (request.time, request.id)
-            if delivery.failed:
-                self.stats.failed_requests += 1
-                self._next_trigger = min(self._next_trigger, step)  # ask again once the backend is back
-            if delivery.done or delivery.failed:
-                del self._requests[request.id]
-                del self._arrivals[request.id]
-                if self._in_flight is not None and self._in_flight.id == request.id:
-                    self._in_flight = None
-                if self.estimator is not None and len(arrivals) == cfg.execution_horizon:
-                    self.estimator.add([arrivals[j] for j in range(cfg.execution_horizon)])
+            failed = delivery.failed
+            try:
+                idx = np.asarray(delivery.indices, dtype=np.int64)
+                keep = idx >= request.delay
+                if cfg.mode == "sync":
+                    keep &= idx < cfg.execution_horizon
+                for i, a in zip(idx[keep], np.asarray(delivery.actions, np.float32)[keep]):
+                    t = int(base + i)
+                    j = int(i) - request.delay
+                    if j < cfg.execution_horizon:
+                        arrivals.setdefault(j, step - request.step)
+                    if t < step:  # its step has passed: never executed late
+                        self.stats.dropped_late += 1
+                    elif self.buffer.put(t, a):
+                        self._source[t] = (request.time, request.id)
+            except Exception:  # a bad delivery (buffer full, NaN): give the request up, then raise
+                failed = True
+                raise
+            finally:
+                if failed:
+                    self.stats.failed_requests += 1
+                    self._failures += 1
+                    # ask again once the backend is back, backing off while it keeps failing
+                    self._next_trigger = min(self._next_trigger, step + min(2 ** (self._failures - 1) - 1, 30))
+                elif delivery.done:
+                    self._failures = 0
+                if delivery.done or failed:
+                    del self._requests[request.id]
+                    del self._arrivals[request.id]
+                    if self._in_flight is not None and self._in_flight.id == request.id:
+                        self._in_flight = None
+                    if not failed and self.estimator is not None and len(arrivals) == cfg.execution_horizon:
+                        self.estimator.add([arrivals[j] for j in range(cfg.execution_horizon)])
 
     # ------------------------------------------------------------------------------ report
     @property

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import select
 import subprocess
 import sys
 import time
@@ -48,9 +49,12 @@ class ServerProcess:
         cmd += extra or []
         env = {**os.environ, "PYTHONUNBUFFERED": "1"}
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
-        line = self.proc.stdout.readline() if self.proc.stdout else ""
+        line = ""
         deadline = time.monotonic() + startup_timeout
-        while not line.startswith("{") and self.proc.poll() is None and time.monotonic() < deadline:
+        while not line.startswith("{") and self.proc.poll() is None:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self.proc.stdout], [], [], left)[0]:
+                break  # no line in time: a hung child
             line = self.proc.stdout.readline()
         if not line.startswith("{"):
             self.kill()

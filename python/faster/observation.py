@@ -100,13 +100,15 @@ def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str,
         raise NonFiniteError(f"observation['state'] holds NaN or inf at {bad}")
 
     prompt = obs.get("prompt", "")
+    cacheable = isinstance(prompt, str) and len(prompt) <= 4 * cfg.max_prompt_tokens  # a huge prompt is not kept
     key = (prompt, cfg.max_prompt_tokens)
-    tokens = _TOKEN_CACHE.get(key) if isinstance(prompt, str) else None
+    tokens = _TOKEN_CACHE.get(key) if cacheable else None
     if tokens is None:
         tokens = tokenize_prompt(prompt, cfg.max_prompt_tokens)
-        if len(_TOKEN_CACHE) >= 256:
-            _TOKEN_CACHE.clear()
-        _TOKEN_CACHE[key] = tokens
+        if cacheable:
+            if len(_TOKEN_CACHE) >= 256:
+                _TOKEN_CACHE.clear()
+            _TOKEN_CACHE[key] = tokens
     if not images.flags.c_contiguous:
         images = np.ascontiguousarray(images)
     return {"images": images, "state": state, "tokens": tokens}

@@ -18,7 +18,9 @@ openpi's websocket protocol, which any ``openpi-client`` speaks, extended for st
   each was final), then one ``{"type": "final", "request_id", "valid", "timing"}``. An action
   that is not final is never sent.
 - a bad request gets ``{"type": "error", "error": {"code", "message"}, "request_id"}``
-  (:class:`ErrorCode`); the connection and the server stay up.
+  (:class:`ErrorCode`); the connection and the server stay up;
+- ``{"cancel": request_id}`` drops that request (waiting, or at its next Euler step); a
+  cancelled request gets no more frames.
 """
 
 from __future__ import annotations
@@ -227,7 +229,7 @@ def parse_request(msg: Any, policy) -> InferenceRequest:
     if not isinstance(stream, bool):
         raise ProtocolError(ErrorCode.BAD_TYPE, f"stream must be a bool, got {type(stream).__name__}")
     schedule = msg.get("schedule", policy.default_schedule)
-    if schedule not in SCHEDULES:
+    if not isinstance(schedule, str) or schedule not in SCHEDULES:
         raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
     t = msg.get("time")
     if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)):
@@ -245,6 +247,9 @@ def parse_request(msg: Any, policy) -> InferenceRequest:
                                                      f"got {list(prefix.shape)}")
         if not np.isfinite(prefix).all():
             raise ProtocolError(ErrorCode.NON_FINITE, "action_prefix holds NaN or inf")
+        if schedule != "rtc" and len(prefix) >= cfg.horizon:
+            raise ProtocolError(ErrorCode.BAD_DELAY, f"action_prefix has {len(prefix)} rows: the delay must be below "
+                                                     f"the horizon {cfg.horizon}")
     delay = _int(msg, "delay", 0, cfg.horizon - 1)
     if delay is None:
         delay = 0 if prefix is None or schedule == "rtc" else len(prefix)

@@ -88,25 +88,48 @@ class ServerConfig:
 
 @dataclass
 class ServerStats:
+    """Counters, updated from the event loop and the model thread (through :meth:`add`)."""
+
     connections: int = 0
     requests: int = 0        # accepted for inference
     completed: int = 0
-    cancelled: int = 0       # their client went away first
+    cancelled: int = 0       # their client went away (or cancelled them) first
     actions_sent: int = 0
     errors: collections.Counter = field(default_factory=collections.Counter)  # error frames by code
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            if name in ("connections", "requests", "completed", "cancelled", "actions_sent"):
+                setattr(self, name, getattr(self, name) + n)
+            else:
+                self.errors[name] += n
 
     def as_dict(self) -> dict[str, Any]:
         return {"connections": self.connections, "requests": self.requests, "completed": self.completed,
                 "cancelled": self.cancelled, "actions_sent": self.actions_sent, "errors": dict(self.errors)}
 
 
+MAX_OUTGOING = 1024  # frames waiting to go out on one connection; a client that does not read is dropped
+
+
 @dataclass(eq=False)
 class _Connection:
     id: int
     out: asyncio.Queue
+    ws: Any = None
     queued: int = 0
     closed: bool = False
     jobs: set = field(default_factory=set)
+
+    def push(self, frame: bytes | None) -> None:
+        """Queues a frame for the sender (event-loop thread only)."""
+        if frame is not None and self.out.qsize() >= MAX_OUTGOING:
+            if not self.closed:  # it does not read what it asks for: drop it
+                self.closed = True
+                asyncio.ensure_future(self.ws.close(1008, "too many unread frames"))
+            return
+        self.out.put_nowait(frame)
 
 
 @dataclass(eq=False)
@@ -254,17 +277,17 @@ class PolicyServer:
                 offered = auth[len(scheme):].strip()
         if offered and hmac.compare_digest(offered.encode(), token.encode()):
             return None
-        self.stats.errors["unauthorized"] += 1
+        self.stats.add("unauthorized")
         return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid token is required\n")
 
     # ------------------------------------------------------------------------ connections
     async def _handler(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        conn = _Connection(next(self._conn_ids), asyncio.Queue())
-        self.stats.connections += 1
+        conn = _Connection(next(self._conn_ids), asyncio.Queue(), ws)
+        self.stats.add("connections")
         sender = asyncio.create_task(self._sender(ws, conn))
-        conn.out.put_nowait(self._metadata_frame)
+        conn.push(self._metadata_frame)
         try:
             async for message in ws:
                 self._on_message(conn, message)
@@ -274,7 +297,7 @@ class PolicyServer:
             conn.closed = True
             for job in self._queue.drop(conn):
                 job.cancel.set()
-                self.stats.cancelled += 1
+                self.stats.add("cancelled")
             for job in list(conn.jobs):  # the running one stops at its next step
                 job.cancel.set()
             conn.out.put_nowait(None)
@@ -290,10 +313,23 @@ class PolicyServer:
                 return
 
     def _refuse(self, conn: _Connection, code: ErrorCode, message: str, request_id: Any = None) -> None:
-        self.stats.errors[ErrorCode(code).value] += 1
-        conn.out.put_nowait(error_frame(code, message, request_id))
+        self.stats.add(ErrorCode(code).value)
+        conn.push(error_frame(code, message, request_id))
 
     def _on_message(self, conn: _Connection, message: Any) -> None:
+        try:
+            self._handle(conn, message)
+        except Exception as exc:  # noqa: BLE001 - a hole in the checks: still an error frame, never a crash
+            log.exception("unexpected failure on a request")
+            self._refuse(conn, ErrorCode.INTERNAL, f"the server could not handle the frame: {type(exc).__name__}: {exc}")
+
+    def _cancel(self, conn: _Connection, request_id: Any) -> None:
+        """``{"cancel": request_id}``: drops that request of this connection (waiting or running)."""
+        for job in list(conn.jobs):
+            if job.request.request_id == request_id and not job.cancel.is_set():
+                job.cancel.set()
+
+    def _handle(self, conn: _Connection, message: Any) -> None:
         cfg = self.config
         if isinstance(message, str):
             return self._refuse(conn, ErrorCode.TEXT_FRAME, "text frames are not part of the protocol: send binary msgpack")
@@ -303,6 +339,8 @@ class PolicyServer:
         request_id = None
         try:
             msg = unpackb(message)
+            if isinstance(msg, dict) and set(msg) == {"cancel"}:
+                return self._cancel(conn, msg["cancel"])
             if isinstance(msg, dict):
                 request_id = msg.get("request_id")
                 if not isinstance(request_id, (int, str)) or isinstance(request_id, bool):
@@ -314,7 +352,7 @@ class PolicyServer:
             return self._refuse(conn, ErrorCode.QUEUE_FULL, f"{conn.queued} requests of this connection are waiting "
                                                             f"(at most {cfg.max_queued})", request_id)
         conn.queued += 1
-        self.stats.requests += 1
+        self.stats.add("requests")
         job = _Job(conn, request, time.perf_counter())
         conn.jobs.add(job)
         self._queue.put(job)
@@ -324,7 +362,10 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         while True:
             job = await self._queue.get()
-            if job.cancel.is_set():
+            if job.cancel.is_set():  # cancelled while it waited
+                self.stats.add("cancelled")
+                job.conn.queued -= 1
+                job.conn.jobs.discard(job)
                 continue
             try:
                 await loop.run_in_executor(self._executor, self._run_job, job, loop)
@@ -338,7 +379,7 @@ class PolicyServer:
 
         def send(frame: bytes) -> None:
             try:
-                loop.call_soon_threadsafe(conn.out.put_nowait, frame)
+                loop.call_soon_threadsafe(conn.push, frame)
             except RuntimeError:  # the event loop has closed
                 job.cancel.set()
 
@@ -361,7 +402,7 @@ class PolicyServer:
                                 "indices": np.asarray(d.indices, np.int64), "actions": np.asarray(d.actions, np.float32),
                                 "finalized_at": np.full(n, now)}))
                     sent += n
-                    self.stats.actions_sent += n
+                    self.stats.add("actions_sent", n)
                 if d.done:
                     total = time.perf_counter() - start
                     timing = {"ttfa_ms": None if ttfa is None else ttfa * 1e3, "total_ms": total * 1e3,
@@ -375,18 +416,18 @@ class PolicyServer:
                         final["actions"] = np.asarray(d.actions, np.float32)
                         final["valid"] = n
                         final["finalized_at"] = now
-                        self.stats.actions_sent += n
+                        self.stats.add("actions_sent", n)
+                    self.stats.add("completed")  # before the reply: a client that has it sees it counted
                     send(packb(final))
-            self.stats.completed += 1
         except CancelledError:
-            self.stats.cancelled += 1
+            self.stats.add("cancelled")
         except FasterError as exc:  # e.g. a velocity that diverged on this request
             code = code_for(exc)
-            self.stats.errors[code.value] += 1
+            self.stats.add(code.value)
             send(error_frame(code, str(exc), req.request_id))
         except Exception as exc:  # noqa: BLE001 - reported to the client, the server keeps serving
             log.exception("inference failed")
-            self.stats.errors[ErrorCode.INTERNAL.value] += 1
+            self.stats.add(ErrorCode.INTERNAL.value)
             send(error_frame(ErrorCode.INTERNAL, f"inference failed: {type(exc).__name__}: {exc}", req.request_id))
 
 

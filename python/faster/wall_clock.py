@@ -18,10 +18,27 @@ from typing import Any, Callable
 from .client import Delivery, Request
 from .inference import run_request
 
-__all__ = ["WallClockBackend", "pace"]
+__all__ = ["EpisodeClock", "WallClockBackend", "pace"]
 
 
-class WallClockBackend:
+class EpisodeClock:
+    """Seconds since the episode's t = 0 (:meth:`start`), on ``self.clock``: the time base of
+    the real-time backends, comparable with the client's ``now = k * dt_ctrl``."""
+
+    clock: Callable[[], float] = staticmethod(time.perf_counter)
+    _t0: float | None = None
+
+    def start(self, t0: float | None = None) -> None:
+        """Sets the episode's time origin (now, by default)."""
+        self._t0 = self.clock() if t0 is None else t0
+
+    def now(self) -> float:
+        if self._t0 is None:
+            raise RuntimeError(f"{type(self).__name__}.start() first")
+        return self.clock() - self._t0
+
+
+class WallClockBackend(EpisodeClock):
     def __init__(self, policy, mode: str, seed: int = 0, clock: Callable[[], float] = time.perf_counter):
         self.policy = policy
         self.mode = mode
@@ -37,16 +54,6 @@ class WallClockBackend:
         self._thread = threading.Thread(target=self._work, name="faster-inference", daemon=True)
         self._thread.start()
         self.reports: list[dict[str, Any]] = []  # per request: measured ttfa and finish (s after submit)
-
-    # -------------------------------------------------------------------------- the clock
-    def start(self, t0: float | None = None) -> None:
-        """Sets the episode's time origin (now, by default)."""
-        self._t0 = self.clock() if t0 is None else t0
-
-    def now(self) -> float:
-        if self._t0 is None:
-            raise RuntimeError("WallClockBackend.start() first")
-        return self.clock() - self._t0
 
     # ----------------------------------------------------------------- backend protocol
     def busy(self, now: float) -> bool:
@@ -108,7 +115,7 @@ class WallClockBackend:
         self.reports.append({"request": request.id, "step": request.step, "ttfa": first, "finish": end - start})
 
 
-def pace(backend: WallClockBackend, step: int, dt_ctrl: float) -> bool:
+def pace(backend: EpisodeClock, step: int, dt_ctrl: float) -> bool:
     """Waits until tick ``step``'s wall time; returns whether the loop was already late by a
     whole period (an overrun)."""
     target = step * dt_ctrl

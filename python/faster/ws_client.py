@@ -34,6 +34,7 @@ from .client import Delivery, Request
 from .errors import InvalidArgumentError, ProtocolError, ServerError
 from .inference import mode_arguments
 from .protocol import packb, unpackb
+from .wall_clock import EpisodeClock
 
 __all__ = ["PolicyClient", "WebsocketBackend", "wire_request"]
 
@@ -62,10 +63,12 @@ def wire_request(observation: Mapping[str, Any], request_id: Any, *, stream: boo
     return msg
 
 
-def _raise_if_error(frame: Any) -> dict:
+def _raise_if_error(frame: Any, request_id: Any = None) -> dict:
+    """The frame, or :class:`ServerError` if it is an error frame for ``request_id`` (or for no
+    request in particular)."""
     if not isinstance(frame, dict):
         raise ServerError("bad_reply", f"the server sent a {type(frame).__name__}, not a map")
-    if "error" in frame:
+    if "error" in frame and frame.get("request_id") in (None, request_id):
         err = frame["error"] if isinstance(frame["error"], dict) else {"code": "error", "message": str(frame["error"])}
         raise ServerError(str(err.get("code")), str(err.get("message")))
     return frame
@@ -102,11 +105,20 @@ class PolicyClient:
         self._ws.send(data)
         return unpackb(self._ws.recv(timeout=30))
 
+    def _reply(self, rid: int, timeout: float) -> dict:
+        """The next frame for request ``rid``; frames of earlier requests (a reply that came
+        after its timeout) are dropped."""
+        deadline = time.monotonic() + timeout
+        while True:
+            frame = _raise_if_error(unpackb(self._ws.recv(timeout=max(0.0, deadline - time.monotonic()))), rid)
+            if frame.get("request_id") == rid and "error" not in frame:
+                return frame
+
     def infer(self, observation: Mapping[str, Any], timeout: float = 60.0, **control: Any) -> dict:
         """Chunk mode: the reply map (``actions`` [n, A] final actions, ``valid``, ``timing``)."""
         rid = next(self._ids)
         self._ws.send(packb(wire_request(observation, rid, stream=False, **control)))
-        return _raise_if_error(unpackb(self._ws.recv(timeout=timeout)))
+        return self._reply(rid, timeout)
 
     def stream(self, observation: Mapping[str, Any], timeout: float = 60.0,
                **control: Any) -> Iterator[tuple[int, np.ndarray, float]]:
@@ -116,9 +128,7 @@ class PolicyClient:
         self.last_final: dict | None = None
         self._ws.send(packb(wire_request(observation, rid, stream=True, **control)))
         while True:
-            frame = _raise_if_error(unpackb(self._ws.recv(timeout=timeout)))
-            if frame.get("request_id") != rid:
-                continue
+            frame = self._reply(rid, timeout)
             if frame.get("type") == "final":
                 self.last_final = frame
                 return
@@ -126,7 +136,7 @@ class PolicyClient:
                 yield int(i), a, float(t)
 
 
-class WebsocketBackend:
+class WebsocketBackend(EpisodeClock):
     """A :class:`~faster.client.RobotClient` backend over a websocket (see the module).
 
     Times: :meth:`start` sets t = 0 (the capture time of tick 0), :meth:`now` is seconds since,
@@ -156,7 +166,8 @@ class WebsocketBackend:
         self.metadata: dict | None = None
         self.reports: list[dict[str, Any]] = []
         self.delivery_latency: list[float] = []
-        self.counts = {"connects": 0, "disconnects": 0, "timeouts": 0, "errors": 0, "ignored": 0, "failed_sends": 0}
+        self.counts = {"connects": 0, "disconnects": 0, "timeouts": 0, "errors": 0, "ignored": 0, "failed_sends": 0,
+                       "sink_errors": 0}
         self.last_error: str | None = None
         self._connected = threading.Event()
         self._closing = False
@@ -178,17 +189,18 @@ class WebsocketBackend:
     def connected(self) -> bool:
         return self._connected.is_set()
 
+    @property
+    def horizon(self) -> int | None:
+        """The served policy's H (from the metadata frame), once connected."""
+        return None if self.metadata is None else int(self.metadata["horizon"])
+
     def attach(self, sink: Callable[[Delivery], None]) -> None:
-        """Deliveries go to ``sink`` (called from the receiver thread) instead of :meth:`poll`."""
+        """Deliveries go to ``sink`` (called from the receiver thread) instead of :meth:`poll`.
+        One client per backend: request ids are the client's, so a second client could be
+        handed a late reply to the first one's request of the same id."""
+        if self._sink is not None and self._sink != sink:
+            raise InvalidArgumentError("this WebsocketBackend already serves a client; make one per client")
         self._sink = sink
-
-    def start(self, t0: float | None = None) -> None:
-        self._t0 = self.clock() if t0 is None else t0
-
-    def now(self) -> float:
-        if self._t0 is None:
-            raise RuntimeError("WebsocketBackend.start() first")
-        return self.clock() - self._t0
 
     def close(self) -> None:
         self._closing = True
@@ -232,10 +244,15 @@ class WebsocketBackend:
 
     # ------------------------------------------------------------------ receiver thread
     def _deliver(self, delivery: Delivery) -> None:
-        if self._sink is not None:
-            self._sink(delivery)
-        else:
+        if self._sink is None:
             self._ready.append(delivery)
+            return
+        try:
+            self._sink(delivery)
+        except Exception as exc:  # noqa: BLE001 - e.g. the buffer refused it: give the request up
+            self.counts["sink_errors"] += 1
+            self.last_error = f"delivery of request {delivery.request_id} failed: {type(exc).__name__}: {exc}"
+            self._pending.pop(delivery.request_id, None)
 
     def _fail(self, request_id: int, why: str) -> None:
         info = self._pending.pop(request_id, None)
@@ -311,6 +328,14 @@ class WebsocketBackend:
             for rid in [r for r, i in self._pending.items() if now - i["last"] > self.request_timeout]:
                 self.counts["timeouts"] += 1
                 self._fail(rid, "timeout")
+                if self._ws is not None:  # the server stops it too, and frees the model
+                    self._loop.create_task(self._cancel(rid))
+
+    async def _cancel(self, request_id: int) -> None:
+        try:
+            await self._ws.send(packb({"cancel": request_id}))
+        except Exception:  # noqa: BLE001 - the connection is going anyway
+            pass
 
     async def _run(self) -> None:
         from websockets.asyncio.client import connect
