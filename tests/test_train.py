@@ -148,6 +148,26 @@ def test_exp_delays_favour_small_d_so_the_first_indices_train():
         TrainConfig(data="s", out="x", delay_dist="poisson")
 
 
+def test_the_independent_schedule_draws_a_flow_time_per_token_and_keeps_the_prefix_clean(tmp_path):
+    from faster.train import _Trainer as Trainer
+
+    cfg = tiny_config(tmp_path, independent=True, steps=2, max_delay=4, rho_dist="uniform")
+    trainer = Trainer(cfg)
+    h = trainer.pcfg.horizon
+    draws = draw_training_times(np.random.default_rng(0), 2000, cfg, horizon=h)
+    tokens = draws["tau_tokens"]
+    assert tokens.shape == (2000, h)
+    assert np.abs(np.corrcoef(tokens[:, 1], tokens[:, h - 1])[0, 1]) < 0.1  # independent across the chunk
+    assert abs(tokens.mean() - 0.5) < 0.01
+    tau, mask = trainer._timesteps(draws)
+    d = draws["delay"]
+    for b in range(50):
+        assert (tau[b, : d[b]] == 0).all() and not mask[b, : d[b]].any() and mask[b, d[b]:].all()
+        np.testing.assert_allclose(tau[b, d[b]:].numpy(), tokens[b, d[b]:], rtol=1e-6)
+    result = train(tiny_config(tmp_path, name="indep", independent=True, steps=100))  # it trains
+    assert result["history"][-1]["val_has"] < result["history"][0]["val_has"]
+
+
 def test_dataset_round_trip_and_chunks(tmp_path):
     eps = synthetic_episodes(3, state_dim=6, action_dim=4, image_size=32, length=10, seed=1)
     write_dataset(tmp_path / "ds", eps, meta={"task": "toy"})

@@ -1,4 +1,4 @@
-"""The `faster` command. Subcommands: ``demo``, ``serve``, ``schedule-demo``, ``schedule``, ``train``, ``presets``, ``collect``,
+"""The `faster` command. Subcommands: ``demo``, ``serve``, ``study``, ``schedule-demo``, ``schedule``, ``train``, ``presets``, ``collect``,
 ``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
 
 from __future__ import annotations
@@ -13,6 +13,38 @@ def _demo(args: argparse.Namespace) -> int:
 
     return demo.main(modes=tuple(m for m in args.modes.split(",") if m), episodes=args.episodes, profile=args.profile,
                      seed=args.seed, out=args.out, video=not args.no_video, progress=not args.no_progress)
+
+
+def _study(args: argparse.Namespace) -> int:
+    import json
+
+    import torch
+
+    from . import pilot
+    from .data import EpisodeDataset
+    from .errors import InvalidArgumentError
+    from .policy import load_policy
+
+    torch.set_num_threads(1)
+    name = args.checkpoint
+    data = Path(args.data or f"data/{name.split('/')[0]}-heldout")
+    if not (data / "dataset.json").is_file():
+        raise InvalidArgumentError(f"no held-out demonstrations at {data}: run `make {data}` (20 episodes, about a "
+                                   "minute) or pass --data")
+    policy = load_policy(name)
+    result = pilot.pilot_study(policy, EpisodeDataset.load(data), samples=args.samples, seed=args.seed,
+                               schedule=args.schedule, progress=not args.no_progress)
+    result.update(checkpoint=name, data=str(data), summary=pilot.summary(result))
+    print(f"{name} on {data}")
+    print(pilot.format_tables(result))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"pilot_{name.replace('/', '_')}_{args.schedule}"
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=2))
+    png = pilot.plot(result, out / f"{stem}.png", title=f"pilot study: {name}, {args.schedule} schedule, "
+                                                        f"{result['samples']} held-out samples")
+    print(f"wrote {out / (stem + '.json')} and {png}")
+    return 0
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -190,6 +222,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_serve)
+
+    p = sub.add_parser("study", help="the pilot study (Section 3.2): straightness and clean-estimate deviation "
+                                     "per action index, and HAS hit times")
+    p.add_argument("--checkpoint", default="reaction/faster", help="checkpoint directory or shipped name")
+    p.add_argument("--data", default=None, help="held-out demonstrations (default data/TASK-heldout)")
+    p.add_argument("--samples", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--schedule", default="constant", choices=["constant", "has"],
+                   help="the sampler analysed (the pilot: the conventional constant schedule)")
+    p.add_argument("--out", default="out/study", help="directory for pilot_*.json and .png")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_study)
 
     p = sub.add_parser("schedule-demo", help="show a HAS schedule and a streamed sample on a synthetic field")
     common(p, 16)

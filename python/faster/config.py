@@ -209,6 +209,7 @@ class TrainConfig:
     stale_prefix: int = 0  # the prefix is the plan of L ~ U{0..stale_prefix} steps earlier (train.stale_prefix_actions)
     alpha: float = 0.6
     u0: float | None = None
+    independent: bool = False  # Diffusion Forcing's schedule: each token's tau drawn on its own (mix_p unused)
     num_steps: int = 10  # N, fixes the default u0 = (N - 1)/N
     rho_dist: str = "beta"  # "beta" (official code) or "uniform" (the paper's text)
     val_fraction: float = 0.1

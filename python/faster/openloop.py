@@ -17,16 +17,16 @@ import numpy as np
 
 from .data import ChunkLoader, EpisodeDataset
 
-__all__ = ["open_loop_errors", "format_table", "plot_errors"]
+__all__ = ["held_out_samples", "open_loop_errors", "format_table", "plot_errors"]
 
 
-def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: int = 0,
-                     schedules=("has", "constant")) -> dict[str, Any]:
+def held_out_samples(policy, dataset: EpisodeDataset, count: int, seed: int = 0):
+    """``count`` random (observation, demonstrated chunk, noise) triples of ``dataset``, the
+    same ones for the same seed: one uniformly drawn step of one episode each."""
     cfg = policy.config
     loader = ChunkLoader(dataset, cfg.horizon, cfg.max_prompt_tokens, seed=seed)
     rng = np.random.default_rng(seed)
-    errors = {s: [] for s in schedules}
-    for _ in range(chunks):
+    for _ in range(count):
         flat = int(rng.integers(0, len(loader)))
         e = int(np.searchsorted(loader._starts, flat, side="right") - 1)
         t = flat - int(loader._starts[e])
@@ -34,6 +34,14 @@ def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: i
         item = loader.chunk(e, t)
         obs = {"images": ep.images[t], "state": ep.state[t], "prompt": ep.prompt}
         noise = rng.standard_normal((cfg.horizon, cfg.action_dim)).astype(np.float32)
+        yield obs, item, noise
+
+
+def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: int = 0,
+                     schedules=("has", "constant")) -> dict[str, Any]:
+    errors = {s: [] for s in schedules}
+    cfg = policy.config
+    for obs, item, noise in held_out_samples(policy, dataset, chunks, seed):
         for s in schedules:
             chunk = policy.infer(obs, schedule=s, noise=noise)
             errors[s].append(np.abs(chunk - item["actions"]).mean(-1))

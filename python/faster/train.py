@@ -69,11 +69,16 @@ _DEFAULTS = TrainConfig(data="", out="")
 
 # ------------------------------------------------------------------------------------ the loss
 def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, horizon: int) -> dict[str, np.ndarray]:
-    """Alg. 1's per-sample draws: rho [B], delay d [B], use_has [B]."""
-    if cfg.rho_dist == "beta":
-        rho = rng.beta(1.5, 1.0, size=batch) * 0.999 + 0.001
-    else:
-        rho = rng.uniform(0.0, 1.0, size=batch)
+    """Alg. 1's per-sample draws: rho [B], delay d [B], use_has [B]; with ``cfg.independent``
+    also ``tau_tokens`` [B, H], every token's own flow time (Diffusion Forcing's schedule, the
+    ablation of the paper's Table 6)."""
+
+    def draw_rho(size):
+        if cfg.rho_dist == "beta":
+            return rng.beta(1.5, 1.0, size=size) * 0.999 + 0.001
+        return rng.uniform(0.0, 1.0, size=size)
+
+    rho = draw_rho(batch)
     d_max = min(cfg.max_delay, horizon - 1)
     if cfg.delay_dist == "exp" and d_max > 0:
         # The loss mask i >= d trains chunk index i only when d <= i: under U{0..d_max} index 0
@@ -84,7 +89,10 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
     else:
         d = rng.integers(0, d_max + 1, size=batch)
     use_has = rng.random(batch) < cfg.mix_p
-    return {"rho": rho, "delay": d, "use_has": use_has}
+    draws = {"rho": rho, "delay": d, "use_has": use_has}
+    if cfg.independent:
+        draws["tau_tokens"] = draw_rho((batch, horizon))
+    return draws
 
 
 def prefix_perturbation(gen: torch.Generator, cfg: TrainConfig, shape) -> torch.Tensor:
@@ -247,6 +255,10 @@ class _Trainer:
         return out
 
     def _timesteps(self, draws: dict[str, np.ndarray], use_has: np.ndarray | None = None):
+        if use_has is None and "tau_tokens" in draws:  # independent per token; the prefix is clean (tau 0)
+            prefix = np.arange(self.pcfg.horizon)[None, :] < np.asarray(draws["delay"])[:, None]
+            tau = np.where(prefix, 0.0, draws["tau_tokens"]).astype(np.float32)
+            return torch.from_numpy(tau).to(self.device), torch.from_numpy(~prefix).to(self.device)
         tau, mask = self.schedule.training_timesteps(draws["rho"], draws["delay"],
                                                      draws["use_has"] if use_has is None else use_has)
         return torch.from_numpy(tau).to(self.device), torch.from_numpy(mask).to(self.device)
@@ -355,7 +367,7 @@ class _Trainer:
         (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
 
     # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
-    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "alpha",
+    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "independent", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "alpha",
                     "u0",
                     "num_steps",
                     "rho_dist", "seed", "lr", "min_lr_ratio", "lr_schedule", "warmup_steps", "weight_decay",

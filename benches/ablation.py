@@ -1,0 +1,167 @@
+"""Ablations of the Horizon-Aware Schedule on the manipulation task (paper Tables 5-6, issue 7).
+
+    .venv/bin/python benches/ablation.py [--steps 3000] [--jobs 2] [--episodes 50]      (needs `make data`)
+
+Trains one pick policy per row with the shipped pick recipe (the Makefile's ``TRAIN`` and
+``PREFIX_pick``) but ``--steps`` steps (3000 by default: half the shipped policies'; the CPU
+time of this machine), into ``runs/ablation/<row>`` (not committed), then evaluates each:
+
+- the score, synchronous, no latency, s = 4, sampled with HAS at the row's alpha (as the paper
+  samples every ablated model), 50 seeds from 1000, with a 95% bootstrap CI;
+- the open-loop error on ``data/pick-heldout`` (200 chunks, the same noise for every row):
+  mean absolute error over the chunk, and at indices 0-3 (what a robot executes first).
+
+Rows: alpha in {0.4, 0.7, 1.0} at p = 0.5 (Table 5); p in {0, 0.5, 1.0} at alpha = 0.7 (Table 6;
+p = 0.5 is the same run as alpha = 0.7); Diffusion Forcing's independent per-token schedule
+(``--independent``: each token's flow time drawn on its own; sampled with HAS); and the
+baseline, the p = 0 run sampled with the constant schedule it was trained on. Writes
+benches/results/ablation.json, ablation.md and ablation.png; ``--eval-only`` re-evaluates
+existing runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+ROOT = Path(__file__).resolve().parent.parent
+RESULTS = ROOT / "benches" / "results"
+RUNS = ROOT / "runs" / "ablation"
+# the shipped pick recipe (Makefile: TRAIN, PREFIX_pick), with --steps and the ablated options
+TRAIN = ("--preset default --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 "
+         "--seed 0 --num-threads 1 --no-progress --max-delay 10")
+ROWS = {  # name: (training options, sampling schedule, alpha)
+    "alpha0.4": ("--alpha 0.4 --mix-p 0.5", "has", 0.4),
+    "alpha0.7": ("--alpha 0.7 --mix-p 0.5", "has", 0.7),
+    "alpha1.0": ("--alpha 1.0 --mix-p 0.5", "has", 1.0),
+    "p0": ("--alpha 0.7 --mix-p 0", "has", 0.7),
+    "p1": ("--alpha 0.7 --mix-p 1", "has", 0.7),
+    "independent": ("--alpha 0.7 --independent", "has", 0.7),
+}
+EVALS = [  # (row label, run, schedule)
+    ("alpha = 0.4 (p = 0.5)", "alpha0.4", "has"),
+    ("alpha = 0.7 (p = 0.5)", "alpha0.7", "has"),
+    ("alpha = 1.0 (p = 0.5)", "alpha1.0", "has"),
+    ("baseline: p = 0, constant schedule", "p0", "constant"),
+    ("p = 0 (alpha = 0.7)", "p0", "has"),
+    ("p = 0.5 (alpha = 0.7)", "alpha0.7", "has"),
+    ("p = 1.0, w/o mixing (alpha = 0.7)", "p1", "has"),
+    ("independent (Diffusion Forcing; alpha = 0.7)", "independent", "has"),
+]
+
+
+def train_row(job: tuple[str, int]) -> str:
+    name, steps = job
+    out = RUNS / name
+    if (out / "model.safetensors").is_file() and json.loads((out / "config.json").read_text()).get(
+            "meta", {}).get("train_config", {}).get("steps") == steps:
+        return f"{name}: already trained"
+    cmd = [str(ROOT / ".venv" / "bin" / "faster"), "train", "--data", str(ROOT / "data" / "pick"), "--out", str(out),
+           "--steps", str(steps), *shlex.split(TRAIN), *shlex.split(ROWS[name][0])]
+    log = RUNS / f"{name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as f:
+        subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT)
+    return f"{name}: trained ({' '.join(cmd[1:])})"
+
+
+def eval_row(job: tuple[str, str, str, int]) -> dict:
+    import numpy as np
+    import torch
+
+    from faster.data import EpisodeDataset
+    from faster.openloop import open_loop_errors
+    from faster.policy import load_policy
+    from faster.sim.rollout import rollout
+
+    label, run, schedule, episodes = job
+    torch.set_num_threads(1)
+    policy = load_policy(RUNS / run)
+    r = rollout("pick", episodes, seed=1000, policy=policy, execution_horizon=4, schedule=schedule, progress=False)
+    ol = open_loop_errors(policy, EpisodeDataset.load(ROOT / "data" / "pick-heldout"), chunks=200, seed=0,
+                          schedules=(schedule,))[schedule]
+    mae = np.asarray(ol["mae"])
+    sem = np.asarray(ol["sem"])
+    return {"row": label, "run": run, "schedule": schedule, "alpha": policy.config.alpha,
+            "score_mean": r["score_mean"], "score_ci": r["score_ci"], "scores": r["scores"],
+            "openloop_mae": float(mae.mean()), "openloop_mae_sem": float(np.sqrt((sem ** 2).mean() / len(sem))),
+            "openloop_mae_0_3": float(mae[:4].mean()), "openloop_mae_per_index": mae.tolist()}
+
+
+def table(rows: list[dict], steps: int, episodes: int) -> str:
+    lines = [f"Pick, {steps} training steps per row, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
+             "data/pick-heldout, 200 chunks", "",
+             "| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM) | MAE, indices 0-3 |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lo, hi = r["score_ci"]
+        lines.append(f"| {r['row']} | {r['schedule']} | {r['score_mean']:.3f} | [{lo:.2f}, {hi:.2f}] | "
+                     f"{r['openloop_mae']:.4f} +- {2 * r['openloop_mae_sem']:.4f} | {r['openloop_mae_0_3']:.4f} |")
+    return "\n".join(lines)
+
+
+def plot(rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, (ax_s, ax_e) = plt.subplots(1, 2, figsize=(12, 4))
+    labels = [r["row"].split(" (")[0] for r in rows]
+    means = np.array([r["score_mean"] for r in rows])
+    err = np.array([[m - r["score_ci"][0], r["score_ci"][1] - m] for m, r in zip(means, rows)]).T
+    ax_s.barh(labels, means, xerr=err, capsize=3, color="#4c72b0")
+    ax_s.set_xlim(0, 1.05)
+    ax_s.set_xlabel("pick score (95% bootstrap CI)")
+    ax_s.invert_yaxis()
+    for r in rows:
+        ax_e.plot(r["openloop_mae_per_index"], label=r["row"].split(" (")[0])
+    ax_e.set_xlabel("action index")
+    ax_e.set_ylabel("open-loop MAE (rad)")
+    ax_e.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--eval-only", action="store_true")
+    args = p.parse_args(argv)
+    if not (ROOT / "data" / "pick" / "dataset.json").is_file():
+        print("needs the demonstrations: run `make data` first", file=sys.stderr)
+        return 2
+    from tqdm import tqdm
+
+    with ProcessPoolExecutor(args.jobs) as pool:
+        if not args.eval_only:
+            for msg in tqdm(pool.map(train_row, [(n, args.steps) for n in ROWS]), total=len(ROWS), desc="train"):
+                tqdm.write(msg)
+        rows = list(tqdm(pool.map(eval_row, [(label, run, s, args.episodes) for label, run, s in EVALS]),
+                         total=len(EVALS), desc="evaluate"))
+    md = table(rows, args.steps, args.episodes)
+    print(md)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    cmds = {n: f"faster train --data data/pick --out runs/ablation/{n} --steps {args.steps} {TRAIN} {ROWS[n][0]}"
+            for n in ROWS}
+    (RESULTS / "ablation.json").write_text(json.dumps({"steps": args.steps, "episodes": args.episodes,
+                                                       "commands": cmds, "rows": rows}, indent=2))
+    (RESULTS / "ablation.md").write_text(md + "\n")
+    plot(rows, RESULTS / "ablation.png")
+    print(f"wrote {RESULTS / 'ablation.json'}, ablation.md and ablation.png")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
