@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test test-rust test-python bench develop venv clean data policies study
+.PHONY: demo test test-rust test-python bench develop venv clean data policies study docs ablation
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -34,11 +34,20 @@ test-python: develop
 
 test: test-rust test-python
 
+# docs/api.md from the docstrings (tests/test_docs.py fails when it is stale).
+docs: develop
+	$(PY) docs/build_api.py
+
+# The ablations of the paper's Tables 5-6 on pick (benches/results/ablation.*; about 70 minutes
+# on 2 cores; the runs stay in runs/ablation, uncommitted). Needs `make data`.
+ablation: develop data
+	$(PY) benches/ablation.py --jobs 2
+
+# The benchmark report (benches/results/report.{md,png,json}): criterion first (its medians feed
+# the report's buffer row), then every Python-side figure side by side. About 10 minutes.
 bench: develop
 	cargo bench --locked -p faster-core
-	$(PY) benches/bench_bookkeeping.py
-	$(PY) benches/bench_ttfa.py
-	$(PY) benches/bench_server.py
+	$(PY) benches/report.py
 
 # The measurements in the README: synchronous scores (about 10 min) and the closed-loop study
 # under latency (about 40 min), on 2 cores.

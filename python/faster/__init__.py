@@ -29,6 +29,7 @@ from ._core import HIT_TOLERANCE, ActionBuffer, SamplingRun, euler_step
 from ._core import __version__ as __version__
 from .errors import (
     BufferFullError,
+    CancelledError,
     CheckpointError,
     ConcurrencyError,
     DTypeError,

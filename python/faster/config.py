@@ -115,10 +115,12 @@ class PolicyConfig:
     # -- derived sizes
     @property
     def attn_dim(self) -> int:
+        """Width of the attention: heads x head dimension."""
         return self.num_heads * self.head_dim
 
     @property
     def tokens_per_camera(self) -> int:
+        """Image tokens the conv stem makes per camera."""
         side = self.image_size // 2 ** (len(self.stem_channels) + 1)
         return side * side
 
@@ -173,6 +175,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 
 def preset_names() -> list[str]:
+    """The names of the model presets (``tiny``, ``default``, ``vlm-heavy``, ``ae-heavy``)."""
     return list(PRESETS)
 
 

@@ -62,6 +62,7 @@ class Episode:
 
     @property
     def length(self) -> int:
+        """Steps in the episode."""
         return int(self.actions.shape[0])
 
 

@@ -76,6 +76,7 @@ class DelayEstimator:
 
     @property
     def samples(self) -> list[int]:
+        """The samples in the window (warm-up excluded), oldest first."""
         return list(self._samples)
 
     @property

@@ -169,6 +169,7 @@ def format_network(result: dict[str, Any]) -> str:
 
 def main(modes=DEMO_MODES, episodes: int = 3, profile: str = "xvla-4060", seed: int = 1000, out: str = "out/demo",
          video: bool = True, progress: bool = True) -> int:
+    """`faster demo`: runs :func:`run_demo`, prints its tables, writes demo.json and demo.png."""
     from .evaluation import format_table, plot
     from .latency import profile as named_profile
 

@@ -66,10 +66,12 @@ class ModePlan:
 
     @property
     def t_infer(self) -> float:
+        """The analytic model's t_infer: the TTFA (Table 1)."""
         return self.ttfa
 
     @property
     def t_exec(self) -> float:
+        """The analytic model's t_exec = s * dt_ctrl (Table 1)."""
         return self.execution_horizon * self.dt_ctrl
 
     @property
@@ -83,6 +85,7 @@ class ModePlan:
 
     @property
     def reaction_bounds(self) -> tuple[float, float]:
+        """The paper's uniform bounds of t_react (Table 1), with t_infer = TTFA."""
         return analysis.reaction_bounds(self.mode, self.t_infer, self.t_exec)
 
     @property

@@ -23,6 +23,8 @@ __all__ = ["load_test"]
 
 def load_test(uri: str, policy, clients: int = 8, duration: float = 30.0, delay: int = 2, execution_horizon: int = 4,
               token: str | None = None) -> dict[str, Any]:
+    """Runs the load test (see the module) and returns its report: requests, actions,
+    misordered, errors, latency p50 / p99 / max in ms."""
     cfg = policy.config
     prefix = np.zeros((delay, cfg.action_dim), np.float32)
     stats = [{"requests": 0, "actions": 0, "misordered": 0, "errors": 0, "latency": []} for _ in range(clients)]

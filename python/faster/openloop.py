@@ -39,6 +39,9 @@ def held_out_samples(policy, dataset: EpisodeDataset, count: int, seed: int = 0)
 
 def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: int = 0,
                      schedules=("has", "constant")) -> dict[str, Any]:
+    """Mean absolute error per action index between the sampled chunk and the demonstrated
+    one, under each schedule, for ``chunks`` held-out samples (:func:`held_out_samples`), with
+    standard errors."""
     errors = {s: [] for s in schedules}
     cfg = policy.config
     for obs, item, noise in held_out_samples(policy, dataset, chunks, seed):
@@ -54,6 +57,7 @@ def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: i
 
 
 def format_table(result: dict[str, Any]) -> str:
+    """The printed table of :func:`open_loop_errors` (a row per schedule, a column per index)."""
     lines = [f"{'index':>5} {'HAS MAE':>10} {'const MAE':>10} {'HAS/const':>9}"]
     for i in range(result["horizon"]):
         h, c = result["has"]["mae"][i], result["constant"]["mae"][i]
@@ -64,6 +68,7 @@ def format_table(result: dict[str, Any]) -> str:
 
 
 def plot_errors(result: dict[str, Any], path: str | Path, title: str = "") -> Path:
+    """A PNG of the error per action index with +-2 SEM bands, one line per schedule."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -112,6 +112,8 @@ def summary(result: dict[str, Any], early: int = 5) -> dict[str, Any]:
 
 
 def format_tables(result: dict[str, Any], indices=None) -> str:
+    """The printed tables: straightness per index, deviation per step and index (both mean
+    +- 2 SEM), the early-vs-late summary, and the hit times per alpha."""
     h = result["horizon"]
     indices = list(indices or sorted({0, 1, 2, 3, 5, 8, 12, 16, 20, h - 1} & set(range(h))))
     s, se = np.asarray(result["straightness"]["mean"]), np.asarray(result["straightness"]["sem"])
@@ -136,6 +138,8 @@ def format_tables(result: dict[str, Any], indices=None) -> str:
 
 
 def plot(result: dict[str, Any], path: str | Path, title: str = "") -> Path:
+    """A PNG with (a) straightness per index, (b) deviation per step for a few indices, both
+    with +-2 SEM bands (Figure 3), and (c) the hit-time curves (Figure 6)."""
     import matplotlib
 
     matplotlib.use("Agg")

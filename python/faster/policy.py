@@ -86,6 +86,7 @@ class Policy:
 
     @property
     def config(self) -> PolicyConfig:
+        """The network's :class:`~faster.config.PolicyConfig`."""
         return self.model.cfg
 
     def schedule(self, kind: str = "has"):

@@ -64,6 +64,7 @@ class ErrorCode(str, enum.Enum):
 
 
 def code_for(exc: Exception) -> ErrorCode:
+    """The error code for a :class:`~faster.errors.FasterError` raised by a check."""
     if isinstance(exc, ShapeError):
         return ErrorCode.BAD_SHAPE
     if isinstance(exc, DTypeError):
@@ -146,6 +147,7 @@ def unpackb(data: bytes | bytearray | memoryview) -> Any:
 
 
 def error_frame(code: ErrorCode, message: str, request_id: Any = None) -> bytes:
+    """A packed error frame ``{"type": "error", "error": {"code", "message"}, "request_id"}``."""
     return packb({"type": "error", "error": {"code": ErrorCode(code).value, "message": message},
                   "request_id": request_id})
 

@@ -30,6 +30,7 @@ from .schedule import Schedule
 __all__ = ["StreamingSampler", "Stream", "StreamEvent", "StreamReport", "VelocityFn"]
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``velocity_fn(actions [H, D] or [B, H, D], tau [H] or [B, H]) -> velocity`` of the same shape as the actions."""
 
 
 @dataclass(frozen=True)

@@ -236,6 +236,7 @@ class PolicyServer:
 
     @property
     def uri(self) -> str:
+        """``ws://host:port`` once listening."""
         return f"ws://{self.config.host}:{self.port}"
 
     def _thread_main(self) -> None:

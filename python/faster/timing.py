@@ -27,6 +27,7 @@ class ModelTiming:
 
     @property
     def ratio(self) -> float:
+        """t_VLM / t_AE."""
         return self.t_vlm / self.t_ae
 
 

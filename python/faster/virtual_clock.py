@@ -26,6 +26,9 @@ from .latency import LatencyProfile
 __all__ = ["VirtualClockBackend"]
 
 class VirtualClockBackend:
+    """Runs each request with the real policy at once, and releases each delivery at the time
+    ``profile`` says it would exist on that GPU (see the module)."""
+
     def __init__(self, policy, profile: LatencyProfile, mode: str, seed: int = 0):
         self.policy = policy
         self.profile = profile

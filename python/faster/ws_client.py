@@ -187,6 +187,7 @@ class WebsocketBackend(EpisodeClock):
 
     @property
     def connected(self) -> bool:
+        """Whether a connection is up now."""
         return self._connected.is_set()
 
     @property

@@ -233,7 +233,7 @@ impl Schedule {
         Ok(self.inner.local_timesteps(rho, d).or_raise()?.into_pyarray(py))
     }
 
-    /// The table tau^j for j = 1..N+1, float32 [N+1, H]; row k holds tau^{k+1}.
+    /// The table of local timesteps tau^j (eq. supp4) for j = 1..N+1, float32 [N+1, H]; row k holds tau^{k+1}.
     #[pyo3(signature = (delay=0))]
     fn timestep_table<'py>(&self, py: Python<'py>, delay: i64) -> PyResult<Bound<'py, PyArray2<f32>>> {
         let d = usize_arg(py, delay, "delay")?;

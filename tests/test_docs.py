@@ -1,0 +1,55 @@
+"""The documentation: the API reference is built from the docstrings and must not go stale."""
+
+import importlib.util
+import re
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _builder():
+    spec = importlib.util.spec_from_file_location("build_api", ROOT / "docs" / "build_api.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_api_reference_is_current_and_every_public_name_has_a_docstring():
+    built = _builder().build()
+    assert "(no docstring)" not in built, [line for line in built.splitlines() if "(no docstring)" in line][:5]
+    committed = (ROOT / "docs" / "api.md").read_text()
+    assert built == committed, "docs/api.md is stale: run `make docs`"
+
+
+def test_the_math_cites_the_paper():
+    import faster
+    from faster import analysis, sampler, train
+
+    for obj in (faster.HorizonAwareSchedule, faster.HorizonAwareSchedule.hit_times,
+                faster.HorizonAwareSchedule.timestep_table, faster.HorizonAwareSchedule.training_timesteps,
+                sampler, train, analysis):
+        doc = obj.__doc__ or ""
+        assert re.search(r"\b(eq\.|Alg\.|Section|Table|Appendix)", doc), obj
+
+
+def test_the_guide_names_only_what_exists():
+    guide = (ROOT / "docs" / "guide.md").read_text()
+    import faster.client
+    import faster.delay
+    import faster.evaluation
+    import faster.latency
+    import faster.server
+    import faster.wall_clock
+    import faster.ws_client
+
+    for mod, names in ((faster, ["HorizonAwareSchedule", "StreamingSampler", "ConstantSchedule", "RTCSampler",
+                                 "NonFiniteError", "load_policy"]),
+                       (faster.client, ["ClientConfig", "RobotClient"]), (faster.delay, ["DelayEstimatorConfig"]),
+                       (faster.evaluation, ["plan_mode"]), (faster.latency, ["LatencyProfile"]),
+                       (faster.server, ["PolicyServer"]), (faster.wall_clock, ["pace"]),
+                       (faster.ws_client, ["WebsocketBackend"])):
+        for name in names:
+            assert name in guide and hasattr(mod, name), name
+    for attr in ("delay", "execution_horizon", "ttfa", "expected_reaction"):
+        assert f"plan.{attr}" in guide and hasattr(faster.evaluation.ModePlan, attr) or attr in \
+            faster.evaluation.ModePlan.__dataclass_fields__
