@@ -59,17 +59,31 @@ EVALS = [  # (row label, run, schedule)
 
 
 def train_row(job: tuple[str, int]) -> str:
+    """Trains one row; a run whose recorded command is this one resumes (or is done), any other
+    run in the way is trained again from scratch."""
+    import shutil
+
     name, steps = job
     out = RUNS / name
-    if (out / "model.safetensors").is_file() and json.loads((out / "config.json").read_text()).get(
-            "meta", {}).get("train_config", {}).get("steps") == steps:
-        return f"{name}: already trained"
     cmd = [str(ROOT / ".venv" / "bin" / "faster"), "train", "--data", str(ROOT / "data" / "pick"), "--out", str(out),
            "--steps", str(steps), *shlex.split(TRAIN), *shlex.split(ROWS[name][0])]
+    marker = out / "ablation-command.txt"
+    if out.exists() and (not marker.is_file() or marker.read_text() != " ".join(cmd)):
+        shutil.rmtree(out)  # another recipe or step count: not this row
+    if (out / "config.json").is_file() and json.loads((out / "config.json").read_text()).get("meta", {}).get("step") == steps:
+        return f"{name}: already trained"
+    out.mkdir(parents=True, exist_ok=True)
+    marker.write_text(" ".join(cmd))
     log = RUNS / f"{name}.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "w") as f:
-        subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT)
+    with open(log, "a") as f:
+        resume = ["--resume"] if (out / "train_state.json").is_file() else []
+        if subprocess.run(cmd + resume, stdout=f, stderr=subprocess.STDOUT).returncode != 0 and resume:
+            shutil.rmtree(out)  # a checkpoint that cannot resume (killed mid-save): from scratch
+            out.mkdir(parents=True)
+            marker.write_text(" ".join(cmd))
+            subprocess.run(cmd, check=True, stdout=f, stderr=subprocess.STDOUT)
+    if json.loads((out / "config.json").read_text()).get("meta", {}).get("step") != steps:
+        raise RuntimeError(f"{name}: training did not finish; see {log}")
     return f"{name}: trained ({' '.join(cmd[1:])})"
 
 
@@ -88,22 +102,23 @@ def eval_row(job: tuple[str, str, str, int]) -> dict:
     r = rollout("pick", episodes, seed=1000, policy=policy, execution_horizon=4, schedule=schedule, progress=False)
     ol = open_loop_errors(policy, EpisodeDataset.load(ROOT / "data" / "pick-heldout"), chunks=200, seed=0,
                           schedules=(schedule,))[schedule]
-    mae = np.asarray(ol["mae"])
-    sem = np.asarray(ol["sem"])
     return {"row": label, "run": run, "schedule": schedule, "alpha": policy.config.alpha,
             "score_mean": r["score_mean"], "score_ci": r["score_ci"], "scores": r["scores"],
-            "openloop_mae": float(mae.mean()), "openloop_mae_sem": float(np.sqrt((sem ** 2).mean() / len(sem))),
-            "openloop_mae_0_3": float(mae[:4].mean()), "openloop_mae_per_index": mae.tolist()}
+            "openloop_mae": ol["mean"], "openloop_mae_sem": ol["mean_sem"],  # SEM over chunks
+            "openloop_mae_0_3": ol["mean_0_3"], "openloop_mae_0_3_sem": ol["mean_0_3_sem"],
+            "openloop_mae_per_index": ol["mae"]}
 
 
 def table(rows: list[dict], steps: int, episodes: int) -> str:
     lines = [f"Pick, {steps} training steps per row, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
              "data/pick-heldout, 200 chunks", "",
-             "| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM) | MAE, indices 0-3 |", "|---|---|---|---|---|---|"]
+             "| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM over chunks) | MAE, indices 0-3 (+-2 SEM) |",
+             "|---|---|---|---|---|---|"]
     for r in rows:
         lo, hi = r["score_ci"]
         lines.append(f"| {r['row']} | {r['schedule']} | {r['score_mean']:.3f} | [{lo:.2f}, {hi:.2f}] | "
-                     f"{r['openloop_mae']:.4f} +- {2 * r['openloop_mae_sem']:.4f} | {r['openloop_mae_0_3']:.4f} |")
+                     f"{r['openloop_mae']:.4f} +- {2 * r['openloop_mae_sem']:.4f} | "
+                     f"{r['openloop_mae_0_3']:.4f} +- {2 * r['openloop_mae_0_3_sem']:.4f} |")
     return "\n".join(lines)
 
 

@@ -76,7 +76,7 @@ def bookkeeping_share(quick: bool) -> dict:
     per_step = bb.median_time(one_sample, 200) / shipped.config.num_steps
     rows = []
     for name in preset_names():
-        t_ae = measure_model_timing(load_policy(preset=name), repeats=10 if quick else 30).t_ae
+        t_ae = measure_model_timing(load_policy(preset=name, horizon=h), repeats=10 if quick else 30).t_ae
         rows.append({"preset": name, "t_ae_ms": t_ae * 1e3, "bookkeeping_us": per_step * 1e6,
                      "share": per_step / (t_ae + per_step)})
     return {"H": h, "D": d, "rows": rows}
@@ -120,6 +120,19 @@ def buffer(quick: bool) -> dict:
     return {"python_two_threads": py, "rust_two_threads": crit}
 
 
+def criterion() -> dict:
+    """The criterion medians of `cargo bench` (target/criterion), per operation and shape, in us."""
+    out: dict[str, dict[str, float]] = {}
+    for shape in ("H50_D32", "H16_D7"):
+        root = ROOT / "target" / "criterion" / shape
+        if not root.is_dir():
+            continue
+        for est in sorted(root.glob("*/new/estimates.json")):
+            op = est.parent.parent.name
+            out.setdefault(op, {})[shape] = json.loads(est.read_text())["median"]["point_estimate"] / 1e3
+    return out
+
+
 def training(quick: bool) -> dict:
     from faster.config import TrainConfig
     from faster.train import _Trainer
@@ -144,17 +157,24 @@ def markdown(r: dict) -> str:
     L = [f"# Benchmark report\n\n`make bench` ({'quick' if r['quick'] else 'full'} run, {r['date']}, torch "
          f"{r['torch']}, one torch thread, {os.cpu_count()} CPUs). Medians after warm-up; ratios between numbers "
          "of this run.\n"]
+    if r["criterion"]:
+        L += ["## 0. The Rust core, criterion medians (`cargo bench -p faster-core`)\n",
+              "| operation | H=50, D=32 | H=16, D=7 |", "|---|---|---|"]
+        for op, v in r["criterion"].items():
+            L.append(f"| `{op}` | {v.get('H50_D32', float('nan')):.2f} us | {v.get('H16_D7', float('nan')):.2f} us |")
+        L.append("")
     L += ["## 1. Bookkeeping per Euler step: Rust (bindings) vs the numpy reference\n",
           "| H | D | numpy / step | Rust / step | ratio |", "|---|---|---|---|---|"]
     L += [f"| {x['H']} | {x['D']} | {x['numpy_step_us']:.1f} us | {x['rust_step_us']:.2f} us | {x['speedup']:.1f}x |"
           for x in r["bookkeeping"]["rows"]]
     s = r["share"]
-    L += [f"\n## 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape)\n",
+    L += [f"\n## 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape; "
+          "t_AE of each preset at that H)\n",
           "| preset | expert step t_AE | bookkeeping / step | share of the step |", "|---|---|---|---|"]
     L += [f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |" for x in s["rows"]]
     t = r["ttfa"]
     L += [f"\n## 3. TTFA, HAS vs constant, per preset ({t['rounds']} rounds x {t['repeats']} samples)\n",
-          "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio | measured / ideal |",
+          "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio | measured / ideal (median of rounds) |",
           "|---|---|---|---|---|---|---|---|"]
     L += [f"| {x['preset']} | {x['t_vlm'] * 1e3:.2f} ms | {x['t_ae'] * 1e3:.2f} ms | {x['ttfa_has'] * 1e3:.2f} ms | "
           f"{x['ttfa_constant'] * 1e3:.2f} ms | {x['measured']:.2f}x | {x['ideal']:.2f}x | {x['efficiency']:.1%} |"
@@ -162,7 +182,7 @@ def markdown(r: dict) -> str:
     d = r["delivery"]
     p = d["period_ms"]
     L += ["\n## 4. Per-action websocket delivery over loopback (finalized on the server -> in the client)\n",
-          "| run | requests | actions | p50 | p99 | p99 / control period | lost or misordered |", "|---|---|---|---|---|---|---|",
+          "| run | requests | actions | p50 | p99 | p99 / control period | errors or misordered requests |", "|---|---|---|---|---|---|---|",
           f"| 1 robot client, 30 Hz | {d['robot']['requests']} | {d['robot']['actions']} | {d['robot']['p50_ms']:.2f} ms | "
           f"{d['robot']['p99_ms']:.2f} ms | {d['robot']['p99_ms'] / p:.3f} | - |",
           f"| 8 clients, {d['load']['duration_s']:.0f} s | {d['load']['requests']} | {d['load']['actions']} | "
@@ -232,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from tqdm import tqdm
 
-    steps = [("bookkeeping", lambda: bookkeeping()), ("share", lambda: bookkeeping_share(args.quick)),
+    steps = [("criterion", criterion), ("bookkeeping", lambda: bookkeeping()), ("share", lambda: bookkeeping_share(args.quick)),
              ("ttfa", lambda: ttfa(args.quick)), ("delivery", lambda: delivery(args.quick)),
              ("buffer", lambda: buffer(args.quick)), ("training", lambda: training(args.quick))]
     result = {"quick": args.quick, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}

@@ -56,8 +56,13 @@ def _doc(obj) -> str:
 
 
 def _public_methods(cls) -> list[tuple[str, object]]:
+    """Public methods and properties, inherited ones from faster's own bases included."""
+    members: dict[str, object] = {}
+    for base in reversed(cls.__mro__):
+        if base is cls or (getattr(base, "__module__", "") or "").startswith("faster"):
+            members.update(base.__dict__)
     out = []
-    for name, member in cls.__dict__.items():
+    for name, member in members.items():
         if name.startswith("_") and name != "__init__":
             continue
         if isinstance(member, (staticmethod, classmethod)):

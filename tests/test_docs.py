@@ -51,5 +51,5 @@ def test_the_guide_names_only_what_exists():
         for name in names:
             assert name in guide and hasattr(mod, name), name
     for attr in ("delay", "execution_horizon", "ttfa", "expected_reaction"):
-        assert f"plan.{attr}" in guide and hasattr(faster.evaluation.ModePlan, attr) or attr in \
-            faster.evaluation.ModePlan.__dataclass_fields__
+        assert f"plan.{attr}" in guide
+        assert hasattr(faster.evaluation.ModePlan, attr) or attr in faster.evaluation.ModePlan.__dataclass_fields__

@@ -26,8 +26,13 @@ def _study(args: argparse.Namespace) -> int:
     from .policy import load_policy
 
     torch.set_num_threads(1)
+    from .policy import shipped_checkpoints
+
     name = args.checkpoint
-    data = Path(args.data or f"data/{name.split('/')[0]}-heldout")
+    task = name.split("/")[0] if (name in shipped_checkpoints() or f"{name}/faster" in shipped_checkpoints()) else None
+    if args.data is None and task is None:
+        raise InvalidArgumentError("--data is needed for a checkpoint directory (the held-out demonstrations of its task)")
+    data = Path(args.data or f"data/{task}-heldout")
     if not (data / "dataset.json").is_file():
         raise InvalidArgumentError(f"no held-out demonstrations at {data}: run `make {data}` (20 episodes, about a "
                                    "minute) or pass --data")

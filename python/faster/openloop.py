@@ -51,8 +51,11 @@ def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: i
     out = {"chunks": chunks, "horizon": cfg.horizon}
     for s in schedules:
         err = np.stack(errors[s])
+        chunk = err.mean(1)  # per chunk: the indices of one chunk are not independent samples
         out[s] = {"mae": err.mean(0).tolist(), "sem": (err.std(0) / np.sqrt(len(err))).tolist(),
-                  "mean": float(err.mean())}
+                  "mean": float(err.mean()), "mean_sem": float(chunk.std(ddof=1) / np.sqrt(len(chunk)))
+                  if len(chunk) > 1 else 0.0, "mean_0_3": float(err[:, :4].mean()),
+                  "mean_0_3_sem": float(err[:, :4].mean(1).std(ddof=1) / np.sqrt(len(chunk))) if len(chunk) > 1 else 0.0}
     return out
 
 

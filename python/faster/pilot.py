@@ -77,11 +77,14 @@ def pilot_study(policy, dataset, samples: int = 200, seed: int = 0, schedule: st
     s = np.stack(straight)
     dev = np.stack(deviation)
     n = len(s)
+    early, late = s[:, :5].mean(1), s[:, -5:].mean(1)  # per sample: the verdict needs its uncertainty
+    diff = late - early
     u = {f"{a:.1f}": [float(x) for x in _hit_times(policy, a)] for a in ALPHAS}
     return {
         "samples": n, "schedule": schedule, "horizon": policy.config.horizon, "steps": policy.config.num_steps,
         "straightness": {"mean": s.mean(0).tolist(), "sem": (s.std(0, ddof=1) / np.sqrt(n)).tolist()},
         "deviation": {"mean": dev.mean(0).tolist(), "sem": (dev.std(0, ddof=1) / np.sqrt(n)).tolist()},
+        "late_minus_early": {"mean": float(diff.mean()), "sem": float(diff.std(ddof=1) / np.sqrt(n))},
         "hit_times": u,
     }
 
@@ -90,7 +93,7 @@ def _hit_times(policy, alpha: float) -> np.ndarray:
     from .schedule import HorizonAwareSchedule
 
     cfg = policy.config
-    return HorizonAwareSchedule(cfg.horizon, cfg.num_steps, alpha=alpha).hit_times(0)
+    return HorizonAwareSchedule(cfg.horizon, cfg.num_steps, alpha=alpha, u0=cfg.u0).hit_times(0)
 
 
 def summary(result: dict[str, Any], early: int = 5) -> dict[str, Any]:
@@ -108,7 +111,8 @@ def summary(result: dict[str, Any], early: int = 5) -> dict[str, Any]:
             "straightness_spearman_with_index": rho,
             "deviation_first_half_early": float(first_steps[:early].mean()),
             "deviation_first_half_late": float(first_steps[-early:].mean()),
-            "early_straighter": bool(s[:early].mean() < s[-early:].mean())}
+            # shown only if the per-sample difference (last 5 minus first 5 indices) exceeds 2 SEM
+            "early_straighter": bool(result["late_minus_early"]["mean"] > 2 * result["late_minus_early"]["sem"])}
 
 
 def format_tables(result: dict[str, Any], indices=None) -> str:
@@ -128,8 +132,9 @@ def format_tables(result: dict[str, Any], indices=None) -> str:
     sm = summary(result)
     lines += ["", f"early indices (0-4) vs late ({h - 5}-{h - 1}): S = {sm['straightness_early']:.4f} vs "
                   f"{sm['straightness_late']:.4f} (late / early = {sm['straightness_ratio_late_over_early']:.2f}); "
-                  f"Spearman(S, index) = {sm['straightness_spearman_with_index']:+.2f}; early straighter: "
-                  f"{'yes' if sm['early_straighter'] else 'no'}"]
+                  f"Spearman(S, index) = {sm['straightness_spearman_with_index']:+.2f}; late - early = "
+                  f"{result['late_minus_early']['mean']:.4f} +- {2 * result['late_minus_early']['sem']:.4f} (2 SEM); "
+                  f"early straighter: {'yes' if sm['early_straighter'] else 'not shown'}"]
     u = result["hit_times"]
     lines += ["", "Hit times u_i (eq. 5, d = 0) per alpha", "alpha  " + " ".join(f"{i:>6}" for i in indices)]
     for a, row in u.items():
