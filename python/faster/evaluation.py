@@ -480,9 +480,6 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
     ax_s.set_ylabel("score (95% bootstrap CI)")
     cfg = result["config"]
     fig.suptitle(f"{cfg['task']}, {result['profile']['name']} ({cfg['clock']} clock), {cfg['episodes']} episodes")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    from ._plotting import save_figure
+
+    return save_figure(fig, path)

@@ -87,8 +87,6 @@ def plot_errors(result: dict[str, Any], path: str | Path, title: str = "") -> Pa
     ax.set_ylabel("mean absolute error (rad)")
     ax.set_title(title or f"open-loop error, {result['chunks']} held-out chunks")
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    return path
+    from ._plotting import save_figure
+
+    return save_figure(fig, path)

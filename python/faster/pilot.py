@@ -177,9 +177,6 @@ def plot(result: dict[str, Any], path: str | Path, title: str = "") -> Path:
     ax_u.set_title("(c) HAS hit times (eq. 5)")
     ax_u.legend(fontsize=8)
     fig.suptitle(title or f"pilot study, {result['schedule']} schedule, {result['samples']} samples")
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    from ._plotting import save_figure
+
+    return save_figure(fig, path)
