@@ -181,8 +181,7 @@ class RobotClient:
         self._ids = 0
         self._step = -1
         self._taken = -1  # the last step whose action the control thread has taken (or found missing)
-        self._push = hasattr(backend, "attach")
-        if self._push:
+        if hasattr(backend, "attach"):  # a pushing backend: its receiver calls accept()
             backend.attach(self.accept)
 
     @property
@@ -205,13 +204,12 @@ class RobotClient:
             triggered = self._trigger(step, observation, hold)
             self._receive(now, step)  # a zero-latency backend answers at once
         self.stats.ticks += 1
-        with self._lock:  # from here an action for this step arriving on the receiver is late
-            self._taken = step
-        action = self.buffer.take(step)
-        with self._lock:
+        with self._lock:  # from here an action for this step arriving on the receiver is late,
+            self._taken = step  # so its source entry, if any, is already in place
             source = self._source.pop(step, None)
             for old in [s for s in self._source if s < step]:
                 del self._source[old]
+        action = self.buffer.take(step)
         if action is None:
             self.stats.stalls += 1
             if self.stats.stalls == self.stats.ticks:
