@@ -268,3 +268,71 @@ def test_relative_chunks_subtract_the_state_at_their_start():
     ab = ChunkLoader(ds, horizon=5, max_prompt_tokens=4).chunk(1, 3)
     np.testing.assert_allclose(rel["actions"][:, :2], ab["actions"][:, :2] - eps[1].state[3, :2], rtol=1e-6)
     np.testing.assert_array_equal(rel["actions"][:, 2:], ab["actions"][:, 2:])
+
+
+# ----------------------------------------------------------------- fine-tuning, multi-task, delays
+def _dataset(tmp_path, name, seed, prompt):
+    eps = [e.__class__(images=e.images, state=e.state, actions=e.actions, timestamps=e.timestamps, prompt=prompt,
+                       seed=e.seed) for e in synthetic_episodes(12, seed=seed, length=20)]
+    return str(write_dataset(tmp_path / name, eps, meta={"task": name}))
+
+
+def test_fine_tuning_starts_from_the_checkpoint_weights_and_normalization(tmp_path):
+    from faster.checkpoint import load_checkpoint
+    from faster.errors import CheckpointError
+
+    a = _dataset(tmp_path, "a", 1, "task a")
+    b = _dataset(tmp_path, "b", 2, "task b")
+    base = train(tiny_config(tmp_path, "base", data=f"{a},{b}", steps=30, max_delay=0, mix_p=0.0))
+    base_net, base_meta = load_checkpoint(base["out"])
+    assert base_meta["episodes"]["val"] == 4  # the last 2 of each task validate (10% rounded up, per source)
+
+    # zero steps of learning rate: the fine-tuned model is the base (weights and normalization)
+    ft_cfg = tiny_config(tmp_path, "ft0", data=a, init=base["out"], steps=1, lr=1e-12, warmup_steps=0, ema_decay=0.0)
+    ft = train(ft_cfg)
+    net, meta = load_checkpoint(ft["out"])
+    for k, v in base_net.state_dict().items():
+        torch.testing.assert_close(net.state_dict()[k], v, atol=1e-6, rtol=0)
+    assert meta["init"]["checkpoint"] == base["out"] and meta["init"]["train_config"]["data"] == f"{a},{b}"
+    # its validation loss starts where the base left off, far below a fresh model's
+    fresh = train(tiny_config(tmp_path, "fresh", data=a, steps=1, lr=1e-12, warmup_steps=0, ema_decay=0.0))
+    assert ft["history"][0]["val_constant"] < fresh["history"][0]["val_constant"]
+
+    # a checkpoint that does not fit the run is refused, naming why
+    with pytest.raises(CheckpointError, match="horizon"):
+        train(tiny_config(tmp_path, "bad", data=a, init=base["out"], model={"horizon": 12}, steps=1))
+    with pytest.raises(CheckpointError, match="preset"):
+        train(tiny_config(tmp_path, "bad2", data=a, init=base["out"], preset="default", steps=1))
+
+
+def test_multi_task_datasets_must_share_their_interface(tmp_path):
+    from faster.data import load_datasets
+    from faster.errors import ShapeError
+
+    a = _dataset(tmp_path, "a", 1, "task a")
+    other = [e.__class__(images=e.images, state=e.state, actions=e.actions[:, :4], timestamps=e.timestamps)
+             for e in synthetic_episodes(3, seed=3, length=20)]
+    c = str(write_dataset(tmp_path / "c", other))
+    with pytest.raises(ShapeError, match="trained together"):
+        load_datasets(f"{a},{c}")
+    both = load_datasets(f"{a},{_dataset(tmp_path, 'b', 2, 'task b')}")
+    assert len(both) == 24 and both.meta["task"] == "a+b" and sorted(set(both.sources)) == [0, 1]
+
+
+def test_every_run_delay_gets_at_least_its_uniform_share():
+    from faster.train import delay_probabilities
+
+    for dist in ("uniform", "exp"):
+        cfg = TrainConfig(data="s", out="x", max_delay=12, delay_dist=dist, run_delays=(0, 3, 4, 10, 12))
+        p = delay_probabilities(cfg, horizon=30)
+        assert p.shape == (13,) and abs(p.sum() - 1) < 1e-12
+        assert all(p[d] >= 1 / 13 for d in cfg.run_delays), (dist, p)
+    # without run delays exp starves the largest delay (the finding behind run_delays)
+    p = delay_probabilities(TrainConfig(data="s", out="x", max_delay=12, delay_dist="exp"), horizon=30)
+    assert p[12] < 0.01
+    # the draws follow the probabilities
+    cfg = TrainConfig(data="s", out="x", max_delay=12, delay_dist="exp", run_delays=(12,))
+    d = draw_training_times(np.random.default_rng(0), 20000, cfg, 30)["delay"]
+    assert abs(np.mean(d == 12) - delay_probabilities(cfg, 30)[12]) < 0.01
+    with pytest.raises(InvalidArgumentError, match="run_delays"):
+        TrainConfig(data="s", out="x", max_delay=4, run_delays=(5,))

@@ -82,6 +82,18 @@ def _train(args: argparse.Namespace) -> int:
     return train.run_cli(args)
 
 
+def _dagger(args: argparse.Namespace) -> int:
+    from .dagger import DaggerConfig, collect, summary_table
+
+    run = collect(DaggerConfig(task=args.task, policy=args.policy, mode=args.mode, out=args.out,
+                               profiles=tuple(p for p in args.profiles.split(",") if p), episodes=args.episodes,
+                               seed=args.seed, max_per_episode=args.max_per_episode, jobs=args.jobs,
+                               progress=not args.no_progress))
+    print(summary_table([run]))
+    print(f"-> {args.out} ({run['file']})")
+    return 0
+
+
 def _presets(args: argparse.Namespace) -> int:
     import torch
 
@@ -258,6 +270,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_train_arguments(p)
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("dagger", help="on-policy aggregation: run a policy in its mode under latency, record each "
+                       "request's observation and prefix, label it with the expert's actions from that state")
+    p.add_argument("--task", choices=["reaction", "pick"], required=True)
+    p.add_argument("--policy", required=True, help="checkpoint directory or shipped name")
+    p.add_argument("--mode", required=True, help="the mode the policy is evaluated in (sync, async, rtc, ttrtc, faster)")
+    p.add_argument("--profiles", default="pi05-4060", help="comma-separated latency profiles, episodes cycle through them")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=200_000, help="first seed (keep apart from evaluation seeds)")
+    p.add_argument("--max-per-episode", type=int, default=64)
+    p.add_argument("--jobs", type=int, default=1)
+    p.add_argument("--out", required=True, help="aggregate directory (chunks are added to it)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_dagger)
 
     p = sub.add_parser("collect", help="scripted-expert demonstrations in the trainer's episode format")
     p.add_argument("--task", choices=["reaction", "pick"], required=True)

@@ -192,8 +192,15 @@ def policy_config(preset: str = "default", **overrides: Any) -> PolicyConfig:
 class TrainConfig:
     """Everything that decides a training run (saved in the checkpoint's meta)."""
 
-    data: str  # a dataset directory, or "synthetic" (faster.data.synthetic_episodes)
+    data: str  # a dataset directory, several joined by commas (one multi-task dataset), or "synthetic"
     out: str  # checkpoint directory
+    # Fine-tuning (Alg. 1 takes a pretrained VLA): start from this checkpoint's weights and
+    # normalization (a directory or a shipped name); the optimizer starts fresh. "" = from scratch.
+    init: str = ""
+    # On-policy aggregated chunks (faster.dagger): directories joined by commas, and the share of
+    # every batch drawn from them (each with its own recorded delay, prefix and expert labels).
+    aggregate: str = ""
+    aggregate_fraction: float = 0.5
     preset: str = "default"
     model: dict[str, Any] = field(default_factory=dict)  # PolicyConfig overrides (e.g. horizon)
     steps: int = 2000
@@ -208,6 +215,10 @@ class TrainConfig:
     mix_p: float = 0.5  # probability of HAS per sample (0 = Training-time RTC)
     max_delay: int = 6  # d_max; d in {0..max_delay}
     delay_dist: str = "uniform"  # "uniform", or "exp": P(d) ~ exp(-4 d / d_max), small delays most often
+    # The delays the evaluation cells run: a share ``run_delay_weight`` of the samples draws d
+    # uniformly from them (train.delay_probabilities), so each gets at least 1/(d_max + 1).
+    run_delays: tuple[int, ...] = ()
+    run_delay_weight: float = 0.5
     prefix_noise: float = 0.0  # max scale of the prefix perturbation (normalized units; train.prefix_perturbation)
     stale_prefix: int = 0  # the prefix is the plan of L ~ U{0..stale_prefix} steps earlier (train.stale_prefix_actions)
     alpha: float = 0.6
@@ -239,6 +250,10 @@ class TrainConfig:
              f"prefix_noise must be finite and >= 0, got {self.prefix_noise}")
         need(self.stale_prefix >= 0, f"stale_prefix must be >= 0, got {self.stale_prefix}")
         need(self.delay_dist in ("uniform", "exp"), f"delay_dist must be 'uniform' or 'exp', got {self.delay_dist!r}")
+        need(all(isinstance(d, int) and 0 <= d <= self.max_delay for d in self.run_delays),
+             f"run_delays must be ints in [0, max_delay = {self.max_delay}], got {list(self.run_delays)}")
+        need(0.0 <= self.run_delay_weight <= 1.0, f"run_delay_weight must be in [0, 1], got {self.run_delay_weight}")
+        need(0.0 < self.aggregate_fraction < 1.0, f"aggregate_fraction must be in (0, 1), got {self.aggregate_fraction}")
         need(self.lr_schedule in ("cosine", "constant"), f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         need(0.0 <= self.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {self.ema_decay}")
         need(self.lr > 0 and self.grad_clip > 0, "lr and grad_clip must be > 0")
@@ -251,7 +266,16 @@ class TrainConfig:
         need(self.save_dtype in ("float32", "float16", "bfloat16"), f"save_dtype must be float32, float16 or bfloat16, got {self.save_dtype!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        d["run_delays"] = list(self.run_delays)
+        return d
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(sorted({int(v) for v in str(text).split(",") if v.strip()}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
 
 
 def add_train_arguments(parser) -> None:
@@ -270,6 +294,8 @@ def add_train_arguments(parser) -> None:
             parser.add_argument(flag, type=float, default=value)
         elif f.name == "num_threads":
             parser.add_argument(flag, type=int, default=value)
+        elif f.name == "run_delays":
+            parser.add_argument(flag, type=_int_list, default=value, help="comma-separated delays the cells run")
         else:
             parser.add_argument(flag, type=type(value), default=value)
     parser.add_argument("--horizon", type=int, default=None, help="chunk length H (default: the preset's)")

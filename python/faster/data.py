@@ -30,7 +30,8 @@ import numpy as np
 from .errors import InvalidArgumentError, ShapeError
 from .observation import tokenize_prompt
 
-__all__ = ["Episode", "EpisodeDataset", "ChunkLoader", "write_dataset", "synthetic_episodes", "FORMAT", "VERSION"]
+__all__ = ["Episode", "EpisodeDataset", "ChunkLoader", "write_dataset", "synthetic_episodes", "load_datasets",
+           "FORMAT", "VERSION"]
 
 FORMAT = "faster-episodes"
 VERSION = 1
@@ -93,12 +94,17 @@ def write_dataset(path: str | Path, episodes: Iterable[Episode], fps: float = 30
 class EpisodeDataset:
     """All episodes of a dataset directory, in memory (the project's datasets are small)."""
 
-    def __init__(self, episodes: Sequence[Episode], fps: float = 30.0, meta: dict[str, Any] | None = None):
+    def __init__(self, episodes: Sequence[Episode], fps: float = 30.0, meta: dict[str, Any] | None = None,
+                 sources: Sequence[int] | None = None):
         if not episodes:
             raise InvalidArgumentError("a dataset needs at least one episode")
         self.episodes = list(episodes)
         self.fps = fps
         self.meta = dict(meta or {})
+        # which dataset directory each episode came from (several for a multi-task dataset)
+        self.sources = [0] * len(self.episodes) if sources is None else [int(s) for s in sources]
+        if len(self.sources) != len(self.episodes):
+            raise InvalidArgumentError("sources must name one source per episode")
         first = self.episodes[0]
         self.num_cameras = int(first.images.shape[1])
         self.image_size = int(first.images.shape[2])
@@ -125,13 +131,46 @@ class EpisodeDataset:
     def __len__(self) -> int:
         return len(self.episodes)
 
+    @classmethod
+    def concat(cls, datasets: Sequence[EpisodeDataset]) -> EpisodeDataset:
+        """One dataset of several (a multi-task one: the tasks told apart by their prompts).
+        Every part must have the same cameras, image size, state and action dimensions and fps."""
+        if not datasets:
+            raise InvalidArgumentError("concat needs at least one dataset")
+        first = datasets[0]
+        shape = (first.num_cameras, first.image_size, first.state_dim, first.action_dim, first.fps)
+        episodes, sources, metas = [], [], []
+        for k, ds in enumerate(datasets):
+            this = (ds.num_cameras, ds.image_size, ds.state_dim, ds.action_dim, ds.fps)
+            if this != shape:
+                raise ShapeError(f"dataset {k} has (cameras, size, state_dim, action_dim, fps) {this}, "
+                                 f"dataset 0 has {shape}: they cannot be trained together")
+            episodes += ds.episodes
+            sources += [k] * len(ds.episodes)
+            metas.append(ds.meta)
+        if len(datasets) == 1:
+            return cls(episodes, first.fps, first.meta)
+        tasks = [m.get("task") for m in metas]
+        return cls(episodes, first.fps, {"task": "+".join(str(t) for t in tasks), "parts": metas}, sources)
+
     def split(self, val_fraction: float = 0.1) -> tuple[EpisodeDataset, EpisodeDataset]:
-        """(train, validation) by whole episodes: the last ceil(fraction * n) episodes validate."""
-        n = len(self.episodes)
-        n_val = min(n - 1, max(1, int(np.ceil(val_fraction * n)))) if n > 1 else 0
-        train = EpisodeDataset(self.episodes[: n - n_val], self.fps, self.meta)
-        val = EpisodeDataset(self.episodes[n - n_val:] if n_val else self.episodes, self.fps, self.meta)
-        return train, val
+        """(train, validation) by whole episodes: the last ceil(fraction * n) episodes of each
+        source validate (so a multi-task dataset validates on every task)."""
+        train_idx: list[int] = []
+        val_idx: list[int] = []
+        for src in sorted(set(self.sources)):
+            idx = [i for i, s in enumerate(self.sources) if s == src]
+            n = len(idx)
+            n_val = min(n - 1, max(1, int(np.ceil(val_fraction * n)))) if n > 1 else 0
+            train_idx += idx[: n - n_val]
+            val_idx += idx[n - n_val:] if n_val else idx
+        if not train_idx:
+            train_idx = val_idx
+
+        def part(ids: list[int]) -> EpisodeDataset:
+            return EpisodeDataset([self.episodes[i] for i in ids], self.fps, self.meta, [self.sources[i] for i in ids])
+
+        return part(train_idx), part(val_idx)
 
     def normalization(self) -> dict[str, np.ndarray]:
         """Mean and standard deviation of state and actions over every step."""
@@ -139,6 +178,15 @@ class EpisodeDataset:
         actions = np.concatenate([e.actions for e in self.episodes])
         return {"state_mean": state.mean(0), "state_std": state.std(0),
                 "action_mean": actions.mean(0), "action_std": actions.std(0)}
+
+
+def load_datasets(spec: str) -> EpisodeDataset:
+    """``"DIR"`` or ``"DIR1,DIR2,..."``: one dataset directory, or several trained as one
+    (:meth:`EpisodeDataset.concat`)."""
+    parts = [p for p in str(spec).split(",") if p]
+    if not parts:
+        raise InvalidArgumentError(f"no dataset directory in {spec!r}")
+    return EpisodeDataset.concat([EpisodeDataset.load(p) for p in parts])
 
 
 class ChunkLoader:

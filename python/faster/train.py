@@ -11,6 +11,20 @@ over those tokens (and the action dimensions), then over the batch.
 
 ``mix_p = 0`` is the Training-time RTC baseline; ``mix_p = 0, max_delay = 0`` the plain model.
 
+Fine-tuning (``init``, ``faster train --init CKPT``): the paper's Alg. 1 fine-tunes a pretrained
+VLA. The run starts from the checkpoint's weights (EMA too) and normalization; its network
+config is kept (a different preset, horizon or interface is refused), the optimizer starts
+fresh. Several dataset directories joined by commas train as one multi-task dataset, the tasks
+told apart by their prompts (the pretraining of the shared base).
+
+Delays (:func:`delay_probabilities`): ``uniform`` U{0..d_max} or ``exp``, mixed with a uniform
+draw over ``run_delays``, the delays the evaluation cells run, so each of them gets at least its
+uniform share 1/(d_max + 1) of the samples.
+
+On-policy data (``aggregate``, :mod:`faster.dagger`): a share of each batch comes from chunks
+recorded while the policy ran in closed loop, each with the delay and the exact prefix the
+client sent and the scripted expert's actions from that state as labels (DAgger).
+
 The prefix in closed loop is not the demonstration but the policy's own earlier plan. Two
 options make training see that (the targets stay the demonstration's):
 
@@ -52,13 +66,13 @@ from safetensors.torch import load_file, save_file
 
 from .checkpoint import CONFIG_FILE, save_checkpoint
 from .config import PolicyConfig, TrainConfig, config_from_args, policy_config
-from .data import ChunkLoader, EpisodeDataset, synthetic_episodes
+from .data import ChunkLoader, EpisodeDataset, load_datasets, synthetic_episodes
 from .errors import CheckpointError, InvalidArgumentError
 from .model import PolicyNet
 from .schedule import HorizonAwareSchedule
 
 __all__ = ["TrainConfig", "train", "flow_matching_loss", "draw_training_times", "prefix_perturbation",
-           "stale_prefix_actions", "main"]
+           "stale_prefix_actions", "delay_probabilities", "load_init", "main"]
 
 STATE_FILE = "train_state.safetensors"
 STATE_JSON = "train_state.json"
@@ -68,6 +82,28 @@ _DEFAULTS = TrainConfig(data="", out="")
 
 
 # ------------------------------------------------------------------------------------ the loss
+def delay_probabilities(cfg: TrainConfig, horizon: int) -> np.ndarray:
+    """P(d) for d = 0..d_max (d_max = min(max_delay, H - 1)): ``uniform``, or ``exp`` with
+    weights exp(-4 d / d_max); then mixed as ``(1 - w) P + w U(run_delays)`` with
+    w = ``run_delay_weight``. With w = 0.5 each run delay gets at least 1/(d_max + 1) whenever
+    the base is uniform (and, under ``exp``, whenever there are at most (d_max + 1)/2 of them)."""
+    d_max = min(cfg.max_delay, horizon - 1)
+    if cfg.delay_dist == "exp" and d_max > 0:
+        # The loss mask i >= d trains chunk index i only when d <= i: under U{0..d_max} index 0
+        # learns from 1 sample in d_max + 1. Decreasing weights keep the first indices (what a
+        # synchronous or low-latency client executes) well trained.
+        p = np.exp(-4.0 * np.arange(d_max + 1) / d_max)
+    else:
+        p = np.ones(d_max + 1)
+    p = p / p.sum()
+    runs = sorted({d for d in cfg.run_delays if d <= d_max})
+    if runs and cfg.run_delay_weight > 0:
+        u = np.zeros(d_max + 1)
+        u[runs] = 1.0 / len(runs)
+        p = (1.0 - cfg.run_delay_weight) * p + cfg.run_delay_weight * u
+    return p
+
+
 def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, horizon: int) -> dict[str, np.ndarray]:
     """Alg. 1's per-sample draws: rho [B], delay d [B], use_has [B]; with ``cfg.independent``
     also ``tau_tokens`` [B, H], every token's own flow time (Diffusion Forcing's schedule, the
@@ -80,14 +116,10 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
 
     rho = draw_rho(batch)
     d_max = min(cfg.max_delay, horizon - 1)
-    if cfg.delay_dist == "exp" and d_max > 0:
-        # The loss mask i >= d trains chunk index i only when d <= i: under U{0..d_max} index 0
-        # learns from 1 sample in d_max + 1. Decreasing weights keep the first indices (what a
-        # synchronous or low-latency client executes) well trained.
-        w = np.exp(-4.0 * np.arange(d_max + 1) / d_max)
-        d = rng.choice(d_max + 1, size=batch, p=w / w.sum())
+    if (cfg.delay_dist == "uniform" or d_max == 0) and not cfg.run_delays:
+        d = rng.integers(0, d_max + 1, size=batch)  # (the draw of earlier runs, kept bit for bit)
     else:
-        d = rng.integers(0, d_max + 1, size=batch)
+        d = rng.choice(d_max + 1, size=batch, p=delay_probabilities(cfg, horizon))
     use_has = rng.random(batch) < cfg.mix_p
     draws = {"rho": rho, "delay": d, "use_has": use_has}
     if cfg.independent:
@@ -183,7 +215,33 @@ def _load_data(cfg: TrainConfig) -> EpisodeDataset:
         eps = synthetic_episodes(cfg.synthetic_episodes, state_dim=pc.state_dim, action_dim=pc.action_dim,
                                  image_size=pc.image_size, num_cameras=pc.num_cameras, seed=cfg.seed)
         return EpisodeDataset(eps, meta={"task": "synthetic-reach"})
-    return EpisodeDataset.load(cfg.data)
+    return load_datasets(cfg.data)
+
+
+def load_init(cfg: TrainConfig, data: EpisodeDataset) -> tuple[PolicyConfig, dict[str, torch.Tensor], dict[str, Any]]:
+    """The network config, weights (normalization included) and meta of ``cfg.init``, checked
+    against the run: the same preset, the data's interface (cameras, image size, state and
+    action dims), and any ``model`` override (e.g. the horizon) equal to the checkpoint's. The
+    sampling defaults (num_steps, alpha, u0) are the run's."""
+    from .checkpoint import load_checkpoint
+    from .policy import resolve_checkpoint
+
+    path = resolve_checkpoint(cfg.init)
+    net, meta = load_checkpoint(path)
+    pc = net.cfg
+    problems = []
+    if pc.preset != cfg.preset:
+        problems.append(f"preset {pc.preset!r}, the run asks for {cfg.preset!r}")
+    for name in ("num_cameras", "image_size", "state_dim", "action_dim"):
+        if getattr(pc, name) != getattr(data, name):
+            problems.append(f"{name} {getattr(pc, name)}, the data has {getattr(data, name)}")
+    for name, value in cfg.model.items():
+        if getattr(pc, name, None) != value:
+            problems.append(f"{name} {getattr(pc, name, None)!r}, the run asks for {value!r}")
+    if problems:
+        raise CheckpointError(f"cannot fine-tune from {path}: it has " + "; ".join(problems))
+    pc = pc.replace(num_steps=cfg.num_steps, alpha=cfg.alpha, u0=cfg.u0)
+    return pc, {k: v.detach().clone() for k, v in net.state_dict().items()}, meta
 
 
 def _to_tensors(batch: dict[str, np.ndarray], device: torch.device) -> dict[str, torch.Tensor]:
@@ -204,18 +262,24 @@ class _Trainer:
             torch.cuda.set_device(self.device)
         data = _load_data(cfg)
         self.train_data, self.val_data = data.split(cfg.val_fraction)
-        overrides = dict(cfg.model)
-        overrides.update(num_cameras=data.num_cameras, image_size=data.image_size, state_dim=data.state_dim,
-                         action_dim=data.action_dim, num_steps=cfg.num_steps, alpha=cfg.alpha, u0=cfg.u0)
-        self.pcfg: PolicyConfig = policy_config(cfg.preset, **overrides)
+        self.init_meta: dict[str, Any] | None = None
         torch.manual_seed(cfg.seed)
-        self.net = PolicyNet(self.pcfg)
-        stats = data.normalization()
-        k = self.pcfg.relative_action_dims
-        if k:  # normalize the relative actions the model is trained on
-            stats.update(ChunkLoader(data, self.pcfg.horizon, self.pcfg.max_prompt_tokens,
-                                     relative_dims=k).action_normalization(seed=cfg.seed))
-        self.net.set_normalization(**stats)
+        if cfg.init:  # fine-tuning: the checkpoint's network, weights and normalization
+            self.pcfg, init_state, self.init_meta = load_init(cfg, data)
+            self.net = PolicyNet(self.pcfg)
+            self.net.load_state_dict(init_state)
+        else:
+            overrides = dict(cfg.model)
+            overrides.update(num_cameras=data.num_cameras, image_size=data.image_size, state_dim=data.state_dim,
+                             action_dim=data.action_dim, num_steps=cfg.num_steps, alpha=cfg.alpha, u0=cfg.u0)
+            self.pcfg = policy_config(cfg.preset, **overrides)
+            self.net = PolicyNet(self.pcfg)
+            stats = data.normalization()
+            k = self.pcfg.relative_action_dims
+            if k:  # normalize the relative actions the model is trained on
+                stats.update(ChunkLoader(data, self.pcfg.horizon, self.pcfg.max_prompt_tokens,
+                                         relative_dims=k).action_normalization(seed=cfg.seed))
+            self.net.set_normalization(**stats)
         self.net.to(self.device)
         self.model = self.net
         if self.dd.enabled:
@@ -233,6 +297,13 @@ class _Trainer:
                                   relative_dims=self.pcfg.relative_action_dims)
         self.draw_rng = np.random.default_rng(rank_seed + 1)
         self.noise_gen = torch.Generator().manual_seed(rank_seed + 2)
+        self.aggregate = None
+        if cfg.aggregate:
+            from .dagger import AggregateLoader
+
+            if self.pcfg.relative_action_dims:
+                raise InvalidArgumentError("aggregated chunks hold absolute actions: relative_action_dims must be 0")
+            self.aggregate = AggregateLoader(cfg.aggregate, self.pcfg, seed=rank_seed + 3)
         self.step = 0
         self.resumed_from: int | None = None
         self.recent: list[float] = []  # train losses since the last validation
@@ -286,16 +357,41 @@ class _Trainer:
                 p.copy_(backup[k])
         return result
 
+    def _sample(self) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """A batch of demonstration chunks, plus (with ``aggregate``) its last rows replaced by
+        on-policy chunks; returns the batch and those rows' recorded delays (None without)."""
+        cfg = self.cfg
+        if self.aggregate is None:
+            return self.loader.sample(cfg.batch_size, lookback=cfg.stale_prefix), None
+        m = min(cfg.batch_size - 1, max(1, int(round(cfg.aggregate_fraction * cfg.batch_size))))
+        demo = self.loader.sample(cfg.batch_size - m, lookback=max(1, cfg.stale_prefix))
+        agg = self.aggregate.sample(m)
+        # an on-policy chunk's prefix is exactly what the client sent: no lag (history = row 0)
+        agg["history"] = np.repeat(agg["actions"][:, :1], demo["history"].shape[1], axis=1)
+        batch = {k: np.concatenate([demo[k], agg[k]]) for k in demo}
+        if not cfg.stale_prefix:
+            batch.pop("history")
+        return batch, agg["delay"]
+
     def train_step(self) -> float:
         cfg = self.cfg
-        batch = _to_tensors(self.loader.sample(cfg.batch_size, lookback=cfg.stale_prefix), self.device)
+        sample, agg_delay = self._sample()
+        batch = _to_tensors(sample, self.device)
         draws = draw_training_times(self.draw_rng, cfg.batch_size, cfg, self.pcfg.horizon)
+        on_policy = torch.zeros(cfg.batch_size, dtype=torch.bool)
+        if agg_delay is not None:
+            m = len(agg_delay)
+            draws["delay"] = np.concatenate([draws["delay"][: cfg.batch_size - m], agg_delay])
+            on_policy[cfg.batch_size - m:] = True
         tau, mask = self._timesteps(draws)
         eps = torch.randn(cfg.batch_size, self.pcfg.horizon, self.pcfg.action_dim, generator=self.noise_gen).to(self.device)
         pert = prefix_perturbation(self.noise_gen, cfg, eps.shape).to(self.device) if cfg.prefix_noise > 0 else None
+        if pert is not None and agg_delay is not None:
+            pert = pert * (~on_policy).to(pert.dtype).view(-1, 1, 1).to(self.device)
         stale = None
         if cfg.stale_prefix > 0:
             lag = torch.randint(0, cfg.stale_prefix + 1, (cfg.batch_size,), generator=self.noise_gen)
+            lag[on_policy] = 0
             stale = stale_prefix_actions(batch, lag.to(self.device))
         for group in self.opt.param_groups:
             group["lr"] = cfg.lr * _lr_factor(self.step, cfg)
@@ -367,7 +463,7 @@ class _Trainer:
         (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
 
     # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
-    RESUME_FIXED = ("data", "preset", "model", "batch_size", "mix_p", "independent", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "alpha",
+    RESUME_FIXED = ("data", "init", "aggregate", "aggregate_fraction", "run_delays", "run_delay_weight", "preset", "model", "batch_size", "mix_p", "independent", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "alpha",
                     "u0",
                     "num_steps",
                     "rho_dist", "seed", "lr", "min_lr_ratio", "lr_schedule", "warmup_steps", "weight_decay",
@@ -379,8 +475,11 @@ class _Trainer:
             return False
         doc = json.loads((out / STATE_JSON).read_text())
         saved = doc.get("train_config", {})
+        def norm(v):
+            return list(v) if isinstance(v, tuple) else v
+
         for key in self.RESUME_FIXED:
-            if saved.get(key, getattr(_DEFAULTS, key)) != getattr(self.cfg, key):  # (older runs: the default)
+            if norm(saved.get(key, getattr(_DEFAULTS, key))) != norm(getattr(self.cfg, key)):  # (older runs: the default)
                 raise CheckpointError(f"cannot resume {out}: {key} was {saved.get(key)!r}, now {getattr(self.cfg, key)!r}")
         if doc.get("world_size") != self.dd.world:
             raise CheckpointError(f"cannot resume {out}: it ran on {doc.get('world_size')} process(es), now {self.dd.world}")
@@ -421,6 +520,10 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
     if cfg.resume and tr.load() and dd.main:
         print(f"resumed {cfg.out} at step {tr.step}", file=sys.stderr)
     meta = dict(meta or {})
+    if tr.init_meta is not None:
+        meta["init"] = {"checkpoint": cfg.init, "train_config": tr.init_meta.get("train_config"),
+                        "step": tr.init_meta.get("step")}
+    meta["delay_probabilities"] = [round(float(p), 6) for p in delay_probabilities(cfg, tr.pcfg.horizon)]
     meta.update(train_config=cfg.to_dict(), parameters=tr.net.num_parameters(), world_size=dd.world,
                 episodes={"train": len(tr.train_data), "val": len(tr.val_data)})
     bar = tqdm(total=cfg.steps, initial=tr.step, disable=not (cfg.progress and dd.main), desc="train",
