@@ -336,3 +336,28 @@ def test_every_run_delay_gets_at_least_its_uniform_share():
     assert abs(np.mean(d == 12) - delay_probabilities(cfg, 30)[12]) < 0.01
     with pytest.raises(InvalidArgumentError, match="run_delays"):
         TrainConfig(data="s", out="x", max_delay=4, run_delays=(5,))
+
+
+def test_prefix_dropout_puts_noise_in_the_prefix_and_leaves_the_targets(tmp_path):
+    from faster.train import _Trainer
+
+    tr = _Trainer(tiny_config(tmp_path, prefix_dropout=1.0, stale_prefix=2, max_delay=3, steps=1, batch_size=8,
+                              mix_p=0.0))  # constant schedule: tau = 0 on the prefix only
+    seen = {}
+    inner = tr.model.forward
+
+    def spy(images, tokens, state, x, tau):
+        seen["x"], seen["tau"] = x.detach().clone(), tau.detach().clone()
+        return inner(images, tokens, state, x, tau)
+
+    tr.model.forward = spy
+    gen_state = tr.noise_gen.get_state()
+    tr.train_step()
+    # replay the step's noise: eps is the first draw of the step
+    tr.noise_gen.set_state(gen_state)
+    eps = torch.randn(8, tr.pcfg.horizon, tr.pcfg.action_dim, generator=tr.noise_gen)
+    prefix = seen["tau"] == 0
+    assert prefix.any()
+    torch.testing.assert_close(seen["x"][prefix], eps[prefix])  # every prefix row is the noise itself
+    with pytest.raises(InvalidArgumentError, match="prefix_dropout"):
+        TrainConfig(data="s", out="x", prefix_dropout=1.5)

@@ -221,6 +221,7 @@ class TrainConfig:
     run_delay_weight: float = 0.5
     prefix_noise: float = 0.0  # max scale of the prefix perturbation (normalized units; train.prefix_perturbation)
     stale_prefix: int = 0  # the prefix is the plan of L ~ U{0..stale_prefix} steps earlier (train.stale_prefix_actions)
+    prefix_dropout: float = 0.0  # per sample, the probability that the prefix holds noise instead (ChauffeurNet-style)
     alpha: float = 0.6
     u0: float | None = None
     independent: bool = False  # Diffusion Forcing's schedule: each token's tau drawn on its own (mix_p unused)
@@ -249,6 +250,7 @@ class TrainConfig:
         need(math.isfinite(self.prefix_noise) and self.prefix_noise >= 0,
              f"prefix_noise must be finite and >= 0, got {self.prefix_noise}")
         need(self.stale_prefix >= 0, f"stale_prefix must be >= 0, got {self.stale_prefix}")
+        need(0.0 <= self.prefix_dropout <= 1.0, f"prefix_dropout must be in [0, 1], got {self.prefix_dropout}")
         need(self.delay_dist in ("uniform", "exp"), f"delay_dist must be 'uniform' or 'exp', got {self.delay_dist!r}")
         need(all(isinstance(d, int) and 0 <= d <= self.max_delay for d in self.run_delays),
              f"run_delays must be ints in [0, max_delay = {self.max_delay}], got {list(self.run_delays)}")

@@ -32,7 +32,10 @@ options make training see that (the targets stay the demonstration's):
   action at t - L + j), like a plan that fell behind or was made before an event (a ball's
   launch) and still holds its old course;
 - ``prefix_noise = sigma``: an offset shared by the prefix rows plus row noise, of scale
-  U(0, sigma) in normalized units.
+  U(0, sigma) in normalized units;
+- ``prefix_dropout = q``: with probability q per sample the prefix rows hold N(0, I) noise (in
+  normalized units) instead of actions, as ChauffeurNet drops the past motion, so the
+  observation alone must carry the answer for those samples.
 
 Without them a prefix-conditioned model learns that the prefix predicts the next action
 better than the observation does, and in closed loop it keeps following a stale plan (on the
@@ -393,6 +396,11 @@ class _Trainer:
             lag = torch.randint(0, cfg.stale_prefix + 1, (cfg.batch_size,), generator=self.noise_gen)
             lag[on_policy] = 0
             stale = stale_prefix_actions(batch, lag.to(self.device))
+        if cfg.prefix_dropout > 0:  # those samples' prefix rows become noise: x_prefix = eps
+            drop = ((torch.rand(cfg.batch_size, generator=self.noise_gen) < cfg.prefix_dropout) & ~on_policy)
+            drop = drop.view(-1, 1, 1).to(self.device)
+            swap = eps - self.net.normalize_actions(batch["actions"] if stale is None else stale)
+            pert = torch.where(drop, swap, torch.zeros_like(eps) if pert is None else pert)
         for group in self.opt.param_groups:
             group["lr"] = cfg.lr * _lr_factor(self.step, cfg)
         loss = flow_matching_loss(self.model, batch, tau, mask, eps, self.net, pert, stale)
@@ -463,7 +471,7 @@ class _Trainer:
         (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
 
     # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
-    RESUME_FIXED = ("data", "init", "aggregate", "aggregate_fraction", "run_delays", "run_delay_weight", "preset", "model", "batch_size", "mix_p", "independent", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "alpha",
+    RESUME_FIXED = ("data", "init", "aggregate", "aggregate_fraction", "run_delays", "run_delay_weight", "preset", "model", "batch_size", "mix_p", "independent", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "prefix_dropout", "alpha",
                     "u0",
                     "num_steps",
                     "rho_dist", "seed", "lr", "min_lr_ratio", "lr_schedule", "warmup_steps", "weight_decay",
