@@ -153,6 +153,8 @@ def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actio
     wall = time.perf_counter() - t0
     assert wall >= (row["ticks"] - 1) * DT  # paced: it cannot run faster than the control rate
     assert row["requests"] >= 1 and row["reaction"] is not None
+    assert row["reaction_behaviour"] is None and row["responded"] is None  # not repeatable: not measured
+    assert row["behaviour_ticks"] == 0
     for e in env.executed:  # an action never runs before the observation it was computed from
         assert e.obs_time is None or e.obs_time <= e.time + 1e-9
     env.close()
@@ -227,3 +229,140 @@ def test_rtc_requests_guide_softly_over_the_overlap_up_to_s(tiny):
     hard = tiny.stream(req.observation, delay=d, prefix=req.prefix, horizon=None, schedule="rtc", seed=5)
     hard.run()  # soft weights end at d: a different chunk after the frozen rows
     assert not np.allclose(got.delivery.actions[d:], hard.chunk()[d:], atol=1e-4)
+
+
+# ------------------------------------------------------------------- behavioural reaction
+def test_behavioural_reaction_on_constructed_commands():
+    from faster.evaluation import BEHAVIOUR_THRESHOLD_RAD as TH
+    from faster.evaluation import behavioural_reaction
+
+    t = np.arange(90)[:, None] * DT
+    base = np.concatenate([0.3 * np.sin(t + np.arange(7)), np.zeros((90, 1))], axis=1)  # a moving arm
+    event = 1.01  # between ticks 30 and 31
+    assert behavioural_reaction(base, base.copy(), event) is None  # identical: no response
+    for k, joint in ((31, 0), (47, 6), (89, 3)):
+        moved = base.copy()
+        moved[k:, joint] += TH + 0.01
+        assert behavioural_reaction(moved, base, event) == pytest.approx(k * DT - event, abs=1e-12)
+        assert behavioural_reaction(base, moved, event) == pytest.approx(k * DT - event, abs=1e-12)  # either sign
+    below = base.copy()
+    below[40:, 2] += TH - 0.01
+    assert behavioural_reaction(below, base, event) is None  # under the threshold: no response
+    grip = base.copy()
+    grip[40:, 7] += 1.0
+    assert behavioural_reaction(grip, base, event) is None  # only the 7 arm joints count
+    late = base.copy()
+    late[60:, 1] -= 0.2
+    assert behavioural_reaction(late, base[:60], event) is None  # compared over the rows both have
+    assert behavioural_reaction(late, base, event, times=t[:, 0] + 0.5) == pytest.approx(60 * DT + 0.5 - event)
+    early = base.copy()
+    early[30, 4] += 0.1  # tick 30 runs before the event: not the same episode
+    with pytest.raises(InvalidArgumentError, match="not the same episode"):
+        behavioural_reaction(early, base, event)
+    with pytest.raises(InvalidArgumentError):
+        behavioural_reaction(base[:, :5], base[:, :5], event)
+
+
+class _Scripted:
+    """A policy-like object for the virtual clock, from the observation's state only: its
+    chunk keeps the arm drifting on joint 0 at a constant rate from where it is (its plan
+    before the launch). ``reacting``: once the state shows the ball in flight (a predicted
+    crossing ahead), the chunk is the scripted expert's first answer instead: the joints that
+    put the paddle behind the predicted crossing. Otherwise it ignores the ball: a policy that
+    copies its plan."""
+
+    def __init__(self, reacting: bool, horizon: int = 16):
+        import faster.sim as sim
+
+        self.reacting = reacting
+        self.ik = sim.make("reaction", render=False)  # inverse kinematics only: never stepped
+        self.config = type("Config", (), {"horizon": horizon, "action_dim": sim.ACTION_DIM, "image_size": 64})
+
+    def stream(self, obs, delay=0, prefix=None, horizon=None, schedule=None, seed=None, cancel=None):
+        from faster.sim.reaction import PLANE_X
+
+        state = np.asarray(obs["state"], np.float64)
+        h = self.config.horizon
+        rows = np.tile(np.concatenate([state[:7], [0.0]]), (h, 1))
+        rows[:, 0] += 0.004 * np.arange(1, h + 1)  # drift on joint 0: the arm keeps moving
+        if self.reacting and state[20] > 0:
+            hit = np.array([PLANE_X, state[18], np.clip(state[19], 0.25, 0.8)])
+            q_pre = self.ik.solve_ik("paddle", hit - [self.ik.pre_dx, 0, 0], z_axis=[1, 0, 0], q_init=self.ik.ready_q)
+            rows[:, :7] = q_pre
+        chunk = rows.astype(np.float32)
+        return type("Stream", (), {"report": type("Report", (), {"nfe": 1, "early_stopped": False}),
+                                   "run": lambda self: None, "chunk": lambda self: chunk})()
+
+
+@pytest.fixture(scope="module")
+def scripted():
+    agents = {"copying": _Scripted(False), "reacting": _Scripted(True)}
+    yield agents
+    for a in agents.values():
+        a.ik.close()
+
+
+def test_the_behavioural_reaction_tells_a_copying_policy_from_a_reacting_one(scripted):
+    pytest.importorskip("mujoco")
+    import faster.sim as sim
+    from faster.evaluation import format_table, run_closed_loop_episode, summarize
+
+    prof = PROFILES["xvla-4090"]
+    plan = plan_mode("async", prof, HorizonAwareSchedule(16, 10))
+    env, twin = sim.make("reaction", render=False), sim.make("reaction", render=False)
+    rows, executed = {}, {}
+    for name, agent in scripted.items():
+        rows[name] = run_closed_loop_episode(env, 1, plan, agent, prof, twin=twin)
+        executed[name] = np.stack([e.action for e in env.executed])
+        assert twin.suppress_event and twin.info.event_time is None  # the twin ran the counterfactual
+        assert env.info.event_time is not None and not env.suppress_event  # env is left in the real episode
+    copy, react = rows["copying"], rows["reacting"]
+    # the timing measure cannot tell them apart: same latency, same ticks, same fresh observations
+    assert copy["reaction"] is not None and copy["reaction"] == react["reaction"]
+    # the copying agent's arm moves (a changing command is not a response) but as it would without the ball
+    assert np.ptp(executed["copying"][:, 0]) > 0.1
+    assert copy["responded"] is False and copy["reaction_behaviour"] is None
+    # the reacting one leaves that trajectory with the first action computed after the launch
+    assert react["responded"] is True
+    assert react["reaction_behaviour"] == pytest.approx(react["reaction"], abs=1e-9)
+    assert react["reaction_behaviour"] >= react["reaction"]
+    for r in rows.values():  # up to the launch the counterfactual is the same episode, bit for bit
+        assert r["behaviour_pre_event_deviation"] == 0.0
+        assert 0 < r["behaviour_ticks"] <= r["ticks"]
+    assert react["behaviour_ticks"] < copy["behaviour_ticks"]  # it stops at the response
+    off = run_closed_loop_episode(env, 1, plan, scripted["reacting"], prof, behaviour=False)
+    assert off["responded"] is None and off["reaction"] == react["reaction"] and off["score"] == react["score"]
+
+    summary = summarize(plan, [copy, react])
+    assert summary["responded_fraction"] == 0.5
+    assert summary["reaction_behaviour_ms"] == [pytest.approx(1e3 * react["reaction_behaviour"])]
+    assert summary["reaction_behaviour_mean_ms"] == pytest.approx(1e3 * react["reaction_behaviour"])
+    assert summary["behaviour_check"]["not_before_timing"]
+    assert summarize(plan, [off])["responded_fraction"] is None
+    result = {"config": {"task": "reaction", "clock": "virtual", "episodes": 2, "seed": 1},
+              "profile": {"name": prof.name}, "modes": {"async": summary}}
+    header, row = format_table(result).splitlines()[1:3]
+    assert "behav ms" in header and "resp" in header
+    assert f"{summary['reaction_behaviour_mean_ms']:.1f}" in row and " 0.50 " in row
+    env.close()
+    twin.close()
+
+
+def test_the_counterfactual_of_a_real_policy_is_the_same_episode_until_the_launch(tiny):
+    """The tiny policy (its sampling noise included) on rendered images: the two runs execute the
+    same commands up to the launch; whatever the arm does after it cannot come before the timing
+    reaction."""
+    pytest.importorskip("mujoco")
+    import faster.sim as sim
+    from faster.evaluation import run_closed_loop_episode
+
+    pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
+    prof = PROFILES["xvla-4090"]
+    plan = plan_mode("faster", prof, pol.schedule("has"))
+    env = sim.make("reaction", image_size=pol.config.image_size)
+    row = run_closed_loop_episode(env, 3, plan, pol, prof)  # a twin made (and closed) for the call
+    assert row["behaviour_pre_event_deviation"] == 0.0 and row["behaviour_ticks"] > 0
+    assert row["responded"] is not None
+    if row["responded"]:
+        assert row["reaction_behaviour"] >= row["reaction"] - 1e-9
+    env.close()

@@ -210,3 +210,82 @@ def test_a_policy_runs_in_the_loop_synchronously():
     result = rollout("reaction", 1, seed=3, policy=policy, execution_horizon=4, progress=False)
     assert result["agent"] == "policy" and len(result["scores"]) == 1
     assert result["episodes_detail"][0]["steps"] > 10 and result["episodes_detail"][0]["failure"] is None
+
+
+def test_a_suppressed_event_keeps_the_ball_on_its_launcher():
+    from faster.sim.reaction import ReactionEnv
+
+    real, quiet = sim.make("reaction"), ReactionEnv(suppress_event=True)
+    seed = 2
+    obs_r, obs_q = real.reset(seed), quiet.reset(seed)
+    start = quiet.data.qpos[quiet.ball_qpos:quiet.ball_qpos + 3].copy()
+    np.testing.assert_array_equal(start, quiet.start)
+    while not quiet.info.done:
+        if not real.info.done and real.info.event_time is None:  # up to the launch: the same episode
+            np.testing.assert_array_equal(obs_r["images"], obs_q["images"])  # the ball visible, at rest
+            np.testing.assert_array_equal(obs_r["state"], obs_q["state"])
+            real.step(real.hold_action(), obs_time=obs_r["time"])
+            obs_r = real.observe()
+        quiet.step(quiet.hold_action(), obs_time=obs_q["time"])
+        obs_q = quiet.observe()
+        # held on the launcher at every physics step: it never moves (but for the one step of gravity,
+        # g / 600^2 = 27 um, since the last hold, as before a launch)
+        np.testing.assert_allclose(quiet.data.qpos[quiet.ball_qpos:quiet.ball_qpos + 3], start, rtol=0, atol=5e-5)
+        assert quiet.info.event_time is None and np.all(obs_q["state"][18:21] == 0)  # no crossing predicted
+    assert real.info.event_time is not None  # the same seed without suppression launches
+    assert quiet.time == pytest.approx(quiet.max_time) and quiet.info.score == 0.0
+    assert quiet.info.details["event_suppressed"] and quiet.info.details["target"] == real.info.details["target"]
+    assert not np.array_equal(obs_r["images"], obs_q["images"])  # after the launch they differ
+    real.close()
+    quiet.close()
+
+
+def _scores(env, seed, act):
+    """One episode: the score and time after every control period."""
+    obs = env.reset(seed)
+    trace = []
+    while not env.info.done:
+        env.step(act(obs), obs_time=obs["time"])
+        obs = env.observe()
+        trace.append((env.info.score, env.time))
+    return trace
+
+
+def _completion(trace):
+    final = trace[-1][0]
+    return next(t for s, t in trace if s >= final) if final > 0 else None
+
+
+def test_pick_records_its_completion_time_and_ends_on_success_not_before_the_former_limit():
+    from faster.sim.pick import PickEnv
+
+    env = sim.make("pick", render=False)
+    assert env.max_time == 14.0 and PickEnv.success_time == 7.0
+    trace = _scores(env, 0, env.expert_action)
+    assert env.info.score == 1.0 and env.info.done and env.info.failure is None
+    # done, retreated and holding well before 7 s: the episode still ends at 7 s, as the demonstrations did
+    assert len(env.executed) == 210 and env.time == pytest.approx(7.0)
+    t_done = env.info.details["completion_time"]
+    assert t_done == _completion(trace) and 4.0 < t_done < 5.7  # the expert's phases take 5.7 s
+
+    # an expert at half speed (it pauses 10 ticks in every 20, like sync under pi05-4060) needs
+    # about twice its time: with the former 7 s limit it scored 0.5
+    moving = [0]
+
+    def slowed(obs):
+        k = len(env.executed)
+        if k % 20 >= 10:
+            return env.hold_action()
+        moving[0] += 1
+        return env.expert_action({**obs, "time": (moving[0] - 1) / sim.CONTROL_HZ})
+
+    trace = _scores(env, 0, slowed)
+    assert dict((round(t, 6), s) for s, t in trace)[7.0] == 0.5  # the score at the former limit
+    assert env.info.score == 1.0 and env.info.details["completion_time"] == _completion(trace) > 7.0
+    assert env.time < env.max_time - 1.0  # ended on success (retreated), with a margin to the limit
+
+    env.reset(1)
+    for _ in range(5):
+        env.step(env.hold_action())
+    assert env.info.score == 0.0 and env.info.details["completion_time"] is None
+    env.close()

@@ -4,6 +4,11 @@ Scored per sub-step, as the paper scores Pick Beverage: grasp 0 (never touched),
 pushed, not lifted), 1 (lifted 4 cm off the floor); place 0 (elsewhere), 0.5 (within 12 cm of the
 bin's centre, e.g. on its rim), 1 (resting inside the bin). The episode score is their mean. The
 cube's position and the sin/cos of 4 x its yaw are in the state vector (``state[15:20]``).
+
+The episode's completion time (``info.details["completion_time"]``) is the simulated time (from
+the episode's start) at the end of the control period in which the score first reached its final
+value (None while the score is 0): how long the task took, which the score alone does not say
+once every mode succeeds.
 """
 
 from __future__ import annotations
@@ -28,10 +33,35 @@ PHASES = (("above", 1.0, 0.14, GRIPPER_OPEN), ("descend", 0.8, CUBE_HALF, GRIPPE
           ("retreat", 0.6, 0.25, GRIPPER_OPEN))
 
 
+RETREAT_Z = 0.2  # the grasp point's height (m) above which the gripper has left the bin (the expert retreats to 0.25)
+
+
 class PickEnv(ArmEnv):
+    """The episode ends at ``max_time``, or on success: at the first control period, from
+    ``success_time`` on, that ends with the score at 1.0 (the cube resting in the bin, let go)
+    and the gripper retreated (grasp point above :data:`RETREAT_Z`).
+
+    ``max_time`` = 14 s, so that no mode's score is set by the clock. The scripted expert takes
+    5.7 s (its phases); a policy runs about as long when it acts at every tick. The synchronous
+    mode pauses while each chunk is computed: under the slowest profile used for pick,
+    ``pi05-4060`` (303.3 ms per chunk, s = 10 of H = 24 actions executed per chunk), the arm
+    stands still ``ceil(303.3 / 33.3) = 10`` ticks for every 10 it moves, about twice the
+    expert's time: 11.4 s. With the former 7 s it capped at 0.5 (grasped, never placed) on every
+    seed; with 14 s the shipped ``pick/plain`` policy in sync under ``pi05-4060`` (stalled 49% of
+    the ticks) completes seeds 1000 and 1001 (score 1.0) at 9.4 s and has retreated at 11.1 s.
+    14 s leaves about 2.5 s of margin over the estimate for a policy slower than the expert.
+
+    ``success_time`` = 7 s, the former limit: an episode never ends before it, so a successful
+    episode that would have run until 7 s still does, and the expert's demonstrations (done,
+    retreated and holding by then) are the same as with the 7 s limit; collecting data does not
+    get longer with the longer limit. Only the slower episodes run on, until they succeed or the
+    limit ends them.
+    """
+
     task = "pick"
     prompt = "put the cube in the bin"
-    max_time = 7.0
+    max_time = 14.0
+    success_time = 7.0
 
     def home_configuration(self) -> np.ndarray:
         q0 = np.array([0.0, -0.2, 0.0, -2.2, 0.0, 2.0, 0.0])
@@ -52,7 +82,9 @@ class PickEnv(ArmEnv):
         self.lifted = False
         self._expert_t0: float | None = None
         self._expert_q = self.ready_q.copy()
-        self.info.details.update(spawn=[x, y, yaw])
+        self._grasp_site = m.site("end_effector").id
+        self._record: list[tuple[float, float]] = []  # (score, time) each time the running maximum grew
+        self.info.details.update(spawn=[x, y, yaw], completion_time=None)
 
     def cube_yaw(self) -> float:
         w, _, _, z = self.data.qpos[self.cube_qpos + 3:self.cube_qpos + 7]
@@ -91,8 +123,15 @@ class PickEnv(ArmEnv):
                   and not self._held() and speed < 0.05)  # resting there, let go
         near = np.hypot(dx, dy) < 0.12
         place = 1.0 if inside else (0.5 if near else 0.0)
-        self.info.score = 0.5 * (grasp + place)
-        self.info.details.update(grasp=grasp, place=place)
+        score = self.info.score = 0.5 * (grasp + place)
+        if score > (self._record[-1][0] if self._record else 0.0):
+            self._record.append((score, self.time))
+        # the first time the score reached (at least) the value it has now
+        completion = next((t for s, t in self._record if s >= score), None) if score > 0 else None
+        self.info.details.update(grasp=grasp, place=place, completion_time=completion)
+        retreated = float(self.data.site_xpos[self._grasp_site][2]) > RETREAT_Z
+        if score >= 1.0 and retreated and self.time >= self.success_time - 1e-9:
+            self.info.done = True
 
     # ------------------------------------------------------------------------------ expert
     def expert_action(self, observation: dict[str, Any]) -> np.ndarray:

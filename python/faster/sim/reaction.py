@@ -16,6 +16,13 @@ return (touched, but the ball lands short of the line x = 1.0 m or goes backward
 return (lands beyond the line). The launch time is recorded as the episode's event time
 (``info.event_time``, the physics step at which the ball starts to move): the reaction time is
 the time from it to the first executed action whose observation was captured strictly after it.
+
+``suppress_event`` (a constructor flag, or the attribute, set before :meth:`reset`): the ball is
+never launched. It stays on its launcher, visible and at rest, as before a launch; the episode
+draws the same launch (``info.details`` still holds its target and flight) and ends at
+``max_time``; ``info.event_time`` stays None. This is the counterfactual episode of the
+behavioural reaction time (:func:`faster.evaluation.behavioural_reaction`): the same seed with
+nothing to react to. Up to the launch the two episodes are the same, step for step.
 """
 
 from __future__ import annotations
@@ -60,6 +67,11 @@ class ReactionEnv(ArmEnv):
     pre_dx = 0.12  # the expert waits this far behind the interception plane (m),
     swing_lead = 0.14  # then, this long before the ball arrives (s), commands a swing
     swing_dx = 0.14  # to this far past the plane (m); the position servos make it a fast stroke
+    suppress_event = False  # True: the ball is never launched (the counterfactual episode; see the module)
+
+    def __init__(self, *args: Any, suppress_event: bool = False, **kwargs: Any):
+        self.suppress_event = bool(suppress_event)
+        super().__init__(*args, **kwargs)
 
     def home_configuration(self) -> np.ndarray:
         q0 = np.array([0.0, -0.3, 0.0, -2.2, 0.0, 0.5, -0.8])
@@ -81,7 +93,7 @@ class ReactionEnv(ArmEnv):
         self.hit_time: float | None = None
         self.landing_x: float | None = None
         self.info.event_time = None  # set at the physics step that launches the ball
-        self.info.details.update(target=target.tolist(), flight=flight)
+        self.info.details.update(target=target.tolist(), flight=flight, event_suppressed=bool(self.suppress_event))
         self._hold_ball()
         # the expert's memory
         self._plan: dict[str, Any] | None = None
@@ -104,7 +116,7 @@ class ReactionEnv(ArmEnv):
 
     def before_substep(self) -> None:
         if not self.launched:
-            if self.time + 1e-12 >= self.launch_time:
+            if not self.suppress_event and self.time + 1e-12 >= self.launch_time:
                 self.launched = True
                 self.data.qvel[self.ball_dof:self.ball_dof + 3] = self.launch_velocity
                 self.info.event_time = self.time  # when the ball really starts to move
