@@ -11,7 +11,13 @@ default: 129 ms to the first streamed action, 400 ms for a whole chunk).
 
 It prints a table (d, s, TTFA, reaction time, stalls, score per mode; plus the per-action
 delivery latency over loopback), and writes ``demo.json``, ``demo.png`` (reaction times
-against the paper's model, scores) and ``faster_episode.gif`` (one FASTER episode) to ``--out``.
+against the paper's model, scores), ``demo_side_by_side.gif`` and ``faster_episode.gif`` to
+``--out``. The side-by-side video shows every mode's first episode (the same seed), one pane
+per mode on simulated time (15 fps), labelled with the clock, the ball's launch and the moment
+the arm responds (the first executed action computed from an observation after the launch);
+``faster_episode.gif`` is its FASTER pane alone. The episodes are recorded as physics states
+(:class:`faster.video.StateRecorder`) and rendered after them, at 320 px, so the video costs
+the wall-clock control loop nothing and shows the very episodes of the table.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from .errors import InvalidArgumentError, ServerError
+from .video import Pane, StateRecorder, compose_side_by_side, save_gif
 
 __all__ = ["ServerProcess", "run_demo", "main"]
 
@@ -83,19 +90,43 @@ class ServerProcess:
         self.stop()
 
 
-def save_gif(frames: list[np.ndarray], path: Path, fps: float) -> Path:
-    from PIL import Image
+DEMO_LABELS = {"sync": "sync", "async": "async (naive)", "rtc": "RTC", "ttrtc": "training-time RTC",
+               "faster": "FASTER"}
+VIDEO_SIZE = 320  # px per pane
+VIDEO_EVERY = 2  # a frame every other control tick: 15 fps of simulated time
 
-    images = [Image.fromarray(f) for f in frames]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return path
+
+def response_delay(row: dict[str, Any]) -> float | None:
+    """The time (s) from the launch to the arm's response in an episode row: its behavioural
+    reaction (``reaction_behaviour``) where it has one, else ``reaction`` (the first executed
+    action computed from an observation after the launch)."""
+    behaviour = row.get("reaction_behaviour")
+    return behaviour if behaviour is not None else row.get("reaction")
+
+
+def write_videos(panes: dict[str, Pane], out: Path, dt_ctrl: float = 1 / 30) -> dict[str, Any]:
+    """Writes ``demo_side_by_side.gif`` (every pane, in ``panes``' order) and, with a FASTER
+    pane, ``faster_episode.gif`` (that pane alone) to ``out``; returns their paths and layout."""
+    timing = {"t0": dt_ctrl, "frame_dt": VIDEO_EVERY * dt_ctrl}  # frame k: after tick VIDEO_EVERY * k
+    fps = 1 / timing["frame_dt"]
+    images = compose_side_by_side(list(panes.values()), **timing)
+    side = save_gif(images, out / "demo_side_by_side.gif", fps=fps)
+    single = None
+    if "faster" in panes:
+        single = str(save_gif(compose_side_by_side([panes["faster"]], **timing), out / "faster_episode.gif", fps=fps))
+    return {"path": str(side), "faster_episode": single, "fps": fps, "frames": len(images),
+            "size": list(images[0].size), "bytes": side.stat().st_size,
+            "panes": {mode: {"frames": len(p.frames), "launch_s": p.launch_time,
+                             "response_s": p.response_time, "reaction_ms": None if p.reaction is None
+                             else 1e3 * p.reaction} for mode, p in panes.items()}}
 
 
 def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060", seed: int = 1000,
              out: str | Path = "out/demo", video: bool = True, progress: bool = True) -> dict[str, Any]:
     """Runs the demo (see the module); returns the result in :func:`faster.evaluation.evaluate`'s
-    layout, plus per-mode delivery latency and connection counts."""
+    layout, plus per-mode delivery latency and connection counts, and (``video``) the
+    side-by-side video's layout under ``side_by_side`` (None without) and ``video``, the path of
+    ``faster_episode.gif`` (None without a FASTER pane)."""
     import torch
     from tqdm import tqdm
 
@@ -119,25 +150,28 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
                                          "episodes": episodes, "seed": seed, "clock": "websocket"},
                               "profile": {"name": prof.name, "t_vlm": prof.t_vlm, "t_ae": prof.t_ae,
                                           "t_full": prof.t_full}, "dt_ctrl": 1 / 30, "modes": {}}
-    gif = None
+    panes: dict[str, Pane] = {}
     for mode in modes:
         checkpoint = f"reaction/{POLICY_FOR_MODE[mode]}"
         policy = load_policy(checkpoint)  # the client needs its shapes and schedule only
         plan = plan_mode(mode, prof, policy.schedule("has"))
         adapt = None if mode == "sync" else DelayEstimatorConfig(max_delay=policy.config.horizon - plan.execution_horizon)
         env = make("reaction", image_size=policy.config.image_size)
+        recorder = StateRecorder(env) if video else None
         rows = []
+        launch = None
         try:
             with ServerProcess(checkpoint, profile=profile_name) as server:
-                for s in tqdm(seeds, desc=f"demo {mode} (d={plan.delay}, s={plan.execution_horizon})",
-                              disable=not progress):
-                    rows.append(run_closed_loop_episode(env, s, plan, policy, prof, server=server.uri,
-                                                        adapt_delay=adapt))
-                if video and mode == "faster":
-                    frames: list[np.ndarray] = []
-                    run_closed_loop_episode(env, seeds[0], plan, policy, prof, server=server.uri, adapt_delay=adapt,
-                                            frames=frames)
-                    gif = save_gif(frames, out / "faster_episode.gif", fps=15)
+                for j, s in enumerate(tqdm(seeds, desc=f"demo {mode} (d={plan.delay}, s={plan.execution_horizon})",
+                                           disable=not progress)):
+                    # the first episode (the same seed in every mode) is recorded for the video
+                    rows.append(run_closed_loop_episode(recorder if recorder and j == 0 else env, s, plan, policy,
+                                                        prof, server=server.uri, adapt_delay=adapt))
+                    if recorder and j == 0:
+                        launch = env.info.event_time
+            if recorder:  # rendered once the server is gone, out of any control loop
+                panes[mode] = Pane(DEMO_LABELS.get(mode, mode), recorder.render_frames(VIDEO_SIZE, every=VIDEO_EVERY),
+                                   launch_time=launch, reaction=response_delay(rows[0]))
         finally:
             env.close()
         summary = summarize(plan, rows)
@@ -152,7 +186,9 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
             "ignored_replies": int(sum(r["ignored"] for r in rows)),
         })
         result["modes"][mode] = summary
-    result["video"] = None if gif is None else str(gif)
+    side = write_videos(panes, out) if panes else None
+    result["side_by_side"] = None if side is None else {"seed": seeds[0], **side}
+    result["video"] = None if side is None else side["faster_episode"]
     return result
 
 
@@ -169,7 +205,8 @@ def format_network(result: dict[str, Any]) -> str:
 
 def main(modes=DEMO_MODES, episodes: int = 3, profile: str = "xvla-4060", seed: int = 1000, out: str = "out/demo",
          video: bool = True, progress: bool = True) -> int:
-    """`faster demo`: runs :func:`run_demo`, prints its tables, writes demo.json and demo.png."""
+    """`faster demo`: runs :func:`run_demo`, prints its tables, writes demo.json and demo.png
+    (and, with ``video``, demo_side_by_side.gif and faster_episode.gif)."""
     from .evaluation import format_table, plot
     from .latency import profile as named_profile
 
@@ -186,6 +223,9 @@ def main(modes=DEMO_MODES, episodes: int = 3, profile: str = "xvla-4060", seed: 
     out_dir = Path(out)
     (out_dir / "demo.json").write_text(json.dumps(result, indent=2, default=float))
     png = plot(result, out_dir / "demo.png")
-    print(f"\nwrote {out_dir / 'demo.json'}, {png}" + (f", {result['video']}" if result["video"] else "")
-          + f" in {time.perf_counter() - t0:.0f} s")
+    side = result["side_by_side"]
+    videos = [] if side is None else [f"{side['path']} ({len(side['panes'])} panes, seed {side['seed']}, "
+                                      f"{side['size'][0]}x{side['size'][1]}, {side['frames']} frames)"]
+    videos += [result["video"]] if result["video"] else []
+    print(f"\nwrote {', '.join([str(out_dir / 'demo.json'), str(png), *videos])} in {time.perf_counter() - t0:.0f} s")
     return 0
