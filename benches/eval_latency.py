@@ -1,13 +1,17 @@
-"""The closed-loop study under latency (issue 5): every mode, on both tasks, under the paper's GPU
-profiles, on the virtual clock.
+"""The closed-loop study under latency (issues 5 and 14): every mode, on both tasks, under the
+paper's GPU profiles, on the virtual clock.
 
-    .venv/bin/python benches/eval_latency.py [--episodes 50] [--jobs 2] [--cells reaction:xvla-4060 ...]
+    .venv/bin/python benches/eval_latency.py [--episodes 100] [--jobs 2] [--cells reaction:xvla-4060 ...]
 
 Each cell (task, profile) is one `faster eval` run (sync, async, rtc, ttrtc, faster on the same
 seeds), saved as benches/results/eval_latency/TASK-PROFILE.json and .png. The summary is rebuilt
 from every cell on disk: it prints, per cell, FASTER's TTFA and E[t_react] factors over naive
 async next to the paper's (Table 2), whether the measured reaction times agree with the analytic
-model, and the scores; and it writes benches/results/eval_latency.json and eval_latency.png.
+model, the scores, and each baseline's score difference from FASTER with a paired bootstrap 95%
+CI over the shared seeds; it checks the study's targets (issue 14) and writes
+benches/results/eval_latency.json and eval_latency.png.
+
+The reported seeds start at 1000; recipes are tuned on other seeds (``--seed 5000 --out DIR``).
 """
 
 from __future__ import annotations
@@ -24,9 +28,10 @@ from faster.evaluation import EvalConfig, evaluate, format_table, plot  # noqa: 
 from faster.latency import PROFILES  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
-# Pick runs under pi0.5/4060, whose Training-time RTC delay (d = 10) the pick policies were
-# trained for (d <= 10); X-VLA/4060 would need d = 12.
-CELLS = ["reaction:xvla-4060", "reaction:xvla-4090", "reaction:pi05-4060", "pick:pi05-4060"]
+# Pick runs under the two pi0.5 profiles (its policies are trained for d <= 10).
+CELLS = ["reaction:pi05-4090", "reaction:pi05-4060", "reaction:xvla-4090", "reaction:xvla-4060", "pick:pi05-4090",
+         "pick:pi05-4060"]
+BASELINES = ["sync", "async", "rtc", "ttrtc"]
 DT_MS = 1000 / 30
 
 
@@ -39,10 +44,56 @@ def paper_factors(profile: str) -> dict[str, float]:
     return {"ttfa": full / ttfa, "reaction": e_async / e_faster}
 
 
+def _fmt(value, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def paired(cell: dict) -> dict:
+    """Per baseline: FASTER's score minus the baseline's, mean and paired bootstrap 95% CI."""
+    from faster.sim.rollout import paired_bootstrap_ci
+
+    m = cell["modes"]
+    if "faster" not in m:
+        return {}
+    return {k: list(paired_bootstrap_ci(m["faster"]["scores"], m[k]["scores"])) for k in BASELINES if k in m}
+
+
+def targets(cell: dict, diffs: dict) -> dict:
+    """Issue 14's targets for one cell (None where the cell lacks a mode)."""
+    m = cell["modes"]
+    task, prof = cell["config"]["task"], cell["config"]["profile"]
+    if "faster" not in m:
+        return {}
+    score = {k: r["score_mean"] for k, r in m.items()}
+    base = [k for k in BASELINES if k in m]
+    best = max(base, key=lambda k: score[k]) if base else None
+    out: dict = {}
+    if task == "reaction":
+        out["faster_ge_best_minus_0.03"] = bool(best is None or score["faster"] >= score[best] - 0.03)
+        if prof.endswith("4060"):
+            for k in ("async", "ttrtc"):
+                if k in diffs:
+                    out[f"faster_beats_{k}_ci"] = bool(diffs[k][1] > 0)
+        fb = m["faster"].get("reaction_behaviour_mean_ms")
+        ab = m.get("async", {}).get("reaction_behaviour_mean_ms")
+        if fb is not None and ab is not None:
+            out["behaviour_faster_below_async"] = bool(fb < ab)
+    else:
+        out["faster_ge_0.9"] = bool(score["faster"] >= 0.9)
+        if best is not None:
+            out["faster_within_best_ci"] = bool(diffs[best][2] >= 0)  # the paired CI reaches 0 or above
+    return out
+
+
 def claims(cell: dict) -> dict:
     m = cell["modes"]
     task, prof = cell["config"]["task"], cell["config"]["profile"]
     out: dict = {"task": task, "profile": prof}
+    diffs = paired(cell)
+    out["faster_minus"] = diffs
+    out["targets"] = targets(cell, diffs)
+    out["reaction_behaviour_ms"] = {k: r.get("reaction_behaviour_mean_ms") for k, r in m.items()}
+    out["responded_fraction"] = {k: r.get("responded_fraction") for k, r in m.items()}
     if "faster" in m and "async" in m and m["faster"]["reaction_mean_ms"] and m["async"]["reaction_mean_ms"]:
         ours = {"ttfa": m["async"]["ttfa_ms"] / m["faster"]["ttfa_ms"],
                 "reaction": m["async"]["reaction_mean_ms"] / m["faster"]["reaction_mean_ms"],
@@ -97,13 +148,15 @@ def summary_plot(cells: list[dict], path: Path) -> Path:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1000)
+    parser.add_argument("--out", default=None, help="results directory (default: benches/results)")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--cells", nargs="*", default=CELLS, help="TASK:PROFILE cells to run (default: all)")
     parser.add_argument("--summary-only", action="store_true", help="rebuild the summary from the cells on disk")
     args = parser.parse_args()
-    outdir = RESULTS / "eval_latency"
+    results = Path(args.out) if args.out else RESULTS
+    outdir = results / "eval_latency"
     outdir.mkdir(parents=True, exist_ok=True)
     if not args.summary_only:
         for cell in args.cells:
@@ -129,11 +182,17 @@ def main() -> None:
                           for k, c in r["model_check"].items())
         scores = " ".join(f"{v[0]:.2f}" for v in r["scores"].values())
         print(f"{r['task'] + ':' + r['profile']:<20} {fx} {checks:<48} {scores:<36}")
+    print(f"\n{'cell':<20} FASTER minus baseline, paired 95% CI          behavioural reaction ms (responded)")
+    for r in report:
+        d = "  ".join(f"{k} {v[0]:+.2f} [{v[1]:+.2f}, {v[2]:+.2f}]" for k, v in r["faster_minus"].items())
+        b = " ".join(f"{k}:{_fmt(v, '.0f')}({_fmt(r['responded_fraction'][k], '.2f')})"
+                     for k, v in r["reaction_behaviour_ms"].items()) if r["task"] == "reaction" else ""
+        print(f"{r['task'] + ':' + r['profile']:<20} {d}\n{'':<20} {b}")
     for r in report:
         flags = {k: v for k, v in r.items() if isinstance(v, bool)}
-        print(f"{r['task']}:{r['profile']}: {flags}")
-    (RESULTS / "eval_latency.json").write_text(json.dumps(report, indent=1))
-    print(f"wrote {RESULTS / 'eval_latency.json'} and {summary_plot(cells, RESULTS / 'eval_latency.png')}")
+        print(f"{r['task']}:{r['profile']}: {flags} targets {r['targets']}")
+    (results / "eval_latency.json").write_text(json.dumps(report, indent=1))
+    print(f"wrote {results / 'eval_latency.json'} and {summary_plot(cells, results / 'eval_latency.png')}")
 
 
 if __name__ == "__main__":

@@ -111,16 +111,20 @@ class RecordingBackend:
 
     @property
     def reports(self):
+        """The wrapped backend's per-request reports."""
         return self.inner.reports
 
     def busy(self, now: float) -> bool:
+        """Whether the wrapped backend is still busy at ``now``."""
         return self.inner.busy(now)
 
     def submit(self, request: Request) -> None:
+        """Records ``request`` (``on_submit``), then submits it."""
         self.on_submit(request)
         self.inner.submit(request)
 
     def poll(self, now: float):
+        """The wrapped backend's deliveries due by ``now``."""
         return self.inner.poll(now)
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from ..data import Episode, write_dataset
 from . import CONTROL_HZ, make
 
-__all__ = ["run_episode", "synchronous_actor", "collect", "rollout", "bootstrap_ci", "write_video", "Perturbation"]
+__all__ = ["run_episode", "synchronous_actor", "collect", "rollout", "bootstrap_ci", "paired_bootstrap_ci", "write_video", "Perturbation"]
 
 
 @dataclass(frozen=True)
@@ -84,6 +84,19 @@ def bootstrap_ci(scores, level: float = 0.95, resamples: int = 2000, seed: int =
     means = x[rng.integers(0, x.size, size=(resamples, x.size))].mean(1)
     lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
     return float(lo), float(hi)
+
+
+def paired_bootstrap_ci(a, b, level: float = 0.95, resamples: int = 10000, seed: int = 0) -> tuple[float, float, float]:
+    """The mean of ``a - b`` over paired episodes (the same seeds under two modes) and its
+    percentile bootstrap CI, resampling the pairs: ``(mean, lo, hi)``."""
+    x, y = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if x.shape != y.shape:
+        raise ValueError(f"paired samples must have the same length, got {x.shape} and {y.shape}")
+    diff = x - y
+    if diff.size == 0:
+        return (float("nan"),) * 3
+    lo, hi = bootstrap_ci(diff, level=level, resamples=resamples, seed=seed)
+    return float(diff.mean()), lo, hi
 
 
 def synchronous_actor(policy, execution_horizon: int, schedule: str | None = None) -> Callable[[dict[str, Any]], np.ndarray]:
