@@ -162,7 +162,7 @@ def _eval(args: argparse.Namespace) -> int:
     cfg = EvalConfig(task=args.task, modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
                      profile=args.profile, episodes=args.episodes, seed=args.seed, delay=args.delay,
                      execution_horizon=args.execution_horizon, network_ms=args.network_ms, clock=args.clock,
-                     policies=policies, jobs=args.jobs, progress=not args.no_progress)
+                     policies=policies, jobs=args.jobs, progress=not args.no_progress, behaviour=args.behaviour)
     result = evaluate(cfg)
     print(format_table(result))
     if args.json:
@@ -222,8 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=3, help="episodes per mode")
     p.add_argument("--profile", default="xvla-4060", help="latency profile the servers emulate (faster.latency)")
     p.add_argument("--seed", type=int, default=1000, help="first episode seed")
-    p.add_argument("--out", default="out/demo", help="directory for demo.json, demo.png, faster_episode.gif")
-    p.add_argument("--no-video", action="store_true", help="skip the GIF of one FASTER episode")
+    p.add_argument("--out", default="out/demo", help="directory for demo.json, demo.png, demo_side_by_side.gif, faster_episode.gif")
+    p.add_argument("--no-video", action="store_true", help="skip the GIFs (side by side, and the FASTER pane alone)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_demo)
 
@@ -331,6 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", action="append", default=[], metavar="MODE=CHECKPOINT",
                    help="another checkpoint for a mode (default: TASK/plain, TASK/rtc-train, TASK/faster)")
     p.add_argument("--jobs", type=int, default=1, help="parallel processes (virtual clock only)")
+    p.add_argument("--behaviour", action=argparse.BooleanOptionalAction, default=True,
+                   help="the behavioural reaction time (a counterfactual run of each reaction episode)")
     p.add_argument("--json", help="write the results here (per mode under modes.<mode>)")
     p.add_argument("--plot", help="write a PNG of reaction times and scores here")
     p.add_argument("--no-progress", action="store_true")
