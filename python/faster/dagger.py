@@ -35,16 +35,20 @@ from __future__ import annotations
 import copy
 import json
 import math
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Sequence
+import os
 
-import mujoco
-import numpy as np
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering (as faster.sim)
 
-from .client import ClientConfig, Request, RobotClient
-from .errors import InvalidArgumentError, ShapeError
-from .observation import tokenize_prompt
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, Sequence  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .client import ClientConfig, Request, RobotClient  # noqa: E402
+from .errors import InvalidArgumentError, ShapeError  # noqa: E402
+from .observation import tokenize_prompt  # noqa: E402
 
 __all__ = ["snapshot", "restore", "expert_chunk", "RecordingBackend", "DaggerConfig", "collect", "AggregateLoader",
            "FORMAT", "VERSION"]
@@ -242,8 +246,7 @@ def collect(cfg: DaggerConfig) -> dict[str, Any]:
     from .policy import resolve_checkpoint
 
     pcfg, _ = read_config(resolve_checkpoint(cfg.policy))
-    out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(cfg.out)  # made only once there is something to write (make sees a partial run as none)
     index_path = out / INDEX_FILE
     index = json.loads(index_path.read_text()) if index_path.is_file() else {
         "format": FORMAT, "version": VERSION, "horizon": pcfg.horizon, "action_dim": pcfg.action_dim, "files": [],
@@ -266,6 +269,7 @@ def collect(cfg: DaggerConfig) -> dict[str, Any]:
     if not rows:
         raise InvalidArgumentError("no request was recorded (did every episode end before its first request?)")
     name = f"chunks_{len(index['files']):03d}.npz"
+    out.mkdir(parents=True, exist_ok=True)
     _write_chunks(out / name, rows)
     run = {"task": cfg.task, "policy": str(cfg.policy), "mode": cfg.mode, "profiles": list(cfg.profiles),
            "seeds": [cfg.seed, cfg.seed + cfg.episodes - 1], "file": name, "chunks": len(rows),
