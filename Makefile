@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test test-rust test-python bench develop venv clean data policies study docs ablation
+.PHONY: demo test test-rust test-python bench develop venv clean data policies policies-ft study docs ablation
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -56,34 +56,12 @@ study: develop
 	$(PY) benches/eval_latency.py --jobs 2
 
 # The demonstrations and the shipped policies (python/faster/checkpoints), exactly as committed.
-# The recipe, per variant (issue 14), as the paper's Alg. 1: pretrain, then fine-tune.
-# 1. runs/base: ONE policy pretrained with the constant schedule and no prefix on both tasks (told
-#    apart by their prompts), H = 30.
-# 2. runs/r0/TASK/VARIANT: each variant fine-tuned from the base on its task's demonstrations
-#    (FT_STEPS steps, a fresh optimizer).
-# 3. reaction: runs/agg/reaction/VARIANT: one round of on-policy aggregation (faster dagger): the
-#    r0 policy runs in its own mode (faster: FASTER, rtc-train: Training-time RTC, plain: naive
-#    async) under each latency profile, on seeds 300000+ (never evaluated); each request's
-#    observation and exact prefix is recorded and labelled by the expert from that state after
-#    the prefix. The shipped checkpoint is r0 trained on for DAGGER_FT steps on the demonstrations
-#    plus its aggregate (half of each batch).
-# 4. pick: the shipped checkpoint is the r0 recipe (no aggregation round: pick's scripted expert
-#    cannot take over after the grasp, see faster/dagger.py), for all three variants alike.
-# Every variant of a task: the same base, demonstrations, budget, seeds and rounds. Prefix variants
-# (faster: p = 0.5, rtc-train: p = 0) draw d from exp weights mixed half and half with a uniform
-# draw over the delays their cells run (--run-delays: each gets >= 1/(d_max + 1)); the demonstration
-# prefix is lagged by U{0..d_max} steps plus noise of scale U(0, 0.3) (train.py docstring).
-# About 25 minutes of collection (2 workers), then ~30 minutes of pretraining, 6 fine-tunes of
-# ~13 minutes, 3 x ~4 minutes of aggregation and 3 x ~7 minutes of training on the aggregates on a
-# 2-core CPU (`make -j2 policies` runs two at a time).
+# About 15 minutes of collection (2 workers) and 6 x ~22 minutes of training on a 2-core CPU
+# (`make -j2 policies` trains two at a time).
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
-RUNS := runs
-H := 30
-COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress
-BASE_TRAIN := $(COMMON) --steps 5000 --lr 1e-3 --warmup-steps 200 --mix-p 0 --max-delay 0
-FT := $(COMMON) --steps 2000 --lr 5e-4 --warmup-steps 100
-DAGGER_FT := $(COMMON) --steps 1000 --lr 3e-4 --warmup-steps 50
+TRAIN := --preset default --steps 6000 --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 \
+	--seed 0 --num-threads 1 --no-progress
 
 # A dataset directory is made once; delete it to collect again.
 data: data/reaction data/pick data/reaction-heldout data/pick-heldout
@@ -101,6 +79,62 @@ EPISODES_pick := 200
 DART_reaction := --noise 0.02 --event-lag 6
 DART_pick :=
 
+# FASTER: the mixed schedule (p = 0.5) with action prefixes; the baselines: p = 0 with prefixes
+# (Training-time RTC) and p = 0 without (the plain policy of sync / naive async / RTC).
+# Reaction: prefixes up to d = 12, the largest delay of the latency profiles (X-VLA on a 4060
+# runs Training-time RTC at d = ceil(399.5 / 33.3) = 12), drawn with P(d) ~ exp(-4 d / 12): the
+# loss is masked on the prefix, so index i learns only when d <= i, and a uniform d leaves the
+# first indices (what a d = 0 robot executes) trained on 1 sample in 13. The prefix is the
+# demonstration lagged by U{0..12} steps plus noise of scale U(0, 0.3) (train.py docstring): a
+# model trained on exact prefixes followed its own stale plan in closed loop.
+# Pick keeps the first recipe (d ~ U{0..10}, exact prefixes).
+POLICIES := $(foreach t,reaction pick,$(CKPT)/$(t)/faster $(CKPT)/$(t)/rtc-train $(CKPT)/$(t)/plain)
+PREFIX_reaction := --max-delay 12 --delay-dist exp --stale-prefix 12 --prefix-noise 0.3
+PREFIX_pick := --max-delay 10
+VARIANT_reaction_faster := --mix-p 0.5 $(PREFIX_reaction)
+VARIANT_reaction_rtc-train := --mix-p 0 $(PREFIX_reaction)
+VARIANT_pick_faster := --mix-p 0.5 $(PREFIX_pick)
+VARIANT_pick_rtc-train := --mix-p 0 $(PREFIX_pick)
+VARIANT_reaction_plain := --mix-p 0 --max-delay 0
+VARIANT_pick_plain := --mix-p 0 --max-delay 0
+
+policies: $(POLICIES)
+
+$(CKPT)/reaction/%: | data/reaction
+	$(FASTER) train --data data/reaction --out $@ $(TRAIN) $(VARIANT_reaction_$*)
+
+$(CKPT)/pick/%: | data/pick
+	$(FASTER) train --data data/pick --out $@ $(TRAIN) $(VARIANT_pick_$*)
+
+
+# `make policies-ft`: issue 14's recipe, the paper's Alg. 1: pretrain, then fine-tune (runs/ft; not shipped:
+# at this budget it scores below the shipped policies, see the README's "Pretrain, fine-tune, aggregate").
+# 1. runs/base: ONE policy pretrained with the constant schedule and no prefix on both tasks (told
+#    apart by their prompts), H = 30.
+# 2. runs/r0/TASK/VARIANT: each variant fine-tuned from the base on its task's demonstrations
+#    (FT_STEPS steps, a fresh optimizer).
+# 3. reaction: runs/agg/reaction/VARIANT: one round of on-policy aggregation (faster dagger): the
+#    r0 policy runs in its own mode (faster: FASTER, rtc-train: Training-time RTC, plain: naive
+#    async) under each latency profile, on seeds 300000+ (never evaluated); each request's
+#    observation and exact prefix is recorded and labelled by the expert from that state after
+#    the prefix. runs/ft/reaction/VARIANT is r0 trained on for DAGGER_FT steps on the demonstrations
+#    plus its aggregate (half of each batch).
+# 4. pick: runs/ft/pick/VARIANT is the r0 recipe (no aggregation round: pick's scripted expert
+#    cannot take over after the grasp, see faster/dagger.py), for all three variants alike.
+# Every variant of a task: the same base, demonstrations, budget, seeds and rounds. Prefix variants
+# (faster: p = 0.5, rtc-train: p = 0) draw d from exp weights mixed half and half with a uniform
+# draw over the delays their cells run (--run-delays: each gets >= 1/(d_max + 1)); the demonstration
+# prefix is lagged by U{0..d_max} steps plus noise of scale U(0, 0.3) (train.py docstring).
+# About 25 minutes of collection (2 workers), then ~30 minutes of pretraining, 6 fine-tunes of
+# ~13 minutes, 3 x ~4 minutes of aggregation and 3 x ~7 minutes of training on the aggregates on a
+# 2-core CPU (`make -j2 policies` runs two at a time).
+RUNS := runs
+H := 30
+FT_COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress
+BASE_TRAIN := $(FT_COMMON) --steps 5000 --lr 1e-3 --warmup-steps 200 --mix-p 0 --max-delay 0
+FT := $(FT_COMMON) --steps 2000 --lr 5e-4 --warmup-steps 100
+DAGGER_FT := $(FT_COMMON) --steps 1000 --lr 3e-4 --warmup-steps 50
+
 # The delays each variant's cells run (faster.evaluation.plan_mode at H = 30; 0 is the synchronous
 # evaluation): reaction under pi05-4090, pi05-4060, xvla-4090, xvla-4060; pick under the pi0.5 two.
 DMAX_reaction := 12
@@ -116,16 +150,16 @@ MODE_rtc-train := ttrtc
 MODE_plain := async
 DAGGER_EPISODES := 40
 
-POLICIES := $(foreach t,reaction pick,$(CKPT)/$(t)/faster $(CKPT)/$(t)/rtc-train $(CKPT)/$(t)/plain)
+FT_POLICIES := $(foreach t,reaction pick,$(RUNS)/ft/$(t)/faster $(RUNS)/ft/$(t)/rtc-train $(RUNS)/ft/$(t)/plain)
 prefix = --max-delay $(DMAX_$(1)) --delay-dist exp --run-delays $(RUN_$(1)_$(2)) --stale-prefix $(DMAX_$(1)) --prefix-noise 0.3
 variant = $(if $(filter plain,$(2)),--mix-p 0 --max-delay 0,$(if $(filter faster,$(2)),--mix-p 0.5,--mix-p 0) $(call prefix,$(1),$(2)))
 task_of = $(word 1,$(subst /, ,$(1)))
 variant_of = $(word 2,$(subst /, ,$(1)))
 
-policies: $(POLICIES)
+policies-ft: $(FT_POLICIES)
 
 # The intermediate runs stay (make would delete what a pattern rule made on the way).
-.PRECIOUS: $(RUNS)/base $(RUNS)/r0/% $(RUNS)/agg/%
+.PRECIOUS: $(RUNS)/base $(RUNS)/r0/% $(RUNS)/agg/% $(RUNS)/ft/%
 
 $(RUNS)/base: | data/reaction data/pick
 	$(FASTER) train --data data/reaction,data/pick --out $@ $(BASE_TRAIN)
@@ -137,10 +171,10 @@ $(RUNS)/agg/%: | $(RUNS)/r0/%
 	$(FASTER) dagger --task $(call task_of,$*) --policy $(RUNS)/r0/$* --mode $(MODE_$(call variant_of,$*)) \
 	  --profiles $(PROFILES_$(call task_of,$*)) --episodes $(DAGGER_EPISODES) --seed 300000 --out $@ --no-progress
 
-$(CKPT)/reaction/%: | $(RUNS)/agg/reaction/%
+$(RUNS)/ft/reaction/%: | $(RUNS)/agg/reaction/%
 	$(FASTER) train --init $(RUNS)/r0/reaction/$* --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(DAGGER_FT) $(call variant,reaction,$*)
 
-$(CKPT)/pick/%: | $(RUNS)/base
+$(RUNS)/ft/pick/%: | $(RUNS)/base
 	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(FT) $(call variant,pick,$*)
 
 clean:

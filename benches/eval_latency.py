@@ -24,7 +24,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from faster import analysis  # noqa: E402
-from faster.evaluation import EvalConfig, evaluate, format_table, plot  # noqa: E402
+from faster.evaluation import POLICY_FOR_MODE, EvalConfig, evaluate, format_table, plot  # noqa: E402
 from faster.latency import PROFILES  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -151,6 +151,10 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--out", default=None, help="results directory (default: benches/results)")
+    parser.add_argument("--checkpoints", default=None,
+                        help="a directory of TASK/VARIANT checkpoints to evaluate instead of the shipped ones")
+    parser.add_argument("--modes", default="sync,async,rtc,ttrtc,faster")
+    parser.add_argument("--behaviour", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--cells", nargs="*", default=CELLS, help="TASK:PROFILE cells to run (default: all)")
     parser.add_argument("--summary-only", action="store_true", help="rebuild the summary from the cells on disk")
@@ -161,8 +165,11 @@ def main() -> None:
     if not args.summary_only:
         for cell in args.cells:
             task, prof = cell.split(":")
+            modes = tuple(args.modes.split(","))
+            policies = ({m: f"{args.checkpoints}/{task}/{POLICY_FOR_MODE[m]}" for m in modes}
+                        if args.checkpoints else {})
             result = evaluate(EvalConfig(task=task, profile=prof, episodes=args.episodes, seed=args.seed,
-                                         jobs=args.jobs))
+                                         jobs=args.jobs, modes=modes, policies=policies, behaviour=args.behaviour))
             print(format_table(result), flush=True)
             path = outdir / f"{task}-{prof}.json"
             path.write_text(json.dumps(result, indent=1))

@@ -10,12 +10,12 @@ unless it says otherwise):
 - ``exact``: the demonstration's own prefix (the paper's and Training-time RTC's recipe);
 - ``stale-noise``: the prefix lagged by U{0..d_max} steps plus noise (`runs/r0/TASK/faster`);
 - ``dropout``: ``stale-noise`` plus prefix dropout 0.3 (ChauffeurNet's past-motion dropout);
-- ``dagger``: ``stale-noise`` plus one round of on-policy aggregation (the shipped checkpoint:
+- ``dagger``: ``stale-noise`` plus one round of on-policy aggregation (`runs/ft/TASK/faster`:
   r0 trained on for the Makefile's DAGGER_FT steps with half of each batch on-policy);
 - ``scratch``: ``stale-noise`` trained from scratch (no base; lr 1e-3 and 200 warm-up steps, as
   the earlier from-scratch recipe), the same steps: what the base buys.
 
-Needs `make runs/r0/TASK/faster` and the shipped checkpoints (`make policies`); the runs it adds
+Needs `make policies-ft` (the base, r0 and the aggregated runs); the runs it adds
 stay in runs/remedies (uncommitted). Writes benches/results/prefix_remedies_TASK.{json,png} and
 prints the table: per remedy and cell the score with its 95% CI, the behavioural reaction time
 and the fraction of episodes whose arm responded, and the synchronous (d = 0) score.
@@ -71,7 +71,7 @@ def checkpoint(task: str, remedy: str) -> Path:
     if remedy == "stale-noise":
         return ROOT / "runs" / "r0" / task / "faster"
     if remedy == "dagger":
-        return ROOT / "python" / "faster" / "checkpoints" / task / "faster"
+        return ROOT / "runs" / "ft" / task / "faster"
     if remedy == "scratch":
         return ROOT / "runs" / "scratch" / task / "faster"
     return ROOT / "runs" / "remedies" / task / remedy
@@ -120,7 +120,7 @@ def main() -> None:
         if cmds[name] is not None:
             train(args.task, name, cmds[name])
         if not (checkpoint(args.task, name) / "config.json").is_file():
-            raise SystemExit(f"{checkpoint(args.task, name)} is missing: run `make policies` first")
+            raise SystemExit(f"{checkpoint(args.task, name)} is missing: run `make policies-ft` first")
     path = RESULTS / f"prefix_remedies_{args.task}.json"
     report = json.loads(path.read_text()) if path.is_file() else {"task": args.task, "remedies": {}}
     report.update(episodes=args.episodes, seed=args.seed)

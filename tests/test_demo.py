@@ -25,7 +25,13 @@ def test_the_demo_runs_the_arm_over_websockets_and_writes_its_outputs(tmp_path, 
     assert "xvla-4060" in printed and "websocket clock" in printed
     result = json.loads((out / "demo.json").read_text())
     a, f = result["modes"]["async"], result["modes"]["faster"]
-    assert (a["d"], a["s"]) == (12, 12) and (f["d"], f["s"]) == (5, 10)  # planned from the X-VLA/4060 profile
+    # planned from the X-VLA/4060 profile and the shipped policy's schedule
+    from faster.evaluation import plan_mode
+    from faster.latency import profile
+    from faster.policy import load_policy
+
+    plan = plan_mode("faster", profile("xvla-4060"), load_policy("reaction/faster").schedule("has"))
+    assert (a["d"], a["s"]) == (12, 12) and (f["d"], f["s"]) == (plan.delay, plan.execution_horizon)
     # the padded server keeps the profile's timing: FASTER's first action comes after one expert step
     assert 129 <= f["ttfa_measured_ms"] < a["ttfa_measured_ms"] and a["ttfa_measured_ms"] >= 399
     for r in (a, f):
