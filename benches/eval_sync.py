@@ -47,11 +47,15 @@ def main() -> None:
     parser.add_argument("--update", action="store_true",
                         help="keep the other rows already in --out (same episodes and seed), replace these")
     parser.add_argument("--out", type=Path, default=RESULTS / "eval_sync.json")
+    parser.add_argument("--checkpoints", default=None,
+                        help="a directory of TASK/VARIANT checkpoints (e.g. runs/ft) instead of the shipped ones")
     args = parser.parse_args()
     jobs = []
     for task in args.tasks:
-        agents = [("expert", None)] + [(name.split("/")[1], name) for name in shipped_checkpoints()
-                                       if name.startswith(task + "/")]
+        names = ([f"{task}/{v}" for v in ("faster", "rtc-train", "plain")] if args.checkpoints
+                 else [n for n in shipped_checkpoints() if n.startswith(task + "/")])
+        agents = [("expert", None)] + [(n.split("/")[1], f"{args.checkpoints}/{n}" if args.checkpoints else n)
+                                       for n in names]
         jobs += [(task, agent, name, args.episodes, args.seed, args.execution_horizon) for agent, name in agents
                  if args.agents is None or agent in args.agents]
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:

@@ -229,6 +229,17 @@ def _collect_part(args) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     return out, episodes
 
 
+def _read_index(root: Path, pcfg) -> dict[str, Any]:
+    """The index of aggregate ``root``, checked: its format, and chunks of the policy's H and D."""
+    index = json.loads((root / INDEX_FILE).read_text())
+    if (index.get("format"), index.get("version")) != (FORMAT, VERSION):
+        raise InvalidArgumentError(f"{root / INDEX_FILE}: not a {FORMAT} v{VERSION} index")
+    if (index["horizon"], index["action_dim"]) != (pcfg.horizon, pcfg.action_dim):
+        raise ShapeError(f"{root} holds chunks of H = {index['horizon']}, D = {index['action_dim']}; the "
+                         f"policy makes H = {pcfg.horizon}, D = {pcfg.action_dim}")
+    return index
+
+
 def _write_chunks(path: Path, rows: list[dict[str, Any]]) -> None:
     np.savez_compressed(path, images=np.stack([r["images"] for r in rows]), state=np.stack([r["state"] for r in rows]),
                         actions=np.stack([r["actions"] for r in rows]),
@@ -248,14 +259,9 @@ def collect(cfg: DaggerConfig) -> dict[str, Any]:
     pcfg, _ = read_config(resolve_checkpoint(cfg.policy))
     out = Path(cfg.out)  # made only once there is something to write (make sees a partial run as none)
     index_path = out / INDEX_FILE
-    index = json.loads(index_path.read_text()) if index_path.is_file() else {
+    index = _read_index(out, pcfg) if index_path.is_file() else {
         "format": FORMAT, "version": VERSION, "horizon": pcfg.horizon, "action_dim": pcfg.action_dim, "files": [],
         "runs": []}
-    if (index.get("format"), index.get("version")) != (FORMAT, VERSION):
-        raise InvalidArgumentError(f"{index_path}: not a {FORMAT} v{VERSION} index")
-    if (index["horizon"], index["action_dim"]) != (pcfg.horizon, pcfg.action_dim):
-        raise ShapeError(f"{out} holds chunks of H = {index['horizon']}, D = {index['action_dim']}; "
-                         f"{cfg.policy} makes H = {pcfg.horizon}, D = {pcfg.action_dim}")
     seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     per = max(1, math.ceil(len(seeds) / cfg.jobs))
     parts = [(cfg, seeds[i:i + per], cfg.progress and i == 0) for i in range(0, len(seeds), per)]
@@ -291,15 +297,9 @@ class AggregateLoader:
     def __init__(self, spec: str, pcfg, seed: int = 0):
         parts: dict[str, list[np.ndarray]] = {k: [] for k in ("images", "state", "actions", "delay", "prompt")}
         for root in [Path(p) for p in str(spec).split(",") if p]:
-            index_path = root / INDEX_FILE
-            if not index_path.is_file():
+            if not (root / INDEX_FILE).is_file():
                 raise InvalidArgumentError(f"{root} is not an aggregate: no {INDEX_FILE}")
-            index = json.loads(index_path.read_text())
-            if (index.get("format"), index.get("version")) != (FORMAT, VERSION):
-                raise InvalidArgumentError(f"{index_path}: not a {FORMAT} v{VERSION} index")
-            if (index["horizon"], index["action_dim"]) != (pcfg.horizon, pcfg.action_dim):
-                raise ShapeError(f"{root} holds chunks of H = {index['horizon']}, D = {index['action_dim']}; the "
-                                 f"policy has H = {pcfg.horizon}, D = {pcfg.action_dim}")
+            index = _read_index(root, pcfg)
             for name in index["files"]:
                 with np.load(root / name, allow_pickle=False) as z:
                     for k in parts:
