@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test test-rust test-python bench develop venv clean data policies policies-ft study docs ablation
+.PHONY: demo test test-rust test-python bench develop venv clean data policies policies-ft policies-long study docs ablation
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -176,6 +176,22 @@ $(RUNS)/ft/reaction/%: | $(RUNS)/agg/reaction/%
 
 $(RUNS)/ft/pick/%: | $(RUNS)/base
 	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(FT) $(call variant,pick,$*)
+
+# 5. runs/long/TASK/VARIANT: the ft policy trained on (a fresh optimizer, cosine) until the pick
+#    variants have about the steps per task of a from-scratch policy: pick LONG_pick steps at the
+#    from-scratch learning rate; reaction LONG_reaction steps on the demonstrations plus its
+#    aggregate at a quarter of each batch (the DAgger round cost synchronous quality at half).
+LONG_POLICIES := $(foreach t,reaction pick,$(RUNS)/long/$(t)/faster $(RUNS)/long/$(t)/rtc-train $(RUNS)/long/$(t)/plain)
+LONG_pick := $(FT_COMMON) --steps 6000 --lr 1e-3 --warmup-steps 200
+LONG_reaction := $(FT_COMMON) --steps 3000 --lr 5e-4 --warmup-steps 100 --aggregate-fraction 0.25
+.PRECIOUS: $(RUNS)/long/%
+policies-long: $(LONG_POLICIES)
+
+$(RUNS)/long/reaction/%: | $(RUNS)/ft/reaction/%
+	$(FASTER) train --init $(RUNS)/ft/reaction/$* --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(LONG_reaction) $(call variant,reaction,$*)
+
+$(RUNS)/long/pick/%: | $(RUNS)/ft/pick/%
+	$(FASTER) train --init $(RUNS)/ft/pick/$* --data data/pick --out $@ $(LONG_pick) $(call variant,pick,$*)
 
 clean:
 	rm -rf $(VENV) target

@@ -17,6 +17,12 @@ p = 0.5 is the same run as alpha = 0.7); Diffusion Forcing's independent per-tok
 baseline, the p = 0 run sampled with the constant schedule it was trained on. Writes
 benches/results/ablation.json, ablation.md and ablation.png; ``--eval-only`` re-evaluates
 existing runs.
+
+``--init CKPT`` reruns the rows as fine-tuning, as the paper's Tables 5-6 do (issue 14): each row
+starts from CKPT (the constant-schedule base, ``runs/base``) and trains ``--steps`` steps with the
+fine-tuning recipe of the Makefile's ``FT`` and ``prefix`` for pick (H = 30, lr 5e-4, stale and
+noisy prefixes, run delays 0,2,8), into ``runs/ablation-ft/<row>``; the results are written as
+benches/results/ablation_finetune.{json,md,png}.
 """
 
 from __future__ import annotations
@@ -46,6 +52,10 @@ ROWS = {  # name: (training options, sampling schedule, alpha)
     "p1": ("--alpha 0.7 --mix-p 1", "has", 0.7),
     "independent": ("--alpha 0.7 --independent", "has", 0.7),
 }
+# the fine-tuning recipe (Makefile: FT_COMMON, FT, prefix for pick), with --init and the ablated options
+FT_TRAIN = ("--preset default --batch-size 32 --lr 5e-4 --warmup-steps 100 --horizon 30 --save-dtype float16 "
+            "--seed 0 --num-threads 1 --no-progress --max-delay 10 --delay-dist exp --run-delays 0,2,8 "
+            "--stale-prefix 10 --prefix-noise 0.3")
 EVALS = [  # (row label, run, schedule)
     ("alpha = 0.4 (p = 0.5)", "alpha0.4", "has"),
     ("alpha = 0.7 (p = 0.5)", "alpha0.7", "has"),
@@ -58,15 +68,21 @@ EVALS = [  # (row label, run, schedule)
 ]
 
 
-def train_row(job: tuple[str, int]) -> str:
+def row_command(name: str, steps: int, init: str | None, runs: Path) -> list[str]:
+    """The `faster train` arguments of one row (from scratch, or fine-tuned from ``init``)."""
+    recipe = TRAIN if init is None else f"--init {init} {FT_TRAIN}"
+    return ["train", "--data", str(ROOT / "data" / "pick"), "--out", str(runs / name), "--steps", str(steps),
+            *shlex.split(recipe), *shlex.split(ROWS[name][0])]
+
+
+def train_row(job: tuple[str, int, str | None, Path]) -> str:
     """Trains one row; a run whose recorded command is this one resumes (or is done), any other
     run in the way is trained again from scratch."""
     import shutil
 
-    name, steps = job
-    out = RUNS / name
-    cmd = [str(ROOT / ".venv" / "bin" / "faster"), "train", "--data", str(ROOT / "data" / "pick"), "--out", str(out),
-           "--steps", str(steps), *shlex.split(TRAIN), *shlex.split(ROWS[name][0])]
+    name, steps, init, runs = job
+    out = runs / name
+    cmd = [str(ROOT / ".venv" / "bin" / "faster"), *row_command(name, steps, init, runs)]
     marker = out / "ablation-command.txt"
     if out.exists() and (not marker.is_file() or marker.read_text() != " ".join(cmd)):
         shutil.rmtree(out)  # another recipe or step count: not this row
@@ -74,7 +90,7 @@ def train_row(job: tuple[str, int]) -> str:
         return f"{name}: already trained"
     out.mkdir(parents=True, exist_ok=True)
     marker.write_text(" ".join(cmd))
-    log = RUNS / f"{name}.log"
+    log = runs / f"{name}.log"
     with open(log, "a") as f:
         resume = ["--resume"] if (out / "train_state.json").is_file() else []
         if subprocess.run(cmd + resume, stdout=f, stderr=subprocess.STDOUT).returncode != 0 and resume:
@@ -87,7 +103,7 @@ def train_row(job: tuple[str, int]) -> str:
     return f"{name}: trained ({' '.join(cmd[1:])})"
 
 
-def eval_row(job: tuple[str, str, str, int]) -> dict:
+def eval_row(job: tuple[str, str, str, int, Path]) -> dict:
     import numpy as np
     import torch
 
@@ -96,9 +112,9 @@ def eval_row(job: tuple[str, str, str, int]) -> dict:
     from faster.policy import load_policy
     from faster.sim.rollout import rollout
 
-    label, run, schedule, episodes = job
+    label, run, schedule, episodes, runs = job
     torch.set_num_threads(1)
-    policy = load_policy(RUNS / run)
+    policy = load_policy(runs / run)
     r = rollout("pick", episodes, seed=1000, policy=policy, execution_horizon=4, schedule=schedule, progress=False)
     ol = open_loop_errors(policy, EpisodeDataset.load(ROOT / "data" / "pick-heldout"), chunks=200, seed=0,
                           schedules=(schedule,))[schedule]
@@ -109,8 +125,9 @@ def eval_row(job: tuple[str, str, str, int]) -> dict:
             "openloop_mae_per_index": ol["mae"]}
 
 
-def table(rows: list[dict], steps: int, episodes: int) -> str:
-    lines = [f"Pick, {steps} training steps per row, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
+def table(rows: list[dict], steps: int, episodes: int, init: str | None = None) -> str:
+    how = "training steps per row" if init is None else f"fine-tuning steps per row from {init}"
+    lines = [f"Pick, {steps} {how}, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
              "data/pick-heldout, 200 chunks", "",
              "| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM over chunks) | MAE, indices 0-3 (+-2 SEM) |",
              "|---|---|---|---|---|---|"]
@@ -153,7 +170,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--eval-only", action="store_true")
+    p.add_argument("--init", default=None, help="fine-tune every row from this checkpoint (e.g. runs/base)")
     args = p.parse_args(argv)
+    runs = RUNS if args.init is None else ROOT / "runs" / "ablation-ft"
+    stem = "ablation" if args.init is None else "ablation_finetune"
     if not (ROOT / "data" / "pick" / "dataset.json").is_file():
         print("needs the demonstrations: run `make data` first", file=sys.stderr)
         return 2
@@ -161,20 +181,21 @@ def main(argv: list[str] | None = None) -> int:
 
     with ProcessPoolExecutor(args.jobs) as pool:
         if not args.eval_only:
-            for msg in tqdm(pool.map(train_row, [(n, args.steps) for n in ROWS]), total=len(ROWS), desc="train"):
+            jobs = [(n, args.steps, args.init, runs) for n in ROWS]
+            for msg in tqdm(pool.map(train_row, jobs), total=len(ROWS), desc="train"):
                 tqdm.write(msg)
-        rows = list(tqdm(pool.map(eval_row, [(label, run, s, args.episodes) for label, run, s in EVALS]),
+        rows = list(tqdm(pool.map(eval_row, [(label, run, s, args.episodes, runs) for label, run, s in EVALS]),
                          total=len(EVALS), desc="evaluate"))
-    md = table(rows, args.steps, args.episodes)
+    md = table(rows, args.steps, args.episodes, args.init)
     print(md)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    cmds = {n: f"faster train --data data/pick --out runs/ablation/{n} --steps {args.steps} {TRAIN} {ROWS[n][0]}"
+    cmds = {n: "faster " + " ".join(row_command(n, args.steps, args.init, runs)).replace(str(ROOT) + "/", "")
             for n in ROWS}
-    (RESULTS / "ablation.json").write_text(json.dumps({"steps": args.steps, "episodes": args.episodes,
-                                                       "commands": cmds, "rows": rows}, indent=2))
-    (RESULTS / "ablation.md").write_text(md + "\n")
-    plot(rows, RESULTS / "ablation.png")
-    print(f"wrote {RESULTS / 'ablation.json'}, ablation.md and ablation.png")
+    (RESULTS / f"{stem}.json").write_text(json.dumps({"steps": args.steps, "episodes": args.episodes, "init": args.init,
+                                                      "commands": cmds, "rows": rows}, indent=2))
+    (RESULTS / f"{stem}.md").write_text(md + "\n")
+    plot(rows, RESULTS / f"{stem}.png")
+    print(f"wrote {RESULTS / (stem + '.json')}, {stem}.md and {stem}.png")
     return 0
 
 
