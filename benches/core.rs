@@ -6,12 +6,13 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use criterion::{BenchmarkId, Criterion, Throughput};
-use faster_core::{action_buffer, euler_step, SamplingPlan, SamplingRun, Schedule};
+use faster_core::{action_buffer, euler_step, euler_step_batch, BatchPrefix, SamplingPlan, SamplingRun, Schedule};
 
 const SHAPES: [(usize, usize); 2] = [(50, 32), (16, 7)];
 const STEPS: usize = 10;
 const DELAY: usize = 2;
 const EXEC: usize = 5;
+const BATCH: usize = 8;
 
 fn has(h: usize) -> Schedule {
     Schedule::horizon_aware(h, STEPS, 0.6, None).unwrap()
@@ -52,8 +53,19 @@ fn bench_ops(c: &mut Criterion) {
         let v = vec![0.01f32; h * d];
         let prefix = vec![0.5f32; DELAY * d];
         let plan = SamplingPlan::new(&s, DELAY, None).unwrap();
+        let dtau = plan.dtau(3).unwrap();
         g.bench_function("euler_step", |b| {
-            b.iter(|| euler_step(&mut x, black_box(&v), plan.dtau(3), d, Some(&prefix)).unwrap())
+            b.iter(|| euler_step(&mut x, black_box(&v), dtau, d, Some(&prefix)).unwrap())
+        });
+        // The batched update the Python binding runs for x [B, H, D] (one prefix per chunk).
+        let mut xb = vec![0.5f32; BATCH * h * d];
+        let vb = vec![0.01f32; BATCH * h * d];
+        let prefixes = vec![0.5f32; BATCH * DELAY * d];
+        g.bench_function(format!("euler_step_batch_B{BATCH}"), |b| {
+            b.iter(|| {
+                let p = BatchPrefix::PerRow { values: &prefixes, rows: DELAY };
+                euler_step_batch(&mut xb, black_box(&vb), dtau, BATCH, d, Some(p)).unwrap()
+            })
         });
         g.bench_function("dispatch_advance", |b| {
             b.iter_batched(

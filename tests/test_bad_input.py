@@ -29,7 +29,7 @@ def test_hierarchy():
         (lambda: faster.HorizonAwareSchedule(5, 10, u0=1.0), "u0"),
         (lambda: faster.HorizonAwareSchedule(5, 10, u0=0.0), "u0"),
         (lambda: faster.HorizonAwareSchedule(5, 10, u0=float("nan")), "u0"),
-        (lambda: faster.HorizonAwareSchedule(5, 1), "steps"),
+        (lambda: faster.HorizonAwareSchedule(5, 2, u0=0.0), "u0"),  # u0 = 0 is only the N = 1 default
         (lambda: faster.ConstantSchedule(0, 10), "horizon"),
         (lambda: faster.HorizonAwareSchedule(5, 10).hit_times(5), "delay"),
         (lambda: faster.HorizonAwareSchedule(5, 10).hit_times(-1), "delay"),

@@ -10,7 +10,7 @@ from faster import reference as ref
 
 
 @settings(max_examples=100, deadline=None)
-@given(st.integers(1, 50), st.integers(2, 12), st.floats(0.1, 1.5), st.integers(1, 9), st.data())
+@given(st.integers(1, 50), st.integers(1, 12), st.floats(0.1, 1.5), st.integers(1, 9), st.data())
 def test_run_matches_reference_step_by_step(h, n, alpha, dim, data):
     d = data.draw(st.integers(0, h - 1))
     s_exec = data.draw(st.one_of(st.none(), st.integers(1, h - d)))

@@ -12,7 +12,7 @@ from faster import reference as ref
 @st.composite
 def configs(draw):
     h = draw(st.integers(1, 64))
-    n = draw(st.integers(2, 20))
+    n = draw(st.integers(1, 20))  # N = 1 (one-step policies) with the default u0 = (N-1)/N = 0 too
     alpha = draw(st.floats(0.05, 2.0))
     u0 = draw(st.one_of(st.none(), st.floats(0.01, 0.99)))
     d = draw(st.integers(0, h - 1))
@@ -65,6 +65,37 @@ def test_training_timesteps_match_reference(cfg, b, seed):
     rtau, rmask = ref.training_timesteps(lambda d: ref.hit_times(h, n, alpha, u0, d), rho, delay, use_has, h)
     np.testing.assert_allclose(tau, rtau, rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(mask, rmask)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 64), st.floats(0.05, 2.0), st.floats(1e-9, 0.999), st.data())
+def test_one_step_schedule_finalizes_every_action_after_its_step(h, alpha, u0, data):
+    """N = 1: u0 = (N - 1) / N = 0, every hit time 0, every action final after step 1 (eq. supp2-4),
+    and the same table and hit steps as any u0 -> 0 of the general formula."""
+    d = data.draw(st.integers(0, h - 1))
+    s = faster.HorizonAwareSchedule(h, 1, alpha=alpha)
+    assert s.u0 == 0.0 and s.steps == 1
+    u = s.hit_times(d)
+    np.testing.assert_array_equal(u[:d], 1.0)
+    np.testing.assert_array_equal(u[d:], 0.0)
+    np.testing.assert_array_equal(u, ref.hit_times(h, 1, alpha, None, d))
+    table = s.timestep_table(d)
+    expected = np.zeros((2, h), np.float32)
+    expected[0, d:] = 1.0  # tau^1: noise beyond the prefix; tau^2: all final
+    np.testing.assert_array_equal(table, expected)
+    np.testing.assert_array_equal(s.finalize_steps(d), np.where(np.arange(h) < d, 0, 1))
+    assert s.steps_to_finalize(d, h - d) == 1
+    np.testing.assert_array_equal(table, faster.ConstantSchedule(h, 1).timestep_table(d))
+    near = faster.HorizonAwareSchedule(h, 1, alpha=alpha, u0=u0)
+    np.testing.assert_array_equal(near.timestep_table(d), table)
+    np.testing.assert_array_equal(near.finalize_steps(d), s.finalize_steps(d))
+    assert (near.hit_times(d)[d:] <= u0).all()
+    run = faster.SamplingRun(s, delay=d, horizon=h - d)
+    assert run.num_steps == 1
+    x = np.ones((h, 2), np.float32)
+    assert run.step(x, np.ones_like(x), np.zeros((d, 2), np.float32) if d else None) == list(range(d, h))
+    assert run.done
+    np.testing.assert_array_equal(x[d:], 0.0)  # x - v * 1: the whole step in one go
 
 
 def test_paper_defaults():

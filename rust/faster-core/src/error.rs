@@ -61,6 +61,17 @@ pub(crate) fn check_len(what: &'static str, got: usize, expected: usize) -> Resu
     }
 }
 
+/// As [`check_len`] with `expected = a * b`; a product that overflows `usize` is a shape error
+/// (no slice can have that many elements), not a panic.
+pub(crate) fn check_len_product(what: &'static str, got: usize, a: usize, b: usize) -> Result<()> {
+    match a.checked_mul(b) {
+        Some(expected) => check_len(what, got, expected),
+        None => {
+            Err(Error::Shape { what, expected: format!("{a} * {b} elements (overflows usize)"), got: format!("{got}") })
+        }
+    }
+}
+
 /// Checks that every value is finite; the error names `what` and the first bad flat index.
 pub fn check_finite(what: &'static str, values: &[f32]) -> Result<()> {
     // A branch-free pass (vectorizes) for the common all-finite case; locate the culprit only on failure.

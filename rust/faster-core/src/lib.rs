@@ -3,7 +3,8 @@
 //!
 //! * [`schedule`]: hit times (eq. 5 / supp2), local timesteps (eq. supp4), the timestep table,
 //!   finalize steps, early-stop step counts and training timesteps (Alg. 1).
-//! * [`euler`]: the per-index Euler update with prefix conditioning (eq. 3, Alg. 2).
+//! * [`euler`]: the per-index Euler update with prefix conditioning (eq. 3, Alg. 2), for one
+//!   chunk or a batch of chunks.
 //! * [`sampling`]: one sampling call's plan and state: dispatch decisions and early stop (Alg. 2).
 //! * [`buffer`]: the lock-free action buffer between a receiver and a fixed-rate control thread.
 //!
@@ -21,6 +22,6 @@ pub mod schedule;
 
 pub use buffer::{action_buffer, ActionConsumer, ActionProducer};
 pub use error::{Error, Result};
-pub use euler::{apply_prefix, euler_step};
+pub use euler::{apply_prefix, euler_step, euler_step_batch, BatchPrefix};
 pub use sampling::{SamplingPlan, SamplingRun};
-pub use schedule::{Schedule, ScheduleKind, HIT_TOLERANCE};
+pub use schedule::{Schedule, ScheduleKind, HIT_TOLERANCE, MAX_TABLE};

@@ -3,9 +3,10 @@
 //! A [`SamplingPlan`] is computed once per (schedule, delay, execution horizon); a
 //! [`SamplingRun`] walks it one Euler step at a time. The caller owns the network: it calls the
 //! velocity field once per step and hands the velocity to [`SamplingRun::step`] (CPU buffers) or
-//! applies [`SamplingRun::dtau`] itself on a device and calls [`SamplingRun::advance`].
+//! applies [`SamplingRun::current_dtau`] itself on a device and calls [`SamplingRun::advance`].
 
 use crate::error::{invalid, Error, Result};
+use crate::euler::BatchPrefix;
 use crate::schedule::Schedule;
 
 /// Everything a sampling call needs that does not depend on the noise: the local-timestep table,
@@ -58,13 +59,29 @@ impl SamplingPlan {
     pub fn num_steps(&self) -> usize {
         self.num_steps
     }
-    /// Local timesteps `tau^j` fed to the network at step `j` (1-based), `[H]`.
-    pub fn tau(&self, j: usize) -> &[f32] {
-        &self.table[(j - 1) * self.horizon..j * self.horizon]
+    /// Number of Euler steps `N` of the schedule (the table has `N + 1` rows, whatever the
+    /// early stop).
+    pub fn schedule_steps(&self) -> usize {
+        self.dtau.len() / self.horizon
     }
-    /// Euler increment `tau^{j+1} - tau^j` of step `j` (1-based), `[H]`.
-    pub fn dtau(&self, j: usize) -> &[f32] {
-        &self.dtau[(j - 1) * self.horizon..j * self.horizon]
+    /// Local timesteps `tau^j` (eq. supp4) fed to the network at step `j` (1-based), `[H]`, for
+    /// `j = 1..=N+1` (`tau^{N+1}` is all zeros); any other `j` is an
+    /// [`Error::InvalidArgument`].
+    pub fn tau(&self, j: usize) -> Result<&[f32]> {
+        Self::row(&self.table, j, self.horizon, self.schedule_steps() + 1, "tau")
+    }
+    /// Euler increment `tau^{j+1} - tau^j` of step `j` (1-based), `[H]`, for `j = 1..=N`; any
+    /// other `j` is an [`Error::InvalidArgument`].
+    pub fn dtau(&self, j: usize) -> Result<&[f32]> {
+        Self::row(&self.dtau, j, self.horizon, self.schedule_steps(), "dtau")
+    }
+    /// Row `j` (1-based, `1..=rows`) of a row-major `[rows, h]` table.
+    fn row<'a>(table: &'a [f32], j: usize, h: usize, rows: usize, what: &str) -> Result<&'a [f32]> {
+        if j == 0 || j > rows {
+            return invalid(format!("{what}: step j must lie in 1..={rows}, got {j}"));
+        }
+        // j <= rows and rows * h == table.len(), so neither product overflows nor runs past the end.
+        Ok(&table[(j - 1) * h..j * h])
     }
     /// Finalize step of every index (0 on the prefix).
     pub fn finalize_steps(&self) -> &[usize] {
@@ -116,12 +133,12 @@ impl SamplingRun {
     /// Local timesteps for the network at the next step.
     pub fn current_tau(&self) -> Result<&[f32]> {
         self.check_running()?;
-        Ok(self.plan.tau(self.next))
+        self.plan.tau(self.next)
     }
     /// Euler increment of the next step (for callers that update on a device).
     pub fn current_dtau(&self) -> Result<&[f32]> {
         self.check_running()?;
-        Ok(self.plan.dtau(self.next))
+        self.plan.dtau(self.next)
     }
 
     /// Marks the next step as done and returns the indices that became final with it, in index
@@ -142,19 +159,37 @@ impl SamplingRun {
     }
 
     /// One Euler step over a CPU buffer `x` `[H, D]` with the network's velocity `v` `[H, D]`,
-    /// holding the prefix rows, then [`advance`](Self::advance). On error nothing changes.
+    /// holding the prefix rows (`[d, D]`, `d` the plan's delay), then
+    /// [`advance`](Self::advance). On error nothing changes.
     pub fn step(&mut self, x: &mut [f32], v: &[f32], action_dim: usize, prefix: Option<&[f32]>) -> Result<&[usize]> {
+        let rows = self.plan.delay;
+        self.step_batch(x, v, 1, action_dim, prefix.map(|values| BatchPrefix::Shared { values, rows }))
+    }
+
+    /// One Euler step (eq. 3) over a batch of CPU buffers `x` `[B, H, D]` with the velocity `v`
+    /// `[B, H, D]`, all chunks on this run's schedule, holding their prefix rows (shared `[d, D]`
+    /// or per chunk `[B, d, D]`, `d` the plan's delay), then [`advance`](Self::advance). On error
+    /// (the run is done, a shape or a prefix length is wrong, a value is not finite) nothing
+    /// changes: neither `x` nor the run.
+    pub fn step_batch(
+        &mut self,
+        x: &mut [f32],
+        v: &[f32],
+        batch: usize,
+        action_dim: usize,
+        prefix: Option<BatchPrefix<'_>>,
+    ) -> Result<&[usize]> {
         self.check_running()?;
         if let Some(p) = prefix {
-            if p.len() != self.plan.delay * action_dim {
-                return invalid(format!(
-                    "action prefix must have delay * D = {} * {action_dim} elements, got {}",
-                    self.plan.delay,
-                    p.len()
-                ));
+            if p.rows() != self.plan.delay {
+                return Err(Error::Shape {
+                    what: "action prefix",
+                    expected: format!("d = {} rows of D = {action_dim} (d = the run's delay)", self.plan.delay),
+                    got: format!("{} rows", p.rows()),
+                });
             }
         }
-        crate::euler::euler_step(x, v, self.plan.dtau(self.next), action_dim, prefix)?;
+        crate::euler::euler_step_batch(x, v, self.plan.dtau(self.next)?, batch, action_dim, prefix)?;
         self.advance()
     }
 }
@@ -181,6 +216,80 @@ mod tests {
         assert!((2..6).all(|i| seen.contains(&i)));
         assert_eq!(run.next_step() - 1, f[5]);
         assert!(run.advance().is_err());
+    }
+
+    #[test]
+    fn plan_rows_out_of_range_are_errors_not_panics() {
+        let s = Schedule::horizon_aware(6, 4, 0.6, None).unwrap();
+        let plan = SamplingPlan::new(&s, 1, Some(1)).unwrap();
+        assert_eq!(plan.schedule_steps(), 4);
+        let table = s.timestep_table(1).unwrap();
+        for j in 1..=5 {
+            assert_eq!(plan.tau(j).unwrap(), &table[(j - 1) * 6..j * 6]);
+        }
+        for j in 1..=4 {
+            let expected: Vec<f32> =
+                (0..6).map(|i| (f64::from(table[j * 6 + i]) - f64::from(table[(j - 1) * 6 + i])) as f32).collect();
+            assert_eq!(plan.dtau(j).unwrap(), expected.as_slice());
+        }
+        for j in [0, 6, 7, usize::MAX] {
+            assert!(matches!(plan.tau(j), Err(Error::InvalidArgument(_))), "tau({j})");
+        }
+        for j in [0, 5, usize::MAX] {
+            assert!(matches!(plan.dtau(j), Err(Error::InvalidArgument(_))), "dtau({j})");
+        }
+        // N = 1 (the one-step default): one dtau row, -1 beyond the prefix.
+        let one = SamplingPlan::new(&Schedule::horizon_aware(4, 1, 0.6, None).unwrap(), 1, None).unwrap();
+        assert_eq!(one.dtau(1).unwrap(), &[0.0, -1.0, -1.0, -1.0]);
+        assert!(one.dtau(2).is_err());
+    }
+
+    #[test]
+    fn step_checks_the_prefix_length_and_changes_nothing_on_error() {
+        let s = Schedule::horizon_aware(6, 4, 0.6, None).unwrap();
+        let mut run = SamplingRun::new(SamplingPlan::new(&s, 2, None).unwrap());
+        let mut x = vec![1.0f32; 12];
+        for bad in [&[0.0f32; 2][..], &[0.0; 6], &[0.0; 3]] {
+            assert!(matches!(run.step(&mut x, &[1.0; 12], 2, Some(bad)), Err(Error::Shape { .. })));
+        }
+        // A huge D must not overflow d * D.
+        assert!(run.step(&mut x, &[1.0; 12], usize::MAX, Some(&[0.0; 4])).is_err());
+        let per_row = BatchPrefix::PerRow { values: &[0.0; 8], rows: 2 }; // B = 1 needs 1 * 2 * 2
+        assert!(matches!(run.step_batch(&mut x, &[1.0; 12], 1, 2, Some(per_row)), Err(Error::Shape { .. })));
+        assert_eq!(x, vec![1.0; 12]);
+        assert_eq!(run.next_step(), 1);
+        run.step(&mut x, &[1.0; 12], 2, Some(&[0.0; 4])).unwrap();
+        assert_eq!(run.next_step(), 2);
+    }
+
+    #[test]
+    fn batched_run_matches_runs_of_single_chunks() {
+        let (b, h, dim, d) = (3, 12, 3, 2);
+        let s = Schedule::horizon_aware(h, 6, 0.6, None).unwrap();
+        let plan = SamplingPlan::new(&s, d, Some(4)).unwrap();
+        let x0: Vec<f32> = (0..b * h * dim).map(|k| ((k * 37) % 11) as f32 / 11.0 - 0.5).collect();
+        let v: Vec<f32> = (0..b * h * dim).map(|k| ((k * 13) % 7) as f32 / 7.0 - 0.5).collect();
+        let prefix: Vec<f32> = (0..b * d * dim).map(|k| k as f32).collect();
+        let mut batched = SamplingRun::new(plan.clone());
+        let mut x = x0.clone();
+        let mut dispatched = vec![];
+        while !batched.is_done() {
+            let p = BatchPrefix::PerRow { values: &prefix, rows: d };
+            dispatched.push(batched.step_batch(&mut x, &v, b, dim, Some(p)).unwrap().to_vec());
+        }
+        for k in 0..b {
+            let mut single = SamplingRun::new(plan.clone());
+            let r = k * h * dim..(k + 1) * h * dim;
+            let mut xk = x0[r.clone()].to_vec();
+            for new in &dispatched {
+                assert_eq!(
+                    single.step(&mut xk, &v[r.clone()], dim, Some(&prefix[k * d * dim..(k + 1) * d * dim])).unwrap(),
+                    new.as_slice()
+                );
+            }
+            assert!(single.is_done());
+            assert_eq!(xk, x[r]);
+        }
     }
 
     #[test]

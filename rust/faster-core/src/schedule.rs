@@ -31,6 +31,9 @@ use crate::error::{invalid, Error, Result};
 /// Hit times within this distance (global-time units) of a grid point `k / N` count as on it.
 pub const HIT_TOLERANCE: f64 = 1e-9;
 
+/// The largest timestep table a schedule may have: `H * (N + 1) <= 2^24` entries.
+pub const MAX_TABLE: usize = 1 << 24;
+
 /// Which timestep allocation a [`Schedule`] uses across the action chunk.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ScheduleKind {
@@ -56,20 +59,25 @@ pub struct Schedule {
 
 impl Schedule {
     /// The Horizon-Aware Schedule. `u0 = None` takes the paper's default `(N - 1) / N`, which
-    /// finalizes the first valid action after one step.
+    /// finalizes the first valid action after one step. With `N = 1` that default is `u0 = 0`:
+    /// every hit time is 0, so every action is final after the single step.
     pub fn horizon_aware(horizon: usize, steps: usize, alpha: f64, u0: Option<f64>) -> Result<Self> {
         check_sizes(horizon, steps)?;
         if !(alpha.is_finite() && alpha > 0.0) {
             return invalid(format!("alpha must be a finite number > 0, got {alpha}"));
         }
         let u0 = u0.unwrap_or((steps as f64 - 1.0) / steps as f64);
-        if steps == 1 && u0 == 0.0 {
-            // N = 1 leaves no room for a staggered schedule: (N-1)/N = 0.
-            return invalid("the Horizon-Aware Schedule needs steps >= 2 for the default u0 = (N-1)/N; pass u0 in (0, 1) explicitly");
+        // With N = 1 the default u0 = (N - 1) / N is 0: every hit time is 0 and the one Euler
+        // step takes every action from tau = 1 to tau = 0 (a one-step flow policy). That is also
+        // the limit u0 -> 0 of eq. supp2, so it is accepted, as the default or passed
+        // explicitly (a resolved config round-trips); any other N needs u0 in (0, 1).
+        let one_step_default = steps == 1 && u0 == 0.0;
+        if !(u0.is_finite() && (one_step_default || (u0 > 0.0 && u0 < 1.0))) {
+            return invalid(format!(
+                "u0 must lie in the open interval (0, 1) (or be 0 = (N-1)/N when steps N = 1), got {u0}"
+            ));
         }
-        if !(u0.is_finite() && u0 > 0.0 && u0 < 1.0) {
-            return invalid(format!("u0 must lie in the open interval (0, 1), got {u0}"));
-        }
+        let u0 = if one_step_default { 0.0 } else { u0 }; // not -0.0
         Ok(Self { horizon, steps, kind: ScheduleKind::HorizonAware { alpha, u0 } })
     }
 
@@ -205,7 +213,8 @@ impl Schedule {
     /// Checks an execution horizon `s` against delay `d`: `1 <= s <= H - d`.
     pub fn check_execution_horizon(&self, delay: usize, execution_horizon: usize) -> Result<()> {
         self.check_delay(delay)?;
-        if execution_horizon == 0 || delay + execution_horizon > self.horizon {
+        // `delay < H` (checked above), so `H - delay` cannot underflow; `delay + s` could overflow.
+        if execution_horizon == 0 || execution_horizon > self.horizon - delay {
             return invalid(format!(
                 "execution horizon s must satisfy 1 <= s <= H - d = {}, got s = {execution_horizon} (d = {delay})",
                 self.horizon - delay
@@ -243,8 +252,8 @@ impl Schedule {
         let h = self.horizon;
         crate::error::check_len("delay", delay.len(), b)?;
         crate::error::check_len("use_has", use_has.len(), b)?;
-        crate::error::check_len("tau output", tau_out.len(), b * h)?;
-        crate::error::check_len("loss mask output", mask_out.len(), b * h)?;
+        crate::error::check_len_product("tau output", tau_out.len(), b, h)?;
+        crate::error::check_len_product("loss mask output", mask_out.len(), b, h)?;
         for (&r, &d) in rho.iter().zip(delay) {
             check_rho(r)?;
             self.check_delay(d)?;
@@ -272,6 +281,13 @@ fn check_sizes(horizon: usize, steps: usize) -> Result<()> {
     }
     if steps < 1 {
         return invalid(format!("steps N must be >= 1, got {steps}"));
+    }
+    // Bounds the timestep table `[N+1, H]` (and with it every `H`- or `(N+1) * H`-sized
+    // allocation and index product) so no size arithmetic can overflow.
+    if steps.checked_add(1).and_then(|rows| rows.checked_mul(horizon)).is_none_or(|n| n > MAX_TABLE) {
+        return invalid(format!(
+            "horizon H * (steps N + 1) must be at most {MAX_TABLE} (the timestep table's size), got H = {horizon}, N = {steps}"
+        ));
     }
     Ok(())
 }
@@ -308,6 +324,40 @@ mod tests {
     }
 
     #[test]
+    fn one_step_default_finalizes_everything_after_the_step() {
+        // N = 1: u0 = (N - 1) / N = 0, so every hit time is 0 and the single Euler step runs
+        // from rho^1 = 1 (tau = 1 beyond the prefix) to rho^2 = 0 (tau = 0 everywhere).
+        for h in 1..=40 {
+            for alpha in [0.05, 0.6, 1.0, 2.0] {
+                let s = Schedule::horizon_aware(h, 1, alpha, None).unwrap();
+                assert_eq!(s.kind(), ScheduleKind::HorizonAware { alpha, u0: 0.0 });
+                let c = Schedule::constant(h, 1).unwrap();
+                for d in 0..h {
+                    let u = s.hit_times(d).unwrap();
+                    assert!(u[..d].iter().all(|&x| x == 1.0) && u[d..].iter().all(|&x| x == 0.0));
+                    let f = s.finalize_steps(d).unwrap();
+                    assert!(f[..d].iter().all(|&x| x == 0) && f[d..].iter().all(|&x| x == 1), "H={h} d={d}: {f:?}");
+                    let t = s.timestep_table(d).unwrap();
+                    assert!(t[..d].iter().all(|&x| x == 0.0) && t[d..h].iter().all(|&x| x == 1.0));
+                    assert!(t[h..].iter().all(|&x| x == 0.0));
+                    assert_eq!(t, c.timestep_table(d).unwrap(), "u_i = 0 is the constant schedule");
+                    assert_eq!(s.steps_to_finalize(d, h - d).unwrap(), 1);
+                }
+            }
+        }
+        // An explicit u0 = 0 (a resolved config passed back in) is the same schedule.
+        assert_eq!(
+            Schedule::horizon_aware(7, 1, 0.6, Some(0.0)).unwrap(),
+            Schedule::horizon_aware(7, 1, 0.6, None).unwrap()
+        );
+        let ScheduleKind::HorizonAware { u0, .. } = Schedule::horizon_aware(7, 1, 0.6, Some(-0.0)).unwrap().kind()
+        else {
+            unreachable!()
+        };
+        assert!(u0 == 0.0 && u0.is_sign_positive(), "-0.0 is stored as 0.0");
+    }
+
+    #[test]
     fn table_rows_are_pure_noise_then_clean() {
         let s = has(50, 10);
         let t = s.timestep_table(3).unwrap();
@@ -321,9 +371,6 @@ mod tests {
     fn table_agrees_with_finalize_steps() {
         for n in [1usize, 2, 3, 5, 10, 16] {
             for (alpha, u0) in [(0.6, None), (1.0, None), (0.4, Some(0.55)), (1.7, Some(0.3))] {
-                if n == 1 && u0.is_none() {
-                    continue;
-                }
                 let s = Schedule::horizon_aware(17, n, alpha, u0).unwrap();
                 for d in 0..17 {
                     let t = s.timestep_table(d).unwrap();
@@ -374,14 +421,26 @@ mod tests {
         assert!(Schedule::horizon_aware(5, 10, f64::NAN, None).is_err());
         assert!(Schedule::horizon_aware(5, 10, 0.6, Some(1.0)).is_err());
         assert!(Schedule::horizon_aware(5, 10, 0.6, Some(0.0)).is_err());
-        assert!(Schedule::horizon_aware(5, 1, 0.6, None).is_err());
         assert!(Schedule::horizon_aware(5, 1, 0.6, Some(0.5)).is_ok());
+        // u0 = 0 is the one-step default only; for N >= 2 it stays out of range.
+        assert!(Schedule::horizon_aware(5, 2, 0.6, Some(0.0)).is_err());
+        assert!(Schedule::horizon_aware(5, 1, 0.6, Some(-0.1)).is_err());
+        assert!(Schedule::horizon_aware(5, 1, 0.6, Some(1.0)).is_err());
+        assert!(Schedule::horizon_aware(5, 1, 0.0, None).is_err(), "alpha is still checked for N = 1");
+        // Sizes whose table would overflow (or be absurdly large) are refused, not a panic.
+        assert!(Schedule::constant(usize::MAX, 1).is_err());
+        assert!(Schedule::constant(1, usize::MAX).is_err());
+        assert!(Schedule::horizon_aware(1 << 12, 1 << 12, 0.6, None).is_err());
+        assert!(Schedule::constant(MAX_TABLE / 2, 1).is_ok());
+        assert!(Schedule::constant(MAX_TABLE / 2 + 1, 1).is_err());
         let s = has(5, 10);
         assert!(s.hit_times(5).is_err());
         assert!(s.local_timesteps(1.5, 0).is_err());
         assert!(s.local_timesteps(f64::NAN, 0).is_err());
         assert!(s.steps_to_finalize(2, 4).is_err());
         assert!(s.steps_to_finalize(2, 0).is_err());
+        assert!(s.steps_to_finalize(2, usize::MAX).is_err(), "d + s overflowing is an error");
+        assert!(s.check_execution_horizon(4, 1).is_ok());
         assert!(s.rho(0).is_err());
         assert!(s.rho(12).is_err());
     }

@@ -2,12 +2,12 @@
 
 use std::collections::BTreeMap;
 
-use faster_core::{action_buffer, SamplingPlan, SamplingRun, Schedule};
+use faster_core::{action_buffer, SamplingPlan, SamplingRun, Schedule, ScheduleKind};
 use proptest::prelude::*;
 
-/// (H, N, alpha, u0 or default, d)
+/// (H, N, alpha, u0 or default, d); N = 1 with the default u0 = (N-1)/N = 0 included.
 fn has_config() -> impl Strategy<Value = (usize, usize, f64, Option<f64>, usize)> {
-    (1usize..64, 2usize..24, 0.05f64..2.0, prop::option::of(0.01f64..0.99))
+    (1usize..64, 1usize..24, 0.05f64..2.0, prop::option::of(0.01f64..0.99))
         .prop_flat_map(|(h, n, a, u0)| (Just(h), Just(n), Just(a), Just(u0), 0..h))
 }
 
@@ -54,7 +54,7 @@ proptest! {
     }
 
     #[test]
-    fn default_u0_finalizes_first_action_after_one_step(h in 1usize..80, n in 2usize..40, alpha in 0.05f64..2.0, dfrac in 0.0f64..1.0) {
+    fn default_u0_finalizes_first_action_after_one_step(h in 1usize..80, n in 1usize..40, alpha in 0.05f64..2.0, dfrac in 0.0f64..1.0) {
         let d = ((h as f64 * dfrac) as usize).min(h - 1);
         let s = Schedule::horizon_aware(h, n, alpha, None).unwrap();
         let f = s.finalize_steps(d).unwrap();
@@ -65,6 +65,58 @@ proptest! {
                 prop_assert_eq!(s.local_timesteps(rho, d).unwrap()[h - 1], rho as f32, "index H-1 follows the constant schedule");
             }
         }
+    }
+
+    /// N = 1 (a one-step flow policy): the default u0 = (N-1)/N = 0 makes every hit time 0, so
+    /// each action's local timestep goes from 1 to 0 (final) in the single step, every action
+    /// is dispatched after step 1, and Euler is exact on a straight field in that one step.
+    #[test]
+    fn one_step_default_finalizes_every_action(h in 1usize..80, alpha in 0.05f64..2.0, dfrac in 0.0f64..1.0, dim in 1usize..6) {
+        let d = ((h as f64 * dfrac) as usize).min(h - 1);
+        let s = Schedule::horizon_aware(h, 1, alpha, None).unwrap();
+        let u = s.hit_times(d).unwrap();
+        prop_assert!(u[..d].iter().all(|&x| x == 1.0));
+        prop_assert!(u[d..].iter().all(|&x| x == 0.0), "hit times {:?}", u);
+        let t = s.timestep_table(d).unwrap();
+        prop_assert!(t[..h].iter().enumerate().all(|(i, &x)| x == if i < d { 0.0 } else { 1.0 }), "tau^1 is pure noise");
+        prop_assert!(t[h..].iter().all(|&x| x == 0.0), "tau^2 = 0: every action final after step 1");
+        let f = s.finalize_steps(d).unwrap();
+        prop_assert!(f[..d].iter().all(|&x| x == 0) && f[d..].iter().all(|&x| x == 1), "hit steps {:?}", f);
+        for sh in 1..=h - d {
+            prop_assert_eq!(s.steps_to_finalize(d, sh).unwrap(), 1);
+        }
+        let target: Vec<f32> = (0..h * dim).map(|k| (k % 7) as f32 * 0.25 - 0.5).collect();
+        let eps: Vec<f32> = (0..h * dim).map(|k| ((k * 5) % 9) as f32 * 0.2 - 0.8).collect();
+        let v: Vec<f32> = eps.iter().zip(&target).map(|(e, a)| e - a).collect();
+        let mut x = eps.clone();
+        faster_core::apply_prefix(&mut x, &target[..d * dim], h, dim).unwrap();
+        let mut run = SamplingRun::new(SamplingPlan::new(&s, d, Some(h - d)).unwrap());
+        prop_assert_eq!(run.plan().num_steps(), 1);
+        let new = run.step(&mut x, &v, dim, Some(&target[..d * dim])).unwrap().to_vec();
+        prop_assert_eq!(new, (d..h).collect::<Vec<_>>());
+        prop_assert!(run.is_done());
+        for (a, b) in x.iter().zip(&target) {
+            prop_assert!((a - b).abs() < 1e-6);
+        }
+    }
+
+    /// The one-step schedule is the limit u0 -> 0 of eq. supp2 at N = 1: for any u0 in (0, 1) the
+    /// table and the hit steps are already those of u0 = 0 (rho takes only the values 1 and 0),
+    /// and the hit times u_i = (1 - x_i^alpha) * u0 tend to 0 linearly in u0.
+    #[test]
+    fn one_step_default_is_the_limit_of_the_general_formula(h in 1usize..64, alpha in 0.05f64..2.0, dfrac in 0.0f64..1.0, u0 in 1e-9f64..0.999) {
+        let d = ((h as f64 * dfrac) as usize).min(h - 1);
+        let limit = Schedule::horizon_aware(h, 1, alpha, None).unwrap();
+        let s = Schedule::horizon_aware(h, 1, alpha, Some(u0)).unwrap();
+        prop_assert_eq!(s.timestep_table(d).unwrap(), limit.timestep_table(d).unwrap());
+        prop_assert_eq!(s.finalize_steps(d).unwrap(), limit.finalize_steps(d).unwrap());
+        let (u, u_lim) = (s.hit_times(d).unwrap(), limit.hit_times(d).unwrap());
+        for i in d..h {
+            prop_assert!(u[i] >= 0.0 && u[i] <= u0 && u[i] - u_lim[i] <= u0, "u_{} = {} for u0 = {}", i, u[i], u0);
+        }
+        prop_assert_eq!(u[d], u0);
+        // And the default is that limit, u0 = (N - 1) / N = 0, stored as such.
+        prop_assert_eq!(limit.kind(), ScheduleKind::HorizonAware { alpha, u0: 0.0 });
     }
 
     #[test]
