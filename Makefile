@@ -63,15 +63,16 @@ CKPT := python/faster/checkpoints
 TRAIN := --preset default --steps 6000 --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 \
 	--seed 0 --num-threads 1 --no-progress
 
-# A dataset directory is made once; delete it to collect again.
-data: data/reaction data/pick data/reaction-heldout data/pick-heldout
+# A dataset is made once (its dataset.json is written last); delete its directory to collect again.
+# An interrupted collection leaves the episodes it finished: `make data` again collects the rest.
+data: data/reaction/dataset.json data/pick/dataset.json data/reaction-heldout/dataset.json data/pick-heldout/dataset.json
 
-data/reaction data/pick: | develop
-	$(FASTER) collect --task $(notdir $@) --episodes $(EPISODES_$(notdir $@)) --seed 0 --out $@ --workers 2 \
-	  $(DART_$(notdir $@))
+data/reaction/dataset.json data/pick/dataset.json: | develop
+	$(FASTER) collect --task $(notdir $(@D)) --episodes $(EPISODES_$(notdir $(@D))) --seed 0 --out $(@D) --workers 2 \
+	  $(DART_$(notdir $(@D)))
 
-data/%-heldout: | develop
-	$(FASTER) collect --task $* --episodes 20 --seed 50000 --out $@ --workers 2
+data/%-heldout/dataset.json: | develop
+	$(FASTER) collect --task $* --episodes 20 --seed 50000 --out $(@D) --workers 2
 
 EPISODES_reaction := 600
 EPISODES_pick := 200
@@ -100,10 +101,10 @@ VARIANT_pick_plain := --mix-p 0 --max-delay 0
 
 policies: $(POLICIES)
 
-$(CKPT)/reaction/%: | data/reaction
+$(CKPT)/reaction/%: | data/reaction/dataset.json
 	$(FASTER) train --data data/reaction --out $@ $(TRAIN) $(VARIANT_reaction_$*)
 
-$(CKPT)/pick/%: | data/pick
+$(CKPT)/pick/%: | data/pick/dataset.json
 	$(FASTER) train --data data/pick --out $@ $(TRAIN) $(VARIANT_pick_$*)
 
 
@@ -161,7 +162,7 @@ policies-ft: $(FT_POLICIES)
 # The intermediate runs stay (make would delete what a pattern rule made on the way).
 .PRECIOUS: $(RUNS)/base $(RUNS)/r0/% $(RUNS)/agg/% $(RUNS)/ft/%
 
-$(RUNS)/base: | data/reaction data/pick
+$(RUNS)/base: | data/reaction/dataset.json data/pick/dataset.json
 	$(FASTER) train --data data/reaction,data/pick --out $@ $(BASE_TRAIN)
 
 $(RUNS)/r0/%: | $(RUNS)/base

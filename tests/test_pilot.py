@@ -82,3 +82,26 @@ def test_the_study_command_prints_tables_and_writes_a_plot(tmp_path, capsys):
     assert "Straightness S(A)" in out and "Hit times u_i" in out and "early straighter" in out
     assert (tmp_path / "o" / "pilot_reaction_faster_constant.png").stat().st_size > 0
     assert faster.cli.main(["study", "--data", str(tmp_path / "missing")]) == 2  # a clear error
+
+
+def test_the_study_collects_its_held_out_demonstrations_when_they_are_missing(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("mujoco")
+    import faster.cli
+    import faster.sim.rollout as rollout
+
+    monkeypatch.chdir(tmp_path)  # the default data/TASK-heldout is relative to the working directory
+    monkeypatch.setattr(rollout, "HELDOUT_EPISODES", 2)  # `make data` collects 20
+    args = ["study", "--samples", "4", "--out", str(tmp_path / "o"), "--no-progress"]
+    assert faster.cli.main(args) == 0
+    out = capsys.readouterr().out
+    assert "collecting 2 expert episodes of reaction from seed 50000" in out and "Straightness S(A)" in out
+    data = EpisodeDataset.load(tmp_path / "data" / "reaction-heldout")
+    assert len(data) == 2 and data.meta["collect"]["seed"] == rollout.HELDOUT_SEED == 50_000
+    assert data.meta["seeds"][0] >= 50_000
+
+    def no_collect(*a, **k):
+        raise AssertionError("the held-out demonstrations were collected again")
+
+    monkeypatch.setattr(rollout, "collect", no_collect)  # the second run uses what the first collected
+    assert faster.cli.main(args) == 0
+    assert "collecting" not in capsys.readouterr().out

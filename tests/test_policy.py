@@ -290,7 +290,26 @@ BAD_OBSERVATIONS = [
     (lambda o: o.update(state=np.zeros(3, np.float32)), ShapeError, "state"),
     (lambda o: o.update(state=np.array(["a"] * o["state"].shape[0])), DTypeError, "state"),
     (lambda o: o.update(prompt=5), DTypeError, "prompt"),
+    (lambda o: o.update(prompt=np.array(["reach", "grasp"])), ShapeError, "prompt"),
+    (lambda o: o.update(prompt=np.array(1.0)), DTypeError, "prompt"),
+    (lambda o: o.update(prompt=np.array(None, dtype=object)), DTypeError, "prompt"),
+    (lambda o: o.update(prompt=b"\xff reach"), InvalidArgumentError, "prompt"),
 ]
+
+
+def test_the_prompt_may_be_bytes_or_a_0d_array(tiny):
+    from faster.observation import validate_observation
+
+    obs = tiny.example_observation()
+    text = obs["prompt"]
+    tokens = validate_observation(obs, tiny.config)["tokens"]
+    expected = tiny.infer(obs, seed=3)
+    for prompt in (np.array(text), np.array(text.encode()), np.array(text, dtype=object), text.encode(),
+                   np.str_(text)):
+        np.testing.assert_array_equal(validate_observation({**obs, "prompt": prompt}, tiny.config)["tokens"], tokens)
+    np.testing.assert_array_equal(tiny.infer({**obs, "prompt": np.array(text)}, seed=3), expected)
+    other = validate_observation({**obs, "prompt": np.array("another task")}, tiny.config)["tokens"]
+    assert not np.array_equal(other, tokens)  # the array's text is read, not a placeholder
 
 
 @pytest.mark.parametrize("mutate,error,field", BAD_OBSERVATIONS)

@@ -156,6 +156,13 @@ def _bad_frames(policy):
         "bad_type:stream": with_(stream=1),
         "bad_delay:prefix": with_(delay=None, action_prefix=_prefix(policy, cfg.horizon)),
         "bad_dtype:prompt": with_(prompt=np.zeros(3, np.float32)),
+        # the scalars may be 0-d arrays (the spec's shape []), but only finite numbers and one string
+        "bad_type:time": with_(time=np.array(np.nan)),
+        "bad_type:time_shape": with_(time=np.array([0.5])),
+        "bad_type:time_dtype": with_(time=np.array("0.5")),
+        "bad_shape:prompt": with_(prompt=np.array(["pick", "place"])),
+        "bad_dtype:prompt_0d": with_(prompt=np.array(1.0)),
+        "bad_argument:prompt_utf8": with_(prompt=np.array(b"\xff\xfe")),
     }
 
 
@@ -172,6 +179,31 @@ def test_every_bad_frame_gets_an_error_frame_and_the_server_keeps_serving(server
             # the same connection and another one keep being served
             assert c.infer(obs)["valid"] == tiny.config.horizon
             assert other.infer(obs)["valid"] == tiny.config.horizon
+
+
+def test_time_and_prompt_may_be_0d_arrays_as_the_observation_spec_says(server, tiny):
+    from faster.errors import ProtocolError
+    from faster.protocol import parse_request
+
+    obs = _obs(tiny)
+    assert server.metadata["observation_spec"]["time"]["shape"] == []
+    variants = [{"time": np.array(0.25), "prompt": np.array(obs["prompt"])},  # as built from the spec
+                {"time": np.array(3, np.int64), "prompt": np.array(obs["prompt"].encode())},  # a bytes array
+                {"time": np.float32(0.25), "prompt": np.str_(obs["prompt"])}]  # numpy scalars
+    with PolicyClient(server.uri) as c:
+        expected = c.infer(obs, seed=5)["actions"]
+        for k, fields in enumerate(variants):
+            frame = packb({**wire_request(obs, 100 + k, seed=5), **fields})
+            msg = unpackb(frame)
+            assert isinstance(msg["time"], (np.ndarray, np.float32)) and not isinstance(msg["time"], float)
+            assert parse_request(msg, tiny).request_id == 100 + k
+            reply = c.send_raw(frame)  # as a client that builds its observation from the spec sends it
+            assert reply["request_id"] == 100 + k and "error" not in reply, reply
+            np.testing.assert_array_equal(reply["actions"], expected)  # the same prompt, the same chunk
+    for t in (np.array(np.inf), np.array([[1.0]]), np.array(True), True, "1.0"):
+        with pytest.raises(ProtocolError, match="time must be a finite number") as err:
+            parse_request(unpackb(packb(wire_request({**obs, "time": t}, 1))), tiny)
+        assert err.value.code == "bad_type"
 
 
 def test_the_protocol_round_trips_numpy_and_refuses_object_arrays():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,7 @@ pytest.importorskip("torch")
 
 import faster.sim as sim  # noqa: E402
 from faster.data import ChunkLoader, EpisodeDataset  # noqa: E402
-from faster.errors import NonFiniteError, ShapeError  # noqa: E402
+from faster.errors import InvalidArgumentError, NonFiniteError, ShapeError  # noqa: E402
 from faster.sim.assets import ASSET_FILES, franka_assets_dir  # noqa: E402
 from faster.sim.rollout import Perturbation, bootstrap_ci, collect, run_episode  # noqa: E402
 
@@ -200,6 +202,109 @@ def test_parallel_collection_gives_the_same_dataset(tmp_path):
     for x, y in zip(a.episodes, b.episodes):
         np.testing.assert_array_equal(x.actions, y.actions)
         np.testing.assert_array_equal(x.images, y.images)
+
+
+def _same_dataset(a, b):
+    """Bit for bit, but for the --out each one's command names."""
+    da, db = EpisodeDataset.load(a), EpisodeDataset.load(b)
+    ma, mb = dict(da.meta), dict(db.meta)
+    assert ma.pop("command").replace(str(a), "OUT") == mb.pop("command").replace(str(b), "OUT")
+    assert ma == mb
+    assert [e["file"] for e in json.loads((a / "dataset.json").read_text())["episodes"]] == \
+        [e["file"] for e in json.loads((b / "dataset.json").read_text())["episodes"]]
+    assert len(da) == len(db)
+    for x, y in zip(da.episodes, db.episodes):
+        assert (x.seed, x.prompt) == (y.seed, y.prompt)
+        for field in ("images", "state", "actions", "timestamps"):
+            np.testing.assert_array_equal(getattr(x, field), getattr(y, field))
+            assert getattr(x, field).dtype == getattr(y, field).dtype
+    assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())  # no leftovers
+
+
+def test_an_interrupted_collection_resumes_to_the_dataset_of_a_straight_run(tmp_path, monkeypatch):
+    import faster.sim.rollout as rollout
+
+    straight = tmp_path / "straight"
+    collect("reaction", 4, straight, seed=4, progress=False)
+    out = tmp_path / "resumed"
+    real_write = rollout.write_episode
+    writes = []
+
+    def interrupted_write(path, index, ep):  # Ctrl-C while the second kept episode is being written
+        writes.append(ep.seed)
+        if len(writes) == 2:
+            raise KeyboardInterrupt
+        return real_write(path, index, ep)
+
+    monkeypatch.setattr(rollout, "write_episode", interrupted_write)
+    with pytest.raises(KeyboardInterrupt):
+        collect("reaction", 4, out, seed=4, progress=False, workers=2)
+    monkeypatch.setattr(rollout, "write_episode", real_write)
+    # what finished is on disk already; the index is not, so nobody trains on half a dataset
+    progress = json.loads((out / "collect.json").read_text())
+    assert [e["seed"] for e in progress["episodes"]] == writes[:1] and (out / "episode_000000.npz").is_file()
+    assert not (out / "dataset.json").exists()
+    with pytest.raises(InvalidArgumentError, match="has not finished"):
+        EpisodeDataset.load(out)
+    with pytest.raises(InvalidArgumentError, match="unfinished collection of another command"):
+        collect("reaction", 4, out, seed=5, progress=False)
+
+    # rerun, asking for 2: only the seeds not done yet run; then 4 extends the finished dataset
+    real_episode = rollout._expert_episode
+    ran = []
+    monkeypatch.setattr(rollout, "_expert_episode", lambda env, s, p: ran.append(s) or real_episode(env, s, p))
+    first = collect("reaction", 2, out, seed=4, progress=False)
+    assert first["episodes"] == 2 and first["resumed"] == 1
+    assert ran[0] == 4 + len(progress["scores"])  # resumed after the last seed it had recorded
+    assert EpisodeDataset.load(out).meta["seeds"] == EpisodeDataset.load(straight).meta["seeds"][:2]
+    assert not (out / "collect.json").exists()
+    result = collect("reaction", 4, out, seed=4, progress=False)
+    assert result["resumed"] == 2 and len(ran) == len(set(ran))  # no seed ran twice
+    _same_dataset(straight, out)
+
+    # the finished command again: nothing runs, nothing is rewritten
+    before, ran[:] = (out / "dataset.json").read_bytes(), []
+    assert collect("reaction", 4, out, seed=4, progress=False)["episodes"] == 4 and ran == []
+    assert (out / "dataset.json").read_bytes() == before
+    with pytest.raises(InvalidArgumentError, match="holds 4 episodes of this collection, more than the 3"):
+        collect("reaction", 3, out, seed=4, progress=False)
+
+
+def test_an_interrupted_collect_command_says_how_to_resume(tmp_path, monkeypatch, capsys):
+    import faster.cli
+    import faster.sim.rollout as rollout
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rollout, "collect", interrupted)
+    out = tmp_path / "ds"
+    assert faster.cli.main(["collect", "--task", "reaction", "--episodes", "3", "--out", str(out)]) == 130
+    err = capsys.readouterr().err
+    assert f"{out} keeps the episodes done: rerun the same command" in err and "Traceback" not in err
+
+
+def test_a_collection_refuses_a_directory_it_did_not_make(tmp_path):
+    from faster.data import synthetic_episodes, write_dataset
+
+    done = tmp_path / "done"
+    collect("reaction", 1, done, seed=4, progress=False)
+    with pytest.raises(InvalidArgumentError, match="cannot resume or extend"):
+        collect("reaction", 1, done, seed=5, progress=False)
+    with pytest.raises(InvalidArgumentError, match="cannot resume or extend"):
+        collect("reaction", 1, done, seed=4, image_size=32, progress=False)
+    with pytest.raises(InvalidArgumentError, match="cannot resume or extend"):
+        collect("reaction", 1, done, seed=4, progress=False, perturbation=Perturbation(noise=0.01))
+    with pytest.raises(InvalidArgumentError, match="cannot resume or extend"):
+        collect("pick", 1, done, seed=4, progress=False)
+    write_dataset(tmp_path / "other", synthetic_episodes(1, length=3))  # a dataset, not a collection
+    with pytest.raises(InvalidArgumentError, match="not made by `faster collect`"):
+        collect("reaction", 1, tmp_path / "other", seed=4, progress=False)
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.txt").write_text("mine")
+    with pytest.raises(InvalidArgumentError, match="not a dataset"):
+        collect("reaction", 1, tmp_path / "junk", seed=4, progress=False)
+    assert EpisodeDataset.load(done).meta["seeds"] == [4]  # untouched
 
 
 def test_a_policy_runs_in_the_loop_synchronously():

@@ -35,6 +35,7 @@ from .errors import (
     DTypeError,
     FasterError,
     InvalidArgumentError,
+    MissingExtraError,
     NonFiniteError,
     ProtocolError,
     ServerError,

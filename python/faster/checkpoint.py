@@ -18,9 +18,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file, save_file
 
 from .config import PolicyConfig
 from .errors import CheckpointError, FasterError

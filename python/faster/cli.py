@@ -7,6 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._extras import requires
+
 
 def _demo(args: argparse.Namespace) -> int:
     from . import demo
@@ -18,7 +20,8 @@ def _demo(args: argparse.Namespace) -> int:
 def _study(args: argparse.Namespace) -> int:
     import json
 
-    import torch
+    with requires("policy", __name__):
+        import torch
 
     from . import pilot
     from .data import EpisodeDataset
@@ -32,10 +35,16 @@ def _study(args: argparse.Namespace) -> int:
     task = name.split("/")[0] if (name in shipped_checkpoints() or f"{name}/faster" in shipped_checkpoints()) else None
     if args.data is None and task is None:
         raise InvalidArgumentError("--data is needed for a checkpoint directory (the held-out demonstrations of its task)")
-    data = Path(args.data or f"data/{task}-heldout")
-    if not (data / "dataset.json").is_file():
-        raise InvalidArgumentError(f"no held-out demonstrations at {data}: run `make {data}` (20 episodes, about a "
-                                   "minute) or pass --data")
+    if args.data is None:  # the shipped checkpoint's task: collected on the first run (about a minute)
+        from .sim.rollout import heldout_dataset
+
+        data = heldout_dataset(task, progress=not args.no_progress)
+    else:
+        data = Path(args.data)
+        if not (data / "dataset.json").is_file():
+            raise InvalidArgumentError(f"no held-out demonstrations at {data} (no dataset.json): pass a dataset "
+                                       "directory (`faster collect ... --out DIR`), or leave --data out for a shipped "
+                                       "checkpoint's data/TASK-heldout")
     policy = load_policy(name)
     result = pilot.pilot_study(policy, EpisodeDataset.load(data), samples=args.samples, seed=args.seed,
                                schedule=args.schedule, progress=not args.no_progress)
@@ -95,7 +104,8 @@ def _dagger(args: argparse.Namespace) -> int:
 
 
 def _presets(args: argparse.Namespace) -> int:
-    import torch
+    with requires("policy", __name__):
+        import torch
 
     from .config import preset_names
     from .policy import load_policy
@@ -119,11 +129,17 @@ def _presets(args: argparse.Namespace) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from .sim.rollout import Perturbation, collect
 
-    result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
-                     progress=not args.no_progress, workers=args.workers,
-                     perturbation=Perturbation(noise=args.noise, event_lag=args.event_lag))
+    try:
+        result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
+                         progress=not args.no_progress, workers=args.workers,
+                         perturbation=Perturbation(noise=args.noise, event_lag=args.event_lag))
+    except KeyboardInterrupt:
+        print(f"faster collect: interrupted; {args.out} keeps the episodes done: rerun the same command to collect "
+              "the rest", file=sys.stderr)
+        return 130
+    resumed = f"; {result['resumed']} of them were there already" if result["resumed"] else ""
     print(f"wrote {result['episodes']} expert episodes ({result['tried']} tried, expert mean score "
-          f"{result['expert_mean']:.3f}) to {result['out']}")
+          f"{result['expert_mean']:.3f}{resumed}) to {result['out']}")
     return 0
 
 
@@ -148,7 +164,8 @@ def _rollout(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     import json
 
-    import torch
+    with requires("policy", __name__):
+        import torch
 
     from .evaluation import EvalConfig, evaluate, format_table, plot
 
@@ -243,7 +260,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("study", help="the pilot study (Section 3.2): straightness and clean-estimate deviation "
                                      "per action index, and HAS hit times")
     p.add_argument("--checkpoint", default="reaction/faster", help="checkpoint directory or shipped name")
-    p.add_argument("--data", default=None, help="held-out demonstrations (default data/TASK-heldout)")
+    p.add_argument("--data", default=None, help="held-out demonstrations (default data/TASK-heldout, collected "
+                                                "there first if missing: 20 expert episodes from seed 50000)")
     p.add_argument("--samples", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--schedule", default="constant", choices=["constant", "has"],
@@ -368,10 +386,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .errors import FasterError
+    from .errors import FasterError, MissingExtraError
 
     try:
         return args.func(args)
+    except MissingExtraError as exc:  # named after the command the user ran
+        print(f"faster: error: {MissingExtraError(f'faster {args.command}', exc.extra, exc.name)}", file=sys.stderr)
+        return 2
     except FasterError as exc:
         print(f"faster: error: {exc}", file=sys.stderr)
         return 2

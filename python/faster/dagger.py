@@ -43,8 +43,12 @@ from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any, Sequence  # noqa: E402
 
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+from ._extras import requires  # noqa: E402
+
+with requires("sim", __name__):
+    import mujoco
 
 from .client import ClientConfig, Request, RobotClient  # noqa: E402
 from .errors import InvalidArgumentError, ShapeError  # noqa: E402
@@ -198,7 +202,9 @@ def _record_episode(env, labeler, policy, plan, profile, seed: int, max_rows: in
 
 
 def _collect_part(args) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    import torch
+    with requires("policy", __name__):
+        import torch
+        from tqdm import tqdm
 
     from .evaluation import plan_mode
     from .latency import profile as named_profile
@@ -212,8 +218,6 @@ def _collect_part(args) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     labeler = make(cfg.task, image_size=policy.config.image_size, render=False)
     out: list[dict[str, Any]] = []
     episodes: list[dict[str, Any]] = []
-    from tqdm import tqdm
-
     try:
         for seed in tqdm(seeds, desc=f"dagger {cfg.task} {cfg.mode}", disable=not progress):
             name = cfg.profiles[(seed - cfg.seed) % len(cfg.profiles)]

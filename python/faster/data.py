@@ -12,6 +12,10 @@ A dataset is a directory::
                           actions    float32 [T, action_dim]  the action executed after obs t
                           timestamps float64 [T]              capture time of obs t, seconds
 
+A directory that :func:`faster.sim.rollout.collect` is still filling holds its episode files
+and ``collect.json`` (what is done, so that rerunning the command resumes) but no
+``dataset.json``: that is written, atomically, once the last episode is.
+
 Step t pairs the observation captured at ``timestamps[t]`` with the action commanded for the
 next control period. A training chunk starting at t is ``actions[t : t + H]``; past the end of
 the episode it repeats the last action (the robot holds), as LeRobot pads. Prefixes (Appendix
@@ -21,6 +25,7 @@ C) are the chunk's own first d actions, so they need no storage of their own.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -30,12 +35,13 @@ import numpy as np
 from .errors import InvalidArgumentError, ShapeError
 from .observation import tokenize_prompt
 
-__all__ = ["Episode", "EpisodeDataset", "ChunkLoader", "write_dataset", "synthetic_episodes", "load_datasets",
-           "FORMAT", "VERSION"]
+__all__ = ["Episode", "EpisodeDataset", "ChunkLoader", "write_dataset", "write_episode", "write_index",
+           "synthetic_episodes", "load_datasets", "FORMAT", "VERSION"]
 
 FORMAT = "faster-episodes"
 VERSION = 1
 INDEX_FILE = "dataset.json"
+PROGRESS_FILE = "collect.json"  # a collection in progress (faster.sim.rollout.collect)
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,48 @@ class Episode:
         return int(self.actions.shape[0])
 
 
+def _replace(path: Path, write) -> None:
+    """``write(file)`` into a temporary file next to ``path``, then renamed onto it: a reader
+    (or a run interrupted halfway) never sees a partly written file."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+    os.replace(tmp, path)
+
+
+def _write_text(path: str | Path, text: str) -> None:
+    """Writes ``text`` (UTF-8) to ``path`` atomically (a temporary file renamed onto it)."""
+    _replace(Path(path), lambda f: f.write(text.encode("utf-8")))
+
+
+def _dims(ep: Episode) -> tuple[int, int, int, int]:
+    return (int(ep.images.shape[1]), int(ep.images.shape[2]), int(ep.state.shape[1]), int(ep.actions.shape[1]))
+
+
+def write_episode(path: str | Path, index: int, ep: Episode) -> dict[str, Any]:
+    """Writes ``ep`` as episode ``index`` of the dataset directory ``path`` (atomically, see
+    the module docstring); returns its entry of ``dataset.json``'s ``episodes`` list."""
+    name = f"episode_{index:06d}.npz"
+    _replace(Path(path) / name, lambda f: np.savez_compressed(
+        f, images=ep.images, state=ep.state.astype(np.float32), actions=ep.actions.astype(np.float32),
+        timestamps=ep.timestamps.astype(np.float64)))
+    return {"file": name, "length": ep.length, "seed": ep.seed, "prompt": ep.prompt}
+
+
+def write_index(path: str | Path, entries: Sequence[dict[str, Any]], dims: Sequence[int], fps: float = 30.0,
+                meta: dict[str, Any] | None = None) -> Path:
+    """Writes ``dataset.json`` for episode files already written (:func:`write_episode`'s
+    ``entries``); ``dims`` is (cameras, image size, state_dim, action_dim). Returns the path."""
+    if not entries:
+        raise InvalidArgumentError("a dataset needs at least one episode")
+    c, size, state_dim, action_dim = (int(d) for d in dims)
+    doc = {"format": FORMAT, "version": VERSION, "fps": float(fps), "num_cameras": c, "image_size": size,
+           "state_dim": state_dim, "action_dim": action_dim, "episodes": list(entries), "meta": meta or {}}
+    out = Path(path)
+    _write_text(out / INDEX_FILE, json.dumps(doc, indent=2))
+    return out
+
+
 def write_dataset(path: str | Path, episodes: Iterable[Episode], fps: float = 30.0,
                   meta: dict[str, Any] | None = None) -> Path:
     """Writes ``episodes`` as a dataset directory (see the module docstring); returns its path."""
@@ -75,20 +123,14 @@ def write_dataset(path: str | Path, episodes: Iterable[Episode], fps: float = 30
     index: list[dict[str, Any]] = []
     shape: tuple[int, ...] | None = None
     for k, ep in enumerate(episodes):
-        this = (ep.images.shape[1], ep.images.shape[2], ep.state.shape[1], ep.actions.shape[1])
+        this = _dims(ep)
         if shape is not None and this != shape:
             raise ShapeError(f"episode {k} has (cameras, size, state_dim, action_dim) {this}, earlier ones {shape}")
         shape = this
-        name = f"episode_{k:06d}.npz"
-        np.savez_compressed(out / name, images=ep.images, state=ep.state.astype(np.float32),
-                            actions=ep.actions.astype(np.float32), timestamps=ep.timestamps.astype(np.float64))
-        index.append({"file": name, "length": ep.length, "seed": ep.seed, "prompt": ep.prompt})
+        index.append(write_episode(out, k, ep))
     if shape is None:
         raise InvalidArgumentError("a dataset needs at least one episode")
-    doc = {"format": FORMAT, "version": VERSION, "fps": float(fps), "num_cameras": shape[0], "image_size": shape[1],
-           "state_dim": shape[2], "action_dim": shape[3], "episodes": index, "meta": meta or {}}
-    (out / INDEX_FILE).write_text(json.dumps(doc, indent=2))
-    return out
+    return write_index(out, index, shape, fps=fps, meta=meta)
 
 
 class EpisodeDataset:
@@ -116,6 +158,9 @@ class EpisodeDataset:
         root = Path(path)
         index_path = root / INDEX_FILE
         if not index_path.is_file():
+            if (root / PROGRESS_FILE).is_file():
+                raise InvalidArgumentError(f"{root} is a collection that has not finished (no {INDEX_FILE} yet): "
+                                           "rerun its `faster collect` command to finish it")
             raise InvalidArgumentError(f"{root} is not a dataset: no {INDEX_FILE}")
         doc = json.loads(index_path.read_text())
         if doc.get("format") != FORMAT or doc.get("version") != VERSION:

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from ._extras import requires
 from .errors import InvalidArgumentError, ServerError
 from .video import Pane, StateRecorder, compose_side_by_side, save_gif
 
@@ -127,8 +128,9 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
     layout, plus per-mode delivery latency and connection counts, and (``video``) the
     side-by-side video's layout under ``side_by_side`` (None without) and ``video``, the path of
     ``faster_episode.gif`` (None without a FASTER pane)."""
-    import torch
-    from tqdm import tqdm
+    with requires("policy", __name__):
+        import torch
+        from tqdm import tqdm
 
     from .delay import DelayEstimatorConfig
     from .evaluation import POLICY_FOR_MODE, plan_mode, run_closed_loop_episode, summarize

@@ -21,6 +21,7 @@ __all__ = [
     "ProtocolError",
     "ServerError",
     "CancelledError",
+    "MissingExtraError",
 ]
 
 
@@ -82,3 +83,15 @@ class ServerError(FasterError, RuntimeError):
 
 class CancelledError(FasterError):
     """A generation was cancelled (its client went away) before it finished."""
+
+
+class MissingExtraError(FasterError, ImportError):
+    """A feature needs an optional dependency that is not installed; ``extra`` names the
+    ``pip install 'faster[EXTRA]'`` that brings it, ``name`` the module that is missing (see
+    ``[project.optional-dependencies]`` in pyproject.toml)."""
+
+    def __init__(self, feature: str, extra: str, name: str):
+        super().__init__(f"{feature} needs the {extra!r} extra: pip install 'faster[{extra}]' "
+                         f"(no module named {name!r})", name=name)
+        self.feature = feature
+        self.extra = extra

@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from . import analysis
+from ._extras import requires
 from .client import MODES, ClientConfig, RobotClient
 from .errors import InvalidArgumentError, ShapeError
 from .latency import LatencyProfile
@@ -388,7 +389,8 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
 
 def _episodes(task: str, plan: ModePlan, policy, profile: LatencyProfile, seeds, clock: str = "virtual",
               progress: bool = False, behaviour: bool = True) -> list[dict[str, Any]]:
-    from tqdm import tqdm
+    with requires("policy", __name__):
+        from tqdm import tqdm
 
     from .sim import make
 
@@ -535,7 +537,8 @@ def _policy(name: str):
 
 def _job(args) -> tuple[str, list[dict[str, Any]]]:
     """A slice of one mode's seeds, in a worker process with one torch thread."""
-    import torch
+    with requires("policy", __name__):
+        import torch
 
     torch.set_num_threads(1)
     task, mode, name, plan, profile, seeds, behaviour = args
@@ -557,7 +560,8 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     (the summary of :func:`summarize`)."""
     import multiprocessing
 
-    from tqdm import tqdm
+    with requires("policy", __name__):
+        from tqdm import tqdm
 
     prof = resolve_profile(cfg)
     plans = {m: plan_mode(m, prof, _policy(cfg.checkpoint(m)).schedule("has"), delay=None if m == "sync" else cfg.delay,
@@ -615,10 +619,9 @@ def format_table(result: dict[str, Any]) -> str:
 def plot(result: dict[str, Any], path: str | Path) -> Path:
     """A PNG: the reaction-time samples per mode (timing: filled; behavioural: hollow) against
     the model's uniform bounds and expectation, and the scores with their CIs."""
-    import matplotlib
+    from ._plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot(f"{__name__}.plot")
 
     modes = list(result["modes"])
     fig, (ax_r, ax_s) = plt.subplots(1, 2, figsize=(10, 3.6), gridspec_kw={"width_ratios": [3, 2]})
@@ -645,6 +648,4 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
     ax_s.set_ylabel("score (95% bootstrap CI)")
     cfg = result["config"]
     fig.suptitle(f"{cfg['task']}, {result['profile']['name']} ({cfg['clock']} clock), {cfg['episodes']} episodes")
-    from ._plotting import save_figure
-
     return save_figure(fig, path)

@@ -28,9 +28,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import torch
-import torch.nn.functional as F
-from torch import nn
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
+    import torch.nn.functional as F
+    from torch import nn
 
 from .config import PolicyConfig
 

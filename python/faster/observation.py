@@ -9,6 +9,10 @@ One observation is a dict::
         "time":   float                # optional capture time, seconds (metadata; not a model input)
     }
 
+The two scalars may also come as numpy scalars or 0-d arrays (the shape ``[]`` of the server's
+``observation_spec``): a 0-d numeric array for ``time``, a 0-d str, bytes or object array (or
+UTF-8 ``bytes``) for ``prompt``.
+
 Validation names the field that is wrong: a missing key, an unknown key, a wrong shape or dtype,
 a NaN or infinite state, a prompt that is not a string. Prompts are tokenized as UTF-8 bytes
 (id = byte + 1, 0 pads) and cut at ``max_prompt_tokens`` bytes.
@@ -16,6 +20,7 @@ a NaN or infinite state, a prompt that is not a string. Prompts are tokenized as
 
 from __future__ import annotations
 
+import math
 from typing import Any, Mapping
 
 import numpy as np
@@ -24,7 +29,8 @@ from . import _core
 from .config import PolicyConfig
 from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
 
-__all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "example_observation"]
+__all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "prompt_text", "observation_time",
+           "example_observation"]
 
 OBSERVATION_KEYS = ("images", "state", "prompt", "time")
 _REQUIRED = ("images", "state")
@@ -32,10 +38,37 @@ _KEYSET = frozenset(OBSERVATION_KEYS)
 _TOKEN_CACHE: dict[tuple[str, int], np.ndarray] = {}  # prompts repeat from call to call
 
 
+def prompt_text(prompt: Any) -> str:
+    """The prompt as a str: a str, UTF-8 ``bytes``, or a 0-d str, bytes or object array holding
+    one (the shape ``[]`` the observation spec gives it, as datasets and array-building clients
+    send it). Anything else raises :class:`~faster.errors.DTypeError`, an array of another
+    shape :class:`~faster.errors.ShapeError`, bytes that are not UTF-8
+    :class:`~faster.errors.InvalidArgumentError`."""
+    if isinstance(prompt, str):
+        return str(prompt)  # np.str_ too
+    value = prompt
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "USO":
+            raise DTypeError(f"observation['prompt'] must be a str, got an array of dtype {value.dtype}")
+        if value.ndim != 0:
+            raise ShapeError(f"observation['prompt'] must be one string (shape []), got an array of shape "
+                             f"{list(value.shape)}")
+        value = value.item()
+    if isinstance(value, str):
+        return value
+    if isinstance(value, bytes):
+        try:
+            return value.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise InvalidArgumentError(f"observation['prompt'] is bytes that are not UTF-8: {exc}") from None
+    what = type(value).__name__ if value is prompt else f"a 0-d object array holding {type(value).__name__}"
+    raise DTypeError(f"observation['prompt'] must be a str, got {what}")
+
+
 def tokenize_prompt(prompt: str, max_tokens: int) -> np.ndarray:
-    """int64 [max_tokens]: UTF-8 bytes + 1, zero-padded, cut at ``max_tokens`` bytes."""
-    if not isinstance(prompt, str):
-        raise DTypeError(f"observation['prompt'] must be a str, got {type(prompt).__name__}")
+    """int64 [max_tokens]: UTF-8 bytes + 1, zero-padded, cut at ``max_tokens`` bytes. ``prompt``
+    is anything :func:`prompt_text` reads."""
+    prompt = prompt_text(prompt)
     ids = np.zeros(max_tokens, dtype=np.int64)
     raw = np.frombuffer(prompt.encode("utf-8")[:max_tokens], dtype=np.uint8)
     ids[: raw.size] = raw.astype(np.int64) + 1
@@ -61,6 +94,30 @@ def _array(value: Any, field: str) -> np.ndarray:
     if value.dtype == object or value.dtype.kind in "OVSUc":
         raise DTypeError(f"observation[{field!r}] must be numeric, got dtype {value.dtype}")
     return value
+
+
+def observation_time(value: Any) -> float:
+    """``observation["time"]`` as a float: a finite int or float, a numpy scalar, or a 0-d
+    numeric array. A bool, a string or another type raises :class:`~faster.errors.DTypeError`,
+    an array of another shape :class:`~faster.errors.ShapeError`, NaN or inf
+    :class:`~faster.errors.NonFiniteError`; each message starts "time must be a finite number"."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "iuf":
+            raise DTypeError(f"time must be a finite number, got an array of dtype {value.dtype}")
+        if value.ndim != 0:
+            raise ShapeError(f"time must be a finite number (shape []), got an array of shape {list(value.shape)}")
+        number = value.item()
+    elif isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_)):
+        number = value
+    else:
+        raise DTypeError(f"time must be a finite number, got {value!r}")
+    try:
+        t = float(number)
+    except OverflowError:  # an int beyond float64
+        t = math.inf
+    if not math.isfinite(t):
+        raise NonFiniteError(f"time must be a finite number, got {t}")
+    return t
 
 
 def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str, np.ndarray]:
@@ -99,8 +156,8 @@ def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str,
         bad = np.flatnonzero(~np.isfinite(state)).tolist()
         raise NonFiniteError(f"observation['state'] holds NaN or inf at {bad}")
 
-    prompt = obs.get("prompt", "")
-    cacheable = isinstance(prompt, str) and len(prompt) <= 4 * cfg.max_prompt_tokens  # a huge prompt is not kept
+    prompt = prompt_text(obs.get("prompt", ""))
+    cacheable = len(prompt) <= 4 * cfg.max_prompt_tokens  # a huge prompt is not kept
     key = (prompt, cfg.max_prompt_tokens)
     tokens = _TOKEN_CACHE.get(key) if cacheable else None
     if tokens is None:

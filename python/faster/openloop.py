@@ -72,10 +72,9 @@ def format_table(result: dict[str, Any]) -> str:
 
 def plot_errors(result: dict[str, Any], path: str | Path, title: str = "") -> Path:
     """A PNG of the error per action index with +-2 SEM bands, one line per schedule."""
-    import matplotlib
+    from ._plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot(f"{__name__}.plot_errors")
 
     fig, ax = plt.subplots(figsize=(6, 3.4))
     idx = np.arange(result["horizon"])
@@ -87,6 +86,4 @@ def plot_errors(result: dict[str, Any], path: str | Path, title: str = "") -> Pa
     ax.set_ylabel("mean absolute error (rad)")
     ax.set_title(title or f"open-loop error, {result['chunks']} held-out chunks")
     ax.legend()
-    from ._plotting import save_figure
-
     return save_figure(fig, path)

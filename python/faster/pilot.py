@@ -2,6 +2,9 @@
 
     faster study [--checkpoint reaction/faster] [--data data/reaction-heldout] [--samples 200] [--out DIR]
 
+Without ``--data`` a shipped checkpoint is studied on its task's ``data/TASK-heldout``, which
+the first run collects (:func:`faster.sim.rollout.heldout_dataset`, about a minute).
+
 For ``samples`` held-out observations, the policy samples a chunk with the constant schedule
 (the conventional sampler the pilot analyses; ``--schedule has`` for HAS) and records, at
 every Euler step j, the actions A^{tau_j} and the velocity v_j, in the model's normalized
@@ -28,7 +31,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
+
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
 
 from .errors import InvalidArgumentError
 
@@ -57,7 +64,8 @@ def _paths(policy, obs, noise: np.ndarray, schedule: str) -> tuple[np.ndarray, n
 def pilot_study(policy, dataset, samples: int = 200, seed: int = 0, schedule: str = "constant",
                 progress: bool = True) -> dict[str, Any]:
     """Straightness and clean-estimate deviation per action index (see the module)."""
-    from tqdm import tqdm
+    with requires("policy", __name__):
+        from tqdm import tqdm
 
     from .openloop import held_out_samples
 
@@ -145,10 +153,9 @@ def format_tables(result: dict[str, Any], indices=None) -> str:
 def plot(result: dict[str, Any], path: str | Path, title: str = "") -> Path:
     """A PNG with (a) straightness per index, (b) deviation per step for a few indices, both
     with +-2 SEM bands (Figure 3), and (c) the hit-time curves (Figure 6)."""
-    import matplotlib
+    from ._plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot(f"{__name__}.plot")
 
     h = result["horizon"]
     idx = np.arange(h)
@@ -177,6 +184,4 @@ def plot(result: dict[str, Any], path: str | Path, title: str = "") -> Path:
     ax_u.set_title("(c) HAS hit times (eq. 5)")
     ax_u.legend(fontsize=8)
     fig.suptitle(title or f"pilot study, {result['schedule']} schedule, {result['samples']} samples")
-    from ._plotting import save_figure
-
     return save_figure(fig, path)

@@ -20,7 +20,11 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-import torch
+
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
 
 from .checkpoint import load_checkpoint
 from .config import PolicyConfig, policy_config

@@ -30,8 +30,12 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-import msgpack
 import numpy as np
+
+from ._extras import requires
+
+with requires("serve", __name__):
+    import msgpack
 
 from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
 
@@ -155,7 +159,8 @@ def error_frame(code: ErrorCode, message: str, request_id: Any = None) -> bytes:
 # --------------------------------------------------------------------------------- metadata
 def observation_spec(config) -> dict[str, dict[str, Any]]:
     """Each observation key with its ``shape`` and ``dtype`` (``"str"`` for the prompt and
-    ``"float64"`` for the optional capture time, which are scalars)."""
+    ``"float64"`` for the optional capture time, which are scalars: a plain value, a numpy
+    scalar or a 0-d array of shape ``[]``)."""
     c, s = config.num_cameras, config.image_size
     return {
         "images": {"shape": [c, s, s, 3], "dtype": "uint8", "required": True},
@@ -208,7 +213,7 @@ def _int(msg: Mapping, key: str, low: int, high: int | None = None) -> int | Non
 
 def parse_request(msg: Any, policy) -> InferenceRequest:
     """Checks a decoded request against the policy; every refusal is a :class:`ProtocolError`."""
-    from .observation import OBSERVATION_KEYS, validate_observation
+    from .observation import OBSERVATION_KEYS, observation_time, validate_observation
 
     if not isinstance(msg, dict):
         raise ProtocolError(ErrorCode.BAD_TYPE, f"a request is a msgpack map, got {type(msg).__name__}")
@@ -233,9 +238,11 @@ def parse_request(msg: Any, policy) -> InferenceRequest:
     schedule = msg.get("schedule", policy.default_schedule)
     if not isinstance(schedule, str) or schedule not in SCHEDULES:
         raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
-    t = msg.get("time")
-    if t is not None and (isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t)):
-        raise ProtocolError(ErrorCode.BAD_TYPE, f"time must be a finite number, got {t!r}")
+    if msg.get("time") is not None:
+        try:
+            observation_time(msg["time"])  # a number, a numpy scalar or a 0-d array (the spec's shape [])
+        except InvalidArgumentError as exc:
+            raise ProtocolError(ErrorCode.BAD_TYPE, str(exc)) from None
     seed = _int(msg, "seed", 0, 2 ** 63 - 1)
     prefix = msg.get("action_prefix")
     if prefix is not None:

@@ -20,7 +20,11 @@ import math
 from typing import Any
 
 import numpy as np
-import torch
+
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
 
 from .errors import InvalidArgumentError, NonFiniteError, ShapeError
 from .sampler import Stream, StreamingSampler, VelocityFn, _as_tensor

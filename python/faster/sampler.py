@@ -21,7 +21,11 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
 
 import numpy as np
-import torch
+
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
 
 from . import _core
 from .errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError, StateError

@@ -45,6 +45,12 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
+from ._extras import requires
+
+with requires("serve", __name__):
+    from websockets.asyncio.server import serve
+    from websockets.exceptions import ConnectionClosed
+
 from .errors import CancelledError, FasterError, InvalidArgumentError
 from .inference import generate
 from .protocol import (ErrorCode, InferenceRequest, ProtocolError, code_for, error_frame, metadata, packb, parse_request,
@@ -247,8 +253,6 @@ class PolicyServer:
             self._ready.set()
 
     async def _main(self, on_listening) -> None:
-        from websockets.asyncio.server import serve
-
         cfg = self.config
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
@@ -283,8 +287,6 @@ class PolicyServer:
 
     # ------------------------------------------------------------------------ connections
     async def _handler(self, ws) -> None:
-        from websockets.exceptions import ConnectionClosed
-
         conn = _Connection(next(self._conn_ids), asyncio.Queue(), ws)
         self.stats.add("connections")
         sender = asyncio.create_task(self._sender(ws, conn))
@@ -305,8 +307,6 @@ class PolicyServer:
             await sender
 
     async def _sender(self, ws, conn: _Connection) -> None:
-        from websockets.exceptions import ConnectionClosed
-
         while (frame := await conn.out.get()) is not None:
             try:
                 await ws.send(frame)
@@ -434,7 +434,8 @@ class PolicyServer:
 
 def run_cli(args) -> int:
     """``faster serve``: loads the policy, prints one JSON line once listening, serves."""
-    import torch
+    with requires("policy", "faster serve"):
+        import torch
 
     from .policy import load_policy, resolve_checkpoint
 

@@ -11,7 +11,10 @@ import statistics
 import time
 from dataclasses import dataclass
 
-import torch
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
 
 from .observation import validate_observation
 from .policy import Policy

@@ -63,9 +63,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
-import torch.distributed as dist
-from safetensors.torch import load_file, save_file
+
+from ._extras import requires
+
+with requires("policy", __name__):
+    import torch
+    import torch.distributed as dist
+    from safetensors.torch import load_file, save_file
 
 from .checkpoint import CONFIG_FILE, save_checkpoint
 from .config import PolicyConfig, TrainConfig, config_from_args, policy_config
@@ -521,7 +525,8 @@ class _Trainer:
 
 def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any]:
     """Runs (or resumes) a training run; returns {"history", "final", "out", "steps", "seconds"}."""
-    from tqdm import tqdm
+    with requires("policy", __name__):
+        from tqdm import tqdm
 
     tr = _Trainer(cfg)
     dd = tr.dd

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ._extras import requires
 from .errors import InvalidArgumentError
 
 __all__ = ["StateRecorder", "Pane", "PaneFrame", "pane_frame", "compose_side_by_side", "save_gif"]
@@ -147,7 +148,8 @@ def pane_frame(pane: Pane, k: int, t0: float = 1 / 30, frame_dt: float = 1 / 15,
 
 
 def _font(size: int):
-    from PIL import ImageFont
+    with requires("sim", __name__):
+        from PIL import ImageFont
 
     try:
         return ImageFont.load_default(size=size)
@@ -164,7 +166,8 @@ def compose_side_by_side(panes: Sequence[Pane], t0: float = 1 / 30, frame_dt: fl
     response. The video lasts as long as the longest episode, and on until every response
     has flashed (one that comes after its episode ended flashes on the held last frame, marked
     "after the end") and one frame more."""
-    from PIL import Image, ImageDraw
+    with requires("sim", __name__):
+        from PIL import Image, ImageDraw
 
     if not panes:
         raise InvalidArgumentError("no panes to compose")
@@ -211,7 +214,8 @@ def save_gif(images: Sequence, path: str | Path, fps: float = 15.0, hold_last: f
     """Writes PIL images as a looping GIF at ``fps``, the last one shown ``hold_last`` s: one
     palette for all the frames (taken from a few of them and the label colours), no dithering,
     so that only what changes between frames is stored."""
-    from PIL import Image
+    with requires("sim", __name__):
+        from PIL import Image
 
     if not images:
         raise InvalidArgumentError("no frames to write")

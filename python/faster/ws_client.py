@@ -30,6 +30,12 @@ from typing import Any, Callable, Iterator, Mapping
 
 import numpy as np
 
+from ._extras import requires
+
+with requires("serve", __name__):
+    from websockets.asyncio.client import connect as connect_async
+    from websockets.sync.client import connect as connect_sync
+
 from .client import Delivery, Request
 from .errors import InvalidArgumentError, ProtocolError, ServerError
 from .inference import mode_arguments
@@ -79,11 +85,9 @@ class PolicyClient:
 
     def __init__(self, uri: str, token: str | None = None, open_timeout: float = 10.0,
                  max_size: int | None = 64 << 20):
-        from websockets.sync.client import connect
-
         try:
-            self._ws = connect(uri, additional_headers=_headers(token), open_timeout=open_timeout, max_size=max_size,
-                               compression=None).__enter__()
+            self._ws = connect_sync(uri, additional_headers=_headers(token), open_timeout=open_timeout,
+                                    max_size=max_size, compression=None).__enter__()
         except (OSError, TimeoutError) as exc:
             raise ServerError("unreachable", f"cannot connect to {uri}: {exc}") from None
         except Exception as exc:  # websockets.InvalidStatus (401), InvalidHandshake
@@ -339,14 +343,12 @@ class WebsocketBackend(EpisodeClock):
             pass
 
     async def _run(self) -> None:
-        from websockets.asyncio.client import connect
-
         watchdog = asyncio.create_task(self._watchdog())
         wait = self.backoff[0]
         while not self._closing:
             try:
-                async with connect(self.uri, additional_headers=_headers(self.token), open_timeout=5,
-                                   compression=None, max_size=64 << 20, ping_interval=5, ping_timeout=5) as ws:
+                async with connect_async(self.uri, additional_headers=_headers(self.token), open_timeout=5,
+                                         compression=None, max_size=64 << 20, ping_interval=5, ping_timeout=5) as ws:
                     self.metadata = _raise_if_error(unpackb(await ws.recv()))
                     self._ws = ws
                     self.counts["connects"] += 1

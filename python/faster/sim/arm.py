@@ -28,8 +28,12 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless
 from dataclasses import dataclass, field  # noqa: E402
 from typing import Any  # noqa: E402
 
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+
+from .._extras import requires  # noqa: E402
+
+with requires("sim", __name__):
+    import mujoco
 
 from ..errors import NonFiniteError, ShapeError  # noqa: E402
 from .scene import ARM_JOINTS, FINGER_JOINTS, build_model  # noqa: E402

@@ -15,8 +15,12 @@ from __future__ import annotations
 
 from typing import Any
 
-import mujoco
 import numpy as np
+
+from .._extras import requires
+
+with requires("sim", __name__):
+    import mujoco
 
 from .arm import GRIPPER_OPEN, ArmEnv
 from .scene import BIN_CENTER, BIN_INNER

@@ -29,8 +29,12 @@ from __future__ import annotations
 
 from typing import Any
 
-import mujoco
 import numpy as np
+
+from .._extras import requires
+
+with requires("sim", __name__):
+    import mujoco
 
 from .arm import ArmEnv
 

@@ -1,8 +1,10 @@
 """Episodes in the simulator: expert demonstrations, synchronous policy rollouts, videos.
 
 - :func:`collect`: the scripted expert's episodes, written in the trainer's episode format
-  (:mod:`faster.data`) with the seeds in ``dataset.json``; optionally DART-style
-  (:class:`Perturbation`: the expert's action is the label, a perturbed one is executed).
+  (:mod:`faster.data`) with the seeds in ``dataset.json``, each as soon as it is done (an
+  interrupted collection resumes); optionally DART-style (:class:`Perturbation`: the expert's
+  action is the label, a perturbed one is executed). :func:`heldout_dataset`: the held-out
+  demonstrations, collected when missing.
 - :func:`rollout`: a policy (or the expert) run synchronously with no latency: at every chunk
   boundary the policy sees the current observation, and the next ``execution_horizon`` actions
   of its chunk are executed, one per 30 Hz control period. Scores with a bootstrap CI.
@@ -12,16 +14,20 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from pathlib import Path
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from ..data import Episode, write_dataset
+from .._extras import requires
+from ..data import INDEX_FILE, PROGRESS_FILE, Episode, _dims, _write_text, write_episode, write_index
+from ..errors import InvalidArgumentError, ShapeError
 from . import CONTROL_HZ, make
 
-__all__ = ["run_episode", "synchronous_actor", "collect", "rollout", "bootstrap_ci", "paired_bootstrap_ci", "write_video", "Perturbation"]
+__all__ = ["run_episode", "synchronous_actor", "collect", "heldout_dataset", "HELDOUT_SEED", "HELDOUT_EPISODES",
+           "rollout", "bootstrap_ci", "paired_bootstrap_ci", "write_video", "Perturbation"]
 
 
 @dataclass(frozen=True)
@@ -151,60 +157,167 @@ def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], rec
     return out
 
 
-def _collect_seeds(args) -> list[tuple[int, float, Any]]:
-    task, seeds, image_size, perturbation = args
-    env = make(task, image_size=image_size)
-    out = []
-    for s in seeds:
-        r = run_episode(env, s, env.expert_action, record=True, perturbation=perturbation)
-        out.append((s, r["score"], r["episode"]))
-    env.close()
-    return out
+_WORKER: dict[str, Any] = {}  # a collection worker process's environment
+
+
+def _start_worker(task: str, image_size: int) -> None:
+    _WORKER["env"] = make(task, image_size=image_size)
+
+
+def _expert_episode(env, seed: int, perturbation: Perturbation) -> tuple[int, float, Episode]:
+    r = run_episode(env, seed, env.expert_action, record=True, perturbation=perturbation)
+    return seed, float(r["score"]), r["episode"]
+
+
+def _worker_episode(args: tuple[int, Perturbation]) -> tuple[int, float, Episode]:
+    return _expert_episode(_WORKER["env"], *args)
+
+
+@contextmanager
+def _expert_episodes(task: str, image_size: int, perturbation: Perturbation, seeds: range,
+                     workers: int) -> Iterator[Iterator[tuple[int, float, Episode]]]:
+    """``(seed, score, episode)`` for each seed, in seed order, as each is done: in this process,
+    or from ``workers`` processes one seed at a time (those still running are stopped on exit)."""
+    if workers <= 1:
+        env = make(task, image_size=image_size)
+        try:
+            yield (_expert_episode(env, s, perturbation) for s in seeds)
+        finally:
+            env.close()
+        return
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(workers, initializer=_start_worker, initargs=(task, image_size)) as pool:
+        yield pool.imap(_worker_episode, ((s, perturbation) for s in seeds), chunksize=1)
+
+
+def _describe(request: dict[str, Any]) -> str:
+    p = request.get("perturbation") or {}
+    return (f"task {request.get('task')}, seed {request.get('seed')}, image size {request.get('image_size')}, "
+            f"min score {request.get('min_score')}, noise {p.get('noise')}, event lag {p.get('event_lag')}")
+
+
+def _collected(out: Path, request: dict[str, Any]) -> tuple[list[float], list[dict[str, Any]], list[int] | None]:
+    """What ``out`` already holds of the collection ``request``: (the score of every seed tried,
+    the entries of the episodes kept, their dims). Refuses a directory that holds anything else."""
+    progress, index = out / PROGRESS_FILE, out / INDEX_FILE
+    if progress.is_file():  # interrupted (perhaps while extending a finished dataset): it has the most
+        doc = json.loads(progress.read_text())
+        if doc.get("request") != request:
+            raise InvalidArgumentError(f"{out} holds an unfinished collection of another command "
+                                       f"({_describe(doc.get('request') or {})}), not this one ({_describe(request)}): "
+                                       "rerun that command to finish it, or choose another --out")
+        scores, entries, dims = doc["scores"], doc["episodes"], doc["dims"]
+    elif index.is_file():
+        doc = json.loads(index.read_text())
+        meta = doc.get("meta") or {}
+        if meta.get("collect") != request:
+            made = (_describe(meta["collect"]) if isinstance(meta.get("collect"), dict)
+                    else f"made by `{meta['command']}`" if "command" in meta else "not made by `faster collect`")
+            raise InvalidArgumentError(f"{out} already holds a dataset ({made}) that this collection "
+                                       f"({_describe(request)}) cannot resume or extend: delete it or choose another --out")
+        scores, entries = meta["expert_scores_all"], doc["episodes"]
+        dims = [doc["num_cameras"], doc["image_size"], doc["state_dim"], doc["action_dim"]]
+    elif out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InvalidArgumentError(f"{out} exists and is not a dataset `faster collect` made: choose another --out")
+    else:
+        return [], [], None
+    missing = [e["file"] for e in entries if not (out / e["file"]).is_file()]
+    if missing:
+        raise InvalidArgumentError(f"{out} lacks episode files its index lists ({missing[:3]}): delete it and collect again")
+    return [float(x) for x in scores], list(entries), dims
 
 
 def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size: int = 64, progress: bool = True,
             min_score: float = 1.0, workers: int = 1, perturbation: Perturbation | None = None) -> dict[str, Any]:
     """The expert's episodes on seeds seed, seed+1, ...; keeps the first ``episodes`` of them
-    (in seed order) that score >= min_score. ``workers`` > 1 runs seeds in parallel processes
-    (the result is the same). ``perturbation``: DART-style noise (see :class:`Perturbation`)."""
-    from tqdm import tqdm
+    (in seed order) that score >= min_score, trying at most ``3 * episodes + 10`` seeds.
+    ``workers`` > 1 runs seeds in parallel processes, one seed at a time each (the result is the
+    same). ``perturbation``: DART-style noise (see :class:`Perturbation`).
 
-    kept: list[tuple[int, Any]] = []
-    scores: list[float] = []
-    next_seed = seed
-    bar = tqdm(total=episodes, desc=f"collect {task}", disable=not progress)
-    while len(kept) < episodes and next_seed - seed < 3 * episodes + 10:
-        batch = list(range(next_seed, next_seed + max(workers, int(1.1 * (episodes - len(kept))) + 1)))
-        next_seed = batch[-1] + 1
-        if workers > 1:
-            import multiprocessing as mp
+    Each kept episode is written to ``out`` as soon as it is done, and ``collect.json`` records
+    what is done, so an interrupted collection resumes where it stopped when it is run again
+    (and a finished one is extended when asked for more episodes): the dataset is the same as an
+    uninterrupted run's. ``dataset.json`` is written when the last episode is. A directory that
+    holds another collection (other task, seed, image size, min score or perturbation) or
+    anything else is refused. Returns ``{"out", "episodes", "tried", "expert_mean", "resumed"}``
+    (``resumed``: the episodes ``out`` already held)."""
+    with requires("sim", __name__):
+        from tqdm import tqdm
 
-            chunks = [(task, batch[k::workers], image_size, perturbation) for k in range(workers)]
-            with mp.get_context("spawn").Pool(workers) as pool:
-                results = sorted((r for part in pool.map(_collect_seeds, chunks) for r in part), key=lambda r: r[0])
-        else:
-            results = _collect_seeds((task, batch, image_size, perturbation))
-        for s, score, ep in results:
-            scores.append(score)
-            if score >= min_score and len(kept) < episodes:
-                kept.append((s, ep))
-                bar.update(1)
-    bar.close()
-    seeds = [s for s, _ in kept]
     p = perturbation or Perturbation()
-    meta = {"task": task, "expert": "scripted", "seeds": seeds, "expert_scores_all": scores, "image_size": image_size,
-            "perturbation": asdict(p),
-            "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"
-                       + (f" --noise {p.noise} --event-lag {p.event_lag}" if p.active else "")}
-    write_dataset(out, [ep for _, ep in kept], fps=CONTROL_HZ, meta=meta)
-    return {"out": str(out), "episodes": len(kept), "tried": len(scores), "expert_mean": float(np.mean(scores))}
+    request = {"task": task, "seed": int(seed), "image_size": int(image_size), "min_score": float(min_score),
+               "perturbation": asdict(p)}
+    if episodes < 1:
+        raise InvalidArgumentError(f"episodes must be >= 1, got {episodes}")
+    out = Path(out)
+    scores, entries, dims = _collected(out, request)
+    if len(entries) > episodes:
+        raise InvalidArgumentError(f"{out} already holds {len(entries)} episodes of this collection, more than the "
+                                   f"{episodes} asked for: ask for at least {len(entries)}, or choose another --out")
+    resumed, tried = len(entries), len(scores)
+    seeds = range(seed + len(scores), seed + 3 * episodes + 10)
+    if len(entries) < episodes and len(seeds):
+        out.mkdir(parents=True, exist_ok=True)
+        for stale in out.glob("*.tmp"):  # a write that an interruption cut short
+            stale.unlink()
+        with (tqdm(total=episodes, initial=len(entries), desc=f"collect {task}", disable=not progress) as bar,
+              _expert_episodes(task, image_size, p, seeds, workers) as results):
+            for s, score, ep in results:
+                scores.append(score)
+                if score >= min_score:
+                    this = list(_dims(ep))
+                    if dims is not None and this != dims:
+                        raise ShapeError(f"seed {s}: (cameras, size, state_dim, action_dim) {this}, {out} has {dims}")
+                    dims = this
+                    entries.append(write_episode(out, len(entries), ep))
+                    bar.update(1)
+                _write_text(out / PROGRESS_FILE, json.dumps({"request": request, "scores": scores, "episodes": entries,
+                                                             "dims": dims}))
+                if len(entries) == episodes:
+                    break
+    if not entries:
+        raise InvalidArgumentError(f"the expert scored >= {min_score} on none of seeds {seed}..{seed + len(scores) - 1}")
+    if len(scores) > tried or (out / PROGRESS_FILE).is_file():  # else it was finished before: nothing to write
+        meta = {"task": task, "expert": "scripted", "seeds": [e["seed"] for e in entries], "expert_scores_all": scores,
+                "image_size": image_size, "perturbation": asdict(p), "collect": request,
+                "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"
+                           + (f" --noise {p.noise} --event-lag {p.event_lag}" if p.active else "")}
+        write_index(out, entries, dims, fps=CONTROL_HZ, meta=meta)
+        (out / PROGRESS_FILE).unlink(missing_ok=True)
+    return {"out": str(out), "episodes": len(entries), "tried": len(scores), "expert_mean": float(np.mean(scores)),
+            "resumed": resumed}
+
+
+HELDOUT_SEED = 50_000  # the held-out demonstrations (`make data`): far from training and evaluation seeds
+HELDOUT_EPISODES = 20
+
+
+def heldout_dataset(task: str, out: str | Path | None = None, episodes: int | None = None, workers: int | None = None,
+                    progress: bool = True) -> Path:
+    """The directory of ``task``'s held-out demonstrations (``data/TASK-heldout`` by default);
+    when it holds no dataset yet they are collected into it first, as ``make data`` does:
+    ``episodes`` (default :data:`HELDOUT_EPISODES`) expert episodes from seed
+    :data:`HELDOUT_SEED`, on ``workers`` processes (default: 2, or 1 on a one-core machine).
+    An interrupted collection is resumed; a dataset already there is used as it is."""
+    import os
+
+    out = Path(out if out is not None else f"data/{task}-heldout")
+    if not (out / INDEX_FILE).is_file():
+        n = HELDOUT_EPISODES if episodes is None else episodes
+        print(f"no held-out demonstrations at {out}: collecting {n} expert episodes of {task} from seed {HELDOUT_SEED}",
+              flush=True)
+        collect(task, n, out, seed=HELDOUT_SEED, progress=progress,
+                workers=min(2, os.cpu_count() or 1) if workers is None else workers)
+    return out
 
 
 def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_horizon: int = 4,
             schedule: str | None = None, progress: bool = True, image_size: int = 64) -> dict[str, Any]:
     """Scores of the expert (policy None) or of a policy run synchronously with no latency
     (``schedule`` None: the policy's own, HAS for mixed-trained, constant for p = 0)."""
-    from tqdm import tqdm
+    with requires("sim", __name__):
+        from tqdm import tqdm
 
     env = make(task, image_size=image_size if policy is None else policy.config.image_size)
     results = []
@@ -224,7 +337,8 @@ def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_hori
 def write_video(task: str, seed: int, path: str | Path, size: int = 240, camera: str = "main", policy=None,
                 execution_horizon: int = 4, fps: float = 15.0) -> Path:
     """Renders one episode (the expert's, or a policy's) to an animated GIF (every other frame)."""
-    from PIL import Image
+    with requires("sim", __name__):
+        from PIL import Image
 
     env = make(task, image_size=64 if policy is None else policy.config.image_size)
     frame = lambda: env.render(camera, size)  # noqa: E731
