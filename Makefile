@@ -136,7 +136,7 @@ BASE_TRAIN := $(FT_COMMON) --steps 5000 --lr 1e-3 --warmup-steps 200 --mix-p 0 -
 FT := $(FT_COMMON) --steps 2000 --lr 5e-4 --warmup-steps 100
 DAGGER_FT := $(FT_COMMON) --steps 1000 --lr 3e-4 --warmup-steps 50
 
-# The delays each variant's cells run (faster.evaluation.plan_mode at H = 30; 0 is the synchronous
+# The delays each variant's cells run (faster.runtime.plan.plan_mode at H = 30; 0 is the synchronous
 # evaluation): reaction under pi05-4090, pi05-4060, xvla-4090, xvla-4060; pick under the pi0.5 two.
 DMAX_reaction := 12
 DMAX_pick := 10

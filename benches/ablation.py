@@ -107,10 +107,10 @@ def eval_row(job: tuple[str, str, str, int, Path]) -> dict:
     import numpy as np
     import torch
 
-    from faster.data import EpisodeDataset
-    from faster.openloop import open_loop_errors
     from faster.policy import load_policy
     from faster.sim.rollout import rollout
+    from faster.studies.openloop import open_loop_errors
+    from faster.training.data import EpisodeDataset
 
     label, run, schedule, episodes, runs = job
     torch.set_num_threads(1)

@@ -5,13 +5,13 @@
 A policy server (``faster serve``, the shipped reaction policy, one torch thread, no latency
 padding) runs in a child process. Two measurements, each per action: the server's
 ``finalized_at`` (the moment its Euler step made it final) to its arrival in the client's
-Rust action buffer (the robot client's receiver thread, :class:`faster.ws_client.WebsocketBackend`),
+Rust action buffer (the robot client's receiver thread, :class:`faster.serving.ws_client.WebsocketBackend`),
 both on this machine's clock:
 
 1. one robot: a FASTER robot client (d = 2, s = 4) at 30 Hz, the real control loop without the
    arm, ``--requests`` requests; p50 / p99 against the control period;
 2. load: ``--clients`` clients streaming back to back for ``--duration`` s
-   (:func:`faster.loadtest.load_test`): requests served, actions delivered, p50 / p99, and
+   (:func:`faster.serving.loadtest.load_test`): requests served, actions delivered, p50 / p99, and
    whether anything was lost or misordered.
 
 Prints a table and writes benches/results/server.json and server.png.
@@ -34,9 +34,9 @@ DT = 1 / 30
 
 
 def one_robot(uri: str, policy, requests: int, d: int = 2, s: int = 4) -> dict:
-    from faster.client import ClientConfig, RobotClient
-    from faster.wall_clock import pace
-    from faster.ws_client import WebsocketBackend
+    from faster.runtime.client import ClientConfig, RobotClient
+    from faster.runtime.wall_clock import pace
+    from faster.serving.ws_client import WebsocketBackend
 
     backend = WebsocketBackend(uri, "faster")
     client = RobotClient(ClientConfig("faster", d, s, policy.config.action_dim, dt_ctrl=DT), backend)
@@ -60,9 +60,9 @@ def one_robot(uri: str, policy, requests: int, d: int = 2, s: int = 4) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from faster.demo import ServerProcess
-    from faster.loadtest import load_test
     from faster.policy import load_policy
+    from faster.serving.loadtest import load_test
+    from faster.studies.demo import ServerProcess
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--requests", type=int, default=200)

@@ -5,7 +5,7 @@
 For each preset (untrained weights: cost does not depend on them) it measures, with one torch
 thread, after warm-up, in alternating blocks so drift hits all alike:
 
-- t_VLM (one backbone pass) and t_AE (one expert step), batch 1 (faster.timing), in every round;
+- t_VLM (one backbone pass) and t_AE (one expert step), batch 1 (faster.policy.timing), in every round;
 - TTFA of ``policy.stream(obs)`` under HAS and under the constant schedule (report.ttfa: from
   the start of the backbone pass to the first final action in hand).
 
@@ -26,9 +26,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
-from faster.config import preset_names  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
-from faster.timing import ideal_ttfa_ratio, measure_model_timing  # noqa: E402
+from faster.policy.config import preset_names  # noqa: E402
+from faster.policy.timing import ideal_ttfa_ratio, measure_model_timing  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # HAS and constant runs alternate in blocks: drift hits both alike, and each run finds the caches

@@ -23,9 +23,9 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from faster import analysis  # noqa: E402
-from faster.evaluation import POLICY_FOR_MODE, EvalConfig, evaluate, format_table, plot  # noqa: E402
-from faster.latency import PROFILES  # noqa: E402
+from faster.runtime import analysis  # noqa: E402
+from faster.runtime.latency import PROFILES  # noqa: E402
+from faster.studies.evaluation import POLICY_FOR_MODE, EvalConfig, evaluate, format_table, plot  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # Pick runs under the two pi0.5 profiles (its policies are trained for d <= 10).

@@ -88,7 +88,7 @@ def train(task: str, remedy: str, args: list[str]) -> Path:
 
 
 def evaluate(task: str, remedy: str, profile: str, episodes: int, seed: int, jobs: int) -> dict:
-    from faster.evaluation import EvalConfig, evaluate as run
+    from faster.studies.evaluation import EvalConfig, evaluate as run
 
     result = run(EvalConfig(task=task, modes=("faster",), profile=profile, episodes=episodes, seed=seed, jobs=jobs,
                             policies={"faster": str(checkpoint(task, remedy))}))

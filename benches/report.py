@@ -55,9 +55,9 @@ def bookkeeping_share(quick: bool) -> dict:
     import bench_bookkeeping as bb
 
     import faster
-    from faster.config import preset_names
     from faster.policy import load_policy
-    from faster.timing import measure_model_timing
+    from faster.policy.config import preset_names
+    from faster.policy.timing import measure_model_timing
 
     shipped = load_policy("reaction")
     h, d = shipped.config.horizon, shipped.config.action_dim
@@ -85,7 +85,7 @@ def bookkeeping_share(quick: bool) -> dict:
 def ttfa(quick: bool) -> dict:
     import bench_ttfa as bt
 
-    from faster.config import preset_names
+    from faster.policy.config import preset_names
 
     rounds, repeats = (2, 10) if quick else (5, 20)
     return {"rounds": rounds, "repeats": repeats,
@@ -95,9 +95,9 @@ def ttfa(quick: bool) -> dict:
 def delivery(quick: bool) -> dict:
     import bench_server as bs
 
-    from faster.demo import ServerProcess
-    from faster.loadtest import load_test
     from faster.policy import load_policy
+    from faster.serving.loadtest import load_test
+    from faster.studies.demo import ServerProcess
 
     policy = load_policy("reaction")
     with ServerProcess("reaction") as server:
@@ -134,8 +134,8 @@ def criterion() -> dict:
 
 
 def training(quick: bool) -> dict:
-    from faster.config import TrainConfig
-    from faster.train import _Trainer
+    from faster.policy.config import TrainConfig
+    from faster.training.train import _Trainer
 
     out = {}
     for preset in ("tiny", "default"):

@@ -11,37 +11,54 @@ import inspect
 import sys
 from pathlib import Path
 
-MODULES = [
-    ("faster", "the package: schedules, the Rust-backed sampling run and action buffer, errors"),
-    ("faster.schedule", "HAS and the constant schedule"),
-    ("faster.sampler", "StreamingSampler (Alg. 2)"),
-    ("faster.rtc", "inference-time RTC"),
-    ("faster.policy", "load_policy, Policy"),
-    ("faster.config", "PolicyConfig, presets, TrainConfig"),
-    ("faster.model", "the torch VLA"),
-    ("faster.observation", "the observation format"),
-    ("faster.train", "mixed-schedule training (Alg. 1)"),
-    ("faster.data", "episodes and chunks"),
-    ("faster.dagger", "on-policy aggregation with the expert as labeler (`faster dagger`)"),
-    ("faster.timing", "t_VLM, t_AE"),
-    ("faster.analysis", "the paper's reaction model"),
-    ("faster.latency", "latency profiles"),
-    ("faster.client", "the robot client"),
-    ("faster.delay", "the online delay estimate"),
-    ("faster.inference", "how each mode runs the policy"),
-    ("faster.virtual_clock", "inference on a virtual clock"),
-    ("faster.wall_clock", "inference in real time"),
-    ("faster.evaluation", "closed-loop evaluation (`faster eval`)"),
-    ("faster.protocol", "the wire format"),
-    ("faster.server", "the policy server (`faster serve`)"),
-    ("faster.ws_client", "websocket clients"),
-    ("faster.loadtest", "the server load test"),
-    ("faster.demo", "`faster demo`"),
-    ("faster.video", "the demo's side-by-side episode video"),
-    ("faster.pilot", "the pilot study (`faster study`)"),
-    ("faster.openloop", "open-loop error"),
-    ("faster.errors", "the exception hierarchy"),
+# By layer, in the package's import order (README, "Layout"; tests/test_layout.py); the
+# simulator, a layer of its own between serving and training, has no page here.
+LAYERS = [
+    ("core", [
+        ("faster", "the package: schedules, the Rust-backed sampling run and action buffer, errors"),
+        ("faster.schedule", "HAS and the constant schedule"),
+        ("faster.errors", "the exception hierarchy"),
+    ]),
+    ("policy", [
+        ("faster.policy.sampler", "StreamingSampler (Alg. 2)"),
+        ("faster.policy.rtc", "inference-time RTC"),
+        ("faster.policy.policy", "load_policy, Policy, the shipped checkpoints (also as `faster.policy`)"),
+        ("faster.policy.config", "PolicyConfig, presets, TrainConfig"),
+        ("faster.policy.model", "the torch VLA"),
+        ("faster.policy.observation", "the observation format"),
+        ("faster.policy.timing", "t_VLM, t_AE"),
+    ]),
+    ("runtime", [
+        ("faster.runtime.messages", "what a robot client and its inference backend exchange"),
+        ("faster.runtime.client", "the robot client"),
+        ("faster.runtime.delay", "the online delay estimate"),
+        ("faster.runtime.inference", "how each mode runs the policy"),
+        ("faster.runtime.latency", "latency profiles"),
+        ("faster.runtime.virtual_clock", "inference on a virtual clock"),
+        ("faster.runtime.wall_clock", "inference in real time"),
+        ("faster.runtime.analysis", "the paper's reaction model"),
+        ("faster.runtime.plan", "d and s of a mode"),
+    ]),
+    ("serving", [
+        ("faster.serving.protocol", "the wire format"),
+        ("faster.serving.server", "the policy server (`faster serve`)"),
+        ("faster.serving.ws_client", "websocket clients"),
+        ("faster.serving.loadtest", "the server load test"),
+    ]),
+    ("training", [
+        ("faster.training.train", "mixed-schedule training (Alg. 1)"),
+        ("faster.training.data", "episodes and chunks"),
+        ("faster.training.dagger", "on-policy aggregation with the expert as labeler (`faster dagger`)"),
+    ]),
+    ("studies", [
+        ("faster.studies.evaluation", "closed-loop evaluation (`faster eval`)"),
+        ("faster.studies.demo", "`faster demo`"),
+        ("faster.studies.video", "the demo's side-by-side episode video"),
+        ("faster.studies.pilot", "the pilot study (`faster study`)"),
+        ("faster.studies.openloop", "open-loop error"),
+    ]),
 ]
+MODULES = [entry for _, entries in LAYERS for entry in entries]
 
 
 def _signature(obj) -> str:
@@ -80,7 +97,8 @@ def build() -> str:
     lines = ["# API reference", "",
              "Built from the docstrings by `make docs` (`docs/build_api.py`); the docstrings cite the paper's",
              "equations (eq. N, Alg. N, Section N) so that the code can be held against them.", ""]
-    lines += [f"- [`{m}`](#{m.replace('.', '')}): {what}" for m, what in MODULES]
+    for layer, entries in LAYERS:
+        lines += [f"- {layer}"] + [f"  - [`{m}`](#{m.replace('.', '')}): {what}" for m, what in entries]
     for mod_name, _ in MODULES:
         mod = importlib.import_module(mod_name)
         lines += ["", f"## {mod_name}", "", _doc(mod), ""]

@@ -1,11 +1,11 @@
-"""faster.analysis reproduces the paper's reaction tables (Tables 1, 2, 3 and 10) to the printed digits."""
+"""faster.runtime.analysis reproduces the paper's reaction tables (Tables 1, 2, 3 and 10) to the printed digits."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from faster.analysis import (
+from faster.runtime.analysis import (
     DT_CTRL_MS,
     delay,
     early_stop_s_min,

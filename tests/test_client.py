@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from faster.client import ClientConfig, Delivery, RobotClient
 from faster.errors import InvalidArgumentError
+from faster.runtime.client import ClientConfig, RobotClient
+from faster.runtime.messages import Delivery
 
 DT = 1.0 / 30.0
 

@@ -1,4 +1,4 @@
-"""On-policy aggregation (faster.dagger): exact copies of the simulation, expert labels from a
+"""On-policy aggregation (faster.training.dagger): exact copies of the simulation, expert labels from a
 request's state after its prefix, the aggregate on disk, and training on it."""
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from faster import sim  # noqa: E402
-from faster.checkpoint import save_checkpoint  # noqa: E402
-from faster.config import TrainConfig  # noqa: E402
-from faster.dagger import AggregateLoader, DaggerConfig, collect, expert_chunk, restore, snapshot  # noqa: E402
 from faster.errors import InvalidArgumentError, ShapeError  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
+from faster.policy.checkpoint import save_checkpoint  # noqa: E402
+from faster.policy.config import TrainConfig  # noqa: E402
+from faster.training.dagger import AggregateLoader, DaggerConfig, collect, expert_chunk, restore, snapshot  # noqa: E402
 
 
 def _run_expert(env, steps):
@@ -76,7 +76,7 @@ def _tiny_checkpoint(tmp_path, horizon=16):
 
 
 def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path):
-    from faster.train import train
+    from faster.training.train import train
 
     ckpt = _tiny_checkpoint(tmp_path)
     out = tmp_path / "agg"

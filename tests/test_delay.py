@@ -1,10 +1,10 @@
-"""The online delay estimate from counted control steps (faster.delay)."""
+"""The online delay estimate from counted control steps (faster.runtime.delay)."""
 
 import numpy as np
 import pytest
 
-from faster.delay import DelayEstimator, DelayEstimatorConfig, delay_sample
 from faster.errors import InvalidArgumentError
+from faster.runtime.delay import DelayEstimator, DelayEstimatorConfig, delay_sample
 
 
 def test_a_sample_is_the_smallest_delay_that_puts_every_action_on_time():
@@ -38,7 +38,8 @@ def test_the_estimate_leaves_out_the_warm_up_and_takes_a_windowed_percentile():
 
 
 def test_the_robot_client_adapts_its_delay_from_counted_steps():
-    from faster.client import ClientConfig, Delivery, RobotClient
+    from faster.runtime.client import ClientConfig, RobotClient
+    from faster.runtime.messages import Delivery
 
     class Late:  # every chunk arrives 3 ticks after its request
         def __init__(self):

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import faster.cli
-from faster.demo import response_delay
 from faster.errors import InvalidArgumentError
-from faster.video import BACKGROUND, BORDER, FLASH, HEADER, Pane, StateRecorder, compose_side_by_side, pane_frame, \
-    save_gif
+from faster.studies.demo import response_delay
+from faster.studies.video import (BACKGROUND, BORDER, FLASH, HEADER, Pane, StateRecorder, compose_side_by_side,
+                                  pane_frame, save_gif)
 
 T0, DT = 1 / 30, 1 / 15  # the demo's timing: frame k after tick 2k
 
@@ -26,9 +26,9 @@ def test_the_demo_runs_the_arm_over_websockets_and_writes_its_outputs(tmp_path, 
     result = json.loads((out / "demo.json").read_text())
     a, f = result["modes"]["async"], result["modes"]["faster"]
     # planned from the X-VLA/4060 profile and the shipped policy's schedule
-    from faster.evaluation import plan_mode
-    from faster.latency import profile
     from faster.policy import load_policy
+    from faster.runtime.latency import profile
+    from faster.runtime.plan import plan_mode
 
     plan = plan_mode("faster", profile("xvla-4060"), load_policy("reaction/faster").schedule("has"))
     assert (a["d"], a["s"]) == (12, 12) and (f["d"], f["s"]) == (plan.delay, plan.execution_horizon)

@@ -23,7 +23,9 @@ def test_the_api_reference_is_current_and_every_public_name_has_a_docstring():
 
 def test_the_math_cites_the_paper():
     import faster
-    from faster import analysis, sampler, train
+    from faster.policy import sampler
+    from faster.runtime import analysis
+    from faster.training import train
 
     for obj in (faster.HorizonAwareSchedule, faster.HorizonAwareSchedule.hit_times,
                 faster.HorizonAwareSchedule.timestep_table, faster.HorizonAwareSchedule.training_timesteps,
@@ -34,22 +36,22 @@ def test_the_math_cites_the_paper():
 
 def test_the_guide_names_only_what_exists():
     guide = (ROOT / "docs" / "guide.md").read_text()
-    import faster.client
-    import faster.delay
-    import faster.evaluation
-    import faster.latency
-    import faster.server
-    import faster.wall_clock
-    import faster.ws_client
+    import faster.runtime.client
+    import faster.runtime.delay
+    import faster.runtime.latency
+    import faster.runtime.plan
+    import faster.runtime.wall_clock
+    import faster.serving.server
+    import faster.serving.ws_client
 
     for mod, names in ((faster, ["HorizonAwareSchedule", "StreamingSampler", "ConstantSchedule", "RTCSampler",
                                  "NonFiniteError", "load_policy"]),
-                       (faster.client, ["ClientConfig", "RobotClient"]), (faster.delay, ["DelayEstimatorConfig"]),
-                       (faster.evaluation, ["plan_mode"]), (faster.latency, ["LatencyProfile"]),
-                       (faster.server, ["PolicyServer"]), (faster.wall_clock, ["pace"]),
-                       (faster.ws_client, ["WebsocketBackend"])):
+                       (faster.runtime.client, ["ClientConfig", "RobotClient"]),
+                       (faster.runtime.delay, ["DelayEstimatorConfig"]), (faster.runtime.plan, ["plan_mode"]),
+                       (faster.runtime.latency, ["LatencyProfile"]), (faster.serving.server, ["PolicyServer"]),
+                       (faster.runtime.wall_clock, ["pace"]), (faster.serving.ws_client, ["WebsocketBackend"])):
         for name in names:
             assert name in guide and hasattr(mod, name), name
     for attr in ("delay", "execution_horizon", "ttfa", "expected_reaction"):
         assert f"plan.{attr}" in guide
-        assert hasattr(faster.evaluation.ModePlan, attr) or attr in faster.evaluation.ModePlan.__dataclass_fields__
+        assert hasattr(faster.runtime.plan.ModePlan, attr) or attr in faster.runtime.plan.ModePlan.__dataclass_fields__

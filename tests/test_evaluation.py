@@ -11,12 +11,13 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from faster import HorizonAwareSchedule  # noqa: E402
-from faster.client import Request  # noqa: E402
 from faster.errors import InvalidArgumentError  # noqa: E402
-from faster.evaluation import EvalConfig, plan_mode, streamed_on_time  # noqa: E402
-from faster.latency import PROFILES, LatencyProfile  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
-from faster.wall_clock import WallClockBackend  # noqa: E402
+from faster.runtime.latency import PROFILES, LatencyProfile  # noqa: E402
+from faster.runtime.messages import Request  # noqa: E402
+from faster.runtime.plan import plan_mode, streamed_on_time  # noqa: E402
+from faster.runtime.wall_clock import WallClockBackend  # noqa: E402
+from faster.studies.evaluation import EvalConfig  # noqa: E402
 
 DT = 1 / 30
 
@@ -141,8 +142,9 @@ def test_wall_clock_backend_hands_a_failed_inference_to_the_control_loop(tiny):
 def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actions(tiny):
     pytest.importorskip("mujoco")
     import faster.sim as sim
-    from faster.evaluation import plan_mode, run_closed_loop_episode
-    from faster.latency import measured_profile
+    from faster.runtime.latency import measured_profile
+    from faster.runtime.plan import plan_mode
+    from faster.studies.evaluation import run_closed_loop_episode
 
     pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
     prof = measured_profile(pol, repeats=5)
@@ -188,7 +190,7 @@ def test_every_mode_end_to_end_through_the_cli_with_the_shipped_policies(tmp_pat
 
 
 def test_measured_profile_and_network_delay_enter_the_plan():
-    from faster.evaluation import resolve_profile
+    from faster.studies.evaluation import resolve_profile
 
     prof = resolve_profile(EvalConfig(task="reaction", profile="xvla-4090", network_ms=20.0))
     assert prof.network == pytest.approx(0.020) and prof.ttfa_streaming == pytest.approx(0.0648)
@@ -197,8 +199,8 @@ def test_measured_profile_and_network_delay_enter_the_plan():
 
 
 def test_rtc_requests_guide_softly_over_the_overlap_up_to_s(tiny):
-    from faster.client import ClientConfig, RobotClient
-    from faster.inference import run_request
+    from faster.runtime.client import ClientConfig, RobotClient
+    from faster.runtime.inference import run_request
 
     h = tiny.config.horizon
     d, s = 2, 4
@@ -233,8 +235,8 @@ def test_rtc_requests_guide_softly_over_the_overlap_up_to_s(tiny):
 
 # ------------------------------------------------------------------- behavioural reaction
 def test_behavioural_reaction_on_constructed_commands():
-    from faster.evaluation import BEHAVIOUR_THRESHOLD_RAD as TH
-    from faster.evaluation import behavioural_reaction
+    from faster.studies.evaluation import BEHAVIOUR_THRESHOLD_RAD as TH
+    from faster.studies.evaluation import behavioural_reaction
 
     t = np.arange(90)[:, None] * DT
     base = np.concatenate([0.3 * np.sin(t + np.arange(7)), np.zeros((90, 1))], axis=1)  # a moving arm
@@ -305,7 +307,7 @@ def scripted():
 def test_the_behavioural_reaction_tells_a_copying_policy_from_a_reacting_one(scripted):
     pytest.importorskip("mujoco")
     import faster.sim as sim
-    from faster.evaluation import format_table, run_closed_loop_episode, summarize
+    from faster.studies.evaluation import format_table, run_closed_loop_episode, summarize
 
     prof = PROFILES["xvla-4090"]
     plan = plan_mode("async", prof, HorizonAwareSchedule(16, 10))
@@ -354,7 +356,7 @@ def test_the_counterfactual_of_a_real_policy_is_the_same_episode_until_the_launc
     reaction."""
     pytest.importorskip("mujoco")
     import faster.sim as sim
-    from faster.evaluation import run_closed_loop_episode
+    from faster.studies.evaluation import run_closed_loop_episode
 
     pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
     prof = PROFILES["xvla-4090"]

@@ -42,11 +42,11 @@ def _check(err: MissingExtraError, feature: str, extra: str, package: str) -> No
 
 
 @pytest.mark.parametrize("package, module, extra", [
-    ("msgpack", "faster.protocol", "serve"),
-    ("websockets", "faster.server", "serve"),
-    ("websockets", "faster.ws_client", "serve"),
-    ("torch", "faster.model", "policy"),
-    ("safetensors", "faster.checkpoint", "policy"),
+    ("msgpack", "faster.serving.protocol", "serve"),
+    ("websockets", "faster.serving.server", "serve"),
+    ("websockets", "faster.serving.ws_client", "serve"),
+    ("torch", "faster.policy.model", "policy"),
+    ("safetensors", "faster.policy.checkpoint", "policy"),
     ("mujoco", "faster.sim.arm", "sim"),
 ])
 def test_importing_a_module_without_its_extra_names_the_extra(monkeypatch, package, module, extra):
@@ -64,13 +64,13 @@ def test_plotting_without_matplotlib_names_the_plot_extra(monkeypatch):
 
     _uninstall(monkeypatch, "matplotlib")
     with pytest.raises(MissingExtraError) as err:
-        pyplot("faster.pilot.plot")
-    _check(err.value, "faster.pilot.plot", "plot", "matplotlib")
+        pyplot("faster.studies.pilot.plot")
+    _check(err.value, "faster.studies.pilot.plot", "plot", "matplotlib")
 
 
 def test_the_command_line_names_the_command_and_the_extra_in_one_line(monkeypatch, capsys):
     _uninstall(monkeypatch, "msgpack")
-    _fresh(monkeypatch, "faster.server", "faster.protocol")
+    _fresh(monkeypatch, "faster.serving.server", "faster.serving.protocol")
     assert faster.cli.main(["serve", "--port", "0"]) == 2
     err = capsys.readouterr().err
     assert err == ("faster: error: faster serve needs the 'serve' extra: pip install 'faster[serve]' "

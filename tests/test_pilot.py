@@ -1,11 +1,11 @@
-"""The pilot study (faster.pilot, `faster study`)."""
+"""The pilot study (faster.studies.pilot, `faster study`)."""
 
 import numpy as np
 import pytest
 
-from faster import pilot
-from faster.data import EpisodeDataset, synthetic_episodes
 from faster.policy import load_policy
+from faster.studies import pilot
+from faster.training.data import EpisodeDataset, synthetic_episodes
 
 
 @pytest.fixture(scope="module")
@@ -19,7 +19,7 @@ def _dataset(policy):
 
 
 def test_straightness_and_deviation_follow_their_definitions(tiny):
-    from faster.openloop import held_out_samples
+    from faster.studies.openloop import held_out_samples
 
     ds = _dataset(tiny)
     result = pilot.pilot_study(tiny, ds, samples=3, seed=1, progress=False)
@@ -70,7 +70,7 @@ def test_a_straight_field_has_zero_straightness(tiny):
 def test_the_study_command_prints_tables_and_writes_a_plot(tmp_path, capsys):
     import faster.cli
 
-    from faster.data import write_dataset
+    from faster.training.data import write_dataset
 
     data = tmp_path / "heldout"
     policy = load_policy("reaction")

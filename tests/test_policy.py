@@ -11,8 +11,6 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import faster  # noqa: E402
-from faster.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
-from faster.config import PRESETS, PolicyConfig, policy_config  # noqa: E402
 from faster.errors import (  # noqa: E402
     CheckpointError,
     DTypeError,
@@ -21,9 +19,11 @@ from faster.errors import (  # noqa: E402
     NonFiniteError,
     ShapeError,
 )
-from faster.model import PolicyNet  # noqa: E402
 from faster.policy import default_checkpoint_path, load_policy  # noqa: E402
-from faster.rtc import guidance_weight, prefix_weights  # noqa: E402
+from faster.policy.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from faster.policy.config import PRESETS, PolicyConfig, policy_config  # noqa: E402
+from faster.policy.model import PolicyNet  # noqa: E402
+from faster.policy.rtc import guidance_weight, prefix_weights  # noqa: E402
 
 
 def randomize_modulation(net: PolicyNet, seed: int = 0) -> PolicyNet:
@@ -298,7 +298,7 @@ BAD_OBSERVATIONS = [
 
 
 def test_the_prompt_may_be_bytes_or_a_0d_array(tiny):
-    from faster.observation import validate_observation
+    from faster.policy.observation import validate_observation
 
     obs = tiny.example_observation()
     text = obs["prompt"]

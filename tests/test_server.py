@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from faster.errors import ServerError
-from faster.latency import LatencyProfile
 from faster.policy import load_policy
-from faster.protocol import packb, unpackb
-from faster.server import PolicyServer, ServerConfig
-from faster.ws_client import PolicyClient, wire_request
+from faster.runtime.latency import LatencyProfile
+from faster.serving.protocol import packb, unpackb
+from faster.serving.server import PolicyServer, ServerConfig
+from faster.serving.ws_client import PolicyClient, wire_request
 
 
 @pytest.fixture(scope="module")
@@ -183,7 +183,7 @@ def test_every_bad_frame_gets_an_error_frame_and_the_server_keeps_serving(server
 
 def test_time_and_prompt_may_be_0d_arrays_as_the_observation_spec_says(server, tiny):
     from faster.errors import ProtocolError
-    from faster.protocol import parse_request
+    from faster.serving.protocol import parse_request
 
     obs = _obs(tiny)
     assert server.metadata["observation_spec"]["time"]["shape"] == []
@@ -278,7 +278,7 @@ def test_requests_of_several_clients_are_served_round_robin(tiny):
 
 
 def test_a_late_server_is_waited_for(tiny):
-    from faster.ws_client import WebsocketBackend
+    from faster.serving.ws_client import WebsocketBackend
 
     import socket
 
@@ -301,9 +301,9 @@ def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1
     """A real-time robot loop over a WebsocketBackend; ``events``: {tick: callable} run before
     that tick (kill / restart the server); ``until(backend)``: after ``ticks``, run on until it
     holds (at most 30 s more). Returns the client, the backend and the executed (tick, action)."""
-    from faster.client import ClientConfig, RobotClient
-    from faster.wall_clock import pace
-    from faster.ws_client import WebsocketBackend
+    from faster.runtime.client import ClientConfig, RobotClient
+    from faster.runtime.wall_clock import pace
+    from faster.serving.ws_client import WebsocketBackend
 
     backend = WebsocketBackend(uri_of(), mode, request_timeout=1.0, backoff=(0.02, 0.2))
     client = RobotClient(ClientConfig(mode, d, s, policy.config.action_dim, dt_ctrl=dt), backend, capacity=capacity)
@@ -326,7 +326,7 @@ def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1
 
 
 def test_the_robot_holds_reconnects_and_resumes_when_the_server_is_killed_and_restarted():
-    from faster.demo import ServerProcess
+    from faster.studies.demo import ServerProcess
 
     policy = load_policy("reaction")  # the client side needs its shapes only
     box = {"server": ServerProcess("reaction")}
@@ -383,8 +383,8 @@ def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):
 
 def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny):
     slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.05, t_full=0.6)
-    from faster.client import ClientConfig, RobotClient
-    from faster.ws_client import WebsocketBackend
+    from faster.runtime.client import ClientConfig, RobotClient
+    from faster.serving.ws_client import WebsocketBackend
 
     h, dim = tiny.config.horizon, tiny.config.action_dim
     with PolicyServer(tiny, ServerConfig(port=0), pad=slow) as srv:
@@ -419,7 +419,7 @@ def test_a_delivery_the_buffer_refuses_gives_the_request_up_without_wedging_the_
 
 # ------------------------------------------------------------------------------ load test
 def test_eight_clients_stream_concurrently_and_nothing_is_lost_or_misordered(tiny):
-    from faster.loadtest import load_test
+    from faster.serving.loadtest import load_test
 
     with PolicyServer(tiny, ServerConfig(port=0, max_queued=2)) as srv:
         report = load_test(srv.uri, tiny, clients=8, duration=3.0)

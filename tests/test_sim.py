@@ -11,10 +11,10 @@ pytest.importorskip("mujoco")
 pytest.importorskip("torch")
 
 import faster.sim as sim  # noqa: E402
-from faster.data import ChunkLoader, EpisodeDataset  # noqa: E402
 from faster.errors import InvalidArgumentError, NonFiniteError, ShapeError  # noqa: E402
 from faster.sim.assets import ASSET_FILES, franka_assets_dir  # noqa: E402
 from faster.sim.rollout import Perturbation, bootstrap_ci, collect, run_episode  # noqa: E402
+from faster.training.data import ChunkLoader, EpisodeDataset  # noqa: E402
 
 
 @pytest.fixture(scope="module", params=sim.TASKS)
@@ -285,7 +285,7 @@ def test_an_interrupted_collect_command_says_how_to_resume(tmp_path, monkeypatch
 
 
 def test_a_collection_refuses_a_directory_it_did_not_make(tmp_path):
-    from faster.data import synthetic_episodes, write_dataset
+    from faster.training.data import synthetic_episodes, write_dataset
 
     done = tmp_path / "done"
     collect("reaction", 1, done, seed=4, progress=False)

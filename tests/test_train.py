@@ -13,13 +13,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from faster.config import TrainConfig  # noqa: E402
-from faster.data import ChunkLoader, EpisodeDataset, synthetic_episodes, write_dataset  # noqa: E402
 from faster.errors import InvalidArgumentError  # noqa: E402
-from faster.model import PolicyNet  # noqa: E402
-from faster.config import policy_config  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
-from faster.train import draw_training_times, flow_matching_loss, prefix_perturbation, train  # noqa: E402
+from faster.policy.config import TrainConfig  # noqa: E402
+from faster.policy.config import policy_config  # noqa: E402
+from faster.policy.model import PolicyNet  # noqa: E402
+from faster.training.data import ChunkLoader, EpisodeDataset, synthetic_episodes, write_dataset  # noqa: E402
+from faster.training.train import draw_training_times, flow_matching_loss, prefix_perturbation, train  # noqa: E402
 
 
 def tiny_config(tmp_path, name="run", **kw) -> TrainConfig:
@@ -68,7 +68,7 @@ def test_loss_ignores_the_prefix_tokens():
 
 
 def test_a_stale_prefix_is_the_demonstration_lagged_and_only_the_prefix_sees_it(tmp_path):
-    from faster.train import stale_prefix_actions
+    from faster.training.train import stale_prefix_actions
 
     eps_ = synthetic_episodes(3, length=30, seed=1)
     loader = ChunkLoader(EpisodeDataset(eps_), horizon=8, max_prompt_tokens=8, seed=0)
@@ -149,7 +149,7 @@ def test_exp_delays_favour_small_d_so_the_first_indices_train():
 
 
 def test_the_independent_schedule_draws_a_flow_time_per_token_and_keeps_the_prefix_clean(tmp_path):
-    from faster.train import _Trainer as Trainer
+    from faster.training.train import _Trainer as Trainer
 
     cfg = tiny_config(tmp_path, independent=True, steps=2, max_delay=4, rho_dist="uniform")
     trainer = Trainer(cfg)
@@ -229,7 +229,7 @@ def test_ddp_two_processes_on_gloo(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "faster.train", "--data", "synthetic", "--out", str(out), "--preset", "tiny", "--steps", "6",
+           "-m", "faster.training.train", "--data", "synthetic", "--out", str(out), "--preset", "tiny", "--steps", "6",
            "--batch-size", "4", "--val-every", "3", "--val-batches", "1", "--synthetic-episodes", "6",
            "--num-threads", "1", "--no-progress", "--device", "cpu"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
@@ -278,8 +278,8 @@ def _dataset(tmp_path, name, seed, prompt):
 
 
 def test_fine_tuning_starts_from_the_checkpoint_weights_and_normalization(tmp_path):
-    from faster.checkpoint import load_checkpoint
     from faster.errors import CheckpointError
+    from faster.policy.checkpoint import load_checkpoint
 
     a = _dataset(tmp_path, "a", 1, "task a")
     b = _dataset(tmp_path, "b", 2, "task b")
@@ -306,8 +306,8 @@ def test_fine_tuning_starts_from_the_checkpoint_weights_and_normalization(tmp_pa
 
 
 def test_multi_task_datasets_must_share_their_interface(tmp_path):
-    from faster.data import load_datasets
     from faster.errors import ShapeError
+    from faster.training.data import load_datasets
 
     a = _dataset(tmp_path, "a", 1, "task a")
     other = [e.__class__(images=e.images, state=e.state, actions=e.actions[:, :4], timestamps=e.timestamps)
@@ -320,7 +320,7 @@ def test_multi_task_datasets_must_share_their_interface(tmp_path):
 
 
 def test_every_run_delay_gets_at_least_its_uniform_share():
-    from faster.train import delay_probabilities
+    from faster.training.train import delay_probabilities
 
     for dist in ("uniform", "exp"):
         cfg = TrainConfig(data="s", out="x", max_delay=12, delay_dist=dist, run_delays=(0, 3, 4, 10, 12))
@@ -339,7 +339,7 @@ def test_every_run_delay_gets_at_least_its_uniform_share():
 
 
 def test_prefix_dropout_puts_noise_in_the_prefix_and_leaves_the_targets(tmp_path):
-    from faster.train import _Trainer
+    from faster.training.train import _Trainer
 
     tr = _Trainer(tiny_config(tmp_path, prefix_dropout=1.0, stale_prefix=2, max_delay=3, steps=1, batch_size=8,
                               mix_p=0.0))  # constant schedule: tau = 0 on the prefix only

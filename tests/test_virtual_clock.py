@@ -7,10 +7,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from faster.client import Request  # noqa: E402
-from faster.latency import PROFILES, LatencyProfile  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
-from faster.virtual_clock import VirtualClockBackend  # noqa: E402
+from faster.runtime.latency import PROFILES, LatencyProfile  # noqa: E402
+from faster.runtime.messages import Request  # noqa: E402
+from faster.runtime.virtual_clock import VirtualClockBackend  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,8 @@ def test_whole_chunk_modes_arrive_together_after_t_full(policy, mode):
 def test_a_short_seeded_closed_loop_evaluation_of_every_mode(mode):
     pytest.importorskip("mujoco")
     import faster.sim as sim
-    from faster.evaluation import evaluate_mode, plan_mode
+    from faster.runtime.plan import plan_mode
+    from faster.studies.evaluation import evaluate_mode
 
     pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
     profile = PROFILES["xvla-4090"]

@@ -16,7 +16,16 @@ With torch (imported on first use, so the core above stays light)::
     faster.RTCSampler(velocity_fn, schedule, beta=5.0)     # inference-time RTC baseline
     faster.load_policy(path=None, preset=None)             # -> faster.Policy
     faster.PolicyConfig, faster.policy_config(preset, ...) # presets: tiny, default, vlm-heavy, ae-heavy
-    faster.train.train(TrainConfig(...))                   # mixed-schedule training (Alg. 1)
+    faster.training.train.train(TrainConfig(...))          # mixed-schedule training (Alg. 1)
+
+Subpackages, by layer (each imports only the ones before it; README, "Layout")::
+
+    faster.policy     the torch VLA, its samplers, checkpoints, load_policy
+    faster.runtime    the robot side of the closed loop: client, delay, backends, latency, plans
+    faster.serving    the websocket server and clients (openpi's wire format, streaming)
+    faster.sim        the MuJoCo arm, its tasks and scripted experts
+    faster.training   demonstrations, mixed-schedule training (Alg. 1), on-policy aggregation
+    faster.studies    closed-loop evaluation, the demo, the pilot study, open-loop error
 """
 
 from __future__ import annotations
@@ -71,18 +80,18 @@ __all__ = [
 
 # Names that need torch, loaded on first access (PEP 562).
 _LAZY = {
-    "StreamingSampler": "sampler",
-    "Stream": "sampler",
-    "StreamEvent": "sampler",
-    "StreamReport": "sampler",
-    "RTCSampler": "rtc",
-    "Policy": "policy",
-    "load_policy": "policy",
-    "PolicyConfig": "config",
-    "policy_config": "config",
-    "PolicyServer": "server",
-    "ServerConfig": "server",
-    "PolicyClient": "ws_client",
+    "StreamingSampler": "policy.sampler",
+    "Stream": "policy.sampler",
+    "StreamEvent": "policy.sampler",
+    "StreamReport": "policy.sampler",
+    "RTCSampler": "policy.rtc",
+    "Policy": "policy.policy",
+    "load_policy": "policy.policy",
+    "PolicyConfig": "policy.config",
+    "policy_config": "policy.config",
+    "PolicyServer": "serving.server",
+    "ServerConfig": "serving.server",
+    "PolicyClient": "serving.ws_client",
 }
 
 

@@ -11,7 +11,7 @@ from ._extras import requires
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from . import demo
+    from .studies import demo
 
     return demo.main(modes=tuple(m for m in args.modes.split(",") if m), episodes=args.episodes, profile=args.profile,
                      seed=args.seed, out=args.out, video=not args.no_video, progress=not args.no_progress)
@@ -23,13 +23,13 @@ def _study(args: argparse.Namespace) -> int:
     with requires("policy", __name__):
         import torch
 
-    from . import pilot
-    from .data import EpisodeDataset
     from .errors import InvalidArgumentError
-    from .policy import load_policy
+    from .policy.policy import load_policy
+    from .studies import pilot
+    from .training.data import EpisodeDataset
 
     torch.set_num_threads(1)
-    from .policy import shipped_checkpoints
+    from .policy.policy import shipped_checkpoints
 
     name = args.checkpoint
     task = name.split("/")[0] if (name in shipped_checkpoints() or f"{name}/faster" in shipped_checkpoints()) else None
@@ -62,13 +62,13 @@ def _study(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from . import server
+    from .serving import server
 
     return server.run_cli(args)
 
 
 def _schedule_demo(args: argparse.Namespace) -> int:
-    from . import schedule_demo
+    from .studies import schedule_demo
 
     return schedule_demo.main(horizon=args.horizon, steps=args.steps, alpha=args.alpha, delay=args.delay,
                      execution_horizon=args.execution_horizon, action_dim=args.action_dim, seed=args.seed)
@@ -76,7 +76,7 @@ def _schedule_demo(args: argparse.Namespace) -> int:
 
 def _schedule(args: argparse.Namespace) -> int:
     from . import ConstantSchedule, HorizonAwareSchedule
-    from .schedule_demo import grid
+    from .studies.schedule_demo import grid
 
     sched = (ConstantSchedule(args.horizon, args.steps) if args.constant
              else HorizonAwareSchedule(args.horizon, args.steps, alpha=args.alpha, u0=args.u0))
@@ -86,13 +86,13 @@ def _schedule(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from . import train
+    from .training import train
 
     return train.run_cli(args)
 
 
 def _dagger(args: argparse.Namespace) -> int:
-    from .dagger import DaggerConfig, collect, summary_table
+    from .training.dagger import DaggerConfig, collect, summary_table
 
     run = collect(DaggerConfig(task=args.task, policy=args.policy, mode=args.mode, out=args.out,
                                profiles=tuple(p for p in args.profiles.split(",") if p), episodes=args.episodes,
@@ -107,9 +107,9 @@ def _presets(args: argparse.Namespace) -> int:
     with requires("policy", __name__):
         import torch
 
-    from .config import preset_names
-    from .policy import load_policy
-    from .timing import ideal_ttfa_ratio, measure_model_timing
+    from .policy.config import preset_names
+    from .policy.policy import load_policy
+    from .policy.timing import ideal_ttfa_ratio, measure_model_timing
 
     torch.set_num_threads(args.threads)
     names = args.preset or preset_names()
@@ -148,7 +148,7 @@ def _rollout(args: argparse.Namespace) -> int:
 
     policy = None
     if not args.expert:
-        from .policy import load_policy
+        from .policy.policy import load_policy
 
         policy = load_policy(args.checkpoint or f"{args.task}/faster")
     result = rollout(args.task, args.episodes, seed=args.seed, policy=policy, execution_horizon=args.execution_horizon,
@@ -167,7 +167,7 @@ def _eval(args: argparse.Namespace) -> int:
     with requires("policy", __name__):
         import torch
 
-    from .evaluation import EvalConfig, evaluate, format_table, plot
+    from .studies.evaluation import EvalConfig, evaluate, format_table, plot
 
     torch.set_num_threads(1)  # latency: one thread (the wall clock measures this machine)
     policies = {}
@@ -196,7 +196,7 @@ def _sim_view(args: argparse.Namespace) -> int:
 
     policy = None
     if args.checkpoint:
-        from .policy import load_policy
+        from .policy.policy import load_policy
 
         policy = load_policy(args.checkpoint)
     path = write_video(args.task, args.seed, args.out, size=args.size, camera=args.camera, policy=policy)
@@ -207,9 +207,9 @@ def _sim_view(args: argparse.Namespace) -> int:
 def _openloop(args: argparse.Namespace) -> int:
     import json
 
-    from .data import EpisodeDataset
-    from .openloop import format_table, open_loop_errors, plot_errors
-    from .policy import load_policy
+    from .policy.policy import load_policy
+    from .studies.openloop import format_table, open_loop_errors, plot_errors
+    from .training.data import EpisodeDataset
 
     policy = load_policy(args.checkpoint)
     result = open_loop_errors(policy, EpisodeDataset.load(args.data), chunks=args.chunks, seed=args.seed)
@@ -237,7 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "(sync, async, FASTER), table + plot + video")
     p.add_argument("--modes", default="sync,async,faster", help="comma-separated: sync,async,rtc,ttrtc,faster")
     p.add_argument("--episodes", type=int, default=3, help="episodes per mode")
-    p.add_argument("--profile", default="xvla-4060", help="latency profile the servers emulate (faster.latency)")
+    p.add_argument("--profile", default="xvla-4060",
+                   help="latency profile the servers emulate (faster.runtime.latency)")
     p.add_argument("--seed", type=int, default=1000, help="first episode seed")
     p.add_argument("--out", default="out/demo", help="directory for demo.json, demo.png, demo_side_by_side.gif, faster_episode.gif")
     p.add_argument("--no-video", action="store_true", help="skip the GIFs (side by side, and the FASTER pane alone)")
@@ -284,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_schedule)
 
     p = sub.add_parser("train", help="mixed-schedule flow-matching training (Alg. 1)")
-    from .config import add_train_arguments
+    from .policy.config import add_train_arguments
 
     add_train_arguments(p)
     p.set_defaults(func=_train)
@@ -332,8 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_rollout)
 
     p = sub.add_parser("eval", help="closed loop under latency: sync, async, rtc, ttrtc, faster side by side")
-    from .client import MODES
-    from .latency import PROFILES
+    from .runtime.client import MODES
+    from .runtime.latency import PROFILES
 
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
     p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated, of {','.join(MODES)}")

@@ -62,8 +62,8 @@ class CheckpointError(FasterError):
 
 
 class ProtocolError(InvalidArgumentError):
-    """A frame or request that breaks the wire protocol (:mod:`faster.protocol`); ``code`` is
-    the error frame's code (``bad_frame``, ``bad_shape``, ...)."""
+    """A frame or request that breaks the wire protocol (:mod:`faster.serving.protocol`); ``code``
+    is the error frame's code (``bad_frame``, ``bad_shape``, ...)."""
 
     def __init__(self, code: str, message: str):
         super().__init__(message)

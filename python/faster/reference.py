@@ -1,7 +1,8 @@
 """A plain-numpy reference of the Rust core's math, short enough to read against the paper.
 
 The tests use it as the specification: the core must agree with it on random configurations.
-Equation numbers refer to ``shared/paper/faster-paper.tex`` (Sec. 3.3 and Appendix C).
+Equations are those of the paper's Section 3.3 and Appendix C, cited by name (eq. 5, eq. supp2,
+eq. supp4; docs/design.md, "Citing the paper", says which equation each name is).
 
 Conventions: ``tau = 1`` noise, ``tau = 0`` clean; ``rho^j = (N - j + 1) / N`` for j = 1..N+1.
 """

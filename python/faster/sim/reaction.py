@@ -18,11 +18,11 @@ return (lands beyond the line). The launch time is recorded as the episode's eve
 the time from it to the first executed action whose observation was captured strictly after it.
 
 ``suppress_event`` (a constructor flag, or the attribute, set before :meth:`reset`): the ball is
-never launched. It stays on its launcher, visible and at rest, as before a launch; the episode
-draws the same launch (``info.details`` still holds its target and flight) and ends at
-``max_time``; ``info.event_time`` stays None. This is the counterfactual episode of the
-behavioural reaction time (:func:`faster.evaluation.behavioural_reaction`): the same seed with
-nothing to react to. Up to the launch the two episodes are the same, step for step.
+never launched. It stays on its launcher, visible and at rest, as before a launch; the episode draws
+the same launch (``info.details`` still holds its target and flight) and ends at ``max_time``;
+``info.event_time`` stays None. This is the counterfactual episode of the behavioural reaction time
+(:func:`faster.studies.evaluation.behavioural_reaction`): the same seed with nothing to react to. Up
+to the launch the two episodes are the same, step for step.
 """
 
 from __future__ import annotations

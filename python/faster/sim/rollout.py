@@ -1,7 +1,7 @@
 """Episodes in the simulator: expert demonstrations, synchronous policy rollouts, videos.
 
 - :func:`collect`: the scripted expert's episodes, written in the trainer's episode format
-  (:mod:`faster.data`) with the seeds in ``dataset.json``, each as soon as it is done (an
+  (:mod:`faster.training.data`) with the seeds in ``dataset.json``, each as soon as it is done (an
   interrupted collection resumes); optionally DART-style (:class:`Perturbation`: the expert's
   action is the label, a perturbed one is executed). :func:`heldout_dataset`: the held-out
   demonstrations, collected when missing.
@@ -22,8 +22,8 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from .._extras import requires
-from ..data import INDEX_FILE, PROGRESS_FILE, Episode, _dims, _write_text, write_episode, write_index
 from ..errors import InvalidArgumentError, ShapeError
+from ..training.data import INDEX_FILE, PROGRESS_FILE, Episode, _dims, _write_text, write_episode, write_index
 from . import CONTROL_HZ, make
 
 __all__ = ["run_episode", "synchronous_actor", "collect", "heldout_dataset", "HELDOUT_SEED", "HELDOUT_EPISODES",

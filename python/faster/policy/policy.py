@@ -1,0 +1,274 @@
+"""A policy: the network, its normalization, its schedules and the samplers, behind one object.
+
+    policy = faster.load_policy("checkpoints/reaction")      # or preset="default" (untrained)
+    obs = policy.example_observation()
+    for event in policy.stream(obs, delay=2, prefix=committed, horizon=5):   # FASTER
+        robot.queue(event.index, event.action)
+
+``stream`` validates everything first, then runs the backbone once (t_VLM) and yields each
+action the moment it is final (one expert step each, t_AE). Schedules: ``"has"`` (FASTER),
+``"constant"`` (the conventional sampler; with a prefix this is Training-time RTC) and ``"rtc"``
+(inference-time RTC: constant schedule + guidance toward the previous chunk, no prefix tokens).
+Actions, prefixes and states are in the robot's units; normalization is internal.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .._extras import requires
+
+with requires("policy", __name__):
+    import torch
+
+from ..errors import CancelledError, CheckpointError, InvalidArgumentError, NonFiniteError, ShapeError
+from ..schedule import ConstantSchedule, HorizonAwareSchedule
+from .checkpoint import load_checkpoint
+from .config import PolicyConfig, policy_config
+from .model import PolicyNet, PrefixCache
+from .observation import example_observation, validate_observation
+from .rtc import RTCSampler
+from .sampler import Stream, StreamingSampler, _as_tensor
+
+__all__ = ["Policy", "load_policy", "default_checkpoint_path", "shipped_checkpoints", "resolve_checkpoint", "SCHEDULES"]
+
+SCHEDULES = ("has", "constant", "rtc")
+
+
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"  # faster/checkpoints, package data
+DEFAULT_CHECKPOINT = "reaction/faster"
+
+
+def default_checkpoint_path() -> Path:
+    """Where the default shipped checkpoint lives (``faster/checkpoints/reaction/faster``)."""
+    return CHECKPOINTS / DEFAULT_CHECKPOINT
+
+
+def shipped_checkpoints() -> list[str]:
+    """Names of the checkpoints that ship with the package (``task/variant``)."""
+    return sorted(str(p.parent.relative_to(CHECKPOINTS)) for p in CHECKPOINTS.glob("*/*/config.json"))
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A directory, or a shipped name: ``reaction`` (= ``reaction/faster``), ``pick/rtc-train``, ..."""
+    p = Path(path)
+    if p.is_dir():
+        return p
+    name = str(path)
+    for candidate in (CHECKPOINTS / name, CHECKPOINTS / name / "faster"):
+        if (candidate / "config.json").is_file():
+            return candidate
+    return p
+
+
+class Policy:
+    """A :class:`~faster.policy.model.PolicyNet` ready to act: see the module docstring."""
+
+    def __init__(self, model: PolicyNet, device: str | torch.device = "cpu", meta: dict[str, Any] | None = None,
+                 rtc_beta: float = 5.0):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval().requires_grad_(False)
+        self.meta = dict(meta or {})
+        cfg = model.cfg
+        self._schedules = {
+            "has": HorizonAwareSchedule(cfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0),
+            "constant": ConstantSchedule(cfg.horizon, cfg.num_steps),
+        }
+        self.rtc_beta = rtc_beta
+        train_cfg = self.meta.get("train_config") if isinstance(self.meta.get("train_config"), dict) else {}
+        #: The largest prefix length d the checkpoint was trained with (None: unknown).
+        self.max_trained_delay: int | None = train_cfg.get("max_delay")
+        #: The schedule it was trained to sample with: "has" after mixed training (p > 0), else
+        #: "constant" (a p = 0 policy never saw HAS timesteps); "has" when unknown.
+        self.default_schedule: str = "constant" if train_cfg.get("mix_p", 0.5) == 0 else "has"
+        self._warned_delay = False
+
+    @property
+    def config(self) -> PolicyConfig:
+        """The network's :class:`~faster.policy.config.PolicyConfig`."""
+        return self.model.cfg
+
+    def schedule(self, kind: str = "has"):
+        if kind == "rtc":
+            kind = "constant"
+        if kind not in self._schedules:
+            raise InvalidArgumentError(f"schedule must be one of {list(SCHEDULES)}, got {kind!r}")
+        return self._schedules[kind]
+
+    def _action_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        """The action normalization as float32 numpy (cached until the buffers change)."""
+        m, sd = self.model.action_mean, self.model.action_std
+        key = (m.data_ptr(), m._version, sd.data_ptr(), sd._version)
+        if getattr(self, "_stats_key", None) != key:
+            self._stats = (m.detach().cpu().numpy().astype(np.float32), sd.detach().cpu().numpy().astype(np.float32))
+            self._stats_key = key
+        return self._stats
+
+    def example_observation(self, seed: int = 0) -> dict[str, Any]:
+        return example_observation(self.config, seed=seed)
+
+    # --------------------------------------------------------------------------- building blocks
+    def encode(self, observation: Mapping[str, Any], grad_ready: bool = False) -> PrefixCache:
+        """The backbone pass for one observation (batch 1). ``grad_ready``: no inference mode
+        (RTC differentiates the expert through the cache)."""
+        arrays = validate_observation(observation, self.config)
+        return self._encode(arrays, grad_ready)
+
+    def _encode(self, arrays: dict[str, np.ndarray], grad_ready: bool) -> PrefixCache:
+        dev = self.device
+        images = torch.from_numpy(arrays["images"]).unsqueeze(0).to(dev)
+        tokens = torch.from_numpy(arrays["tokens"]).unsqueeze(0).to(dev)
+        state = torch.from_numpy(arrays["state"]).unsqueeze(0).to(dev)
+        if grad_ready:  # plain tensors (not inference tensors) so RTC can differentiate through the expert
+            with torch.inference_mode(False), torch.no_grad():
+                return self.model.encode(images.clone(), tokens.clone(), self.model.normalize_state(state.clone()))
+        with torch.inference_mode():
+            return self.model.encode(images, tokens, self.model.normalize_state(state))
+
+    def velocity_fn(self, cache: PrefixCache, grad_ready: bool = False):
+        """``velocity_fn(x [H, D] or [B, H, D], tau [H] or [B, H])`` on normalized actions."""
+        model = self.model
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            single = x.ndim == 2
+            xb, tb = (x.unsqueeze(0), tau.unsqueeze(0)) if single else (x, tau)
+            if grad_ready:
+                v = model.velocity(cache, xb, tb)
+            else:
+                with torch.inference_mode():
+                    v = model.velocity(cache, xb, tb)
+            return v[0] if single else v
+
+        return velocity
+
+    def _prefix(self, prefix: Any, delay: int, schedule: str, state: np.ndarray) -> torch.Tensor | None:
+        cfg = self.config
+        if prefix is None:
+            return None
+        p = _as_tensor(prefix, "prefix").detach().to(torch.float32)
+        if p.ndim != 2 or p.shape[1] != cfg.action_dim:
+            raise ShapeError(f"prefix: expected shape [{delay}, {cfg.action_dim}], got {list(p.shape)}")
+        if schedule != "rtc" and p.shape[0] != delay:
+            raise ShapeError(f"prefix: its length {p.shape[0]} must equal the delay {delay} "
+                             f"(expected shape [{delay}, {cfg.action_dim}])")
+        if not bool(torch.isfinite(p).all()):
+            raise NonFiniteError("prefix holds NaN or inf")
+        k = cfg.relative_action_dims
+        if k:  # robot units -> the model's offsets from the observed state
+            p = p.clone()
+            p[:, :k] -= torch.from_numpy(state[:k])
+        return self.model.normalize_actions(p.to(self.device))
+
+    def _noise(self, noise: Any, seed: int | None) -> torch.Tensor:
+        cfg = self.config
+        if noise is not None:
+            n = _as_tensor(noise, "noise")
+            if tuple(n.shape) != (cfg.horizon, cfg.action_dim):
+                raise ShapeError(f"noise: expected shape [{cfg.horizon}, {cfg.action_dim}], got {list(n.shape)}")
+            return n if (n.device == self.device and n.dtype == torch.float32) else n.to(self.device, torch.float32)
+        gen = None if seed is None else torch.Generator().manual_seed(int(seed))
+        return torch.randn(cfg.horizon, cfg.action_dim, generator=gen).to(self.device)
+
+    # ------------------------------------------------------------------------------------- API
+    def stream(self, observation: Mapping[str, Any], delay: int = 0, prefix: Any = None, horizon: int | None = None,
+               schedule: str = "has", *, noise: Any = None, seed: int | None = None,
+               cancel: Any = None) -> Stream:
+        """Runs the backbone once, then streams the chunk's actions as they become final.
+
+        ``delay`` d and ``prefix`` [d, D] (the actions the robot executes during inference):
+        prefix conditioning, Appendix C. ``horizon`` s: early stop once [d, d + s - 1] is final.
+        Each event's ``action`` is in robot units; ``stream.report`` has TTFA, per-step times,
+        NFE and the backbone time (``encode_time``). ``cancel``: a :class:`threading.Event`;
+        once set, the next Euler step raises :class:`~faster.errors.CancelledError`.
+        """
+        t0 = time.perf_counter()  # TTFA counts from here: checks, backbone, first expert step
+        if schedule not in SCHEDULES:
+            raise InvalidArgumentError(f"schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
+        cfg = self.config
+        if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or not 0 <= delay < cfg.horizon:
+            raise InvalidArgumentError(f"delay must be an int in [0, {cfg.horizon - 1}] (horizon {cfg.horizon}), got {delay!r}")
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
+                                    or not 1 <= horizon <= cfg.horizon - delay):
+            raise InvalidArgumentError(f"horizon (execution horizon s) must be an int in [1, {cfg.horizon - delay}] "
+                                       f"for delay {delay}, got {horizon!r}")
+        if (schedule != "rtc" and self.max_trained_delay is not None and delay > self.max_trained_delay
+                and not self._warned_delay):
+            self._warned_delay = True
+            warnings.warn(f"delay {delay} exceeds the largest prefix this policy was trained with "
+                          f"({self.max_trained_delay}); its actions are out of distribution", stacklevel=2)
+        arrays = validate_observation(observation, cfg)
+        prefix_n = self._prefix(prefix, int(delay), schedule, arrays["state"])
+        if prefix_n is None and delay > 0:
+            raise InvalidArgumentError(f"delay={delay} needs prefix: the {delay} actions executed during inference")
+        noise_t = self._noise(noise, seed)
+        mean, std = self._action_stats()
+
+        k = cfg.relative_action_dims
+        offset = arrays["state"][:k]
+
+        def unnormalize(a: np.ndarray) -> np.ndarray:  # a: a view of the sampler's buffer
+            out = np.multiply(a, std)
+            out += mean
+            if k:  # offsets from the observed state -> robot units
+                out[..., :k] += offset
+            return out
+
+        # The sampler is set up (and checks its inputs) before the backbone runs; its velocity
+        # function reads the cache through a slot that the backbone pass fills.
+        slot: dict[str, Any] = {}
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            if cancel is not None and cancel.is_set():
+                raise CancelledError("the generation was cancelled")
+            return slot["fn"](x, tau)
+
+        grad_ready = schedule == "rtc"
+        if schedule == "rtc":
+            sampler = RTCSampler(velocity, self._schedules["constant"], beta=self.rtc_beta)
+        else:
+            sampler = StreamingSampler(velocity, self._schedules[schedule])
+        stream = sampler.stream(noise_t, int(delay), prefix_n, horizon, start_time=t0, action_map=unnormalize)
+        t_enc = time.perf_counter()
+        slot["fn"] = self.velocity_fn(self._encode(arrays, grad_ready), grad_ready)
+        stream.report.encode_time = time.perf_counter() - t_enc
+        return stream
+
+    def infer(self, observation: Mapping[str, Any], delay: int = 0, prefix: Any = None, schedule: str = "has", *,
+              noise: Any = None, seed: int | None = None) -> np.ndarray:
+        """The whole chunk, float32 [H, D] in robot units (all N steps; the prefix rows hold the prefix)."""
+        stream = self.stream(observation, delay, prefix, None, schedule, noise=noise, seed=seed)
+        stream.run()
+        return stream.chunk()
+
+
+def load_policy(path: str | Path | None = None, preset: str | None = None, device: str | torch.device = "cpu",
+                **config_overrides: Any) -> Policy:
+    """A ready policy.
+
+    ``path``: a checkpoint directory (``config.json`` + ``model.safetensors``) or the name of a
+    shipped one (``"reaction"``, ``"pick"``, ``"reaction/rtc-train"``, ...: ``shipped_checkpoints()``);
+    None with no preset: the default shipped checkpoint (``reaction/faster``). ``preset``: an untrained network of that
+    preset (for benchmarks and tests), with ``config_overrides`` (e.g. ``action_dim=7``).
+    """
+    if path is not None and preset is not None:
+        raise InvalidArgumentError("pass either path or preset, not both")
+    if preset is not None:
+        cfg = policy_config(preset, **config_overrides)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(0)
+            net = PolicyNet(cfg)
+        return Policy(net, device=device, meta={"untrained": True})
+    if config_overrides:
+        raise InvalidArgumentError(f"config overrides {sorted(config_overrides)} apply only with preset=...")
+    if path is None:
+        path = default_checkpoint_path()
+        if not (Path(path) / "config.json").is_file():
+            raise CheckpointError(f"no default checkpoint ships with this build yet (looked in {path}); "
+                                  "train one with `faster train` and pass its directory, or use preset=...")
+    model, meta = load_checkpoint(resolve_checkpoint(path), device=device)
+    return Policy(model, device=device, meta=meta)

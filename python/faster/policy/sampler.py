@@ -1,0 +1,297 @@
+"""The streaming sampler (Alg. 2): Euler integration that hands out each action once it is final.
+
+``StreamingSampler(velocity_fn, schedule).stream(noise, delay, prefix, horizon)`` returns a
+:class:`Stream`, an iterator of :class:`StreamEvent` (``index``, ``action``, ``step``, ``time``)
+with a :class:`StreamReport` (TTFA, time per step, NFE) that fills in as it runs.
+
+Per Euler step j = 1..N the sampler asks the Rust core (``faster._core.SamplingRun``) for the
+local timesteps tau^j (eq. supp4), calls ``velocity_fn(x, tau^j)`` exactly once, applies
+``x += v * (tau^{j+1} - tau^j)`` with the prefix rows held (eq. 3 per index), and yields the
+indices the core reports as newly final, in index order. With ``horizon=s`` it stops after the
+step that finalizes [d, d + s - 1] (early stop); nothing that is not final is ever yielded.
+
+For CPU tensors the update runs in Rust, in place on the tensor's memory; on any other device
+torch does it there with the per-index dtau from the core.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from .._extras import requires
+
+with requires("policy", __name__):
+    import torch
+
+from .. import _core
+from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError, StateError
+from ..schedule import Schedule
+
+__all__ = ["StreamingSampler", "Stream", "StreamEvent", "StreamReport", "VelocityFn"]
+
+VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+"""``velocity_fn(actions [H, D] or [B, H, D], tau [H] or [B, H]) -> velocity`` of the same shape as the actions."""
+
+
+@dataclass(frozen=True)
+class StreamEvent:
+    """One action, yielded the moment it is final.
+
+    ``index``: position i in the chunk (d <= i < H); ``action``: float32 numpy [D] (or [B, D]
+    for a batch), on the CPU; ``step``: the 1-based Euler step that finalized it; ``time``:
+    seconds since the call began.
+    """
+
+    index: int
+    action: np.ndarray
+    step: int
+    time: float
+
+
+@dataclass
+class StreamReport:
+    """What one call cost. Times are seconds from the start of the call.
+
+    ``ttfa``: time to first action (None until one is out); ``step_times``: seconds per Euler
+    step (velocity call + update + dispatch); ``nfe``: velocity calls so far; ``encode_time``:
+    the backbone pass before the first step (policies only; 0 for a bare sampler);
+    ``num_steps``: steps the run plans (N, or fewer after an early stop); ``num_steps_full``:
+    the schedule's N; ``total``: seconds
+    until the last step ended; ``finished``: whether the run has ended.
+    """
+
+    num_steps: int
+    num_steps_full: int = 0
+    ttfa: float | None = None
+    step_times: list[float] = field(default_factory=list)
+    nfe: int = 0
+    encode_time: float = 0.0
+    total: float = 0.0
+    finished: bool = False
+
+    @property
+    def early_stopped(self) -> bool:
+        """Whether the run ended before the schedule's last step (early stop, Section 3.3)."""
+        return self.finished and self.nfe < self.num_steps_full
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "ttfa": self.ttfa, "nfe": self.nfe, "num_steps": self.num_steps, "encode_time": self.encode_time,
+            "step_time_median": float(np.median(self.step_times)) if self.step_times else None,
+            "total": self.total, "early_stopped": self.early_stopped,
+        }
+
+
+class Stream(Iterator[StreamEvent]):
+    """An iterator of :class:`StreamEvent`; ``report`` fills in as it runs, ``chunk()`` at the end."""
+
+    def __init__(self, gen: Iterator[StreamEvent], report: StreamReport, state: dict[str, Any]):
+        self._gen = gen
+        self.report = report
+        self._state = state
+
+    def __iter__(self) -> Stream:
+        return self
+
+    def __next__(self) -> StreamEvent:
+        return next(self._gen)
+
+    def run(self) -> list[StreamEvent]:
+        """Consumes the rest of the stream and returns its events."""
+        return list(self._gen)
+
+    def chunk(self) -> np.ndarray:
+        """The whole chunk after the stream ended: float32 [H, D] (or [B, H, D]).
+
+        Rows that are not final (after an early stop) are NaN, so they cannot be executed by
+        mistake; the prefix rows hold the prefix. ``action_map`` applies, as to the events.
+        """
+        if not self.report.finished:
+            raise StateError("the stream has not finished; iterate it to the end first")
+        return self._state["chunk"]()
+
+
+def _as_tensor(value: Any, name: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        t = value
+    elif isinstance(value, np.ndarray):
+        t = torch.from_numpy(value)
+    else:
+        raise DTypeError(f"{name} must be a torch tensor or numpy array, got {type(value).__name__}")
+    if not t.is_floating_point():
+        raise DTypeError(f"{name} must be a floating tensor, got {t.dtype}")
+    return t
+
+
+def _all_finite(t: torch.Tensor) -> bool:
+    if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():
+        try:  # the Rust check: ~1 us where numpy's or torch's cost 15-30 us on a cold cache
+            _core.check_finite(t.detach().numpy())
+        except NonFiniteError:
+            return False
+        return True
+    return bool(torch.isfinite(t).all())
+
+
+class StreamingSampler:
+    """Streams a flow-matching action chunk under a schedule (Alg. 2).
+
+    Args:
+        velocity_fn: ``velocity_fn(actions, tau) -> velocity``: actions float32 [H, D] (or
+            [B, H, D]), tau float32 [H] (or [B, H]) on the same device; returns the velocity,
+            same shape as actions. Called exactly once per Euler step. ``actions`` is the
+            sampler's live buffer: read it, never write to it.
+        schedule: a ``HorizonAwareSchedule`` or ``ConstantSchedule`` of horizon H.
+        update: where the Euler update runs: ``"auto"`` (Rust, in place, for CPU tensors; torch
+            on the tensor's device otherwise), ``"rust"`` (CPU only) or ``"torch"``.
+    """
+
+    def __init__(self, velocity_fn: VelocityFn, schedule: Schedule, update: str = "auto"):
+        if not callable(velocity_fn):
+            raise InvalidArgumentError("velocity_fn must be callable as velocity_fn(actions, tau)")
+        if not isinstance(schedule, _core.Schedule):
+            raise InvalidArgumentError(f"schedule must be a HorizonAwareSchedule or ConstantSchedule, got {type(schedule).__name__}")
+        if update not in ("auto", "rust", "torch"):
+            raise InvalidArgumentError(f"update must be 'auto', 'rust' or 'torch', got {update!r}")
+        self.velocity_fn = velocity_fn
+        self.schedule = schedule
+        self.update = update
+
+    def stream(self, noise: Any, delay: int = 0, prefix: Any = None, horizon: int | None = None, *,
+               start_time: float | None = None, emit_from: int | None = None,
+               action_map: Callable[[np.ndarray], np.ndarray] | None = None) -> Stream:
+        """Starts one sampling call; arguments are checked now, the steps run as you iterate.
+
+        Args:
+            noise: the initial actions A^1 ~ N(0, I): float tensor [H, D] or [B, H, D] (copied
+                into float32; the sampler never writes to it).
+            delay: prefix length d (0 <= d < H): rows [0, d) are held at ``prefix``.
+            prefix: the d committed actions, [d, D] (or [B, d, D]); required when d > 0.
+            horizon: execution horizon s; stop after the step that finalizes [d, d + s - 1].
+            start_time: ``time.perf_counter()`` at which the call began (default: now).
+            emit_from: first index to yield (default ``delay``; the RTC baseline passes its d).
+            action_map: applied to each yielded action (a policy un-normalizes with it): it
+                gets a view of the live buffer and must return a new float32 array.
+        """
+        t0 = time.perf_counter() if start_time is None else start_time
+        h = self.schedule.horizon
+        noise_t = _as_tensor(noise, "noise")
+        if noise_t.ndim not in (2, 3) or noise_t.shape[-2] != h:
+            raise ShapeError(f"noise: expected shape [H={h}, D] or [B, H={h}, D], got {list(noise_t.shape)}")
+        if not _all_finite(noise_t):
+            raise NonFiniteError("noise holds NaN or inf")
+        d = delay
+        if isinstance(d, bool) or not isinstance(d, (int, np.integer)):
+            raise InvalidArgumentError(f"delay must be an int, got {type(delay).__name__}")
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))):
+            raise InvalidArgumentError(f"horizon (execution horizon s) must be an int or None, got {horizon!r}")
+        run = _core.SamplingRun(self.schedule, int(d), horizon)  # checks 0 <= d < H and s
+        d = int(d)
+        dim = noise_t.shape[-1]
+        batched = noise_t.ndim == 3
+        device = noise_t.device
+        x = noise_t.detach().clone() if noise_t.dtype == torch.float32 else noise_t.detach().to(torch.float32)
+        if not x.is_contiguous():
+            x = x.contiguous()
+
+        prefix_t = None
+        if prefix is not None:
+            prefix_t = _as_tensor(prefix, "prefix").detach()
+            ok_shapes = [(d, dim)] + ([(x.shape[0], d, dim)] if batched else [])
+            if tuple(prefix_t.shape) not in ok_shapes:
+                want = " or ".join(str(list(s)) for s in ok_shapes)
+                raise ShapeError(f"prefix: expected shape {want} (prefix length = delay = {d}), got {list(prefix_t.shape)}")
+            if not _all_finite(prefix_t):
+                raise NonFiniteError("prefix holds NaN or inf")
+            prefix_t = prefix_t.to(device=device, dtype=torch.float32).contiguous()
+            x[..., :d, :] = prefix_t
+        elif d > 0:
+            raise InvalidArgumentError(f"delay={d} needs the {d} committed actions as prefix ([{d}, {dim}])")
+
+        first = d if emit_from is None else int(emit_from)
+        if not d <= first < h:
+            raise InvalidArgumentError(f"emit_from must be in [{d}, {h - 1}], got {emit_from}")
+        report = StreamReport(num_steps=run.num_steps, num_steps_full=self.schedule.steps)
+        on_cpu = device.type == "cpu" and self.update != "torch"
+        if self.update == "rust" and device.type != "cpu":
+            raise InvalidArgumentError(f"update='rust' needs CPU tensors; the noise is on {device}")
+        x_np = x.numpy() if on_cpu else None
+        if d == 0:
+            prefix_t = None  # an empty prefix holds nothing
+        prefix_np = None if prefix_t is None else prefix_t.cpu().numpy()
+        velocity_fn = self.velocity_fn
+        shape = tuple(x.shape)
+
+        # tau^j for every step at once (row j - 1), moved to the device once per call.
+        table = torch.from_numpy(self.schedule.timestep_table(d))
+        if device.type != "cpu":
+            table = table.to(device, non_blocking=True)
+
+        def tau_tensor(step: int) -> torch.Tensor:
+            tau = table[step - 1]
+            return tau.expand(shape[0], h) if batched else tau
+
+        def check_velocity(v: Any, step: int) -> torch.Tensor:
+            if not isinstance(v, torch.Tensor):
+                raise DTypeError(f"velocity_fn must return a torch tensor, got {type(v).__name__}")
+            if v.shape != shape:
+                raise ShapeError(f"velocity_fn returned shape {list(v.shape)} at step {step}; expected {list(shape)}")
+            if v.device != device:
+                raise DTypeError(f"velocity_fn returned a tensor on {v.device}; the actions are on {device}")
+            return v.detach() if v.dtype == torch.float32 else v.detach().to(torch.float32)
+
+        def emit(new: list[int], step: int) -> Iterator[StreamEvent]:
+            now = time.perf_counter() - t0
+            rows = x_np if on_cpu else None
+            for i in new:
+                if i < first:
+                    continue
+                if rows is None:
+                    rows = x.cpu().numpy()
+                row = rows[..., i, :]
+                action = row.copy() if action_map is None else action_map(row)
+                if report.ttfa is None:
+                    report.ttfa = now
+                yield StreamEvent(index=i, action=action, step=step, time=now)
+
+        def steps() -> Iterator[StreamEvent]:
+            try:
+                while not run.done:
+                    step = run.next_step
+                    t_step = time.perf_counter()
+                    v = check_velocity(velocity_fn(x, tau_tensor(step)), step)
+                    report.nfe += 1
+                    if on_cpu:
+                        try:
+                            new = run.step(x_np, v.contiguous().numpy(), prefix_np)
+                        except NonFiniteError:
+                            raise NonFiniteError(f"the velocity at step {step} holds NaN or inf; "
+                                                 "nothing from this step was streamed") from None
+                    else:
+                        if not bool(torch.isfinite(v).all()):
+                            raise NonFiniteError(f"the velocity at step {step} holds NaN or inf; "
+                                                 "nothing from this step was streamed")
+                        with torch.no_grad():
+                            dtau = torch.from_numpy(run.dtau()).to(device, non_blocking=True)
+                            x.add_(v * dtau.unsqueeze(-1))
+                            if prefix_t is not None:
+                                x[..., :d, :] = prefix_t
+                        new = run.advance()
+                    report.step_times.append(time.perf_counter() - t_step)
+                    yield from emit(new, step)
+            finally:
+                report.total = time.perf_counter() - t0
+                report.finished = run.done
+
+        def chunk() -> np.ndarray:
+            rows = x.detach().cpu().numpy().copy()  # a copy also where x.cpu() is x itself
+            rows = rows if action_map is None else action_map(rows)
+            not_final = run.finalize_steps() > report.nfe  # prefix rows (0) hold the given prefix
+            rows[..., not_final, :] = np.nan  # never hand out an action that is not final
+            return rows
+
+        return Stream(steps(), report, {"chunk": chunk})

@@ -1,0 +1,287 @@
+"""The robot client: a fixed-rate control loop that owns the core's action buffer.
+
+Every control tick ``k`` (time ``k * dt_ctrl``) the client
+
+1. moves the actions its inference backend has delivered by now into the
+   :class:`~faster.ActionBuffer`, keyed by absolute control step;
+2. triggers an inference when its mode says so, with the observation of this tick, the delay
+   ``d`` and, as the prefix, the ``d`` actions the buffer holds for steps ``k .. k + d - 1``
+   (the ones the robot executes while the inference runs);
+3. takes the action for step ``k`` from the buffer. If there is none, it returns None and the
+   caller holds the last commanded position; the tick is counted as a stall.
+
+Chunk index ``i`` of an inference triggered at tick ``k`` is the action for step ``k + i``
+(index 0 belongs to the observation's own tick, as in the demonstrations). An action that
+arrives after its step has passed is dropped by the buffer, so a stale action never runs, and
+only final actions are ever delivered. So ``d`` is the number of leading actions that cannot
+arrive in time, ``ceil(t_infer / dt_ctrl)``; the paper counts from the next tick,
+``floor(t_infer / dt_ctrl)``, one less unless t_infer is a whole number of periods (the same
+timing).
+
+Modes (docs/design.md section 7):
+
+- ``sync``: when the plan runs out, infer and wait (holding); the chunk runs from index 0 at
+  the tick it arrives, ``s`` actions, then the next inference starts.
+- ``async`` (naive), ``rtc`` (inference-time RTC), ``ttrtc`` (Training-time RTC) and
+  ``faster``: an inference every ``s`` ticks while the robot keeps executing; the new chunk
+  takes over at index ``d``. ``async`` sends no prefix; ``rtc`` guides toward the previous
+  chunk's overlap; ``ttrtc`` and ``faster`` condition on the prefix; ``faster`` streams each
+  action when it is final and stops early once ``[d, d + s)`` are final.
+
+The backend is anything with ``submit(request)``, ``poll(now) -> [Delivery]`` and ``busy(now)``: the
+virtual clock (:mod:`faster.runtime.virtual_clock`), the wall clock
+(:mod:`faster.runtime.wall_clock`) or a websocket connection to a policy server
+(:class:`faster.serving.ws_client.WebsocketBackend`). A backend with an ``attach(sink)`` method
+pushes instead: its receiver thread calls :meth:`RobotClient.accept` the moment an action arrives,
+and so writes it into the buffer (the buffer's one producer) while the control thread takes from it
+(its one consumer). The small lock here guards only the client's bookkeeping of which request each
+step's action came from; the buffer itself is lock-free.
+
+With ``adapt_delay`` the delay of each request is the
+:class:`~faster.runtime.delay.DelayEstimator`'s estimate from the steps counted until earlier
+requests' actions arrived.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from .. import _core
+from ..errors import InvalidArgumentError
+from .delay import DelayEstimator, DelayEstimatorConfig
+from .messages import Delivery, InferenceBackend, Request
+
+__all__ = ["MODES", "ClientConfig", "RobotClient", "TickResult"]
+
+MODES = ("sync", "async", "rtc", "ttrtc", "faster")
+
+
+@dataclass(frozen=True)
+class ClientConfig:
+    """``delay`` d (the initial one, with ``adapt_delay``), ``execution_horizon`` s, the control
+    period in seconds; ``prefix_length``: rows of the current plan sent with a request (default
+    d; ``rtc`` guides over the previous chunk's whole overlap, H - s rows); ``adapt_delay``:
+    estimate d online (None: d stays fixed; not for ``sync``, whose d is 0)."""
+
+    mode: str
+    delay: int
+    execution_horizon: int
+    action_dim: int
+    dt_ctrl: float = 1.0 / 30.0
+    prefix_length: int | None = None
+    adapt_delay: DelayEstimatorConfig | None = None
+
+    def prefix_rows(self, delay: int) -> int:
+        """Rows of the plan a request with delay ``delay`` carries."""
+        if self.mode in ("sync", "async"):
+            return 0
+        return delay if self.prefix_length is None else max(delay, self.prefix_length)
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise InvalidArgumentError(f"unknown mode {self.mode!r}; choose one of {list(MODES)}")
+        if self.delay < 0 or self.execution_horizon < 1 or self.action_dim < 1:
+            raise InvalidArgumentError(f"need delay >= 0, execution_horizon >= 1, action_dim >= 1; got {self}")
+        if self.mode == "sync" and self.delay:
+            raise InvalidArgumentError("sync waits for its chunk: its delay is 0")
+        if not (math.isfinite(self.dt_ctrl) and self.dt_ctrl > 0):
+            raise InvalidArgumentError(f"dt_ctrl must be > 0, got {self.dt_ctrl}")
+        if self.mode == "sync" and self.adapt_delay is not None:
+            raise InvalidArgumentError("sync waits for its chunk: it has no delay to estimate")
+
+
+@dataclass
+class TickResult:
+    """What one tick did: the action (None: hold, a stall) and the capture time of the
+    observation it was computed from; ``triggered``: the request started this tick, if any."""
+
+    action: np.ndarray | None
+    obs_time: float | None
+    triggered: Request | None = None
+
+
+@dataclass
+class _Stats:
+    ticks: int = 0
+    stalls: int = 0
+    startup_stalls: int = 0  # stalls before the first action ever ran (the first inference)
+    requests: int = 0
+    dropped_late: int = 0  # delivered actions whose step had already passed
+    failed_requests: int = 0  # requests given up by the backend (lost connection, timeout)
+    ignored: int = 0  # deliveries for no request this client waits for (a late reply)
+    chunk_switches: list[int] = field(default_factory=list)  # ticks at which a new request's first action ran
+
+
+class RobotClient:
+    """The control loop's client side; call :meth:`tick` once per control period."""
+
+    def __init__(self, config: ClientConfig, backend: InferenceBackend, capacity: int = 4096):
+        self.config = config
+        self.backend = backend
+        self.buffer = _core.ActionBuffer(config.action_dim, capacity)
+        self.stats = _Stats()
+        self.estimator = None
+        if config.adapt_delay is not None:
+            est = config.adapt_delay
+            if est.max_delay is None:  # the chunk must hold s actions after the prefix
+                horizon = getattr(backend, "horizon", None)
+                if horizon is None:
+                    raise InvalidArgumentError("adapt_delay needs max_delay (H - s) when the backend does not "
+                                               "report the policy's horizon")
+                est = replace(est, max_delay=max(0, int(horizon) - config.execution_horizon))
+            self.estimator = DelayEstimator(config.delay, est)
+        self._failures = 0  # requests given up in a row (a backoff for the next one)
+        self._lock = threading.Lock()
+        self._requests: dict[int, tuple[Request, int | None]] = {}  # id -> (request, step of its index 0)
+        self._arrivals: dict[int, dict[int, int]] = {}  # id -> {j: steps until index d + j arrived}
+        self._source: dict[int, tuple[float, int]] = {}  # step -> (obs time, request id) of its action
+        self._in_flight: Request | None = None
+        self._next_trigger = 0
+        self._last_request_run: int | None = None
+        self._ids = 0
+        self._step = -1
+        self._taken = -1  # the last step whose action the control thread has taken (or found missing)
+        if hasattr(backend, "attach"):  # a pushing backend: its receiver calls accept()
+            backend.attach(self.accept)
+
+    @property
+    def delay(self) -> int:
+        """The delay the next request carries."""
+        return self.config.delay if self.estimator is None else self.estimator.delay
+
+    # ------------------------------------------------------------------------------- tick
+    def tick(self, step: int, observation: dict[str, Any], hold: np.ndarray | None = None) -> TickResult:
+        """One control period. ``observation`` carries ``time`` (its capture time); ``hold`` is
+        the command that keeps the robot where it is (the prefix for steps with no plan)."""
+        if step <= self._step:
+            raise InvalidArgumentError(f"tick({step}) after tick({self._step}): steps must increase")
+        self._step = step
+        cfg = self.config
+        now = step * cfg.dt_ctrl
+        self._receive(now, step)
+        triggered = None
+        if self._should_trigger(step, now):
+            triggered = self._trigger(step, observation, hold)
+            self._receive(now, step)  # a zero-latency backend answers at once
+        self.stats.ticks += 1
+        with self._lock:  # from here an action for this step arriving on the receiver is late,
+            self._taken = step  # so its source entry, if any, is already in place
+            source = self._source.pop(step, None)
+            for old in [s for s in self._source if s < step]:
+                del self._source[old]
+        action = self.buffer.take(step)
+        if action is None:
+            self.stats.stalls += 1
+            if self.stats.stalls == self.stats.ticks:
+                self.stats.startup_stalls += 1
+            return TickResult(None, None, triggered)
+        if source is not None and source[1] != self._last_request_run:
+            self._last_request_run = source[1]
+            self.stats.chunk_switches.append(step)
+        return TickResult(action, None if source is None else source[0], triggered)
+
+    # ---------------------------------------------------------------------------- internals
+    def _should_trigger(self, step: int, now: float) -> bool:
+        if self._in_flight is not None or self.backend.busy(now):  # busy: also a lost connection
+            return False
+        if self.config.mode == "sync":
+            return self.buffer.peek(step) is None  # the plan ran out: infer and wait
+        return step >= self._next_trigger
+
+    def _trigger(self, step: int, observation: dict[str, Any], hold: np.ndarray | None) -> Request:
+        cfg = self.config
+        d = self.delay
+        prefix = None
+        if cfg.prefix_rows(d) > 0:
+            rows = []
+            for t in range(step, step + cfg.prefix_rows(d)):
+                a = self.buffer.peek(t)
+                if a is None:  # no plan for that step: the robot will hold there
+                    a = np.zeros(cfg.action_dim, np.float32) if hold is None else np.asarray(hold, np.float32)
+                rows.append(a)
+            prefix = np.stack(rows)
+        # FASTER stops early once [d, d + s) are final; RTC guides softly over the overlap after s
+        horizon = cfg.execution_horizon if cfg.mode in ("faster", "rtc") else None
+        request = Request(self._ids, step, float(observation.get("time", step * cfg.dt_ctrl)), observation, d, prefix,
+                          horizon)
+        self._ids += 1
+        self.stats.requests += 1
+        with self._lock:
+            self._in_flight = request
+            self._requests[request.id] = (request, None)
+            self._arrivals[request.id] = {}
+        self._next_trigger = step + cfg.execution_horizon
+        self.backend.submit(request)
+        return request
+
+    def _receive(self, now: float, step: int) -> None:
+        for delivery in self.backend.poll(now):  # a pushing backend raises its errors here
+            self.accept(delivery, next_step=step)
+
+    def accept(self, delivery: Delivery, next_step: int | None = None) -> None:
+        """Writes a delivery's actions into the buffer at their absolute steps.
+
+        ``next_step``: the first step whose action the control thread has not taken yet (by
+        default the one after the last tick's). An action for an earlier step is dropped and
+        counted, never executed late; so is a delivery for a request this client no longer
+        waits for. Call from one thread only (the buffer's producer)."""
+        cfg = self.config
+        with self._lock:
+            step = self._taken + 1 if next_step is None else next_step
+            entry = self._requests.get(delivery.request_id)
+            if entry is None:  # a reply to nothing this client is waiting for
+                self.stats.ignored += 1
+                return
+            request, base = entry
+            if base is None:  # sync runs its chunk from index 0 at the tick it arrives
+                base = step if cfg.mode == "sync" else request.step
+                self._requests[request.id] = (request, base)
+            arrivals = self._arrivals[request.id]
+            failed = delivery.failed
+            try:
+                idx = np.asarray(delivery.indices, dtype=np.int64)
+                keep = idx >= request.delay
+                if cfg.mode == "sync":
+                    keep &= idx < cfg.execution_horizon
+                for i, a in zip(idx[keep], np.asarray(delivery.actions, np.float32)[keep]):
+                    t = int(base + i)
+                    j = int(i) - request.delay
+                    if j < cfg.execution_horizon:
+                        arrivals.setdefault(j, step - request.step)
+                    if t < step:  # its step has passed: never executed late
+                        self.stats.dropped_late += 1
+                    elif self.buffer.put(t, a):
+                        self._source[t] = (request.time, request.id)
+            except Exception:  # a bad delivery (buffer full, NaN): give the request up, then raise
+                failed = True
+                raise
+            finally:
+                if failed:
+                    self.stats.failed_requests += 1
+                    self._failures += 1
+                    # ask again once the backend is back, backing off while it keeps failing
+                    self._next_trigger = min(self._next_trigger, step + min(2 ** (self._failures - 1) - 1, 30))
+                elif delivery.done:
+                    self._failures = 0
+                if delivery.done or failed:
+                    del self._requests[request.id]
+                    del self._arrivals[request.id]
+                    if self._in_flight is not None and self._in_flight.id == request.id:
+                        self._in_flight = None
+                    if not failed and self.estimator is not None and len(arrivals) == cfg.execution_horizon:
+                        self.estimator.add([arrivals[j] for j in range(cfg.execution_horizon)])
+
+    # ------------------------------------------------------------------------------ report
+    @property
+    def stall_fraction(self) -> float:
+        """Stalled ticks over all ticks, after the start-up (the ticks before the first
+        inference delivered anything, which every mode spends waiting); 1.0 if no action ran."""
+        s = self.stats
+        if s.ticks and s.startup_stalls == s.ticks:
+            return 1.0  # no action ever ran: all stalled, not a perfect run
+        return (s.stalls - s.startup_stalls) / max(1, s.ticks - s.startup_stalls)

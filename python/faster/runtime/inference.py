@@ -1,0 +1,127 @@
+"""How each execution mode runs the policy for one request (docs/design.md section 7).
+
+One function, :func:`generate`, runs every request of every backend (the virtual clock, the
+wall clock, the websocket server); :data:`MODE_REQUESTS` says what each mode asks of it:
+
+- ``faster``: HAS, the prefix of the request, streamed, early stop at ``[d, d + s)``: every
+  action is delivered the moment its Euler step makes it final;
+- ``sync`` and ``async``: the constant schedule, no prefix, the whole chunk;
+- ``ttrtc``: the constant schedule conditioned on the prefix (Training-time RTC);
+- ``rtc``: inference-time RTC, guided toward the prefix (the previous chunk's overlap), with
+  the soft weights of Black et al. between d and s.
+
+A whole chunk is delivered once, at the end, and holds only final actions: after an early
+stop its unfinished tail is cut off, never sent as if it were valid.
+
+``pad`` (a :class:`~faster.runtime.latency.LatencyProfile`) makes this machine's fast model take a
+GPU's time: each delivery waits until the profile's availability time after the start (the
+backbone ``t_vlm`` plus ``j * t_ae`` for an action final after Euler step ``j``; ``t_full``
+for a whole chunk), as the virtual clock assumes. ``cancel`` (a :class:`threading.Event`)
+stops the generation at its next Euler step (and interrupts a pad).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Iterator, Mapping
+
+import numpy as np
+
+from ..errors import CancelledError as Cancelled
+from .messages import Delivery, Request
+
+__all__ = ["Produced", "ModeRequest", "MODE_REQUESTS", "generate", "mode_arguments", "run_request"]
+
+_OBS_KEYS = ("images", "state", "prompt")
+
+
+@dataclass(frozen=True)
+class ModeRequest:
+    """What a mode asks of the policy: its ``schedule``, whether the actions are ``streamed``
+    one by one, and whether the request carries the prefix (``conditioned``; RTC's prefix is the
+    overlap it guides toward)."""
+
+    schedule: str
+    streamed: bool
+    conditioned: bool
+
+
+MODE_REQUESTS: dict[str, ModeRequest] = {
+    "faster": ModeRequest("has", True, True),
+    "rtc": ModeRequest("rtc", False, True),
+    "ttrtc": ModeRequest("constant", False, True),
+    "sync": ModeRequest("constant", False, False),
+    "async": ModeRequest("constant", False, False),
+}
+
+
+@dataclass(frozen=True)
+class Produced:
+    """A delivery as the policy produces it: ``step`` is the 1-based Euler step that made it final
+    (None for a whole chunk, made by every step run); ``nfe`` the velocity calls the request has
+    cost so far; ``report`` the sampler's :class:`~faster.policy.sampler.StreamReport`."""
+
+    delivery: Delivery
+    step: int | None
+    nfe: int
+    report: Any = None
+
+
+def _wait_until(t0: float, at: float, cancel: threading.Event | None) -> None:
+    left = t0 + at - time.perf_counter()
+    if cancel is not None:
+        if left > 0 and cancel.wait(left) or cancel.is_set():
+            raise Cancelled("the generation was cancelled")
+    elif left > 0:
+        time.sleep(left)
+
+
+def generate(policy, observation: Mapping[str, Any], request_id: int, *, schedule: str = "has", streamed: bool = True,
+             delay: int = 0, prefix: Any = None, horizon: int | None = None, seed: int | None = None,
+             pad=None, cancel: threading.Event | None = None) -> Iterator[Produced]:
+    """Runs one request lazily: each :class:`Produced` comes out when computed (and, with
+    ``pad``, not before the profile says), the last one with ``delivery.done``. Streamed: one
+    delivery per final action, then an empty one that is done. Not streamed: one delivery with
+    the chunk's final actions (all ``H`` rows, or ``[0, d + s)`` after an early stop).
+    Raises :class:`~faster.errors.CancelledError` when ``cancel`` is set."""
+    t0 = time.perf_counter()
+    obs = {k: observation[k] for k in _OBS_KEYS if k in observation}
+    stream = policy.stream(obs, delay=delay, prefix=prefix, horizon=horizon, schedule=schedule, seed=seed,
+                           cancel=cancel)
+    report = stream.report
+    dim = policy.config.action_dim
+    if streamed:
+        last = 0
+        for event in stream:
+            last = event.step
+            if pad is not None:
+                _wait_until(t0, pad.t_vlm + event.step * pad.t_ae, cancel)
+            yield Produced(Delivery(request_id, np.array([event.index]), event.action[None]), event.step, report.nfe,
+                           report)
+        yield Produced(Delivery(request_id, np.zeros(0, np.int64), np.zeros((0, dim), np.float32), done=True), last,
+                       report.nfe, report)
+        return
+    stream.run()  # with ``cancel`` set, the next step raises
+    chunk = stream.chunk()
+    valid = int(np.isfinite(chunk).all(axis=1).sum()) if report.early_stopped else len(chunk)
+    if pad is not None:
+        _wait_until(t0, pad.chunk_latency(schedule) - pad.network, cancel)
+    yield Produced(Delivery(request_id, np.arange(valid), chunk[:valid], done=True), None, report.nfe, report)
+
+
+def mode_arguments(mode: str, request: Request) -> dict[str, Any]:
+    """The arguments of :func:`generate` (and the fields of a wire request) by which ``mode``
+    runs ``request``: its schedule, streaming, and the delay, prefix and horizon it uses."""
+    spec = MODE_REQUESTS[mode]
+    prefix = request.prefix if spec.conditioned else None
+    return {"schedule": spec.schedule, "streamed": spec.streamed, "delay": request.delay if prefix is not None else 0,
+            "prefix": prefix, "horizon": request.horizon if spec.schedule in ("has", "rtc") else None}
+
+
+def run_request(policy, mode: str, request: Request, seed: int, pad=None,
+                cancel: threading.Event | None = None) -> Iterator[Produced]:
+    """Runs ``request`` as ``mode`` does (:data:`MODE_REQUESTS`), lazily."""
+    return generate(policy, request.observation, request.id, seed=seed, pad=pad, cancel=cancel,
+                    **mode_arguments(mode, request))

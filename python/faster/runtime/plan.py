@@ -1,0 +1,140 @@
+"""What a mode runs with: the delay d and the execution horizon s by the paper's rules
+(Appendix B; Section 3.4 for FASTER's early stop), from a latency profile and a schedule.
+
+    plan = plan_mode("faster", profile("xvla-4060"), policy.schedule("has"))
+    ClientConfig("faster", plan.delay, plan.execution_horizon, action_dim=7)
+
+:class:`ModePlan` also carries the analytic reaction model's prediction for the plan
+(:mod:`faster.runtime.analysis`, Table 1), which the closed-loop evaluation holds its
+measurements against.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+from ..errors import InvalidArgumentError
+from . import analysis
+from .client import MODES
+from .latency import LatencyProfile
+
+__all__ = ["ModePlan", "plan_mode", "streamed_on_time"]
+
+
+@dataclass(frozen=True)
+class ModePlan:
+    """What a mode runs with: ``ttfa`` (s), the client's ``delay`` (leading actions that cannot
+    arrive in time, ``ceil(ttfa / dt)``), ``delay_paper`` (``floor(ttfa / dt)``, the paper's
+    count from the next tick), ``execution_horizon`` s; the analytic model's ``t_infer`` is
+    the TTFA and ``t_exec = s * dt_ctrl``."""
+
+    mode: str
+    ttfa: float
+    delay: int
+    delay_paper: int
+    execution_horizon: int
+    dt_ctrl: float
+
+    @property
+    def t_infer(self) -> float:
+        """The analytic model's t_infer: the TTFA (Table 1)."""
+        return self.ttfa
+
+    @property
+    def t_exec(self) -> float:
+        """The analytic model's t_exec = s * dt_ctrl (Table 1)."""
+        return self.execution_horizon * self.dt_ctrl
+
+    @property
+    def t_first(self) -> float:
+        """When, after its observation, a request's first action runs on this client: at tick
+        d (sync: the tick its chunk arrives, ``ceil(ttfa / dt)``). The paper's model counts
+        the TTFA itself; the two differ by the rounding up to a tick (and by any d the
+        streaming deadline added)."""
+        ticks = _ceil(self.ttfa / self.dt_ctrl) if self.mode == "sync" else self.delay
+        return ticks * self.dt_ctrl
+
+    @property
+    def reaction_bounds(self) -> tuple[float, float]:
+        """The paper's uniform bounds of t_react (Table 1), with t_infer = TTFA."""
+        return analysis.reaction_bounds(self.mode, self.t_infer, self.t_exec)
+
+    @property
+    def expected_reaction(self) -> float:
+        """The paper's E[t_react] (Table 1) with t_infer = the TTFA."""
+        return analysis.expected_reaction_time(self.mode, self.t_infer, self.t_exec)
+
+    @property
+    def reaction_bounds_client(self) -> tuple[float, float]:
+        """The model's bounds with t_infer = :attr:`t_first`."""
+        return analysis.reaction_bounds(self.mode, self.t_first, self.t_exec)
+
+    @property
+    def expected_reaction_client(self) -> float:
+        """The same model with t_infer = :attr:`t_first`, the tick the fresh action runs."""
+        return analysis.expected_reaction_time(self.mode, self.t_first, self.t_exec)
+
+
+def _ceil(x: float) -> int:
+    return int(math.ceil(x - 1e-9))
+
+
+def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 / 30, delay: int | None = None,
+              execution_horizon: int | None = None) -> ModePlan:
+    """d and s by the paper's rules: d = the first index that can arrive in time
+    (``ceil(TTFA / dt)``), s = s_min(t_infer).
+
+    For FASTER, s is the smallest whose early-stopped inference (``[d, d + s)`` final) fits in
+    s control periods (Section 3.4), and d also has to let every streamed action of
+    ``[d, d + s)`` reach the robot by its own tick: index i is final after its Euler step
+    j(i) and arrives at ``t_vlm + j(i) t_ae + network``, which must be at most ``i * dt``.
+    HAS finalizes the indices after the prefix one or two per step; when t_ae is close to dt
+    (X-VLA on a 4060) one of them can come a tick late, which with the paper's d would stall
+    the robot every chunk. So d grows from ``ceil(TTFA / dt)`` until none is late.
+    """
+    if mode not in MODES:
+        raise InvalidArgumentError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
+    ttfa = profile.ttfa_streaming if mode == "faster" else profile.chunk_latency(mode)
+    d = 0 if mode == "sync" else (_ceil(ttfa / dt_ctrl) if delay is None else delay)
+    h = schedule.horizon
+
+    def horizon_for(d: int) -> int:
+        if execution_horizon is not None:
+            return execution_horizon
+        if mode != "faster":
+            return analysis.s_min(ttfa, dt_ctrl)
+        # the client sends the next request once the last action is in: network included
+        return analysis.early_stop_s_min(
+            lambda s: profile.t_vlm + schedule.steps_to_finalize(d, s) * profile.t_ae + profile.network,
+            dt_ctrl=dt_ctrl, s_max=max(1, h - d))
+
+    if d >= h:
+        raise InvalidArgumentError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute (latency {ttfa:.3f} s)")
+    s = horizon_for(d)
+    if mode == "faster" and delay is None:
+        for cand in range(d, h):
+            try:
+                s_c = horizon_for(cand)
+            except ValueError:
+                break
+            if all(streamed_on_time(profile, schedule, cand, s_c, dt_ctrl)):
+                d, s = cand, s_c
+                break
+        else:
+            warnings.warn(f"faster: no delay lets every streamed action of [d, d + s) reach its tick under "
+                          f"{profile.name}; the robot will stall on the late ones", stacklevel=2)
+    if mode != "sync" and d + s > h:
+        raise InvalidArgumentError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: the chunk runs out before the next")
+    if mode == "sync" and s > h:
+        raise InvalidArgumentError(f"sync: s = {s} exceeds the horizon {h}")
+    return ModePlan(mode, ttfa, d, analysis.delay(ttfa, dt_ctrl) if mode != "sync" else 0, s, dt_ctrl)
+
+
+def streamed_on_time(profile: LatencyProfile, schedule, delay: int, execution_horizon: int,
+                     dt_ctrl: float = 1 / 30) -> list[bool]:
+    """For each index i of ``[d, d + s)`` of a streamed chunk: whether it arrives by tick i."""
+    steps = schedule.finalize_steps(delay)
+    arrive = profile.stream_times(steps)
+    return [bool(arrive[i] <= i * dt_ctrl + 1e-9) for i in range(delay, min(delay + execution_horizon, len(steps)))]

@@ -1,0 +1,461 @@
+"""The policy server: `faster serve` (paper Section 3.3, Appendix C.2; docs/design.md section 6).
+
+    faster serve --port 8000                         # the shipped reaction policy
+    faster serve --checkpoint pick --token s3cret --profile xvla-4060
+
+A websocket server (asyncio) speaking :mod:`faster.serving.protocol`: openpi's chunk mode, so an
+unchanged ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` works, and the
+streaming mode, in which each action goes out the moment its Euler step makes it final.
+
+- Inference runs off the event loop, in one worker thread per model, one request at a time.
+  Waiting requests are served round-robin across connections (each connection's own in
+  order), so a client that sends many cannot starve the others; each connection may have at
+  most ``max_queued`` waiting.
+- A connection that goes away cancels its running generation at the next Euler step (and its
+  waiting ones at once), which frees the model for the next client.
+- A bad frame gets an error frame (:class:`~faster.serving.protocol.ErrorCode`); nothing of it runs,
+  and the connection and the server keep serving.
+- ``token``: clients must send ``Authorization: Bearer <token>`` (or openpi's ``Api-Key``)
+  or ``?token=`` in the URL; otherwise the handshake is refused with 401. ``GET /healthz``
+  answers 200 without it.
+- ``max_message_bytes``: a larger frame is refused with ``too_large`` (up to twice the limit
+  the frame is read and answered; beyond, websockets closes the connection with code 1009,
+  since reading it would be unbounded).
+- ``profile``: pad each backbone pass and expert step to a GPU's durations
+  (:mod:`faster.runtime.latency`), so that this machine's small model keeps a real VLA's timing in
+  wall-clock time (see :func:`faster.runtime.inference.generate`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import hmac
+import http
+import itertools
+import json
+import logging
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+from .._extras import requires
+
+with requires("serve", __name__):
+    from websockets.asyncio.server import serve
+    from websockets.exceptions import ConnectionClosed
+
+from ..errors import CancelledError, FasterError, InvalidArgumentError
+from ..runtime.inference import generate
+from .protocol import (ErrorCode, InferenceRequest, ProtocolError, code_for, error_frame, metadata, packb, parse_request,
+                       unpackb)
+
+__all__ = ["ServerConfig", "ServerStats", "PolicyServer"]
+
+log = logging.getLogger("faster.serving.server")
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Where and how the server listens. ``port`` 0 picks a free port (:attr:`PolicyServer.port`);
+    ``ping_interval`` / ``ping_timeout`` in seconds (None: no keep-alive pings)."""
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    token: str | None = None
+    max_message_bytes: int = 4 << 20
+    ping_interval: float | None = 20.0
+    ping_timeout: float | None = 20.0
+    profile: str | None = None
+    control_rate: float = 30.0
+    max_queued: int = 4
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.port <= 65535:
+            raise InvalidArgumentError(f"port must lie in [0, 65535], got {self.port}")
+        if self.max_message_bytes < 1024:
+            raise InvalidArgumentError(f"max_message_bytes must be >= 1024, got {self.max_message_bytes}")
+        if self.max_queued < 1:
+            raise InvalidArgumentError(f"max_queued must be >= 1, got {self.max_queued}")
+        for name in ("ping_interval", "ping_timeout"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise InvalidArgumentError(f"{name} must be > 0 or None, got {v}")
+        if self.token is not None and not self.token:
+            raise InvalidArgumentError("token must be a non-empty string or None")
+
+
+@dataclass
+class ServerStats:
+    """Counters, updated from the event loop and the model thread (through :meth:`add`)."""
+
+    connections: int = 0
+    requests: int = 0        # accepted for inference
+    completed: int = 0
+    cancelled: int = 0       # their client went away (or cancelled them) first
+    actions_sent: int = 0
+    errors: collections.Counter = field(default_factory=collections.Counter)  # error frames by code
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def add(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            if name in ("connections", "requests", "completed", "cancelled", "actions_sent"):
+                setattr(self, name, getattr(self, name) + n)
+            else:
+                self.errors[name] += n
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"connections": self.connections, "requests": self.requests, "completed": self.completed,
+                "cancelled": self.cancelled, "actions_sent": self.actions_sent, "errors": dict(self.errors)}
+
+
+MAX_OUTGOING = 1024  # frames waiting to go out on one connection; a client that does not read is dropped
+
+
+@dataclass(eq=False)
+class _Connection:
+    id: int
+    out: asyncio.Queue
+    ws: Any = None
+    queued: int = 0
+    closed: bool = False
+    jobs: set = field(default_factory=set)
+
+    def push(self, frame: bytes | None) -> None:
+        """Queues a frame for the sender (event-loop thread only)."""
+        if frame is not None and self.out.qsize() >= MAX_OUTGOING:
+            if not self.closed:  # it does not read what it asks for: drop it
+                self.closed = True
+                asyncio.ensure_future(self.ws.close(1008, "too many unread frames"))
+            return
+        self.out.put_nowait(frame)
+
+
+@dataclass(eq=False)
+class _Job:
+    conn: _Connection
+    request: InferenceRequest
+    received: float
+    cancel: threading.Event = field(default_factory=threading.Event)
+
+
+class _FairQueue:
+    """Round-robin over connections, FIFO within one (event-loop side only): the next job is
+    the oldest of the connection served least recently (one never served comes first)."""
+
+    def __init__(self) -> None:
+        self._queues: dict[_Connection, collections.deque] = {}
+        self._served: dict[_Connection, int] = {}
+        self._turn = itertools.count()
+        self._wake = asyncio.Event()
+
+    def put(self, job: _Job) -> None:
+        self._queues.setdefault(job.conn, collections.deque()).append(job)
+        self._wake.set()
+
+    def drop(self, conn: _Connection) -> list[_Job]:
+        self._served.pop(conn, None)
+        return list(self._queues.pop(conn, ()))
+
+    async def get(self) -> _Job:
+        while True:
+            waiting = [c for c, jobs in self._queues.items() if jobs]
+            if waiting:
+                conn = min(waiting, key=lambda c: self._served.get(c, -1))
+                self._served[conn] = next(self._turn)
+                return self._queues[conn].popleft()
+            self._wake.clear()
+            await self._wake.wait()
+
+
+class PolicyServer:
+    """Serves one policy. :meth:`run` blocks (the CLI); :meth:`start` / :meth:`stop` run it in
+    a background thread (tests, benchmarks, the demo)."""
+
+    def __init__(self, policy, config: ServerConfig = ServerConfig(), name: str | None = None, pad=None):
+        """``pad``: a :class:`~faster.runtime.latency.LatencyProfile` to emulate (default: the
+        config's named ``profile``, if any)."""
+        from ..runtime.latency import profile as named_profile
+
+        self.policy = policy
+        self.config = config
+        self.name = name or "faster-policy"
+        if pad is None and config.profile not in (None, "none"):
+            pad = named_profile(config.profile)
+        self._pad = pad
+        self.metadata = metadata(policy, self.name, config.control_rate, config.profile, config.max_message_bytes)
+        self._metadata_frame = packb(self.metadata)
+        self.stats = ServerStats()
+        self.port: int | None = None
+        self._seeds = itertools.count()
+        self._conn_ids = itertools.count()
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="faster-model")
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._ready = threading.Event()
+        self._failure: BaseException | None = None
+
+    # ------------------------------------------------------------------------------ running
+    def run(self, on_listening=None) -> None:
+        """Serves until interrupted (Ctrl-C) or :meth:`stop`; ``on_listening(port)`` once bound."""
+        try:
+            asyncio.run(self._main(on_listening))
+        except KeyboardInterrupt:
+            pass
+        finally:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+
+    def start(self, timeout: float = 30.0) -> PolicyServer:
+        """Serves in a background thread; returns once the port is bound."""
+        if self._thread is not None:
+            raise InvalidArgumentError("the server is already running")
+        self._ready.clear()
+        self._thread = threading.Thread(target=self._thread_main, name="faster-server", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout) or self._failure is not None:
+            raise RuntimeError(f"the server did not start: {self._failure!r}")
+        return self
+
+    def stop(self, timeout: float = 10.0) -> None:
+        if self._loop is not None and self._stop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:  # the loop has ended
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    def __enter__(self) -> PolicyServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def uri(self) -> str:
+        """``ws://host:port`` once listening."""
+        return f"ws://{self.config.host}:{self.port}"
+
+    def _thread_main(self) -> None:
+        try:
+            asyncio.run(self._main(None))
+        except BaseException as exc:  # reported by start()
+            self._failure = exc
+            self._ready.set()
+
+    async def _main(self, on_listening) -> None:
+        cfg = self.config
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self._queue = _FairQueue()
+        worker = asyncio.create_task(self._worker())
+        async with serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,
+                         max_size=2 * cfg.max_message_bytes, ping_interval=cfg.ping_interval,
+                         ping_timeout=cfg.ping_timeout, compression=None, max_queue=64) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            self._ready.set()
+            if on_listening is not None:
+                on_listening(self.port)
+            await self._stop.wait()
+        worker.cancel()
+
+    # ------------------------------------------------------------------------- handshake
+    def _process_request(self, connection, request):
+        if urlsplit(request.path).path == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        token = self.config.token
+        if token is None:
+            return None
+        offered = parse_qs(urlsplit(request.path).query).get("token", [""])[0]
+        auth = request.headers.get("Authorization", "")
+        for scheme in ("Bearer ", "Api-Key "):
+            if auth.startswith(scheme):
+                offered = auth[len(scheme):].strip()
+        if offered and hmac.compare_digest(offered.encode(), token.encode()):
+            return None
+        self.stats.add("unauthorized")
+        return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid token is required\n")
+
+    # ------------------------------------------------------------------------ connections
+    async def _handler(self, ws) -> None:
+        conn = _Connection(next(self._conn_ids), asyncio.Queue(), ws)
+        self.stats.add("connections")
+        sender = asyncio.create_task(self._sender(ws, conn))
+        conn.push(self._metadata_frame)
+        try:
+            async for message in ws:
+                self._on_message(conn, message)
+        except ConnectionClosed:
+            pass
+        finally:
+            conn.closed = True
+            for job in self._queue.drop(conn):
+                job.cancel.set()
+                self.stats.add("cancelled")
+            for job in list(conn.jobs):  # the running one stops at its next step
+                job.cancel.set()
+            conn.out.put_nowait(None)
+            await sender
+
+    async def _sender(self, ws, conn: _Connection) -> None:
+        while (frame := await conn.out.get()) is not None:
+            try:
+                await ws.send(frame)
+            except ConnectionClosed:
+                return
+
+    def _refuse(self, conn: _Connection, code: ErrorCode, message: str, request_id: Any = None) -> None:
+        self.stats.add(ErrorCode(code).value)
+        conn.push(error_frame(code, message, request_id))
+
+    def _on_message(self, conn: _Connection, message: Any) -> None:
+        try:
+            self._handle(conn, message)
+        except Exception as exc:  # noqa: BLE001 - a hole in the checks: still an error frame, never a crash
+            log.exception("unexpected failure on a request")
+            self._refuse(conn, ErrorCode.INTERNAL, f"the server could not handle the frame: {type(exc).__name__}: {exc}")
+
+    def _cancel(self, conn: _Connection, request_id: Any) -> None:
+        """``{"cancel": request_id}``: drops that request of this connection (waiting or running)."""
+        for job in list(conn.jobs):
+            if job.request.request_id == request_id and not job.cancel.is_set():
+                job.cancel.set()
+
+    def _handle(self, conn: _Connection, message: Any) -> None:
+        cfg = self.config
+        if isinstance(message, str):
+            return self._refuse(conn, ErrorCode.TEXT_FRAME, "text frames are not part of the protocol: send binary msgpack")
+        if len(message) > cfg.max_message_bytes:
+            return self._refuse(conn, ErrorCode.TOO_LARGE, f"a frame of {len(message)} bytes exceeds the limit of "
+                                                           f"{cfg.max_message_bytes}")
+        request_id = None
+        try:
+            msg = unpackb(message)
+            if isinstance(msg, dict) and set(msg) == {"cancel"}:
+                return self._cancel(conn, msg["cancel"])
+            if isinstance(msg, dict):
+                request_id = msg.get("request_id")
+                if not isinstance(request_id, (int, str)) or isinstance(request_id, bool):
+                    request_id = None
+            request = parse_request(msg, self.policy)
+        except ProtocolError as exc:
+            return self._refuse(conn, exc.code, exc.message, request_id)
+        if conn.queued >= cfg.max_queued:
+            return self._refuse(conn, ErrorCode.QUEUE_FULL, f"{conn.queued} requests of this connection are waiting "
+                                                            f"(at most {cfg.max_queued})", request_id)
+        conn.queued += 1
+        self.stats.add("requests")
+        job = _Job(conn, request, time.perf_counter())
+        conn.jobs.add(job)
+        self._queue.put(job)
+
+    # ----------------------------------------------------------------------------- model
+    async def _worker(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            job = await self._queue.get()
+            if job.cancel.is_set():  # cancelled while it waited
+                self.stats.add("cancelled")
+                job.conn.queued -= 1
+                job.conn.jobs.discard(job)
+                continue
+            try:
+                await loop.run_in_executor(self._executor, self._run_job, job, loop)
+            finally:
+                job.conn.queued -= 1
+                job.conn.jobs.discard(job)
+
+    def _run_job(self, job: _Job, loop: asyncio.AbstractEventLoop) -> None:
+        """Runs one request in the model thread; frames go to the connection's sender."""
+        req, conn = job.request, job.conn
+
+        def send(frame: bytes) -> None:
+            try:
+                loop.call_soon_threadsafe(conn.push, frame)
+            except RuntimeError:  # the event loop has closed
+                job.cancel.set()
+
+        start = time.perf_counter()
+        ttfa = None
+        sent = 0
+        seed = req.seed if req.seed is not None else self.config.seed * 1_000_003 + next(self._seeds)
+        try:
+            report = None
+            for produced in generate(self.policy, req.observation, req.request_id, schedule=req.schedule,
+                                     streamed=req.stream, delay=req.delay, prefix=req.prefix, horizon=req.horizon,
+                                     seed=seed, pad=self._pad, cancel=job.cancel):
+                d, report = produced.delivery, produced.report
+                n = len(d.indices)
+                if n and ttfa is None:
+                    ttfa = time.perf_counter() - start
+                now = time.time()
+                if req.stream and n:
+                    send(packb({"type": "partial", "request_id": req.request_id,
+                                "indices": np.asarray(d.indices, np.int64), "actions": np.asarray(d.actions, np.float32),
+                                "finalized_at": np.full(n, now)}))
+                    sent += n
+                    self.stats.add("actions_sent", n)
+                if d.done:
+                    total = time.perf_counter() - start
+                    timing = {"ttfa_ms": None if ttfa is None else ttfa * 1e3, "total_ms": total * 1e3,
+                              "queue_ms": (start - job.received) * 1e3, "steps": produced.nfe,
+                              "early_stopped": bool(report is not None and report.early_stopped)}
+                    final: dict[str, Any] = {"type": "final", "request_id": req.request_id, "timing": timing,
+                                             "server_timing": {"infer_ms": total * 1e3}}
+                    if req.stream:
+                        final["valid"] = sent
+                    else:
+                        final["actions"] = np.asarray(d.actions, np.float32)
+                        final["valid"] = n
+                        final["finalized_at"] = now
+                        self.stats.add("actions_sent", n)
+                    self.stats.add("completed")  # before the reply: a client that has it sees it counted
+                    send(packb(final))
+        except CancelledError:
+            self.stats.add("cancelled")
+        except FasterError as exc:  # e.g. a velocity that diverged on this request
+            code = code_for(exc)
+            self.stats.add(code.value)
+            send(error_frame(code, str(exc), req.request_id))
+        except Exception as exc:  # noqa: BLE001 - reported to the client, the server keeps serving
+            log.exception("inference failed")
+            self.stats.add(ErrorCode.INTERNAL.value)
+            send(error_frame(ErrorCode.INTERNAL, f"inference failed: {type(exc).__name__}: {exc}", req.request_id))
+
+
+def run_cli(args) -> int:
+    """``faster serve``: loads the policy, prints one JSON line once listening, serves."""
+    with requires("policy", "faster serve"):
+        import torch
+
+    from ..policy.policy import load_policy, resolve_checkpoint
+
+    torch.set_num_threads(args.threads)
+    device = args.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    policy = load_policy(args.checkpoint, device=device)
+    name = str(args.checkpoint or "reaction/faster")
+    config = ServerConfig(host=args.host, port=args.port, token=args.token, max_message_bytes=args.max_message_bytes,
+                          ping_interval=args.ping_interval or None, ping_timeout=args.ping_interval or None,
+                          profile=args.profile, seed=args.seed)
+    server = PolicyServer(policy, config, name=name)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+    def listening(port: int) -> None:
+        print(json.dumps({"listening": f"ws://{args.host}:{port}", "port": port, "model": name,
+                          "checkpoint": str(resolve_checkpoint(args.checkpoint or "reaction/faster")),
+                          "device": device, "profile": args.profile, "auth": args.token is not None}), flush=True)
+
+    server.run(on_listening=listening)
+    print(json.dumps({"stopped": True, **server.stats.as_dict()}), file=sys.stderr, flush=True)
+    return 0
