@@ -12,7 +12,7 @@ import pytest
 from faster.errors import ServerError
 from faster.policy import load_policy
 from faster.runtime.latency import LatencyProfile
-from faster.serving.protocol import packb, unpackb
+from faster.serving.protocol import FinalFrame, ReplyTiming, packb, unpackb
 from faster.serving.server import PolicyServer, ServerConfig
 from faster.serving.ws_client import PolicyClient, wire_request
 
@@ -114,9 +114,9 @@ def test_streaming_sends_each_final_action_with_its_index(server, tiny):
         np.testing.assert_array_equal(a, expected[i])
         assert t >= t0
     assert [t for _, _, t in got] == sorted(t for _, _, t in got)  # finalized in order of the stream
-    assert final["type"] == "final" and final["valid"] == len(got)
-    assert final["timing"]["early_stopped"] and final["timing"]["steps"] == local.report.nfe
-    assert final["timing"]["ttfa_ms"] <= final["timing"]["total_ms"]
+    assert isinstance(final, FinalFrame) and not final.chunk and final.valid == len(got)
+    assert final.timing.early_stopped and final.timing.steps == local.report.nfe
+    assert final.timing.ttfa_ms <= final.timing.total_ms
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -186,7 +186,7 @@ def test_time_and_prompt_may_be_0d_arrays_as_the_observation_spec_says(server, t
     from faster.serving.protocol import parse_request
 
     obs = _obs(tiny)
-    assert server.metadata["observation_spec"]["time"]["shape"] == []
+    assert server.metadata.observation_spec["time"]["shape"] == []
     variants = [{"time": np.array(0.25), "prompt": np.array(obs["prompt"])},  # as built from the spec
                 {"time": np.array(3, np.int64), "prompt": np.array(obs["prompt"].encode())},  # a bytes array
                 {"time": np.float32(0.25), "prompt": np.str_(obs["prompt"])}]  # numpy scalars
@@ -399,7 +399,8 @@ def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny)
             assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
             assert srv.stats.cancelled == 1 and srv.stats.completed == 0  # the server stopped it too
             # fault injection: the reply to request 0 comes anyway, late
-            late = packb({"type": "final", "request_id": 0, "actions": np.ones((h, dim), np.float32), "valid": h})
+            late = FinalFrame(0, h, ReplyTiming(1.0, 2.0, 0.0, 10, False), infer_ms=2.0,
+                              actions=np.ones((h, dim), np.float32), finalized_at=time.time()).encode()
             backend._loop.call_soon_threadsafe(backend._on_frame, late)
             while backend.counts["ignored"] < 1 and time.monotonic() < deadline:
                 time.sleep(0.01)

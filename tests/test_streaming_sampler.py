@@ -62,6 +62,58 @@ def test_streams_the_target_in_order_at_the_scheduled_step(sched, delay, update)
         assert events[0].step == 1  # the first action is out after one velocity call
 
 
+@pytest.mark.parametrize("sched", schedules(), ids=lambda s: f"{s.kind}-{s.alpha}")
+def test_step_returns_what_each_euler_step_made_final_and_iteration_yields_the_same(sched):
+    target = torch.randn(H, D)
+    noise = torch.randn(H, D)
+    prefix = target[:2] + 1.0
+    stepped = StreamingSampler(exact_field(target), sched).stream(noise, delay=2, prefix=prefix, horizon=3)
+    stop = sched.steps_to_finalize(2, 3)
+    finalize = sched.finalize_steps(2)
+    per_step = []
+    while not stepped.done:
+        with pytest.raises(StateError):
+            stepped.chunk()  # not before the run has ended
+        events = stepped.step()
+        j = len(per_step) + 1
+        assert [e.index for e in events] == [i for i in range(2, H) if finalize[i] == j]  # eq. supp4: tau^j_i = 0
+        assert all(e.step == j for e in events) and stepped.report.nfe == j
+        per_step.append(events)
+    assert len(per_step) == stop and stepped.report.finished
+    with pytest.raises(StateError, match="no step left"):
+        stepped.step()
+    iterated = StreamingSampler(exact_field(target), sched).stream(noise, delay=2, prefix=prefix, horizon=3)
+    flat = [e for events in per_step for e in events]
+    got = list(iterated)
+    assert [(e.index, e.step) for e in got] == [(e.index, e.step) for e in flat]
+    for a, b in zip(got, flat):
+        np.testing.assert_array_equal(a.action, b.action)
+    np.testing.assert_array_equal(stepped.chunk(), iterated.chunk())
+    assert list(iterated) == [] and iterated.done  # an ended stream yields nothing more
+
+
+def test_a_failed_step_ends_the_stream():
+    target = torch.randn(H, D)
+    good = exact_field(target)
+    calls = {"n": 0}
+
+    def field(x, tau):
+        calls["n"] += 1
+        return good(x, tau) * (float("nan") if calls["n"] == 2 else 1.0)
+
+    stream = StreamingSampler(field, HorizonAwareSchedule(H, N)).stream(torch.randn(H, D))
+    first = stream.step()
+    assert first and not stream.done
+    with pytest.raises(NonFiniteError, match="step 2"):
+        stream.step()
+    assert stream.done and not stream.report.finished and stream.report.nfe == 2
+    assert list(stream) == [] and calls["n"] == 2  # no step runs after the failure
+    with pytest.raises(StateError, match="a step failed"):
+        stream.step()
+    with pytest.raises(StateError):
+        stream.chunk()
+
+
 def test_velocity_fn_gets_the_schedule_taus_once_per_step():
     sched = HorizonAwareSchedule(H, N)
     calls: list = []

@@ -225,6 +225,51 @@ def test_same_seed_same_run_and_exact_resume(tmp_path):
         torch.testing.assert_close(va, vc, rtol=0, atol=0, msg=k)
 
 
+def test_rank_streams_continue_where_they_were_saved_including_the_aggregates():
+    from faster.training.state import RankStreams
+
+    def streams(seed):
+        return RankStreams(np.random.default_rng(seed), np.random.default_rng(seed + 1),
+                           torch.Generator().manual_seed(seed + 2), np.random.default_rng(seed + 3))
+
+    def draw(s):
+        return (s.loader.integers(0, 1 << 30, 4).tolist(), s.draws.random(3).tolist(),
+                torch.randn(3, generator=s.noise).tolist(), s.aggregate.integers(0, 1 << 30, 4).tolist())
+
+    a = streams(0)
+    draw(a)
+    doc = json.loads(json.dumps(a.to_json(step=5)))  # through the file's JSON
+    assert doc["step"] == 5
+    b = streams(99)
+    b.restore(doc)
+    assert draw(b) == draw(a)  # every stream, the aggregate's too, goes on as the saved one
+    # a file from before the aggregate's stream was kept: the others restore, that one keeps its seed
+    c, fresh = streams(7), streams(7)
+    c.restore({k: v for k, v in a.to_json(step=6).items() if k != "aggregate_rng"})
+    after = draw(c)
+    assert after[:3] == draw(a)[:3] and after[3] == fresh.aggregate.integers(0, 1 << 30, 4).tolist()
+
+
+def test_a_resume_refuses_state_files_that_disagree(tmp_path):
+    from faster.errors import CheckpointError
+    from faster.training.state import STATE_JSON, rng_file
+
+    kw = dict(steps=2, val_every=2, save_every=2, synthetic_episodes=6, batch_size=4)
+    train(tiny_config(tmp_path, "r", **kw))
+    out = tmp_path / "r"
+    doc = json.loads((out / rng_file(0)).read_text())
+    (out / rng_file(0)).write_text(json.dumps({**doc, "step": 1}))
+    with pytest.raises(CheckpointError, match="from step 1, the state from 2"):
+        train(tiny_config(tmp_path, "r", **{**kw, "steps": 4, "resume": True}))
+    (out / rng_file(0)).unlink()
+    with pytest.raises(CheckpointError, match="train_rng.rank0.json is missing"):
+        train(tiny_config(tmp_path, "r", **{**kw, "steps": 4, "resume": True}))
+    state = json.loads((out / STATE_JSON).read_text())
+    (out / STATE_JSON).write_text(json.dumps({**state, "world_size": 2}))
+    with pytest.raises(CheckpointError, match="2 process"):
+        train(tiny_config(tmp_path, "r", **{**kw, "steps": 4, "resume": True}))
+
+
 def test_ddp_two_processes_on_gloo(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -351,11 +396,11 @@ def test_prefix_dropout_puts_noise_in_the_prefix_and_leaves_the_targets(tmp_path
         return inner(images, tokens, state, x, tau)
 
     tr.model.forward = spy
-    gen_state = tr.noise_gen.get_state()
+    gen_state = tr.streams.noise.get_state()
     tr.train_step()
     # replay the step's noise: eps is the first draw of the step
-    tr.noise_gen.set_state(gen_state)
-    eps = torch.randn(8, tr.pcfg.horizon, tr.pcfg.action_dim, generator=tr.noise_gen)
+    tr.streams.noise.set_state(gen_state)
+    eps = torch.randn(8, tr.pcfg.horizon, tr.pcfg.action_dim, generator=tr.streams.noise)
     prefix = seen["tau"] == 0
     assert prefix.any()
     torch.testing.assert_close(seen["x"][prefix], eps[prefix])  # every prefix row is the noise itself

@@ -1,8 +1,10 @@
 """The streaming sampler (Alg. 2): Euler integration that hands out each action once it is final.
 
 ``StreamingSampler(velocity_fn, schedule).stream(noise, delay, prefix, horizon)`` returns a
-:class:`Stream`, an iterator of :class:`StreamEvent` (``index``, ``action``, ``step``, ``time``)
-with a :class:`StreamReport` (TTFA, time per step, NFE) that fills in as it runs.
+:class:`Stream`: ``stream.step()`` runs one Euler step and returns the :class:`StreamEvent` items
+(``index``, ``action``, ``step``, ``time``) it made final, ``stream.chunk()`` is the chunk once
+the run ended, and iterating the stream yields the events one by one; its
+:class:`StreamReport` (TTFA, time per step, NFE) fills in as it runs.
 
 Per Euler step j = 1..N the sampler asks the Rust core (``faster._core.SamplingRun``) for the
 local timesteps tau^j (eq. supp4), calls ``velocity_fn(x, tau^j)`` exactly once, applies
@@ -16,6 +18,7 @@ torch does it there with the per-index dtau from the core.
 
 from __future__ import annotations
 
+import collections
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
@@ -86,33 +89,8 @@ class StreamReport:
         }
 
 
-class Stream(Iterator[StreamEvent]):
-    """An iterator of :class:`StreamEvent`; ``report`` fills in as it runs, ``chunk()`` at the end."""
-
-    def __init__(self, gen: Iterator[StreamEvent], report: StreamReport, state: dict[str, Any]):
-        self._gen = gen
-        self.report = report
-        self._state = state
-
-    def __iter__(self) -> Stream:
-        return self
-
-    def __next__(self) -> StreamEvent:
-        return next(self._gen)
-
-    def run(self) -> list[StreamEvent]:
-        """Consumes the rest of the stream and returns its events."""
-        return list(self._gen)
-
-    def chunk(self) -> np.ndarray:
-        """The whole chunk after the stream ended: float32 [H, D] (or [B, H, D]).
-
-        Rows that are not final (after an early stop) are NaN, so they cannot be executed by
-        mistake; the prefix rows hold the prefix. ``action_map`` applies, as to the events.
-        """
-        if not self.report.finished:
-            raise StateError("the stream has not finished; iterate it to the end first")
-        return self._state["chunk"]()
+def _bad_velocity(step: int) -> NonFiniteError:
+    return NonFiniteError(f"the velocity at step {step} holds NaN or inf; nothing from this step was streamed")
 
 
 def _as_tensor(value: Any, name: str) -> torch.Tensor:
@@ -215,83 +193,153 @@ class StreamingSampler:
         first = d if emit_from is None else int(emit_from)
         if not d <= first < h:
             raise InvalidArgumentError(f"emit_from must be in [{d}, {h - 1}], got {emit_from}")
-        report = StreamReport(num_steps=run.num_steps, num_steps_full=self.schedule.steps)
-        on_cpu = device.type == "cpu" and self.update != "torch"
         if self.update == "rust" and device.type != "cpu":
             raise InvalidArgumentError(f"update='rust' needs CPU tensors; the noise is on {device}")
-        x_np = x.numpy() if on_cpu else None
-        if d == 0:
-            prefix_t = None  # an empty prefix holds nothing
-        prefix_np = None if prefix_t is None else prefix_t.cpu().numpy()
-        velocity_fn = self.velocity_fn
-        shape = tuple(x.shape)
+        return Stream(self.velocity_fn, self.schedule, run, x, None if d == 0 else prefix_t, t0,
+                      on_cpu=device.type == "cpu" and self.update != "torch", emit_from=first, action_map=action_map)
 
+
+class Stream(Iterator[StreamEvent]):
+    """One sampling call of :class:`StreamingSampler` (Alg. 2), run one Euler step at a time.
+
+    :meth:`step` runs the next step j: one ``velocity_fn(x, tau^j)`` call, the update
+    ``x += v * (tau^{j+1} - tau^j)`` per index with the prefix rows held (eq. 3), and returns the
+    actions that step made final (eq. supp4: index i is final once its tau reaches 0), in index
+    order; :meth:`chunk` is the whole chunk once the run has ended. Iterating the stream runs
+    the steps as needed and yields the same events one by one, so ``list(stream)`` is every
+    event of the call. Use one or the other: events a partial iteration has not yielded yet
+    stay queued for it. ``report`` (:class:`StreamReport`) fills in as the steps run.
+
+        stream = sampler.stream(noise, delay=d, prefix=p, horizon=s)
+        while not stream.done:
+            for event in stream.step():      # the actions this step made final
+                ...
+        chunk = stream.chunk()               # [H, D]; rows not final after an early stop are NaN
+    """
+
+    def __init__(self, velocity_fn: VelocityFn, schedule: Schedule, run: Any, x: torch.Tensor,
+                 prefix: torch.Tensor | None, start_time: float, *, on_cpu: bool, emit_from: int,
+                 action_map: Callable[[np.ndarray], np.ndarray] | None = None):
+        """Built by :meth:`StreamingSampler.stream`, which checks the arguments: ``run`` the
+        core's ``SamplingRun``, ``x`` the float32 contiguous live buffer (noise with the prefix
+        rows set), ``prefix`` the d held rows (None for d = 0), ``on_cpu`` whether the update
+        runs in Rust on ``x``'s memory."""
+        self.velocity_fn = velocity_fn
+        self.schedule = schedule
+        self.report = StreamReport(num_steps=run.num_steps, num_steps_full=schedule.steps)
+        self._run, self._x, self._prefix = run, x, prefix
+        self._t0, self._on_cpu, self._first, self._action_map = start_time, on_cpu, emit_from, action_map
+        self._x_np = x.numpy() if on_cpu else None
+        self._prefix_np = None if prefix is None or not on_cpu else prefix.cpu().numpy()
         # tau^j for every step at once (row j - 1), moved to the device once per call.
-        table = torch.from_numpy(self.schedule.timestep_table(d))
-        if device.type != "cpu":
-            table = table.to(device, non_blocking=True)
+        table = torch.from_numpy(schedule.timestep_table(run.delay))
+        self._table = table if x.device.type == "cpu" else table.to(x.device, non_blocking=True)
+        self._queued: collections.deque[StreamEvent] = collections.deque()
+        self._failed = False
 
-        def tau_tensor(step: int) -> torch.Tensor:
-            tau = table[step - 1]
-            return tau.expand(shape[0], h) if batched else tau
+    @property
+    def done(self) -> bool:
+        """Whether no step is left to run: the last (or the early-stop) step ran, or a step failed."""
+        return self._run.done or self._failed
 
-        def check_velocity(v: Any, step: int) -> torch.Tensor:
-            if not isinstance(v, torch.Tensor):
-                raise DTypeError(f"velocity_fn must return a torch tensor, got {type(v).__name__}")
-            if v.shape != shape:
-                raise ShapeError(f"velocity_fn returned shape {list(v.shape)} at step {step}; expected {list(shape)}")
-            if v.device != device:
-                raise DTypeError(f"velocity_fn returned a tensor on {v.device}; the actions are on {device}")
-            return v.detach() if v.dtype == torch.float32 else v.detach().to(torch.float32)
+    def step(self) -> list[StreamEvent]:
+        """Runs the next Euler step and returns the actions it made final (possibly none: under
+        the constant schedule every action is final after step N only).
 
-        def emit(new: list[int], step: int) -> Iterator[StreamEvent]:
-            now = time.perf_counter() - t0
-            rows = x_np if on_cpu else None
-            for i in new:
-                if i < first:
-                    continue
-                if rows is None:
-                    rows = x.cpu().numpy()
-                row = rows[..., i, :]
-                action = row.copy() if action_map is None else action_map(row)
-                if report.ttfa is None:
-                    report.ttfa = now
-                yield StreamEvent(index=i, action=action, step=step, time=now)
+        Raises :class:`~faster.errors.StateError` once :attr:`done`. A velocity that is not a
+        tensor of the buffer's shape and device, or holds NaN or inf, raises and ends the
+        stream; nothing of that step is handed out."""
+        if self.done:
+            raise StateError("the stream has no step left" + (" (a step failed)" if self._failed else ""))
+        run, x, report = self._run, self._x, self.report
+        j = run.next_step
+        t_step = time.perf_counter()
+        try:
+            v = self._velocity(j)
+            report.nfe += 1
+            new = self._update(v, j)
+        except BaseException:
+            self._failed = True
+            raise
+        finally:
+            report.total = time.perf_counter() - self._t0
+        report.step_times.append(time.perf_counter() - t_step)
+        report.finished = run.done
+        events = self._events(new, j)
+        report.total = time.perf_counter() - self._t0
+        return events
 
-        def steps() -> Iterator[StreamEvent]:
+    def _velocity(self, j: int) -> torch.Tensor:
+        """``velocity_fn(x, tau^j)``, checked: a float32 tensor of the buffer's shape and device."""
+        x = self._x
+        tau = self._table[j - 1]
+        v = self.velocity_fn(x, tau.expand(x.shape[0], x.shape[1]) if x.ndim == 3 else tau)
+        if not isinstance(v, torch.Tensor):
+            raise DTypeError(f"velocity_fn must return a torch tensor, got {type(v).__name__}")
+        if v.shape != x.shape:
+            raise ShapeError(f"velocity_fn returned shape {list(v.shape)} at step {j}; expected {list(x.shape)}")
+        if v.device != x.device:
+            raise DTypeError(f"velocity_fn returned a tensor on {v.device}; the actions are on {x.device}")
+        return v.detach() if v.dtype == torch.float32 else v.detach().to(torch.float32)
+
+    def _update(self, v: torch.Tensor, j: int) -> list[int]:
+        """The Euler update of step j with the prefix rows held (eq. 3); the indices newly final."""
+        run, x = self._run, self._x
+        if self._on_cpu:  # in Rust, in place on x's memory; it refuses a non-finite velocity first
             try:
-                while not run.done:
-                    step = run.next_step
-                    t_step = time.perf_counter()
-                    v = check_velocity(velocity_fn(x, tau_tensor(step)), step)
-                    report.nfe += 1
-                    if on_cpu:
-                        try:
-                            new = run.step(x_np, v.contiguous().numpy(), prefix_np)
-                        except NonFiniteError:
-                            raise NonFiniteError(f"the velocity at step {step} holds NaN or inf; "
-                                                 "nothing from this step was streamed") from None
-                    else:
-                        if not bool(torch.isfinite(v).all()):
-                            raise NonFiniteError(f"the velocity at step {step} holds NaN or inf; "
-                                                 "nothing from this step was streamed")
-                        with torch.no_grad():
-                            dtau = torch.from_numpy(run.dtau()).to(device, non_blocking=True)
-                            x.add_(v * dtau.unsqueeze(-1))
-                            if prefix_t is not None:
-                                x[..., :d, :] = prefix_t
-                        new = run.advance()
-                    report.step_times.append(time.perf_counter() - t_step)
-                    yield from emit(new, step)
-            finally:
-                report.total = time.perf_counter() - t0
-                report.finished = run.done
+                return run.step(self._x_np, v.contiguous().numpy(), self._prefix_np)
+            except NonFiniteError:
+                raise _bad_velocity(j) from None
+        if not bool(torch.isfinite(v).all()):
+            raise _bad_velocity(j)
+        with torch.no_grad():
+            dtau = torch.from_numpy(run.dtau()).to(x.device, non_blocking=True)
+            x.add_(v * dtau.unsqueeze(-1))
+            if self._prefix is not None:
+                x[..., : run.delay, :] = self._prefix
+        return run.advance()
 
-        def chunk() -> np.ndarray:
-            rows = x.detach().cpu().numpy().copy()  # a copy also where x.cpu() is x itself
-            rows = rows if action_map is None else action_map(rows)
-            not_final = run.finalize_steps() > report.nfe  # prefix rows (0) hold the given prefix
-            rows[..., not_final, :] = np.nan  # never hand out an action that is not final
-            return rows
+    def _events(self, new: list[int], j: int) -> list[StreamEvent]:
+        """The events of the indices step j made final, from ``emit_from`` on."""
+        now = time.perf_counter() - self._t0
+        rows = self._x_np
+        out = []
+        for i in new:
+            if i < self._first:
+                continue
+            if rows is None:
+                rows = self._x.cpu().numpy()
+            row = rows[..., i, :]
+            action = row.copy() if self._action_map is None else self._action_map(row)
+            if self.report.ttfa is None:
+                self.report.ttfa = now
+            out.append(StreamEvent(index=i, action=action, step=j, time=now))
+        return out
 
-        return Stream(steps(), report, {"chunk": chunk})
+    def __iter__(self) -> Stream:
+        return self
+
+    def __next__(self) -> StreamEvent:
+        while not self._queued:
+            if self.done:
+                raise StopIteration
+            self._queued.extend(self.step())
+        return self._queued.popleft()
+
+    def run(self) -> list[StreamEvent]:
+        """Consumes the rest of the stream and returns its events."""
+        return list(self)
+
+    def chunk(self) -> np.ndarray:
+        """The whole chunk after the stream ended: float32 [H, D] (or [B, H, D]).
+
+        Rows that are not final (after an early stop) are NaN, so they cannot be executed by
+        mistake; the prefix rows hold the prefix. ``action_map`` applies, as to the events.
+        """
+        if not self.report.finished:
+            raise StateError("the stream has not finished; iterate it to the end first")
+        rows = self._x.detach().cpu().numpy().copy()  # a copy also where x.cpu() is x itself
+        rows = rows if self._action_map is None else self._action_map(rows)
+        not_final = self._run.finalize_steps() > self.report.nfe  # prefix rows (0) hold the given prefix
+        rows[..., not_final, :] = np.nan  # never hand out an action that is not final
+        return rows

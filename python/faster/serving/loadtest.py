@@ -3,9 +3,10 @@
 Each client (its own thread and connection) sends streaming FASTER requests back to back (HAS,
 a prefix of ``delay`` rows, early stop at ``execution_horizon``) and checks every reply: the
 partial frames carry strictly increasing indices from ``delay`` on, covering
-``[delay, delay + s)``, and the final frame's ``valid`` equals the actions received. It
-reports requests served, actions delivered and the per-action delivery latency (the server's
-``finalized_at`` to the arrival in the client, over loopback).
+``[delay, delay + s)``, and the final frame's ``valid`` equals the actions received (each frame
+decoded and checked by :func:`~faster.serving.protocol.decode_server_frame`; a malformed one
+counts as an error). It reports requests served, actions delivered and the per-action delivery
+latency (the server's ``finalized_at`` to the arrival in the client, over loopback).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ def load_test(uri: str, policy, clients: int = 8, duration: float = 30.0, delay:
                     st["latency"].append(time.time() - finalized)
                 ok = (got == sorted(set(got)) and got[:1] == [delay]
                       and set(range(delay, delay + execution_horizon)) <= set(got)
-                      and client.last_final is not None and client.last_final["valid"] == len(got))
+                      and client.last_final is not None and client.last_final.valid == len(got))
                 st["misordered"] += not ok
                 st["requests"] += 1
                 st["actions"] += len(got)

@@ -6,28 +6,34 @@ openpi's websocket protocol, which any ``openpi-client`` speaks, extended for st
   ``{b"__ndarray__": True, b"data": raw C-order bytes, b"dtype": dtype.str, b"shape": [...]}``
   (numpy scalars as ``{b"__npgeneric__": True, b"data", b"dtype"}``). Object, void and complex
   dtypes are refused, on both sides; nothing is ever pickled.
-- on connect the server sends one metadata frame (:func:`metadata`);
-- a request is an observation map (``images``, ``state``, ``prompt``, ``time``) plus optional
-  control fields: ``stream`` (bool), ``delay`` d, ``action_prefix`` [d, A] (prefix
-  conditioning), ``horizon`` s (early stop once ``[d, d + s)`` are final), ``schedule``
-  (``"has"``, ``"constant"``, ``"rtc"``), ``request_id`` (echoed back), ``seed``;
-- chunk mode (the default; openpi's): one reply ``{"actions": [n, A], "valid": n, ...}``
-  holding only final actions (all H of them, or ``[0, d + s)`` after an early stop);
+- on connect the server sends one metadata frame (:class:`MetadataFrame`);
+- a request (:class:`RequestFrame`) is an observation map (``images``, ``state``, ``prompt``,
+  ``time``) plus optional control fields: ``stream`` (bool), ``delay`` d, ``action_prefix``
+  [d, A] (prefix conditioning), ``horizon`` s (early stop once ``[d, d + s)`` are final),
+  ``schedule`` (``"has"``, ``"constant"``, ``"rtc"``), ``request_id`` (echoed back), ``seed``;
+- chunk mode (the default; openpi's): one reply ``{"type": "final", "actions": [n, A], "valid": n,
+  ...}`` (:class:`FinalFrame`) holding only final actions (all H of them, or ``[0, d + s)``
+  after an early stop);
 - streaming mode: zero or more ``{"type": "partial", "request_id", "indices", "actions",
-  "finalized_at"}`` frames (the absolute chunk indices carried, the server's Unix time at which
-  each was final), then one ``{"type": "final", "request_id", "valid", "timing"}``. An action
-  that is not final is never sent.
+  "finalized_at"}`` frames (:class:`PartialFrame`: the absolute chunk indices carried, the
+  server's Unix time at which each was final), then one ``{"type": "final", "request_id",
+  "valid", "timing"}``. An action that is not final is never sent.
 - a bad request gets ``{"type": "error", "error": {"code", "message"}, "request_id"}``
-  (:class:`ErrorCode`); the connection and the server stay up;
-- ``{"cancel": request_id}`` drops that request (waiting, or at its next Euler step); a
-  cancelled request gets no more frames.
+  (:class:`ErrorFrame`, :class:`ErrorCode`); the connection and the server stay up;
+- ``{"cancel": request_id}`` (:class:`CancelFrame`) drops that request (waiting, or at its next
+  Euler step); a cancelled request gets no more frames.
+
+Each frame is a frozen dataclass with ``to_map()`` / ``encode()`` (the bytes on the wire) and a
+checking ``from_map()``; :func:`decode_client_frame` and :func:`decode_server_frame` turn bytes
+into frames, so a frame is built and read in this module only. A malformed frame, a missing or
+unknown field raises :class:`ProtocolError` (:class:`FrameError` on the server) with its code.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Mapping
 
 import numpy as np
@@ -39,8 +45,10 @@ with requires("serve", __name__):
 
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
 
-__all__ = ["PROTOCOL", "ErrorCode", "ProtocolError", "packb", "unpackb", "metadata", "observation_spec",
-           "InferenceRequest", "parse_request", "error_frame", "code_for", "CONTROL_FIELDS", "SCHEDULES"]
+__all__ = ["PROTOCOL", "ErrorCode", "ProtocolError", "FrameError", "packb", "unpackb", "observation_spec", "metadata",
+           "MetadataFrame", "PartialFrame", "FinalFrame", "ReplyTiming", "ErrorFrame", "RequestFrame", "CancelFrame",
+           "ServerFrame", "ClientFrame", "decode_server_frame", "decode_client_frame", "InferenceRequest",
+           "parse_request", "code_for", "CONTROL_FIELDS", "SCHEDULES"]
 
 PROTOCOL = "faster/1"
 SCHEDULES = ("has", "constant", "rtc")
@@ -150,12 +158,6 @@ def unpackb(data: bytes | bytearray | memoryview) -> Any:
         raise ProtocolError(ErrorCode.BAD_FRAME, f"not a msgpack frame: {exc}") from None
 
 
-def error_frame(code: ErrorCode, message: str, request_id: Any = None) -> bytes:
-    """A packed error frame ``{"type": "error", "error": {"code", "message"}, "request_id"}``."""
-    return packb({"type": "error", "error": {"code": ErrorCode(code).value, "message": message},
-                  "request_id": request_id})
-
-
 # --------------------------------------------------------------------------------- metadata
 def observation_spec(config) -> dict[str, dict[str, Any]]:
     """Each observation key with its ``shape`` and ``dtype`` (``"str"`` for the prompt and
@@ -170,22 +172,481 @@ def observation_spec(config) -> dict[str, dict[str, Any]]:
     }
 
 
-def metadata(policy, name: str, control_rate: float, profile: str | None, max_message_bytes: int) -> dict[str, Any]:
-    """The frame the server sends on connect."""
-    cfg = policy.config
-    return {
-        "protocol": PROTOCOL, "model": name, "action_dim": cfg.action_dim, "horizon": cfg.horizon,
-        "steps": cfg.num_steps, "schedule": policy.default_schedule, "schedules": list(SCHEDULES),
-        "alpha": cfg.alpha, "control_rate": control_rate, "max_delay": policy.max_trained_delay,
-        "observation_spec": observation_spec(cfg), "control_fields": list(CONTROL_FIELDS),
-        "latency_profile": profile, "max_message_bytes": max_message_bytes,
-    }
+# ------------------------------------------------------------------------------ field checks
+def _is_int(v: Any) -> bool:
+    return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _valid_request_id(v: Any) -> bool:
+    return v is None or (isinstance(v, int) and not isinstance(v, bool)) or (isinstance(v, str) and len(v) <= 128)
+
+
+def _check_request_id(v: Any) -> Any:
+    if not _valid_request_id(v):
+        raise ProtocolError(ErrorCode.BAD_TYPE, "request_id must be an int or a string of at most 128 characters")
+    return v
+
+
+def _check_map(msg: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> None:
+    """``msg`` is a map with string keys, every key in ``required`` and no key outside
+    ``required + optional``."""
+    if not isinstance(msg, dict):
+        raise ProtocolError(ErrorCode.BAD_TYPE, f"a {kind} frame is a msgpack map, got {type(msg).__name__}")
+    bad_keys = [k for k in msg if not isinstance(k, str)]
+    if bad_keys:
+        raise ProtocolError(ErrorCode.BAD_TYPE, f"{kind} frame keys must be strings, got {bad_keys[:3]!r}")
+    unknown = sorted(k for k in msg if k not in required and k not in optional)
+    if unknown:
+        raise ProtocolError(ErrorCode.UNKNOWN_FIELD, f"unknown fields {unknown} in a {kind} frame; it has "
+                                                     f"{list(required + optional)}")
+    missing = [k for k in required if k not in msg]
+    if missing:
+        raise ProtocolError(ErrorCode.MISSING_FIELD, f"the {kind} frame is missing {missing}")
+
+
+def _want(kind: str, key: str, value: Any, ok: bool, what: str) -> Any:
+    if not ok:
+        raise ProtocolError(ErrorCode.BAD_TYPE, f"{kind} frame: {key} must be {what}, got {type(value).__name__}")
+    return value
+
+
+def _array(kind: str, key: str, value: Any, kinds: str, ndim: int) -> np.ndarray:
+    """An ndarray field of dtype kind in ``kinds`` and ``ndim`` dimensions."""
+    if not isinstance(value, np.ndarray):
+        raise ProtocolError(ErrorCode.BAD_TYPE, f"{kind} frame: {key} must be an ndarray, got {type(value).__name__}")
+    if value.dtype.kind not in kinds:
+        raise ProtocolError(ErrorCode.BAD_DTYPE, f"{kind} frame: {key} has dtype {value.dtype}")
+    if value.ndim != ndim:
+        raise ProtocolError(ErrorCode.BAD_SHAPE, f"{kind} frame: {key} must have {ndim} dimension(s), got shape "
+                                                 f"{list(value.shape)}")
+    return value
+
+
+def _int(value: Any, key: str, low: int, high: int | None = None) -> int | None:
+    """``value`` as an int in ``[low, high]`` (None stays None)."""
+    if value is None:
+        return None
+    if isinstance(value, np.integer):
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ProtocolError(ErrorCode.BAD_TYPE, f"{key} must be an int, got {type(value).__name__}")
+    if value < low or (high is not None and value > high):
+        code = ErrorCode.BAD_DELAY if key == "delay" else ErrorCode.BAD_ARGUMENT
+        bounds = f"lie in [{low}, {high}]" if high is not None else f"be >= {low}"
+        raise ProtocolError(code, f"{key} must {bounds}, got {value}")
+    return value
+
+
+# ------------------------------------------------------------------------- server -> client
+@dataclass(frozen=True)
+class MetadataFrame:
+    """The frame the server sends on connect (openpi's ``get_server_metadata()``): the served
+    model, its H (``horizon``), N (``steps``), default and accepted schedules, the HAS
+    ``alpha`` (eq. 5), the control rate, the largest trained delay d (``max_delay``), the
+    observation spec, the request's control fields, the emulated latency profile and the
+    largest frame it reads."""
+
+    protocol: str
+    model: str
+    action_dim: int
+    horizon: int
+    steps: int
+    schedule: str
+    schedules: tuple[str, ...]
+    alpha: float
+    control_rate: float
+    max_delay: int | None
+    observation_spec: dict[str, dict[str, Any]]
+    control_fields: tuple[str, ...]
+    latency_profile: str | None
+    max_message_bytes: int
+
+    def to_map(self) -> dict[str, Any]:
+        """The frame as the map on the wire (and as openpi's client returns it)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["schedules"], out["control_fields"] = list(self.schedules), list(self.control_fields)
+        return out
+
+    def encode(self) -> bytes:
+        return packb(self.to_map())
+
+    @classmethod
+    def from_map(cls, msg: Any) -> MetadataFrame:
+        names = tuple(f.name for f in fields(cls))
+        if isinstance(msg, dict) and "protocol" in msg and msg["protocol"] != PROTOCOL:
+            raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"the server speaks {msg['protocol']!r}; this client "
+                                                        f"speaks {PROTOCOL!r}")
+        _check_map(msg, "metadata", names)
+        k = "metadata"
+        for key in ("model", "schedule"):
+            _want(k, key, msg[key], isinstance(msg[key], str), "a string")
+        for key in ("action_dim", "horizon", "steps", "max_message_bytes"):
+            _want(k, key, msg[key], _is_int(msg[key]) and msg[key] > 0, "an int > 0")
+        for key in ("alpha", "control_rate"):
+            _want(k, key, msg[key], _is_number(msg[key]), "a number")
+        for key in ("schedules", "control_fields"):
+            _want(k, key, msg[key], isinstance(msg[key], (list, tuple)) and all(isinstance(v, str) for v in msg[key]),
+                  "a list of strings")
+        _want(k, "max_delay", msg["max_delay"], msg["max_delay"] is None or _is_int(msg["max_delay"]), "an int or nil")
+        _want(k, "latency_profile", msg["latency_profile"],
+              msg["latency_profile"] is None or isinstance(msg["latency_profile"], str), "a string or nil")
+        _want(k, "observation_spec", msg["observation_spec"], isinstance(msg["observation_spec"], dict), "a map")
+        return cls(**{**msg, "schedules": tuple(msg["schedules"]), "control_fields": tuple(msg["control_fields"])})
+
+
+@dataclass(frozen=True, eq=False)
+class PartialFrame:
+    """Streaming mode: actions the moment their Euler step made them final (Alg. 2).
+    ``indices`` int64 [n]: their absolute chunk indices (i >= d); ``actions`` float32 [n, A];
+    ``finalized_at`` float64 [n]: the server's Unix time at which each was final."""
+
+    request_id: Any
+    indices: np.ndarray
+    actions: np.ndarray
+    finalized_at: np.ndarray
+
+    KIND = "partial"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "indices", np.asarray(self.indices, np.int64).reshape(-1))
+        object.__setattr__(self, "actions", np.asarray(self.actions, np.float32))
+        object.__setattr__(self, "finalized_at",
+                           np.broadcast_to(np.asarray(self.finalized_at, np.float64), len(self.indices)).copy())
+
+    def to_map(self) -> dict[str, Any]:
+        return {"type": self.KIND, "request_id": self.request_id, "indices": self.indices, "actions": self.actions,
+                "finalized_at": self.finalized_at}
+
+    def encode(self) -> bytes:
+        return packb(self.to_map())
+
+    @classmethod
+    def from_map(cls, msg: Any) -> PartialFrame:
+        k = cls.KIND
+        _check_map(msg, k, ("type", "request_id", "indices", "actions", "finalized_at"))
+        _check_request_id(msg["request_id"])
+        indices = _array(k, "indices", msg["indices"], "iu", 1)
+        actions = _array(k, "actions", msg["actions"], "f", 2)
+        finalized = _array(k, "finalized_at", msg["finalized_at"], "f", 1)
+        if not len(actions) == len(finalized) == len(indices):
+            raise ProtocolError(ErrorCode.BAD_SHAPE, f"partial frame: {len(indices)} indices, {len(actions)} actions "
+                                                     f"and {len(finalized)} times; they must match")
+        if (indices < 0).any():
+            raise ProtocolError(ErrorCode.BAD_ARGUMENT, "partial frame: a chunk index is negative")
+        if not np.isfinite(actions).all():
+            raise ProtocolError(ErrorCode.NON_FINITE, "partial frame: an action holds NaN or inf (only final "
+                                                      "actions are sent)")
+        return cls(msg["request_id"], indices, actions, finalized)
+
+
+@dataclass(frozen=True)
+class ReplyTiming:
+    """A final frame's ``timing``, measured on the server: ``ttfa_ms`` (time to first action,
+    None if none was final), ``total_ms``, ``queue_ms`` (waiting for the model), ``steps``
+    (Euler steps run, the NFE) and ``early_stopped`` (Section 3.3)."""
+
+    ttfa_ms: float | None
+    total_ms: float
+    queue_ms: float
+    steps: int
+    early_stopped: bool
+
+    def to_map(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_map(cls, msg: Any) -> ReplyTiming:
+        k = "final frame's timing"
+        _check_map(msg, "timing", tuple(f.name for f in fields(cls)))
+        _want(k, "ttfa_ms", msg["ttfa_ms"], msg["ttfa_ms"] is None or _is_number(msg["ttfa_ms"]), "a number or nil")
+        for key in ("total_ms", "queue_ms"):
+            _want(k, key, msg[key], _is_number(msg[key]), "a number")
+        _want(k, "steps", msg["steps"], _is_int(msg["steps"]) and msg["steps"] >= 0, "an int >= 0")
+        _want(k, "early_stopped", msg["early_stopped"], isinstance(msg["early_stopped"], bool), "a bool")
+        return cls(**msg)
+
+
+@dataclass(frozen=True, eq=False)
+class FinalFrame:
+    """The last frame of a request. Streaming mode: ``valid`` is the number of actions its
+    partial frames carried. Chunk mode (openpi's reply): ``actions`` float32 [valid, A], only
+    final actions (all H, or ``[0, d + s)`` after an early stop; the prefix rows hold the
+    prefix), and the server's Unix time ``finalized_at``. ``infer_ms`` travels as openpi's
+    ``server_timing``."""
+
+    request_id: Any
+    valid: int
+    timing: ReplyTiming
+    infer_ms: float
+    actions: np.ndarray | None = None
+    finalized_at: float | None = None
+
+    KIND = "final"
+
+    def __post_init__(self) -> None:
+        if self.actions is not None:
+            object.__setattr__(self, "actions", np.asarray(self.actions, np.float32))
+
+    @property
+    def chunk(self) -> bool:
+        """Whether this is a chunk-mode reply (it carries the actions)."""
+        return self.actions is not None
+
+    @property
+    def indices(self) -> np.ndarray:
+        """The chunk indices of :attr:`actions`: ``0 .. valid - 1`` in chunk mode, none when streaming."""
+        return np.arange(self.valid, dtype=np.int64) if self.chunk else np.zeros(0, np.int64)
+
+    def to_map(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"type": self.KIND, "request_id": self.request_id, "timing": self.timing.to_map(),
+                               "server_timing": {"infer_ms": self.infer_ms}}
+        if self.chunk:
+            out.update(actions=self.actions, valid=self.valid, finalized_at=self.finalized_at)
+        else:
+            out["valid"] = self.valid
+        return out
+
+    def encode(self) -> bytes:
+        return packb(self.to_map())
+
+    @classmethod
+    def from_map(cls, msg: Any) -> FinalFrame:
+        k = cls.KIND
+        _check_map(msg, k, ("type", "request_id", "timing", "server_timing", "valid"), ("actions", "finalized_at"))
+        _check_request_id(msg["request_id"])
+        valid = _want(k, "valid", msg["valid"], _is_int(msg["valid"]) and msg["valid"] >= 0, "an int >= 0")
+        timing = ReplyTiming.from_map(msg["timing"])
+        server = msg["server_timing"]
+        _check_map(server, "server_timing", ("infer_ms",))
+        _want(k, "server_timing.infer_ms", server["infer_ms"], _is_number(server["infer_ms"]), "a number")
+        if ("actions" in msg) != ("finalized_at" in msg):
+            raise ProtocolError(ErrorCode.MISSING_FIELD, "a chunk-mode final frame has both actions and finalized_at")
+        actions, finalized = msg.get("actions"), msg.get("finalized_at")
+        if actions is not None:
+            actions = _array(k, "actions", actions, "f", 2)
+            if len(actions) != valid:
+                raise ProtocolError(ErrorCode.BAD_SHAPE, f"final frame: {len(actions)} actions, valid says {valid}")
+            if not np.isfinite(actions).all():
+                raise ProtocolError(ErrorCode.NON_FINITE, "final frame: an action holds NaN or inf (only final "
+                                                          "actions are sent)")
+            _want(k, "finalized_at", finalized, _is_number(finalized), "a number")
+        return cls(msg["request_id"], int(valid), timing, server["infer_ms"], actions, finalized)
+
+
+@dataclass(frozen=True)
+class ErrorFrame:
+    """A refused request (or frame): ``code`` (an :class:`ErrorCode` value) and ``message``;
+    ``request_id`` is the request's, or None when the frame named none."""
+
+    code: str
+    message: str
+    request_id: Any = None
+
+    KIND = "error"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "code", str(getattr(self.code, "value", self.code)))
+
+    def to_map(self) -> dict[str, Any]:
+        return {"type": self.KIND, "error": {"code": self.code, "message": self.message},
+                "request_id": self.request_id}
+
+    def encode(self) -> bytes:
+        return packb(self.to_map())
+
+    @classmethod
+    def from_map(cls, msg: Any) -> ErrorFrame:
+        _check_map(msg, cls.KIND, ("type", "error", "request_id"))
+        _check_request_id(msg["request_id"])
+        err = msg["error"]
+        _check_map(err, "error's error", ("code", "message"))
+        for key in ("code", "message"):
+            _want(cls.KIND, f"error.{key}", err[key], isinstance(err[key], str), "a string")
+        return cls(err["code"], err["message"], msg["request_id"])
+
+
+ServerFrame = MetadataFrame | PartialFrame | FinalFrame | ErrorFrame
+_SERVER_FRAMES = {c.KIND: c for c in (PartialFrame, FinalFrame, ErrorFrame)}
+
+
+def decode_server_frame(data: bytes | bytearray | memoryview | str) -> ServerFrame:
+    """A frame from the server, checked: the metadata frame (no ``type``), a partial, final or
+    error frame. Anything else raises :class:`ProtocolError` naming what is wrong."""
+    if isinstance(data, str):
+        raise ProtocolError(ErrorCode.TEXT_FRAME, "the server sent a text frame: the protocol is binary msgpack")
+    msg = unpackb(data)
+    if not isinstance(msg, dict):
+        raise ProtocolError(ErrorCode.BAD_TYPE, f"a frame is a msgpack map, got {type(msg).__name__}")
+    kind = msg.get("type")
+    if kind is None and "protocol" in msg:
+        return MetadataFrame.from_map(msg)
+    if not isinstance(kind, str) or kind not in _SERVER_FRAMES:
+        raise ProtocolError(ErrorCode.BAD_TYPE, f"unknown frame type {kind!r}; a server sends the metadata frame "
+                                                f"and {list(_SERVER_FRAMES)} frames")
+    return _SERVER_FRAMES[kind].from_map(msg)
+
+
+# ------------------------------------------------------------------------- client -> server
+@dataclass(frozen=True)
+class CancelFrame:
+    """``{"cancel": request_id}``: drops that request, waiting or at its next Euler step."""
+
+    request_id: Any
+
+    def to_map(self) -> dict[str, Any]:
+        return {"cancel": self.request_id}
+
+    def encode(self) -> bytes:
+        return packb(self.to_map())
+
+    @classmethod
+    def from_map(cls, msg: Any) -> CancelFrame:
+        _check_map(msg, "cancel", ("cancel",))
+        return cls(_check_request_id(msg["cancel"]))
+
+
+@dataclass(frozen=True, eq=False)
+class RequestFrame:
+    """A request as it travels: the observation (``images``, ``state``, optional ``prompt``
+    and ``time``) and the control fields that are set (None: not sent, the server's default).
+    ``delay`` d and ``action_prefix`` [d, A]: prefix conditioning (Appendix C); ``horizon``:
+    the execution horizon s of the early stop (Section 3.3). :func:`parse_request` checks one
+    against the served policy."""
+
+    observation: dict[str, Any]
+    request_id: Any = None
+    stream: bool = False
+    schedule: str | None = None
+    delay: int | None = None
+    action_prefix: np.ndarray | None = None
+    horizon: int | None = None
+    seed: int | None = None
+
+    @classmethod
+    def of(cls, observation: Mapping[str, Any], request_id: Any, *, stream: bool = False,
+           schedule: str | None = None, delay: int = 0, prefix: Any = None, horizon: int | None = None,
+           seed: int | None = None) -> RequestFrame:
+        """A request for ``observation``: ``delay`` travels only with its ``prefix``; numpy
+        scalars for ``time`` go as floats, the prefix as float32."""
+        obs = {k: observation[k] for k in ("images", "state", "prompt", "time") if k in observation}
+        if isinstance(obs.get("time"), (np.floating, np.integer)):
+            obs["time"] = float(obs["time"])
+        return cls(obs, request_id, bool(stream), schedule, None if prefix is None else int(delay),
+                   None if prefix is None else np.asarray(prefix, np.float32),
+                   None if horizon is None else int(horizon), None if seed is None else int(seed))
+
+    def to_map(self) -> dict[str, Any]:
+        out = {k: self.observation[k] for k in ("images", "state", "prompt", "time") if k in self.observation}
+        out["request_id"] = self.request_id
+        out["stream"] = self.stream
+        for key in ("schedule", "delay", "action_prefix", "horizon", "seed"):
+            if getattr(self, key) is not None:
+                out[key] = getattr(self, key)
+        return out
+
+    def encode(self) -> bytes:
+        return packb(self.to_map())
+
+    @classmethod
+    def from_map(cls, msg: Any) -> RequestFrame:
+        """Checks what needs no policy (types, fields, ranges that do not depend on H); every
+        refusal is a :class:`ProtocolError`."""
+        from ..policy.observation import OBSERVATION_KEYS, observation_time
+
+        if not isinstance(msg, dict):
+            raise ProtocolError(ErrorCode.BAD_TYPE, f"a request is a msgpack map, got {type(msg).__name__}")
+        bad_keys = [k for k in msg if not isinstance(k, str)]
+        if bad_keys:
+            raise ProtocolError(ErrorCode.BAD_TYPE, f"request keys must be strings, got {bad_keys[:3]!r}")
+        request_id = _check_request_id(msg.get("request_id"))
+        unknown = sorted(k for k in msg if k not in OBSERVATION_KEYS and k not in CONTROL_FIELDS)
+        if unknown:
+            raise ProtocolError(ErrorCode.UNKNOWN_FIELD, f"unknown fields {unknown}; a request has the observation "
+                                                         f"keys {list(OBSERVATION_KEYS)} and the control fields "
+                                                         f"{list(CONTROL_FIELDS)}")
+        missing = [k for k in ("images", "state") if k not in msg]
+        if missing:
+            raise ProtocolError(ErrorCode.MISSING_FIELD, f"the request is missing {missing}")
+        stream = msg.get("stream", False)
+        if not isinstance(stream, bool):
+            raise ProtocolError(ErrorCode.BAD_TYPE, f"stream must be a bool, got {type(stream).__name__}")
+        schedule = msg.get("schedule")
+        if schedule is not None and (not isinstance(schedule, str) or schedule not in SCHEDULES):
+            raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
+        if msg.get("time") is not None:
+            try:
+                observation_time(msg["time"])  # a number, a numpy scalar or a 0-d array (the spec's shape [])
+            except InvalidArgumentError as exc:
+                raise ProtocolError(ErrorCode.BAD_TYPE, str(exc)) from None
+        seed = _int(msg.get("seed"), "seed", 0, 2 ** 63 - 1)
+        prefix = msg.get("action_prefix")
+        if prefix is not None:
+            if not isinstance(prefix, np.ndarray):
+                raise ProtocolError(ErrorCode.BAD_TYPE, f"action_prefix must be an ndarray [d, action_dim], "
+                                                        f"got {type(prefix).__name__}")
+            if prefix.dtype.kind != "f":
+                raise ProtocolError(ErrorCode.BAD_DTYPE, f"action_prefix must be float, got dtype {prefix.dtype}")
+            if prefix.ndim != 2:
+                raise ProtocolError(ErrorCode.BAD_SHAPE, f"action_prefix: expected shape [d, action_dim], "
+                                                         f"got {list(prefix.shape)}")
+            if not np.isfinite(prefix).all():
+                raise ProtocolError(ErrorCode.NON_FINITE, "action_prefix holds NaN or inf")
+        delay = _int(msg.get("delay"), "delay", 0)
+        horizon = _int(msg.get("horizon"), "horizon", 1)
+        observation = {k: msg[k] for k in OBSERVATION_KEYS if k in msg}
+        return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed)
+
+
+ClientFrame = RequestFrame | CancelFrame
+
+
+class FrameError(ProtocolError):
+    """A client frame the server refuses: a :class:`ProtocolError` with the ``request_id`` the
+    frame carried (None when it named none or could not be read), echoed in the error frame."""
+
+    def __init__(self, code: str, message: str, request_id: Any = None):
+        super().__init__(code, message)
+        self.request_id = request_id
+
+
+def decode_client_frame(data: bytes | bytearray | memoryview | str,
+                        max_message_bytes: int | None = None) -> ClientFrame:
+    """A frame from a client, checked as far as it can be without the policy: a
+    :class:`CancelFrame` or a :class:`RequestFrame`. A text frame, one over
+    ``max_message_bytes``, bad msgpack, a malformed array or field, an unknown or missing field
+    raise :class:`FrameError`."""
+    if isinstance(data, str):
+        raise FrameError(ErrorCode.TEXT_FRAME, "text frames are not part of the protocol: send binary msgpack")
+    if max_message_bytes is not None and len(data) > max_message_bytes:
+        raise FrameError(ErrorCode.TOO_LARGE, f"a frame of {len(data)} bytes exceeds the limit of {max_message_bytes}")
+    try:
+        msg = unpackb(data)
+    except ProtocolError as exc:
+        raise FrameError(exc.code, exc.message) from None
+    request_id = None
+    if isinstance(msg, dict):
+        if set(msg) == {"cancel"}:
+            try:
+                return CancelFrame.from_map(msg)
+            except ProtocolError as exc:
+                raise FrameError(exc.code, exc.message) from None
+        if _valid_request_id(msg.get("request_id")):
+            request_id = msg.get("request_id")
+    try:
+        return RequestFrame.from_map(msg)
+    except ProtocolError as exc:
+        raise FrameError(exc.code, exc.message, request_id) from None
 
 
 # --------------------------------------------------------------------------------- requests
 @dataclass(frozen=True)
 class InferenceRequest:
-    """A checked request: the observation, and how to run it."""
+    """A request checked against the served policy: the observation, and how to run it (the
+    schedule resolved to the policy's default, d and the prefix made consistent)."""
 
     observation: dict[str, Any]
     stream: bool
@@ -197,69 +658,24 @@ class InferenceRequest:
     seed: int | None
 
 
-def _int(msg: Mapping, key: str, low: int, high: int | None = None) -> int | None:
-    v = msg.get(key)
-    if v is None:
-        return None
-    if isinstance(v, np.integer):
-        v = int(v)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ProtocolError(ErrorCode.BAD_TYPE, f"{key} must be an int, got {type(v).__name__}")
-    if v < low or (high is not None and v > high):
-        code = ErrorCode.BAD_DELAY if key == "delay" else ErrorCode.BAD_ARGUMENT
-        raise ProtocolError(code, f"{key} must lie in [{low}, {high}], got {v}")
-    return v
+def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
+    """Checks a request (a :class:`RequestFrame`, or a decoded map, checked by
+    :meth:`RequestFrame.from_map` first) against the policy's H and action dimension; every
+    refusal is a :class:`ProtocolError`."""
+    from ..policy.observation import validate_observation
 
-
-def parse_request(msg: Any, policy) -> InferenceRequest:
-    """Checks a decoded request against the policy; every refusal is a :class:`ProtocolError`."""
-    from ..policy.observation import OBSERVATION_KEYS, observation_time, validate_observation
-
-    if not isinstance(msg, dict):
-        raise ProtocolError(ErrorCode.BAD_TYPE, f"a request is a msgpack map, got {type(msg).__name__}")
-    bad_keys = [k for k in msg if not isinstance(k, str)]
-    if bad_keys:
-        raise ProtocolError(ErrorCode.BAD_TYPE, f"request keys must be strings, got {bad_keys[:3]!r}")
-    request_id = msg.get("request_id")
-    if request_id is not None and (isinstance(request_id, bool) or not isinstance(request_id, (int, str))
-                                   or (isinstance(request_id, str) and len(request_id) > 128)):
-        raise ProtocolError(ErrorCode.BAD_TYPE, "request_id must be an int or a string of at most 128 characters")
-    unknown = sorted(k for k in msg if k not in OBSERVATION_KEYS and k not in CONTROL_FIELDS)
-    if unknown:
-        raise ProtocolError(ErrorCode.UNKNOWN_FIELD, f"unknown fields {unknown}; a request has the observation keys "
-                                                     f"{list(OBSERVATION_KEYS)} and the control fields {list(CONTROL_FIELDS)}")
-    missing = [k for k in ("images", "state") if k not in msg]
-    if missing:
-        raise ProtocolError(ErrorCode.MISSING_FIELD, f"the request is missing {missing}")
+    frame = msg if isinstance(msg, RequestFrame) else RequestFrame.from_map(msg)
     cfg = policy.config
-    stream = msg.get("stream", False)
-    if not isinstance(stream, bool):
-        raise ProtocolError(ErrorCode.BAD_TYPE, f"stream must be a bool, got {type(stream).__name__}")
-    schedule = msg.get("schedule", policy.default_schedule)
-    if not isinstance(schedule, str) or schedule not in SCHEDULES:
-        raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
-    if msg.get("time") is not None:
-        try:
-            observation_time(msg["time"])  # a number, a numpy scalar or a 0-d array (the spec's shape [])
-        except InvalidArgumentError as exc:
-            raise ProtocolError(ErrorCode.BAD_TYPE, str(exc)) from None
-    seed = _int(msg, "seed", 0, 2 ** 63 - 1)
-    prefix = msg.get("action_prefix")
+    schedule = policy.default_schedule if frame.schedule is None else frame.schedule
+    prefix = frame.action_prefix
     if prefix is not None:
-        if not isinstance(prefix, np.ndarray):
-            raise ProtocolError(ErrorCode.BAD_TYPE, f"action_prefix must be an ndarray [d, {cfg.action_dim}], "
-                                                    f"got {type(prefix).__name__}")
-        if prefix.dtype.kind != "f":
-            raise ProtocolError(ErrorCode.BAD_DTYPE, f"action_prefix must be float, got dtype {prefix.dtype}")
-        if prefix.ndim != 2 or prefix.shape[1] != cfg.action_dim:
+        if prefix.shape[1] != cfg.action_dim:
             raise ProtocolError(ErrorCode.BAD_SHAPE, f"action_prefix: expected shape [d, {cfg.action_dim}], "
                                                      f"got {list(prefix.shape)}")
-        if not np.isfinite(prefix).all():
-            raise ProtocolError(ErrorCode.NON_FINITE, "action_prefix holds NaN or inf")
         if schedule != "rtc" and len(prefix) >= cfg.horizon:
             raise ProtocolError(ErrorCode.BAD_DELAY, f"action_prefix has {len(prefix)} rows: the delay must be below "
                                                      f"the horizon {cfg.horizon}")
-    delay = _int(msg, "delay", 0, cfg.horizon - 1)
+    delay = _int(frame.delay, "delay", 0, cfg.horizon - 1)
     if delay is None:
         delay = 0 if prefix is None or schedule == "rtc" else len(prefix)
     if delay > 0 and prefix is None:
@@ -272,12 +688,21 @@ def parse_request(msg: Any, policy) -> InferenceRequest:
         if schedule != "rtc" and len(prefix) != delay:
             raise ProtocolError(ErrorCode.BAD_DELAY, f"action_prefix has {len(prefix)} rows but delay is {delay}: "
                                                      "they must match")
-    horizon = _int(msg, "horizon", 1, cfg.horizon - delay)
-    observation = {k: msg[k] for k in OBSERVATION_KEYS if k in msg}
+    horizon = _int(frame.horizon, "horizon", 1, cfg.horizon - delay)
     try:
-        validate_observation(observation, cfg)
+        validate_observation(frame.observation, cfg)
     except InvalidArgumentError as exc:
         raise ProtocolError(code_for(exc), str(exc)) from None
-    return InferenceRequest(observation, stream, schedule, delay,
+    return InferenceRequest(dict(frame.observation), frame.stream, schedule, delay,
                             None if prefix is None or (delay == 0 and schedule != "rtc") else prefix.astype(np.float32),
-                            horizon, request_id, seed)
+                            horizon, frame.request_id, frame.seed)
+
+
+def metadata(policy, name: str, control_rate: float, profile: str | None, max_message_bytes: int) -> MetadataFrame:
+    """The metadata frame of a server of ``policy``."""
+    cfg = policy.config
+    return MetadataFrame(
+        protocol=PROTOCOL, model=name, action_dim=cfg.action_dim, horizon=cfg.horizon, steps=cfg.num_steps,
+        schedule=policy.default_schedule, schedules=SCHEDULES, alpha=cfg.alpha, control_rate=control_rate,
+        max_delay=policy.max_trained_delay, observation_spec=observation_spec(cfg), control_fields=CONTROL_FIELDS,
+        latency_profile=profile, max_message_bytes=max_message_bytes)

@@ -53,8 +53,8 @@ with requires("serve", __name__):
 
 from ..errors import CancelledError, FasterError, InvalidArgumentError
 from ..runtime.inference import generate
-from .protocol import (ErrorCode, InferenceRequest, ProtocolError, code_for, error_frame, metadata, packb, parse_request,
-                       unpackb)
+from .protocol import (CancelFrame, ErrorCode, ErrorFrame, FinalFrame, FrameError, InferenceRequest, PartialFrame,
+                       ProtocolError, ReplyTiming, code_for, decode_client_frame, metadata, parse_request)
 
 __all__ = ["ServerConfig", "ServerStats", "PolicyServer"]
 
@@ -177,7 +177,8 @@ class _FairQueue:
 
 class PolicyServer:
     """Serves one policy. :meth:`run` blocks (the CLI); :meth:`start` / :meth:`stop` run it in
-    a background thread (tests, benchmarks, the demo)."""
+    a background thread (tests, benchmarks, the demo). ``metadata``: the
+    :class:`~faster.serving.protocol.MetadataFrame` it sends on connect."""
 
     def __init__(self, policy, config: ServerConfig = ServerConfig(), name: str | None = None, pad=None):
         """``pad``: a :class:`~faster.runtime.latency.LatencyProfile` to emulate (default: the
@@ -191,7 +192,7 @@ class PolicyServer:
             pad = named_profile(config.profile)
         self._pad = pad
         self.metadata = metadata(policy, self.name, config.control_rate, config.profile, config.max_message_bytes)
-        self._metadata_frame = packb(self.metadata)
+        self._metadata_frame = self.metadata.encode()
         self.stats = ServerStats()
         self.port: int | None = None
         self._seeds = itertools.count()
@@ -315,7 +316,7 @@ class PolicyServer:
 
     def _refuse(self, conn: _Connection, code: ErrorCode, message: str, request_id: Any = None) -> None:
         self.stats.add(ErrorCode(code).value)
-        conn.push(error_frame(code, message, request_id))
+        conn.push(ErrorFrame(code, message, request_id).encode())
 
     def _on_message(self, conn: _Connection, message: Any) -> None:
         try:
@@ -332,21 +333,15 @@ class PolicyServer:
 
     def _handle(self, conn: _Connection, message: Any) -> None:
         cfg = self.config
-        if isinstance(message, str):
-            return self._refuse(conn, ErrorCode.TEXT_FRAME, "text frames are not part of the protocol: send binary msgpack")
-        if len(message) > cfg.max_message_bytes:
-            return self._refuse(conn, ErrorCode.TOO_LARGE, f"a frame of {len(message)} bytes exceeds the limit of "
-                                                           f"{cfg.max_message_bytes}")
-        request_id = None
         try:
-            msg = unpackb(message)
-            if isinstance(msg, dict) and set(msg) == {"cancel"}:
-                return self._cancel(conn, msg["cancel"])
-            if isinstance(msg, dict):
-                request_id = msg.get("request_id")
-                if not isinstance(request_id, (int, str)) or isinstance(request_id, bool):
-                    request_id = None
-            request = parse_request(msg, self.policy)
+            frame = decode_client_frame(message, cfg.max_message_bytes)
+        except FrameError as exc:
+            return self._refuse(conn, exc.code, exc.message, exc.request_id)
+        if isinstance(frame, CancelFrame):
+            return self._cancel(conn, frame.request_id)
+        request_id = frame.request_id
+        try:
+            request = parse_request(frame, self.policy)
         except ProtocolError as exc:
             return self._refuse(conn, exc.code, exc.message, request_id)
         if conn.queued >= cfg.max_queued:
@@ -399,37 +394,33 @@ class PolicyServer:
                     ttfa = time.perf_counter() - start
                 now = time.time()
                 if req.stream and n:
-                    send(packb({"type": "partial", "request_id": req.request_id,
-                                "indices": np.asarray(d.indices, np.int64), "actions": np.asarray(d.actions, np.float32),
-                                "finalized_at": np.full(n, now)}))
+                    send(PartialFrame(req.request_id, d.indices, d.actions, np.full(n, now)).encode())
                     sent += n
                     self.stats.add("actions_sent", n)
                 if d.done:
                     total = time.perf_counter() - start
-                    timing = {"ttfa_ms": None if ttfa is None else ttfa * 1e3, "total_ms": total * 1e3,
-                              "queue_ms": (start - job.received) * 1e3, "steps": produced.nfe,
-                              "early_stopped": bool(report is not None and report.early_stopped)}
-                    final: dict[str, Any] = {"type": "final", "request_id": req.request_id, "timing": timing,
-                                             "server_timing": {"infer_ms": total * 1e3}}
+                    timing = ReplyTiming(ttfa_ms=None if ttfa is None else ttfa * 1e3, total_ms=total * 1e3,
+                                         queue_ms=(start - job.received) * 1e3, steps=produced.nfe,
+                                         early_stopped=bool(report is not None and report.early_stopped))
                     if req.stream:
-                        final["valid"] = sent
+                        final = FinalFrame(req.request_id, sent, timing, infer_ms=total * 1e3)
                     else:
-                        final["actions"] = np.asarray(d.actions, np.float32)
-                        final["valid"] = n
-                        final["finalized_at"] = now
+                        final = FinalFrame(req.request_id, n, timing, infer_ms=total * 1e3, actions=d.actions,
+                                           finalized_at=now)
                         self.stats.add("actions_sent", n)
                     self.stats.add("completed")  # before the reply: a client that has it sees it counted
-                    send(packb(final))
+                    send(final.encode())
         except CancelledError:
             self.stats.add("cancelled")
         except FasterError as exc:  # e.g. a velocity that diverged on this request
             code = code_for(exc)
             self.stats.add(code.value)
-            send(error_frame(code, str(exc), req.request_id))
+            send(ErrorFrame(code, str(exc), req.request_id).encode())
         except Exception as exc:  # noqa: BLE001 - reported to the client, the server keeps serving
             log.exception("inference failed")
             self.stats.add(ErrorCode.INTERNAL.value)
-            send(error_frame(ErrorCode.INTERNAL, f"inference failed: {type(exc).__name__}: {exc}", req.request_id))
+            message = f"inference failed: {type(exc).__name__}: {exc}"
+            send(ErrorFrame(ErrorCode.INTERNAL, message, req.request_id).encode())
 
 
 def run_cli(args) -> int:

@@ -12,6 +12,11 @@
   was lost or that saw no frame for ``request_timeout`` (the client then holds and asks again), and
   ties every reply to its request id, so a late reply is never executed as a fresh chunk.
 
+Both read every frame through :func:`~faster.serving.protocol.decode_server_frame` and build
+their requests as :class:`~faster.serving.protocol.RequestFrame`: a malformed reply is a
+:class:`~faster.errors.ServerError` ``bad_reply`` for ``PolicyClient`` and a counted error (never
+a delivery) for ``WebsocketBackend``.
+
     server = faster.PolicyServer(faster.load_policy("reaction"), faster.ServerConfig(port=0)).start()
     with faster.PolicyClient(server.uri) as client:
         chunk = client.infer(observation)["actions"]                 # [H, A]
@@ -40,7 +45,8 @@ from ..errors import InvalidArgumentError, ProtocolError, ServerError
 from ..runtime.inference import mode_arguments
 from ..runtime.messages import Delivery, Request
 from ..runtime.wall_clock import EpisodeClock
-from .protocol import packb, unpackb
+from .protocol import (CancelFrame, ErrorFrame, FinalFrame, MetadataFrame, PartialFrame, RequestFrame, ServerFrame,
+                       decode_server_frame, unpackb)
 
 __all__ = ["PolicyClient", "WebsocketBackend", "wire_request"]
 
@@ -51,37 +57,33 @@ def _headers(token: str | None) -> dict[str, str] | None:
 
 def wire_request(observation: Mapping[str, Any], request_id: Any, *, stream: bool = False, schedule: str | None = None,
                  delay: int = 0, prefix: Any = None, horizon: int | None = None, seed: int | None = None) -> dict:
-    """The request map: the observation's keys plus the control fields that are set."""
-    msg = {k: observation[k] for k in ("images", "state", "prompt", "time") if k in observation}
-    if isinstance(msg.get("time"), (np.floating, np.integer)):
-        msg["time"] = float(msg["time"])
-    msg["request_id"] = request_id
-    msg["stream"] = bool(stream)
-    if schedule is not None:
-        msg["schedule"] = schedule
-    if prefix is not None:
-        msg["delay"] = int(delay)
-        msg["action_prefix"] = np.asarray(prefix, np.float32)
-    if horizon is not None:
-        msg["horizon"] = int(horizon)
-    if seed is not None:
-        msg["seed"] = int(seed)
-    return msg
+    """The request map: the observation's keys plus the control fields that are set
+    (:meth:`RequestFrame.of <faster.serving.protocol.RequestFrame.of>`, as a map)."""
+    return RequestFrame.of(observation, request_id, stream=stream, schedule=schedule, delay=delay, prefix=prefix,
+                           horizon=horizon, seed=seed).to_map()
 
 
-def _raise_if_error(frame: Any, request_id: Any = None) -> dict:
-    """The frame, or :class:`ServerError` if it is an error frame for ``request_id`` (or for no
-    request in particular)."""
-    if not isinstance(frame, dict):
-        raise ServerError("bad_reply", f"the server sent a {type(frame).__name__}, not a map")
-    if "error" in frame and frame.get("request_id") in (None, request_id):
-        err = frame["error"] if isinstance(frame["error"], dict) else {"code": "error", "message": str(frame["error"])}
-        raise ServerError(str(err.get("code")), str(err.get("message")))
+def _decode(message: Any) -> ServerFrame:
+    """A server frame, or :class:`ServerError` ``bad_reply`` naming what is wrong with it."""
+    try:
+        return decode_server_frame(message)
+    except ProtocolError as exc:
+        raise ServerError("bad_reply", f"{exc.code}: {exc.message}") from None
+
+
+def _metadata(frame: ServerFrame) -> MetadataFrame:
+    """The connect frame: the metadata, or :class:`ServerError` for an error frame (or any other)."""
+    if isinstance(frame, ErrorFrame):
+        raise ServerError(frame.code, frame.message)
+    if not isinstance(frame, MetadataFrame):
+        raise ServerError("bad_reply", f"the server's first frame is a {type(frame).__name__}, not its metadata")
     return frame
 
 
 class PolicyClient:
-    """A blocking connection to a policy server. ``metadata``: the server's metadata frame."""
+    """A blocking connection to a policy server. ``metadata``: the server's metadata frame as a
+    map (as openpi's ``get_server_metadata()``); ``metadata_frame``: the same, a
+    :class:`~faster.serving.protocol.MetadataFrame`."""
 
     def __init__(self, uri: str, token: str | None = None, open_timeout: float = 10.0,
                  max_size: int | None = 64 << 20):
@@ -92,7 +94,9 @@ class PolicyClient:
             raise ServerError("unreachable", f"cannot connect to {uri}: {exc}") from None
         except Exception as exc:  # websockets.InvalidStatus (401), InvalidHandshake
             raise ServerError("handshake", f"{uri} refused the connection: {exc}") from None
-        self.metadata = _raise_if_error(unpackb(self._ws.recv(timeout=open_timeout)))
+        self.metadata_frame = _metadata(_decode(self._ws.recv(timeout=open_timeout)))
+        self.metadata = self.metadata_frame.to_map()  # as openpi's get_server_metadata()
+        self.last_final: FinalFrame | None = None
         self._ids = itertools.count()
 
     def close(self) -> None:
@@ -105,38 +109,52 @@ class PolicyClient:
         self.close()
 
     def send_raw(self, data: bytes | str) -> Any:
-        """Sends one frame as it is and returns the decoded reply (for tests of bad input)."""
+        """Sends one frame as it is and returns the reply as decoded msgpack, unchecked (for
+        tests of bad input and of the wire format)."""
         self._ws.send(data)
         return unpackb(self._ws.recv(timeout=30))
 
-    def _reply(self, rid: int, timeout: float) -> dict:
+    def _reply(self, rid: int, timeout: float) -> PartialFrame | FinalFrame:
         """The next frame for request ``rid``; frames of earlier requests (a reply that came
-        after its timeout) are dropped."""
+        after its timeout) are dropped. An error frame for ``rid`` (or for no request in
+        particular) raises :class:`ServerError`."""
         deadline = time.monotonic() + timeout
         while True:
-            frame = _raise_if_error(unpackb(self._ws.recv(timeout=max(0.0, deadline - time.monotonic()))), rid)
-            if frame.get("request_id") == rid and "error" not in frame:
+            frame = _decode(self._ws.recv(timeout=max(0.0, deadline - time.monotonic())))
+            if isinstance(frame, ErrorFrame):
+                if frame.request_id in (None, rid):
+                    raise ServerError(frame.code, frame.message)
+            elif isinstance(frame, MetadataFrame):
+                raise ServerError("bad_reply", "the server sent a second metadata frame")
+            elif frame.request_id == rid:
                 return frame
 
     def infer(self, observation: Mapping[str, Any], timeout: float = 60.0, **control: Any) -> dict:
-        """Chunk mode: the reply map (``actions`` [n, A] final actions, ``valid``, ``timing``)."""
+        """Chunk mode: the reply map, as openpi's client returns it (``actions`` [n, A] final
+        actions, ``valid``, ``timing``; :meth:`FinalFrame.to_map
+        <faster.serving.protocol.FinalFrame.to_map>`); the frame itself is kept in :attr:`last_final`."""
         rid = next(self._ids)
-        self._ws.send(packb(wire_request(observation, rid, stream=False, **control)))
-        return self._reply(rid, timeout)
+        self._ws.send(RequestFrame.of(observation, rid, stream=False, **control).encode())
+        frame = self._reply(rid, timeout)
+        while not isinstance(frame, FinalFrame):  # a partial frame: a faster server sends none in chunk mode
+            frame = self._reply(rid, timeout)
+        self.last_final = frame
+        return frame.to_map()
 
     def stream(self, observation: Mapping[str, Any], timeout: float = 60.0,
                **control: Any) -> Iterator[tuple[int, np.ndarray, float]]:
         """Streaming mode: yields ``(index, action, finalized_at)`` as each final action
-        arrives; the final frame is kept in :attr:`last_final`."""
+        arrives; the final frame (:class:`~faster.serving.protocol.FinalFrame`) is kept in
+        :attr:`last_final`."""
         rid = next(self._ids)
-        self.last_final: dict | None = None
-        self._ws.send(packb(wire_request(observation, rid, stream=True, **control)))
+        self.last_final = None
+        self._ws.send(RequestFrame.of(observation, rid, stream=True, **control).encode())
         while True:
             frame = self._reply(rid, timeout)
-            if frame.get("type") == "final":
+            if isinstance(frame, FinalFrame):
                 self.last_final = frame
                 return
-            for i, a, t in zip(frame["indices"], frame["actions"], frame["finalized_at"]):
+            for i, a, t in zip(frame.indices, frame.actions, frame.finalized_at):
                 yield int(i), a, float(t)
 
 
@@ -167,7 +185,7 @@ class WebsocketBackend(EpisodeClock):
         self._sink: Callable[[Delivery], None] | None = None
         self._ready: deque[Delivery] = deque()  # without a sink: for poll()
         self._pending: dict[int, dict[str, float | None]] = {}  # request id -> submitted, last frame, ttfa
-        self.metadata: dict | None = None
+        self.metadata_frame: MetadataFrame | None = None
         self.reports: list[dict[str, Any]] = []
         self.delivery_latency: list[float] = []
         self.counts = {"connects": 0, "disconnects": 0, "timeouts": 0, "errors": 0, "ignored": 0, "failed_sends": 0,
@@ -197,7 +215,12 @@ class WebsocketBackend(EpisodeClock):
     @property
     def horizon(self) -> int | None:
         """The served policy's H (from the metadata frame), once connected."""
-        return None if self.metadata is None else int(self.metadata["horizon"])
+        return None if self.metadata_frame is None else self.metadata_frame.horizon
+
+    @property
+    def metadata(self) -> dict | None:
+        """The served policy's metadata frame as a map (as :attr:`PolicyClient.metadata`), once connected."""
+        return None if self.metadata_frame is None else self.metadata_frame.to_map()
 
     def attach(self, sink: Callable[[Delivery], None]) -> None:
         """Deliveries go to ``sink`` (called from the receiver thread) instead of :meth:`poll`.
@@ -235,10 +258,9 @@ class WebsocketBackend(EpisodeClock):
 
     def submit(self, request: Request) -> None:
         args = mode_arguments(self.mode, request)
-        msg = wire_request(request.observation, request.id, stream=args["streamed"], schedule=args["schedule"],
-                           delay=args["delay"], prefix=args["prefix"], horizon=args["horizon"],
-                           seed=self.seed * 1_000_003 + request.id)
-        frame = packb(msg)  # packed here, on the control thread: the receiver only sends it
+        frame = RequestFrame.of(request.observation, request.id, stream=args["streamed"], schedule=args["schedule"],
+                                delay=args["delay"], prefix=args["prefix"], horizon=args["horizon"],
+                                seed=self.seed * 1_000_003 + request.id).encode()  # packed here, on the control thread
         self._loop.call_soon_threadsafe(self._send, request.id, frame, self.clock())
 
     def poll(self, now: float) -> list[Delivery]:
@@ -283,19 +305,20 @@ class WebsocketBackend(EpisodeClock):
     def _on_frame(self, message: Any) -> None:
         arrived = self.clock()
         try:
-            frame = unpackb(message) if isinstance(message, (bytes, bytearray)) else None
+            frame = decode_server_frame(message)
         except ProtocolError as exc:
-            frame = None
-            self.last_error = str(exc)
-        if not isinstance(frame, dict):
             self.counts["errors"] += 1
+            self.last_error = f"bad frame: {exc.code}: {exc.message}"
             return
-        rid = frame.get("request_id")
-        info = self._pending.get(rid) if isinstance(rid, int) and not isinstance(rid, bool) else None
-        if "error" in frame:
+        if isinstance(frame, MetadataFrame):
             self.counts["errors"] += 1
-            err = frame["error"] if isinstance(frame["error"], dict) else {}
-            self.last_error = f"{err.get('code')}: {err.get('message')}"
+            self.last_error = "bad frame: a second metadata frame"
+            return
+        rid = frame.request_id
+        info = self._pending.get(rid) if isinstance(rid, int) and not isinstance(rid, bool) else None
+        if isinstance(frame, ErrorFrame):
+            self.counts["errors"] += 1
+            self.last_error = f"{frame.code}: {frame.message}"
             if info is not None:
                 self._fail(rid, self.last_error)
             return
@@ -303,27 +326,20 @@ class WebsocketBackend(EpisodeClock):
             self.counts["ignored"] += 1
             return
         info["last"] = arrived
-        kind = frame.get("type")
-        actions = frame.get("actions")
-        indices = np.zeros(0, np.int64)
-        if kind == "partial" or actions is not None:
-            indices = np.asarray(frame["indices"] if kind == "partial" else np.arange(int(frame.get("valid", 0))), np.int64)
-            actions = np.asarray(actions, np.float32).reshape(len(indices), -1)
-            if len(indices) and info["ttfa"] is None:
-                info["ttfa"] = arrived - info["submitted"]
-        if kind == "final":
+        indices = frame.indices
+        if len(indices) and info["ttfa"] is None:
+            info["ttfa"] = arrived - info["submitted"]
+        if isinstance(frame, FinalFrame):
             self._pending.pop(rid, None)
             self.reports.append({"request": rid, "ttfa": info["ttfa"], "finish": arrived - info["submitted"],
-                                 "server": frame.get("timing")})
-            if actions is None:
-                indices, actions = np.zeros(0, np.int64), np.zeros((0, 0), np.float32)
+                                 "server": frame.timing.to_map()})
+            actions = frame.actions if frame.chunk else np.zeros((0, 0), np.float32)
             self._deliver(Delivery(rid, indices, actions, done=True))
-        elif kind == "partial":
-            self._deliver(Delivery(rid, indices, actions))
-        finalized = frame.get("finalized_at")
-        if finalized is not None and len(indices):  # finalized on the server -> in the buffer
+        else:
+            self._deliver(Delivery(rid, indices, frame.actions))
+        if frame.finalized_at is not None and len(indices):  # finalized on the server -> in the buffer
             in_buffer = time.time()
-            self.delivery_latency.extend((in_buffer - np.broadcast_to(np.asarray(finalized, np.float64),
+            self.delivery_latency.extend((in_buffer - np.broadcast_to(np.asarray(frame.finalized_at, np.float64),
                                                                       len(indices))).tolist())
 
     async def _watchdog(self) -> None:
@@ -338,7 +354,7 @@ class WebsocketBackend(EpisodeClock):
 
     async def _cancel(self, request_id: int) -> None:
         try:
-            await self._ws.send(packb({"cancel": request_id}))
+            await self._ws.send(CancelFrame(request_id).encode())
         except Exception:  # noqa: BLE001 - the connection is going anyway
             pass
 
@@ -349,7 +365,7 @@ class WebsocketBackend(EpisodeClock):
             try:
                 async with connect_async(self.uri, additional_headers=_headers(self.token), open_timeout=5,
                                          compression=None, max_size=64 << 20, ping_interval=5, ping_timeout=5) as ws:
-                    self.metadata = _raise_if_error(unpackb(await ws.recv()))
+                    self.metadata_frame = _metadata(_decode(await ws.recv()))
                     self._ws = ws
                     self.counts["connects"] += 1
                     self._connected.set()

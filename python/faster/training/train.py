@@ -43,7 +43,8 @@ reaction task it ignored the launched ball for 20 steps at d = 5).
 
 Optimization: AdamW, linear warm-up, cosine (or constant) learning rate, grad-norm clipping,
 an EMA of the weights (what the checkpoint ships), periodic validation, checkpoints and exact
-resume (model, EMA, optimizer, RNG streams). Seeded: the same config gives the same run.
+resume (model, EMA, optimizer, every rank's RNG streams: :mod:`faster.training.state`, which this
+loop calls). Seeded: the same config gives the same run.
 
 One process on a CPU or a GPU, or several under torchrun (DistributedDataParallel; gloo on CPU, nccl
 on GPUs): ``torchrun --nproc_per_node 2 -m faster.training.train --data DIR --out DIR``. Each rank
@@ -52,8 +53,6 @@ draws its own batches of ``batch_size``; rank 0 validates, logs and saves.
 
 from __future__ import annotations
 
-import base64
-import json
 import math
 import os
 import sys
@@ -69,23 +68,17 @@ from .._extras import requires
 with requires("policy", __name__):
     import torch
     import torch.distributed as dist
-    from safetensors.torch import load_file, save_file
 
 from ..errors import CheckpointError, InvalidArgumentError
-from ..policy.checkpoint import CONFIG_FILE, save_checkpoint
+from ..policy.checkpoint import CONFIG_FILE
 from ..policy.config import PolicyConfig, TrainConfig, config_from_args, policy_config
 from ..policy.model import PolicyNet
 from ..schedule import HorizonAwareSchedule
 from .data import ChunkLoader, EpisodeDataset, load_datasets, synthetic_episodes
+from .state import RankStreams, TrainingState
 
 __all__ = ["TrainConfig", "train", "flow_matching_loss", "draw_training_times", "prefix_perturbation",
            "stale_prefix_actions", "delay_probabilities", "load_init", "main"]
-
-STATE_FILE = "train_state.safetensors"
-STATE_JSON = "train_state.json"
-
-
-_DEFAULTS = TrainConfig(data="", out="")
 
 
 # ------------------------------------------------------------------------------------ the loss
@@ -302,8 +295,6 @@ class _Trainer:
         rank_seed = cfg.seed + 7919 * self.dd.rank
         self.loader = ChunkLoader(self.train_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=rank_seed,
                                   relative_dims=self.pcfg.relative_action_dims)
-        self.draw_rng = np.random.default_rng(rank_seed + 1)
-        self.noise_gen = torch.Generator().manual_seed(rank_seed + 2)
         self.aggregate = None
         if cfg.aggregate:
             from .dagger import AggregateLoader
@@ -311,10 +302,10 @@ class _Trainer:
             if self.pcfg.relative_action_dims:
                 raise InvalidArgumentError("aggregated chunks hold absolute actions: relative_action_dims must be 0")
             self.aggregate = AggregateLoader(cfg.aggregate, self.pcfg, seed=rank_seed + 3)
-        self.step = 0
-        self.resumed_from: int | None = None
-        self.recent: list[float] = []  # train losses since the last validation
-        self.history: list[dict[str, float]] = []
+        self.streams = RankStreams(loader=self.loader.rng, draws=np.random.default_rng(rank_seed + 1),
+                                   noise=torch.Generator().manual_seed(rank_seed + 2),
+                                   aggregate=None if self.aggregate is None else self.aggregate.rng)
+        self.state = TrainingState(cfg.out, self.net, self.opt, self.ema, self.streams, self.dd.rank, self.dd.world)
         self._val = self._make_val_set()
 
     # -- validation set: fixed chunks, noise and times, evaluated under both schedules
@@ -381,32 +372,34 @@ class _Trainer:
         return batch, agg["delay"]
 
     def train_step(self) -> float:
-        cfg = self.cfg
+        """One optimizer step of Alg. 1 on a fresh batch; returns its loss (eq. supp5)."""
+        cfg, st = self.cfg, self.state
+        noise = self.streams.noise
         sample, agg_delay = self._sample()
         batch = _to_tensors(sample, self.device)
-        draws = draw_training_times(self.draw_rng, cfg.batch_size, cfg, self.pcfg.horizon)
+        draws = draw_training_times(self.streams.draws, cfg.batch_size, cfg, self.pcfg.horizon)
         on_policy = torch.zeros(cfg.batch_size, dtype=torch.bool)
         if agg_delay is not None:
             m = len(agg_delay)
             draws["delay"] = np.concatenate([draws["delay"][: cfg.batch_size - m], agg_delay])
             on_policy[cfg.batch_size - m:] = True
         tau, mask = self._timesteps(draws)
-        eps = torch.randn(cfg.batch_size, self.pcfg.horizon, self.pcfg.action_dim, generator=self.noise_gen).to(self.device)
-        pert = prefix_perturbation(self.noise_gen, cfg, eps.shape).to(self.device) if cfg.prefix_noise > 0 else None
+        eps = torch.randn(cfg.batch_size, self.pcfg.horizon, self.pcfg.action_dim, generator=noise).to(self.device)
+        pert = prefix_perturbation(noise, cfg, eps.shape).to(self.device) if cfg.prefix_noise > 0 else None
         if pert is not None and agg_delay is not None:
             pert = pert * (~on_policy).to(pert.dtype).view(-1, 1, 1).to(self.device)
         stale = None
         if cfg.stale_prefix > 0:
-            lag = torch.randint(0, cfg.stale_prefix + 1, (cfg.batch_size,), generator=self.noise_gen)
+            lag = torch.randint(0, cfg.stale_prefix + 1, (cfg.batch_size,), generator=noise)
             lag[on_policy] = 0
             stale = stale_prefix_actions(batch, lag.to(self.device))
         if cfg.prefix_dropout > 0:  # those samples' prefix rows become noise: x_prefix = eps
-            drop = ((torch.rand(cfg.batch_size, generator=self.noise_gen) < cfg.prefix_dropout) & ~on_policy)
+            drop = ((torch.rand(cfg.batch_size, generator=noise) < cfg.prefix_dropout) & ~on_policy)
             drop = drop.view(-1, 1, 1).to(self.device)
             swap = eps - self.net.normalize_actions(batch["actions"] if stale is None else stale)
             pert = torch.where(drop, swap, torch.zeros_like(eps) if pert is None else pert)
         for group in self.opt.param_groups:
-            group["lr"] = cfg.lr * _lr_factor(self.step, cfg)
+            group["lr"] = cfg.lr * _lr_factor(st.step, cfg)
         loss = flow_matching_loss(self.model, batch, tau, mask, eps, self.net, pert, stale)
         value = float(loss.detach())
         finite = math.isfinite(value)
@@ -415,112 +408,20 @@ class _Trainer:
             dist.all_reduce(flag, op=dist.ReduceOp.MIN)
             finite = bool(flag.item() == 1.0)
         if not finite:
-            raise InvalidArgumentError(f"the training loss became {value} at step {self.step + 1} (on some rank); "
+            raise InvalidArgumentError(f"the training loss became {value} at step {st.step + 1} (on some rank); "
                                        "nothing was updated; lower lr or check the data")
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
         self.opt.step()
         if self.ema is not None:
-            decay = min(cfg.ema_decay, (1 + self.step) / (10 + self.step))
+            decay = min(cfg.ema_decay, (1 + st.step) / (10 + st.step))
             with torch.no_grad():
                 for k, p in self.net.named_parameters():
                     self.ema[k].lerp_(p.detach(), 1.0 - decay)
-        self.step += 1
-        self.recent.append(value)
+        st.step += 1
+        st.recent.append(value)
         return value
-
-    # -- checkpoints
-    def shipped_state(self) -> dict[str, torch.Tensor]:
-        sd = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
-        if self.ema is not None:
-            sd.update({k: v.detach().clone() for k, v in self.ema.items()})
-        return sd
-
-    def _rng_path(self, rank: int) -> Path:
-        return Path(self.cfg.out) / f"train_rng.rank{rank}.json"
-
-    def save_rng(self) -> None:
-        """Every rank's own random streams (each rank draws its own batches)."""
-        out = Path(self.cfg.out)
-        out.mkdir(parents=True, exist_ok=True)
-        doc = {"step": self.step, "loader_rng": self.loader.rng.bit_generator.state,
-               "draw_rng": self.draw_rng.bit_generator.state,
-               "noise_rng": base64.b64encode(self.noise_gen.get_state().numpy().tobytes()).decode()}
-        path = self._rng_path(self.dd.rank)
-        path.with_suffix(".tmp").write_text(json.dumps(doc))
-        path.with_suffix(".tmp").replace(path)
-
-    def save(self, meta: dict[str, Any]) -> None:
-        """Rank 0: the shipped checkpoint (EMA weights) and the exact training state."""
-        out = Path(self.cfg.out)
-        save_checkpoint(out, self.net, meta=meta, state_dict=self.shipped_state(),
-                        dtype=getattr(torch, self.cfg.save_dtype))
-        tensors: dict[str, torch.Tensor] = {}
-        for k, v in self.net.state_dict().items():
-            tensors[f"model/{k}"] = v.detach().cpu().contiguous()
-        if self.ema is not None:
-            for k, v in self.ema.items():
-                tensors[f"ema/{k}"] = v.detach().cpu().contiguous()
-        names = {id(p): k for k, p in self.net.named_parameters()}
-        for group in self.opt.param_groups:
-            for p in group["params"]:
-                for key, value in self.opt.state.get(p, {}).items():
-                    tensors[f"opt/{names[id(p)]}/{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
-        save_file(tensors, str(out / (STATE_FILE + ".tmp")))
-        (out / (STATE_FILE + ".tmp")).replace(out / STATE_FILE)
-        doc = {"step": self.step, "history": self.history, "recent": self.recent,
-               "train_config": self.cfg.to_dict(), "world_size": self.dd.world}
-        (out / (STATE_JSON + ".tmp")).write_text(json.dumps(doc))
-        (out / (STATE_JSON + ".tmp")).replace(out / STATE_JSON)
-
-    # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
-    RESUME_FIXED = ("data", "init", "aggregate", "aggregate_fraction", "run_delays", "run_delay_weight", "preset", "model", "batch_size", "mix_p", "independent", "max_delay", "delay_dist", "prefix_noise", "stale_prefix", "prefix_dropout", "alpha",
-                    "u0",
-                    "num_steps",
-                    "rho_dist", "seed", "lr", "min_lr_ratio", "lr_schedule", "warmup_steps", "weight_decay",
-                    "grad_clip", "ema_decay", "synthetic_episodes", "val_fraction")
-
-    def load(self) -> bool:
-        out = Path(self.cfg.out)
-        if not (out / STATE_FILE).is_file() or not (out / STATE_JSON).is_file():
-            return False
-        doc = json.loads((out / STATE_JSON).read_text())
-        saved = doc.get("train_config", {})
-        def norm(v):
-            return list(v) if isinstance(v, tuple) else v
-
-        for key in self.RESUME_FIXED:
-            if norm(saved.get(key, getattr(_DEFAULTS, key))) != norm(getattr(self.cfg, key)):  # (older runs: the default)
-                raise CheckpointError(f"cannot resume {out}: {key} was {saved.get(key)!r}, now {getattr(self.cfg, key)!r}")
-        if doc.get("world_size") != self.dd.world:
-            raise CheckpointError(f"cannot resume {out}: it ran on {doc.get('world_size')} process(es), now {self.dd.world}")
-        rng_path = self._rng_path(self.dd.rank)
-        if not rng_path.is_file():
-            raise CheckpointError(f"cannot resume {out}: {rng_path.name} is missing")
-        rng = json.loads(rng_path.read_text())
-        if rng.get("step") != doc["step"]:
-            raise CheckpointError(f"cannot resume {out}: {rng_path.name} is from step {rng.get('step')}, the state from {doc['step']}")
-        tensors = load_file(str(out / STATE_FILE))
-        self.net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model/")})
-        if self.ema is not None:
-            for k in self.ema:
-                self.ema[k].copy_(tensors[f"ema/{k}"])
-        params = dict(self.net.named_parameters())
-        for key, value in tensors.items():
-            if key.startswith("opt/"):
-                _, name, field_name = key.split("/", 2)
-                state = self.opt.state[params[name]]
-                state[field_name] = value.to(self.device) if field_name != "step" else value
-        noise = np.frombuffer(base64.b64decode(rng["noise_rng"]), dtype=np.uint8).copy()
-        self.noise_gen.set_state(torch.from_numpy(noise))
-        self.loader.rng.bit_generator.state = rng["loader_rng"]
-        self.draw_rng.bit_generator.state = rng["draw_rng"]
-        self.step = int(doc["step"])
-        self.resumed_from = self.step
-        self.history = list(doc.get("history", []))
-        self.recent = list(doc.get("recent", []))
-        return True
 
 
 def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -529,9 +430,9 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
         from tqdm import tqdm
 
     tr = _Trainer(cfg)
-    dd = tr.dd
-    if cfg.resume and tr.load() and dd.main:
-        print(f"resumed {cfg.out} at step {tr.step}", file=sys.stderr)
+    dd, st = tr.dd, tr.state
+    if cfg.resume and st.resume(cfg, tr.device) and dd.main:
+        print(f"resumed {cfg.out} at step {st.step}", file=sys.stderr)
     meta = dict(meta or {})
     if tr.init_meta is not None:
         meta["init"] = {"checkpoint": cfg.init, "train_config": tr.init_meta.get("train_config"),
@@ -539,33 +440,33 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
     meta["delay_probabilities"] = [round(float(p), 6) for p in delay_probabilities(cfg, tr.pcfg.horizon)]
     meta.update(train_config=cfg.to_dict(), parameters=tr.net.num_parameters(), world_size=dd.world,
                 episodes={"train": len(tr.train_data), "val": len(tr.val_data)})
-    bar = tqdm(total=cfg.steps, initial=tr.step, disable=not (cfg.progress and dd.main), desc="train",
+    bar = tqdm(total=cfg.steps, initial=st.step, disable=not (cfg.progress and dd.main), desc="train",
                dynamic_ncols=True)
     started = time.perf_counter()
-    if tr.step == 0 and dd.main:
-        tr.history.append({"step": 0, **tr.validate()})
-    while tr.step < cfg.steps:
+    if st.step == 0 and dd.main:
+        st.history.append({"step": 0, **tr.validate()})
+    while st.step < cfg.steps:
         tr.train_step()
         bar.update(1)
-        if tr.step % cfg.log_every == 0 or tr.step == cfg.steps:
-            bar.set_postfix(loss=f"{np.mean(tr.recent):.4f}", lr=f"{tr.opt.param_groups[0]['lr']:.2e}")
-        if dd.main and (tr.step % cfg.val_every == 0 or tr.step == cfg.steps):
-            entry = {"step": tr.step, "train": float(np.mean(tr.recent)), **tr.validate()}
-            tr.recent = []
-            tr.history.append(entry)
-            bar.write(f"step {tr.step}: train {entry['train']:.4f}  val(HAS) {entry['val_has']:.4f}  "
+        if st.step % cfg.log_every == 0 or st.step == cfg.steps:
+            bar.set_postfix(loss=f"{np.mean(st.recent):.4f}", lr=f"{tr.opt.param_groups[0]['lr']:.2e}")
+        if dd.main and (st.step % cfg.val_every == 0 or st.step == cfg.steps):
+            entry = {"step": st.step, "train": float(np.mean(st.recent)), **tr.validate()}
+            st.recent = []
+            st.history.append(entry)
+            bar.write(f"step {st.step}: train {entry['train']:.4f}  val(HAS) {entry['val_has']:.4f}  "
                       f"val(constant) {entry['val_constant']:.4f}")
-        if tr.step % cfg.save_every == 0 or tr.step == cfg.steps:
-            tr.save_rng()
+        if st.step % cfg.save_every == 0 or st.step == cfg.steps:
+            st.save_streams()
             if dd.main:
-                tr.save({**meta, "history": tr.history, "step": tr.step})
+                st.save(cfg, {**meta, "history": st.history, "step": st.step})
     bar.close()
     if dd.enabled:
         dist.barrier()
     seconds = time.perf_counter() - started
-    result = {"history": tr.history, "final": tr.history[-1] if tr.history else {}, "out": cfg.out,
-              "steps": tr.step, "seconds": seconds, "rank": dd.rank, "world_size": dd.world,
-              "resumed_from": tr.resumed_from}
+    result = {"history": st.history, "final": st.history[-1] if st.history else {}, "out": cfg.out,
+              "steps": st.step, "seconds": seconds, "rank": dd.rank, "world_size": dd.world,
+              "resumed_from": st.resumed_from}
     if dd.enabled:
         dist.destroy_process_group()
     return result
