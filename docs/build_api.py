@@ -30,6 +30,7 @@ LAYERS = [
     ]),
     ("runtime", [
         ("faster.runtime.messages", "what a robot client and its inference backend exchange"),
+        ("faster.runtime.modes", "the registry of execution modes"),
         ("faster.runtime.client", "the robot client"),
         ("faster.runtime.delay", "the online delay estimate"),
         ("faster.runtime.inference", "how each mode runs the policy"),

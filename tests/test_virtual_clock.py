@@ -10,6 +10,7 @@ torch = pytest.importorskip("torch")
 from faster.policy import load_policy  # noqa: E402
 from faster.runtime.latency import PROFILES, LatencyProfile  # noqa: E402
 from faster.runtime.messages import Request  # noqa: E402
+from faster.runtime.modes import get_mode  # noqa: E402
 from faster.runtime.virtual_clock import VirtualClockBackend  # noqa: E402
 
 
@@ -50,7 +51,7 @@ def test_whole_chunk_modes_arrive_together_after_t_full(policy, mode):
     backend = VirtualClockBackend(policy, profile, mode)
     req = request(policy, delay=0 if mode in ("sync", "async") else 2, prefix=mode in ("ttrtc", "rtc"))
     backend.submit(req)
-    due = req.time + profile.chunk_latency(mode)
+    due = req.time + profile.chunk_latency(get_mode(mode).schedule)
     assert backend.poll(due - 1e-6) == []
     (d,) = backend.poll(due + 1e-9)
     assert d.done and len(d.indices) == policy.config.horizon and np.isfinite(d.actions).all()

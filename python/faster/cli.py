@@ -10,10 +10,31 @@ from pathlib import Path
 from ._extras import requires
 
 
+def _mode_name(text: str) -> str:
+    """A mode of the registry (:mod:`faster.runtime.modes`), for argparse: an unknown one is
+    refused with the registry's names."""
+    from .runtime.modes import REGISTRY
+
+    name = text.strip()
+    if name not in REGISTRY:
+        raise argparse.ArgumentTypeError(f"unknown mode {name!r}; choose one of {', '.join(REGISTRY)}")
+    return name
+
+
+def _mode_list(text: str) -> tuple[str, ...]:
+    """Comma-separated modes of the registry, for argparse."""
+    from .runtime.modes import REGISTRY
+
+    names = tuple(_mode_name(m) for m in text.split(",") if m.strip())
+    if not names:
+        raise argparse.ArgumentTypeError(f"no mode given; choose from {', '.join(REGISTRY)}")
+    return names
+
+
 def _demo(args: argparse.Namespace) -> int:
     from .studies import demo
 
-    return demo.main(modes=tuple(m for m in args.modes.split(",") if m), episodes=args.episodes, profile=args.profile,
+    return demo.main(modes=args.modes, episodes=args.episodes, profile=args.profile,
                      seed=args.seed, out=args.out, video=not args.no_video, progress=not args.no_progress)
 
 
@@ -175,8 +196,11 @@ def _eval(args: argparse.Namespace) -> int:
         mode, sep, ckpt = item.partition("=")
         if not sep:
             raise SystemExit(f"faster eval: --policy takes MODE=CHECKPOINT, got {item!r}")
-        policies[mode] = ckpt
-    cfg = EvalConfig(task=args.task, modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+        try:
+            policies[_mode_name(mode)] = ckpt
+        except argparse.ArgumentTypeError as exc:
+            raise SystemExit(f"faster eval: --policy: {exc}") from None
+    cfg = EvalConfig(task=args.task, modes=args.modes,
                      profile=args.profile, episodes=args.episodes, seed=args.seed, delay=args.delay,
                      execution_horizon=args.execution_horizon, network_ms=args.network_ms, clock=args.clock,
                      policies=policies, jobs=args.jobs, progress=not args.no_progress, behaviour=args.behaviour)
@@ -224,6 +248,8 @@ def _openloop(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .runtime.modes import MODES
+
     parser = argparse.ArgumentParser(prog="faster", description="FASTER: real-time flow VLA sampling.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -235,7 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job: policy servers drive the MuJoCo arm in real time "
                                     "(sync, async, FASTER), table + plot + video")
-    p.add_argument("--modes", default="sync,async,faster", help="comma-separated: sync,async,rtc,ttrtc,faster")
+    p.add_argument("--modes", type=_mode_list, default="sync,async,faster",
+                   help=f"comma-separated, of {','.join(MODES)}")
     p.add_argument("--episodes", type=int, default=3, help="episodes per mode")
     p.add_argument("--profile", default="xvla-4060",
                    help="latency profile the servers emulate (faster.runtime.latency)")
@@ -294,7 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "request's observation and prefix, label it with the expert's actions from that state")
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
     p.add_argument("--policy", required=True, help="checkpoint directory or shipped name")
-    p.add_argument("--mode", required=True, help="the mode the policy is evaluated in (sync, async, rtc, ttrtc, faster)")
+    p.add_argument("--mode", type=_mode_name, required=True,
+                   help=f"the mode the policy is evaluated in ({', '.join(MODES)})")
     p.add_argument("--profiles", default="pi05-4060", help="comma-separated latency profiles, episodes cycle through them")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=200_000, help="first seed (keep apart from evaluation seeds)")
@@ -332,12 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_rollout)
 
-    p = sub.add_parser("eval", help="closed loop under latency: sync, async, rtc, ttrtc, faster side by side")
-    from .runtime.client import MODES
+    p = sub.add_parser("eval", help=f"closed loop under latency: {', '.join(MODES)} side by side")
     from .runtime.latency import PROFILES
 
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
-    p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated, of {','.join(MODES)}")
+    p.add_argument("--modes", type=_mode_list, default=",".join(MODES), help=f"comma-separated, of {','.join(MODES)}")
     p.add_argument("--profile", default="xvla-4060", choices=[*PROFILES, "measured"],
                    help="latency on the virtual clock (measured: this machine's cost of the model)")
     p.add_argument("--clock", choices=["virtual", "wall"], default="virtual",

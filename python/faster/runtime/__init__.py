@@ -2,6 +2,8 @@
 
 - :mod:`~faster.runtime.messages`: :class:`Request` and :class:`Delivery`, what a client and
   its inference backend exchange
+- :mod:`~faster.runtime.modes`: the registry of execution modes (sync, async, rtc, ttrtc, faster),
+  one entry of attributes each
 - :mod:`~faster.runtime.client`: the robot client (the fixed-rate control loop and its action buffer)
 - :mod:`~faster.runtime.delay`: the delay d estimated from counted control steps
 - :mod:`~faster.runtime.inference`: how each mode (sync, async, rtc, ttrtc, faster) runs the policy

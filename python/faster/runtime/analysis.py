@@ -4,9 +4,11 @@ An event (a ball is launched) happens at a uniformly random moment of the infere
 robot reacts with the first executed action computed from an observation after it. With
 inference latency ``t_infer`` and execution duration ``t_exec = s * dt_ctrl`` (Table 1):
 
-- sync: the cycle is ``t_infer + t_exec`` long, ``t_react ~ U(t_infer, 2 t_infer + t_exec)``;
-- async (naive async, RTC, Training-time RTC) and FASTER: a new inference starts every
-  ``t_exec``, ``t_react ~ U(t_infer, t_infer + t_exec)``; for FASTER ``t_infer`` is the TTFA.
+- sync (a mode that waits for its chunk, :attr:`~faster.runtime.modes.Switch.WAIT`): the cycle
+  is ``t_infer + t_exec`` long, ``t_react ~ U(t_infer, 2 t_infer + t_exec)``;
+- async (naive async, RTC, Training-time RTC) and FASTER (the modes whose new chunk takes over
+  while the robot executes): a new inference starts every ``t_exec``,
+  ``t_react ~ U(t_infer, t_infer + t_exec)``; for FASTER ``t_infer`` is the TTFA.
 
 ``E[t_react]`` is the midpoint. ``delay(t_infer) = floor(t_infer / dt_ctrl)`` (Appendix B) and
 ``s_min(t_infer) = ceil(t_infer / dt_ctrl)``, the smallest execution horizon whose inference
@@ -22,13 +24,12 @@ from __future__ import annotations
 import math
 from typing import Callable
 
+from .modes import MODES, get_mode
+
 __all__ = ["DT_CTRL_MS", "MODES", "delay", "s_min", "early_stop_s_min", "reaction_bounds", "expected_reaction_time",
            "prob_faster"]
 
 DT_CTRL_MS = 1000.0 / 30.0
-SYNC_MODES = ("sync",)
-ASYNC_MODES = ("async", "rtc", "ttrtc", "faster")
-MODES = SYNC_MODES + ASYNC_MODES
 _EPS = 1e-9  # t_infer = 3 control periods exactly is 3 periods, not ceil(3.0000000001) = 4
 
 
@@ -63,19 +64,14 @@ def early_stop_s_min(finish_time: Callable[[int], float], dt_ctrl: float = DT_CT
     raise ValueError(f"no execution horizon up to {s_max} fits its own early-stopped inference")
 
 
-def _check_mode(mode: str) -> str:
-    if mode not in MODES:
-        raise ValueError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
-    return mode
-
-
 def reaction_bounds(mode: str, t_infer: float, t_exec: float) -> tuple[float, float]:
-    """``(a, b)`` of ``t_react ~ U(a, b)`` (Table 1 / Table 10)."""
-    _check_mode(mode)
+    """``(a, b)`` of ``t_react ~ U(a, b)`` (Table 1 / Table 10), for ``mode`` (a name of
+    :data:`faster.runtime.modes.REGISTRY`; an unknown one raises a ``ValueError``)."""
+    waits = get_mode(mode).waits
     if not (math.isfinite(t_exec) and t_exec >= 0):
         raise ValueError(f"t_exec must be finite and >= 0, got {t_exec}")
     _ratio(t_infer, 1.0)
-    if mode in SYNC_MODES:
+    if waits:
         return (t_infer, 2.0 * t_infer + t_exec)
     return (t_infer, t_infer + t_exec)
 

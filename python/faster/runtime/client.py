@@ -18,15 +18,18 @@ arrive in time, ``ceil(t_infer / dt_ctrl)``; the paper counts from the next tick
 ``floor(t_infer / dt_ctrl)``, one less unless t_infer is a whole number of periods (the same
 timing).
 
-Modes (docs/design.md section 7):
+Modes (docs/design.md section 7; their attributes in :mod:`faster.runtime.modes`):
 
-- ``sync``: when the plan runs out, infer and wait (holding); the chunk runs from index 0 at
-  the tick it arrives, ``s`` actions, then the next inference starts.
-- ``async`` (naive), ``rtc`` (inference-time RTC), ``ttrtc`` (Training-time RTC) and
-  ``faster``: an inference every ``s`` ticks while the robot keeps executing; the new chunk
-  takes over at index ``d``. ``async`` sends no prefix; ``rtc`` guides toward the previous
-  chunk's overlap; ``ttrtc`` and ``faster`` condition on the prefix; ``faster`` streams each
-  action when it is final and stops early once ``[d, d + s)`` are final.
+- a mode that waits (:attr:`~faster.runtime.modes.Switch.WAIT`, ``sync``): when the plan runs
+  out, infer and wait (holding); the chunk runs from index 0 at the tick it arrives, ``s``
+  actions, then the next inference starts.
+- a mode that takes over (:attr:`~faster.runtime.modes.Switch.TAKEOVER`: ``async`` (naive),
+  ``rtc`` (inference-time RTC), ``ttrtc`` (Training-time RTC) and ``faster``): an inference
+  every ``s`` ticks while the robot keeps executing; the new chunk takes over at index ``d``.
+  ``async`` sends no prefix; ``rtc`` guides toward the previous chunk's overlap; ``ttrtc`` and
+  ``faster`` condition on the prefix; ``faster`` streams each action when it is final and stops
+  early once ``[d, d + s)`` are final (the request carries s where the mode stops early or
+  guides).
 
 The backend is anything with ``submit(request)``, ``poll(now) -> [Delivery]`` and ``busy(now)``: the
 virtual clock (:mod:`faster.runtime.virtual_clock`), the wall clock
@@ -36,6 +39,9 @@ pushes instead: its receiver thread calls :meth:`RobotClient.accept` the moment 
 and so writes it into the buffer (the buffer's one producer) while the control thread takes from it
 (its one consumer). The small lock here guards only the client's bookkeeping of which request each
 step's action came from; the buffer itself is lock-free.
+
+:func:`drive` runs a simulated episode through a client (hold, tick, step, observe), the one loop
+of the evaluation, its counterfactual episodes and the on-policy aggregation.
 
 With ``adapt_delay`` the delay of each request is the
 :class:`~faster.runtime.delay.DelayEstimator`'s estimate from the steps counted until earlier
@@ -47,7 +53,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
@@ -55,10 +61,9 @@ from .. import _core
 from ..errors import InvalidArgumentError
 from .delay import DelayEstimator, DelayEstimatorConfig
 from .messages import Delivery, InferenceBackend, Request
+from .modes import MODES, ExecutionMode, get_mode
 
-__all__ = ["MODES", "ClientConfig", "RobotClient", "TickResult"]
-
-MODES = ("sync", "async", "rtc", "ttrtc", "faster")
+__all__ = ["MODES", "ClientConfig", "RobotClient", "TickResult", "Driven", "drive"]
 
 
 @dataclass(frozen=True)
@@ -66,7 +71,8 @@ class ClientConfig:
     """``delay`` d (the initial one, with ``adapt_delay``), ``execution_horizon`` s, the control
     period in seconds; ``prefix_length``: rows of the current plan sent with a request (default
     d; ``rtc`` guides over the previous chunk's whole overlap, H - s rows); ``adapt_delay``:
-    estimate d online (None: d stays fixed; not for ``sync``, whose d is 0)."""
+    estimate d online (None: d stays fixed; not for ``sync``, whose d is 0).
+    ``mode`` is a name of :data:`faster.runtime.modes.REGISTRY`."""
 
     mode: str
     delay: int
@@ -76,23 +82,27 @@ class ClientConfig:
     prefix_length: int | None = None
     adapt_delay: DelayEstimatorConfig | None = None
 
+    @property
+    def spec(self) -> ExecutionMode:
+        """The mode's registry entry (:class:`~faster.runtime.modes.ExecutionMode`)."""
+        return get_mode(self.mode)
+
     def prefix_rows(self, delay: int) -> int:
         """Rows of the plan a request with delay ``delay`` carries."""
-        if self.mode in ("sync", "async"):
+        if not self.spec.sends_prefix:
             return 0
         return delay if self.prefix_length is None else max(delay, self.prefix_length)
 
     def __post_init__(self) -> None:
-        if self.mode not in MODES:
-            raise InvalidArgumentError(f"unknown mode {self.mode!r}; choose one of {list(MODES)}")
+        spec = get_mode(self.mode)  # an unknown mode: the error lists the registry
         if self.delay < 0 or self.execution_horizon < 1 or self.action_dim < 1:
             raise InvalidArgumentError(f"need delay >= 0, execution_horizon >= 1, action_dim >= 1; got {self}")
-        if self.mode == "sync" and self.delay:
-            raise InvalidArgumentError("sync waits for its chunk: its delay is 0")
+        if spec.waits and self.delay:
+            raise InvalidArgumentError(f"{self.mode} waits for its chunk: its delay is 0")
         if not (math.isfinite(self.dt_ctrl) and self.dt_ctrl > 0):
             raise InvalidArgumentError(f"dt_ctrl must be > 0, got {self.dt_ctrl}")
-        if self.mode == "sync" and self.adapt_delay is not None:
-            raise InvalidArgumentError("sync waits for its chunk: it has no delay to estimate")
+        if spec.waits and self.adapt_delay is not None:
+            raise InvalidArgumentError(f"{self.mode} waits for its chunk: it has no delay to estimate")
 
 
 @dataclass
@@ -122,6 +132,7 @@ class RobotClient:
 
     def __init__(self, config: ClientConfig, backend: InferenceBackend, capacity: int = 4096):
         self.config = config
+        self._spec = config.spec  # the mode's attributes, looked up once
         self.backend = backend
         self.buffer = _core.ActionBuffer(config.action_dim, capacity)
         self.stats = _Stats()
@@ -189,7 +200,7 @@ class RobotClient:
     def _should_trigger(self, step: int, now: float) -> bool:
         if self._in_flight is not None or self.backend.busy(now):  # busy: also a lost connection
             return False
-        if self.config.mode == "sync":
+        if self._spec.waits:
             return self.buffer.peek(step) is None  # the plan ran out: infer and wait
         return step >= self._next_trigger
 
@@ -206,7 +217,7 @@ class RobotClient:
                 rows.append(a)
             prefix = np.stack(rows)
         # FASTER stops early once [d, d + s) are final; RTC guides softly over the overlap after s
-        horizon = cfg.execution_horizon if cfg.mode in ("faster", "rtc") else None
+        horizon = cfg.execution_horizon if self._spec.sends_horizon else None
         request = Request(self._ids, step, float(observation.get("time", step * cfg.dt_ctrl)), observation, d, prefix,
                           horizon)
         self._ids += 1
@@ -238,15 +249,15 @@ class RobotClient:
                 self.stats.ignored += 1
                 return
             request, base = entry
-            if base is None:  # sync runs its chunk from index 0 at the tick it arrives
-                base = step if cfg.mode == "sync" else request.step
+            if base is None:  # a mode that waits runs its chunk from index 0 at the tick it arrives
+                base = step if self._spec.waits else request.step
                 self._requests[request.id] = (request, base)
             arrivals = self._arrivals[request.id]
             failed = delivery.failed
             try:
                 idx = np.asarray(delivery.indices, dtype=np.int64)
                 keep = idx >= request.delay
-                if cfg.mode == "sync":
+                if self._spec.waits:
                     keep &= idx < cfg.execution_horizon
                 for i, a in zip(idx[keep], np.asarray(delivery.actions, np.float32)[keep]):
                     t = int(base + i)
@@ -285,3 +296,40 @@ class RobotClient:
         if s.ticks and s.startup_stalls == s.ticks:
             return 1.0  # no action ever ran: all stalled, not a perfect run
         return (s.stalls - s.startup_stalls) / max(1, s.ticks - s.startup_stalls)
+
+
+# ---------------------------------------------------------------------------- an episode
+class Driven(NamedTuple):
+    """What :func:`drive` leaves: the observation after the last tick, the ticks run and the
+    overruns ``pace`` counted."""
+
+    observation: dict[str, Any]
+    ticks: int
+    overruns: int
+
+
+def drive(env, client: RobotClient, seed: int, *, start: Callable[[], Any] | None = None,
+          pace: Callable[[int], int] | None = None, each: Callable[[int], Any] | None = None,
+          max_ticks: int | None = None) -> Driven:
+    """Runs one episode of ``env`` (a :mod:`faster.sim` environment, reset to ``seed``) under
+    ``client``. ``start()`` runs once after the reset (a real-time backend's t = 0); then every
+    tick k = 0, 1, ...: ``pace(k)`` (the wall clock: wait for tick k's time; it returns the
+    overruns to count), ``client.tick`` with the observation and the hold command, the step
+    (the hold on a stall, with the observation time of the action), the next observation, then
+    ``each(k)`` (true: stop after this tick). Until the episode is done, or ``max_ticks`` ticks."""
+    obs = env.reset(seed)
+    if start is not None:
+        start()
+    k = overruns = 0
+    while not env.info.done and (max_ticks is None or k < max_ticks):
+        if pace is not None:
+            overruns += pace(k)
+        hold = env.hold_action()
+        r = client.tick(k, obs, hold=hold)
+        env.step(hold if r.action is None else r.action, obs_time=r.obs_time)
+        obs = env.observe()
+        stop = each is not None and each(k)
+        k += 1
+        if stop:
+            break
+    return Driven(obs, k, overruns)

@@ -1,7 +1,8 @@
 """How each execution mode runs the policy for one request (docs/design.md section 7).
 
 One function, :func:`generate`, runs every request of every backend (the virtual clock, the
-wall clock, the websocket server); :data:`MODE_REQUESTS` says what each mode asks of it:
+wall clock, the websocket server); each mode's registry entry
+(:meth:`faster.runtime.modes.ExecutionMode.request_arguments`) says what it asks of it:
 
 - ``faster``: HAS, the prefix of the request, streamed, early stop at ``[d, d + s)``: every
   action is delivered the moment its Euler step makes it final;
@@ -31,30 +32,16 @@ import numpy as np
 
 from ..errors import CancelledError as Cancelled
 from .messages import Delivery, Request
+from .modes import REGISTRY, get_mode
 
-__all__ = ["Produced", "ModeRequest", "MODE_REQUESTS", "generate", "mode_arguments", "run_request"]
+__all__ = ["Produced", "MODE_REQUESTS", "generate", "mode_arguments", "run_request"]
 
 _OBS_KEYS = ("images", "state", "prompt")
 
-
-@dataclass(frozen=True)
-class ModeRequest:
-    """What a mode asks of the policy: its ``schedule``, whether the actions are ``streamed``
-    one by one, and whether the request carries the prefix (``conditioned``; RTC's prefix is the
-    overlap it guides toward)."""
-
-    schedule: str
-    streamed: bool
-    conditioned: bool
-
-
-MODE_REQUESTS: dict[str, ModeRequest] = {
-    "faster": ModeRequest("has", True, True),
-    "rtc": ModeRequest("rtc", False, True),
-    "ttrtc": ModeRequest("constant", False, True),
-    "sync": ModeRequest("constant", False, False),
-    "async": ModeRequest("constant", False, False),
-}
+MODE_REQUESTS = REGISTRY
+"""The mode registry (:data:`faster.runtime.modes.REGISTRY`) under its older name: each entry's
+``schedule``, ``streamed`` and :meth:`~faster.runtime.modes.ExecutionMode.request_arguments` say
+what the mode asks of the policy."""
 
 
 @dataclass(frozen=True)
@@ -113,15 +100,13 @@ def generate(policy, observation: Mapping[str, Any], request_id: int, *, schedul
 
 def mode_arguments(mode: str, request: Request) -> dict[str, Any]:
     """The arguments of :func:`generate` (and the fields of a wire request) by which ``mode``
-    runs ``request``: its schedule, streaming, and the delay, prefix and horizon it uses."""
-    spec = MODE_REQUESTS[mode]
-    prefix = request.prefix if spec.conditioned else None
-    return {"schedule": spec.schedule, "streamed": spec.streamed, "delay": request.delay if prefix is not None else 0,
-            "prefix": prefix, "horizon": request.horizon if spec.schedule in ("has", "rtc") else None}
+    runs ``request``: its schedule, streaming, and the delay, prefix and horizon it uses
+    (:meth:`faster.runtime.modes.ExecutionMode.request_arguments`)."""
+    return get_mode(mode).request_arguments(request)
 
 
 def run_request(policy, mode: str, request: Request, seed: int, pad=None,
                 cancel: threading.Event | None = None) -> Iterator[Produced]:
-    """Runs ``request`` as ``mode`` does (:data:`MODE_REQUESTS`), lazily."""
+    """Runs ``request`` as ``mode`` does (:func:`mode_arguments`), lazily."""
     return generate(policy, request.observation, request.id, seed=seed, pad=pad, cancel=cancel,
                     **mode_arguments(mode, request))

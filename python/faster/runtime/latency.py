@@ -56,9 +56,11 @@ class LatencyProfile:
         """FASTER's time to first action: backbone + one expert step (+ network)."""
         return self.t_vlm + self.t_ae + self.network
 
-    def chunk_latency(self, mode: str) -> float:
-        """When a whole-chunk mode's actions all arrive, after the inference starts."""
-        return self.t_full * (self.rtc_factor if mode == "rtc" else 1.0) + self.network
+    def chunk_latency(self, schedule: str) -> float:
+        """When a whole chunk sampled with ``schedule`` (a policy schedule: ``"constant"``,
+        ``"has"``, ``"rtc"``) has all arrived, after the inference starts: ``t_full``, times
+        ``rtc_factor`` for inference-time RTC's guided sampling, plus the network."""
+        return self.t_full * (self.rtc_factor if schedule == "rtc" else 1.0) + self.network
 
     def stream_times(self, finalize_steps) -> np.ndarray:
         """Availability time of each index (after the start) given its 1-based finalize step;

@@ -3,10 +3,14 @@
 
     plan = plan_mode("faster", profile("xvla-4060"), policy.schedule("has"))
     ClientConfig("faster", plan.delay, plan.execution_horizon, action_dim=7)
+    client_config(plan, policy)                 # the same, with the mode's prefix length
 
-:class:`ModePlan` also carries the analytic reaction model's prediction for the plan
-(:mod:`faster.runtime.analysis`, Table 1), which the closed-loop evaluation holds its
-measurements against.
+The rules read the mode's registry entry (:mod:`faster.runtime.modes`): its TTFA
+(:meth:`~faster.runtime.modes.ExecutionMode.first_action_latency`), whether it waits (d = 0), is
+streamed (d grows until every streamed action is on time) and stops early (s fits the
+early-stopped inference). :class:`ModePlan` also carries the analytic reaction model's
+prediction for the plan (:mod:`faster.runtime.analysis`, Table 1), which the closed-loop
+evaluation holds its measurements against.
 """
 
 from __future__ import annotations
@@ -17,10 +21,12 @@ from dataclasses import dataclass
 
 from ..errors import InvalidArgumentError
 from . import analysis
-from .client import MODES
+from .client import ClientConfig
+from .delay import DelayEstimatorConfig
 from .latency import LatencyProfile
+from .modes import ExecutionMode, get_mode
 
-__all__ = ["ModePlan", "plan_mode", "streamed_on_time"]
+__all__ = ["ModePlan", "plan_mode", "streamed_on_time", "client_config"]
 
 
 @dataclass(frozen=True)
@@ -38,6 +44,11 @@ class ModePlan:
     dt_ctrl: float
 
     @property
+    def spec(self) -> ExecutionMode:
+        """The mode's registry entry (:class:`~faster.runtime.modes.ExecutionMode`)."""
+        return get_mode(self.mode)
+
+    @property
     def t_infer(self) -> float:
         """The analytic model's t_infer: the TTFA (Table 1)."""
         return self.ttfa
@@ -50,10 +61,10 @@ class ModePlan:
     @property
     def t_first(self) -> float:
         """When, after its observation, a request's first action runs on this client: at tick
-        d (sync: the tick its chunk arrives, ``ceil(ttfa / dt)``). The paper's model counts
-        the TTFA itself; the two differ by the rounding up to a tick (and by any d the
-        streaming deadline added)."""
-        ticks = _ceil(self.ttfa / self.dt_ctrl) if self.mode == "sync" else self.delay
+        d (a mode that waits, sync: the tick its chunk arrives, ``ceil(ttfa / dt)``). The paper's
+        model counts the TTFA itself; the two differ by the rounding up to a tick (and by any d
+        the streaming deadline added)."""
+        ticks = _ceil(self.ttfa / self.dt_ctrl) if self.spec.waits else self.delay
         return ticks * self.dt_ctrl
 
     @property
@@ -84,26 +95,26 @@ def _ceil(x: float) -> int:
 def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 / 30, delay: int | None = None,
               execution_horizon: int | None = None) -> ModePlan:
     """d and s by the paper's rules: d = the first index that can arrive in time
-    (``ceil(TTFA / dt)``), s = s_min(t_infer).
+    (``ceil(TTFA / dt)``; 0 for a mode that waits, whatever ``delay`` says), s = s_min(t_infer).
 
-    For FASTER, s is the smallest whose early-stopped inference (``[d, d + s)`` final) fits in
-    s control periods (Section 3.4), and d also has to let every streamed action of
-    ``[d, d + s)`` reach the robot by its own tick: index i is final after its Euler step
-    j(i) and arrives at ``t_vlm + j(i) t_ae + network``, which must be at most ``i * dt``.
-    HAS finalizes the indices after the prefix one or two per step; when t_ae is close to dt
-    (X-VLA on a 4060) one of them can come a tick late, which with the paper's d would stall
-    the robot every chunk. So d grows from ``ceil(TTFA / dt)`` until none is late.
+    For a mode that stops early (FASTER), s is the smallest whose early-stopped inference
+    (``[d, d + s)`` final) fits in s control periods (Section 3.4); for a streamed one, d also has
+    to let every streamed action of ``[d, d + s)`` reach the robot by its own tick: index i is
+    final after its Euler step j(i) and arrives at ``t_vlm + j(i) t_ae + network``, which must be
+    at most ``i * dt``. HAS finalizes the indices after the prefix one or two per step; when t_ae
+    is close to dt (X-VLA on a 4060) one of them can come a tick late, which with the paper's d
+    would stall the robot every chunk. So d grows from ``ceil(TTFA / dt)`` until none is late.
+    ``mode``: a name of :data:`faster.runtime.modes.REGISTRY` (an unknown one is refused).
     """
-    if mode not in MODES:
-        raise InvalidArgumentError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
-    ttfa = profile.ttfa_streaming if mode == "faster" else profile.chunk_latency(mode)
-    d = 0 if mode == "sync" else (_ceil(ttfa / dt_ctrl) if delay is None else delay)
+    spec = get_mode(mode)
+    ttfa = spec.first_action_latency(profile)
+    d = 0 if spec.waits else (_ceil(ttfa / dt_ctrl) if delay is None else delay)
     h = schedule.horizon
 
     def horizon_for(d: int) -> int:
         if execution_horizon is not None:
             return execution_horizon
-        if mode != "faster":
+        if not spec.early_stop:
             return analysis.s_min(ttfa, dt_ctrl)
         # the client sends the next request once the last action is in: network included
         return analysis.early_stop_s_min(
@@ -113,7 +124,7 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
     if d >= h:
         raise InvalidArgumentError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute (latency {ttfa:.3f} s)")
     s = horizon_for(d)
-    if mode == "faster" and delay is None:
+    if spec.streamed and not spec.waits and delay is None:
         for cand in range(d, h):
             try:
                 s_c = horizon_for(cand)
@@ -123,13 +134,13 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
                 d, s = cand, s_c
                 break
         else:
-            warnings.warn(f"faster: no delay lets every streamed action of [d, d + s) reach its tick under "
+            warnings.warn(f"{mode}: no delay lets every streamed action of [d, d + s) reach its tick under "
                           f"{profile.name}; the robot will stall on the late ones", stacklevel=2)
-    if mode != "sync" and d + s > h:
+    if not spec.waits and d + s > h:
         raise InvalidArgumentError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: the chunk runs out before the next")
-    if mode == "sync" and s > h:
-        raise InvalidArgumentError(f"sync: s = {s} exceeds the horizon {h}")
-    return ModePlan(mode, ttfa, d, analysis.delay(ttfa, dt_ctrl) if mode != "sync" else 0, s, dt_ctrl)
+    if spec.waits and s > h:
+        raise InvalidArgumentError(f"{mode}: s = {s} exceeds the horizon {h}")
+    return ModePlan(mode, ttfa, d, 0 if spec.waits else analysis.delay(ttfa, dt_ctrl), s, dt_ctrl)
 
 
 def streamed_on_time(profile: LatencyProfile, schedule, delay: int, execution_horizon: int,
@@ -138,3 +149,16 @@ def streamed_on_time(profile: LatencyProfile, schedule, delay: int, execution_ho
     steps = schedule.finalize_steps(delay)
     arrive = profile.stream_times(steps)
     return [bool(arrive[i] <= i * dt_ctrl + 1e-9) for i in range(delay, min(delay + execution_horizon, len(steps)))]
+
+
+def client_config(plan: ModePlan, policy, dt_ctrl: float | None = None,
+                  adapt_delay: DelayEstimatorConfig | None = None) -> ClientConfig:
+    """The :class:`~faster.runtime.client.ClientConfig` that runs ``plan`` with ``policy`` (for
+    its horizon H and action size): the plan's d and s, the mode's prefix length (RTC: the
+    overlap, ``H - s``), the control period (default the plan's) and ``adapt_delay`` (dropped
+    for a mode that waits: its d is 0)."""
+    spec = plan.spec
+    return ClientConfig(plan.mode, plan.delay, plan.execution_horizon, action_dim=policy.config.action_dim,
+                        dt_ctrl=plan.dt_ctrl if dt_ctrl is None else dt_ctrl,
+                        prefix_length=spec.prefix_length(policy.config.horizon, plan.execution_horizon),
+                        adapt_delay=None if spec.waits else adapt_delay)

@@ -4,9 +4,11 @@ the times a :class:`~faster.runtime.latency.LatencyProfile` says a GPU would hav
 A request at time t (the observation's capture time) runs as
 :func:`faster.runtime.inference.run_request` says for the mode; then
 
-- ``faster``: each action the Euler step j makes final arrives at ``t + t_vlm + j * t_ae + network``;
-- ``sync``, ``async``, ``ttrtc``: the whole chunk at ``t + t_full + network``;
-- ``rtc``: the whole chunk at ``t + t_full * rtc_factor + network``.
+- a streamed mode (``faster``): each action the Euler step j makes final arrives at
+  ``t + t_vlm + j * t_ae + network``;
+- a whole-chunk mode: the chunk at ``t + LatencyProfile.chunk_latency(schedule)``, that is
+  ``t + t_full + network`` (``sync``, ``async``, ``ttrtc``), ``t + t_full * rtc_factor + network``
+  (``rtc``).
 
 The backend is busy (no new inference can start) until the last Euler step of the request
 would have ended. Results do not depend on how fast this machine is.
@@ -22,6 +24,7 @@ import numpy as np
 from .inference import run_request
 from .latency import LatencyProfile
 from .messages import Delivery, Request
+from .modes import get_mode
 
 __all__ = ["VirtualClockBackend"]
 
@@ -33,6 +36,7 @@ class VirtualClockBackend:
         self.policy = policy
         self.profile = profile
         self.mode = mode
+        self._spec = get_mode(mode)
         self.seed = seed
         self._queue: list[tuple[float, int, Delivery]] = []
         self._order = 0
@@ -49,17 +53,17 @@ class VirtualClockBackend:
         nfe = 0
         for produced in run_request(self.policy, self.mode, request, seed=self.seed * 1_000_003 + request.id):
             if produced.step is None:  # a whole chunk, all N steps
-                t = t0 + p.chunk_latency(self.mode)
+                t = t0 + p.chunk_latency(self._spec.schedule)
             else:
                 t = t0 + float(p.stream_times([produced.step])[0])
             if first is None and len(produced.delivery.indices):
                 first = t - t0
             nfe = produced.nfe
             self._push(t, produced.delivery)
-        if self.mode == "faster":
+        if self._spec.streamed:  # busy until its last Euler step (an early stop ends it sooner)
             finish = p.t_vlm + nfe * p.t_ae
         else:
-            finish = p.chunk_latency(self.mode) - p.network
+            finish = p.chunk_latency(self._spec.schedule) - p.network
         self._busy_until = t0 + finish
         self.reports.append({"request": request.id, "step": request.step, "ttfa": first, "finish": finish})
 

@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 from .inference import run_request
 from .messages import Delivery, Request
+from .modes import get_mode
 
 __all__ = ["EpisodeClock", "WallClockBackend", "pace"]
 
@@ -41,7 +42,7 @@ class EpisodeClock:
 class WallClockBackend(EpisodeClock):
     def __init__(self, policy, mode: str, seed: int = 0, clock: Callable[[], float] = time.perf_counter):
         self.policy = policy
-        self.mode = mode
+        self.mode = get_mode(mode).name  # an unknown mode is refused before the worker starts
         self.seed = seed
         self.clock = clock
         self._t0: float | None = None

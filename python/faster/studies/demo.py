@@ -91,8 +91,6 @@ class ServerProcess:
         self.stop()
 
 
-DEMO_LABELS = {"sync": "sync", "async": "async (naive)", "rtc": "RTC", "ttrtc": "training-time RTC",
-               "faster": "FASTER"}
 VIDEO_SIZE = 320  # px per pane
 VIDEO_EVERY = 2  # a frame every other control tick: 15 fps of simulated time
 
@@ -135,14 +133,15 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
     from ..policy.policy import load_policy
     from ..runtime.delay import DelayEstimatorConfig
     from ..runtime.latency import profile as named_profile
+    from ..runtime.modes import REGISTRY
     from ..runtime.plan import plan_mode
     from ..sim import make
-    from .evaluation import POLICY_FOR_MODE, run_closed_loop_episode, summarize
+    from .evaluation import run_closed_loop_episode, summarize
 
     torch.set_num_threads(1)
-    bad = [m for m in modes if m not in POLICY_FOR_MODE]
+    bad = [m for m in modes if m not in REGISTRY]
     if bad or not modes:
-        raise InvalidArgumentError(f"modes must be a non-empty subset of {list(POLICY_FOR_MODE)}, got {list(modes)}")
+        raise InvalidArgumentError(f"modes must be a non-empty subset of {list(REGISTRY)}, got {list(modes)}")
     if episodes < 1:
         raise InvalidArgumentError(f"episodes must be >= 1, got {episodes}")
     prof = named_profile(profile_name)
@@ -155,10 +154,12 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
                                           "t_full": prof.t_full}, "dt_ctrl": 1 / 30, "modes": {}}
     panes: dict[str, Pane] = {}
     for mode in modes:
-        checkpoint = f"reaction/{POLICY_FOR_MODE[mode]}"
+        spec = REGISTRY[mode]
+        checkpoint = f"reaction/{spec.policy}"
         policy = load_policy(checkpoint)  # the client needs its shapes and schedule only
         plan = plan_mode(mode, prof, policy.schedule("has"))
-        adapt = None if mode == "sync" else DelayEstimatorConfig(max_delay=policy.config.horizon - plan.execution_horizon)
+        # estimated online (client_config drops it for a mode that waits: its d is 0)
+        adapt = DelayEstimatorConfig(max_delay=policy.config.horizon - plan.execution_horizon)
         env = make("reaction", image_size=policy.config.image_size)
         recorder = StateRecorder(env) if video else None
         rows = []
@@ -173,7 +174,7 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
                     if recorder and j == 0:
                         launch = env.info.event_time
             if recorder:  # rendered once the server is gone, out of any control loop
-                panes[mode] = Pane(DEMO_LABELS.get(mode, mode), recorder.render_frames(VIDEO_SIZE, every=VIDEO_EVERY),
+                panes[mode] = Pane(spec.label, recorder.render_frames(VIDEO_SIZE, every=VIDEO_EVERY),
                                    launch_time=launch, reaction=response_delay(rows[0]))
         finally:
             env.close()

@@ -27,9 +27,10 @@ episodes and the fraction that responded. It needs the virtual clock (the wall c
 server are not repeatable) and costs a second simulation of each reaction episode, up to the
 response: ``EvalConfig(behaviour=False)`` turns it off.
 
-Policies per mode: ``sync``, ``async`` and ``rtc`` run the plain policy (``TASK/plain``: p = 0,
-no prefix training), ``ttrtc`` the prefix-conditioned p = 0 policy (``TASK/rtc-train``),
-``faster`` the mixed-schedule policy (``TASK/faster``).
+Policies per mode (each mode's ``ExecutionMode.policy``, :mod:`faster.runtime.modes`): ``sync``,
+``async`` and ``rtc`` run the plain policy (``TASK/plain``: p = 0, no prefix training), ``ttrtc``
+the prefix-conditioned p = 0 policy (``TASK/rtc-train``), ``faster`` the mixed-schedule policy
+(``TASK/faster``).
 
 Python API::
 
@@ -47,15 +48,17 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from .._extras import requires
 from ..errors import InvalidArgumentError, ShapeError
-from ..runtime.client import MODES, ClientConfig, RobotClient
+from ..runtime.client import ClientConfig, RobotClient, drive
 from ..runtime.latency import LatencyProfile
-from ..runtime.plan import ModePlan, plan_mode
+from ..runtime.modes import MODES, REGISTRY, get_mode
+from ..runtime.plan import ModePlan, client_config, plan_mode
 from ..runtime.virtual_clock import VirtualClockBackend
 
 __all__ = ["evaluate_mode", "POLICY_FOR_MODE", "EvalConfig", "evaluate", "format_table", "plot", "CLOCKS",
@@ -73,7 +76,8 @@ MAX_REACTION_S = 3.0  # how long the loop runs on after the episode, to time a l
 # seeds 1000-1002), while RTC's guidance toward the stale prefix can keep its first ones below.
 BEHAVIOUR_THRESHOLD_RAD = 0.05
 
-POLICY_FOR_MODE = {"sync": "plain", "async": "plain", "rtc": "plain", "ttrtc": "rtc-train", "faster": "faster"}
+# Each mode's checkpoint variant, read from the registry (ExecutionMode.policy), for older imports.
+POLICY_FOR_MODE = MappingProxyType({name: mode.policy for name, mode in REGISTRY.items()})
 
 
 def _smoothness(actions: np.ndarray, switches: list[int], dt: float) -> dict[str, float]:
@@ -140,16 +144,11 @@ def _counterfactual(twin, seed: int, cfg: ClientConfig, plan: ModePlan, policy, 
     it by more than ``threshold``: what follows cannot change the behavioural reaction."""
     twin.suppress_event = True
     client = RobotClient(cfg, VirtualClockBackend(policy, profile, plan.mode, seed=seed))
-    obs = twin.reset(seed)
-    k = 0
-    while not twin.info.done and k < len(reference):
-        hold = twin.hold_action()
-        r = client.tick(k, obs, hold=hold)
-        twin.step(hold if r.action is None else r.action, obs_time=r.obs_time)
-        obs = twin.observe()
-        if len(twin.executed) > k and np.abs(twin.executed[k].action[:7] - reference[k, :7]).max() > threshold:
-            break
-        k += 1
+
+    def left(k: int) -> bool:  # the command of tick k left the real episode's: stop there
+        return len(twin.executed) > k and np.abs(twin.executed[k].action[:7] - reference[k, :7]).max() > threshold
+
+    drive(twin, client, seed, each=left, max_ticks=len(reference))
     return np.stack([e.action for e in twin.executed]) if twin.executed else np.zeros((0, reference.shape[1]))
 
 
@@ -175,11 +174,7 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
     ``frames``: a list that gets a rendered frame of every other tick (for a video)."""
     from ..runtime.wall_clock import WallClockBackend, pace
 
-    h = policy.config.horizon
-    cfg = ClientConfig(plan.mode, plan.delay, plan.execution_horizon, action_dim=policy.config.action_dim,
-                       dt_ctrl=dt_ctrl,
-                       prefix_length=h - plan.execution_horizon if plan.mode == "rtc" else None,
-                       adapt_delay=adapt_delay if plan.mode != "sync" else None)
+    cfg = client_config(plan, policy, dt_ctrl=dt_ctrl, adapt_delay=adapt_delay)
     if server is not None:
         from ..serving.ws_client import WebsocketBackend
 
@@ -192,24 +187,17 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
     else:
         raise InvalidArgumentError(f"clock must be one of {list(CLOCKS)}, got {clock!r}")
     client = RobotClient(cfg, backend)
-    overruns = 0
     reaction = None
     reaction_after_end = False
+    wall = clock == "wall"
+
+    def render(k: int) -> None:
+        if frames is not None and k % 2 == 0:
+            frames.append(env.render("main", frame_size))
+
     try:
-        obs = env.reset(seed)
-        if clock == "wall":
-            backend.start()
-        k = 0
-        while not env.info.done:
-            if clock == "wall":
-                overruns += pace(backend, k, dt_ctrl)
-            hold = env.hold_action()
-            r = client.tick(k, obs, hold=hold)
-            env.step(hold if r.action is None else r.action, obs_time=r.obs_time)
-            obs = env.observe()
-            if frames is not None and k % 2 == 0:
-                frames.append(env.render("main", frame_size))
-            k += 1
+        obs, k, overruns = drive(env, client, seed, start=backend.start if wall else None,
+                                 pace=(lambda k: pace(backend, k, dt_ctrl)) if wall else None, each=render)
         st = client.stats
         episode_stats = {"stall_fraction": client.stall_fraction, "ticks": st.ticks, "requests": st.requests,
                          "dropped_late": st.dropped_late, "failed_requests": st.failed_requests,
@@ -224,14 +212,14 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
         hold = env.hold_action()
         end = k + int(round(MAX_REACTION_S / dt_ctrl))
         while event is not None and reaction is None and k < end:
-            if clock == "wall":
+            if wall:
                 overruns += pace(backend, k, dt_ctrl)
             r = client.tick(k, {**obs, "time": k * dt_ctrl}, hold=hold)
             if r.action is not None and r.obs_time is not None and r.obs_time > event:
                 reaction, reaction_after_end = k * dt_ctrl - event, True
             k += 1
     finally:
-        if clock == "wall":
+        if wall:
             backend.close()
     actions = np.stack([e.action for e in env.executed]) if env.executed else np.zeros((0, 8))
     ttfas = [r["ttfa"] for r in backend.reports if r["ttfa"] is not None]
@@ -386,9 +374,9 @@ class EvalConfig:
     behaviour: bool = True
 
     def __post_init__(self) -> None:
-        bad = [m for m in self.modes if m not in MODES]
+        bad = [m for m in self.modes if m not in REGISTRY]
         if bad or not self.modes:
-            raise InvalidArgumentError(f"modes must be a non-empty subset of {list(MODES)}, got {list(self.modes)}")
+            raise InvalidArgumentError(f"modes must be a non-empty subset of {list(REGISTRY)}, got {list(self.modes)}")
         if self.clock not in CLOCKS:
             raise InvalidArgumentError(f"clock must be one of {list(CLOCKS)}, got {self.clock!r}")
         if self.clock == "wall" and self.jobs != 1:
@@ -398,12 +386,14 @@ class EvalConfig:
             raise InvalidArgumentError(f"episodes and jobs must be >= 1, got {self.episodes}, {self.jobs}")
         if not (math.isfinite(self.network_ms) and self.network_ms >= 0):
             raise InvalidArgumentError(f"network_ms must be finite and >= 0, got {self.network_ms}")
-        unknown = set(self.policies) - set(MODES)
+        unknown = set(self.policies) - set(REGISTRY)
         if unknown:
-            raise InvalidArgumentError(f"policies: unknown modes {sorted(unknown)}")
+            raise InvalidArgumentError(f"policies: unknown modes {sorted(unknown)}; choose from {list(REGISTRY)}")
 
     def checkpoint(self, mode: str) -> str:
-        return self.policies.get(mode, f"{self.task}/{POLICY_FOR_MODE[mode]}")
+        """The checkpoint ``mode`` runs: its override in ``policies``, else the shipped
+        ``TASK/<variant>`` of the mode's registry entry (``ExecutionMode.policy``)."""
+        return self.policies.get(mode, f"{self.task}/{get_mode(mode).policy}")
 
 
 _LOADED: dict[str, Any] = {}
@@ -446,7 +436,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         from tqdm import tqdm
 
     prof = resolve_profile(cfg)
-    plans = {m: plan_mode(m, prof, _policy(cfg.checkpoint(m)).schedule("has"), delay=None if m == "sync" else cfg.delay,
+    plans = {m: plan_mode(m, prof, _policy(cfg.checkpoint(m)).schedule("has"), delay=cfg.delay,  # d = 0 if it waits
                           execution_horizon=cfg.execution_horizon) for m in cfg.modes}
     seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     rows: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.modes}

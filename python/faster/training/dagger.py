@@ -10,8 +10,9 @@ robot will execute while the inference runs are executed in the copy, and then t
 the remaining H - d steps. Chunk index i of the label is the command for tick ``step + i``: rows
 [0, d) are the prefix (the loss masks them), rows [d, H) the expert's.
 
-Plain policies (sync, async, RTC; no prefix conditioning) are recorded with d = 0: the label is
-the expert from the observation's state.
+Plain policies (sync, async, RTC: modes whose policy is not conditioned on the prefix,
+``ExecutionMode.conditioned``) are recorded with d = 0: the label is the expert from the
+observation's state.
 
 On disk an aggregate is a directory::
 
@@ -52,8 +53,10 @@ with requires("sim", __name__):
 
 from ..errors import InvalidArgumentError, ShapeError  # noqa: E402
 from ..policy.observation import tokenize_prompt  # noqa: E402
-from ..runtime.client import ClientConfig, RobotClient  # noqa: E402
+from ..runtime.client import RobotClient, drive  # noqa: E402
 from ..runtime.messages import Request  # noqa: E402
+from ..runtime.modes import get_mode  # noqa: E402
+from ..runtime.plan import client_config  # noqa: E402
 
 __all__ = ["snapshot", "restore", "expert_chunk", "RecordingBackend", "DaggerConfig", "collect", "AggregateLoader",
            "FORMAT", "VERSION"]
@@ -61,7 +64,6 @@ __all__ = ["snapshot", "restore", "expert_chunk", "RecordingBackend", "DaggerCon
 FORMAT = "faster-aggregate"
 VERSION = 1
 INDEX_FILE = "aggregate.json"
-PREFIX_MODES = ("ttrtc", "faster")  # the modes whose requests carry a prefix the policy is conditioned on
 
 # What of an environment is not plain task state: MuJoCo objects, renderers, the action log.
 _NOT_TASK_STATE = ("model", "data", "scratch", "_renderers", "executed", "render_enabled", "image_size", "cameras")
@@ -157,11 +159,9 @@ class DaggerConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        from ..runtime.client import MODES
         from ..runtime.latency import PROFILES
 
-        if self.mode not in MODES:
-            raise InvalidArgumentError(f"unknown mode {self.mode!r}; choose one of {list(MODES)}")
+        get_mode(self.mode)  # an unknown mode: the error lists the registry
         bad = [p for p in self.profiles if p not in PROFILES]
         if bad or not self.profiles:
             raise InvalidArgumentError(f"profiles must be names of {list(PROFILES)}, got {list(self.profiles)}")
@@ -173,7 +173,7 @@ def _record_episode(env, labeler, policy, plan, profile, seed: int, max_rows: in
     from ..runtime.virtual_clock import VirtualClockBackend
 
     h = policy.config.horizon
-    conditioned = plan.mode in PREFIX_MODES
+    conditioned = plan.spec.conditioned  # the d prefix rows are the policy's input, recorded with the label
     rows: list[dict[str, Any]] = []
 
     def on_submit(request: Request) -> None:
@@ -185,17 +185,9 @@ def _record_episode(env, labeler, policy, plan, profile, seed: int, max_rows: in
         rows.append({"images": np.asarray(obs["images"], np.uint8), "state": np.asarray(obs["state"], np.float32),
                      "actions": label, "delay": 0 if prefix is None else len(prefix), "prompt": str(obs["prompt"])})
 
-    cfg = ClientConfig(plan.mode, plan.delay, plan.execution_horizon, action_dim=policy.config.action_dim,
-                       prefix_length=h - plan.execution_horizon if plan.mode == "rtc" else None)
-    client = RobotClient(cfg, RecordingBackend(VirtualClockBackend(policy, profile, plan.mode, seed=seed), on_submit))
-    obs = env.reset(seed)
-    k = 0
-    while not env.info.done:
-        hold = env.hold_action()
-        r = client.tick(k, obs, hold=hold)
-        env.step(hold if r.action is None else r.action, obs_time=r.obs_time)
-        obs = env.observe()
-        k += 1
+    client = RobotClient(client_config(plan, policy),
+                         RecordingBackend(VirtualClockBackend(policy, profile, plan.mode, seed=seed), on_submit))
+    drive(env, client, seed)
     if len(rows) > max_rows:
         keep = np.linspace(0, len(rows) - 1, max_rows).round().astype(int)
         rows = [rows[i] for i in sorted(set(keep.tolist()))]

@@ -1,0 +1,162 @@
+"""The execution modes, one registry entry each (docs/design.md section 7).
+
+Everything that differs between two modes is an attribute of its :class:`ExecutionMode`; the
+client (:mod:`faster.runtime.client`), the planner (:func:`faster.runtime.plan.plan_mode`), the
+inference backends (:mod:`faster.runtime.inference`), the reaction model
+(:mod:`faster.runtime.analysis`), the evaluation and the aggregation look a mode up by name
+(:func:`get_mode`) and read its attributes; none of them compares mode names. Adding a mode is
+one entry of the registry here (plus a sampler in the policy if it needs a new schedule; see
+docs/guide.md, "Adding an execution mode").
+
+| name     | schedule | streamed | prefix    | early stop | switch   | policy    |
+|----------|----------|----------|-----------|------------|----------|-----------|
+| sync     | constant | no       | none      | no         | wait     | plain     |
+| async    | constant | no       | none      | no         | takeover | plain     |
+| rtc      | rtc      | no       | guide     | no         | takeover | plain     |
+| ttrtc    | constant | no       | condition | no         | takeover | rtc-train |
+| faster   | has      | yes      | condition | yes        | takeover | faster    |
+
+How a plan follows from the attributes (:func:`~faster.runtime.plan.plan_mode`): the TTFA is the
+stream's first action (``t_vlm + t_ae + network``) for a streamed mode, else the whole chunk's
+latency under the mode's schedule; d is 0 for a mode that waits, else ``ceil(TTFA / dt)`` (for a
+streamed one grown until every streamed action of ``[d, d + s)`` is on time); s is the
+early-stopped s_min for a mode that stops early, else ``s_min(TTFA)``.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any, Mapping
+
+from ..errors import InvalidArgumentError
+from .messages import Request
+
+__all__ = ["Switch", "Prefix", "ExecutionMode", "REGISTRY", "MODES", "get_mode"]
+
+
+class Switch(enum.Enum):
+    """How the robot goes from one chunk to the next.
+
+    ``WAIT`` (sync): infer when the plan runs out and hold until the chunk arrives; it runs from
+    index 0 at the tick it arrives, s actions, then the next inference starts. Its delay d is 0
+    and there is no delay to estimate; in the reaction model its cycle is ``t_infer + t_exec``.
+    ``TAKEOVER`` (the asynchronous modes): an inference every s ticks while the robot keeps
+    executing; the new chunk takes over at index d."""
+
+    WAIT = "wait"
+    TAKEOVER = "takeover"
+
+
+class Prefix(enum.Enum):
+    """What a request does with the actions the robot executes while it runs.
+
+    ``NONE``: no prefix is sent (sync, async). ``GUIDE`` (inference-time RTC): the previous
+    chunk's whole overlap (``H - s`` rows) is sent and the sampler is guided toward it; the model
+    sees no prefix tokens. ``CONDITION`` (Training-time RTC, FASTER): the ``d`` rows are sent and
+    the model is conditioned on them (a prefix-trained policy)."""
+
+    NONE = "none"
+    GUIDE = "guide"
+    CONDITION = "condition"
+
+
+@dataclass(frozen=True)
+class ExecutionMode:
+    """One execution mode.
+
+    ``name``: what the command line and the configs call it; ``label``: its name in plots and
+    videos. ``schedule``: the policy's sampling schedule (``Policy.stream(schedule=...)``: ``"has"``,
+    ``"constant"`` or ``"rtc"``). ``streamed``: each action is delivered the moment it is final
+    (else the whole chunk once, at the end). ``prefix``: see :class:`Prefix`. ``early_stop``: the
+    inference stops once ``[d, d + s)`` are final (Section 3.4), and s is planned for it.
+    ``switch``: see :class:`Switch`. ``policy``: the shipped checkpoint variant it runs
+    (``TASK/<policy>``: ``plain``, ``rtc-train`` or ``faster``)."""
+
+    name: str
+    label: str
+    schedule: str
+    streamed: bool
+    prefix: Prefix
+    early_stop: bool
+    switch: Switch
+    policy: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.prefix, Prefix) or not isinstance(self.switch, Switch):
+            raise InvalidArgumentError(f"{self.name}: prefix must be a Prefix and switch a Switch, got "
+                                       f"{self.prefix!r}, {self.switch!r}")
+
+    @property
+    def waits(self) -> bool:
+        """Whether the robot holds until each chunk arrives (:attr:`Switch.WAIT`)."""
+        return self.switch is Switch.WAIT
+
+    @property
+    def sends_prefix(self) -> bool:
+        """Whether a request carries rows of the current plan (guided or conditioned on)."""
+        return self.prefix is not Prefix.NONE
+
+    @property
+    def conditioned(self) -> bool:
+        """Whether the policy is conditioned on the prefix's d rows (a prefix-trained policy).
+
+        Then the prefix is part of the policy's input, and on-policy aggregation records it."""
+        return self.prefix is Prefix.CONDITION
+
+    @property
+    def sends_horizon(self) -> bool:
+        """Whether a request carries s (where it stops early, or where RTC's guidance ends)."""
+        return self.early_stop or self.prefix is Prefix.GUIDE
+
+    def prefix_length(self, horizon: int, execution_horizon: int) -> int | None:
+        """The rows of the plan a request carries at least (``ClientConfig.prefix_length``): RTC
+        guides over the previous chunk's whole overlap, ``H - s``; None: the delay d."""
+        return horizon - execution_horizon if self.prefix is Prefix.GUIDE else None
+
+    def first_action_latency(self, profile) -> float:
+        """When, after the observation, the first fresh action is available under ``profile``
+        (a :class:`~faster.runtime.latency.LatencyProfile`): the stream's TTFA (HAS makes the
+        first index after the prefix final after one step) or the whole chunk's latency."""
+        return profile.ttfa_streaming if self.streamed else profile.chunk_latency(self.schedule)
+
+    def request_arguments(self, request: Request) -> dict[str, Any]:
+        """The arguments of :func:`faster.runtime.inference.generate` (and the fields of a wire
+        request) by which this mode runs ``request``: its schedule, streaming, and the delay,
+        prefix and horizon it uses."""
+        prefix = request.prefix if self.sends_prefix else None
+        return {"schedule": self.schedule, "streamed": self.streamed,
+                "delay": request.delay if prefix is not None else 0, "prefix": prefix,
+                "horizon": request.horizon if self.sends_horizon else None}
+
+
+_REGISTRY: dict[str, ExecutionMode] = {m.name: m for m in (
+    ExecutionMode("sync", "sync", "constant", streamed=False, prefix=Prefix.NONE, early_stop=False,
+                  switch=Switch.WAIT, policy="plain"),
+    ExecutionMode("async", "async (naive)", "constant", streamed=False, prefix=Prefix.NONE, early_stop=False,
+                  switch=Switch.TAKEOVER, policy="plain"),
+    ExecutionMode("rtc", "RTC", "rtc", streamed=False, prefix=Prefix.GUIDE, early_stop=False,
+                  switch=Switch.TAKEOVER, policy="plain"),
+    ExecutionMode("ttrtc", "training-time RTC", "constant", streamed=False, prefix=Prefix.CONDITION, early_stop=False,
+                  switch=Switch.TAKEOVER, policy="rtc-train"),
+    ExecutionMode("faster", "FASTER", "has", streamed=True, prefix=Prefix.CONDITION, early_stop=True,
+                  switch=Switch.TAKEOVER, policy="faster"),
+)}
+
+REGISTRY: Mapping[str, ExecutionMode] = MappingProxyType(_REGISTRY)
+"""Every mode by name, in the order the tables list them (read-only)."""
+
+MODES: tuple[str, ...] = tuple(_REGISTRY)
+"""The modes' names, in the registry's order."""
+
+
+def get_mode(name: str) -> ExecutionMode:
+    """The registry entry of mode ``name``.
+
+    Raises :class:`~faster.errors.InvalidArgumentError` for a name the registry does not hold,
+    listing the ones it does."""
+    mode = _REGISTRY.get(name) if isinstance(name, str) else None
+    if mode is None:
+        raise InvalidArgumentError(f"unknown mode {name!r}; choose one of {list(_REGISTRY)}")
+    return mode
