@@ -11,8 +11,6 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import faster  # noqa: E402
-from faster.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
-from faster.config import PRESETS, PolicyConfig, policy_config  # noqa: E402
 from faster.errors import (  # noqa: E402
     CheckpointError,
     DTypeError,
@@ -21,9 +19,11 @@ from faster.errors import (  # noqa: E402
     NonFiniteError,
     ShapeError,
 )
-from faster.model import PolicyNet  # noqa: E402
 from faster.policy import default_checkpoint_path, load_policy  # noqa: E402
-from faster.rtc import guidance_weight, prefix_weights  # noqa: E402
+from faster.policy.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
+from faster.policy.config import PRESETS, PolicyConfig, policy_config  # noqa: E402
+from faster.policy.model import PolicyNet  # noqa: E402
+from faster.policy.rtc import guidance_weight, prefix_weights  # noqa: E402
 
 
 def randomize_modulation(net: PolicyNet, seed: int = 0) -> PolicyNet:
@@ -290,7 +290,26 @@ BAD_OBSERVATIONS = [
     (lambda o: o.update(state=np.zeros(3, np.float32)), ShapeError, "state"),
     (lambda o: o.update(state=np.array(["a"] * o["state"].shape[0])), DTypeError, "state"),
     (lambda o: o.update(prompt=5), DTypeError, "prompt"),
+    (lambda o: o.update(prompt=np.array(["reach", "grasp"])), ShapeError, "prompt"),
+    (lambda o: o.update(prompt=np.array(1.0)), DTypeError, "prompt"),
+    (lambda o: o.update(prompt=np.array(None, dtype=object)), DTypeError, "prompt"),
+    (lambda o: o.update(prompt=b"\xff reach"), InvalidArgumentError, "prompt"),
 ]
+
+
+def test_the_prompt_may_be_bytes_or_a_0d_array(tiny):
+    from faster.policy.observation import validate_observation
+
+    obs = tiny.example_observation()
+    text = obs["prompt"]
+    tokens = validate_observation(obs, tiny.config)["tokens"]
+    expected = tiny.infer(obs, seed=3)
+    for prompt in (np.array(text), np.array(text.encode()), np.array(text, dtype=object), text.encode(),
+                   np.str_(text)):
+        np.testing.assert_array_equal(validate_observation({**obs, "prompt": prompt}, tiny.config)["tokens"], tokens)
+    np.testing.assert_array_equal(tiny.infer({**obs, "prompt": np.array(text)}, seed=3), expected)
+    other = validate_observation({**obs, "prompt": np.array("another task")}, tiny.config)["tokens"]
+    assert not np.array_equal(other, tokens)  # the array's text is read, not a placeholder
 
 
 @pytest.mark.parametrize("mutate,error,field", BAD_OBSERVATIONS)

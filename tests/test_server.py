@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from faster.errors import ServerError
-from faster.latency import LatencyProfile
 from faster.policy import load_policy
-from faster.protocol import packb, unpackb
-from faster.server import PolicyServer, ServerConfig
-from faster.ws_client import PolicyClient, wire_request
+from faster.runtime.latency import LatencyProfile
+from faster.serving.protocol import FinalFrame, ReplyTiming, packb, unpackb
+from faster.serving.server import PolicyServer, ServerConfig
+from faster.serving.ws_client import PolicyClient, wire_request
 
 
 @pytest.fixture(scope="module")
@@ -114,9 +114,9 @@ def test_streaming_sends_each_final_action_with_its_index(server, tiny):
         np.testing.assert_array_equal(a, expected[i])
         assert t >= t0
     assert [t for _, _, t in got] == sorted(t for _, _, t in got)  # finalized in order of the stream
-    assert final["type"] == "final" and final["valid"] == len(got)
-    assert final["timing"]["early_stopped"] and final["timing"]["steps"] == local.report.nfe
-    assert final["timing"]["ttfa_ms"] <= final["timing"]["total_ms"]
+    assert isinstance(final, FinalFrame) and not final.chunk and final.valid == len(got)
+    assert final.timing.early_stopped and final.timing.steps == local.report.nfe
+    assert final.timing.ttfa_ms <= final.timing.total_ms
 
 
 # ------------------------------------------------------------------------------ bad input
@@ -156,6 +156,13 @@ def _bad_frames(policy):
         "bad_type:stream": with_(stream=1),
         "bad_delay:prefix": with_(delay=None, action_prefix=_prefix(policy, cfg.horizon)),
         "bad_dtype:prompt": with_(prompt=np.zeros(3, np.float32)),
+        # the scalars may be 0-d arrays (the spec's shape []), but only finite numbers and one string
+        "bad_type:time": with_(time=np.array(np.nan)),
+        "bad_type:time_shape": with_(time=np.array([0.5])),
+        "bad_type:time_dtype": with_(time=np.array("0.5")),
+        "bad_shape:prompt": with_(prompt=np.array(["pick", "place"])),
+        "bad_dtype:prompt_0d": with_(prompt=np.array(1.0)),
+        "bad_argument:prompt_utf8": with_(prompt=np.array(b"\xff\xfe")),
     }
 
 
@@ -172,6 +179,31 @@ def test_every_bad_frame_gets_an_error_frame_and_the_server_keeps_serving(server
             # the same connection and another one keep being served
             assert c.infer(obs)["valid"] == tiny.config.horizon
             assert other.infer(obs)["valid"] == tiny.config.horizon
+
+
+def test_time_and_prompt_may_be_0d_arrays_as_the_observation_spec_says(server, tiny):
+    from faster.errors import ProtocolError
+    from faster.serving.protocol import parse_request
+
+    obs = _obs(tiny)
+    assert server.metadata.observation_spec["time"]["shape"] == []
+    variants = [{"time": np.array(0.25), "prompt": np.array(obs["prompt"])},  # as built from the spec
+                {"time": np.array(3, np.int64), "prompt": np.array(obs["prompt"].encode())},  # a bytes array
+                {"time": np.float32(0.25), "prompt": np.str_(obs["prompt"])}]  # numpy scalars
+    with PolicyClient(server.uri) as c:
+        expected = c.infer(obs, seed=5)["actions"]
+        for k, fields in enumerate(variants):
+            frame = packb({**wire_request(obs, 100 + k, seed=5), **fields})
+            msg = unpackb(frame)
+            assert isinstance(msg["time"], (np.ndarray, np.float32)) and not isinstance(msg["time"], float)
+            assert parse_request(msg, tiny).request_id == 100 + k
+            reply = c.send_raw(frame)  # as a client that builds its observation from the spec sends it
+            assert reply["request_id"] == 100 + k and "error" not in reply, reply
+            np.testing.assert_array_equal(reply["actions"], expected)  # the same prompt, the same chunk
+    for t in (np.array(np.inf), np.array([[1.0]]), np.array(True), True, "1.0"):
+        with pytest.raises(ProtocolError, match="time must be a finite number") as err:
+            parse_request(unpackb(packb(wire_request({**obs, "time": t}, 1))), tiny)
+        assert err.value.code == "bad_type"
 
 
 def test_the_protocol_round_trips_numpy_and_refuses_object_arrays():
@@ -246,7 +278,7 @@ def test_requests_of_several_clients_are_served_round_robin(tiny):
 
 
 def test_a_late_server_is_waited_for(tiny):
-    from faster.ws_client import WebsocketBackend
+    from faster.serving.ws_client import WebsocketBackend
 
     import socket
 
@@ -269,9 +301,9 @@ def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1
     """A real-time robot loop over a WebsocketBackend; ``events``: {tick: callable} run before
     that tick (kill / restart the server); ``until(backend)``: after ``ticks``, run on until it
     holds (at most 30 s more). Returns the client, the backend and the executed (tick, action)."""
-    from faster.client import ClientConfig, RobotClient
-    from faster.wall_clock import pace
-    from faster.ws_client import WebsocketBackend
+    from faster.runtime.client import ClientConfig, RobotClient
+    from faster.runtime.wall_clock import pace
+    from faster.serving.ws_client import WebsocketBackend
 
     backend = WebsocketBackend(uri_of(), mode, request_timeout=1.0, backoff=(0.02, 0.2))
     client = RobotClient(ClientConfig(mode, d, s, policy.config.action_dim, dt_ctrl=dt), backend, capacity=capacity)
@@ -294,7 +326,7 @@ def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1
 
 
 def test_the_robot_holds_reconnects_and_resumes_when_the_server_is_killed_and_restarted():
-    from faster.demo import ServerProcess
+    from faster.studies.demo import ServerProcess
 
     policy = load_policy("reaction")  # the client side needs its shapes only
     box = {"server": ServerProcess("reaction")}
@@ -351,8 +383,8 @@ def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):
 
 def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny):
     slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.05, t_full=0.6)
-    from faster.client import ClientConfig, RobotClient
-    from faster.ws_client import WebsocketBackend
+    from faster.runtime.client import ClientConfig, RobotClient
+    from faster.serving.ws_client import WebsocketBackend
 
     h, dim = tiny.config.horizon, tiny.config.action_dim
     with PolicyServer(tiny, ServerConfig(port=0), pad=slow) as srv:
@@ -367,7 +399,8 @@ def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny)
             assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
             assert srv.stats.cancelled == 1 and srv.stats.completed == 0  # the server stopped it too
             # fault injection: the reply to request 0 comes anyway, late
-            late = packb({"type": "final", "request_id": 0, "actions": np.ones((h, dim), np.float32), "valid": h})
+            late = FinalFrame(0, h, ReplyTiming(1.0, 2.0, 0.0, 10, False), infer_ms=2.0,
+                              actions=np.ones((h, dim), np.float32), finalized_at=time.time()).encode()
             backend._loop.call_soon_threadsafe(backend._on_frame, late)
             while backend.counts["ignored"] < 1 and time.monotonic() < deadline:
                 time.sleep(0.01)
@@ -387,7 +420,7 @@ def test_a_delivery_the_buffer_refuses_gives_the_request_up_without_wedging_the_
 
 # ------------------------------------------------------------------------------ load test
 def test_eight_clients_stream_concurrently_and_nothing_is_lost_or_misordered(tiny):
-    from faster.loadtest import load_test
+    from faster.serving.loadtest import load_test
 
     with PolicyServer(tiny, ServerConfig(port=0, max_queued=2)) as srv:
         report = load_test(srv.uri, tiny, clients=8, duration=3.0)

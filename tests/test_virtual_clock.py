@@ -7,10 +7,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from faster.client import Request  # noqa: E402
-from faster.latency import PROFILES, LatencyProfile  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
-from faster.virtual_clock import VirtualClockBackend  # noqa: E402
+from faster.runtime.latency import PROFILES, LatencyProfile  # noqa: E402
+from faster.runtime.messages import Request  # noqa: E402
+from faster.runtime.modes import get_mode  # noqa: E402
+from faster.runtime.virtual_clock import VirtualClockBackend  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def test_whole_chunk_modes_arrive_together_after_t_full(policy, mode):
     backend = VirtualClockBackend(policy, profile, mode)
     req = request(policy, delay=0 if mode in ("sync", "async") else 2, prefix=mode in ("ttrtc", "rtc"))
     backend.submit(req)
-    due = req.time + profile.chunk_latency(mode)
+    due = req.time + profile.chunk_latency(get_mode(mode).schedule)
     assert backend.poll(due - 1e-6) == []
     (d,) = backend.poll(due + 1e-9)
     assert d.done and len(d.indices) == policy.config.horizon and np.isfinite(d.actions).all()
@@ -62,7 +63,8 @@ def test_whole_chunk_modes_arrive_together_after_t_full(policy, mode):
 def test_a_short_seeded_closed_loop_evaluation_of_every_mode(mode):
     pytest.importorskip("mujoco")
     import faster.sim as sim
-    from faster.evaluation import evaluate_mode, plan_mode
+    from faster.runtime.plan import plan_mode
+    from faster.studies.evaluation import evaluate_mode
 
     pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
     profile = PROFILES["xvla-4090"]

@@ -7,35 +7,65 @@ import argparse
 import sys
 from pathlib import Path
 
+from ._extras import requires
+
+
+def _mode_name(text: str) -> str:
+    """A mode of the registry (:mod:`faster.runtime.modes`), for argparse: an unknown one is
+    refused with the registry's names."""
+    from .runtime.modes import REGISTRY
+
+    name = text.strip()
+    if name not in REGISTRY:
+        raise argparse.ArgumentTypeError(f"unknown mode {name!r}; choose one of {', '.join(REGISTRY)}")
+    return name
+
+
+def _mode_list(text: str) -> tuple[str, ...]:
+    """Comma-separated modes of the registry, for argparse."""
+    from .runtime.modes import REGISTRY
+
+    names = tuple(_mode_name(m) for m in text.split(",") if m.strip())
+    if not names:
+        raise argparse.ArgumentTypeError(f"no mode given; choose from {', '.join(REGISTRY)}")
+    return names
+
 
 def _demo(args: argparse.Namespace) -> int:
-    from . import demo
+    from .studies import demo
 
-    return demo.main(modes=tuple(m for m in args.modes.split(",") if m), episodes=args.episodes, profile=args.profile,
+    return demo.main(modes=args.modes, episodes=args.episodes, profile=args.profile,
                      seed=args.seed, out=args.out, video=not args.no_video, progress=not args.no_progress)
 
 
 def _study(args: argparse.Namespace) -> int:
     import json
 
-    import torch
+    with requires("policy", __name__):
+        import torch
 
-    from . import pilot
-    from .data import EpisodeDataset
     from .errors import InvalidArgumentError
-    from .policy import load_policy
+    from .policy.policy import load_policy
+    from .studies import pilot
+    from .training.data import EpisodeDataset
 
     torch.set_num_threads(1)
-    from .policy import shipped_checkpoints
+    from .policy.policy import shipped_checkpoints
 
     name = args.checkpoint
     task = name.split("/")[0] if (name in shipped_checkpoints() or f"{name}/faster" in shipped_checkpoints()) else None
     if args.data is None and task is None:
         raise InvalidArgumentError("--data is needed for a checkpoint directory (the held-out demonstrations of its task)")
-    data = Path(args.data or f"data/{task}-heldout")
-    if not (data / "dataset.json").is_file():
-        raise InvalidArgumentError(f"no held-out demonstrations at {data}: run `make {data}` (20 episodes, about a "
-                                   "minute) or pass --data")
+    if args.data is None:  # the shipped checkpoint's task: collected on the first run (about a minute)
+        from .sim.rollout import heldout_dataset
+
+        data = heldout_dataset(task, progress=not args.no_progress)
+    else:
+        data = Path(args.data)
+        if not (data / "dataset.json").is_file():
+            raise InvalidArgumentError(f"no held-out demonstrations at {data} (no dataset.json): pass a dataset "
+                                       "directory (`faster collect ... --out DIR`), or leave --data out for a shipped "
+                                       "checkpoint's data/TASK-heldout")
     policy = load_policy(name)
     result = pilot.pilot_study(policy, EpisodeDataset.load(data), samples=args.samples, seed=args.seed,
                                schedule=args.schedule, progress=not args.no_progress)
@@ -53,13 +83,13 @@ def _study(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from . import server
+    from .serving import server
 
     return server.run_cli(args)
 
 
 def _schedule_demo(args: argparse.Namespace) -> int:
-    from . import schedule_demo
+    from .studies import schedule_demo
 
     return schedule_demo.main(horizon=args.horizon, steps=args.steps, alpha=args.alpha, delay=args.delay,
                      execution_horizon=args.execution_horizon, action_dim=args.action_dim, seed=args.seed)
@@ -67,7 +97,7 @@ def _schedule_demo(args: argparse.Namespace) -> int:
 
 def _schedule(args: argparse.Namespace) -> int:
     from . import ConstantSchedule, HorizonAwareSchedule
-    from .schedule_demo import grid
+    from .studies.schedule_demo import grid
 
     sched = (ConstantSchedule(args.horizon, args.steps) if args.constant
              else HorizonAwareSchedule(args.horizon, args.steps, alpha=args.alpha, u0=args.u0))
@@ -77,13 +107,13 @@ def _schedule(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from . import train
+    from .training import train
 
     return train.run_cli(args)
 
 
 def _dagger(args: argparse.Namespace) -> int:
-    from .dagger import DaggerConfig, collect, summary_table
+    from .training.dagger import DaggerConfig, collect, summary_table
 
     run = collect(DaggerConfig(task=args.task, policy=args.policy, mode=args.mode, out=args.out,
                                profiles=tuple(p for p in args.profiles.split(",") if p), episodes=args.episodes,
@@ -95,11 +125,12 @@ def _dagger(args: argparse.Namespace) -> int:
 
 
 def _presets(args: argparse.Namespace) -> int:
-    import torch
+    with requires("policy", __name__):
+        import torch
 
-    from .config import preset_names
-    from .policy import load_policy
-    from .timing import ideal_ttfa_ratio, measure_model_timing
+    from .policy.config import preset_names
+    from .policy.policy import load_policy
+    from .policy.timing import ideal_ttfa_ratio, measure_model_timing
 
     torch.set_num_threads(args.threads)
     names = args.preset or preset_names()
@@ -119,11 +150,17 @@ def _presets(args: argparse.Namespace) -> int:
 def _collect(args: argparse.Namespace) -> int:
     from .sim.rollout import Perturbation, collect
 
-    result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
-                     progress=not args.no_progress, workers=args.workers,
-                     perturbation=Perturbation(noise=args.noise, event_lag=args.event_lag))
+    try:
+        result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
+                         progress=not args.no_progress, workers=args.workers,
+                         perturbation=Perturbation(noise=args.noise, event_lag=args.event_lag))
+    except KeyboardInterrupt:
+        print(f"faster collect: interrupted; {args.out} keeps the episodes done: rerun the same command to collect "
+              "the rest", file=sys.stderr)
+        return 130
+    resumed = f"; {result['resumed']} of them were there already" if result["resumed"] else ""
     print(f"wrote {result['episodes']} expert episodes ({result['tried']} tried, expert mean score "
-          f"{result['expert_mean']:.3f}) to {result['out']}")
+          f"{result['expert_mean']:.3f}{resumed}) to {result['out']}")
     return 0
 
 
@@ -132,7 +169,7 @@ def _rollout(args: argparse.Namespace) -> int:
 
     policy = None
     if not args.expert:
-        from .policy import load_policy
+        from .policy.policy import load_policy
 
         policy = load_policy(args.checkpoint or f"{args.task}/faster")
     result = rollout(args.task, args.episodes, seed=args.seed, policy=policy, execution_horizon=args.execution_horizon,
@@ -148,9 +185,10 @@ def _rollout(args: argparse.Namespace) -> int:
 def _eval(args: argparse.Namespace) -> int:
     import json
 
-    import torch
+    with requires("policy", __name__):
+        import torch
 
-    from .evaluation import EvalConfig, evaluate, format_table, plot
+    from .studies.evaluation import EvalConfig, evaluate, format_table, plot
 
     torch.set_num_threads(1)  # latency: one thread (the wall clock measures this machine)
     policies = {}
@@ -158,8 +196,11 @@ def _eval(args: argparse.Namespace) -> int:
         mode, sep, ckpt = item.partition("=")
         if not sep:
             raise SystemExit(f"faster eval: --policy takes MODE=CHECKPOINT, got {item!r}")
-        policies[mode] = ckpt
-    cfg = EvalConfig(task=args.task, modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+        try:
+            policies[_mode_name(mode)] = ckpt
+        except argparse.ArgumentTypeError as exc:
+            raise SystemExit(f"faster eval: --policy: {exc}") from None
+    cfg = EvalConfig(task=args.task, modes=args.modes,
                      profile=args.profile, episodes=args.episodes, seed=args.seed, delay=args.delay,
                      execution_horizon=args.execution_horizon, network_ms=args.network_ms, clock=args.clock,
                      policies=policies, jobs=args.jobs, progress=not args.no_progress, behaviour=args.behaviour)
@@ -179,7 +220,7 @@ def _sim_view(args: argparse.Namespace) -> int:
 
     policy = None
     if args.checkpoint:
-        from .policy import load_policy
+        from .policy.policy import load_policy
 
         policy = load_policy(args.checkpoint)
     path = write_video(args.task, args.seed, args.out, size=args.size, camera=args.camera, policy=policy)
@@ -190,9 +231,9 @@ def _sim_view(args: argparse.Namespace) -> int:
 def _openloop(args: argparse.Namespace) -> int:
     import json
 
-    from .data import EpisodeDataset
-    from .openloop import format_table, open_loop_errors, plot_errors
-    from .policy import load_policy
+    from .policy.policy import load_policy
+    from .studies.openloop import format_table, open_loop_errors, plot_errors
+    from .training.data import EpisodeDataset
 
     policy = load_policy(args.checkpoint)
     result = open_loop_errors(policy, EpisodeDataset.load(args.data), chunks=args.chunks, seed=args.seed)
@@ -207,6 +248,8 @@ def _openloop(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .runtime.modes import MODES
+
     parser = argparse.ArgumentParser(prog="faster", description="FASTER: real-time flow VLA sampling.")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -218,9 +261,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job: policy servers drive the MuJoCo arm in real time "
                                     "(sync, async, FASTER), table + plot + video")
-    p.add_argument("--modes", default="sync,async,faster", help="comma-separated: sync,async,rtc,ttrtc,faster")
+    p.add_argument("--modes", type=_mode_list, default="sync,async,faster",
+                   help=f"comma-separated, of {','.join(MODES)}")
     p.add_argument("--episodes", type=int, default=3, help="episodes per mode")
-    p.add_argument("--profile", default="xvla-4060", help="latency profile the servers emulate (faster.latency)")
+    p.add_argument("--profile", default="xvla-4060",
+                   help="latency profile the servers emulate (faster.runtime.latency)")
     p.add_argument("--seed", type=int, default=1000, help="first episode seed")
     p.add_argument("--out", default="out/demo", help="directory for demo.json, demo.png, demo_side_by_side.gif, faster_episode.gif")
     p.add_argument("--no-video", action="store_true", help="skip the GIFs (side by side, and the FASTER pane alone)")
@@ -243,7 +288,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("study", help="the pilot study (Section 3.2): straightness and clean-estimate deviation "
                                      "per action index, and HAS hit times")
     p.add_argument("--checkpoint", default="reaction/faster", help="checkpoint directory or shipped name")
-    p.add_argument("--data", default=None, help="held-out demonstrations (default data/TASK-heldout)")
+    p.add_argument("--data", default=None, help="held-out demonstrations (default data/TASK-heldout, collected "
+                                                "there first if missing: 20 expert episodes from seed 50000)")
     p.add_argument("--samples", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--schedule", default="constant", choices=["constant", "has"],
@@ -266,7 +312,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_schedule)
 
     p = sub.add_parser("train", help="mixed-schedule flow-matching training (Alg. 1)")
-    from .config import add_train_arguments
+    from .policy.config import add_train_arguments
 
     add_train_arguments(p)
     p.set_defaults(func=_train)
@@ -275,7 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "request's observation and prefix, label it with the expert's actions from that state")
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
     p.add_argument("--policy", required=True, help="checkpoint directory or shipped name")
-    p.add_argument("--mode", required=True, help="the mode the policy is evaluated in (sync, async, rtc, ttrtc, faster)")
+    p.add_argument("--mode", type=_mode_name, required=True,
+                   help=f"the mode the policy is evaluated in ({', '.join(MODES)})")
     p.add_argument("--profiles", default="pi05-4060", help="comma-separated latency profiles, episodes cycle through them")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=200_000, help="first seed (keep apart from evaluation seeds)")
@@ -313,12 +360,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_rollout)
 
-    p = sub.add_parser("eval", help="closed loop under latency: sync, async, rtc, ttrtc, faster side by side")
-    from .client import MODES
-    from .latency import PROFILES
+    p = sub.add_parser("eval", help=f"closed loop under latency: {', '.join(MODES)} side by side")
+    from .runtime.latency import PROFILES
 
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
-    p.add_argument("--modes", default=",".join(MODES), help=f"comma-separated, of {','.join(MODES)}")
+    p.add_argument("--modes", type=_mode_list, default=",".join(MODES), help=f"comma-separated, of {','.join(MODES)}")
     p.add_argument("--profile", default="xvla-4060", choices=[*PROFILES, "measured"],
                    help="latency on the virtual clock (measured: this machine's cost of the model)")
     p.add_argument("--clock", choices=["virtual", "wall"], default="virtual",
@@ -368,10 +414,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from .errors import FasterError
+    from .errors import FasterError, MissingExtraError
 
     try:
         return args.func(args)
+    except MissingExtraError as exc:  # named after the command the user ran
+        print(f"faster: error: {MissingExtraError(f'faster {args.command}', exc.extra, exc.name)}", file=sys.stderr)
+        return 2
     except FasterError as exc:
         print(f"faster: error: {exc}", file=sys.stderr)
         return 2
