@@ -48,6 +48,7 @@ LAYERS = [
     ]),
     ("training", [
         ("faster.training.train", "mixed-schedule training (Alg. 1)"),
+        ("faster.training.state", "the training state: checkpoints, exact resume, every rank's RNG streams"),
         ("faster.training.data", "episodes and chunks"),
         ("faster.training.dagger", "on-policy aggregation with the expert as labeler (`faster dagger`)"),
     ]),
