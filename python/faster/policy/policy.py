@@ -26,7 +26,8 @@ from .._extras import requires
 with requires("policy", __name__):
     import torch
 
-from ..errors import CancelledError, CheckpointError, InvalidArgumentError, NonFiniteError, ShapeError
+from .._checks import check_delay, check_execution_horizon, check_prefix, check_prefix_given
+from ..errors import CancelledError, CheckpointError, InvalidArgumentError, ShapeError
 from ..schedule import ConstantSchedule, HorizonAwareSchedule
 from .checkpoint import load_checkpoint
 from .config import PolicyConfig, policy_config
@@ -151,13 +152,8 @@ class Policy:
         if prefix is None:
             return None
         p = _as_tensor(prefix, "prefix").detach().to(torch.float32)
-        if p.ndim != 2 or p.shape[1] != cfg.action_dim:
-            raise ShapeError(f"prefix: expected shape [{delay}, {cfg.action_dim}], got {list(p.shape)}")
-        if schedule != "rtc" and p.shape[0] != delay:
-            raise ShapeError(f"prefix: its length {p.shape[0]} must equal the delay {delay} "
-                             f"(expected shape [{delay}, {cfg.action_dim}])")
-        if not bool(torch.isfinite(p).all()):
-            raise NonFiniteError("prefix holds NaN or inf")
+        check_prefix(p, delay, cfg.action_dim, at_least=schedule == "rtc",
+                     all_finite=lambda t: bool(torch.isfinite(t).all()))
         k = cfg.relative_action_dims
         if k:  # robot units -> the model's offsets from the observed state
             p = p.clone()
@@ -190,21 +186,16 @@ class Policy:
         if schedule not in SCHEDULES:
             raise InvalidArgumentError(f"schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
         cfg = self.config
-        if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or not 0 <= delay < cfg.horizon:
-            raise InvalidArgumentError(f"delay must be an int in [0, {cfg.horizon - 1}] (horizon {cfg.horizon}), got {delay!r}")
-        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
-                                    or not 1 <= horizon <= cfg.horizon - delay):
-            raise InvalidArgumentError(f"horizon (execution horizon s) must be an int in [1, {cfg.horizon - delay}] "
-                                       f"for delay {delay}, got {horizon!r}")
+        delay = check_delay(delay, cfg.horizon)
+        horizon = check_execution_horizon(horizon, delay, cfg.horizon)
         if (schedule != "rtc" and self.max_trained_delay is not None and delay > self.max_trained_delay
                 and not self._warned_delay):
             self._warned_delay = True
             warnings.warn(f"delay {delay} exceeds the largest prefix this policy was trained with "
                           f"({self.max_trained_delay}); its actions are out of distribution", stacklevel=2)
         arrays = validate_observation(observation, cfg)
-        prefix_n = self._prefix(prefix, int(delay), schedule, arrays["state"])
-        if prefix_n is None and delay > 0:
-            raise InvalidArgumentError(f"delay={delay} needs prefix: the {delay} actions executed during inference")
+        check_prefix_given(prefix is not None, delay, cfg.action_dim)
+        prefix_n = self._prefix(prefix, delay, schedule, arrays["state"])
         noise_t = self._noise(noise, seed)
         mean, std = self._action_stats()
 

@@ -31,6 +31,7 @@ with requires("policy", __name__):
     import torch
 
 from .. import _core
+from .._checks import check_delay, check_execution_horizon, check_prefix
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError, StateError
 from ..schedule import Schedule
 
@@ -162,13 +163,9 @@ class StreamingSampler:
             raise ShapeError(f"noise: expected shape [H={h}, D] or [B, H={h}, D], got {list(noise_t.shape)}")
         if not _all_finite(noise_t):
             raise NonFiniteError("noise holds NaN or inf")
-        d = delay
-        if isinstance(d, bool) or not isinstance(d, (int, np.integer)):
-            raise InvalidArgumentError(f"delay must be an int, got {type(delay).__name__}")
-        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))):
-            raise InvalidArgumentError(f"horizon (execution horizon s) must be an int or None, got {horizon!r}")
-        run = _core.SamplingRun(self.schedule, int(d), horizon)  # checks 0 <= d < H and s
-        d = int(d)
+        d = check_delay(delay, h)
+        horizon = check_execution_horizon(horizon, d, h)
+        run = _core.SamplingRun(self.schedule, d, horizon)  # the Rust core checks d and s again
         dim = noise_t.shape[-1]
         batched = noise_t.ndim == 3
         device = noise_t.device
@@ -176,19 +173,11 @@ class StreamingSampler:
         if not x.is_contiguous():
             x = x.contiguous()
 
-        prefix_t = None
-        if prefix is not None:
-            prefix_t = _as_tensor(prefix, "prefix").detach()
-            ok_shapes = [(d, dim)] + ([(x.shape[0], d, dim)] if batched else [])
-            if tuple(prefix_t.shape) not in ok_shapes:
-                want = " or ".join(str(list(s)) for s in ok_shapes)
-                raise ShapeError(f"prefix: expected shape {want} (prefix length = delay = {d}), got {list(prefix_t.shape)}")
-            if not _all_finite(prefix_t):
-                raise NonFiniteError("prefix holds NaN or inf")
+        prefix_t = None if prefix is None else _as_tensor(prefix, "prefix").detach()
+        check_prefix(prefix_t, d, dim, batch=x.shape[0] if batched else None, all_finite=_all_finite)
+        if prefix_t is not None:
             prefix_t = prefix_t.to(device=device, dtype=torch.float32).contiguous()
             x[..., :d, :] = prefix_t
-        elif d > 0:
-            raise InvalidArgumentError(f"delay={d} needs the {d} committed actions as prefix ([{d}, {dim}])")
 
         first = d if emit_from is None else int(emit_from)
         if not d <= first < h:

@@ -34,7 +34,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, fields
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -43,6 +43,8 @@ from .._extras import requires
 with requires("serve", __name__):
     import msgpack
 
+from .._checks import (check_delay, check_execution_horizon, check_prefix_finite, check_prefix_given,
+                       check_prefix_rows, check_prefix_shape)
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
 
 __all__ = ["PROTOCOL", "ErrorCode", "ProtocolError", "FrameError", "packb", "unpackb", "observation_spec", "metadata",
@@ -226,19 +228,28 @@ def _array(kind: str, key: str, value: Any, kinds: str, ndim: int) -> np.ndarray
     return value
 
 
-def _int(value: Any, key: str, low: int, high: int | None = None) -> int | None:
-    """``value`` as an int in ``[low, high]`` (None stays None)."""
+def _int(value: Any, key: str, low: int | None = None, high: int | None = None) -> int | None:
+    """``value`` as an int in ``[low, high]`` (None stays None; ``low`` None: any int)."""
     if value is None:
         return None
     if isinstance(value, np.integer):
         value = int(value)
     if isinstance(value, bool) or not isinstance(value, int):
         raise ProtocolError(ErrorCode.BAD_TYPE, f"{key} must be an int, got {type(value).__name__}")
-    if value < low or (high is not None and value > high):
+    if low is not None and (value < low or (high is not None and value > high)):
         code = ErrorCode.BAD_DELAY if key == "delay" else ErrorCode.BAD_ARGUMENT
         bounds = f"lie in [{low}, {high}]" if high is not None else f"be >= {low}"
         raise ProtocolError(code, f"{key} must {bounds}, got {value}")
     return value
+
+
+def _refuse(code: ErrorCode, check: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    """``check(*args, **kwargs)`` (a :mod:`faster._checks` check), its refusal as a
+    :class:`ProtocolError` with ``code``."""
+    try:
+        return check(*args, **kwargs)
+    except InvalidArgumentError as exc:
+        raise ProtocolError(code, str(exc)) from None
 
 
 # ------------------------------------------------------------------------- server -> client
@@ -593,8 +604,7 @@ class RequestFrame:
             if prefix.ndim != 2:
                 raise ProtocolError(ErrorCode.BAD_SHAPE, f"action_prefix: expected shape [d, action_dim], "
                                                          f"got {list(prefix.shape)}")
-            if not np.isfinite(prefix).all():
-                raise ProtocolError(ErrorCode.NON_FINITE, "action_prefix holds NaN or inf")
+            _refuse(ErrorCode.NON_FINITE, check_prefix_finite, bool(np.isfinite(prefix).all()), "action_prefix")
         delay = _int(msg.get("delay"), "delay", 0)
         horizon = _int(msg.get("horizon"), "horizon", 1)
         observation = {k: msg[k] for k in OBSERVATION_KEYS if k in msg}
@@ -669,26 +679,19 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
     schedule = policy.default_schedule if frame.schedule is None else frame.schedule
     prefix = frame.action_prefix
     if prefix is not None:
-        if prefix.shape[1] != cfg.action_dim:
-            raise ProtocolError(ErrorCode.BAD_SHAPE, f"action_prefix: expected shape [d, {cfg.action_dim}], "
-                                                     f"got {list(prefix.shape)}")
-        if schedule != "rtc" and len(prefix) >= cfg.horizon:
-            raise ProtocolError(ErrorCode.BAD_DELAY, f"action_prefix has {len(prefix)} rows: the delay must be below "
-                                                     f"the horizon {cfg.horizon}")
-    delay = _int(frame.delay, "delay", 0, cfg.horizon - 1)
+        _refuse(ErrorCode.BAD_SHAPE, check_prefix_shape, prefix.shape, cfg.action_dim, name="action_prefix")
+        if schedule != "rtc":
+            _refuse(ErrorCode.BAD_DELAY, check_delay, len(prefix), cfg.horizon, "the delay (action_prefix rows)")
+    delay = _int(frame.delay, "delay")
     if delay is None:
         delay = 0 if prefix is None or schedule == "rtc" else len(prefix)
-    if delay > 0 and prefix is None:
-        raise ProtocolError(ErrorCode.BAD_DELAY, f"delay {delay} needs action_prefix: the {delay} actions executed "
-                                                 "during inference")
+    delay = _refuse(ErrorCode.BAD_DELAY, check_delay, delay, cfg.horizon)
+    _refuse(ErrorCode.BAD_DELAY, check_prefix_given, prefix is not None, delay, cfg.action_dim, "action_prefix")
     if prefix is not None:
-        if schedule == "rtc" and len(prefix) < delay:
-            raise ProtocolError(ErrorCode.BAD_DELAY, f"rtc guides toward the previous chunk's overlap: action_prefix "
-                                                     f"needs at least delay = {delay} rows, got {len(prefix)}")
-        if schedule != "rtc" and len(prefix) != delay:
-            raise ProtocolError(ErrorCode.BAD_DELAY, f"action_prefix has {len(prefix)} rows but delay is {delay}: "
-                                                     "they must match")
-    horizon = _int(frame.horizon, "horizon", 1, cfg.horizon - delay)
+        _refuse(ErrorCode.BAD_DELAY, check_prefix_rows, len(prefix), delay, at_least=schedule == "rtc",
+                name="action_prefix")
+    horizon = _refuse(ErrorCode.BAD_ARGUMENT, check_execution_horizon, _int(frame.horizon, "horizon"), delay,
+                      cfg.horizon)
     try:
         validate_observation(frame.observation, cfg)
     except InvalidArgumentError as exc:
