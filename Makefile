@@ -121,14 +121,14 @@ $(CKPT)/pick/%: | data/pick/dataset.json
 #    the prefix. runs/ft/reaction/VARIANT is r0 trained on for DAGGER_FT steps on the demonstrations
 #    plus its aggregate (half of each batch).
 # 4. pick: runs/ft/pick/VARIANT is the r0 recipe (no aggregation round: pick's scripted expert
-#    cannot take over after the grasp, see faster/dagger.py), for all three variants alike.
+#    cannot take over after the grasp, see faster/training/dagger.py), for all three variants alike.
 # Every variant of a task: the same base, demonstrations, budget, seeds and rounds. Prefix variants
 # (faster: p = 0.5, rtc-train: p = 0) draw d from exp weights mixed half and half with a uniform
 # draw over the delays their cells run (--run-delays: each gets >= 1/(d_max + 1)); the demonstration
 # prefix is lagged by U{0..d_max} steps plus noise of scale U(0, 0.3) (train.py docstring).
 # About 25 minutes of collection (2 workers), then ~30 minutes of pretraining, 6 fine-tunes of
 # ~13 minutes, 3 x ~4 minutes of aggregation and 3 x ~7 minutes of training on the aggregates on a
-# 2-core CPU (`make -j2 policies` runs two at a time).
+# 2-core CPU (`make -j2 policies-ft` runs two at a time).
 RUNS := runs
 H := 30
 FT_COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress

@@ -25,7 +25,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from faster.runtime import analysis  # noqa: E402
 from faster.runtime.latency import PROFILES  # noqa: E402
-from faster.studies.evaluation import POLICY_FOR_MODE, EvalConfig, evaluate, format_table, plot  # noqa: E402
+from faster.runtime.modes import get_mode  # noqa: E402
+from faster.studies.evaluation import EvalConfig, evaluate, format_table, plot  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # Pick runs under the two pi0.5 profiles (its policies are trained for d <= 10).
@@ -166,7 +167,7 @@ def main() -> None:
         for cell in args.cells:
             task, prof = cell.split(":")
             modes = tuple(args.modes.split(","))
-            policies = ({m: f"{args.checkpoints}/{task}/{POLICY_FOR_MODE[m]}" for m in modes}
+            policies = ({m: f"{args.checkpoints}/{task}/{get_mode(m).policy}" for m in modes}
                         if args.checkpoints else {})
             result = evaluate(EvalConfig(task=task, profile=prof, episodes=args.episodes, seed=args.seed,
                                          jobs=args.jobs, modes=modes, policies=policies, behaviour=args.behaviour))

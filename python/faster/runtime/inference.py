@@ -32,17 +32,11 @@ import numpy as np
 
 from ..errors import CancelledError as Cancelled
 from .messages import Delivery, Request
-from .modes import REGISTRY, get_mode
+from .modes import get_mode
 
-__all__ = ["Produced", "MODE_REQUESTS", "generate", "mode_arguments", "run_request"]
+__all__ = ["Produced", "generate", "mode_arguments", "run_request"]
 
 _OBS_KEYS = ("images", "state", "prompt")
-
-MODE_REQUESTS = REGISTRY
-"""The mode registry (:data:`faster.runtime.modes.REGISTRY`) under its older name: each entry's
-``schedule``, ``streamed`` and :meth:`~faster.runtime.modes.ExecutionMode.request_arguments` say
-what the mode asks of the policy."""
-
 
 @dataclass(frozen=True)
 class Produced:

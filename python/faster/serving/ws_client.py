@@ -171,10 +171,9 @@ class WebsocketBackend(EpisodeClock):
     def __init__(self, uri: str, mode: str, seed: int = 0, token: str | None = None, request_timeout: float = 2.0,
                  backoff: tuple[float, float] = (0.05, 1.0), connect_timeout: float | None = 30.0,
                  clock: Callable[[], float] = time.perf_counter):
-        from ..runtime.inference import MODE_REQUESTS
+        from ..runtime.modes import get_mode
 
-        if mode not in MODE_REQUESTS:
-            raise InvalidArgumentError(f"unknown mode {mode!r}; choose one of {list(MODE_REQUESTS)}")
+        get_mode(mode)  # an unknown name: InvalidArgumentError listing the registry
         if not request_timeout > 0 or not 0 < backoff[0] <= backoff[1]:
             raise InvalidArgumentError(f"need request_timeout > 0 and 0 < backoff[0] <= backoff[1]; got "
                                        f"{request_timeout}, {backoff}")

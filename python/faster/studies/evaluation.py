@@ -48,7 +48,6 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -61,7 +60,7 @@ from ..runtime.modes import MODES, REGISTRY, get_mode
 from ..runtime.plan import ModePlan, client_config, plan_mode
 from ..runtime.virtual_clock import VirtualClockBackend
 
-__all__ = ["evaluate_mode", "POLICY_FOR_MODE", "EvalConfig", "evaluate", "format_table", "plot", "CLOCKS",
+__all__ = ["evaluate_mode", "EvalConfig", "evaluate", "format_table", "plot", "CLOCKS",
            "behavioural_reaction", "BEHAVIOUR_THRESHOLD_RAD"]
 
 CLOCKS = ("virtual", "wall")
@@ -75,9 +74,6 @@ MAX_REACTION_S = 3.0  # how long the loop runs on after the episode, to time a l
 # faster policies' first fresh commands are 0.09-0.36 rad from the counterfactual ones (xvla-4060,
 # seeds 1000-1002), while RTC's guidance toward the stale prefix can keep its first ones below.
 BEHAVIOUR_THRESHOLD_RAD = 0.05
-
-# Each mode's checkpoint variant, read from the registry (ExecutionMode.policy), for older imports.
-POLICY_FOR_MODE = MappingProxyType({name: mode.policy for name, mode in REGISTRY.items()})
 
 
 def _smoothness(actions: np.ndarray, switches: list[int], dt: float) -> dict[str, float]:
