@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test test-rust test-python bench develop venv clean data policies policies-ft policies-long study docs ablation
+.PHONY: demo test test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm study docs ablation
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -132,9 +132,11 @@ $(CKPT)/pick/%: | data/pick/dataset.json
 RUNS := runs
 H := 30
 FT_COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress
+# Stages 2-5 were trained (and measured) with the base's normalization; stage 6 recomputes it per task.
+OLD_NORM := --init-normalization init
 BASE_TRAIN := $(FT_COMMON) --steps 5000 --lr 1e-3 --warmup-steps 200 --mix-p 0 --max-delay 0
-FT := $(FT_COMMON) --steps 2000 --lr 5e-4 --warmup-steps 100
-DAGGER_FT := $(FT_COMMON) --steps 1000 --lr 3e-4 --warmup-steps 50
+FT := $(FT_COMMON) $(OLD_NORM) --steps 2000 --lr 5e-4 --warmup-steps 100
+DAGGER_FT := $(FT_COMMON) $(OLD_NORM) --steps 1000 --lr 3e-4 --warmup-steps 50
 
 # The delays each variant's cells run (faster.runtime.plan.plan_mode at H = 30; 0 is the synchronous
 # evaluation): reaction under pi05-4090, pi05-4060, xvla-4090, xvla-4060; pick under the pi0.5 two.
@@ -183,8 +185,8 @@ $(RUNS)/ft/pick/%: | $(RUNS)/base
 #    from-scratch learning rate; reaction LONG_reaction steps on the demonstrations plus its
 #    aggregate at a quarter of each batch (the DAgger round cost synchronous quality at half).
 LONG_POLICIES := $(foreach t,reaction pick,$(RUNS)/long/$(t)/faster $(RUNS)/long/$(t)/rtc-train $(RUNS)/long/$(t)/plain)
-LONG_pick := $(FT_COMMON) --steps 6000 --lr 1e-3 --warmup-steps 200
-LONG_reaction := $(FT_COMMON) --steps 3000 --lr 5e-4 --warmup-steps 100 --aggregate-fraction 0.25
+LONG_pick := $(FT_COMMON) $(OLD_NORM) --steps 6000 --lr 1e-3 --warmup-steps 200
+LONG_reaction := $(FT_COMMON) $(OLD_NORM) --steps 3000 --lr 5e-4 --warmup-steps 100 --aggregate-fraction 0.25
 .PRECIOUS: $(RUNS)/long/%
 policies-long: $(LONG_POLICIES)
 
@@ -193,6 +195,25 @@ $(RUNS)/long/reaction/%: | $(RUNS)/ft/reaction/%
 
 $(RUNS)/long/pick/%: | $(RUNS)/ft/pick/%
 	$(FASTER) train --init $(RUNS)/ft/pick/$* --data data/pick --out $@ $(LONG_pick) $(call variant,pick,$*)
+
+# 6. runs/norm/TASK/VARIANT: every variant fine-tuned from the base once more, with the task's own
+#    normalization (--init-normalization data; stages 2-5 kept the base's multi-task statistics,
+#    which squash a task's range: pick's joint 1 action std 2.1x, a cube coordinate's state std 17x
+#    its own) at the from-scratch learning rate: pick NORM_pick steps on the demonstrations;
+#    reaction NORM_reaction steps on the demonstrations plus the variant's own aggregate (stage 3,
+#    collected in its own mode) at a quarter of each batch.
+NORM_POLICIES := $(foreach t,reaction pick,$(RUNS)/norm/$(t)/faster $(RUNS)/norm/$(t)/rtc-train $(RUNS)/norm/$(t)/plain)
+NORM_COMMON := $(FT_COMMON) --init-normalization data --lr 1e-3 --warmup-steps 200
+NORM_pick := $(NORM_COMMON) --steps 6000
+NORM_reaction := $(NORM_COMMON) --steps 4000 --aggregate-fraction 0.25
+.PRECIOUS: $(RUNS)/norm/%
+policies-norm: $(NORM_POLICIES)
+
+$(RUNS)/norm/reaction/%: | $(RUNS)/agg/reaction/%
+	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(NORM_reaction) $(call variant,reaction,$*)
+
+$(RUNS)/norm/pick/%: | $(RUNS)/base
+	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(NORM_pick) $(call variant,pick,$*)
 
 clean:
 	rm -rf $(VENV) target

@@ -333,11 +333,24 @@ def test_fine_tuning_starts_from_the_checkpoint_weights_and_normalization(tmp_pa
     assert base_meta["episodes"]["val"] == 4  # the last 2 of each task validate (10% rounded up, per source)
 
     # zero steps of learning rate: the fine-tuned model is the base (weights and normalization)
-    ft_cfg = tiny_config(tmp_path, "ft0", data=a, init=base["out"], steps=1, lr=1e-12, warmup_steps=0, ema_decay=0.0)
+    ft_cfg = tiny_config(tmp_path, "ft0", data=a, init=base["out"], steps=1, lr=1e-12, warmup_steps=0, ema_decay=0.0,
+                         init_normalization="init")
     ft = train(ft_cfg)
     net, meta = load_checkpoint(ft["out"])
     for k, v in base_net.state_dict().items():
         torch.testing.assert_close(net.state_dict()[k], v, atol=1e-6, rtol=0)
+    # the default: the base's weights with the fine-tuning data's own normalization
+    renorm, _ = load_checkpoint(train(tiny_config(tmp_path, "ft1", data=a, init=base["out"], steps=1, lr=1e-12,
+                                                  warmup_steps=0, ema_decay=0.0))["out"])
+    own = EpisodeDataset.load(a).normalization()
+    norm_keys = ("state_mean", "state_std", "action_mean", "action_std")
+    for k in norm_keys:
+        np.testing.assert_allclose(getattr(renorm, k).numpy(), np.maximum(own[k], 1e-3) if k.endswith("std") else own[k],
+                                   rtol=1e-5, atol=1e-6)
+        assert not torch.allclose(getattr(renorm, k), getattr(base_net, k))  # the two tasks' statistics differ
+    for k, v in base_net.state_dict().items():
+        if k not in norm_keys:
+            torch.testing.assert_close(renorm.state_dict()[k], v, atol=1e-6, rtol=0)
     assert meta["init"]["checkpoint"] == base["out"] and meta["init"]["train_config"]["data"] == f"{a},{b}"
     # its validation loss starts where the base left off, far below a fresh model's
     fresh = train(tiny_config(tmp_path, "fresh", data=a, steps=1, lr=1e-12, warmup_steps=0, ema_decay=0.0))

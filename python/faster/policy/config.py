@@ -197,6 +197,10 @@ class TrainConfig:
     # Fine-tuning (Alg. 1 takes a pretrained VLA): start from this checkpoint's weights and
     # normalization (a directory or a shipped name); the optimizer starts fresh. "" = from scratch.
     init: str = ""
+    # The normalization a fine-tuned model uses: "data" recomputes it on the fine-tuning data (as
+    # openpi computes norm stats per fine-tuning dataset: a base's multi-task statistics squash a
+    # single task's range), "init" keeps the checkpoint's. Unused from scratch.
+    init_normalization: str = "data"
     # On-policy aggregated chunks (faster.training.dagger): directories joined by commas, and the
     # share of every batch drawn from them (each with its own recorded delay, prefix and expert
     # labels).
@@ -252,6 +256,8 @@ class TrainConfig:
              f"prefix_noise must be finite and >= 0, got {self.prefix_noise}")
         need(self.stale_prefix >= 0, f"stale_prefix must be >= 0, got {self.stale_prefix}")
         need(0.0 <= self.prefix_dropout <= 1.0, f"prefix_dropout must be in [0, 1], got {self.prefix_dropout}")
+        need(self.init_normalization in ("data", "init"),
+             f"init_normalization must be 'data' or 'init', got {self.init_normalization!r}")
         need(self.delay_dist in ("uniform", "exp"), f"delay_dist must be 'uniform' or 'exp', got {self.delay_dist!r}")
         need(all(isinstance(d, int) and 0 <= d <= self.max_delay for d in self.run_delays),
              f"run_delays must be ints in [0, max_delay = {self.max_delay}], got {list(self.run_delays)}")

@@ -12,8 +12,11 @@ over those tokens (and the action dimensions), then over the batch.
 ``mix_p = 0`` is the Training-time RTC baseline; ``mix_p = 0, max_delay = 0`` the plain model.
 
 Fine-tuning (``init``, ``faster train --init CKPT``): the paper's Alg. 1 fine-tunes a pretrained
-VLA. The run starts from the checkpoint's weights (EMA too) and normalization; its network
-config is kept (a different preset, horizon or interface is refused), the optimizer starts
+VLA. The run starts from the checkpoint's weights (EMA too); the normalization is recomputed on
+the fine-tuning data (``init_normalization = "data"``, as openpi computes norm stats per
+fine-tuning dataset; a multi-task base's statistics squash one task's range: on pick, joint 1's
+action std was 2.1x and a cube coordinate's state std 17x the task's own) or kept
+(``"init"``); its network config is kept (a different preset, horizon or interface is refused), the optimizer starts
 fresh. Several dataset directories joined by commas train as one multi-task dataset, the tasks
 told apart by their prompts (the pretraining of the shared base).
 
@@ -264,7 +267,7 @@ class _Trainer:
         self.train_data, self.val_data = data.split(cfg.val_fraction)
         self.init_meta: dict[str, Any] | None = None
         torch.manual_seed(cfg.seed)
-        if cfg.init:  # fine-tuning: the checkpoint's network, weights and normalization
+        if cfg.init:  # fine-tuning: the checkpoint's network and weights (normalization: init_normalization)
             self.pcfg, init_state, self.init_meta = load_init(cfg, data)
             self.net = PolicyNet(self.pcfg)
             self.net.load_state_dict(init_state)
@@ -274,6 +277,7 @@ class _Trainer:
                              action_dim=data.action_dim, num_steps=cfg.num_steps, alpha=cfg.alpha, u0=cfg.u0)
             self.pcfg = policy_config(cfg.preset, **overrides)
             self.net = PolicyNet(self.pcfg)
+        if not cfg.init or cfg.init_normalization == "data":
             stats = data.normalization()
             k = self.pcfg.relative_action_dims
             if k:  # normalize the relative actions the model is trained on
