@@ -126,10 +126,16 @@ def eval_row(job: tuple[str, str, str, int, Path]) -> dict:
 
 
 def table(rows: list[dict], steps: int, episodes: int, init: str | None = None) -> str:
+    """``ablation.md``: a line on the protocol, then :func:`markdown_table`."""
     how = "training steps per row" if init is None else f"fine-tuning steps per row from {init}"
-    lines = [f"Pick, {steps} {how}, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
-             "data/pick-heldout, 200 chunks", "",
-             "| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM over chunks) | MAE, indices 0-3 (+-2 SEM) |",
+    return (f"Pick, {steps} {how}, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
+            f"data/pick-heldout, 200 chunks\n\n{markdown_table(rows)}")
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """One line per row of ``ablation.json``: score with its CI, the open-loop MAE and that of
+    indices 0-3, each +-2 SEM over the chunks (the README's "Ablations": ``docs/build_readme.py``)."""
+    lines = ["| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM over chunks) | MAE, indices 0-3 (+-2 SEM) |",
              "|---|---|---|---|---|---|"]
     for r in rows:
         lo, hi = r["score_ci"]

@@ -31,9 +31,10 @@ import numpy as np  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DT = 1 / 30
+ROBOT_DELAY, ROBOT_HORIZON = 2, 4  # the one robot's d and s
 
 
-def one_robot(uri: str, policy, requests: int, d: int = 2, s: int = 4) -> dict:
+def one_robot(uri: str, policy, requests: int, d: int = ROBOT_DELAY, s: int = ROBOT_HORIZON) -> dict:
     from faster.runtime.client import ClientConfig, RobotClient
     from faster.runtime.wall_clock import pace
     from faster.serving.ws_client import WebsocketBackend
@@ -59,6 +60,21 @@ def one_robot(uri: str, policy, requests: int, d: int = 2, s: int = 4) -> dict:
             "max_ms": float(warm.max())}
 
 
+def table(result: dict) -> str:
+    """The markdown table of :func:`main`'s result (``server.json``): per run, requests, actions,
+    p50 / p99 and p99 against the control period, and what the load test lost or misordered."""
+    robot, load, period = result["robot"], result["load"], result["control_period_ms"]
+    return "\n".join([
+        "| run | requests | actions | p50 | p99 | p99 / control period | lost or misordered |",
+        "|---|---|---|---|---|---|---|",
+        (f"| 1 robot client at 30 Hz (d = {ROBOT_DELAY}, s = {ROBOT_HORIZON}) | {robot['requests']} | "
+         f"{robot['actions']} | {robot['p50_ms']:.2f} ms | {robot['p99_ms']:.2f} ms | "
+         f"{robot['p99_ms'] / period:.3f} | - |"),
+        (f"| {load['clients']} clients streaming back to back, {load['duration_s']:.0f} s | {load['requests']} | "
+         f"{load['actions']} | {load['latency_p50_ms']:.2f} ms | {load['latency_p99_ms']:.2f} ms | "
+         f"{load['latency_p99_ms'] / period:.3f} | {load['misordered'] + load['errors']} |")])
+
+
 def main(argv: list[str] | None = None) -> int:
     from faster.policy import load_policy
     from faster.serving.loadtest import load_test
@@ -76,16 +92,11 @@ def main(argv: list[str] | None = None) -> int:
     with ServerProcess("reaction") as server:
         robot = one_robot(server.uri, policy, args.requests)
         load = load_test(server.uri, policy, clients=args.clients, duration=args.duration)
+    result = {"control_period_ms": period, "robot": robot, "load": load}
     print(f"per-action delivery latency over loopback (finalized on the server -> in the client's buffer), "
           f"control period {period:.1f} ms")
-    print(f"{'run':<22} {'requests':>9} {'actions':>8} {'p50 ms':>8} {'p99 ms':>8} {'p99/period':>11} {'lost/misordered':>16}")
-    print(f"{'1 robot at 30 Hz':<22} {robot['requests']:>9} {robot['actions']:>8} {robot['p50_ms']:>8.2f} "
-          f"{robot['p99_ms']:>8.2f} {robot['p99_ms'] / period:>11.3f} {'-':>16}")
+    print(table(result))
     lost = load["misordered"] + load["errors"]
-    print(f"{f'{args.clients} clients, {args.duration:.0f} s':<22} {load['requests']:>9} {load['actions']:>8} "
-          f"{load['latency_p50_ms']:>8.2f} {load['latency_p99_ms']:>8.2f} {load['latency_p99_ms'] / period:>11.3f} "
-          f"{lost:>16}")
-    result = {"control_period_ms": period, "robot": robot, "load": load}
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

@@ -37,7 +37,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
-import torch  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benches" / "results"
@@ -154,26 +153,34 @@ def training(quick: bool) -> dict:
 
 
 def markdown(r: dict) -> str:
-    L = [f"# Benchmark report\n\n`make bench` ({'quick' if r['quick'] else 'full'} run, {r['date']}, torch "
-         f"{r['torch']}, one torch thread, {os.cpu_count()} CPUs). Medians after warm-up; ratios between numbers "
-         "of this run.\n"]
+    """``report.md``: the title, the run's line and :func:`sections`."""
+    return (f"# Benchmark report\n\n`make bench` ({'quick' if r['quick'] else 'full'} run, {r['date']}, torch "
+            f"{r['torch']}, one torch thread, {os.cpu_count()} CPUs). Medians after warm-up; ratios between numbers "
+            f"of this run.\n\n{sections(r)}")
+
+
+def sections(r: dict, level: int = 2) -> str:
+    """Sections 0-6 of the report, each a heading of ``level`` and its table, from the result of
+    :func:`main` or the ``report.json`` it wrote (the README's "Benchmarks": ``docs/build_readme.py``)."""
+    h = "#" * level
+    L = []
     if r["criterion"]:
-        L += ["## 0. The Rust core, criterion medians (`cargo bench -p faster-core`)\n",
+        L += [f"{h} 0. The Rust core, criterion medians (`cargo bench -p faster-core`)\n",
               "| operation | H=50, D=32 | H=16, D=7 |", "|---|---|---|"]
         for op, v in r["criterion"].items():
             L.append(f"| `{op}` | {v.get('H50_D32', float('nan')):.2f} us | {v.get('H16_D7', float('nan')):.2f} us |")
         L.append("")
-    L += ["## 1. Bookkeeping per Euler step: Rust (bindings) vs the numpy reference\n",
+    L += [f"{h} 1. Bookkeeping per Euler step: Rust (bindings) vs the numpy reference\n",
           "| H | D | numpy / step | Rust / step | ratio |", "|---|---|---|---|---|"]
     L += [f"| {x['H']} | {x['D']} | {x['numpy_step_us']:.1f} us | {x['rust_step_us']:.2f} us | {x['speedup']:.1f}x |"
           for x in r["bookkeeping"]["rows"]]
     s = r["share"]
-    L += [f"\n## 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape; "
+    L += [f"\n{h} 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape; "
           "t_AE of each preset at that H)\n",
           "| preset | expert step t_AE | bookkeeping / step | share of the step |", "|---|---|---|---|"]
     L += [f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |" for x in s["rows"]]
     t = r["ttfa"]
-    L += [f"\n## 3. TTFA, HAS vs constant, per preset ({t['rounds']} rounds x {t['repeats']} samples)\n",
+    L += [f"\n{h} 3. TTFA, HAS vs constant, per preset ({t['rounds']} rounds x {t['repeats']} samples)\n",
           "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio | measured / ideal (median of rounds) |",
           "|---|---|---|---|---|---|---|---|"]
     L += [f"| {x['preset']} | {x['t_vlm'] * 1e3:.2f} ms | {x['t_ae'] * 1e3:.2f} ms | {x['ttfa_has'] * 1e3:.2f} ms | "
@@ -181,7 +188,7 @@ def markdown(r: dict) -> str:
           for x in t["rows"]]
     d = r["delivery"]
     p = d["period_ms"]
-    L += ["\n## 4. Per-action websocket delivery over loopback (finalized on the server -> in the client)\n",
+    L += [f"\n{h} 4. Per-action websocket delivery over loopback (finalized on the server -> in the client)\n",
           "| run | requests | actions | p50 | p99 | p99 / control period | errors or misordered requests |", "|---|---|---|---|---|---|---|",
           f"| 1 robot client, 30 Hz | {d['robot']['requests']} | {d['robot']['actions']} | {d['robot']['p50_ms']:.2f} ms | "
           f"{d['robot']['p99_ms']:.2f} ms | {d['robot']['p99_ms'] / p:.3f} | - |",
@@ -189,15 +196,16 @@ def markdown(r: dict) -> str:
           f"{d['load']['latency_p50_ms']:.2f} ms | {d['load']['latency_p99_ms']:.2f} ms | "
           f"{d['load']['latency_p99_ms'] / p:.3f} | {d['load']['misordered'] + d['load']['errors']} |"]
     b = r["buffer"]
-    L += ["\n## 5. Action buffer, put + take across two threads\n", "| side | D = 7 | D = 32 |", "|---|---|---|",
+    rust = {int(k): v for k, v in b["rust_two_threads"].items()}  # JSON keys are strings
+    L += [f"\n{h} 5. Action buffer, put + take across two threads\n", "| side | D = 7 | D = 32 |", "|---|---|---|",
           f"| Python threads (bindings) | {b['python_two_threads'] / 1e6:.2f} M actions/s | |"]
-    if b["rust_two_threads"]:
-        L.append(f"| Rust threads (criterion median) | {b['rust_two_threads'].get(7, float('nan')) / 1e6:.1f} M/s | "
-                 f"{b['rust_two_threads'].get(32, float('nan')) / 1e6:.1f} M/s |")
-    L.append(f"\nPython / Rust (D = 7): {b['python_two_threads'] / b['rust_two_threads'][7]:.3f}"
-             if 7 in b["rust_two_threads"] else "\n(no criterion results: run `cargo bench` first)")
+    if rust:
+        L.append(f"| Rust threads (criterion median) | {rust.get(7, float('nan')) / 1e6:.1f} M/s | "
+                 f"{rust.get(32, float('nan')) / 1e6:.1f} M/s |")
+    L.append(f"\nPython / Rust (D = 7): {b['python_two_threads'] / rust[7]:.3f}"
+             if 7 in rust else "\n(no criterion results: run `cargo bench` first)")
     tr = r["training"]
-    L += ["\n## 6. Training (the real trainer, batch 32, H = 24, prefixes on, one torch thread)\n",
+    L += [f"\n{h} 6. Training (the real trainer, batch 32, H = 24, prefixes on, one torch thread)\n",
           "| preset | steps / s | s / step |", "|---|---|---|"]
     L += [f"| {k} | {v:.2f} | {1 / v:.3f} |" for k, v in tr.items()]
     L.append(f"\ntiny / default: {tr['tiny'] / tr['default']:.1f}x")
@@ -249,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="fewer repeats and a 10 s load test (about 2 minutes)")
     p.add_argument("--out", default=str(RESULTS / "report.md"))
     args = p.parse_args(argv)
+    import torch  # here, so that docs/build_readme.py reads the report without it
+
     torch.set_num_threads(1)
     from tqdm import tqdm
 

@@ -1,4 +1,5 @@
-"""The documentation: the API reference is built from the docstrings and must not go stale."""
+"""The documentation: the API reference is built from the docstrings, the README's results tables
+from benches/results; neither may go stale."""
 
 import importlib.util
 import re
@@ -7,8 +8,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _builder():
-    spec = importlib.util.spec_from_file_location("build_api", ROOT / "docs" / "build_api.py")
+def _builder(name: str = "build_api"):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "docs" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -19,6 +20,15 @@ def test_the_api_reference_is_current_and_every_public_name_has_a_docstring():
     assert "(no docstring)" not in built, [line for line in built.splitlines() if "(no docstring)" in line][:5]
     committed = (ROOT / "docs" / "api.md").read_text()
     assert built == committed, "docs/api.md is stale: run `make docs`"
+
+
+def test_the_readme_tables_are_rendered_from_their_results_files():
+    builder = _builder("build_readme")
+    committed = (ROOT / "README.md").read_text()
+    built = builder.build(committed)  # also fails on a marker without a renderer, or a renderer without a marker
+    now, shown = builder.regions(built), builder.regions(committed)
+    stale = [key for key in shown if now[key] != shown[key]]
+    assert not stale and built == committed, f"README.md is stale ({stale}): run `python docs/build_readme.py`"
 
 
 def test_the_math_cites_the_paper():

@@ -1,0 +1,323 @@
+"""Renders the README's results tables from their results files (benches/results/*.json).
+
+    python docs/build_readme.py        # rewrites the generated tables of README.md in place
+
+The convention: a generated table sits between two HTML comments on lines of their own,
+
+    <!-- table: benches/results/eval_sync.json -->
+    | task | agent | ... |
+    <!-- /table -->
+
+The key after ``table:`` names the results file(s) the table is rendered from (a ``*`` for
+several files, ``#part`` where one file gives several tables) and is a key of :data:`TABLES`.
+:func:`build` renders every region from the files on disk and leaves the rest of the README as it
+is; a region with an unknown key, or a key of :data:`TABLES` with no region, is an error.
+``tests/test_docs.py`` fails when README.md differs from what this renders.
+
+The other tables stay hand-written, outside any region: the inputs and the reference (the
+results index, the layout, the shipped variants) and the three measurements no results file
+holds (the presets, the open-loop error, prefix training in closed loop), each with a line
+saying which command measures it.
+
+Where a bench script formats the table itself, the README uses that function
+(``benches/report.py``: ``sections``, ``benches/ablation.py``: ``markdown_table``,
+``benches/bench_server.py``: ``table``); the other tables have the README's own layout here.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+RESULTS = ROOT / "benches" / "results"
+REGION = re.compile(r"^<!-- table: (\S+) -->\n(.*?)^<!-- /table -->$", re.MULTILINE | re.DOTALL)
+
+PROFILE_LABELS = {"pi05-4090": "pi0.5/4090", "pi05-4060": "pi0.5/4060", "xvla-4090": "X-VLA/4090",
+                  "xvla-4060": "X-VLA/4060"}
+TASKS = ("reaction", "pick")
+AGENTS = ("expert", "faster", "rtc-train", "plain")
+# an agent's label in the synchronous table: the first time it appears, then the short one
+AGENT_LABELS = {"expert": ("scripted expert", "scripted expert"),
+                "faster": ("`faster` (p = 0.5, prefixes)", "`faster`"),
+                "rtc-train": ("`rtc-train` (p = 0, prefixes)", "`rtc-train`"),
+                "plain": ("`plain` (p = 0, no prefix)", "`plain`")}
+SAMPLING = {"has": "HAS", "constant": "constant", None: ""}
+# the study's cells (task, profile), in the README's order
+STUDY_CELLS = (("reaction", "xvla-4060"), ("reaction", "xvla-4090"), ("reaction", "pi05-4060"), ("pick", "pi05-4060"))
+FINETUNE_CELLS = (("reaction", "xvla-4060"), ("reaction", "pi05-4060"))
+LONG_CELLS = tuple(("reaction", p) for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060"))
+REMEDY_LABELS = {"stale-noise": "fine-tuned from the base, stale + noisy prefixes (r0)",
+                 "dagger": "+ one round of aggregation and 1000 more steps (runs/ft)",
+                 "scratch": "the same recipe from scratch, same 2000 steps",
+                 "exact": "exact demonstration prefixes (the paper's recipe)",
+                 "dropout": "r0 + prefix dropout 0.3"}
+PILOT_POLICIES = ("reaction_faster", "reaction_plain", "pick_plain")
+PILOT_DEVIATION = ("reaction_faster", "pick_plain")
+PILOT_INDICES = (0, 2, 5, 8, 12, 16, 20, 23)
+PILOT_STEPS = (1, 5)
+
+
+def _load(path: str):
+    return json.loads((RESULTS / path).read_text())
+
+
+def _bench(name: str):
+    """A script of benches/ as a module (they are scripts, not a package)."""
+    spec = importlib.util.spec_from_file_location(f"benches_{name}", ROOT / "benches" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _row(*cells) -> str:
+    """A markdown table row; an empty cell is ``| |``."""
+    return "|" + "|".join(f" {c} " if str(c) else " " for c in cells) + "|"
+
+
+def _head(*cells) -> list[str]:
+    return [_row(*cells), "|---" * len(cells) + "|"]
+
+
+def _score(x: float) -> str:
+    """A score: two decimals, three where two would round it (0.985)."""
+    return f"{x:.2f}" if abs(x - round(x, 2)) < 1e-9 else f"{x:.3f}"
+
+
+def _ci(lo: float, hi: float, spec: str = ".2f") -> str:
+    return f"[{lo:{spec}}, {hi:{spec}}]"
+
+
+def _stalls(x: float) -> str:
+    return "0" if x == 0 else f"{x:.2f}"
+
+
+def _diff(v: list[float], bold: bool) -> str:
+    """FASTER minus a baseline, ``[mean, lo, hi]``: bold when asked and the CI is above 0."""
+    text = f"{v[0]:+.2f} [{v[1]:+.2f}, {v[2]:+.2f}]"
+    return f"**{text}**" if bold and v[1] > 0 else text
+
+
+def _behaviour(ms: dict, modes=("faster", "async", "ttrtc")) -> str:
+    """Behavioural reaction times, ``a / b / c``, FASTER's bold when it is the earliest."""
+    parts = [f"{ms[m]:.0f}" for m in modes]
+    if all(ms[modes[0]] < ms[m] for m in modes[1:]):
+        parts[0] = f"**{parts[0]}**"
+    return " / ".join(parts)
+
+
+def _cell_label(task: str, profile: str) -> str:
+    return f"{task}, {PROFILE_LABELS[profile]}"
+
+
+def _summary(path: str) -> dict:
+    """An ``eval_latency.json`` summary (benches/eval_latency.py), keyed by (task, profile)."""
+    return {(c["task"], c["profile"]): c for c in _load(path)}
+
+
+def eval_sync() -> str:
+    """The shipped policies, synchronous, no latency (``benches/eval_sync.py``)."""
+    rows = sorted(_load("eval_sync.json")["rows"], key=lambda r: (TASKS.index(r["task"]), AGENTS.index(r["agent"])))
+    seen, lines = set(), _head("task", "agent", "sampling", "score", "95% CI")
+    for r in rows:
+        label = AGENT_LABELS[r["agent"]][r["agent"] in seen]
+        seen.add(r["agent"])
+        lines.append(_row(r["task"], label, SAMPLING[r["schedule"]], f"{r['score_mean']:.3f}",
+                          _ci(*r["score_ci"], ".3f")))
+    return "\n".join(lines)
+
+
+def study() -> str:
+    """The closed-loop study, per cell and mode (``benches/eval_latency.py``'s cell files)."""
+    lines = _head("cell", "mode", "d", "s", "TTFA ms", "reaction ms (model)", "stalls", "score")
+    for task, profile in STUDY_CELLS:
+        cell = _load(f"eval_latency/{task}-{profile}.json")
+        for j, (mode, r) in enumerate(cell["modes"].items()):
+            react = "" if r["reaction_mean_ms"] is None else \
+                f"{r['reaction_mean_ms']:.1f} ({r['expected_reaction_ms']:.1f})"
+            score = f"{_score(r['score_mean'])} {_ci(*r['score_ci'])}"
+            if mode == "faster":
+                mode, score = f"**{mode}**", f"**{score}**"
+            lines.append(_row(_cell_label(task, profile) if j == 0 else "", mode, r["d"], r["s"],
+                              f"{r['ttfa_ms']:.1f}", react, _stalls(r["stall_fraction"]), score))
+    return "\n".join(lines)
+
+
+def factors() -> str:
+    """Async over FASTER, ours and the paper's (the summary ``eval_latency.json``)."""
+    cells = _summary("eval_latency.json")
+    lines = _head("cell", "TTFA factor (paper)", "E[t_react] factor: measured / our model (paper)")
+    for task, profile in STUDY_CELLS:
+        f = cells[task, profile].get("factors")
+        if f:
+            ours, paper = f["ours"], f["paper"]
+            lines.append(_row(PROFILE_LABELS[profile], f"{ours['ttfa']:.2f} ({paper['ttfa']:.2f})",
+                              f"{ours['reaction']:.2f} / {ours['reaction_model']:.2f} ({paper['reaction']:.2f})"))
+    return "\n".join(lines)
+
+
+def finetune() -> str:
+    """runs/ft in closed loop: FASTER minus each baseline (``finetune/eval_latency.json``)."""
+    cells = _summary("finetune/eval_latency.json")
+    lines = _head("cell", "FASTER", "minus async", "minus ttrtc", "minus rtc", "minus sync",
+                  "behavioural reaction ms: faster / async / ttrtc")
+    for task, profile in FINETUNE_CELLS:
+        c = cells[task, profile]
+        # bold: issue 14's targets (beating async and ttrtc with the CI above 0)
+        diffs = [_diff(c["faster_minus"][m], bold=m in ("async", "ttrtc")) for m in ("async", "ttrtc", "rtc", "sync")]
+        lines.append(_row(_cell_label(task, profile), f"{c['scores']['faster'][0]:.3f}", *diffs,
+                          _behaviour(c["reaction_behaviour_ms"])))
+    return "\n".join(lines)
+
+
+def prefix_remedies() -> str:
+    """What each step buys, on tuning seeds (``benches/prefix_remedies.py``)."""
+    report = _load("prefix_remedies_reaction.json")
+    cells = [k for k in next(iter(report["remedies"].values())) if k not in ("command", "sync")]
+    labels = [PROFILE_LABELS[c] for c in cells]
+    lines = _head("recipe", *[f"{x} score [95% CI]" for x in labels],
+                  f"behavioural ms ({' / '.join(x.split('/')[0] for x in labels)})", "sync, d = 0")
+    for name, row in report["remedies"].items():
+        scores = [f"{row[c]['score']:.3f} {_ci(*row[c]['ci'])}" for c in cells]
+        behav = " / ".join(f"{row[c]['reaction_behaviour_ms']:.0f}" for c in cells)
+        lines.append(_row(REMEDY_LABELS[name], *scores, behav, f"{row['sync']:.3f}"))
+    return "\n".join(lines)
+
+
+def long_sync() -> str:
+    """runs/long, synchronous (``long/eval_sync.json``: reaction, ``long/eval_sync_pick.json``: pick)."""
+    lines = _head("task", "seeds", *AGENTS, "90% of the expert")
+    for path in ("long/eval_sync.json", "long/eval_sync_pick.json"):
+        result = _load(path)
+        by_agent = {r["agent"]: r for r in result["rows"]}
+        cells = [f"{by_agent[a]['score_mean']:.3f} {_ci(*by_agent[a]['score_ci'])}" for a in AGENTS]
+        lines.append(_row(result["rows"][0]["task"], result["episodes"], *cells,
+                          f"{0.9 * by_agent['expert']['score_mean']:.3f}"))
+    return "\n".join(lines)
+
+
+def long_latency() -> str:
+    """runs/long in closed loop (``long/eval_latency.json``; the seeds from each cell's file)."""
+    cells = _summary("long/eval_latency.json")
+    lines = _head("cell", "seeds", "sync", "async", "rtc", "ttrtc", "FASTER", "minus async", "minus ttrtc",
+                  "minus rtc", "behavioural ms: faster / async / ttrtc (responded)")
+    for task, profile in LONG_CELLS:
+        c = cells[task, profile]
+        seeds = _load(f"long/eval_latency/{task}-{profile}.json")["config"]["episodes"]
+        scores = [f"{c['scores'][m][0]:.3f}" for m in ("sync", "async", "rtc", "ttrtc", "faster")]
+        diffs = [_diff(c["faster_minus"][m], bold=True) for m in ("async", "ttrtc", "rtc")]
+        resp = " / ".join(f"{c['responded_fraction'][m]:.2f}" for m in ("faster", "async", "ttrtc"))
+        lines.append(_row(_cell_label(task, profile), seeds, *scores, *diffs,
+                          f"{_behaviour(c['reaction_behaviour_ms'])} ({resp})"))
+    return "\n".join(lines)
+
+
+def demo() -> str:
+    """One run of `make demo` (``demo/demo.json``)."""
+    result = _load("demo/demo.json")
+    lines = _head("mode", "d", "s", "TTFA (measured)", "reaction ms (model)", "stalls",
+                  f"score ({result['config']['episodes']} episodes)", "delivery p50 / p99")
+    for mode, r in result["modes"].items():
+        lines.append(_row(f"**{mode}**" if mode == "faster" else mode, r["d"], r["s"],
+                          f"{r['ttfa_measured_ms']:.1f} ms",
+                          f"{r['reaction_mean_ms']:.0f} ({r['expected_reaction_ms']:.0f})",
+                          _stalls(r["stall_fraction"]), f"{r['score_mean']:.2f}",
+                          f"{r['delivery_latency_p50_ms']:.2f} / {r['delivery_latency_p99_ms']:.2f} ms"))
+    return "\n".join(lines)
+
+
+def server() -> str:
+    """Delivery latency and load (``benches/bench_server.py``'s own table)."""
+    return _bench("bench_server").table(_load("server.json"))
+
+
+def _pilot(policy: str) -> dict:
+    return _load(f"study/pilot_{policy}_constant.json")
+
+
+def pilot_straightness() -> str:
+    """Straightness per action index, per policy (``faster study``)."""
+    lines = _head("policy", *PILOT_INDICES, "late - early (+-2 SEM)", "late / early", "Spearman(S, i)")
+    for policy in PILOT_POLICIES:
+        r = _pilot(policy)
+        s, se, le, sm = r["straightness"]["mean"], r["straightness"]["sem"], r["late_minus_early"], r["summary"]
+        lines.append(_row(r["checkpoint"], *[f"{s[i]:.3f} +- {2 * se[i]:.3f}" for i in PILOT_INDICES],
+                          f"{le['mean']:.3f} +- {2 * le['sem']:.3f}",
+                          f"{sm['straightness_ratio_late_over_early']:.1f}x",
+                          f"{sm['straightness_spearman_with_index']:+.2f}"))
+    return "\n".join(lines)
+
+
+def pilot_deviation() -> str:
+    """The clean estimate's deviation after steps 1 and 5 (``faster study``)."""
+    lines = _head("policy", "step", *PILOT_INDICES)
+    for policy in PILOT_DEVIATION:
+        r = _pilot(policy)
+        for j, step in enumerate(PILOT_STEPS):
+            dev = r["deviation"]["mean"][step - 1]
+            lines.append(_row(r["checkpoint"] if j == 0 else "", step, *[f"{dev[i]:.3f}" for i in PILOT_INDICES]))
+    return "\n".join(lines)
+
+
+def ablation() -> str:
+    """Tables 5-6 on pick (``benches/ablation.py``'s own table)."""
+    return _bench("ablation").markdown_table(_load("ablation.json")["rows"])
+
+
+def report() -> str:
+    """The benchmark report's sections 0-6 (``benches/report.py``'s own, one heading level down)."""
+    return _bench("report").sections(_load("report.json"), level=3)
+
+
+# marker key -> renderer, in the README's order
+TABLES: dict[str, Callable[[], str]] = {
+    "benches/results/eval_sync.json": eval_sync,
+    "benches/results/eval_latency/*.json": study,
+    "benches/results/eval_latency.json": factors,
+    "benches/results/finetune/eval_latency.json": finetune,
+    "benches/results/prefix_remedies_reaction.json": prefix_remedies,
+    "benches/results/long/eval_sync*.json": long_sync,
+    "benches/results/long/eval_latency.json": long_latency,
+    "benches/results/demo/demo.json": demo,
+    "benches/results/server.json": server,
+    "benches/results/study/pilot_*.json#straightness": pilot_straightness,
+    "benches/results/study/pilot_*.json#deviation": pilot_deviation,
+    "benches/results/ablation.json": ablation,
+    "benches/results/report.json": report,
+}
+
+
+def regions(text: str) -> dict[str, str]:
+    """The generated regions of ``text``: marker key -> the text between the markers."""
+    return {m.group(1): m.group(2) for m in REGION.finditer(text)}
+
+
+def build(text: str | None = None) -> str:
+    """``text`` (README.md by default) with every generated region rendered anew."""
+    text = README.read_text() if text is None else text
+    found = regions(text)
+    unknown = sorted(set(found) - set(TABLES))
+    missing = sorted(set(TABLES) - set(found))
+    if unknown or missing:
+        raise ValueError(f"README table markers: unknown {unknown}, missing {missing}")
+
+    def render(m: re.Match) -> str:
+        table = TABLES[m.group(1)]().rstrip("\n")
+        return f"<!-- table: {m.group(1)} -->\n{table}\n<!-- /table -->"
+
+    return REGION.sub(render, text)
+
+
+def main() -> int:
+    README.write_text(build())
+    print(f"wrote {README}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
