@@ -14,7 +14,10 @@ both on this machine's clock:
    (:func:`faster.serving.loadtest.load_test`): requests served, actions delivered, p50 / p99, and
    whether anything was lost or misordered.
 
-Prints a table and writes benches/results/server.json and server.png.
+Prints a table and writes benches/results/server.json and server.png. ``make bench``
+(``benches/report.py``) runs the same measurement (:func:`measure`) as its section 4 and keeps it in
+``report.json``'s ``"delivery"``, the layout of ``server.json``: the README's delivery tables are
+rendered from there, so they come from one run.
 """
 
 from __future__ import annotations
@@ -75,11 +78,35 @@ def table(result: dict) -> str:
          f"{load['latency_p99_ms'] / period:.3f} | {load['misordered'] + load['errors']} |")])
 
 
-def main(argv: list[str] | None = None) -> int:
+def measure(requests: int = 200, clients: int = 8, duration: float = 30.0) -> dict:
+    """Both measurements against one server process (the shipped reaction policy): ``server.json``'s
+    layout, ``{"control_period_ms", "robot": one_robot(...), "load": load_test(...)}``."""
     from faster.policy import load_policy
     from faster.serving.loadtest import load_test
     from faster.studies.demo import ServerProcess
 
+    policy = load_policy("reaction")
+    with ServerProcess("reaction") as server:
+        robot = one_robot(server.uri, policy, requests)
+        load = load_test(server.uri, policy, clients=clients, duration=duration)
+    return {"control_period_ms": DT * 1e3, "robot": robot, "load": load}
+
+
+def histogram(ax, result: dict) -> None:
+    """The one robot's per-action latencies on ``ax`` (log counts), with the control period, p50 and p99."""
+    period = result["control_period_ms"]
+    lat = np.asarray(result["robot"]["latency_ms"])
+    ax.hist(lat, bins=np.linspace(0, max(period * 1.05, lat.max()), 80), color="#4c72b0")
+    ax.axvline(period, color="#d1495b", lw=2, label=f"control period {period:.1f} ms")
+    for q, style in ((50, "--"), (99, ":")):
+        ax.axvline(np.percentile(lat, q), color="k", ls=style, label=f"p{q} {np.percentile(lat, q):.2f} ms")
+    ax.set_xlabel("per-action delivery latency over loopback (ms)")
+    ax.set_ylabel("actions")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+
+
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--requests", type=int, default=200)
     p.add_argument("--clients", type=int, default=8)
@@ -87,14 +114,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=str(RESULTS / "server.json"))
     args = p.parse_args(argv)
 
-    policy = load_policy("reaction")
-    period = DT * 1e3
-    with ServerProcess("reaction") as server:
-        robot = one_robot(server.uri, policy, args.requests)
-        load = load_test(server.uri, policy, clients=args.clients, duration=args.duration)
-    result = {"control_period_ms": period, "robot": robot, "load": load}
+    result = measure(args.requests, args.clients, args.duration)
+    load = result["load"]
     print(f"per-action delivery latency over loopback (finalized on the server -> in the client's buffer), "
-          f"control period {period:.1f} ms")
+          f"control period {result['control_period_ms']:.1f} ms")
     print(table(result))
     lost = load["misordered"] + load["errors"]
     out = Path(args.out)
@@ -107,15 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 3.2))
-    lat = np.asarray(robot["latency_ms"])
-    ax.hist(lat, bins=np.linspace(0, max(period * 1.05, lat.max()), 80), color="#4c72b0")
-    ax.axvline(period, color="#d1495b", lw=2, label=f"control period {period:.1f} ms")
-    for q, style in ((50, "--"), (99, ":")):
-        ax.axvline(np.percentile(lat, q), color="k", ls=style, label=f"p{q} {np.percentile(lat, q):.2f} ms")
-    ax.set_xlabel("per-action delivery latency over loopback (ms)")
-    ax.set_ylabel("actions")
-    ax.set_yscale("log")
-    ax.legend()
+    histogram(ax, result)
     fig.tight_layout()
     fig.savefig(out.with_suffix(".png"), dpi=120)
     print(f"wrote {out} and {out.with_suffix('.png')}")

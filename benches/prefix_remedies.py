@@ -48,6 +48,9 @@ def make_variables(task: str) -> dict[str, str]:
 
 
 def remedy_commands(task: str) -> dict[str, list[str] | None]:
+    """The `faster train` arguments of each remedy this script trains, ``--out`` its
+    :func:`checkpoint` (relative to the repository, where they run); None for the runs `make
+    policies-ft` trains (``stale-noise``: runs/r0, ``dagger``: runs/ft)."""
     base = make_variables(task)["command"].split()[1:]  # drop the faster executable
     out = {}
     exact = [a for a in base]
@@ -57,13 +60,16 @@ def remedy_commands(task: str) -> dict[str, list[str] | None]:
     out["exact"] = exact
     out["stale-noise"] = None  # runs/r0/TASK/faster
     out["dropout"] = base + ["--prefix-dropout", "0.3"]
-    out["dagger"] = None  # the shipped checkpoint
+    out["dagger"] = None  # runs/ft/TASK/faster
     scratch = [a for a in base]
     i = scratch.index("--init")
     del scratch[i:i + 2]
     scratch[scratch.index("--lr") + 1] = "1e-3"
     scratch[scratch.index("--warmup-steps") + 1] = "200"
     out["scratch"] = scratch
+    for name, args in out.items():
+        if args is not None:  # the r0 rule's --out -> where this remedy's run goes
+            args[args.index("--out") + 1] = str(checkpoint(task, name).relative_to(ROOT))
     return out
 
 
@@ -78,13 +84,28 @@ def checkpoint(task: str, remedy: str) -> Path:
 
 
 def train(task: str, remedy: str, args: list[str]) -> Path:
+    """Trains the remedy's checkpoint with ``args`` (:func:`remedy_commands`) unless it is there."""
     out = checkpoint(task, remedy)
-    if (out / "config.json").is_file():
-        return out
-    args = list(args)
-    args[args.index("--out") + 1] = str(out)
-    subprocess.run(FASTER + args, cwd=ROOT, check=True)
+    if not (out / "config.json").is_file():
+        subprocess.run(FASTER + args, cwd=ROOT, check=True)
     return out
+
+
+def trained_by(path: Path) -> str | None:
+    """The command that trained the checkpoint at ``path``, as `faster train` recorded it (its
+    ``meta.command``), paths relative to the repository; None when it recorded none."""
+    command = json.loads((path / "config.json").read_text()).get("meta", {}).get("command")
+    if not command:
+        return None
+    program, _, rest = command.partition(" ")
+    if program.endswith("__main__.py"):  # sys.argv of `python -m faster` (this script's FASTER)
+        program = "faster"
+    return f"{program} {rest}".replace(str(ROOT) + "/", "")
+
+
+def cells(report: dict) -> list[str]:
+    """The latency cells of a report's rows (the profiles evaluated), in their order."""
+    return [k for k, v in next(iter(report["remedies"].values())).items() if isinstance(v, dict)]
 
 
 def evaluate(task: str, remedy: str, profile: str, episodes: int, seed: int, jobs: int) -> dict:
@@ -126,7 +147,11 @@ def main() -> None:
     report.update(episodes=args.episodes, seed=args.seed)
     for name in remedies:
         row = report["remedies"].setdefault(name, {})
-        row["command"] = " ".join(cmds[name]) if cmds[name] else str(checkpoint(args.task, name).relative_to(ROOT))
+        # what trained the evaluated weights: the checkpoint's own record (a run that was already
+        # there may come from another command than this script's), else the command run here
+        ckpt = checkpoint(args.task, name)
+        row["checkpoint"] = str(ckpt.relative_to(ROOT))
+        row["command"] = trained_by(ckpt) or (f"faster {' '.join(cmds[name])}" if cmds[name] else None)
         for prof in CELLS[args.task]:
             row[prof] = evaluate(args.task, name, prof, args.episodes, args.seed, args.jobs)
             print(f"{name} {prof}: {row[prof]['score']:.3f}", flush=True)
@@ -137,12 +162,12 @@ def main() -> None:
 
 
 def table(report: dict) -> str:
-    cells = [k for k in next(iter(report["remedies"].values())) if k not in ("command", "sync")]
-    head = " | ".join(f"{c} score [95% CI] | behav. ms (responded)" for c in cells)
-    lines = [f"| remedy | {head} | sync (d = 0) |", "|---" * (2 + 2 * len(cells)) + "|"]
+    profiles = cells(report)
+    head = " | ".join(f"{c} score [95% CI] | behav. ms (responded)" for c in profiles)
+    lines = [f"| remedy | {head} | sync (d = 0) |", "|---" * (2 + 2 * len(profiles)) + "|"]
     for name, row in report["remedies"].items():
         parts = []
-        for c in cells:
+        for c in profiles:
             r = row[c]
             b = "-" if r["reaction_behaviour_ms"] is None else f"{r['reaction_behaviour_ms']:.0f}"
             resp = "-" if r["responded_fraction"] is None else f"{r['responded_fraction']:.2f}"
@@ -161,18 +186,18 @@ def figure(report: dict, path: Path) -> Path:
     from faster._plotting import save_figure
 
     names = list(report["remedies"])
-    cells = [k for k in report["remedies"][names[0]] if k not in ("command", "sync")]
+    profiles = cells(report)
     fig, ax = plt.subplots(figsize=(7, 3.4))
-    width = 0.8 / (len(cells) + 1)
+    width = 0.8 / (len(profiles) + 1)
     x = np.arange(len(names))
-    for j, c in enumerate(cells + ["sync"]):
+    for j, c in enumerate(profiles + ["sync"]):
         vals = [report["remedies"][n][c]["score"] if c != "sync" else report["remedies"][n]["sync"] for n in names]
         err = None
         if c != "sync":
             err = [[v - report["remedies"][n][c]["ci"][0] for v, n in zip(vals, names)],
                    [report["remedies"][n][c]["ci"][1] - v for v, n in zip(vals, names)]]
         ax.bar(x + j * width, vals, width, yerr=err, capsize=3, label=c if c != "sync" else "sync, d = 0")
-    ax.set_xticks(x + width * len(cells) / 2, names)
+    ax.set_xticks(x + width * len(profiles) / 2, names)
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("score (95% CI)")
     ax.legend(fontsize=8)

@@ -11,9 +11,12 @@ Sections (``benches/results/report.md`` and ``report.png``; the JSON beside them
 2. the bookkeeping's share of a real sampling step: the Rust per-step cost at the shipped
    policy's shape (H = 24, D = 8) against one expert step of each preset (t_AE, measured in
    the same run);
-3. TTFA, HAS vs constant, per preset, against the ideal ratio (``bench_ttfa.py``);
+3. TTFA, HAS vs constant, per preset, against the ideal ratio (``bench_ttfa.py``); each row also
+   keeps the preset's architecture and backbone / expert parameter counts, so that this section's
+   t_VLM and t_AE give the README's presets table too (``docs/build_readme.py``);
 4. per-action websocket delivery, p50 / p99 against the control period, one robot client and
-   8 clients under load (``bench_server.py``);
+   8 clients under load (``bench_server.measure``, ``server.json``'s layout: the README's
+   "Delivery latency and load" table is this section);
 5. action-buffer throughput across two threads: Python (``bench_bookkeeping.py``) and the
    criterion median of ``cargo bench`` (read from ``target/criterion`` when it exists);
 6. training steps per second, default preset, batch 32, one torch thread, the real trainer.
@@ -84,25 +87,32 @@ def bookkeeping_share(quick: bool) -> dict:
 def ttfa(quick: bool) -> dict:
     import bench_ttfa as bt
 
+    from faster.policy import load_policy
     from faster.policy.config import preset_names
 
     rounds, repeats = (2, 10) if quick else (5, 20)
-    return {"rounds": rounds, "repeats": repeats,
-            "rows": [bt.bench_preset(n, repeats, 10, rounds) for n in preset_names()]}
+    rows = []
+    for name in preset_names():
+        row = bt.bench_preset(name, repeats, 10, rounds)
+        policy = load_policy(preset=name)  # the model bench_preset timed (its weights do not matter)
+        counts = policy.model.num_parameters()
+        row.update(architecture=policy.config.architecture, backbone_params=counts["backbone"],
+                   expert_params=counts["expert"])
+        rows.append(row)
+    return {"rounds": rounds, "repeats": repeats, "rows": rows}
 
 
 def delivery(quick: bool) -> dict:
     import bench_server as bs
 
-    from faster.policy import load_policy
-    from faster.serving.loadtest import load_test
-    from faster.studies.demo import ServerProcess
+    return bs.measure(60 if quick else 200, clients=8, duration=10.0 if quick else 30.0)
 
-    policy = load_policy("reaction")
-    with ServerProcess("reaction") as server:
-        robot = bs.one_robot(server.uri, policy, 60 if quick else 200)
-        load = load_test(server.uri, policy, clients=8, duration=10.0 if quick else 30.0)
-    return {"period_ms": bs.DT * 1e3, "robot": robot, "load": load}
+
+def delivery_result(r: dict) -> dict:
+    """``r["delivery"]`` in ``server.json``'s layout (``bench_server.table``'s input). A report.json
+    written before :func:`delivery` called ``bench_server.measure`` names the period ``period_ms``."""
+    d = r["delivery"]
+    return d if "control_period_ms" in d else {**d, "control_period_ms": d["period_ms"]}
 
 
 def buffer(quick: bool) -> dict:
@@ -186,15 +196,10 @@ def sections(r: dict, level: int = 2) -> str:
     L += [f"| {x['preset']} | {x['t_vlm'] * 1e3:.2f} ms | {x['t_ae'] * 1e3:.2f} ms | {x['ttfa_has'] * 1e3:.2f} ms | "
           f"{x['ttfa_constant'] * 1e3:.2f} ms | {x['measured']:.2f}x | {x['ideal']:.2f}x | {x['efficiency']:.1%} |"
           for x in t["rows"]]
-    d = r["delivery"]
-    p = d["period_ms"]
+    import bench_server as bs
+
     L += [f"\n{h} 4. Per-action websocket delivery over loopback (finalized on the server -> in the client)\n",
-          "| run | requests | actions | p50 | p99 | p99 / control period | errors or misordered requests |", "|---|---|---|---|---|---|---|",
-          f"| 1 robot client, 30 Hz | {d['robot']['requests']} | {d['robot']['actions']} | {d['robot']['p50_ms']:.2f} ms | "
-          f"{d['robot']['p99_ms']:.2f} ms | {d['robot']['p99_ms'] / p:.3f} | - |",
-          f"| 8 clients, {d['load']['duration_s']:.0f} s | {d['load']['requests']} | {d['load']['actions']} | "
-          f"{d['load']['latency_p50_ms']:.2f} ms | {d['load']['latency_p99_ms']:.2f} ms | "
-          f"{d['load']['latency_p99_ms'] / p:.3f} | {d['load']['misordered'] + d['load']['errors']} |"]
+          bs.table(delivery_result(r))]
     b = r["buffer"]
     rust = {int(k): v for k, v in b["rust_two_threads"].items()}  # JSON keys are strings
     L += [f"\n{h} 5. Action buffer, put + take across two threads\n", "| side | D = 7 | D = 32 |", "|---|---|---|",
@@ -233,15 +238,11 @@ def plot(r: dict, path: Path) -> None:
     ax.bar([f"H{x['H']} D{x['D']}" for x in bk], [x["speedup"] for x in bk], color="#55a868")
     ax.set_ylabel("numpy / Rust, per Euler step")
     ax.set_title("bookkeeping: Rust vs numpy reference")
+    import bench_server as bs
+
     ax = axes[1, 0]
-    lat = np.asarray(r["delivery"]["robot"]["latency_ms"])
-    period = r["delivery"]["period_ms"]
-    ax.hist(lat, bins=np.linspace(0, period * 1.05, 70), color="#4c72b0")
-    ax.axvline(period, color="#d1495b", lw=2, label=f"control period {period:.1f} ms")
-    ax.set_yscale("log")
-    ax.set_xlabel("per-action delivery latency (ms)")
+    bs.histogram(ax, delivery_result(r))
     ax.set_title("websocket delivery, one robot client")
-    ax.legend(fontsize=8)
     ax = axes[1, 1]
     sh = r["share"]["rows"]
     ax.bar([x["preset"] for x in sh], [100 * x["share"] for x in sh], color="#8172b2")

@@ -15,13 +15,17 @@ is; a region with an unknown key, or a key of :data:`TABLES` with no region, is 
 ``tests/test_docs.py`` fails when README.md differs from what this renders.
 
 The other tables stay hand-written, outside any region: the inputs and the reference (the
-results index, the layout, the shipped variants) and the three measurements no results file
-holds (the presets, the open-loop error, prefix training in closed loop), each with a line
-saying which command measures it.
+results index, the layout, the shipped variants). A renderer of :data:`PENDING` is written but
+its results files are not committed yet (the open-loop error: its table stays hand-written, with
+the command that writes the files): its region may be missing while a file is, and must be there
+once they all are.
 
 Where a bench script formats the table itself, the README uses that function
 (``benches/report.py``: ``sections``, ``benches/ablation.py``: ``markdown_table``,
 ``benches/bench_server.py``: ``table``); the other tables have the README's own layout here.
+One run gives several tables where they show the same measurement: ``make bench``'s
+``report.json`` is the Benchmarks section, the presets table (its section 3's t_VLM and t_AE) and
+the delivery table (its section 4, ``bench_server.measure``).
 """
 
 from __future__ import annotations
@@ -61,6 +65,12 @@ PILOT_POLICIES = ("reaction_faster", "reaction_plain", "pick_plain")
 PILOT_DEVIATION = ("reaction_faster", "pick_plain")
 PILOT_INDICES = (0, 2, 5, 8, 12, 16, 20, 23)
 PILOT_STEPS = (1, 5)
+# the presets table: each preset's label and the README's wording of its architecture
+PRESET_LABELS = {"tiny": "`tiny` (tests, CI)", "default": "`default`", "vlm-heavy": "`vlm-heavy` (pi0.5-like)",
+                 "ae-heavy": "`ae-heavy` (X-VLA-like)"}
+ARCHITECTURES = {"tiny": "cached", "default": "cached", "vlm-heavy": "cached, expert on every 5th layer",
+                 "ae-heavy": "joint: no cache, full attention each step"}
+OPENLOOP_INDICES = (0, 1, 2, 3, 5, 8, 12, 16, 20, 23)
 
 
 def _load(path: str):
@@ -175,10 +185,58 @@ def finetune() -> str:
     return "\n".join(lines)
 
 
+def presets() -> str:
+    """The model presets as ``make bench`` measured them (``report.json``, section 3's rows: t_VLM and
+    t_AE, batch 1, one torch thread, the medians of its rounds)."""
+    rows = _load("report.json")["ttfa"]["rows"]
+    counts = {x["preset"]: {"backbone": x["backbone_params"], "expert": x["expert_params"]}
+              for x in rows if "backbone_params" in x}
+    if len(counts) < len(rows):
+        # a report.json from before report.py kept the split: the code's count, which must add up
+        # to the parameters of the model that run timed
+        from faster.policy import load_policy
+
+        for x in rows:
+            c = counts.get(x["preset"]) or load_policy(preset=x["preset"]).model.num_parameters()
+            if c["backbone"] + c["expert"] != x["params"]:
+                raise ValueError(f"preset {x['preset']}: {c['backbone'] + c['expert']:,} parameters now, "
+                                 f"{x['params']:,} in report.json: rerun `make bench`")
+            counts[x["preset"]] = c
+    lines = _head("preset", "architecture", "backbone params", "expert params", "t_VLM", "t_AE", "t_VLM / t_AE")
+    for x in rows:
+        name, ratio = x["preset"], x["t_vlm"] / x["t_ae"]
+        lines.append(_row(PRESET_LABELS.get(name, f"`{name}`"), ARCHITECTURES.get(name, x.get("architecture", "")),
+                          f"{counts[name]['backbone']:,}", f"{counts[name]['expert']:,}",
+                          f"{x['t_vlm'] * 1e3:.2f} ms", f"{x['t_ae'] * 1e3:.2f} ms",
+                          f"{ratio:.2f}" if ratio < 1 else f"{ratio:.1f}"))
+    return "\n".join(lines)
+
+
+def openloop_table(results: dict[str, dict]) -> str:
+    """The open-loop error table from ``faster openloop --json`` results, task -> result
+    (:func:`faster.studies.openloop.open_loop_errors`): per task the MAE per action index under HAS
+    and the constant schedule, and their ratio; the last column is the mean over all indices."""
+    lines = _head("action index", *OPENLOOP_INDICES, "mean")
+    for task, r in results.items():
+        has, const = r["has"], r["constant"]
+        lines.append(_row(f"{task}: HAS", *[f"{has['mae'][i]:.4f}" for i in OPENLOOP_INDICES], f"{has['mean']:.4f}"))
+        lines.append(_row(f"{task}: constant", *[f"{const['mae'][i]:.4f}" for i in OPENLOOP_INDICES],
+                          f"{const['mean']:.4f}"))
+        lines.append(_row(f"{task}: HAS / constant", *[f"{has['mae'][i] / const['mae'][i]:.2f}" for i in OPENLOOP_INDICES],
+                          f"{has['mean'] / const['mean']:.2f}"))
+    return "\n".join(lines)
+
+
+def openloop() -> str:
+    """The open-loop error on the held-out demonstrations, reaction then pick (``faster openloop
+    --checkpoint TASK --data data/TASK-heldout --chunks 200 --json benches/results/openloop_TASK.json``)."""
+    return openloop_table({task: _load(f"openloop_{task}.json") for task in TASKS})
+
+
 def prefix_remedies() -> str:
     """What each step buys, on tuning seeds (``benches/prefix_remedies.py``)."""
     report = _load("prefix_remedies_reaction.json")
-    cells = [k for k in next(iter(report["remedies"].values())) if k not in ("command", "sync")]
+    cells = _bench("prefix_remedies").cells(report)
     labels = [PROFILE_LABELS[c] for c in cells]
     lines = _head("recipe", *[f"{x} score [95% CI]" for x in labels],
                   f"behavioural ms ({' / '.join(x.split('/')[0] for x in labels)})", "sync, d = 0")
@@ -231,9 +289,10 @@ def demo() -> str:
     return "\n".join(lines)
 
 
-def server() -> str:
-    """Delivery latency and load (``benches/bench_server.py``'s own table)."""
-    return _bench("bench_server").table(_load("server.json"))
+def delivery() -> str:
+    """Delivery latency and load: ``make bench``'s section 4 (``report.json``, measured by
+    ``bench_server.measure``), in ``benches/bench_server.py``'s own table."""
+    return _bench("bench_server").table(_bench("report").delivery_result(_load("report.json")))
 
 
 def _pilot(policy: str) -> dict:
@@ -276,6 +335,7 @@ def report() -> str:
 
 # marker key -> renderer, in the README's order
 TABLES: dict[str, Callable[[], str]] = {
+    "benches/results/report.json#presets": presets,
     "benches/results/eval_sync.json": eval_sync,
     "benches/results/eval_latency/*.json": study,
     "benches/results/eval_latency.json": factors,
@@ -284,11 +344,16 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/long/eval_sync*.json": long_sync,
     "benches/results/long/eval_latency.json": long_latency,
     "benches/results/demo/demo.json": demo,
-    "benches/results/server.json": server,
+    "benches/results/report.json#delivery": delivery,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,
     "benches/results/study/pilot_*.json#deviation": pilot_deviation,
     "benches/results/ablation.json": ablation,
     "benches/results/report.json": report,
+}
+# renderers whose results files are not committed yet (the README's table stays hand-written until
+# they are; then put it between markers and move the key to TABLES)
+PENDING: dict[str, Callable[[], str]] = {
+    "benches/results/openloop_*.json": openloop,
 }
 
 
@@ -297,17 +362,29 @@ def regions(text: str) -> dict[str, str]:
     return {m.group(1): m.group(2) for m in REGION.finditer(text)}
 
 
+def _renders(key: str) -> bool:
+    """Whether a :data:`PENDING` table's results files are all there (it renders)."""
+    try:
+        PENDING[key]()
+    except FileNotFoundError:
+        return False
+    return True
+
+
 def build(text: str | None = None) -> str:
     """``text`` (README.md by default) with every generated region rendered anew."""
     text = README.read_text() if text is None else text
     found = regions(text)
-    unknown = sorted(set(found) - set(TABLES))
+    renderers = {**TABLES, **PENDING}
+    unknown = sorted(set(found) - set(renderers))
     missing = sorted(set(TABLES) - set(found))
-    if unknown or missing:
-        raise ValueError(f"README table markers: unknown {unknown}, missing {missing}")
+    ready = [key for key in PENDING if key not in found and _renders(key)]
+    if unknown or missing or ready:
+        raise ValueError(f"README table markers: unknown {unknown}, missing {missing}"
+                         + (f"; the results of {ready} are there now: put their tables between markers" if ready else ""))
 
     def render(m: re.Match) -> str:
-        table = TABLES[m.group(1)]().rstrip("\n")
+        table = renderers[m.group(1)]().rstrip("\n")
         return f"<!-- table: {m.group(1)} -->\n{table}\n<!-- /table -->"
 
     return REGION.sub(render, text)

@@ -31,6 +31,37 @@ def test_the_readme_tables_are_rendered_from_their_results_files():
     assert not stale and built == committed, f"README.md is stale ({stale}): run `python docs/build_readme.py`"
 
 
+def test_the_open_loop_renderer_has_the_readme_table_s_layout():
+    """The open-loop table's renderer (pending: its JSON is not committed yet) on ``faster openloop
+    --json`` results built from the README's own numbers gives the README's table: the same header,
+    rows and cells, the ratios within the rounding of the shown values."""
+    builder = _builder("build_readme")
+    lines = (ROOT / "README.md").read_text().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("| action index |"))
+    shown = lines[start:start + 2 + 3 * len(builder.TASKS)]
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in shown]
+    indices = [int(c) for c in cells[0][1:-1]]
+    results = {}
+    for task in builder.TASKS:
+        rows = {label.split(": ", 1)[1]: values for label, *values in cells[2:] if label.startswith(f"{task}: ")}
+        result = {"chunks": 200, "horizon": 24}
+        for schedule, label in (("has", "HAS"), ("constant", "constant")):
+            mae = [0.5] * 24  # the indices the table leaves out must not matter
+            for i, v in zip(indices, rows[label]):
+                mae[i] = float(v)
+            result[schedule] = {"mae": mae, "sem": [0.0] * 24, "mean": float(rows[label][-1])}
+        results[task] = result
+    rendered = builder.openloop_table(results).splitlines()
+    assert len(rendered) == len(shown)
+    for got, want in zip(rendered, shown):
+        got_cells, want_cells = [c.strip() for c in got.strip("|").split("|")], [c.strip() for c in want.strip("|").split("|")]
+        assert got_cells[0] == want_cells[0] and len(got_cells) == len(want_cells), (got, want)
+        if want_cells[0].endswith("HAS / constant"):  # from 4-decimal values: within their rounding
+            assert all(abs(float(g) - float(w)) <= 0.025 for g, w in zip(got_cells[1:], want_cells[1:])), (got, want)
+        else:
+            assert got == want
+
+
 def test_the_math_cites_the_paper():
     import faster
     from faster.policy import sampler
