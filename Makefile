@@ -37,27 +37,33 @@ test: test-rust test-python
 # docs/api.md from the docstrings (tests/test_docs.py fails when it is stale).
 docs: develop
 	$(PY) docs/build_api.py
+	$(PY) docs/build_readme.py
 
-# The ablations of the paper's Tables 5-6 on pick (benches/results/ablation.*; about 70 minutes
-# on 2 cores; the runs stay in runs/ablation, uncommitted). Needs `make data`.
+# The ablations of the paper's Tables 5-6 on pick (benches/results/ablation.*; 6 x 3000 training
+# steps, about 80 minutes of one core at README Benchmarks 6's rate, two at a time, then the
+# evaluations; the runs stay in runs/ablation, uncommitted). Needs `make data`.
 ablation: develop data
 	$(PY) benches/ablation.py --jobs 2
 
 # The benchmark report (benches/results/report.{md,png,json}): criterion first (its medians feed
-# the report's buffer row), then every Python-side figure side by side. About 10 minutes.
+# the report's buffer row), then every Python-side figure side by side; also the README's presets
+# and delivery tables (docs/build_readme.py). About 10 minutes.
 bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/report.py
+	$(PY) docs/build_readme.py
 
 # The measurements in the README: synchronous scores (about 10 min) and the closed-loop study
 # under latency (about 40 min), on 2 cores.
 study: develop
 	$(PY) benches/eval_sync.py --jobs 2
 	$(PY) benches/eval_latency.py --jobs 2
+	$(PY) docs/build_readme.py
 
 # The demonstrations and the shipped policies (python/faster/checkpoints), exactly as committed.
-# About 15 minutes of collection (2 workers) and 6 x ~22 minutes of training on a 2-core CPU
-# (`make -j2 policies` trains two at a time).
+# About 15 minutes of collection (2 workers), then 6 x 6000 training steps: about 26 minutes each
+# measured alone (0.26 s per step, README "Benchmarks" 6; `make -j2 policies` trains two at a
+# time, each somewhat slower).
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
 TRAIN := --preset default --steps 6000 --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 \
@@ -126,9 +132,10 @@ $(CKPT)/pick/%: | data/pick/dataset.json
 # (faster: p = 0.5, rtc-train: p = 0) draw d from exp weights mixed half and half with a uniform
 # draw over the delays their cells run (--run-delays: each gets >= 1/(d_max + 1)); the demonstration
 # prefix is lagged by U{0..d_max} steps plus noise of scale U(0, 0.3) (train.py docstring).
-# About 25 minutes of collection (2 workers), then ~30 minutes of pretraining, 6 fine-tunes of
-# ~13 minutes, 3 x ~4 minutes of aggregation and 3 x ~7 minutes of training on the aggregates on a
-# 2-core CPU (`make -j2 policies-ft` runs two at a time).
+# About 25 minutes of collection (2 workers), ~4 minutes per aggregation round (3), and 20,000
+# training steps: the 5000-step base, 6 fine-tunes of 2000 and 3 x 1000 on the aggregates. At the
+# README's Benchmarks 6 (0.26 s per step, measured alone at H = 24) that is at least 22, 9 and 4.5
+# minutes each; H = 30 and two jobs at once are slower (`make -j2 policies-ft` runs two at a time).
 RUNS := runs
 H := 30
 FT_COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress
