@@ -86,7 +86,8 @@ def train_row(job: tuple[str, int, str | None, Path]) -> str:
     marker = out / "ablation-command.txt"
     if out.exists() and (not marker.is_file() or marker.read_text() != " ".join(cmd)):
         shutil.rmtree(out)  # another recipe or step count: not this row
-    if (out / "config.json").is_file() and json.loads((out / "config.json").read_text()).get("meta", {}).get("step") == steps:
+    config = out / "config.json"
+    if config.is_file() and json.loads(config.read_text()).get("meta", {}).get("step") == steps:
         return f"{name}: already trained"
     out.mkdir(parents=True, exist_ok=True)
     marker.write_text(" ".join(cmd))
@@ -104,7 +105,6 @@ def train_row(job: tuple[str, int, str | None, Path]) -> str:
 
 
 def eval_row(job: tuple[str, str, str, int, Path]) -> dict:
-    import numpy as np
     import torch
 
     from faster.policy import load_policy

@@ -67,8 +67,9 @@ def bookkeeping_rows():
         x = rng.standard_normal((h, d)).astype(np.float32)
         v = (0.01 * rng.standard_normal((h, d))).astype(np.float32)
         prefix = x[:DELAY].copy()
-        t_np = median_time(lambda: numpy_sample(u, x, v, prefix), 50)
-        t_rs = median_time(lambda: rust_sample(sched, x.copy(), v, prefix), 200)
+        # (the loop's values bound as defaults, though median_time calls each within this iteration)
+        t_np = median_time(lambda u=u, x=x, v=v, prefix=prefix: numpy_sample(u, x, v, prefix), 50)
+        t_rs = median_time(lambda sched=sched, x=x, v=v, prefix=prefix: rust_sample(sched, x.copy(), v, prefix), 200)
         rows.append((h, d, t_np / STEPS, t_rs / STEPS, t_np, t_rs))
     return rows
 
@@ -101,11 +102,13 @@ def buffer_rate(n: int = 100_000, dim: int = 7) -> float:
 
 def main() -> None:
     print(f"faster {faster.__version__}: sampler bookkeeping, Rust bindings vs numpy reference (medians)\n")
-    print(f"| H | D | numpy / step (us) | Rust / step (us) | speed-up | 10-step sample, Rust (us) | share of 10 x {FORWARD_S * 1e3:.0f} ms forwards |")
+    print(f"| H | D | numpy / step (us) | Rust / step (us) | speed-up | 10-step sample, Rust (us) "
+          f"| share of 10 x {FORWARD_S * 1e3:.0f} ms forwards |")
     print("|---|---|---|---|---|---|---|")
     for h, d, np_step, rs_step, _np_all, rs_all in bookkeeping_rows():
         share = rs_all / (STEPS * FORWARD_S)
-        print(f"| {h} | {d} | {np_step * 1e6:.1f} | {rs_step * 1e6:.1f} | {np_step / rs_step:.1f}x | {rs_all * 1e6:.1f} | {share:.2%} |")
+        print(f"| {h} | {d} | {np_step * 1e6:.1f} | {rs_step * 1e6:.1f} | {np_step / rs_step:.1f}x "
+              f"| {rs_all * 1e6:.1f} | {share:.2%} |")
     buffer_rate(20_000)
     rates = [buffer_rate() for _ in range(5)]
     print(f"\nActionBuffer put+take across two Python threads (D=7): {statistics.median(rates) / 1e3:.0f} k actions/s "

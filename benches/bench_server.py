@@ -78,7 +78,8 @@ def main(argv: list[str] | None = None) -> int:
         load = load_test(server.uri, policy, clients=args.clients, duration=args.duration)
     print(f"per-action delivery latency over loopback (finalized on the server -> in the client's buffer), "
           f"control period {period:.1f} ms")
-    print(f"{'run':<22} {'requests':>9} {'actions':>8} {'p50 ms':>8} {'p99 ms':>8} {'p99/period':>11} {'lost/misordered':>16}")
+    print(f"{'run':<22} {'requests':>9} {'actions':>8} {'p50 ms':>8} {'p99 ms':>8} {'p99/period':>11} "
+          f"{'lost/misordered':>16}")
     print(f"{'1 robot at 30 Hz':<22} {robot['requests']:>9} {robot['actions']:>8} {robot['p50_ms']:>8.2f} "
           f"{robot['p99_ms']:>8.2f} {robot['p99_ms'] / period:>11.3f} {'-':>16}")
     lost = load["misordered"] + load["errors"]

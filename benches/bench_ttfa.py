@@ -119,7 +119,8 @@ def main() -> None:
               f"{r['ideal']:>5.2f}x {r['efficiency'] * 100:>9.1f}% "
               f"({r['efficiency_range'][0] * 100:.0f}-{r['efficiency_range'][1] * 100:.0f}%)")
     worst = min(r["efficiency"] for r in rows)
-    print(f"target: efficiency >= 90% for every preset -> {'met' if worst >= 0.9 else 'NOT met'} (worst {worst * 100:.1f}%)")
+    print(f"target: efficiency >= 90% for every preset -> {'met' if worst >= 0.9 else 'NOT met'} "
+          f"(worst {worst * 100:.1f}%)")
     plot(rows, args.plot)
 
 

@@ -185,8 +185,8 @@ def main() -> None:
         f = r.get("factors")
         fx = (f"{f['ours']['ttfa']:>7.2f} {f['paper']['ttfa']:>6.2f} {f['ours']['reaction']:>10.2f} "
               f"{f['ours']['reaction_model']:>8.2f} {f['paper']['reaction']:>6.2f}") if f else " " * 42
-        checks = " ".join(f"{k}:" + ("-" if c is None else
-                                     ("y" if c["mean_within_10pct"] else "n") + ("y" if c["range_within_bounds"] else "n"))
+        checks = " ".join(f"{k}:" + ("-" if c is None else ("y" if c["mean_within_10pct"] else "n")
+                                     + ("y" if c["range_within_bounds"] else "n"))
                           for k, c in r["model_check"].items())
         scores = " ".join(f"{v[0]:.2f}" for v in r["scores"].values())
         print(f"{r['task'] + ':' + r['profile']:<20} {fx} {checks:<48} {scores:<36}")

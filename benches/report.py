@@ -53,7 +53,6 @@ def bookkeeping() -> dict:
 
 def bookkeeping_share(quick: bool) -> dict:
     import bench_bookkeeping as bb
-
     import faster
     from faster.policy import load_policy
     from faster.policy.config import preset_names
@@ -84,7 +83,6 @@ def bookkeeping_share(quick: bool) -> dict:
 
 def ttfa(quick: bool) -> dict:
     import bench_ttfa as bt
-
     from faster.policy.config import preset_names
 
     rounds, repeats = (2, 10) if quick else (5, 20)
@@ -94,7 +92,6 @@ def ttfa(quick: bool) -> dict:
 
 def delivery(quick: bool) -> dict:
     import bench_server as bs
-
     from faster.policy import load_policy
     from faster.serving.loadtest import load_test
     from faster.studies.demo import ServerProcess
@@ -171,10 +168,12 @@ def markdown(r: dict) -> str:
     L += [f"\n## 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape; "
           "t_AE of each preset at that H)\n",
           "| preset | expert step t_AE | bookkeeping / step | share of the step |", "|---|---|---|---|"]
-    L += [f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |" for x in s["rows"]]
+    L += [f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |"
+          for x in s["rows"]]
     t = r["ttfa"]
     L += [f"\n## 3. TTFA, HAS vs constant, per preset ({t['rounds']} rounds x {t['repeats']} samples)\n",
-          "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio | measured / ideal (median of rounds) |",
+          "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio "
+          "| measured / ideal (median of rounds) |",
           "|---|---|---|---|---|---|---|---|"]
     L += [f"| {x['preset']} | {x['t_vlm'] * 1e3:.2f} ms | {x['t_ae'] * 1e3:.2f} ms | {x['ttfa_has'] * 1e3:.2f} ms | "
           f"{x['ttfa_constant'] * 1e3:.2f} ms | {x['measured']:.2f}x | {x['ideal']:.2f}x | {x['efficiency']:.1%} |"
@@ -182,8 +181,10 @@ def markdown(r: dict) -> str:
     d = r["delivery"]
     p = d["period_ms"]
     L += ["\n## 4. Per-action websocket delivery over loopback (finalized on the server -> in the client)\n",
-          "| run | requests | actions | p50 | p99 | p99 / control period | errors or misordered requests |", "|---|---|---|---|---|---|---|",
-          f"| 1 robot client, 30 Hz | {d['robot']['requests']} | {d['robot']['actions']} | {d['robot']['p50_ms']:.2f} ms | "
+          "| run | requests | actions | p50 | p99 | p99 / control period | errors or misordered requests |",
+          "|---|---|---|---|---|---|---|",
+          f"| 1 robot client, 30 Hz | {d['robot']['requests']} | {d['robot']['actions']} "
+          f"| {d['robot']['p50_ms']:.2f} ms | "
           f"{d['robot']['p99_ms']:.2f} ms | {d['robot']['p99_ms'] / p:.3f} | - |",
           f"| 8 clients, {d['load']['duration_s']:.0f} s | {d['load']['requests']} | {d['load']['actions']} | "
           f"{d['load']['latency_p50_ms']:.2f} ms | {d['load']['latency_p99_ms']:.2f} ms | "
@@ -252,9 +253,10 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from tqdm import tqdm
 
-    steps = [("criterion", criterion), ("bookkeeping", lambda: bookkeeping()), ("share", lambda: bookkeeping_share(args.quick)),
-             ("ttfa", lambda: ttfa(args.quick)), ("delivery", lambda: delivery(args.quick)),
-             ("buffer", lambda: buffer(args.quick)), ("training", lambda: training(args.quick))]
+    steps = [("criterion", criterion), ("bookkeeping", lambda: bookkeeping()),
+             ("share", lambda: bookkeeping_share(args.quick)), ("ttfa", lambda: ttfa(args.quick)),
+             ("delivery", lambda: delivery(args.quick)), ("buffer", lambda: buffer(args.quick)),
+             ("training", lambda: training(args.quick))]
     result = {"quick": args.quick, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}
     for name, fn in tqdm(steps, desc="bench report"):
         result[name] = fn()

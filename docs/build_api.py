@@ -88,9 +88,7 @@ def _public_methods(cls) -> list[tuple[str, object]]:
             continue
         if isinstance(member, (staticmethod, classmethod)):
             member = member.__func__
-        if isinstance(member, property):
-            out.append((name, member))
-        elif callable(member) and getattr(member, "__doc__", None):
+        if isinstance(member, property) or (callable(member) and getattr(member, "__doc__", None)):
             out.append((name, member))
     return out
 
@@ -121,7 +119,7 @@ def build() -> str:
                     else:
                         sig = _signature(member).replace("(self, ", "(").replace("(self)", "()")
                         first, _, rest = _doc(member).partition("\n")
-                        lines += [f"- **`{meth}{sig}`**: {first}" + (f"\n\n  " + rest.strip().replace("\n", "\n  ")
+                        lines += [f"- **`{meth}{sig}`**: {first}" + ("\n\n  " + rest.strip().replace("\n", "\n  ")
                                                                      if rest.strip() else "")]
                 lines.append("")
             elif callable(obj) and not getattr(obj, "__origin__", None):

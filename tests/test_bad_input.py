@@ -85,7 +85,8 @@ def _run():
         (np.zeros((6, 2), np.float32), np.full((6, 2), np.nan, np.float32), None, faster.NonFiniteError),
         (np.zeros((6, 2), np.float32), np.full((6, 2), np.inf, np.float32), None, faster.NonFiniteError),
         (np.zeros((6, 2), np.float32), np.zeros((6, 2), np.float32), np.zeros((2, 2), np.float32), faster.ShapeError),
-        (np.zeros((6, 2), np.float32), np.zeros((6, 2), np.float32), np.full((1, 2), np.nan, np.float32), faster.NonFiniteError),
+        (np.zeros((6, 2), np.float32), np.zeros((6, 2), np.float32), np.full((1, 2), np.nan, np.float32),
+         faster.NonFiniteError),
         ("x", np.zeros((6, 2), np.float32), None, faster.DTypeError),
         ([[0.0] * 2] * 6, np.zeros((6, 2), np.float32), None, faster.DTypeError),
     ],
@@ -156,14 +157,15 @@ def test_second_producer_thread_is_an_error():
         except faster.ConcurrencyError as exc:
             caught.append(exc)
 
-    t = threading.Thread(target=other)
+    t = threading.Thread(target=other, daemon=True)
     t.start()
-    t.join()
-    assert len(caught) == 1 and "producer" in str(caught[0])
+    t.join(timeout=10)
+    assert not t.is_alive() and len(caught) == 1 and "producer" in str(caught[0])
     buf.release_producer()
-    t = threading.Thread(target=lambda: buf.put(1, np.ones(2, np.float32)))
+    t = threading.Thread(target=lambda: buf.put(1, np.ones(2, np.float32)), daemon=True)
     t.start()
-    t.join()
+    t.join(timeout=10)
+    assert not t.is_alive()
     np.testing.assert_array_equal(buf.take(1), np.ones(2, np.float32))
 
 

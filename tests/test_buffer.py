@@ -1,6 +1,7 @@
 """The action buffer under two real threads, and its single-thread semantics."""
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -28,6 +29,9 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
     errors = []
     seen = {}
     final_state = {}
+    # Both threads spin (as tight as they can, to interleave their calls finely) but only until
+    # this deadline: a lost action fails the test instead of hanging it.
+    deadline = time.monotonic() + 120
 
     def producer():
         try:
@@ -39,8 +43,9 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
                         try:
                             buf.put(step, a)
                             break
-                        except faster.BufferFullError:
-                            pass  # the consumer drains on its next tick
+                        except faster.BufferFullError:  # the consumer drains on its next tick
+                            if errors or time.monotonic() > deadline:  # the consumer gave up, or time is up
+                                raise TimeoutError(f"the buffer stayed full at step {step}") from None
         except Exception as exc:  # pragma: no cover - reported below
             errors.append(exc)
 
@@ -49,6 +54,9 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
         while t < n:
             a = buf.take(t)
             if a is None:
+                if errors or time.monotonic() > deadline:  # the producer gave up, or time is up
+                    errors.append(TimeoutError(f"step {t} never came"))
+                    return
                 continue
             if not (a == a[0]).all():
                 errors.append(AssertionError(f"torn action at step {t}: {a}"))
@@ -59,11 +67,11 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
         final_state["floor"] = buf.floor()
         final_state["pending"] = buf.pending()
 
-    threads = [threading.Thread(target=producer), threading.Thread(target=consumer)]
+    threads = [threading.Thread(target=producer, daemon=True), threading.Thread(target=consumer, daemon=True)]
     for th in threads:
         th.start()
     for th in threads:
-        th.join(timeout=120)
+        th.join(timeout=max(0.0, deadline - time.monotonic()) + 10)
     assert not any(th.is_alive() for th in threads), "threads did not finish"
     assert not errors, errors[:3]
     assert sorted(seen) == list(range(n)), "every step was delivered"

@@ -6,8 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from faster._checks import (check_delay, check_execution_horizon, check_prefix, check_prefix_finite,
-                            check_prefix_given, check_prefix_rows, check_prefix_shape, is_int)
+from faster._checks import (
+    check_delay,
+    check_execution_horizon,
+    check_prefix,
+    check_prefix_finite,
+    check_prefix_given,
+    check_prefix_rows,
+    check_prefix_shape,
+    is_int,
+)
 from faster.errors import InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
 
 H, D = 8, 3
@@ -79,14 +87,8 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("msgpack")
 
 import faster  # noqa: E402
-from faster.policy import load_policy  # noqa: E402
 from faster.policy.sampler import StreamingSampler  # noqa: E402
 from faster.serving.protocol import RequestFrame, decode_client_frame, packb, parse_request  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_policy(preset="tiny")
 
 
 def _cases(h: int, dim: int):

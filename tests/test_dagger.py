@@ -70,15 +70,16 @@ def test_the_label_runs_the_prefix_then_the_expert_from_that_state(task):
     labeler.close()
 
 
-def _tiny_checkpoint(tmp_path, horizon=16):
-    pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=horizon)
+def _tiny_checkpoint(tiny_policy, tmp_path, horizon=16):
+    pol = tiny_policy(state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=horizon)
     return str(save_checkpoint(tmp_path / f"tiny{horizon}", pol.model))
 
 
-def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path):
+@pytest.mark.slow
+def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path, tiny_policy):
     from faster.training.train import train
 
-    ckpt = _tiny_checkpoint(tmp_path)
+    ckpt = _tiny_checkpoint(tiny_policy, tmp_path)
     out = tmp_path / "agg"
     run = collect(DaggerConfig(task="reaction", policy=ckpt, mode="faster", out=str(out), profiles=("xvla-4060",),
                                episodes=1, seed=5, progress=False))
@@ -101,8 +102,8 @@ def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path)
     with np.load(out / "chunks_001.npz") as z:
         assert (z["delay"] == 0).all()  # the plain policy's requests carry no prefix
     with pytest.raises(ShapeError, match="H = 16"):
-        collect(DaggerConfig(task="reaction", policy=_tiny_checkpoint(tmp_path, 8), mode="faster", out=str(out),
-                             episodes=1, progress=False))
+        collect(DaggerConfig(task="reaction", policy=_tiny_checkpoint(tiny_policy, tmp_path, 8), mode="faster",
+                             out=str(out), episodes=1, progress=False))
 
     loader = AggregateLoader(str(out), load_policy(ckpt).config, seed=0)
     batch = loader.sample(5)
@@ -120,8 +121,8 @@ def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path)
     assert result["steps"] == 3 and np.isfinite(result["final"]["val_has"])
 
 
-def test_bad_aggregates_and_configs_are_refused(tmp_path):
-    pcfg = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16).config
+def test_bad_aggregates_and_configs_are_refused(tmp_path, tiny_sim):
+    pcfg = tiny_sim.config
     with pytest.raises(InvalidArgumentError, match="not an aggregate"):
         AggregateLoader(str(tmp_path), pcfg)
     with pytest.raises(InvalidArgumentError, match="mode"):

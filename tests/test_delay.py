@@ -74,4 +74,5 @@ def test_the_robot_client_adapts_its_delay_from_counted_steps():
         RobotClient(ClientConfig("ttrtc", 1, 4, 2, adapt_delay=DelayEstimatorConfig()), Late())
     backend = Late()
     backend.horizon = 10  # a backend that knows H (the websocket one reads it from the metadata)
-    assert RobotClient(ClientConfig("ttrtc", 1, 4, 2, adapt_delay=DelayEstimatorConfig()), backend).estimator.config.max_delay == 6
+    client = RobotClient(ClientConfig("ttrtc", 1, 4, 2, adapt_delay=DelayEstimatorConfig()), backend)
+    assert client.estimator.config.max_delay == 6

@@ -9,12 +9,22 @@ import pytest
 import faster.cli
 from faster.errors import InvalidArgumentError
 from faster.studies.demo import response_delay
-from faster.studies.video import (BACKGROUND, BORDER, FLASH, HEADER, Pane, StateRecorder, compose_side_by_side,
-                                  pane_frame, save_gif)
+from faster.studies.video import (
+    BACKGROUND,
+    BORDER,
+    FLASH,
+    HEADER,
+    Pane,
+    StateRecorder,
+    compose_side_by_side,
+    pane_frame,
+    save_gif,
+)
 
 T0, DT = 1 / 30, 1 / 15  # the demo's timing: frame k after tick 2k
 
 
+@pytest.mark.slow
 def test_the_demo_runs_the_arm_over_websockets_and_writes_its_outputs(tmp_path, capsys):
     from PIL import Image
 

@@ -12,7 +12,6 @@ torch = pytest.importorskip("torch")
 
 from faster import HorizonAwareSchedule  # noqa: E402
 from faster.errors import InvalidArgumentError  # noqa: E402
-from faster.policy import load_policy  # noqa: E402
 from faster.runtime.latency import PROFILES, LatencyProfile  # noqa: E402
 from faster.runtime.messages import Request  # noqa: E402
 from faster.runtime.plan import plan_mode, streamed_on_time  # noqa: E402
@@ -67,36 +66,36 @@ def test_eval_config_rejects_bad_input():
 
 
 # ------------------------------------------------------------------------------ wall clock
-@pytest.fixture(scope="module")
-def tiny():
-    return load_policy(preset="tiny")
-
-
 def _request(policy, delay=2, horizon=3):
     obs = dict(policy.example_observation(), time=0.0)
     prefix = np.zeros((delay, policy.config.action_dim), np.float32)
     return Request(id=0, step=0, time=0.0, observation=obs, delay=delay, prefix=prefix, horizon=horizon)
 
 
-def _drain(backend, deadline_s=30.0):
+def _drain(backend, wait_until, timeout=30.0):
+    """What the backend delivers until its request is done: (the poll's time, the delivery)."""
     out = []
-    stop = time.monotonic() + deadline_s
-    while time.monotonic() < stop:
+
+    def finished():
         now = backend.now()
-        got = backend.poll(now)
-        out += [(now, d) for d in got]
-        if any(d.done for _, d in out):
-            return out
-    raise AssertionError("the worker never finished")
+        out.extend((now, d) for d in backend.poll(now))
+        return any(d.done for _, d in out)
+
+    wait_until(finished, timeout, "the worker to finish the request")
+    return out
 
 
-def test_wall_clock_backend_streams_final_actions_and_is_busy_meanwhile(tiny):
+def _idle(backend):
+    return not backend.busy(backend.now())
+
+
+def test_wall_clock_backend_streams_final_actions_and_is_busy_meanwhile(tiny, wait_until):
     with WallClockBackend(tiny, "faster", seed=1) as backend:
         backend.start()
         assert not backend.busy(backend.now())
         backend.submit(_request(tiny))
         assert backend.busy(backend.now())
-        got = _drain(backend)
+        got = _drain(backend, wait_until)
         indices = [int(i) for _, d in got for i in d.indices]
         assert indices == [2, 3, 4]  # early stop: [d, d + s), each once, in order
         assert all(np.isfinite(d.actions).all() for _, d in got)
@@ -106,21 +105,21 @@ def test_wall_clock_backend_streams_final_actions_and_is_busy_meanwhile(tiny):
         assert backend.poll(1e9) == []  # nothing is delivered twice
 
 
-def test_wall_clock_backend_holds_back_what_was_computed_after_now(tiny):
+def test_wall_clock_backend_holds_back_what_was_computed_after_now(tiny, wait_until):
     with WallClockBackend(tiny, "async", seed=1) as backend:
         backend.start()
         backend.submit(_request(tiny))
-        while backend.busy(backend.now()):
-            pass
+        wait_until(lambda: _idle(backend), 30, "the worker to finish the request")
         assert backend.poll(0.0) == []  # computed after t = 0: not yet for a tick at t = 0
         (d,) = backend.poll(backend.now())
         assert d.done and len(d.indices) == tiny.config.horizon
 
 
 class _Broken:
-    """A fault injector: a policy whose inference raises."""
+    """A fault injector: a policy (of ``config``) whose inference raises."""
 
-    config = load_policy(preset="tiny").config
+    def __init__(self, config):
+        self.config = config
 
     def infer(self, *a, **k):
         raise RuntimeError("GPU fell off the bus")
@@ -128,25 +127,24 @@ class _Broken:
     stream = infer
 
 
-def test_wall_clock_backend_hands_a_failed_inference_to_the_control_loop(tiny):
-    with WallClockBackend(_Broken(), "sync") as backend:
+def test_wall_clock_backend_hands_a_failed_inference_to_the_control_loop(tiny, wait_until):
+    with WallClockBackend(_Broken(tiny.config), "sync") as backend:
         backend.start()
         backend.submit(_request(tiny, delay=0))
-        while backend.busy(backend.now()):
-            pass
+        wait_until(lambda: _idle(backend), 30, "the worker to fail the request")
         with pytest.raises(RuntimeError, match="fell off"):
             backend.poll(backend.now())
         assert backend.poll(backend.now()) == []  # raised once, not again
 
 
-def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actions(tiny):
-    pytest.importorskip("mujoco")
+@pytest.mark.slow
+def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actions(tiny_sim):
     import faster.sim as sim
     from faster.runtime.latency import measured_profile
     from faster.runtime.plan import plan_mode
     from faster.studies.evaluation import run_closed_loop_episode
 
-    pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
+    pol = tiny_sim
     prof = measured_profile(pol, repeats=5)
     plan = plan_mode("faster", prof, pol.schedule("has"))
     env = sim.make("reaction", image_size=pol.config.image_size)
@@ -163,6 +161,7 @@ def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actio
 
 
 # --------------------------------------------------------------------------- API and CLI
+@pytest.mark.slow
 def test_every_mode_end_to_end_through_the_cli_with_the_shipped_policies(tmp_path):
     pytest.importorskip("mujoco")
     from faster.cli import main
@@ -235,8 +234,7 @@ def test_rtc_requests_guide_softly_over_the_overlap_up_to_s(tiny):
 
 # ------------------------------------------------------------------- behavioural reaction
 def test_behavioural_reaction_on_constructed_commands():
-    from faster.studies.evaluation import BEHAVIOUR_THRESHOLD_RAD as TH
-    from faster.studies.evaluation import behavioural_reaction
+    from faster.studies.evaluation import BEHAVIOUR_THRESHOLD_RAD as TH, behavioural_reaction
 
     t = np.arange(90)[:, None] * DT
     base = np.concatenate([0.3 * np.sin(t + np.arange(7)), np.zeros((90, 1))], axis=1)  # a moving arm
@@ -350,15 +348,15 @@ def test_the_behavioural_reaction_tells_a_copying_policy_from_a_reacting_one(scr
     twin.close()
 
 
-def test_the_counterfactual_of_a_real_policy_is_the_same_episode_until_the_launch(tiny):
+@pytest.mark.slow
+def test_the_counterfactual_of_a_real_policy_is_the_same_episode_until_the_launch(tiny_sim):
     """The tiny policy (its sampling noise included) on rendered images: the two runs execute the
     same commands up to the launch; whatever the arm does after it cannot come before the timing
     reaction."""
-    pytest.importorskip("mujoco")
     import faster.sim as sim
     from faster.studies.evaluation import run_closed_loop_episode
 
-    pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
+    pol = tiny_sim
     prof = PROFILES["xvla-4090"]
     plan = plan_mode("faster", prof, pol.schedule("has"))
     env = sim.make("reaction", image_size=pol.config.image_size)

@@ -78,18 +78,16 @@ def test_the_command_line_names_the_command_and_the_extra_in_one_line(monkeypatc
 
 
 def test_other_import_errors_go_through_unchanged(monkeypatch):
-    with pytest.raises(ModuleNotFoundError) as err:  # a module of no extra
-        with requires("plot", "x"):
-            import faster_no_such_module  # noqa: F401
+    with pytest.raises(ModuleNotFoundError) as err, requires("plot", "x"):  # a module of no extra
+        import faster_no_such_module  # noqa: F401
     assert not isinstance(err.value, MissingExtraError)
     pytest.importorskip("tqdm")
-    with pytest.raises(ModuleNotFoundError) as err:  # a part missing from a package that is installed
-        with requires("policy", "x"):
-            import tqdm.no_such_submodule  # noqa: F401
+    # a part missing from a package that is installed
+    with pytest.raises(ModuleNotFoundError) as err, requires("policy", "x"):
+        import tqdm.no_such_submodule  # noqa: F401
     assert not isinstance(err.value, MissingExtraError) and err.value.name == "tqdm.no_such_submodule"
-    with pytest.raises(ValueError, match="unknown extra"):
-        with requires("gpu", "x"):
-            pass
+    with pytest.raises(ValueError, match="unknown extra"), requires("gpu", "x"):
+        pass
 
 
 def test_the_extras_table_matches_pyproject():

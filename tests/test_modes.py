@@ -20,41 +20,12 @@ from faster.runtime.client import ClientConfig, RobotClient, drive
 from faster.runtime.delay import DelayEstimatorConfig
 from faster.runtime.inference import mode_arguments
 from faster.runtime.latency import PROFILES, LatencyProfile
-from faster.runtime.messages import Delivery, Request
+from faster.runtime.messages import Request
 from faster.runtime.modes import MODES, REGISTRY, ExecutionMode, Prefix, Switch, get_mode
 from faster.runtime.plan import client_config, plan_mode, streamed_on_time
 
 DT = 1.0 / 30.0
 H = 32  # long enough for every mode under every profile (xvla-4060 async: d + s = 12 + 12)
-
-
-class Scripted:
-    """Chunk index i of request r is [100 * r.step + i, r.id], all of it ``latency`` after the request."""
-
-    def __init__(self, latency: float, horizon: int = 12):
-        self.latency, self.horizon, self.requests, self.pending, self.until = latency, horizon, [], [], -1.0
-
-    def submit(self, request):
-        self.requests.append(request)
-        chunk = np.array([[100 * request.step + i, request.id] for i in range(self.horizon)], np.float32)
-        self.until = request.step * DT + self.latency
-        self.pending.append((self.until, Delivery(request.id, np.arange(self.horizon), chunk, True)))
-
-    def poll(self, now):
-        ready = [d for t, d in self.pending if t <= now + 1e-12]
-        self.pending = [(t, d) for t, d in self.pending if t > now + 1e-12]
-        return ready
-
-    def busy(self, now):
-        return now < self.until - 1e-12
-
-
-def _run(client, ticks):
-    got = []
-    for k in range(ticks):
-        r = client.tick(k, {"time": k * DT}, hold=np.full(2, -1.0, np.float32))
-        got.append(None if r.action is None else int(r.action[0]))
-    return got
 
 
 def test_the_registry_holds_the_papers_modes():
@@ -116,14 +87,14 @@ def test_plan_mode_follows_the_attributes(name, profile):
 
 
 @pytest.mark.parametrize("name", MODES)
-def test_the_client_does_what_the_mode_says(name):
+def test_the_client_does_what_the_mode_says(name, scripted_backend, run_ticks):
     m = get_mode(name)
     d, s, h = (0 if m.waits else 3), 3, 12
     cfg = ClientConfig(name, d, s, action_dim=2, prefix_length=m.prefix_length(h, s))
     assert cfg.spec is m and cfg.prefix_rows(d) == (0 if not m.sends_prefix else max(d, h - s) if
                                                     m.prefix is Prefix.GUIDE else d)
-    client = RobotClient(cfg, Scripted(2.5 * DT, horizon=h))
-    got = _run(client, 14)
+    client = RobotClient(cfg, scripted_backend(2.5 * DT, horizon=h))
+    got = run_ticks(client, 14)
     reqs = client.backend.requests
     for r in reqs:
         assert (r.prefix is None) == (not m.sends_prefix or cfg.prefix_rows(d) == 0)
@@ -194,7 +165,7 @@ def test_an_unknown_mode_is_refused_everywhere_with_the_registry(capsys):
     assert faster.cli.build_parser().parse_args(["eval", "--task", "reaction"]).modes == MODES
 
 
-def test_drive_runs_hold_tick_step_observe():
+def test_drive_runs_hold_tick_step_observe(scripted_backend):
     class Env:
         def __init__(self, length):
             self.length, self.log, self.info = length, [], SimpleNamespace(done=False)
@@ -216,7 +187,7 @@ def test_drive_runs_hold_tick_step_observe():
             return {"time": self.t * DT}
 
     env = Env(8)
-    client = RobotClient(ClientConfig("async", 3, 3, 2), Scripted(2.5 * DT))
+    client = RobotClient(ClientConfig("async", 3, 3, 2), scripted_backend(2.5 * DT))
     seen = []
     out = drive(env, client, 5, start=lambda: env.log.append(("start",)), pace=lambda k: k % 2, each=seen.append)
     assert env.log[:2] == [("reset", 5), ("start",)]
@@ -224,13 +195,13 @@ def test_drive_runs_hold_tick_step_observe():
     assert env.log[5][2] == 0.0  # the action's observation time
     assert out.ticks == 8 and seen == list(range(8)) and out.overruns == 4 and out.observation == {"time": 8 * DT}
     env = Env(8)
-    out = drive(env, RobotClient(ClientConfig("async", 3, 3, 2), Scripted(0.0)), 1, each=lambda k: k == 2)
+    out = drive(env, RobotClient(ClientConfig("async", 3, 3, 2), scripted_backend(0.0)), 1, each=lambda k: k == 2)
     assert out.ticks == 3 and len(env.log) == 4  # stopped after tick 2
     env = Env(8)
-    assert drive(env, RobotClient(ClientConfig("async", 3, 3, 2), Scripted(0.0)), 1, max_ticks=5).ticks == 5
+    assert drive(env, RobotClient(ClientConfig("async", 3, 3, 2), scripted_backend(0.0)), 1, max_ticks=5).ticks == 5
 
 
-def test_a_new_mode_is_one_registry_entry(monkeypatch):
+def test_a_new_mode_is_one_registry_entry(monkeypatch, request, scripted_backend, run_ticks):
     """HAS sampled as a whole chunk that stops early (no streaming): only a registry entry."""
     new = ExecutionMode("has-chunk", "HAS, whole chunk", "has", streamed=False, prefix=Prefix.CONDITION,
                         early_stop=True, switch=Switch.TAKEOVER, policy="faster")
@@ -244,17 +215,17 @@ def test_a_new_mode_is_one_registry_entry(monkeypatch):
     sched = HorizonAwareSchedule(H, 10)
     plan = plan_mode("has-chunk", prof, sched)
     assert plan.ttfa == prof.chunk_latency("has") and plan.delay == int(math.ceil(plan.ttfa / DT - 1e-9))
-    client = RobotClient(ClientConfig("has-chunk", plan.delay, plan.execution_horizon, 2), Scripted(plan.ttfa, H))
-    _run(client, 12)
+    client = RobotClient(ClientConfig("has-chunk", plan.delay, plan.execution_horizon, 2),
+                         scripted_backend(plan.ttfa, H))
+    run_ticks(client, 12)
     r = client.backend.requests[1]
     assert r.prefix is not None and len(r.prefix) == plan.delay and r.horizon == plan.execution_horizon
     assert mode_arguments("has-chunk", r)["schedule"] == "has" and not mode_arguments("has-chunk", r)["streamed"]
 
-    pytest.importorskip("torch")
-    from faster.policy import load_policy
+    pytest.importorskip("torch")  # what comes before runs without it
     from faster.runtime.virtual_clock import VirtualClockBackend
 
-    policy = load_policy(preset="tiny", horizon=H)
+    policy = request.getfixturevalue("tiny_policy")(horizon=H)
     backend = VirtualClockBackend(policy, prof, "has-chunk")
     obs = dict(policy.example_observation(), time=0.0)
     d, s = plan.delay, plan.execution_horizon

@@ -8,11 +8,6 @@ from faster.studies import pilot
 from faster.training.data import EpisodeDataset, synthetic_episodes
 
 
-@pytest.fixture(scope="module")
-def tiny():
-    return load_policy(preset="tiny")
-
-
 def _dataset(policy):
     return EpisodeDataset(synthetic_episodes(3, seed=5, state_dim=policy.config.state_dim,
                                              action_dim=policy.config.action_dim))
@@ -69,7 +64,6 @@ def test_a_straight_field_has_zero_straightness(tiny):
 
 def test_the_study_command_prints_tables_and_writes_a_plot(tmp_path, capsys):
     import faster.cli
-
     from faster.training.data import write_dataset
 
     data = tmp_path / "heldout"
@@ -84,6 +78,7 @@ def test_the_study_command_prints_tables_and_writes_a_plot(tmp_path, capsys):
     assert faster.cli.main(["study", "--data", str(tmp_path / "missing")]) == 2  # a clear error
 
 
+@pytest.mark.slow
 def test_the_study_collects_its_held_out_demonstrations_when_they_are_missing(tmp_path, monkeypatch, capsys):
     pytest.importorskip("mujoco")
     import faster.cli

@@ -36,15 +36,17 @@ def randomize_modulation(net: PolicyNet, seed: int = 0) -> PolicyNet:
 
 
 @pytest.fixture(scope="module")
-def tiny():
-    policy = load_policy(preset="tiny")
+def tiny(tiny_policy):
+    """Here (overriding conftest's) the tiny policy with random modulation: an instance of its own."""
+    policy = tiny_policy(fresh=True)
     randomize_modulation(policy.model)
     return policy
 
 
 def batch_inputs(cfg: PolicyConfig, b: int = 2, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
-    images = torch.randint(0, 256, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), generator=g, dtype=torch.uint8)
+    images = torch.randint(0, 256, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), generator=g,
+                           dtype=torch.uint8)
     tokens = torch.randint(0, 257, (b, cfg.max_prompt_tokens), generator=g)
     state = torch.randn(b, cfg.state_dim, generator=g)
     x = torch.randn(b, cfg.horizon, cfg.action_dim, generator=g)
@@ -77,7 +79,8 @@ def test_expert_steps_read_the_cache_and_never_write_it(preset):
     images, tokens, state, x, tau = batch_inputs(cfg)
     with torch.no_grad():
         cache = net.encode(images, tokens, state)
-        before = [t.clone() for kv in cache.kv for t in kv] + ([cache.tokens.clone()] if cache.tokens is not None else [])
+        before = [t.clone() for kv in cache.kv for t in kv]
+        before += [cache.tokens.clone()] if cache.tokens is not None else []
         v1 = net.velocity(cache, x, tau)
         for _ in range(3):
             net.velocity(cache, torch.randn_like(x), torch.rand_like(tau))
@@ -404,13 +407,14 @@ def test_half_precision_checkpoint_loads_as_float32(tmp_path, tiny):
     np.testing.assert_allclose(loaded.infer(obs, noise=noise), tiny.infer(obs, noise=noise), atol=0.05)
 
 
-def test_relative_actions_come_back_in_robot_units():
-    policy = load_policy(preset="tiny", relative_action_dims=3)
+def test_relative_actions_come_back_in_robot_units(tiny_policy):
+    policy = tiny_policy(fresh=True, relative_action_dims=3)  # its own: the test edits its weights
     obs = policy.example_observation()
     obs["state"] = np.linspace(-1, 1, policy.config.state_dim).astype(np.float32)
     d = 2
     prefix = np.arange(d * policy.config.action_dim, dtype=np.float32).reshape(d, -1) / 10
-    stream = policy.stream(obs, delay=d, prefix=prefix, noise=torch.zeros(policy.config.horizon, policy.config.action_dim))
+    zeros = torch.zeros(policy.config.horizon, policy.config.action_dim)
+    stream = policy.stream(obs, delay=d, prefix=prefix, noise=zeros)
     stream.run()
     np.testing.assert_allclose(stream.chunk()[:d], prefix, atol=1e-5)
     # the same model output, read against a shifted state, shifts exactly the relative dims

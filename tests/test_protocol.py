@@ -1,6 +1,7 @@
 """The wire frames (faster.serving.protocol): the bytes each frame puts on the wire, round trips,
 and a clear error for every malformed frame, on both sides. No model runs here."""
 
+import contextlib
 import threading
 import time
 
@@ -8,9 +9,22 @@ import numpy as np
 import pytest
 
 from faster.errors import ProtocolError, ServerError
-from faster.serving.protocol import (PROTOCOL, CancelFrame, ErrorCode, ErrorFrame, FinalFrame, FrameError,
-                                     MetadataFrame, PartialFrame, ReplyTiming, RequestFrame, decode_client_frame,
-                                     decode_server_frame, packb, parse_request)
+from faster.serving.protocol import (
+    PROTOCOL,
+    CancelFrame,
+    ErrorCode,
+    ErrorFrame,
+    FinalFrame,
+    FrameError,
+    MetadataFrame,
+    PartialFrame,
+    ReplyTiming,
+    RequestFrame,
+    decode_client_frame,
+    decode_server_frame,
+    packb,
+    parse_request,
+)
 
 H, A = 8, 3
 TIMING = ReplyTiming(ttfa_ms=1.5, total_ms=9.0, queue_ms=0.25, steps=4, early_stopped=True)
@@ -239,10 +253,8 @@ def _one_frame_server(frame: bytes):
 
     def handler(ws):
         ws.send(frame)
-        try:
+        with contextlib.suppress(Exception):  # the client went away
             ws.recv(timeout=5)
-        except Exception:  # noqa: BLE001 - the client went away
-            pass
 
     server = serve(handler, "127.0.0.1", 0)
     threading.Thread(target=server.serve_forever, daemon=True).start()

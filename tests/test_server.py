@@ -18,11 +18,6 @@ from faster.serving.ws_client import PolicyClient, wire_request
 
 
 @pytest.fixture(scope="module")
-def tiny():
-    return load_policy(preset="tiny")
-
-
-@pytest.fixture(scope="module")
 def server(tiny):
     with PolicyServer(tiny, ServerConfig(port=0, max_message_bytes=64 << 10)) as srv:
         yield srv
@@ -64,7 +59,8 @@ def test_token_auth_is_checked(tiny):
             assert c.infer(_obs(tiny))["valid"] == tiny.config.horizon
         with PolicyClient(srv.uri + "/?token=s3cret") as c:
             assert c.metadata["horizon"] == tiny.config.horizon
-        assert WebsocketClientPolicy(srv.uri, api_key="s3cret").infer(_obs(tiny))["actions"].shape[0] == tiny.config.horizon
+        reply = WebsocketClientPolicy(srv.uri, api_key="s3cret").infer(_obs(tiny))
+        assert reply["actions"].shape[0] == tiny.config.horizon
         with urllib.request.urlopen(f"http://127.0.0.1:{srv.port}/healthz", timeout=5) as r:  # no token needed
             assert r.status == 200
         assert srv.stats.errors["unauthorized"] == 2
@@ -223,7 +219,7 @@ def test_the_protocol_round_trips_numpy_and_refuses_object_arrays():
 SLOW = LatencyProfile("slow", t_vlm=0.05, t_ae=0.03, t_full=0.4)
 
 
-def test_a_client_that_leaves_mid_stream_cancels_its_generation(tiny):
+def test_a_client_that_leaves_mid_stream_cancels_its_generation(tiny, wait_until):
     with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv:
         obs = _obs(tiny)
         leaver = PolicyClient(srv.uri)
@@ -232,9 +228,7 @@ def test_a_client_that_leaves_mid_stream_cancels_its_generation(tiny):
         leaver.close()
         with PolicyClient(srv.uri) as c:
             assert c.infer(obs, schedule="constant")["valid"] == tiny.config.horizon
-        deadline = time.monotonic() + 10
-        while srv.stats.cancelled < 1 and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_until(lambda: srv.stats.cancelled >= 1, 10, "the server to cancel the left stream")
         assert srv.stats.cancelled == 1 and srv.stats.completed == 1  # only the second request ran to the end
 
 
@@ -248,13 +242,12 @@ def test_a_stale_reply_is_never_taken_for_the_next_one(tiny):
         np.testing.assert_array_equal(reply["actions"], tiny.infer(obs, schedule="constant", seed=2))
 
 
-def test_a_cancel_frame_stops_a_request(tiny):
+def test_a_cancel_frame_stops_a_request(tiny, wait_until):
     with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv, PolicyClient(srv.uri) as c:
         obs = _obs(tiny)
         for rid in (0, 1):  # 1 waits behind 0
             c._ws.send(packb(wire_request(obs, rid, schedule="constant")))
-        while srv.stats.requests < 2:
-            time.sleep(0.005)
+        wait_until(lambda: srv.stats.requests >= 2, 10, "the server to take both requests")
         c._ws.send(packb({"cancel": 1}))
         c._ws.send(packb({"cancel": 0}))
         assert c.infer(obs, schedule="constant")["request_id"] == 0  # PolicyClient's own ids start at 0 ...
@@ -262,14 +255,13 @@ def test_a_cancel_frame_stops_a_request(tiny):
         assert srv.stats.cancelled == 2 and srv.stats.completed == 1
 
 
-def test_requests_of_several_clients_are_served_round_robin(tiny):
+def test_requests_of_several_clients_are_served_round_robin(tiny, wait_until):
     with PolicyServer(tiny, ServerConfig(port=0, max_queued=4), pad=SLOW) as srv:
         obs = _obs(tiny)
         a, b = PolicyClient(srv.uri), PolicyClient(srv.uri)
         for rid in range(3):  # a pipelines three requests
             a._ws.send(packb(wire_request(obs, rid, schedule="constant")))
-        while srv.stats.requests < 3:
-            time.sleep(0.005)
+        wait_until(lambda: srv.stats.requests >= 3, 10, "the server to take a's three requests")
         b._ws.send(packb(wire_request(obs, 0, schedule="constant")))
         done_a = [unpackb(a._ws.recv(timeout=30))["finalized_at"] for _ in range(3)]
         done_b = unpackb(b._ws.recv(timeout=30))["finalized_at"]
@@ -278,9 +270,9 @@ def test_requests_of_several_clients_are_served_round_robin(tiny):
 
 
 def test_a_late_server_is_waited_for(tiny):
-    from faster.serving.ws_client import WebsocketBackend
-
     import socket
+
+    from faster.serving.ws_client import WebsocketBackend
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -325,6 +317,7 @@ def _run_robot(policy, uri_of, ticks, mode="faster", d=2, s=4, events=None, dt=1
     return client, backend, executed
 
 
+@pytest.mark.slow
 def test_the_robot_holds_reconnects_and_resumes_when_the_server_is_killed_and_restarted():
     from faster.studies.demo import ServerProcess
 
@@ -366,6 +359,7 @@ def test_the_robot_holds_reconnects_and_resumes_when_the_server_is_killed_and_re
     assert all(np.isfinite(a).all() for _, a in executed)  # only final actions ever ran
 
 
+@pytest.mark.slow
 def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):
     h = tiny.config.horizon
     d, s = 2, 4
@@ -381,7 +375,7 @@ def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):
     assert all(np.isfinite(a).all() for _, a in executed)
 
 
-def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny):
+def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny, wait_until):
     slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.05, t_full=0.6)
     from faster.runtime.client import ClientConfig, RobotClient
     from faster.serving.ws_client import WebsocketBackend
@@ -393,23 +387,21 @@ def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny)
         try:
             backend.start()
             client.tick(0, _obs(tiny), hold=None)  # triggers request 0
-            deadline = time.monotonic() + 10
-            while srv.stats.cancelled < 1 and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: srv.stats.cancelled >= 1, 10, "the server to cancel the timed-out request")
             assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
             assert srv.stats.cancelled == 1 and srv.stats.completed == 0  # the server stopped it too
             # fault injection: the reply to request 0 comes anyway, late
             late = FinalFrame(0, h, ReplyTiming(1.0, 2.0, 0.0, 10, False), infer_ms=2.0,
                               actions=np.ones((h, dim), np.float32), finalized_at=time.time()).encode()
             backend._loop.call_soon_threadsafe(backend._on_frame, late)
-            while backend.counts["ignored"] < 1 and time.monotonic() < deadline:
-                time.sleep(0.01)
+            wait_until(lambda: backend.counts["ignored"] >= 1, 10, "the backend to drop the late reply")
         finally:
             backend.close()
     assert backend.counts["ignored"] == 1  # dropped: never executed as a fresh chunk
     assert client.buffer.pending() == 0 and all(client.buffer.peek(t) is None for t in range(1, 30))
 
 
+@pytest.mark.slow
 def test_a_delivery_the_buffer_refuses_gives_the_request_up_without_wedging_the_client(server, tiny):
     # a buffer of 4 steps cannot hold a chunk that reaches 7 steps ahead: put raises
     client, backend, executed = _run_robot(tiny, lambda: server.uri, 60, mode="async", d=1, s=4, capacity=4)
@@ -419,6 +411,7 @@ def test_a_delivery_the_buffer_refuses_gives_the_request_up_without_wedging_the_
 
 
 # ------------------------------------------------------------------------------ load test
+@pytest.mark.slow
 def test_eight_clients_stream_concurrently_and_nothing_is_lost_or_misordered(tiny):
     from faster.serving.loadtest import load_test
 

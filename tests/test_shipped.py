@@ -14,7 +14,7 @@ EXPECTED = {f"{task}/{variant}" for task in ("reaction", "pick") for variant in 
 
 
 def test_the_expected_checkpoints_ship():
-    assert EXPECTED <= set(shipped_checkpoints())
+    assert set(shipped_checkpoints()) >= EXPECTED
 
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
@@ -59,13 +59,15 @@ def test_each_shipped_checkpoint_is_what_its_make_rule_trains(name):
     assert recorded.split() == rule.split()
 
 
+@pytest.mark.slow
 def test_rollout_command_runs_the_shipped_policy_and_writes_json(tmp_path):
     import json
 
     from faster.cli import main
 
     out = tmp_path / "r.json"
-    assert main(["rollout", "--task", "reaction", "--episodes", "2", "--seed", "7", "--json", str(out), "--no-progress"]) == 0
+    assert main(["rollout", "--task", "reaction", "--episodes", "2", "--seed", "7", "--json", str(out),
+                 "--no-progress"]) == 0
     result = json.loads(out.read_text())
     assert result["agent"] == "policy" and len(result["scores"]) == 2
     assert set(result["scores"]) <= {0.0, 0.5, 1.0}

@@ -94,8 +94,9 @@ def test_the_state_reports_the_predicted_crossing():
     obs = env.reset(2)
     assert np.all(obs["state"][18:21] == 0)  # waiting on the launcher: no crossing
     target = env.info.details["target"]
-    while env.info.event_time is None:
+    while env.info.event_time is None and not env.info.done:  # (a step after the end does nothing)
         env.step(env.hold_action())
+    assert env.info.event_time is not None, "the ball was never launched"
     obs = env.observe()
     hit_y, hit_z, t_cross = obs["state"][18:21]
     # right after the launch the ballistic prediction is where the launcher aimed
@@ -194,6 +195,7 @@ def test_bootstrap_ci_brackets_the_mean():
     assert bootstrap_ci([1.0] * 5) == (1.0, 1.0)
 
 
+@pytest.mark.slow
 def test_parallel_collection_gives_the_same_dataset(tmp_path):
     collect("reaction", 2, tmp_path / "one", seed=4, progress=False)
     collect("reaction", 2, tmp_path / "two", seed=4, progress=False, workers=2)
@@ -221,6 +223,7 @@ def _same_dataset(a, b):
     assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())  # no leftovers
 
 
+@pytest.mark.slow
 def test_an_interrupted_collection_resumes_to_the_dataset_of_a_straight_run(tmp_path, monkeypatch):
     import faster.sim.rollout as rollout
 
@@ -307,11 +310,11 @@ def test_a_collection_refuses_a_directory_it_did_not_make(tmp_path):
     assert EpisodeDataset.load(done).meta["seeds"] == [4]  # untouched
 
 
-def test_a_policy_runs_in_the_loop_synchronously():
-    from faster.policy import load_policy
+@pytest.mark.slow
+def test_a_policy_runs_in_the_loop_synchronously(tiny_policy):
     from faster.sim.rollout import rollout
 
-    policy = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM)
+    policy = tiny_policy(state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM)
     result = rollout("reaction", 1, seed=3, policy=policy, execution_horizon=4, progress=False)
     assert result["agent"] == "policy" and len(result["scores"]) == 1
     assert result["episodes_detail"][0]["steps"] > 10 and result["episodes_detail"][0]["failure"] is None

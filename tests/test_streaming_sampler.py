@@ -118,7 +118,9 @@ def test_velocity_fn_gets_the_schedule_taus_once_per_step():
     sched = HorizonAwareSchedule(H, N)
     calls: list = []
     target = torch.zeros(H, D)
-    list(StreamingSampler(exact_field(target, calls), sched).stream(torch.randn(H, D), delay=2, prefix=torch.zeros(2, D)))
+    stream = StreamingSampler(exact_field(target, calls), sched).stream(torch.randn(H, D), delay=2,
+                                                                         prefix=torch.zeros(2, D))
+    list(stream)
     table = sched.timestep_table(2)
     assert len(calls) == N
     for j, tau in enumerate(calls):

@@ -15,8 +15,7 @@ torch = pytest.importorskip("torch")
 
 from faster.errors import InvalidArgumentError  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
-from faster.policy.config import TrainConfig  # noqa: E402
-from faster.policy.config import policy_config  # noqa: E402
+from faster.policy.config import TrainConfig, policy_config  # noqa: E402
 from faster.policy.model import PolicyNet  # noqa: E402
 from faster.training.data import ChunkLoader, EpisodeDataset, synthetic_episodes, write_dataset  # noqa: E402
 from faster.training.train import draw_training_times, flow_matching_loss, prefix_perturbation, train  # noqa: E402
@@ -63,7 +62,8 @@ def test_loss_ignores_the_prefix_tokens():
     assert pert.shape == (b, h, d) and float(pert.abs().max()) > 0
     noisy = flow_matching_loss(model, batch, tau, mask, eps, net, pert)
     torch.testing.assert_close(seen["x"][:, :2], batch["actions"][:, :2] + pert[:, :2])
-    torch.testing.assert_close(seen["x"][:, 2:], (tau.unsqueeze(-1) * eps + (1 - tau.unsqueeze(-1)) * batch["actions"])[:, 2:])
+    interpolated = tau.unsqueeze(-1) * eps + (1 - tau.unsqueeze(-1)) * batch["actions"]
+    torch.testing.assert_close(seen["x"][:, 2:], interpolated[:, 2:])
     torch.testing.assert_close(noisy, base)
 
 
@@ -126,7 +126,7 @@ def test_training_draws_follow_the_config():
     draws = draw_training_times(rng, 20000, cfg, horizon=16)
     assert set(np.unique(draws["delay"])) == set(range(5))  # U{0..d_max}, inclusive
     assert abs(draws["use_has"].mean() - 0.5) < 0.02
-    assert 0 <= draws["rho"].min() and draws["rho"].max() <= 1 and abs(draws["rho"].mean() - 0.5) < 0.02
+    assert draws["rho"].min() >= 0 and draws["rho"].max() <= 1 and abs(draws["rho"].mean() - 0.5) < 0.02
     none = draw_training_times(rng, 1000, TrainConfig(data="s", out="x", mix_p=0.0), horizon=16)
     assert not none["use_has"].any()
     with pytest.raises(InvalidArgumentError, match="mix_p"):
@@ -184,8 +184,9 @@ def test_dataset_round_trip_and_chunks(tmp_path):
     assert len(train_ds) == 2 and len(val_ds) == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mix_p", [0.5, 0.0])
-def test_tiny_preset_learns_synthetic_chunks(tmp_path, mix_p):
+def test_tiny_preset_learns_synthetic_chunks(tmp_path, mix_p, tiny_policy):
     result = train(tiny_config(tmp_path, mix_p=mix_p))
     first, last = result["history"][0], result["history"][-1]
     assert first["step"] == 0 and last["step"] == 300
@@ -195,9 +196,10 @@ def test_tiny_preset_learns_synthetic_chunks(tmp_path, mix_p):
     policy = load_policy(result["out"])
     ds = EpisodeDataset(synthetic_episodes(4, seed=99, state_dim=policy.config.state_dim,
                                            action_dim=policy.config.action_dim))
-    untrained = load_policy(preset="tiny", state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
-    untrained.model.load_state_dict({**untrained.model.state_dict(),
-                                     **{k: v for k, v in policy.model.state_dict().items() if "_mean" in k or "_std" in k}})
+    # an instance of its own: it takes the trained policy's normalization
+    untrained = tiny_policy(fresh=True, state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
+    stats = {k: v for k, v in policy.model.state_dict().items() if "_mean" in k or "_std" in k}
+    untrained.model.load_state_dict({**untrained.model.state_dict(), **stats})
     errs = {"trained": [], "untrained": []}
     for ep in ds.episodes:
         obs = {"images": ep.images[0], "state": ep.state[0], "prompt": ep.prompt}
@@ -270,6 +272,7 @@ def test_a_resume_refuses_state_files_that_disagree(tmp_path):
         train(tiny_config(tmp_path, "r", **{**kw, "steps": 4, "resume": True}))
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_on_gloo(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -345,8 +348,8 @@ def test_fine_tuning_starts_from_the_checkpoint_weights_and_normalization(tmp_pa
     own = EpisodeDataset.load(a).normalization()
     norm_keys = ("state_mean", "state_std", "action_mean", "action_std")
     for k in norm_keys:
-        np.testing.assert_allclose(getattr(renorm, k).numpy(), np.maximum(own[k], 1e-3) if k.endswith("std") else own[k],
-                                   rtol=1e-5, atol=1e-6)
+        want = np.maximum(own[k], 1e-3) if k.endswith("std") else own[k]
+        np.testing.assert_allclose(getattr(renorm, k).numpy(), want, rtol=1e-5, atol=1e-6)
         assert not torch.allclose(getattr(renorm, k), getattr(base_net, k))  # the two tasks' statistics differ
     for k, v in base_net.state_dict().items():
         if k not in norm_keys:

@@ -7,16 +7,10 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from faster.policy import load_policy  # noqa: E402
 from faster.runtime.latency import PROFILES, LatencyProfile  # noqa: E402
 from faster.runtime.messages import Request  # noqa: E402
 from faster.runtime.modes import get_mode  # noqa: E402
 from faster.runtime.virtual_clock import VirtualClockBackend  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def policy():
-    return load_policy(preset="tiny")
 
 
 def request(policy, step=6, delay=2, horizon=3, prefix=True):
@@ -25,7 +19,8 @@ def request(policy, step=6, delay=2, horizon=3, prefix=True):
     return Request(id=0, step=step, time=step / 30, observation=obs, delay=delay, prefix=p, horizon=horizon)
 
 
-def test_streamed_actions_arrive_at_t_vlm_plus_step_times_t_ae(policy):
+def test_streamed_actions_arrive_at_t_vlm_plus_step_times_t_ae(tiny):
+    policy = tiny
     profile = LatencyProfile("hand", t_vlm=0.050, t_ae=0.010, t_full=0.2, network=0.002)
     backend = VirtualClockBackend(policy, profile, "faster")
     req = request(policy)
@@ -46,7 +41,8 @@ def test_streamed_actions_arrive_at_t_vlm_plus_step_times_t_ae(policy):
 
 
 @pytest.mark.parametrize("mode", ["sync", "async", "ttrtc", "rtc"])
-def test_whole_chunk_modes_arrive_together_after_t_full(policy, mode):
+def test_whole_chunk_modes_arrive_together_after_t_full(tiny, mode):
+    policy = tiny
     profile = PROFILES["xvla-4060"]
     backend = VirtualClockBackend(policy, profile, mode)
     req = request(policy, delay=0 if mode in ("sync", "async") else 2, prefix=mode in ("ttrtc", "rtc"))
@@ -59,14 +55,13 @@ def test_whole_chunk_modes_arrive_together_after_t_full(policy, mode):
         np.testing.assert_allclose(d.actions[:2], 0.0, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["sync", "async", "rtc", "ttrtc", "faster"])
-def test_a_short_seeded_closed_loop_evaluation_of_every_mode(mode):
-    pytest.importorskip("mujoco")
-    import faster.sim as sim
+def test_a_short_seeded_closed_loop_evaluation_of_every_mode(mode, tiny_sim):
     from faster.runtime.plan import plan_mode
     from faster.studies.evaluation import evaluate_mode
 
-    pol = load_policy(preset="tiny", state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, horizon=16)
+    pol = tiny_sim
     profile = PROFILES["xvla-4090"]
     plan = plan_mode(mode, profile, pol.schedule("has"))
     out = evaluate_mode("reaction", plan, pol, profile, episodes=2, seed=3, progress=False)

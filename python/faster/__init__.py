@@ -34,22 +34,21 @@ import importlib
 from typing import Any
 
 from . import errors, reference
-from ._core import HIT_TOLERANCE, ActionBuffer, SamplingRun, euler_step
-from ._core import __version__ as __version__
-from .errors import (
-    BufferFullError,
-    CancelledError,
-    CheckpointError,
-    ConcurrencyError,
-    DTypeError,
-    FasterError,
-    InvalidArgumentError,
-    MissingExtraError,
-    NonFiniteError,
-    ProtocolError,
-    ServerError,
-    ShapeError,
-    StateError,
+from ._core import HIT_TOLERANCE, ActionBuffer, SamplingRun, __version__ as __version__, euler_step
+from .errors import (  # re-exported: errors.__all__ is part of __all__
+    BufferFullError as BufferFullError,
+    CancelledError as CancelledError,
+    CheckpointError as CheckpointError,
+    ConcurrencyError as ConcurrencyError,
+    DTypeError as DTypeError,
+    FasterError as FasterError,
+    InvalidArgumentError as InvalidArgumentError,
+    MissingExtraError as MissingExtraError,
+    NonFiniteError as NonFiniteError,
+    ProtocolError as ProtocolError,
+    ServerError as ServerError,
+    ShapeError as ShapeError,
+    StateError as StateError,
 )
 from .schedule import ConstantSchedule, HorizonAwareSchedule, Schedule
 

@@ -10,7 +10,8 @@ imports it on the client side too. The Rust core checks again (``SamplingRun``).
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 

@@ -11,8 +11,8 @@ needs more imports it inside :func:`requires`, so that a missing package is repo
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Iterator
 
 from .errors import MissingExtraError
 

@@ -1,5 +1,5 @@
-"""The `faster` command. Subcommands: ``demo``, ``serve``, ``study``, ``schedule-demo``, ``schedule``, ``train``, ``presets``, ``collect``,
-``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
+"""The `faster` command. Subcommands: ``demo``, ``serve``, ``study``, ``schedule-demo``, ``schedule``, ``train``,
+``presets``, ``collect``, ``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
 
 from __future__ import annotations
 
@@ -55,7 +55,8 @@ def _study(args: argparse.Namespace) -> int:
     name = args.checkpoint
     task = name.split("/")[0] if (name in shipped_checkpoints() or f"{name}/faster" in shipped_checkpoints()) else None
     if args.data is None and task is None:
-        raise InvalidArgumentError("--data is needed for a checkpoint directory (the held-out demonstrations of its task)")
+        raise InvalidArgumentError("--data is needed for a checkpoint directory "
+                                   "(the held-out demonstrations of its task)")
     if args.data is None:  # the shipped checkpoint's task: collected on the first run (about a minute)
         from .sim.rollout import heldout_dataset
 
@@ -267,7 +268,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default="xvla-4060",
                    help="latency profile the servers emulate (faster.runtime.latency)")
     p.add_argument("--seed", type=int, default=1000, help="first episode seed")
-    p.add_argument("--out", default="out/demo", help="directory for demo.json, demo.png, demo_side_by_side.gif, faster_episode.gif")
+    p.add_argument("--out", default="out/demo",
+                   help="directory for demo.json, demo.png, demo_side_by_side.gif, faster_episode.gif")
     p.add_argument("--no-video", action="store_true", help="skip the GIFs (side by side, and the FASTER pane alone)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_demo)
@@ -323,7 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", required=True, help="checkpoint directory or shipped name")
     p.add_argument("--mode", type=_mode_name, required=True,
                    help=f"the mode the policy is evaluated in ({', '.join(MODES)})")
-    p.add_argument("--profiles", default="pi05-4060", help="comma-separated latency profiles, episodes cycle through them")
+    p.add_argument("--profiles", default="pi05-4060",
+                   help="comma-separated latency profiles, episodes cycle through them")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=200_000, help="first seed (keep apart from evaluation seeds)")
     p.add_argument("--max-per-episode", type=int, default=64)

@@ -85,7 +85,8 @@ def read_config(path: str | Path) -> tuple[PolicyConfig, dict[str, Any]]:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{cfg_path}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
-        raise CheckpointError(f"{cfg_path}: 'format' must be {FORMAT!r}, got {doc.get('format') if isinstance(doc, dict) else doc!r}")
+        got = doc.get("format") if isinstance(doc, dict) else doc
+        raise CheckpointError(f"{cfg_path}: 'format' must be {FORMAT!r}, got {got!r}")
     if doc.get("version") != VERSION:
         raise CheckpointError(f"{cfg_path}: unsupported version {doc.get('version')!r} (this faster reads {VERSION})")
     if not isinstance(doc.get("policy"), dict):
@@ -114,7 +115,8 @@ def check_state_dict(model: PolicyNet, tensors: dict[str, torch.Tensor], source:
         want, got = expected[name], tensors[name]
         if tuple(got.shape) != tuple(want.shape):
             problems.append(f"{name!r} has shape {list(got.shape)}, the config expects {list(want.shape)}")
-        elif got.dtype != want.dtype and not (got.dtype in _HALF and want.dtype == torch.float32 and name not in _STATS):
+        elif got.dtype != want.dtype and not (got.dtype in _HALF and want.dtype == torch.float32
+                                               and name not in _STATS):
             problems.append(f"{name!r} has dtype {got.dtype}, expected {want.dtype}")
         elif got.is_floating_point() and not bool(torch.isfinite(got).all()):
             problems.append(f"{name!r} holds NaN or inf")

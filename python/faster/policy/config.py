@@ -80,7 +80,8 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         need = _checker("PolicyConfig")
 
-        need(self.architecture in ("cached", "joint"), f"architecture must be 'cached' or 'joint', got {self.architecture!r}")
+        need(self.architecture in ("cached", "joint"),
+             f"architecture must be 'cached' or 'joint', got {self.architecture!r}")
         def is_int(value: Any) -> bool:
             return isinstance(value, int) and not isinstance(value, bool)
 
@@ -92,23 +93,29 @@ class PolicyConfig:
             value = getattr(self, name)
             need(is_int(value) and 1 <= value <= cap, f"{name} must be an int in [1, {cap}], got {value!r}")
         need(self.horizon >= 2, f"horizon must be >= 2, got {self.horizon}")
-        need(is_int(self.relative_action_dims) and 0 <= self.relative_action_dims <= min(self.action_dim, self.state_dim),
+        need(is_int(self.relative_action_dims)
+             and 0 <= self.relative_action_dims <= min(self.action_dim, self.state_dim),
              f"relative_action_dims must be in [0, min(action_dim, state_dim)], got {self.relative_action_dims}")
-        need(self.time_embed_dim % 2 == 0, f"time_embed_dim must be even (sin and cos halves), got {self.time_embed_dim}")
+        need(self.time_embed_dim % 2 == 0,
+             f"time_embed_dim must be even (sin and cos halves), got {self.time_embed_dim}")
         need(len(self.stem_channels) >= 1 and all(is_int(c) and 1 <= c <= 8192 for c in self.stem_channels),
              f"stem_channels must be ints in [1, 8192], got {self.stem_channels}")
         stride = 2 ** (len(self.stem_channels) + 1)
-        need(self.image_size % stride == 0, f"image_size {self.image_size} must be a multiple of {stride} (the stem's stride)")
-        need(isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 64, f"mlp_ratio must be in (0, 64], got {self.mlp_ratio}")
+        need(self.image_size % stride == 0,
+             f"image_size {self.image_size} must be a multiple of {stride} (the stem's stride)")
+        need(isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 64,
+             f"mlp_ratio must be in (0, 64], got {self.mlp_ratio}")
         need(isinstance(self.alpha, (int, float)) and 0 < self.alpha <= 1, f"alpha must be in (0, 1], got {self.alpha}")
-        need(self.u0 is None or (isinstance(self.u0, (int, float)) and 0 <= self.u0 < 1), f"u0 must be in [0, 1), got {self.u0}")
+        need(self.u0 is None or (isinstance(self.u0, (int, float)) and 0 <= self.u0 < 1),
+             f"u0 must be in [0, 1), got {self.u0}")
         need(isinstance(self.extra, dict), "extra must be a dict")
         if self.architecture == "joint":
             need(self.expert_width == self.width and self.expert_depth == self.depth,
                  "a 'joint' model is one transformer: expert_width/expert_depth must equal width/depth")
         if self.architecture == "cached":
             need(self.expert_depth == len(self.expert_kv_layers),
-                 f"expert_kv_layers {self.expert_kv_layers} must name one backbone layer per expert layer ({self.expert_depth})")
+                 f"expert_kv_layers {self.expert_kv_layers} must name one backbone layer per expert layer "
+                 f"({self.expert_depth})")
             need(all(0 <= k < self.depth for k in self.expert_kv_layers),
                  f"expert_kv_layers {self.expert_kv_layers} must index backbone layers 0..{self.depth - 1}")
 
@@ -262,8 +269,10 @@ class TrainConfig:
         need(all(isinstance(d, int) and 0 <= d <= self.max_delay for d in self.run_delays),
              f"run_delays must be ints in [0, max_delay = {self.max_delay}], got {list(self.run_delays)}")
         need(0.0 <= self.run_delay_weight <= 1.0, f"run_delay_weight must be in [0, 1], got {self.run_delay_weight}")
-        need(0.0 < self.aggregate_fraction < 1.0, f"aggregate_fraction must be in (0, 1), got {self.aggregate_fraction}")
-        need(self.lr_schedule in ("cosine", "constant"), f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
+        need(0.0 < self.aggregate_fraction < 1.0,
+             f"aggregate_fraction must be in (0, 1), got {self.aggregate_fraction}")
+        need(self.lr_schedule in ("cosine", "constant"),
+             f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
         need(0.0 <= self.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {self.ema_decay}")
         need(self.lr > 0 and self.grad_clip > 0, "lr and grad_clip must be > 0")
         need(min(self.log_every, self.val_every, self.save_every, self.val_batches) >= 1,
@@ -272,7 +281,8 @@ class TrainConfig:
         need(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")
         need(self.warmup_steps >= 0 and self.weight_decay >= 0, "warmup_steps and weight_decay must be >= 0")
         need(self.synthetic_episodes >= 2, "synthetic_episodes must be >= 2 (one is held out for validation)")
-        need(self.save_dtype in ("float32", "float16", "bfloat16"), f"save_dtype must be float32, float16 or bfloat16, got {self.save_dtype!r}")
+        need(self.save_dtype in ("float32", "float16", "bfloat16"),
+             f"save_dtype must be float32, float16 or bfloat16, got {self.save_dtype!r}")
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)

@@ -285,7 +285,8 @@ class PolicyNet(nn.Module):
 
     def num_parameters(self) -> dict[str, int]:
         """Parameter counts: the backbone side (stem, embeddings, backbone) and the action expert."""
-        expert_prefixes = ("expert.", "action_in.", "state_in.", "action_pos", "time_mlp.", "modulation.", "action_out.", "null_time")
+        expert_prefixes = ("expert.", "action_in.", "state_in.", "action_pos", "time_mlp.", "modulation.",
+                           "action_out.", "null_time")
         counts = {"backbone": 0, "expert": 0}
         for name, p in self.named_parameters():
             counts["expert" if name.startswith(expert_prefixes) else "backbone"] += p.numel()

@@ -21,7 +21,8 @@ a NaN or infinite state, a prompt that is not a string. Prompts are tokenized as
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -154,7 +155,7 @@ def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str,
         _core.check_finite(state, "observation['state']")
     except NonFiniteError:
         bad = np.flatnonzero(~np.isfinite(state)).tolist()
-        raise NonFiniteError(f"observation['state'] holds NaN or inf at {bad}")
+        raise NonFiniteError(f"observation['state'] holds NaN or inf at {bad}") from None
 
     prompt = prompt_text(obs.get("prompt", ""))
     cacheable = len(prompt) <= 4 * cfg.max_prompt_tokens  # a huge prompt is not kept

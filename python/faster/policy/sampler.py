@@ -21,7 +21,7 @@ from __future__ import annotations
 import collections
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator  # noqa: UP035 - VelocityFn's repr is in docs/api.md; Stream subclasses it
 
 import numpy as np
 
@@ -133,7 +133,8 @@ class StreamingSampler:
         if not callable(velocity_fn):
             raise InvalidArgumentError("velocity_fn must be callable as velocity_fn(actions, tau)")
         if not isinstance(schedule, _core.Schedule):
-            raise InvalidArgumentError(f"schedule must be a HorizonAwareSchedule or ConstantSchedule, got {type(schedule).__name__}")
+            raise InvalidArgumentError("schedule must be a HorizonAwareSchedule or ConstantSchedule, "
+                                       f"got {type(schedule).__name__}")
         if update not in ("auto", "rust", "torch"):
             raise InvalidArgumentError(f"update must be 'auto', 'rust' or 'torch', got {update!r}")
         self.velocity_fn = velocity_fn
@@ -240,7 +241,7 @@ class Stream(Iterator[StreamEvent]):
         stream; nothing of that step is handed out."""
         if self.done:
             raise StateError("the stream has no step left" + (" (a step failed)" if self._failed else ""))
-        run, x, report = self._run, self._x, self.report
+        run, report = self._run, self.report
         j = run.next_step
         t_step = time.perf_counter()
         try:

@@ -22,7 +22,7 @@ Times are in any one unit (the tables use ms); ``dt_ctrl`` defaults to 1000 / 30
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 from .modes import MODES, get_mode
 

@@ -26,9 +26,10 @@ early-stopped s_min for a mode that stops early, else ``s_min(TTFA)``.
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any
 
 from ..errors import InvalidArgumentError
 from .messages import Request

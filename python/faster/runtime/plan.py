@@ -122,7 +122,8 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
             dt_ctrl=dt_ctrl, s_max=max(1, h - d))
 
     if d >= h:
-        raise InvalidArgumentError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute (latency {ttfa:.3f} s)")
+        raise InvalidArgumentError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute "
+                                   f"(latency {ttfa:.3f} s)")
     s = horizon_for(d)
     if spec.streamed and not spec.waits and delay is None:
         for cand in range(d, h):
@@ -137,7 +138,8 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
             warnings.warn(f"{mode}: no delay lets every streamed action of [d, d + s) reach its tick under "
                           f"{profile.name}; the robot will stall on the late ones", stacklevel=2)
     if not spec.waits and d + s > h:
-        raise InvalidArgumentError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: the chunk runs out before the next")
+        raise InvalidArgumentError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: "
+                                   "the chunk runs out before the next")
     if spec.waits and s > h:
         raise InvalidArgumentError(f"{mode}: s = {s} exceeds the horizon {h}")
     return ModePlan(mode, ttfa, d, 0 if spec.waits else analysis.delay(ttfa, dt_ctrl), s, dt_ctrl)

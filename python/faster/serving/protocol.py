@@ -33,8 +33,9 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, fields
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -43,8 +44,14 @@ from .._extras import requires
 with requires("serve", __name__):
     import msgpack
 
-from .._checks import (check_delay, check_execution_horizon, check_prefix_finite, check_prefix_given,
-                       check_prefix_rows, check_prefix_shape)
+from .._checks import (
+    check_delay,
+    check_execution_horizon,
+    check_prefix_finite,
+    check_prefix_given,
+    check_prefix_rows,
+    check_prefix_shape,
+)
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
 
 __all__ = ["PROTOCOL", "ErrorCode", "ProtocolError", "FrameError", "packb", "unpackb", "observation_spec", "metadata",
@@ -114,7 +121,8 @@ def _dtype(value: Any) -> np.dtype:
     except (TypeError, ValueError):
         raise ProtocolError(ErrorCode.BAD_ARRAY, f"unknown dtype {value!r}") from None
     if dtype.kind in _REFUSED_KINDS or dtype.hasobject:
-        raise ProtocolError(ErrorCode.BAD_ARRAY, f"dtype {value!r} is refused (object, void and complex are not accepted)")
+        raise ProtocolError(ErrorCode.BAD_ARRAY,
+                            f"dtype {value!r} is refused (object, void and complex are not accepted)")
     return dtype
 
 
@@ -125,7 +133,8 @@ def _unpack_hook(obj: dict) -> Any:
     if is_array:
         keys = {k.decode() if isinstance(k, bytes) else k for k in obj}
         if keys != {"__ndarray__", "data", "dtype", "shape"}:
-            raise ProtocolError(ErrorCode.BAD_ARRAY, f"an ndarray map has keys __ndarray__, data, dtype, shape; got {sorted(keys)}")
+            raise ProtocolError(ErrorCode.BAD_ARRAY,
+                                f"an ndarray map has keys __ndarray__, data, dtype, shape; got {sorted(keys)}")
         data, shape, dtype = _get(obj, "data"), _get(obj, "shape"), _dtype(_get(obj, "dtype"))
         if not isinstance(data, bytes):
             raise ProtocolError(ErrorCode.BAD_ARRAY, f"an ndarray's data must be bytes, got {type(data).__name__}")

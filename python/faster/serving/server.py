@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import hmac
 import http
 import itertools
@@ -53,8 +54,21 @@ with requires("serve", __name__):
 
 from ..errors import CancelledError, FasterError, InvalidArgumentError
 from ..runtime.inference import generate
-from .protocol import (CancelFrame, ErrorCode, ErrorFrame, FinalFrame, FrameError, InferenceRequest, PartialFrame,
-                       ProtocolError, ReplyTiming, code_for, decode_client_frame, metadata, parse_request)
+from .protocol import (
+    CancelFrame,
+    ErrorCode,
+    ErrorFrame,
+    FinalFrame,
+    FrameError,
+    InferenceRequest,
+    PartialFrame,
+    ProtocolError,
+    ReplyTiming,
+    code_for,
+    decode_client_frame,
+    metadata,
+    parse_request,
+)
 
 __all__ = ["ServerConfig", "ServerStats", "PolicyServer"]
 
@@ -227,10 +241,8 @@ class PolicyServer:
 
     def stop(self, timeout: float = 10.0) -> None:
         if self._loop is not None and self._stop is not None:
-            try:
+            with contextlib.suppress(RuntimeError):  # the loop has ended
                 self._loop.call_soon_threadsafe(self._stop.set)
-            except RuntimeError:  # the loop has ended
-                pass
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
@@ -323,7 +335,8 @@ class PolicyServer:
             self._handle(conn, message)
         except Exception as exc:  # noqa: BLE001 - a hole in the checks: still an error frame, never a crash
             log.exception("unexpected failure on a request")
-            self._refuse(conn, ErrorCode.INTERNAL, f"the server could not handle the frame: {type(exc).__name__}: {exc}")
+            self._refuse(conn, ErrorCode.INTERNAL,
+                         f"the server could not handle the frame: {type(exc).__name__}: {exc}")
 
     def _cancel(self, conn: _Connection, request_id: Any) -> None:
         """``{"cancel": request_id}``: drops that request of this connection (waiting or running)."""

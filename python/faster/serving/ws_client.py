@@ -27,11 +27,13 @@ a delivery) for ``WebsocketBackend``.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
 import threading
 import time
 from collections import deque
-from typing import Any, Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -45,8 +47,17 @@ from ..errors import InvalidArgumentError, ProtocolError, ServerError
 from ..runtime.inference import mode_arguments
 from ..runtime.messages import Delivery, Request
 from ..runtime.wall_clock import EpisodeClock
-from .protocol import (CancelFrame, ErrorFrame, FinalFrame, MetadataFrame, PartialFrame, RequestFrame, ServerFrame,
-                       decode_server_frame, unpackb)
+from .protocol import (
+    CancelFrame,
+    ErrorFrame,
+    FinalFrame,
+    MetadataFrame,
+    PartialFrame,
+    RequestFrame,
+    ServerFrame,
+    decode_server_frame,
+    unpackb,
+)
 
 __all__ = ["PolicyClient", "WebsocketBackend", "wire_request"]
 
@@ -352,10 +363,8 @@ class WebsocketBackend(EpisodeClock):
                     self._loop.create_task(self._cancel(rid))
 
     async def _cancel(self, request_id: int) -> None:
-        try:
+        with contextlib.suppress(Exception):  # the connection is going anyway
             await self._ws.send(CancelFrame(request_id).encode())
-        except Exception:  # noqa: BLE001 - the connection is going anyway
-            pass
 
     async def _run(self) -> None:
         watchdog = asyncio.create_task(self._watchdog())

@@ -175,7 +175,8 @@ class ArmEnv:
     def state(self) -> np.ndarray:
         d = self.data
         grip = float(d.qpos[self.finger_qpos].mean()) if self.has_gripper else 0.0
-        return np.concatenate([d.qpos[self.arm_qpos], d.qvel[self.arm_dof], [grip], self.task_state()]).astype(np.float32)
+        return np.concatenate([d.qpos[self.arm_qpos], d.qvel[self.arm_dof], [grip],
+                               self.task_state()]).astype(np.float32)
 
     def render(self, camera: str, size: int | None = None) -> np.ndarray:
         """An RGB image uint8 [size, size, 3] from ``camera`` (no shadows, reflections or MSAA)."""

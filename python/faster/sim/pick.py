@@ -20,7 +20,7 @@ import numpy as np
 from .._extras import requires
 
 with requires("sim", __name__):
-    import mujoco
+    import mujoco  # noqa: F401 - unused here: without the sim extra, importing this module names it
 
 from .arm import GRIPPER_OPEN, ArmEnv
 from .scene import BIN_CENTER, BIN_INNER
@@ -33,8 +33,8 @@ DOWN = [0.0, 0.0, -1.0]
 
 # The expert's phases: (name, seconds, target height of the grasp point, gripper opening).
 PHASES = (("above", 1.0, 0.14, GRIPPER_OPEN), ("descend", 0.8, CUBE_HALF, GRIPPER_OPEN), ("close", 0.5, CUBE_HALF, 0.0),
-          ("lift", 0.7, 0.18, 0.0), ("carry", 1.1, 0.18, 0.0), ("lower", 0.5, 0.11, 0.0), ("release", 0.5, 0.11, GRIPPER_OPEN),
-          ("retreat", 0.6, 0.25, GRIPPER_OPEN))
+          ("lift", 0.7, 0.18, 0.0), ("carry", 1.1, 0.18, 0.0), ("lower", 0.5, 0.11, 0.0),
+          ("release", 0.5, 0.11, GRIPPER_OPEN), ("retreat", 0.6, 0.25, GRIPPER_OPEN))
 
 
 RETREAT_Z = 0.2  # the grasp point's height (m) above which the gripper has left the bin (the expert retreats to 0.25)
@@ -148,7 +148,7 @@ class PickEnv(ArmEnv):
             self._expert_t0 = t
         elapsed = t - self._expert_t0
         start = 0.0
-        for k, (name, duration, height, grip) in enumerate(PHASES):
+        for k, (name, duration, height, grip) in enumerate(PHASES):  # noqa: B007 - the phase is read after the loop
             if elapsed < start + duration or k == len(PHASES) - 1:
                 break
             start += duration

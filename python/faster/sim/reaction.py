@@ -34,7 +34,7 @@ import numpy as np
 from .._extras import requires
 
 with requires("sim", __name__):
-    import mujoco
+    import mujoco  # noqa: F401 - unused here: without the sim extra, importing this module names it
 
 from .arm import ArmEnv
 

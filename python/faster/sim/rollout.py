@@ -14,10 +14,11 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -105,7 +106,8 @@ def paired_bootstrap_ci(a, b, level: float = 0.95, resamples: int = 10000, seed:
     return float(diff.mean()), lo, hi
 
 
-def synchronous_actor(policy, execution_horizon: int, schedule: str | None = None) -> Callable[[dict[str, Any]], np.ndarray]:
+def synchronous_actor(policy, execution_horizon: int,
+                      schedule: str | None = None) -> Callable[[dict[str, Any]], np.ndarray]:
     """Synchronous inference with no latency: a new chunk from the current observation whenever
     the last one's first ``execution_horizon`` actions are used up (noise seeded by the step).
     ``schedule`` None: the one the policy was trained for (``policy.default_schedule``)."""
@@ -215,7 +217,8 @@ def _collected(out: Path, request: dict[str, Any]) -> tuple[list[float], list[di
             made = (_describe(meta["collect"]) if isinstance(meta.get("collect"), dict)
                     else f"made by `{meta['command']}`" if "command" in meta else "not made by `faster collect`")
             raise InvalidArgumentError(f"{out} already holds a dataset ({made}) that this collection "
-                                       f"({_describe(request)}) cannot resume or extend: delete it or choose another --out")
+                                       f"({_describe(request)}) cannot resume or extend: "
+                                       "delete it or choose another --out")
         scores, entries = meta["expert_scores_all"], doc["episodes"]
         dims = [doc["num_cameras"], doc["image_size"], doc["state_dim"], doc["action_dim"]]
     elif out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -224,7 +227,8 @@ def _collected(out: Path, request: dict[str, Any]) -> tuple[list[float], list[di
         return [], [], None
     missing = [e["file"] for e in entries if not (out / e["file"]).is_file()]
     if missing:
-        raise InvalidArgumentError(f"{out} lacks episode files its index lists ({missing[:3]}): delete it and collect again")
+        raise InvalidArgumentError(f"{out} lacks episode files its index lists ({missing[:3]}): "
+                                   "delete it and collect again")
     return [float(x) for x in scores], list(entries), dims
 
 
@@ -277,7 +281,8 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size
                 if len(entries) == episodes:
                     break
     if not entries:
-        raise InvalidArgumentError(f"the expert scored >= {min_score} on none of seeds {seed}..{seed + len(scores) - 1}")
+        raise InvalidArgumentError(f"the expert scored >= {min_score} on none of seeds "
+                                   f"{seed}..{seed + len(scores) - 1}")
     if len(scores) > tried or (out / PROGRESS_FILE).is_file():  # else it was finished before: nothing to write
         meta = {"task": task, "expert": "scripted", "seeds": [e["seed"] for e in entries], "expert_scores_all": scores,
                 "image_size": image_size, "perturbation": asdict(p), "collect": request,

@@ -43,11 +43,15 @@ def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> str:
 def _xml(task: str) -> str:
     fa = franka_assets_dir()
     if task == "reaction":
-        cameras = f'<camera name="main" pos="-0.9 -0.9 1.2" xyaxes="{look_at((-0.9, -0.9, 1.2), (1.0, 0.0, 0.45))}" fovy="60"/>'
-        cameras += f'<camera name="side" pos="1.0 -2.0 0.8" xyaxes="{look_at((1.0, -2.0, 0.8), (1.0, 0.0, 0.5))}" fovy="60"/>'
+        cameras = (f'<camera name="main" pos="-0.9 -0.9 1.2" xyaxes="{look_at((-0.9, -0.9, 1.2), (1.0, 0.0, 0.45))}" '
+                   'fovy="60"/>')
+        cameras += (f'<camera name="side" pos="1.0 -2.0 0.8" xyaxes="{look_at((1.0, -2.0, 0.8), (1.0, 0.0, 0.5))}" '
+                    'fovy="60"/>')
     else:
-        cameras = f'<camera name="main" pos="1.25 0.0 1.0" xyaxes="{look_at((1.25, 0.0, 1.0), (0.45, -0.1, 0.0))}" fovy="55"/>'
-        cameras += f'<camera name="side" pos="0.45 -1.1 0.7" xyaxes="{look_at((0.45, -1.1, 0.7), (0.45, -0.1, 0.05))}" fovy="55"/>'
+        cameras = (f'<camera name="main" pos="1.25 0.0 1.0" xyaxes="{look_at((1.25, 0.0, 1.0), (0.45, -0.1, 0.0))}" '
+                   'fovy="55"/>')
+        cameras += (f'<camera name="side" pos="0.45 -1.1 0.7" '
+                    f'xyaxes="{look_at((0.45, -1.1, 0.7), (0.45, -0.1, 0.05))}" fovy="55"/>')
     return f"""
 <mujoco model="faster_{task}">
   <include file="{fa}/assets.xml"/>
@@ -99,7 +103,8 @@ def build_model(task: str):
         paddle.add_geom(name="paddle_handle", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.015, 0.05, 0],
                         pos=[0, 0, -0.1], rgba=[0.3, 0.2, 0.1, 1], mass=0.05, contype=0, conaffinity=0)
         paddle.add_geom(name="paddle_face", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.09, 0.006, 0], quat=face,
-                        rgba=[0.85, 0.1, 0.1, 1], mass=0.08, priority=1, solref=[0.008, 0.15], friction=[0.3, 0.005, 0.0001])
+                        rgba=[0.85, 0.1, 0.1, 1], mass=0.08, priority=1, solref=[0.008, 0.15],
+                        friction=[0.3, 0.005, 0.0001])
         paddle.add_site(name="paddle", pos=[0.006, 0, 0], quat=face, size=[0.01, 0, 0])
         ball = spec.worldbody.add_body(name="ball", pos=[2.4, 0, 0.5])
         ball.add_freejoint(name="ball")

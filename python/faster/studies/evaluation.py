@@ -309,7 +309,8 @@ def summarize(plan: ModePlan, rows: list[dict[str, Any]]) -> dict[str, Any]:
             "client_mean_rel_err": (mean / (plan.expected_reaction_client * 1e3) - 1)
             if plan.expected_reaction_client > 0 else None,
             "mean_within_10pct": bool(abs(mean - expected) <= 0.1 * expected) if expected > 0 else None,
-            "range_within_bounds": bool(min(reactions) >= lo * 1e3 - 1e-6 and max(reactions) <= hi * 1e3 + period + 1e-6),
+            "range_within_bounds": bool(min(reactions) >= lo * 1e3 - 1e-6
+                                        and max(reactions) <= hi * 1e3 + period + 1e-6),
             "range_within_client_bounds": bool(min(reactions) >= clo * 1e3 - 1e-6
                                                and max(reactions) <= chi * 1e3 + period + 1e-6),
         },
@@ -445,7 +446,8 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         jobs = [(cfg.task, m, cfg.checkpoint(m), plans[m], prof, seeds[i:i + per], cfg.behaviour)
                 for m in cfg.modes for i in range(0, len(seeds), per)]
         with multiprocessing.get_context("spawn").Pool(cfg.jobs) as pool, \
-                tqdm(total=len(seeds) * len(cfg.modes), desc=f"{cfg.task} {prof.name}", disable=not cfg.progress) as bar:
+                tqdm(total=len(seeds) * len(cfg.modes), desc=f"{cfg.task} {prof.name}",
+                     disable=not cfg.progress) as bar:
             for m, part in pool.imap(_job, jobs):  # in job order: each mode's seeds stay sorted
                 rows[m] += part
                 bar.update(len(part))
@@ -472,7 +474,8 @@ def format_table(result: dict[str, Any]) -> str:
         react = "-" if r["reaction_mean_ms"] is None else f"{r['reaction_mean_ms']:.1f}"
         err = "-" if not r["model_check"] or r["model_check"]["mean_rel_err"] is None \
             else f"{100 * r['model_check']['mean_rel_err']:+.0f}%"
-        rng = "-" if r["reaction_range_ms"] is None else f"{r['reaction_range_ms'][0]:.0f}-{r['reaction_range_ms'][1]:.0f}"
+        rng = ("-" if r["reaction_range_ms"] is None
+               else f"{r['reaction_range_ms'][0]:.0f}-{r['reaction_range_ms'][1]:.0f}")
         behav = "-" if r.get("reaction_behaviour_mean_ms") is None else f"{r['reaction_behaviour_mean_ms']:.1f}"
         resp = "-" if r.get("responded_fraction") is None else f"{r['responded_fraction']:.2f}"
         done = "-" if r.get("completion_time_mean_s") is None else f"{r['completion_time_mean_s']:.2f}"

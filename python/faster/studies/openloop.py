@@ -55,7 +55,8 @@ def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: i
         out[s] = {"mae": err.mean(0).tolist(), "sem": (err.std(0) / np.sqrt(len(err))).tolist(),
                   "mean": float(err.mean()), "mean_sem": float(chunk.std(ddof=1) / np.sqrt(len(chunk)))
                   if len(chunk) > 1 else 0.0, "mean_0_3": float(err[:, :4].mean()),
-                  "mean_0_3_sem": float(err[:, :4].mean(1).std(ddof=1) / np.sqrt(len(chunk))) if len(chunk) > 1 else 0.0}
+                  "mean_0_3_sem": float(err[:, :4].mean(1).std(ddof=1) / np.sqrt(len(chunk)))
+                  if len(chunk) > 1 else 0.0}
     return out
 
 

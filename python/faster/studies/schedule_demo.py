@@ -52,7 +52,7 @@ def grid(schedule, delay: int) -> str:
     """Which action is final after which step: P prefix, # finalized at this step, = final, . noisy."""
     f = schedule.finalize_steps(delay)
     h = schedule.horizon
-    lines = [f"step  rho   | " + " ".join(f"{i % 10}" for i in range(h))]
+    lines = ["step  rho   | " + " ".join(f"{i % 10}" for i in range(h))]
     for j in range(1, schedule.steps + 1):
         cells = []
         for i in range(h):
@@ -91,7 +91,7 @@ def main(horizon: int = 16, steps: int = 10, alpha: float = 0.6, delay: int = 2,
     summary = []
     for name, sched in (("HAS", has), ("constant", const)):
         first_step = None
-        for step, new, secs, x in stream(sched, target, noise, delay, execution_horizon):
+        for step, new, secs, x in stream(sched, target, noise, delay, execution_horizon):  # noqa: B007 - x: the last
             print(f"{name:<10} {step:>4} {secs * 1e6:>8.0f}  {new}")
             if new and first_step is None:
                 first_step = step

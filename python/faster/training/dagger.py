@@ -40,9 +40,10 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering (as faster.sim)
 
+from collections.abc import Sequence  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Any, Sequence  # noqa: E402
+from typing import Any
 
 import numpy as np  # noqa: E402
 
@@ -316,7 +317,8 @@ class AggregateLoader:
         if not (np.isfinite(self.actions).all() and np.isfinite(self.state).all()):
             raise InvalidArgumentError("aggregated chunks hold NaN or inf")
         if (self.delay < 0).any() or (self.delay >= pcfg.horizon).any():
-            raise InvalidArgumentError(f"aggregated delays must be in [0, H), got {self.delay.min()}..{self.delay.max()}")
+            raise InvalidArgumentError(f"aggregated delays must be in [0, H), "
+                                       f"got {self.delay.min()}..{self.delay.max()}")
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:

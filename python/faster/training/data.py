@@ -26,9 +26,10 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -56,7 +57,8 @@ class Episode:
     def __post_init__(self) -> None:
         t = self.actions.shape[0]
         if self.images.dtype != np.uint8 or self.images.ndim != 5 or self.images.shape[-1] != 3:
-            raise ShapeError(f"episode images: expected uint8 [T, C, S, S, 3], got {self.images.dtype} {list(self.images.shape)}")
+            raise ShapeError(f"episode images: expected uint8 [T, C, S, S, 3], "
+                             f"got {self.images.dtype} {list(self.images.shape)}")
         for name in ("images", "state", "timestamps"):
             if getattr(self, name).shape[0] != t:
                 raise ShapeError(f"episode {name} has {getattr(self, name).shape[0]} steps, actions have {t}")

@@ -351,7 +351,8 @@ class _Trainer:
                 b = len(item["draws"]["rho"])
                 tau, mask = self._timesteps(item["draws"], np.full(b, flag))
                 batch = _to_tensors(item["batch"], self.device)
-                losses.append(float(flow_matching_loss(self.net, batch, tau, mask, item["eps"].to(self.device), self.net)))
+                eps = item["eps"].to(self.device)
+                losses.append(float(flow_matching_loss(self.net, batch, tau, mask, eps, self.net)))
             result[name] = float(np.mean(losses))
         self.net.train()
         if backup is not None:
@@ -482,7 +483,8 @@ def run_cli(args) -> int:
     if result["rank"] == 0:
         final = result["final"]
         print(f"trained {result['steps']} steps in {result['seconds']:.1f} s -> {Path(cfg.out) / CONFIG_FILE}; "
-              f"val(HAS) {final.get('val_has', float('nan')):.4f} val(constant) {final.get('val_constant', float('nan')):.4f}")
+              f"val(HAS) {final.get('val_has', float('nan')):.4f} "
+              f"val(constant) {final.get('val_constant', float('nan')):.4f}")
     return 0
 
 
