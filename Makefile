@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm study docs ablation
+.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm study docs ablation
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -32,7 +32,11 @@ test-rust:
 test-python: develop
 	$(PY) -m pytest
 
-test: test-rust test-python
+# The linter (pyproject.toml [tool.ruff]; the formatter is not adopted, see there); needs no build.
+lint: $(DEPS)
+	$(VENV)/bin/ruff check
+
+test: lint test-rust test-python
 
 # docs/api.md from the docstrings (tests/test_docs.py fails when it is stale).
 docs: develop

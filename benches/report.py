@@ -55,7 +55,6 @@ def bookkeeping() -> dict:
 
 def bookkeeping_share(quick: bool) -> dict:
     import bench_bookkeeping as bb
-
     import faster
     from faster.policy import load_policy
     from faster.policy.config import preset_names
@@ -86,7 +85,6 @@ def bookkeeping_share(quick: bool) -> dict:
 
 def ttfa(quick: bool) -> dict:
     import bench_ttfa as bt
-
     from faster.policy import load_policy
     from faster.policy.config import preset_names
 
@@ -188,10 +186,12 @@ def sections(r: dict, level: int = 2) -> str:
     L += [f"\n{h} 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape; "
           "t_AE of each preset at that H)\n",
           "| preset | expert step t_AE | bookkeeping / step | share of the step |", "|---|---|---|---|"]
-    L += [f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |" for x in s["rows"]]
+    L += [f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |"
+          for x in s["rows"]]
     t = r["ttfa"]
     L += [f"\n{h} 3. TTFA, HAS vs constant, per preset ({t['rounds']} rounds x {t['repeats']} samples)\n",
-          "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio | measured / ideal (median of rounds) |",
+          "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio "
+          "| measured / ideal (median of rounds) |",
           "|---|---|---|---|---|---|---|---|"]
     L += [f"| {x['preset']} | {x['t_vlm'] * 1e3:.2f} ms | {x['t_ae'] * 1e3:.2f} ms | {x['ttfa_has'] * 1e3:.2f} ms | "
           f"{x['ttfa_constant'] * 1e3:.2f} ms | {x['measured']:.2f}x | {x['ideal']:.2f}x | {x['efficiency']:.1%} |"
@@ -263,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from tqdm import tqdm
 
-    steps = [("criterion", criterion), ("bookkeeping", lambda: bookkeeping()), ("share", lambda: bookkeeping_share(args.quick)),
+    steps = [("criterion", criterion), ("bookkeeping", lambda: bookkeeping()),
+             ("share", lambda: bookkeeping_share(args.quick)),
              ("ttfa", lambda: ttfa(args.quick)), ("delivery", lambda: delivery(args.quick)),
              ("buffer", lambda: buffer(args.quick)), ("training", lambda: training(args.quick))]
     result = {"quick": args.quick, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}

@@ -222,8 +222,8 @@ def openloop_table(results: dict[str, dict]) -> str:
         lines.append(_row(f"{task}: HAS", *[f"{has['mae'][i]:.4f}" for i in OPENLOOP_INDICES], f"{has['mean']:.4f}"))
         lines.append(_row(f"{task}: constant", *[f"{const['mae'][i]:.4f}" for i in OPENLOOP_INDICES],
                           f"{const['mean']:.4f}"))
-        lines.append(_row(f"{task}: HAS / constant", *[f"{has['mae'][i] / const['mae'][i]:.2f}" for i in OPENLOOP_INDICES],
-                          f"{has['mean'] / const['mean']:.2f}"))
+        ratios = [f"{has['mae'][i] / const['mae'][i]:.2f}" for i in OPENLOOP_INDICES]
+        lines.append(_row(f"{task}: HAS / constant", *ratios, f"{has['mean'] / const['mean']:.2f}"))
     return "\n".join(lines)
 
 
@@ -380,8 +380,8 @@ def build(text: str | None = None) -> str:
     missing = sorted(set(TABLES) - set(found))
     ready = [key for key in PENDING if key not in found and _renders(key)]
     if unknown or missing or ready:
-        raise ValueError(f"README table markers: unknown {unknown}, missing {missing}"
-                         + (f"; the results of {ready} are there now: put their tables between markers" if ready else ""))
+        hint = f"; the results of {ready} are there now: put their tables between markers" if ready else ""
+        raise ValueError(f"README table markers: unknown {unknown}, missing {missing}" + hint)
 
     def render(m: re.Match) -> str:
         table = renderers[m.group(1)]().rstrip("\n")

@@ -54,7 +54,8 @@ def test_the_open_loop_renderer_has_the_readme_table_s_layout():
     rendered = builder.openloop_table(results).splitlines()
     assert len(rendered) == len(shown)
     for got, want in zip(rendered, shown):
-        got_cells, want_cells = [c.strip() for c in got.strip("|").split("|")], [c.strip() for c in want.strip("|").split("|")]
+        got_cells = [c.strip() for c in got.strip("|").split("|")]
+        want_cells = [c.strip() for c in want.strip("|").split("|")]
         assert got_cells[0] == want_cells[0] and len(got_cells) == len(want_cells), (got, want)
         if want_cells[0].endswith("HAS / constant"):  # from 4-decimal values: within their rounding
             assert all(abs(float(g) - float(w)) <= 0.025 for g, w in zip(got_cells[1:], want_cells[1:])), (got, want)
