@@ -32,9 +32,10 @@ test-rust:
 test-python: develop
 	$(PY) -m pytest
 
-# The linter (pyproject.toml [tool.ruff]; the formatter is not adopted, see there); needs no build.
+# The linter and the formatter's check (pyproject.toml [tool.ruff]; `ruff format` fixes); needs no build.
 lint: $(DEPS)
 	$(VENV)/bin/ruff check
+	$(VENV)/bin/ruff format --check
 
 test: lint test-rust test-python
 

@@ -42,8 +42,10 @@ ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benches" / "results"
 RUNS = ROOT / "runs" / "ablation"
 # the shipped pick recipe (Makefile: TRAIN, PREFIX_pick), with --steps and the ablated options
-TRAIN = ("--preset default --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 "
-         "--seed 0 --num-threads 1 --no-progress --max-delay 10")
+TRAIN = (
+    "--preset default --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 "
+    "--seed 0 --num-threads 1 --no-progress --max-delay 10"
+)
 ROWS = {  # name: (training options, sampling schedule, alpha)
     "alpha0.4": ("--alpha 0.4 --mix-p 0.5", "has", 0.4),
     "alpha0.7": ("--alpha 0.7 --mix-p 0.5", "has", 0.7),
@@ -53,9 +55,11 @@ ROWS = {  # name: (training options, sampling schedule, alpha)
     "independent": ("--alpha 0.7 --independent", "has", 0.7),
 }
 # the fine-tuning recipe (Makefile: FT_COMMON, FT, prefix for pick), with --init and the ablated options
-FT_TRAIN = ("--preset default --batch-size 32 --lr 5e-4 --warmup-steps 100 --horizon 30 --save-dtype float16 "
-            "--seed 0 --num-threads 1 --no-progress --max-delay 10 --delay-dist exp --run-delays 0,2,8 "
-            "--stale-prefix 10 --prefix-noise 0.3")
+FT_TRAIN = (
+    "--preset default --batch-size 32 --lr 5e-4 --warmup-steps 100 --horizon 30 --save-dtype float16 "
+    "--seed 0 --num-threads 1 --no-progress --max-delay 10 --delay-dist exp --run-delays 0,2,8 "
+    "--stale-prefix 10 --prefix-noise 0.3"
+)
 EVALS = [  # (row label, run, schedule)
     ("alpha = 0.4 (p = 0.5)", "alpha0.4", "has"),
     ("alpha = 0.7 (p = 0.5)", "alpha0.7", "has"),
@@ -71,8 +75,17 @@ EVALS = [  # (row label, run, schedule)
 def row_command(name: str, steps: int, init: str | None, runs: Path) -> list[str]:
     """The `faster train` arguments of one row (from scratch, or fine-tuned from ``init``)."""
     recipe = TRAIN if init is None else f"--init {init} {FT_TRAIN}"
-    return ["train", "--data", str(ROOT / "data" / "pick"), "--out", str(runs / name), "--steps", str(steps),
-            *shlex.split(recipe), *shlex.split(ROWS[name][0])]
+    return [
+        "train",
+        "--data",
+        str(ROOT / "data" / "pick"),
+        "--out",
+        str(runs / name),
+        "--steps",
+        str(steps),
+        *shlex.split(recipe),
+        *shlex.split(ROWS[name][0]),
+    ]
 
 
 def train_row(job: tuple[str, int, str | None, Path]) -> str:
@@ -116,32 +129,48 @@ def eval_row(job: tuple[str, str, str, int, Path]) -> dict:
     torch.set_num_threads(1)
     policy = load_policy(runs / run)
     r = rollout("pick", episodes, seed=1000, policy=policy, execution_horizon=4, schedule=schedule, progress=False)
-    ol = open_loop_errors(policy, EpisodeDataset.load(ROOT / "data" / "pick-heldout"), chunks=200, seed=0,
-                          schedules=(schedule,))[schedule]
-    return {"row": label, "run": run, "schedule": schedule, "alpha": policy.config.alpha,
-            "score_mean": r["score_mean"], "score_ci": r["score_ci"], "scores": r["scores"],
-            "openloop_mae": ol["mean"], "openloop_mae_sem": ol["mean_sem"],  # SEM over chunks
-            "openloop_mae_0_3": ol["mean_0_3"], "openloop_mae_0_3_sem": ol["mean_0_3_sem"],
-            "openloop_mae_per_index": ol["mae"]}
+    ol = open_loop_errors(
+        policy, EpisodeDataset.load(ROOT / "data" / "pick-heldout"), chunks=200, seed=0, schedules=(schedule,)
+    )[schedule]
+    return {
+        "row": label,
+        "run": run,
+        "schedule": schedule,
+        "alpha": policy.config.alpha,
+        "score_mean": r["score_mean"],
+        "score_ci": r["score_ci"],
+        "scores": r["scores"],
+        "openloop_mae": ol["mean"],
+        "openloop_mae_sem": ol["mean_sem"],  # SEM over chunks
+        "openloop_mae_0_3": ol["mean_0_3"],
+        "openloop_mae_0_3_sem": ol["mean_0_3_sem"],
+        "openloop_mae_per_index": ol["mae"],
+    }
 
 
 def table(rows: list[dict], steps: int, episodes: int, init: str | None = None) -> str:
     """``ablation.md``: a line on the protocol, then :func:`markdown_table`."""
     how = "training steps per row" if init is None else f"fine-tuning steps per row from {init}"
-    return (f"Pick, {steps} {how}, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
-            f"data/pick-heldout, 200 chunks\n\n{markdown_table(rows)}")
+    return (
+        f"Pick, {steps} {how}, synchronous (s = 4), {episodes} seeds from 1000; open loop on "
+        f"data/pick-heldout, 200 chunks\n\n{markdown_table(rows)}"
+    )
 
 
 def markdown_table(rows: list[dict]) -> str:
     """One line per row of ``ablation.json``: score with its CI, the open-loop MAE and that of
     indices 0-3, each +-2 SEM over the chunks (the README's "Ablations": ``docs/build_readme.py``)."""
-    lines = ["| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM over chunks) | MAE, indices 0-3 (+-2 SEM) |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM over chunks) | MAE, indices 0-3 (+-2 SEM) |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in rows:
         lo, hi = r["score_ci"]
-        lines.append(f"| {r['row']} | {r['schedule']} | {r['score_mean']:.3f} | [{lo:.2f}, {hi:.2f}] | "
-                     f"{r['openloop_mae']:.4f} +- {2 * r['openloop_mae_sem']:.4f} | "
-                     f"{r['openloop_mae_0_3']:.4f} +- {2 * r['openloop_mae_0_3_sem']:.4f} |")
+        lines.append(
+            f"| {r['row']} | {r['schedule']} | {r['score_mean']:.3f} | [{lo:.2f}, {hi:.2f}] | "
+            f"{r['openloop_mae']:.4f} +- {2 * r['openloop_mae_sem']:.4f} | "
+            f"{r['openloop_mae_0_3']:.4f} +- {2 * r['openloop_mae_0_3_sem']:.4f} |"
+        )
     return "\n".join(lines)
 
 
@@ -190,15 +219,25 @@ def main(argv: list[str] | None = None) -> int:
             jobs = [(n, args.steps, args.init, runs) for n in ROWS]
             for msg in tqdm(pool.map(train_row, jobs), total=len(ROWS), desc="train"):
                 tqdm.write(msg)
-        rows = list(tqdm(pool.map(eval_row, [(label, run, s, args.episodes, runs) for label, run, s in EVALS]),
-                         total=len(EVALS), desc="evaluate"))
+        rows = list(
+            tqdm(
+                pool.map(eval_row, [(label, run, s, args.episodes, runs) for label, run, s in EVALS]),
+                total=len(EVALS),
+                desc="evaluate",
+            )
+        )
     md = table(rows, args.steps, args.episodes, args.init)
     print(md)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    cmds = {n: "faster " + " ".join(row_command(n, args.steps, args.init, runs)).replace(str(ROOT) + "/", "")
-            for n in ROWS}
-    (RESULTS / f"{stem}.json").write_text(json.dumps({"steps": args.steps, "episodes": args.episodes, "init": args.init,
-                                                      "commands": cmds, "rows": rows}, indent=2))
+    cmds = {
+        n: "faster " + " ".join(row_command(n, args.steps, args.init, runs)).replace(str(ROOT) + "/", "") for n in ROWS
+    }
+    (RESULTS / f"{stem}.json").write_text(
+        json.dumps(
+            {"steps": args.steps, "episodes": args.episodes, "init": args.init, "commands": cmds, "rows": rows},
+            indent=2,
+        )
+    )
     (RESULTS / f"{stem}.md").write_text(md + "\n")
     plot(rows, RESULTS / f"{stem}.png")
     print(f"wrote {RESULTS / (stem + '.json')}, {stem}.md and {stem}.png")

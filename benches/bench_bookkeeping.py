@@ -102,17 +102,23 @@ def buffer_rate(n: int = 100_000, dim: int = 7) -> float:
 
 def main() -> None:
     print(f"faster {faster.__version__}: sampler bookkeeping, Rust bindings vs numpy reference (medians)\n")
-    print(f"| H | D | numpy / step (us) | Rust / step (us) | speed-up | 10-step sample, Rust (us) "
-          f"| share of 10 x {FORWARD_S * 1e3:.0f} ms forwards |")
+    print(
+        f"| H | D | numpy / step (us) | Rust / step (us) | speed-up | 10-step sample, Rust (us) "
+        f"| share of 10 x {FORWARD_S * 1e3:.0f} ms forwards |"
+    )
     print("|---|---|---|---|---|---|---|")
     for h, d, np_step, rs_step, _np_all, rs_all in bookkeeping_rows():
         share = rs_all / (STEPS * FORWARD_S)
-        print(f"| {h} | {d} | {np_step * 1e6:.1f} | {rs_step * 1e6:.1f} | {np_step / rs_step:.1f}x "
-              f"| {rs_all * 1e6:.1f} | {share:.2%} |")
+        print(
+            f"| {h} | {d} | {np_step * 1e6:.1f} | {rs_step * 1e6:.1f} | {np_step / rs_step:.1f}x "
+            f"| {rs_all * 1e6:.1f} | {share:.2%} |"
+        )
     buffer_rate(20_000)
     rates = [buffer_rate() for _ in range(5)]
-    print(f"\nActionBuffer put+take across two Python threads (D=7): {statistics.median(rates) / 1e3:.0f} k actions/s "
-          f"(target > 200 k/s)")
+    print(
+        f"\nActionBuffer put+take across two Python threads (D=7): {statistics.median(rates) / 1e3:.0f} k actions/s "
+        f"(target > 200 k/s)"
+    )
 
 
 if __name__ == "__main__":

@@ -56,26 +56,40 @@ def one_robot(uri: str, policy, requests: int, d: int = ROBOT_DELAY, s: int = RO
     finally:
         backend.close()
     lat = np.asarray(backend.delivery_latency) * 1e3
-    warm = lat[s * 3:]  # the first requests' actions: warm-up
-    return {"requests": client.stats.requests, "actions": int(lat.size), "ticks": client.stats.ticks,
-            "stall_fraction": client.stall_fraction, "latency_ms": warm.tolist(),
-            "p50_ms": float(np.percentile(warm, 50)), "p99_ms": float(np.percentile(warm, 99)),
-            "max_ms": float(warm.max())}
+    warm = lat[s * 3 :]  # the first requests' actions: warm-up
+    return {
+        "requests": client.stats.requests,
+        "actions": int(lat.size),
+        "ticks": client.stats.ticks,
+        "stall_fraction": client.stall_fraction,
+        "latency_ms": warm.tolist(),
+        "p50_ms": float(np.percentile(warm, 50)),
+        "p99_ms": float(np.percentile(warm, 99)),
+        "max_ms": float(warm.max()),
+    }
 
 
 def table(result: dict) -> str:
     """The markdown table of :func:`main`'s result (``server.json``): per run, requests, actions,
     p50 / p99 and p99 against the control period, and what the load test lost or misordered."""
     robot, load, period = result["robot"], result["load"], result["control_period_ms"]
-    return "\n".join([
-        "| run | requests | actions | p50 | p99 | p99 / control period | lost or misordered |",
-        "|---|---|---|---|---|---|---|",
-        (f"| 1 robot client at 30 Hz (d = {ROBOT_DELAY}, s = {ROBOT_HORIZON}) | {robot['requests']} | "
-         f"{robot['actions']} | {robot['p50_ms']:.2f} ms | {robot['p99_ms']:.2f} ms | "
-         f"{robot['p99_ms'] / period:.3f} | - |"),
-        (f"| {load['clients']} clients streaming back to back, {load['duration_s']:.0f} s | {load['requests']} | "
-         f"{load['actions']} | {load['latency_p50_ms']:.2f} ms | {load['latency_p99_ms']:.2f} ms | "
-         f"{load['latency_p99_ms'] / period:.3f} | {load['misordered'] + load['errors']} |")])
+    return "\n".join(
+        [
+            "| run | requests | actions | p50 | p99 | p99 / control period | lost or misordered |",
+            "|---|---|---|---|---|---|---|",
+            (
+                f"| 1 robot client at 30 Hz (d = {ROBOT_DELAY}, s = {ROBOT_HORIZON}) | {robot['requests']} | "
+                f"{robot['actions']} | {robot['p50_ms']:.2f} ms | {robot['p99_ms']:.2f} ms | "
+                f"{robot['p99_ms'] / period:.3f} | - |"
+            ),
+            (
+                f"| {load['clients']} clients streaming back to back, {load['duration_s']:.0f} s | "
+                f"{load['requests']} | {load['actions']} | {load['latency_p50_ms']:.2f} ms | "
+                f"{load['latency_p99_ms']:.2f} ms | "
+                f"{load['latency_p99_ms'] / period:.3f} | {load['misordered'] + load['errors']} |"
+            ),
+        ]
+    )
 
 
 def measure(requests: int = 200, clients: int = 8, duration: float = 30.0) -> dict:
@@ -116,8 +130,10 @@ def main(argv: list[str] | None = None) -> int:
 
     result = measure(args.requests, args.clients, args.duration)
     load = result["load"]
-    print(f"per-action delivery latency over loopback (finalized on the server -> in the client's buffer), "
-          f"control period {result['control_period_ms']:.1f} ms")
+    print(
+        f"per-action delivery latency over loopback (finalized on the server -> in the client's buffer), "
+        f"control period {result['control_period_ms']:.1f} ms"
+    )
     print(table(result))
     lost = load["misordered"] + load["errors"]
     out = Path(args.out)

@@ -65,10 +65,18 @@ def bench_preset(name: str, repeats: int, warmup: int, rounds: int) -> dict:
         has_all.append(t_has), const_all.append(t_const), vlm_all.append(timing.t_vlm), ae_all.append(timing.t_ae)
     med = statistics.median
     t_vlm, t_ae, t_has, t_const = med(vlm_all), med(ae_all), med(has_all), med(const_all)
-    return {"preset": name, "t_vlm": t_vlm, "t_ae": t_ae, "ttfa_has": t_has, "ttfa_constant": t_const,
-            "ideal": ideal_ttfa_ratio(t_vlm, t_ae, cfg.num_steps), "measured": t_const / t_has,
-            "efficiency": med(per_round), "efficiency_range": (min(per_round), max(per_round)),
-            "params": policy.model.num_parameters()["total"]}
+    return {
+        "preset": name,
+        "t_vlm": t_vlm,
+        "t_ae": t_ae,
+        "ttfa_has": t_has,
+        "ttfa_constant": t_const,
+        "ideal": ideal_ttfa_ratio(t_vlm, t_ae, cfg.num_steps),
+        "measured": t_const / t_has,
+        "efficiency": med(per_round),
+        "efficiency_range": (min(per_round), max(per_round)),
+        "params": policy.model.num_parameters()["total"],
+    }
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -86,8 +94,14 @@ def plot(rows: list[dict], path: Path) -> None:
     ax.bar([x - w / 2 for x in xs], [r["ttfa_constant"] * 1e3 for r in rows], w, label="constant schedule")
     ax.bar([x + w / 2 for x in xs], [r["ttfa_has"] * 1e3 for r in rows], w, label="HAS (FASTER)")
     for x, r in zip(xs, rows):
-        ax.text(x, r["ttfa_constant"] * 1e3, f"{r['measured']:.2f}x\n(ideal {r['ideal']:.2f}x)", ha="center",
-                va="bottom", fontsize=8)
+        ax.text(
+            x,
+            r["ttfa_constant"] * 1e3,
+            f"{r['measured']:.2f}x\n(ideal {r['ideal']:.2f}x)",
+            ha="center",
+            va="bottom",
+            fontsize=8,
+        )
     ax.set_xticks(list(xs), [r["preset"] for r in rows])
     ax.set_ylabel("TTFA, ms (median)")
     ax.set_title(f"Time to first action, CPU, 1 torch thread (torch {torch.__version__.split('+')[0]})")
@@ -109,18 +123,26 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     rows = [bench_preset(n, args.repeats, args.warmup, args.rounds) for n in args.presets]
-    print(f"TTFA, HAS vs constant (N = 10), torch {torch.__version__}, 1 thread, batch 1, "
-          f"{args.rounds} rounds x {args.repeats} samples; efficiency = median over rounds (min-max)")
-    print(f"{'preset':<10} {'params':>10} {'t_VLM ms':>9} {'t_AE ms':>8} {'TTFA HAS':>9} {'TTFA const':>10} "
-          f"{'measured':>9} {'ideal':>6} {'efficiency':>10} {'(min-max)':>13}")
+    print(
+        f"TTFA, HAS vs constant (N = 10), torch {torch.__version__}, 1 thread, batch 1, "
+        f"{args.rounds} rounds x {args.repeats} samples; efficiency = median over rounds (min-max)"
+    )
+    print(
+        f"{'preset':<10} {'params':>10} {'t_VLM ms':>9} {'t_AE ms':>8} {'TTFA HAS':>9} {'TTFA const':>10} "
+        f"{'measured':>9} {'ideal':>6} {'efficiency':>10} {'(min-max)':>13}"
+    )
     for r in rows:
-        print(f"{r['preset']:<10} {r['params']:>10,} {r['t_vlm'] * 1e3:>9.2f} {r['t_ae'] * 1e3:>8.2f} "
-              f"{r['ttfa_has'] * 1e3:>9.2f} {r['ttfa_constant'] * 1e3:>10.2f} {r['measured']:>8.2f}x "
-              f"{r['ideal']:>5.2f}x {r['efficiency'] * 100:>9.1f}% "
-              f"({r['efficiency_range'][0] * 100:.0f}-{r['efficiency_range'][1] * 100:.0f}%)")
+        print(
+            f"{r['preset']:<10} {r['params']:>10,} {r['t_vlm'] * 1e3:>9.2f} {r['t_ae'] * 1e3:>8.2f} "
+            f"{r['ttfa_has'] * 1e3:>9.2f} {r['ttfa_constant'] * 1e3:>10.2f} {r['measured']:>8.2f}x "
+            f"{r['ideal']:>5.2f}x {r['efficiency'] * 100:>9.1f}% "
+            f"({r['efficiency_range'][0] * 100:.0f}-{r['efficiency_range'][1] * 100:.0f}%)"
+        )
     worst = min(r["efficiency"] for r in rows)
-    print(f"target: efficiency >= 90% for every preset -> {'met' if worst >= 0.9 else 'NOT met'} "
-          f"(worst {worst * 100:.1f}%)")
+    print(
+        f"target: efficiency >= 90% for every preset -> {'met' if worst >= 0.9 else 'NOT met'} "
+        f"(worst {worst * 100:.1f}%)"
+    )
     plot(rows, args.plot)
 
 

@@ -30,8 +30,14 @@ from faster.studies.evaluation import EvalConfig, evaluate, format_table, plot  
 
 RESULTS = Path(__file__).resolve().parent / "results"
 # Pick runs under the two pi0.5 profiles (its policies are trained for d <= 10).
-CELLS = ["reaction:pi05-4090", "reaction:pi05-4060", "reaction:xvla-4090", "reaction:xvla-4060", "pick:pi05-4090",
-         "pick:pi05-4060"]
+CELLS = [
+    "reaction:pi05-4090",
+    "reaction:pi05-4060",
+    "reaction:xvla-4090",
+    "reaction:xvla-4060",
+    "pick:pi05-4090",
+    "pick:pi05-4060",
+]
 BASELINES = ["sync", "async", "rtc", "ttrtc"]
 DT_MS = 1000 / 30
 
@@ -96,12 +102,17 @@ def claims(cell: dict) -> dict:
     out["reaction_behaviour_ms"] = {k: r.get("reaction_behaviour_mean_ms") for k, r in m.items()}
     out["responded_fraction"] = {k: r.get("responded_fraction") for k, r in m.items()}
     if "faster" in m and "async" in m and m["faster"]["reaction_mean_ms"] and m["async"]["reaction_mean_ms"]:
-        ours = {"ttfa": m["async"]["ttfa_ms"] / m["faster"]["ttfa_ms"],
-                "reaction": m["async"]["reaction_mean_ms"] / m["faster"]["reaction_mean_ms"],
-                "reaction_model": m["async"]["expected_reaction_ms"] / m["faster"]["expected_reaction_ms"]}
+        ours = {
+            "ttfa": m["async"]["ttfa_ms"] / m["faster"]["ttfa_ms"],
+            "reaction": m["async"]["reaction_mean_ms"] / m["faster"]["reaction_mean_ms"],
+            "reaction_model": m["async"]["expected_reaction_ms"] / m["faster"]["expected_reaction_ms"],
+        }
         paper = paper_factors(prof)
-        out["factors"] = {"ours": ours, "paper": paper,
-                          "within_15pct": {k: abs(ours[k] / paper[k] - 1) <= 0.15 for k in paper}}
+        out["factors"] = {
+            "ours": ours,
+            "paper": paper,
+            "within_15pct": {k: abs(ours[k] / paper[k] - 1) <= 0.15 for k in paper},
+        }
     out["model_check"] = {k: r["model_check"] for k, r in m.items()}
     scores = {k: r["score_mean"] for k, r in m.items()}
     out["scores"] = {k: [r["score_mean"], *r["score_ci"]] for k, r in m.items()}
@@ -128,11 +139,17 @@ def summary_plot(cells: list[dict], path: Path) -> Path:
     names = [f"{c['config']['task']}\n{c['config']['profile']}" for c in cells]
     x = np.arange(len(cells))
     for j, mode in enumerate(modes):
-        react = [c["modes"][mode]["reaction_mean_ms"] if mode in c["modes"] and c["modes"][mode]["reaction_mean_ms"]
-                 is not None else np.nan for c in cells]  # pick has no event: no reaction time
+        react = [
+            c["modes"][mode]["reaction_mean_ms"]
+            if mode in c["modes"] and c["modes"][mode]["reaction_mean_ms"] is not None
+            else np.nan
+            for c in cells
+        ]  # pick has no event: no reaction time
         score = [c["modes"][mode]["score_mean"] if mode in c["modes"] else np.nan for c in cells]
-        err = [[s - c["modes"][mode]["score_ci"][0] if mode in c["modes"] else 0 for s, c in zip(score, cells)],
-               [c["modes"][mode]["score_ci"][1] - s if mode in c["modes"] else 0 for s, c in zip(score, cells)]]
+        err = [
+            [s - c["modes"][mode]["score_ci"][0] if mode in c["modes"] else 0 for s, c in zip(score, cells)],
+            [c["modes"][mode]["score_ci"][1] - s if mode in c["modes"] else 0 for s, c in zip(score, cells)],
+        ]
         axes[0].bar(x + j * width, react, width, label=mode)
         axes[1].bar(x + j * width, score, width, yerr=err, capsize=2, label=mode)
     for ax, label in zip(axes, ["mean reaction time (ms)", "score (95% bootstrap CI)"]):
@@ -152,8 +169,11 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--out", default=None, help="results directory (default: benches/results)")
-    parser.add_argument("--checkpoints", default=None,
-                        help="a directory of TASK/VARIANT checkpoints to evaluate instead of the shipped ones")
+    parser.add_argument(
+        "--checkpoints",
+        default=None,
+        help="a directory of TASK/VARIANT checkpoints to evaluate instead of the shipped ones",
+    )
     parser.add_argument("--modes", default="sync,async,rtc,ttrtc,faster")
     parser.add_argument("--behaviour", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--jobs", type=int, default=2)
@@ -167,34 +187,65 @@ def main() -> None:
         for cell in args.cells:
             task, prof = cell.split(":")
             modes = tuple(args.modes.split(","))
-            policies = ({m: f"{args.checkpoints}/{task}/{get_mode(m).policy}" for m in modes}
-                        if args.checkpoints else {})
-            result = evaluate(EvalConfig(task=task, profile=prof, episodes=args.episodes, seed=args.seed,
-                                         jobs=args.jobs, modes=modes, policies=policies, behaviour=args.behaviour))
+            policies = {m: f"{args.checkpoints}/{task}/{get_mode(m).policy}" for m in modes} if args.checkpoints else {}
+            result = evaluate(
+                EvalConfig(
+                    task=task,
+                    profile=prof,
+                    episodes=args.episodes,
+                    seed=args.seed,
+                    jobs=args.jobs,
+                    modes=modes,
+                    policies=policies,
+                    behaviour=args.behaviour,
+                )
+            )
             print(format_table(result), flush=True)
             path = outdir / f"{task}-{prof}.json"
             path.write_text(json.dumps(result, indent=1))
             print(f"wrote {path} and {plot(result, path.with_suffix('.png'))}", flush=True)
     order = {c: i for i, c in enumerate(CELLS)}
-    cells = sorted((json.loads(p.read_text()) for p in outdir.glob("*.json")),
-                   key=lambda c: order.get(f"{c['config']['task']}:{c['config']['profile']}", 99))
+    cells = sorted(
+        (json.loads(p.read_text()) for p in outdir.glob("*.json")),
+        key=lambda c: order.get(f"{c['config']['task']}:{c['config']['profile']}", 99),
+    )
     report = [claims(c) for c in cells]
-    print(f"\n{'cell':<20} {'TTFA x':>7} {'paper':>6} {'E[react] x':>10} {'model x':>8} {'paper':>6} "
-          f"{'model check (mean within 10%, range in bounds)':<48} {'scores: sync async rtc ttrtc faster':<36}")
+    print(
+        f"\n{'cell':<20} {'TTFA x':>7} {'paper':>6} {'E[react] x':>10} {'model x':>8} {'paper':>6} "
+        f"{'model check (mean within 10%, range in bounds)':<48} {'scores: sync async rtc ttrtc faster':<36}"
+    )
     for r in report:
         f = r.get("factors")
-        fx = (f"{f['ours']['ttfa']:>7.2f} {f['paper']['ttfa']:>6.2f} {f['ours']['reaction']:>10.2f} "
-              f"{f['ours']['reaction_model']:>8.2f} {f['paper']['reaction']:>6.2f}") if f else " " * 42
-        checks = " ".join(f"{k}:" + ("-" if c is None else ("y" if c["mean_within_10pct"] else "n")
-                                     + ("y" if c["range_within_bounds"] else "n"))
-                          for k, c in r["model_check"].items())
+        fx = (
+            (
+                f"{f['ours']['ttfa']:>7.2f} {f['paper']['ttfa']:>6.2f} {f['ours']['reaction']:>10.2f} "
+                f"{f['ours']['reaction_model']:>8.2f} {f['paper']['reaction']:>6.2f}"
+            )
+            if f
+            else " " * 42
+        )
+        checks = " ".join(
+            f"{k}:"
+            + (
+                "-"
+                if c is None
+                else ("y" if c["mean_within_10pct"] else "n") + ("y" if c["range_within_bounds"] else "n")
+            )
+            for k, c in r["model_check"].items()
+        )
         scores = " ".join(f"{v[0]:.2f}" for v in r["scores"].values())
         print(f"{r['task'] + ':' + r['profile']:<20} {fx} {checks:<48} {scores:<36}")
     print(f"\n{'cell':<20} FASTER minus baseline, paired 95% CI          behavioural reaction ms (responded)")
     for r in report:
         d = "  ".join(f"{k} {v[0]:+.2f} [{v[1]:+.2f}, {v[2]:+.2f}]" for k, v in r["faster_minus"].items())
-        b = " ".join(f"{k}:{_fmt(v, '.0f')}({_fmt(r['responded_fraction'][k], '.2f')})"
-                     for k, v in r["reaction_behaviour_ms"].items()) if r["task"] == "reaction" else ""
+        b = (
+            " ".join(
+                f"{k}:{_fmt(v, '.0f')}({_fmt(r['responded_fraction'][k], '.2f')})"
+                for k, v in r["reaction_behaviour_ms"].items()
+            )
+            if r["task"] == "reaction"
+            else ""
+        )
         print(f"{r['task'] + ':' + r['profile']:<20} {d}\n{'':<20} {b}")
     for r in report:
         flags = {k: v for k, v in r.items() if isinstance(v, bool)}

@@ -44,39 +44,61 @@ def main() -> None:
     parser.add_argument("--execution-horizon", type=int, default=4)
     parser.add_argument("--jobs", type=int, default=2, help="parallel processes, one (task, agent) each")
     parser.add_argument("--agents", nargs="*", default=None, help="only these (expert, faster, rtc-train, plain)")
-    parser.add_argument("--update", action="store_true",
-                        help="keep the other rows already in --out (same episodes and seed), replace these")
+    parser.add_argument(
+        "--update",
+        action="store_true",
+        help="keep the other rows already in --out (same episodes and seed), replace these",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS / "eval_sync.json")
-    parser.add_argument("--checkpoints", default=None,
-                        help="a directory of TASK/VARIANT checkpoints (e.g. runs/ft) instead of the shipped ones")
+    parser.add_argument(
+        "--checkpoints",
+        default=None,
+        help="a directory of TASK/VARIANT checkpoints (e.g. runs/ft) instead of the shipped ones",
+    )
     args = parser.parse_args()
     jobs = []
     for task in args.tasks:
-        names = ([f"{task}/{v}" for v in ("faster", "rtc-train", "plain")] if args.checkpoints
-                 else [n for n in shipped_checkpoints() if n.startswith(task + "/")])
-        agents = [("expert", None)] + [(n.split("/")[1], f"{args.checkpoints}/{n}" if args.checkpoints else n)
-                                       for n in names]
-        jobs += [(task, agent, name, args.episodes, args.seed, args.execution_horizon) for agent, name in agents
-                 if args.agents is None or agent in args.agents]
+        names = (
+            [f"{task}/{v}" for v in ("faster", "rtc-train", "plain")]
+            if args.checkpoints
+            else [n for n in shipped_checkpoints() if n.startswith(task + "/")]
+        )
+        agents = [("expert", None)] + [
+            (n.split("/")[1], f"{args.checkpoints}/{n}" if args.checkpoints else n) for n in names
+        ]
+        jobs += [
+            (task, agent, name, args.episodes, args.seed, args.execution_horizon)
+            for agent, name in agents
+            if args.agents is None or agent in args.agents
+        ]
     with multiprocessing.get_context("spawn").Pool(args.jobs) as pool:
         rows = []
         for row in pool.imap(evaluate, jobs):  # in job order
             rows.append(row)
             lo, hi = row["score_ci"]
-            print(f"{row['task']:<9} {row['agent']:<10} score {row['score_mean']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]",
-                  flush=True)
+            print(
+                f"{row['task']:<9} {row['agent']:<10} score {row['score_mean']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]",
+                flush=True,
+            )
     if args.update and args.out.is_file():
         old = json.loads(args.out.read_text())
-        if (old["episodes"], old["seed"], old["execution_horizon"]) != (args.episodes, args.seed,
-                                                                        args.execution_horizon):
+        if (old["episodes"], old["seed"], old["execution_horizon"]) != (
+            args.episodes,
+            args.seed,
+            args.execution_horizon,
+        ):
             raise SystemExit(f"{args.out} holds another protocol; --update needs the same episodes, seed and s")
         mine = {(r["task"], r["agent"]) for r in rows}
         rows = [r for r in old["rows"] if (r["task"], r["agent"]) not in mine] + rows
         order = {a: i for i, a in enumerate(["expert", "faster", "rtc-train", "plain"])}
         rows.sort(key=lambda r: (r["task"], order.get(r["agent"], 9)))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps({"episodes": args.episodes, "seed": args.seed,
-                                    "execution_horizon": args.execution_horizon, "rows": rows}, indent=2))
+    args.out.write_text(
+        json.dumps(
+            {"episodes": args.episodes, "seed": args.seed, "execution_horizon": args.execution_horizon, "rows": rows},
+            indent=2,
+        )
+    )
     print(f"wrote {args.out}")
     print(f"wrote {plot(rows, args.out.with_suffix('.png'), args.episodes)}")
 

@@ -41,8 +41,9 @@ CELLS = {"reaction": ["pi05-4060", "xvla-4060"], "pick": ["pi05-4060"]}
 
 def make_variables(task: str) -> dict[str, str]:
     """The fine-tuning command of the Makefile's r0 rule for TASK/faster, as make expands it."""
-    dry = subprocess.run(["make", "-n", "-B", f"runs/r0/{task}/faster"], cwd=ROOT, capture_output=True, text=True,
-                         check=True).stdout
+    dry = subprocess.run(
+        ["make", "-n", "-B", f"runs/r0/{task}/faster"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout
     (line,) = [x for x in dry.splitlines() if " train --init " in x and f"runs/r0/{task}/faster" in x]
     return {"command": line.strip()}
 
@@ -56,14 +57,14 @@ def remedy_commands(task: str) -> dict[str, list[str] | None]:
     exact = [a for a in base]
     for flag in ("--stale-prefix", "--prefix-noise"):
         i = exact.index(flag)
-        del exact[i:i + 2]
+        del exact[i : i + 2]
     out["exact"] = exact
     out["stale-noise"] = None  # runs/r0/TASK/faster
     out["dropout"] = base + ["--prefix-dropout", "0.3"]
     out["dagger"] = None  # runs/ft/TASK/faster
     scratch = [a for a in base]
     i = scratch.index("--init")
-    del scratch[i:i + 2]
+    del scratch[i : i + 2]
     scratch[scratch.index("--lr") + 1] = "1e-3"
     scratch[scratch.index("--warmup-steps") + 1] = "200"
     out["scratch"] = scratch
@@ -111,18 +112,49 @@ def cells(report: dict) -> list[str]:
 def evaluate(task: str, remedy: str, profile: str, episodes: int, seed: int, jobs: int) -> dict:
     from faster.studies.evaluation import EvalConfig, evaluate as run
 
-    result = run(EvalConfig(task=task, modes=("faster",), profile=profile, episodes=episodes, seed=seed, jobs=jobs,
-                            policies={"faster": str(checkpoint(task, remedy))}))
+    result = run(
+        EvalConfig(
+            task=task,
+            modes=("faster",),
+            profile=profile,
+            episodes=episodes,
+            seed=seed,
+            jobs=jobs,
+            policies={"faster": str(checkpoint(task, remedy))},
+        )
+    )
     r = result["modes"]["faster"]
-    return {"score": r["score_mean"], "ci": r["score_ci"], "scores": r["scores"],
-            "reaction_behaviour_ms": r.get("reaction_behaviour_mean_ms"),
-            "responded_fraction": r.get("responded_fraction"), "d": r["d"], "s": r["s"]}
+    return {
+        "score": r["score_mean"],
+        "ci": r["score_ci"],
+        "scores": r["scores"],
+        "reaction_behaviour_ms": r.get("reaction_behaviour_mean_ms"),
+        "responded_fraction": r.get("responded_fraction"),
+        "d": r["d"],
+        "s": r["s"],
+    }
 
 
 def sync_score(task: str, remedy: str, episodes: int, seed: int) -> float:
-    out = subprocess.run(FASTER + ["rollout", "--task", task, "--checkpoint", str(checkpoint(task, remedy)),
-                                   "--episodes", str(episodes), "--seed", str(seed), "--no-progress"],
-                         cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    out = subprocess.run(
+        FASTER
+        + [
+            "rollout",
+            "--task",
+            task,
+            "--checkpoint",
+            str(checkpoint(task, remedy)),
+            "--episodes",
+            str(episodes),
+            "--seed",
+            str(seed),
+            "--no-progress",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     m = re.search(r"score\s+([0-9.]+)", out)
     return float(m.group(1)) if m else float("nan")
 
@@ -194,8 +226,10 @@ def figure(report: dict, path: Path) -> Path:
         vals = [report["remedies"][n][c]["score"] if c != "sync" else report["remedies"][n]["sync"] for n in names]
         err = None
         if c != "sync":
-            err = [[v - report["remedies"][n][c]["ci"][0] for v, n in zip(vals, names)],
-                   [report["remedies"][n][c]["ci"][1] - v for v, n in zip(vals, names)]]
+            err = [
+                [v - report["remedies"][n][c]["ci"][0] for v, n in zip(vals, names)],
+                [report["remedies"][n][c]["ci"][1] - v for v, n in zip(vals, names)],
+            ]
         ax.bar(x + j * width, vals, width, yerr=err, capsize=3, label=c if c != "sync" else "sync, d = 0")
     ax.set_xticks(x + width * len(profiles) / 2, names)
     ax.set_ylim(0, 1.05)

@@ -48,8 +48,10 @@ RESULTS = ROOT / "benches" / "results"
 def bookkeeping() -> dict:
     import bench_bookkeeping as bb
 
-    rows = [{"H": h, "D": d, "numpy_step_us": n * 1e6, "rust_step_us": r * 1e6, "speedup": n / r}
-            for h, d, n, r, _, _ in bb.bookkeeping_rows()]
+    rows = [
+        {"H": h, "D": d, "numpy_step_us": n * 1e6, "rust_step_us": r * 1e6, "speedup": n / r}
+        for h, d, n, r, _, _ in bb.bookkeeping_rows()
+    ]
     return {"rows": rows}
 
 
@@ -78,8 +80,14 @@ def bookkeeping_share(quick: bool) -> dict:
     rows = []
     for name in preset_names():
         t_ae = measure_model_timing(load_policy(preset=name, horizon=h), repeats=10 if quick else 30).t_ae
-        rows.append({"preset": name, "t_ae_ms": t_ae * 1e3, "bookkeeping_us": per_step * 1e6,
-                     "share": per_step / (t_ae + per_step)})
+        rows.append(
+            {
+                "preset": name,
+                "t_ae_ms": t_ae * 1e3,
+                "bookkeeping_us": per_step * 1e6,
+                "share": per_step / (t_ae + per_step),
+            }
+        )
     return {"H": h, "D": d, "rows": rows}
 
 
@@ -94,8 +102,9 @@ def ttfa(quick: bool) -> dict:
         row = bt.bench_preset(name, repeats, 10, rounds)
         policy = load_policy(preset=name)  # the model bench_preset timed (its weights do not matter)
         counts = policy.model.num_parameters()
-        row.update(architecture=policy.config.architecture, backbone_params=counts["backbone"],
-                   expert_params=counts["expert"])
+        row.update(
+            architecture=policy.config.architecture, backbone_params=counts["backbone"], expert_params=counts["expert"]
+        )
         rows.append(row)
     return {"rounds": rounds, "repeats": repeats, "rows": rows}
 
@@ -146,9 +155,20 @@ def training(quick: bool) -> dict:
 
     out = {}
     for preset in ("tiny", "default"):
-        cfg = TrainConfig(data="synthetic", out=str(ROOT / "runs" / "bench-train"), preset=preset, batch_size=32,
-                          steps=10_000, num_threads=1, progress=False, synthetic_episodes=16, model={"horizon": 24},
-                          max_delay=10, stale_prefix=12, prefix_noise=0.3)
+        cfg = TrainConfig(
+            data="synthetic",
+            out=str(ROOT / "runs" / "bench-train"),
+            preset=preset,
+            batch_size=32,
+            steps=10_000,
+            num_threads=1,
+            progress=False,
+            synthetic_episodes=16,
+            model={"horizon": 24},
+            max_delay=10,
+            stale_prefix=12,
+            prefix_noise=0.3,
+        )
         tr = _Trainer(cfg)
         for _ in range(5):
             tr.train_step()
@@ -162,9 +182,11 @@ def training(quick: bool) -> dict:
 
 def markdown(r: dict) -> str:
     """``report.md``: the title, the run's line and :func:`sections`."""
-    return (f"# Benchmark report\n\n`make bench` ({'quick' if r['quick'] else 'full'} run, {r['date']}, torch "
-            f"{r['torch']}, one torch thread, {os.cpu_count()} CPUs). Medians after warm-up; ratios between numbers "
-            f"of this run.\n\n{sections(r)}")
+    return (
+        f"# Benchmark report\n\n`make bench` ({'quick' if r['quick'] else 'full'} run, {r['date']}, torch "
+        f"{r['torch']}, one torch thread, {os.cpu_count()} CPUs). Medians after warm-up; ratios between numbers "
+        f"of this run.\n\n{sections(r)}"
+    )
 
 
 def sections(r: dict, level: int = 2) -> str:
@@ -173,45 +195,76 @@ def sections(r: dict, level: int = 2) -> str:
     h = "#" * level
     L = []
     if r["criterion"]:
-        L += [f"{h} 0. The Rust core, criterion medians (`cargo bench -p faster-core`)\n",
-              "| operation | H=50, D=32 | H=16, D=7 |", "|---|---|---|"]
+        L += [
+            f"{h} 0. The Rust core, criterion medians (`cargo bench -p faster-core`)\n",
+            "| operation | H=50, D=32 | H=16, D=7 |",
+            "|---|---|---|",
+        ]
         for op, v in r["criterion"].items():
             L.append(f"| `{op}` | {v.get('H50_D32', float('nan')):.2f} us | {v.get('H16_D7', float('nan')):.2f} us |")
         L.append("")
-    L += [f"{h} 1. Bookkeeping per Euler step: Rust (bindings) vs the numpy reference\n",
-          "| H | D | numpy / step | Rust / step | ratio |", "|---|---|---|---|---|"]
-    L += [f"| {x['H']} | {x['D']} | {x['numpy_step_us']:.1f} us | {x['rust_step_us']:.2f} us | {x['speedup']:.1f}x |"
-          for x in r["bookkeeping"]["rows"]]
+    L += [
+        f"{h} 1. Bookkeeping per Euler step: Rust (bindings) vs the numpy reference\n",
+        "| H | D | numpy / step | Rust / step | ratio |",
+        "|---|---|---|---|---|",
+    ]
+    L += [
+        f"| {x['H']} | {x['D']} | {x['numpy_step_us']:.1f} us | {x['rust_step_us']:.2f} us | {x['speedup']:.1f}x |"
+        for x in r["bookkeeping"]["rows"]
+    ]
     s = r["share"]
-    L += [f"\n{h} 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape; "
-          "t_AE of each preset at that H)\n",
-          "| preset | expert step t_AE | bookkeeping / step | share of the step |", "|---|---|---|---|"]
-    L += [f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |"
-          for x in s["rows"]]
+    L += [
+        f"\n{h} 2. The bookkeeping's share of a sampling step (H = {s['H']}, D = {s['D']}, the shipped shape; "
+        "t_AE of each preset at that H)\n",
+        "| preset | expert step t_AE | bookkeeping / step | share of the step |",
+        "|---|---|---|---|",
+    ]
+    L += [
+        f"| {x['preset']} | {x['t_ae_ms']:.2f} ms | {x['bookkeeping_us']:.2f} us | {x['share']:.2%} |"
+        for x in s["rows"]
+    ]
     t = r["ttfa"]
-    L += [f"\n{h} 3. TTFA, HAS vs constant, per preset ({t['rounds']} rounds x {t['repeats']} samples)\n",
-          "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio "
-          "| measured / ideal (median of rounds) |",
-          "|---|---|---|---|---|---|---|---|"]
-    L += [f"| {x['preset']} | {x['t_vlm'] * 1e3:.2f} ms | {x['t_ae'] * 1e3:.2f} ms | {x['ttfa_has'] * 1e3:.2f} ms | "
-          f"{x['ttfa_constant'] * 1e3:.2f} ms | {x['measured']:.2f}x | {x['ideal']:.2f}x | {x['efficiency']:.1%} |"
-          for x in t["rows"]]
+    L += [
+        f"\n{h} 3. TTFA, HAS vs constant, per preset ({t['rounds']} rounds x {t['repeats']} samples)\n",
+        "| preset | t_VLM | t_AE | TTFA HAS | TTFA constant | measured ratio | ideal ratio "
+        "| measured / ideal (median of rounds) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    L += [
+        f"| {x['preset']} | {x['t_vlm'] * 1e3:.2f} ms | {x['t_ae'] * 1e3:.2f} ms | {x['ttfa_has'] * 1e3:.2f} ms | "
+        f"{x['ttfa_constant'] * 1e3:.2f} ms | {x['measured']:.2f}x | {x['ideal']:.2f}x | {x['efficiency']:.1%} |"
+        for x in t["rows"]
+    ]
     import bench_server as bs
 
-    L += [f"\n{h} 4. Per-action websocket delivery over loopback (finalized on the server -> in the client)\n",
-          bs.table(delivery_result(r))]
+    L += [
+        f"\n{h} 4. Per-action websocket delivery over loopback (finalized on the server -> in the client)\n",
+        bs.table(delivery_result(r)),
+    ]
     b = r["buffer"]
     rust = {int(k): v for k, v in b["rust_two_threads"].items()}  # JSON keys are strings
-    L += [f"\n{h} 5. Action buffer, put + take across two threads\n", "| side | D = 7 | D = 32 |", "|---|---|---|",
-          f"| Python threads (bindings) | {b['python_two_threads'] / 1e6:.2f} M actions/s | |"]
+    L += [
+        f"\n{h} 5. Action buffer, put + take across two threads\n",
+        "| side | D = 7 | D = 32 |",
+        "|---|---|---|",
+        f"| Python threads (bindings) | {b['python_two_threads'] / 1e6:.2f} M actions/s | |",
+    ]
     if rust:
-        L.append(f"| Rust threads (criterion median) | {rust.get(7, float('nan')) / 1e6:.1f} M/s | "
-                 f"{rust.get(32, float('nan')) / 1e6:.1f} M/s |")
-    L.append(f"\nPython / Rust (D = 7): {b['python_two_threads'] / rust[7]:.3f}"
-             if 7 in rust else "\n(no criterion results: run `cargo bench` first)")
+        L.append(
+            f"| Rust threads (criterion median) | {rust.get(7, float('nan')) / 1e6:.1f} M/s | "
+            f"{rust.get(32, float('nan')) / 1e6:.1f} M/s |"
+        )
+    L.append(
+        f"\nPython / Rust (D = 7): {b['python_two_threads'] / rust[7]:.3f}"
+        if 7 in rust
+        else "\n(no criterion results: run `cargo bench` first)"
+    )
     tr = r["training"]
-    L += [f"\n{h} 6. Training (the real trainer, batch 32, H = 24, prefixes on, one torch thread)\n",
-          "| preset | steps / s | s / step |", "|---|---|---|"]
+    L += [
+        f"\n{h} 6. Training (the real trainer, batch 32, H = 24, prefixes on, one torch thread)\n",
+        "| preset | steps / s | s / step |",
+        "|---|---|---|",
+    ]
     L += [f"| {k} | {v:.2f} | {1 / v:.3f} |" for k, v in tr.items()]
     L.append(f"\ntiny / default: {tr['tiny'] / tr['default']:.1f}x")
     return "\n".join(L) + "\n"
@@ -263,10 +316,15 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from tqdm import tqdm
 
-    steps = [("criterion", criterion), ("bookkeeping", lambda: bookkeeping()),
-             ("share", lambda: bookkeeping_share(args.quick)),
-             ("ttfa", lambda: ttfa(args.quick)), ("delivery", lambda: delivery(args.quick)),
-             ("buffer", lambda: buffer(args.quick)), ("training", lambda: training(args.quick))]
+    steps = [
+        ("criterion", criterion),
+        ("bookkeeping", lambda: bookkeeping()),
+        ("share", lambda: bookkeeping_share(args.quick)),
+        ("ttfa", lambda: ttfa(args.quick)),
+        ("delivery", lambda: delivery(args.quick)),
+        ("buffer", lambda: buffer(args.quick)),
+        ("training", lambda: training(args.quick)),
+    ]
     result = {"quick": args.quick, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}
     for name, fn in tqdm(steps, desc="bench report"):
         result[name] = fn()

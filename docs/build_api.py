@@ -14,51 +14,69 @@ from pathlib import Path
 # By layer, in the package's import order (README, "Layout"; tests/test_layout.py); the
 # simulator, a layer of its own between serving and training, has no page here.
 LAYERS = [
-    ("core", [
-        ("faster", "the package: schedules, the Rust-backed sampling run and action buffer, errors"),
-        ("faster.schedule", "HAS and the constant schedule"),
-        ("faster.errors", "the exception hierarchy"),
-    ]),
-    ("policy", [
-        ("faster.policy.sampler", "StreamingSampler (Alg. 2)"),
-        ("faster.policy.rtc", "inference-time RTC"),
-        ("faster.policy.policy", "load_policy, Policy, the shipped checkpoints (also as `faster.policy`)"),
-        ("faster.policy.config", "PolicyConfig, presets, TrainConfig"),
-        ("faster.policy.model", "the torch VLA"),
-        ("faster.policy.observation", "the observation format"),
-        ("faster.policy.timing", "t_VLM, t_AE"),
-    ]),
-    ("runtime", [
-        ("faster.runtime.messages", "what a robot client and its inference backend exchange"),
-        ("faster.runtime.modes", "the registry of execution modes"),
-        ("faster.runtime.client", "the robot client"),
-        ("faster.runtime.delay", "the online delay estimate"),
-        ("faster.runtime.inference", "how each mode runs the policy"),
-        ("faster.runtime.latency", "latency profiles"),
-        ("faster.runtime.virtual_clock", "inference on a virtual clock"),
-        ("faster.runtime.wall_clock", "inference in real time"),
-        ("faster.runtime.analysis", "the paper's reaction model"),
-        ("faster.runtime.plan", "d and s of a mode"),
-    ]),
-    ("serving", [
-        ("faster.serving.protocol", "the wire format"),
-        ("faster.serving.server", "the policy server (`faster serve`)"),
-        ("faster.serving.ws_client", "websocket clients"),
-        ("faster.serving.loadtest", "the server load test"),
-    ]),
-    ("training", [
-        ("faster.training.train", "mixed-schedule training (Alg. 1)"),
-        ("faster.training.state", "the training state: checkpoints, exact resume, every rank's RNG streams"),
-        ("faster.training.data", "episodes and chunks"),
-        ("faster.training.dagger", "on-policy aggregation with the expert as labeler (`faster dagger`)"),
-    ]),
-    ("studies", [
-        ("faster.studies.evaluation", "closed-loop evaluation (`faster eval`)"),
-        ("faster.studies.demo", "`faster demo`"),
-        ("faster.studies.video", "the demo's side-by-side episode video"),
-        ("faster.studies.pilot", "the pilot study (`faster study`)"),
-        ("faster.studies.openloop", "open-loop error"),
-    ]),
+    (
+        "core",
+        [
+            ("faster", "the package: schedules, the Rust-backed sampling run and action buffer, errors"),
+            ("faster.schedule", "HAS and the constant schedule"),
+            ("faster.errors", "the exception hierarchy"),
+        ],
+    ),
+    (
+        "policy",
+        [
+            ("faster.policy.sampler", "StreamingSampler (Alg. 2)"),
+            ("faster.policy.rtc", "inference-time RTC"),
+            ("faster.policy.policy", "load_policy, Policy, the shipped checkpoints (also as `faster.policy`)"),
+            ("faster.policy.config", "PolicyConfig, presets, TrainConfig"),
+            ("faster.policy.model", "the torch VLA"),
+            ("faster.policy.observation", "the observation format"),
+            ("faster.policy.timing", "t_VLM, t_AE"),
+        ],
+    ),
+    (
+        "runtime",
+        [
+            ("faster.runtime.messages", "what a robot client and its inference backend exchange"),
+            ("faster.runtime.modes", "the registry of execution modes"),
+            ("faster.runtime.client", "the robot client"),
+            ("faster.runtime.delay", "the online delay estimate"),
+            ("faster.runtime.inference", "how each mode runs the policy"),
+            ("faster.runtime.latency", "latency profiles"),
+            ("faster.runtime.virtual_clock", "inference on a virtual clock"),
+            ("faster.runtime.wall_clock", "inference in real time"),
+            ("faster.runtime.analysis", "the paper's reaction model"),
+            ("faster.runtime.plan", "d and s of a mode"),
+        ],
+    ),
+    (
+        "serving",
+        [
+            ("faster.serving.protocol", "the wire format"),
+            ("faster.serving.server", "the policy server (`faster serve`)"),
+            ("faster.serving.ws_client", "websocket clients"),
+            ("faster.serving.loadtest", "the server load test"),
+        ],
+    ),
+    (
+        "training",
+        [
+            ("faster.training.train", "mixed-schedule training (Alg. 1)"),
+            ("faster.training.state", "the training state: checkpoints, exact resume, every rank's RNG streams"),
+            ("faster.training.data", "episodes and chunks"),
+            ("faster.training.dagger", "on-policy aggregation with the expert as labeler (`faster dagger`)"),
+        ],
+    ),
+    (
+        "studies",
+        [
+            ("faster.studies.evaluation", "closed-loop evaluation (`faster eval`)"),
+            ("faster.studies.demo", "`faster demo`"),
+            ("faster.studies.video", "the demo's side-by-side episode video"),
+            ("faster.studies.pilot", "the pilot study (`faster study`)"),
+            ("faster.studies.openloop", "open-loop error"),
+        ],
+    ),
 ]
 MODULES = [entry for _, entries in LAYERS for entry in entries]
 
@@ -94,9 +112,13 @@ def _public_methods(cls) -> list[tuple[str, object]]:
 
 
 def build() -> str:
-    lines = ["# API reference", "",
-             "Built from the docstrings by `make docs` (`docs/build_api.py`); the docstrings cite the paper's",
-             "equations (eq. N, Alg. N, Section N) so that the code can be held against them.", ""]
+    lines = [
+        "# API reference",
+        "",
+        "Built from the docstrings by `make docs` (`docs/build_api.py`); the docstrings cite the paper's",
+        "equations (eq. N, Alg. N, Section N) so that the code can be held against them.",
+        "",
+    ]
     for layer, entries in LAYERS:
         lines += [f"- {layer}"] + [f"  - [`{m}`](#{m.replace('.', '')}): {what}" for m, what in entries]
     for mod_name, _ in MODULES:
@@ -119,8 +141,10 @@ def build() -> str:
                     else:
                         sig = _signature(member).replace("(self, ", "(").replace("(self)", "()")
                         first, _, rest = _doc(member).partition("\n")
-                        lines += [f"- **`{meth}{sig}`**: {first}" + ("\n\n  " + rest.strip().replace("\n", "\n  ")
-                                                                     if rest.strip() else "")]
+                        lines += [
+                            f"- **`{meth}{sig}`**: {first}"
+                            + ("\n\n  " + rest.strip().replace("\n", "\n  ") if rest.strip() else "")
+                        ]
                 lines.append("")
             elif callable(obj) and not getattr(obj, "__origin__", None):
                 lines += [f"### `{name}{_signature(obj)}`", "", _doc(obj), ""]

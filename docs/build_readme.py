@@ -42,34 +42,50 @@ README = ROOT / "README.md"
 RESULTS = ROOT / "benches" / "results"
 REGION = re.compile(r"^<!-- table: (\S+) -->\n(.*?)^<!-- /table -->$", re.MULTILINE | re.DOTALL)
 
-PROFILE_LABELS = {"pi05-4090": "pi0.5/4090", "pi05-4060": "pi0.5/4060", "xvla-4090": "X-VLA/4090",
-                  "xvla-4060": "X-VLA/4060"}
+PROFILE_LABELS = {
+    "pi05-4090": "pi0.5/4090",
+    "pi05-4060": "pi0.5/4060",
+    "xvla-4090": "X-VLA/4090",
+    "xvla-4060": "X-VLA/4060",
+}
 TASKS = ("reaction", "pick")
 AGENTS = ("expert", "faster", "rtc-train", "plain")
 # an agent's label in the synchronous table: the first time it appears, then the short one
-AGENT_LABELS = {"expert": ("scripted expert", "scripted expert"),
-                "faster": ("`faster` (p = 0.5, prefixes)", "`faster`"),
-                "rtc-train": ("`rtc-train` (p = 0, prefixes)", "`rtc-train`"),
-                "plain": ("`plain` (p = 0, no prefix)", "`plain`")}
+AGENT_LABELS = {
+    "expert": ("scripted expert", "scripted expert"),
+    "faster": ("`faster` (p = 0.5, prefixes)", "`faster`"),
+    "rtc-train": ("`rtc-train` (p = 0, prefixes)", "`rtc-train`"),
+    "plain": ("`plain` (p = 0, no prefix)", "`plain`"),
+}
 SAMPLING = {"has": "HAS", "constant": "constant", None: ""}
 # the study's cells (task, profile), in the README's order
 STUDY_CELLS = (("reaction", "xvla-4060"), ("reaction", "xvla-4090"), ("reaction", "pi05-4060"), ("pick", "pi05-4060"))
 FINETUNE_CELLS = (("reaction", "xvla-4060"), ("reaction", "pi05-4060"))
 LONG_CELLS = tuple(("reaction", p) for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060"))
-REMEDY_LABELS = {"stale-noise": "fine-tuned from the base, stale + noisy prefixes (r0)",
-                 "dagger": "+ one round of aggregation and 1000 more steps (runs/ft)",
-                 "scratch": "the same recipe from scratch, same 2000 steps",
-                 "exact": "exact demonstration prefixes (the paper's recipe)",
-                 "dropout": "r0 + prefix dropout 0.3"}
+REMEDY_LABELS = {
+    "stale-noise": "fine-tuned from the base, stale + noisy prefixes (r0)",
+    "dagger": "+ one round of aggregation and 1000 more steps (runs/ft)",
+    "scratch": "the same recipe from scratch, same 2000 steps",
+    "exact": "exact demonstration prefixes (the paper's recipe)",
+    "dropout": "r0 + prefix dropout 0.3",
+}
 PILOT_POLICIES = ("reaction_faster", "reaction_plain", "pick_plain")
 PILOT_DEVIATION = ("reaction_faster", "pick_plain")
 PILOT_INDICES = (0, 2, 5, 8, 12, 16, 20, 23)
 PILOT_STEPS = (1, 5)
 # the presets table: each preset's label and the README's wording of its architecture
-PRESET_LABELS = {"tiny": "`tiny` (tests, CI)", "default": "`default`", "vlm-heavy": "`vlm-heavy` (pi0.5-like)",
-                 "ae-heavy": "`ae-heavy` (X-VLA-like)"}
-ARCHITECTURES = {"tiny": "cached", "default": "cached", "vlm-heavy": "cached, expert on every 5th layer",
-                 "ae-heavy": "joint: no cache, full attention each step"}
+PRESET_LABELS = {
+    "tiny": "`tiny` (tests, CI)",
+    "default": "`default`",
+    "vlm-heavy": "`vlm-heavy` (pi0.5-like)",
+    "ae-heavy": "`ae-heavy` (X-VLA-like)",
+}
+ARCHITECTURES = {
+    "tiny": "cached",
+    "default": "cached",
+    "vlm-heavy": "cached, expert on every 5th layer",
+    "ae-heavy": "joint: no cache, full attention each step",
+}
 OPENLOOP_INDICES = (0, 1, 2, 3, 5, 8, 12, 16, 20, 23)
 
 
@@ -137,8 +153,9 @@ def eval_sync() -> str:
     for r in rows:
         label = AGENT_LABELS[r["agent"]][r["agent"] in seen]
         seen.add(r["agent"])
-        lines.append(_row(r["task"], label, SAMPLING[r["schedule"]], f"{r['score_mean']:.3f}",
-                          _ci(*r["score_ci"], ".3f")))
+        lines.append(
+            _row(r["task"], label, SAMPLING[r["schedule"]], f"{r['score_mean']:.3f}", _ci(*r["score_ci"], ".3f"))
+        )
     return "\n".join(lines)
 
 
@@ -148,13 +165,26 @@ def study() -> str:
     for task, profile in STUDY_CELLS:
         cell = _load(f"eval_latency/{task}-{profile}.json")
         for j, (mode, r) in enumerate(cell["modes"].items()):
-            react = "" if r["reaction_mean_ms"] is None else \
-                f"{r['reaction_mean_ms']:.1f} ({r['expected_reaction_ms']:.1f})"
+            react = (
+                ""
+                if r["reaction_mean_ms"] is None
+                else f"{r['reaction_mean_ms']:.1f} ({r['expected_reaction_ms']:.1f})"
+            )
             score = f"{_score(r['score_mean'])} {_ci(*r['score_ci'])}"
             if mode == "faster":
                 mode, score = f"**{mode}**", f"**{score}**"
-            lines.append(_row(_cell_label(task, profile) if j == 0 else "", mode, r["d"], r["s"],
-                              f"{r['ttfa_ms']:.1f}", react, _stalls(r["stall_fraction"]), score))
+            lines.append(
+                _row(
+                    _cell_label(task, profile) if j == 0 else "",
+                    mode,
+                    r["d"],
+                    r["s"],
+                    f"{r['ttfa_ms']:.1f}",
+                    react,
+                    _stalls(r["stall_fraction"]),
+                    score,
+                )
+            )
     return "\n".join(lines)
 
 
@@ -166,22 +196,40 @@ def factors() -> str:
         f = cells[task, profile].get("factors")
         if f:
             ours, paper = f["ours"], f["paper"]
-            lines.append(_row(PROFILE_LABELS[profile], f"{ours['ttfa']:.2f} ({paper['ttfa']:.2f})",
-                              f"{ours['reaction']:.2f} / {ours['reaction_model']:.2f} ({paper['reaction']:.2f})"))
+            lines.append(
+                _row(
+                    PROFILE_LABELS[profile],
+                    f"{ours['ttfa']:.2f} ({paper['ttfa']:.2f})",
+                    f"{ours['reaction']:.2f} / {ours['reaction_model']:.2f} ({paper['reaction']:.2f})",
+                )
+            )
     return "\n".join(lines)
 
 
 def finetune() -> str:
     """runs/ft in closed loop: FASTER minus each baseline (``finetune/eval_latency.json``)."""
     cells = _summary("finetune/eval_latency.json")
-    lines = _head("cell", "FASTER", "minus async", "minus ttrtc", "minus rtc", "minus sync",
-                  "behavioural reaction ms: faster / async / ttrtc")
+    lines = _head(
+        "cell",
+        "FASTER",
+        "minus async",
+        "minus ttrtc",
+        "minus rtc",
+        "minus sync",
+        "behavioural reaction ms: faster / async / ttrtc",
+    )
     for task, profile in FINETUNE_CELLS:
         c = cells[task, profile]
         # bold: issue 14's targets (beating async and ttrtc with the CI above 0)
         diffs = [_diff(c["faster_minus"][m], bold=m in ("async", "ttrtc")) for m in ("async", "ttrtc", "rtc", "sync")]
-        lines.append(_row(_cell_label(task, profile), f"{c['scores']['faster'][0]:.3f}", *diffs,
-                          _behaviour(c["reaction_behaviour_ms"])))
+        lines.append(
+            _row(
+                _cell_label(task, profile),
+                f"{c['scores']['faster'][0]:.3f}",
+                *diffs,
+                _behaviour(c["reaction_behaviour_ms"]),
+            )
+        )
     return "\n".join(lines)
 
 
@@ -189,8 +237,11 @@ def presets() -> str:
     """The model presets as ``make bench`` measured them (``report.json``, section 3's rows: t_VLM and
     t_AE, batch 1, one torch thread, the medians of its rounds)."""
     rows = _load("report.json")["ttfa"]["rows"]
-    counts = {x["preset"]: {"backbone": x["backbone_params"], "expert": x["expert_params"]}
-              for x in rows if "backbone_params" in x}
+    counts = {
+        x["preset"]: {"backbone": x["backbone_params"], "expert": x["expert_params"]}
+        for x in rows
+        if "backbone_params" in x
+    }
     if len(counts) < len(rows):
         # a report.json from before report.py kept the split: the code's count, which must add up
         # to the parameters of the model that run timed
@@ -199,16 +250,25 @@ def presets() -> str:
         for x in rows:
             c = counts.get(x["preset"]) or load_policy(preset=x["preset"]).model.num_parameters()
             if c["backbone"] + c["expert"] != x["params"]:
-                raise ValueError(f"preset {x['preset']}: {c['backbone'] + c['expert']:,} parameters now, "
-                                 f"{x['params']:,} in report.json: rerun `make bench`")
+                raise ValueError(
+                    f"preset {x['preset']}: {c['backbone'] + c['expert']:,} parameters now, "
+                    f"{x['params']:,} in report.json: rerun `make bench`"
+                )
             counts[x["preset"]] = c
     lines = _head("preset", "architecture", "backbone params", "expert params", "t_VLM", "t_AE", "t_VLM / t_AE")
     for x in rows:
         name, ratio = x["preset"], x["t_vlm"] / x["t_ae"]
-        lines.append(_row(PRESET_LABELS.get(name, f"`{name}`"), ARCHITECTURES.get(name, x.get("architecture", "")),
-                          f"{counts[name]['backbone']:,}", f"{counts[name]['expert']:,}",
-                          f"{x['t_vlm'] * 1e3:.2f} ms", f"{x['t_ae'] * 1e3:.2f} ms",
-                          f"{ratio:.2f}" if ratio < 1 else f"{ratio:.1f}"))
+        lines.append(
+            _row(
+                PRESET_LABELS.get(name, f"`{name}`"),
+                ARCHITECTURES.get(name, x.get("architecture", "")),
+                f"{counts[name]['backbone']:,}",
+                f"{counts[name]['expert']:,}",
+                f"{x['t_vlm'] * 1e3:.2f} ms",
+                f"{x['t_ae'] * 1e3:.2f} ms",
+                f"{ratio:.2f}" if ratio < 1 else f"{ratio:.1f}",
+            )
+        )
     return "\n".join(lines)
 
 
@@ -220,8 +280,9 @@ def openloop_table(results: dict[str, dict]) -> str:
     for task, r in results.items():
         has, const = r["has"], r["constant"]
         lines.append(_row(f"{task}: HAS", *[f"{has['mae'][i]:.4f}" for i in OPENLOOP_INDICES], f"{has['mean']:.4f}"))
-        lines.append(_row(f"{task}: constant", *[f"{const['mae'][i]:.4f}" for i in OPENLOOP_INDICES],
-                          f"{const['mean']:.4f}"))
+        lines.append(
+            _row(f"{task}: constant", *[f"{const['mae'][i]:.4f}" for i in OPENLOOP_INDICES], f"{const['mean']:.4f}")
+        )
         ratios = [f"{has['mae'][i] / const['mae'][i]:.2f}" for i in OPENLOOP_INDICES]
         lines.append(_row(f"{task}: HAS / constant", *ratios, f"{has['mean'] / const['mean']:.2f}"))
     return "\n".join(lines)
@@ -238,8 +299,12 @@ def prefix_remedies() -> str:
     report = _load("prefix_remedies_reaction.json")
     cells = _bench("prefix_remedies").cells(report)
     labels = [PROFILE_LABELS[c] for c in cells]
-    lines = _head("recipe", *[f"{x} score [95% CI]" for x in labels],
-                  f"behavioural ms ({' / '.join(x.split('/')[0] for x in labels)})", "sync, d = 0")
+    lines = _head(
+        "recipe",
+        *[f"{x} score [95% CI]" for x in labels],
+        f"behavioural ms ({' / '.join(x.split('/')[0] for x in labels)})",
+        "sync, d = 0",
+    )
     for name, row in report["remedies"].items():
         scores = [f"{row[c]['score']:.3f} {_ci(*row[c]['ci'])}" for c in cells]
         behav = " / ".join(f"{row[c]['reaction_behaviour_ms']:.0f}" for c in cells)
@@ -254,38 +319,68 @@ def long_sync() -> str:
         result = _load(path)
         by_agent = {r["agent"]: r for r in result["rows"]}
         cells = [f"{by_agent[a]['score_mean']:.3f} {_ci(*by_agent[a]['score_ci'])}" for a in AGENTS]
-        lines.append(_row(result["rows"][0]["task"], result["episodes"], *cells,
-                          f"{0.9 * by_agent['expert']['score_mean']:.3f}"))
+        lines.append(
+            _row(result["rows"][0]["task"], result["episodes"], *cells, f"{0.9 * by_agent['expert']['score_mean']:.3f}")
+        )
     return "\n".join(lines)
 
 
 def long_latency() -> str:
     """runs/long in closed loop (``long/eval_latency.json``; the seeds from each cell's file)."""
     cells = _summary("long/eval_latency.json")
-    lines = _head("cell", "seeds", "sync", "async", "rtc", "ttrtc", "FASTER", "minus async", "minus ttrtc",
-                  "minus rtc", "behavioural ms: faster / async / ttrtc (responded)")
+    lines = _head(
+        "cell",
+        "seeds",
+        "sync",
+        "async",
+        "rtc",
+        "ttrtc",
+        "FASTER",
+        "minus async",
+        "minus ttrtc",
+        "minus rtc",
+        "behavioural ms: faster / async / ttrtc (responded)",
+    )
     for task, profile in LONG_CELLS:
         c = cells[task, profile]
         seeds = _load(f"long/eval_latency/{task}-{profile}.json")["config"]["episodes"]
         scores = [f"{c['scores'][m][0]:.3f}" for m in ("sync", "async", "rtc", "ttrtc", "faster")]
         diffs = [_diff(c["faster_minus"][m], bold=True) for m in ("async", "ttrtc", "rtc")]
         resp = " / ".join(f"{c['responded_fraction'][m]:.2f}" for m in ("faster", "async", "ttrtc"))
-        lines.append(_row(_cell_label(task, profile), seeds, *scores, *diffs,
-                          f"{_behaviour(c['reaction_behaviour_ms'])} ({resp})"))
+        lines.append(
+            _row(
+                _cell_label(task, profile), seeds, *scores, *diffs, f"{_behaviour(c['reaction_behaviour_ms'])} ({resp})"
+            )
+        )
     return "\n".join(lines)
 
 
 def demo() -> str:
     """One run of `make demo` (``demo/demo.json``)."""
     result = _load("demo/demo.json")
-    lines = _head("mode", "d", "s", "TTFA (measured)", "reaction ms (model)", "stalls",
-                  f"score ({result['config']['episodes']} episodes)", "delivery p50 / p99")
+    lines = _head(
+        "mode",
+        "d",
+        "s",
+        "TTFA (measured)",
+        "reaction ms (model)",
+        "stalls",
+        f"score ({result['config']['episodes']} episodes)",
+        "delivery p50 / p99",
+    )
     for mode, r in result["modes"].items():
-        lines.append(_row(f"**{mode}**" if mode == "faster" else mode, r["d"], r["s"],
-                          f"{r['ttfa_measured_ms']:.1f} ms",
-                          f"{r['reaction_mean_ms']:.0f} ({r['expected_reaction_ms']:.0f})",
-                          _stalls(r["stall_fraction"]), f"{r['score_mean']:.2f}",
-                          f"{r['delivery_latency_p50_ms']:.2f} / {r['delivery_latency_p99_ms']:.2f} ms"))
+        lines.append(
+            _row(
+                f"**{mode}**" if mode == "faster" else mode,
+                r["d"],
+                r["s"],
+                f"{r['ttfa_measured_ms']:.1f} ms",
+                f"{r['reaction_mean_ms']:.0f} ({r['expected_reaction_ms']:.0f})",
+                _stalls(r["stall_fraction"]),
+                f"{r['score_mean']:.2f}",
+                f"{r['delivery_latency_p50_ms']:.2f} / {r['delivery_latency_p99_ms']:.2f} ms",
+            )
+        )
     return "\n".join(lines)
 
 
@@ -305,10 +400,15 @@ def pilot_straightness() -> str:
     for policy in PILOT_POLICIES:
         r = _pilot(policy)
         s, se, le, sm = r["straightness"]["mean"], r["straightness"]["sem"], r["late_minus_early"], r["summary"]
-        lines.append(_row(r["checkpoint"], *[f"{s[i]:.3f} +- {2 * se[i]:.3f}" for i in PILOT_INDICES],
-                          f"{le['mean']:.3f} +- {2 * le['sem']:.3f}",
-                          f"{sm['straightness_ratio_late_over_early']:.1f}x",
-                          f"{sm['straightness_spearman_with_index']:+.2f}"))
+        lines.append(
+            _row(
+                r["checkpoint"],
+                *[f"{s[i]:.3f} +- {2 * se[i]:.3f}" for i in PILOT_INDICES],
+                f"{le['mean']:.3f} +- {2 * le['sem']:.3f}",
+                f"{sm['straightness_ratio_late_over_early']:.1f}x",
+                f"{sm['straightness_spearman_with_index']:+.2f}",
+            )
+        )
     return "\n".join(lines)
 
 

@@ -24,8 +24,10 @@ def rng():
 # ------------------------------------------------------------------------------ the tiny policy
 def _fingerprint(policy) -> tuple:
     """What a test could change on a shared policy: its weights and the attributes it acts on."""
-    return ({k: v.detach().clone() for k, v in policy.model.state_dict().items()},
-            (policy.rtc_beta, policy.max_trained_delay, policy.default_schedule, str(policy.device)))
+    return (
+        {k: v.detach().clone() for k, v in policy.model.state_dict().items()},
+        (policy.rtc_beta, policy.max_trained_delay, policy.default_schedule, str(policy.device)),
+    )
 
 
 @pytest.fixture(scope="session")
@@ -57,7 +59,8 @@ def tiny_policy():
         changed = [k for k, v in weights.items() if not torch.equal(v, now_weights[k])]
         assert not changed and attrs == now_attrs, (
             f"a test changed the shared tiny policy {dict(key)} ({changed[:3]}, {attrs} -> {now_attrs}): "
-            "ask tiny_policy(fresh=True) for one of its own")
+            "ask tiny_policy(fresh=True) for one of its own"
+        )
 
 
 @pytest.fixture(scope="session")
@@ -99,7 +102,7 @@ class ScriptedBackend:
             idx = list(range(request.delay, self.horizon))
             for n, i in enumerate(idx):
                 t = t0 + self.latency + n * self.per_index
-                self.pending.append((t, Delivery(request.id, np.array([i]), chunk[i:i + 1], n == len(idx) - 1)))
+                self.pending.append((t, Delivery(request.id, np.array([i]), chunk[i : i + 1], n == len(idx) - 1)))
             self.busy_until = t0 + self.latency + (len(idx) - 1) * self.per_index
 
     def poll(self, now):

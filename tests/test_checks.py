@@ -116,8 +116,10 @@ def test_policy_sampler_and_server_refuse_the_same_input_alike(tiny):
         with pytest.raises(error) as by_policy:
             tiny.stream(obs, **kwargs)
         with pytest.raises(error) as by_sampler:
-            sampler.stream(torch.randn(cfg.horizon, cfg.action_dim),
-                           **{**kwargs, "prefix": None if prefix is None else torch.from_numpy(prefix)})
+            sampler.stream(
+                torch.randn(cfg.horizon, cfg.action_dim),
+                **{**kwargs, "prefix": None if prefix is None else torch.from_numpy(prefix)},
+            )
         assert type(by_policy.value) is error and type(by_sampler.value) is error, name
 
         fields = {k: v for k, v in (("delay", delay), ("action_prefix", prefix), ("horizon", horizon)) if v is not None}

@@ -30,8 +30,26 @@ def test_train_and_presets_commands(tmp_path, capsys):
 
     pytest.importorskip("torch")
     out = tmp_path / "ck"
-    args = ["train", "--data", "synthetic", "--out", str(out), "--preset", "tiny", "--steps", "4", "--batch-size", "4",
-            "--synthetic-episodes", "4", "--val-every", "2", "--val-batches", "1", "--no-progress"]
+    args = [
+        "train",
+        "--data",
+        "synthetic",
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--batch-size",
+        "4",
+        "--synthetic-episodes",
+        "4",
+        "--val-every",
+        "2",
+        "--val-batches",
+        "1",
+        "--no-progress",
+    ]
     assert faster.cli.main(args) == 0
     assert "trained 4 steps" in capsys.readouterr().out
     assert (out / "config.json").is_file() and (out / "model.safetensors").is_file()
@@ -39,6 +57,22 @@ def test_train_and_presets_commands(tmp_path, capsys):
     rows = {line.split()[0]: line.split() for line in capsys.readouterr().out.splitlines()[2:]}
     assert rows["tiny"][1] == "cached" and rows["ae-heavy"][1] == "joint"
     assert all(float(v) > 0 for v in rows["tiny"][4:8])
-    proc = subprocess.run([sys.executable, "-m", "faster", "train", "--data", str(tmp_path / "none"), "--out",
-                           str(tmp_path / "x"), "--preset", "tiny", "--steps", "1"], capture_output=True, text=True)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "faster",
+            "train",
+            "--data",
+            str(tmp_path / "none"),
+            "--out",
+            str(tmp_path / "x"),
+            "--preset",
+            "tiny",
+            "--steps",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert proc.returncode == 2 and "not a dataset" in proc.stderr and "Traceback" not in proc.stderr

@@ -20,9 +20,11 @@ def _params(args: ast.arguments, drop_first: bool = False) -> list[tuple[str, ob
     positional = args.posonlyargs + args.args
     defaults = [inspect.Parameter.empty] * (len(positional) - len(args.defaults))
     defaults += [ast.literal_eval(d) for d in args.defaults]
-    params = list(zip([a.arg for a in positional], defaults))[1 if drop_first else 0:]
-    params += [(a.arg, inspect.Parameter.empty if d is None else ast.literal_eval(d))
-               for a, d in zip(args.kwonlyargs, args.kw_defaults)]
+    params = list(zip([a.arg for a in positional], defaults))[1 if drop_first else 0 :]
+    params += [
+        (a.arg, inspect.Parameter.empty if d is None else ast.literal_eval(d))
+        for a, d in zip(args.kwonlyargs, args.kw_defaults)
+    ]
     return params
 
 
@@ -81,8 +83,10 @@ def _class_mismatches(name: str, node: ast.ClassDef, cls: type) -> list[str]:
         fn, obj = members[m], runtime[m]
         is_getter = inspect.isgetsetdescriptor(obj) or isinstance(obj, property)
         if _is_property(fn) != is_getter:
-            problems.append(f"{name}.{m}: {'a property' if _is_property(fn) else 'a method'} in the stub, "
-                            f"{type(obj).__name__} in the module")
+            problems.append(
+                f"{name}.{m}: {'a property' if _is_property(fn) else 'a method'} in the stub, "
+                f"{type(obj).__name__} in the module"
+            )
             continue
         if is_getter:
             continue
@@ -104,10 +108,12 @@ def test_the_comparison_catches_a_stale_stub():
     drifts = {
         "a missing method": good.replace("    def peek(self, step: int) -> npt.NDArray[np.float32] | None: ...\n", ""),
         "a stale default": good.replace("capacity: int = 1024", "capacity: int = 512"),
-        "a renamed parameter": good.replace("def steps_to_finalize(self, delay: int, horizon: int)",
-                                            "def steps_to_finalize(self, delay: int, s: int)"),
-        "a method as a property": good.replace("    def pending(self) -> int: ...",
-                                               "    @property\n    def pending(self) -> int: ..."),
+        "a renamed parameter": good.replace(
+            "def steps_to_finalize(self, delay: int, horizon: int)", "def steps_to_finalize(self, delay: int, s: int)"
+        ),
+        "a method as a property": good.replace(
+            "    def pending(self) -> int: ...", "    @property\n    def pending(self) -> int: ..."
+        ),
         "an extra function": good + "\ndef gone() -> None: ...\n",
         "a missing constant": good.replace("HIT_TOLERANCE: float\n", ""),
         "a wrong constant type": good.replace("HIT_TOLERANCE: float", "HIT_TOLERANCE: int"),

@@ -81,8 +81,18 @@ def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path,
 
     ckpt = _tiny_checkpoint(tiny_policy, tmp_path)
     out = tmp_path / "agg"
-    run = collect(DaggerConfig(task="reaction", policy=ckpt, mode="faster", out=str(out), profiles=("xvla-4060",),
-                               episodes=1, seed=5, progress=False))
+    run = collect(
+        DaggerConfig(
+            task="reaction",
+            policy=ckpt,
+            mode="faster",
+            out=str(out),
+            profiles=("xvla-4060",),
+            episodes=1,
+            seed=5,
+            progress=False,
+        )
+    )
     index = json.loads((out / "aggregate.json").read_text())
     assert index["horizon"] == 16 and index["files"] == ["chunks_000.npz"] and run["chunks"] > 3
     with np.load(out / "chunks_000.npz") as z:
@@ -92,18 +102,36 @@ def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path,
     assert (delay == ep["d"]).all() and actions.shape == (len(delay), 16, 8)
     # the first request has no plan yet: its prefix is the hold command (the ready pose)
     ready = sim.make("reaction", render=False)
-    np.testing.assert_allclose(actions[0, :ep["d"], :7], np.repeat(ready.ready_q[None], ep["d"], 0), atol=1e-5)
+    np.testing.assert_allclose(actions[0, : ep["d"], :7], np.repeat(ready.ready_q[None], ep["d"], 0), atol=1e-5)
     assert np.isfinite(state).all()
     ready.close()
 
     # a second run adds a file; a policy of another horizon is refused
-    collect(DaggerConfig(task="reaction", policy=ckpt, mode="async", out=str(out), profiles=("pi05-4090",), episodes=1,
-                         seed=6, progress=False))
+    collect(
+        DaggerConfig(
+            task="reaction",
+            policy=ckpt,
+            mode="async",
+            out=str(out),
+            profiles=("pi05-4090",),
+            episodes=1,
+            seed=6,
+            progress=False,
+        )
+    )
     with np.load(out / "chunks_001.npz") as z:
         assert (z["delay"] == 0).all()  # the plain policy's requests carry no prefix
     with pytest.raises(ShapeError, match="H = 16"):
-        collect(DaggerConfig(task="reaction", policy=_tiny_checkpoint(tiny_policy, tmp_path, 8), mode="faster",
-                             out=str(out), episodes=1, progress=False))
+        collect(
+            DaggerConfig(
+                task="reaction",
+                policy=_tiny_checkpoint(tiny_policy, tmp_path, 8),
+                mode="faster",
+                out=str(out),
+                episodes=1,
+                progress=False,
+            )
+        )
 
     loader = AggregateLoader(str(out), load_policy(ckpt).config, seed=0)
     batch = loader.sample(5)
@@ -114,9 +142,22 @@ def test_collect_records_each_request_with_its_prefix_and_trains_on_it(tmp_path,
     from faster.sim.rollout import collect as collect_demos
 
     collect_demos("reaction", 2, str(data), seed=0, progress=False)
-    cfg = TrainConfig(data=str(data), out=str(tmp_path / "ft"), init=ckpt, aggregate=str(out), preset="tiny",
-                      steps=3, batch_size=8, max_delay=6, mix_p=0.5, stale_prefix=3, prefix_noise=0.1,
-                      val_batches=1, num_threads=1, progress=False)
+    cfg = TrainConfig(
+        data=str(data),
+        out=str(tmp_path / "ft"),
+        init=ckpt,
+        aggregate=str(out),
+        preset="tiny",
+        steps=3,
+        batch_size=8,
+        max_delay=6,
+        mix_p=0.5,
+        stale_prefix=3,
+        prefix_noise=0.1,
+        val_batches=1,
+        num_threads=1,
+        progress=False,
+    )
     result = train(cfg)
     assert result["steps"] == 3 and np.isfinite(result["final"]["val_has"])
 

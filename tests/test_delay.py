@@ -50,16 +50,24 @@ def test_the_robot_client_adapts_its_delay_from_counted_steps():
 
         def poll(self, now):
             k = round(now * 30)
-            out = [Delivery(r.id, np.arange(8), np.full((8, 2), r.id, np.float32), done=True)
-                   for t, r in self.waiting if t <= k]
+            out = [
+                Delivery(r.id, np.arange(8), np.full((8, 2), r.id, np.float32), done=True)
+                for t, r in self.waiting
+                if t <= k
+            ]
             self.waiting = [(t, r) for t, r in self.waiting if t > k]
             return out
 
         def busy(self, now):
             return False
 
-    cfg = ClientConfig("ttrtc", delay=1, execution_horizon=4, action_dim=2,
-                       adapt_delay=DelayEstimatorConfig(window=4, warmup=1, max_delay=4))
+    cfg = ClientConfig(
+        "ttrtc",
+        delay=1,
+        execution_horizon=4,
+        action_dim=2,
+        adapt_delay=DelayEstimatorConfig(window=4, warmup=1, max_delay=4),
+    )
     client = RobotClient(cfg, Late())
     delays = []
     for k in range(60):

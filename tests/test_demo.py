@@ -29,8 +29,10 @@ def test_the_demo_runs_the_arm_over_websockets_and_writes_its_outputs(tmp_path, 
     from PIL import Image
 
     out = tmp_path / "demo"
-    assert faster.cli.main(["demo", "--modes", "sync,async,faster", "--episodes", "1", "--out", str(out),
-                            "--no-progress"]) == 0
+    assert (
+        faster.cli.main(["demo", "--modes", "sync,async,faster", "--episodes", "1", "--out", str(out), "--no-progress"])
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "xvla-4060" in printed and "websocket clock" in printed
     result = json.loads((out / "demo.json").read_text())
@@ -78,12 +80,12 @@ def _frames(n, size=200, base=0):
 
 def _image(img, pane, size=200):
     x = pane * (size + 2 * BORDER) + BORDER
-    return np.asarray(img)[HEADER + BORDER:HEADER + BORDER + size, x:x + size]
+    return np.asarray(img)[HEADER + BORDER : HEADER + BORDER + size, x : x + size]
 
 
 def _has_text(img, pane, top, bottom, size=200):
     x = pane * (size + 2 * BORDER)
-    strip = np.asarray(img)[top:bottom, x:x + size + 2 * BORDER]
+    strip = np.asarray(img)[top:bottom, x : x + size + 2 * BORDER]
     return bool((strip != np.array(BACKGROUND, np.uint8)).any())
 
 

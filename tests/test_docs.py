@@ -38,7 +38,7 @@ def test_the_open_loop_renderer_has_the_readme_table_s_layout():
     builder = _builder("build_readme")
     lines = (ROOT / "README.md").read_text().splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("| action index |"))
-    shown = lines[start:start + 2 + 3 * len(builder.TASKS)]
+    shown = lines[start : start + 2 + 3 * len(builder.TASKS)]
     cells = [[c.strip() for c in line.strip("|").split("|")] for line in shown]
     indices = [int(c) for c in cells[0][1:-1]]
     results = {}
@@ -69,9 +69,15 @@ def test_the_math_cites_the_paper():
     from faster.runtime import analysis
     from faster.training import train
 
-    for obj in (faster.HorizonAwareSchedule, faster.HorizonAwareSchedule.hit_times,
-                faster.HorizonAwareSchedule.timestep_table, faster.HorizonAwareSchedule.training_timesteps,
-                sampler, train, analysis):
+    for obj in (
+        faster.HorizonAwareSchedule,
+        faster.HorizonAwareSchedule.hit_times,
+        faster.HorizonAwareSchedule.timestep_table,
+        faster.HorizonAwareSchedule.training_timesteps,
+        sampler,
+        train,
+        analysis,
+    ):
         doc = obj.__doc__ or ""
         assert re.search(r"\b(eq\.|Alg\.|Section|Table|Appendix)", doc), obj
 
@@ -86,12 +92,26 @@ def test_the_guide_names_only_what_exists():
     import faster.serving.server
     import faster.serving.ws_client
 
-    for mod, names in ((faster, ["HorizonAwareSchedule", "StreamingSampler", "ConstantSchedule", "RTCSampler",
-                                 "NonFiniteError", "load_policy"]),
-                       (faster.runtime.client, ["ClientConfig", "RobotClient"]),
-                       (faster.runtime.delay, ["DelayEstimatorConfig"]), (faster.runtime.plan, ["plan_mode"]),
-                       (faster.runtime.latency, ["LatencyProfile"]), (faster.serving.server, ["PolicyServer"]),
-                       (faster.runtime.wall_clock, ["pace"]), (faster.serving.ws_client, ["WebsocketBackend"])):
+    for mod, names in (
+        (
+            faster,
+            [
+                "HorizonAwareSchedule",
+                "StreamingSampler",
+                "ConstantSchedule",
+                "RTCSampler",
+                "NonFiniteError",
+                "load_policy",
+            ],
+        ),
+        (faster.runtime.client, ["ClientConfig", "RobotClient"]),
+        (faster.runtime.delay, ["DelayEstimatorConfig"]),
+        (faster.runtime.plan, ["plan_mode"]),
+        (faster.runtime.latency, ["LatencyProfile"]),
+        (faster.serving.server, ["PolicyServer"]),
+        (faster.runtime.wall_clock, ["pace"]),
+        (faster.serving.ws_client, ["WebsocketBackend"]),
+    ):
         for name in names:
             assert name in guide and hasattr(mod, name), name
     for attr in ("delay", "execution_horizon", "ttfa", "expected_reaction"):

@@ -167,14 +167,40 @@ def test_every_mode_end_to_end_through_the_cli_with_the_shipped_policies(tmp_pat
     from faster.cli import main
 
     out, png = tmp_path / "eval.json", tmp_path / "eval.png"
-    rc = main(["eval", "--task", "reaction", "--profile", "xvla-4060", "--episodes", "1", "--seed", "1003",
-               "--json", str(out), "--plot", str(png), "--no-progress"])
+    rc = main(
+        [
+            "eval",
+            "--task",
+            "reaction",
+            "--profile",
+            "xvla-4060",
+            "--episodes",
+            "1",
+            "--seed",
+            "1003",
+            "--json",
+            str(out),
+            "--plot",
+            str(png),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     result = json.loads(out.read_text())
     assert list(result["modes"]) == ["sync", "async", "rtc", "ttrtc", "faster"]
     for mode, r in result["modes"].items():
-        for key in ("ttfa_ms", "d", "s", "reaction_ms", "expected_reaction_ms", "stall_fraction", "score_mean",
-                    "score_ci", "jerk_rms", "switch_jump"):
+        for key in (
+            "ttfa_ms",
+            "d",
+            "s",
+            "reaction_ms",
+            "expected_reaction_ms",
+            "stall_fraction",
+            "score_mean",
+            "score_ci",
+            "jerk_rms",
+            "switch_jump",
+        ):
             assert key in r, (mode, key)
         assert len(r["reaction_ms"]) == 1  # timed even when the ball has passed before a slow mode reacts
         lo, hi = r["reaction_bounds_ms"]
@@ -220,9 +246,15 @@ def test_rtc_requests_guide_softly_over_the_overlap_up_to_s(tiny):
     RobotClient(cfg, backend).tick(0, dict(tiny.example_observation(), time=0.0))
     req = backend.request
     assert req.horizon == s and req.prefix.shape == (h - s, tiny.config.action_dim)
-    req = Request(id=0, step=0, time=0.0, observation=req.observation, delay=d,
-                  prefix=np.random.default_rng(0).normal(size=(h - s, tiny.config.action_dim)).astype(np.float32),
-                  horizon=s)
+    req = Request(
+        id=0,
+        step=0,
+        time=0.0,
+        observation=req.observation,
+        delay=d,
+        prefix=np.random.default_rng(0).normal(size=(h - s, tiny.config.action_dim)).astype(np.float32),
+        horizon=s,
+    )
     (got,) = list(run_request(tiny, "rtc", req, seed=5))
     want = tiny.stream(req.observation, delay=d, prefix=req.prefix, horizon=s, schedule="rtc", seed=5)
     want.run()
@@ -290,8 +322,15 @@ class _Scripted:
             q_pre = self.ik.solve_ik("paddle", hit - [self.ik.pre_dx, 0, 0], z_axis=[1, 0, 0], q_init=self.ik.ready_q)
             rows[:, :7] = q_pre
         chunk = rows.astype(np.float32)
-        return type("Stream", (), {"report": type("Report", (), {"nfe": 1, "early_stopped": False}),
-                                   "run": lambda self: None, "chunk": lambda self: chunk})()
+        return type(
+            "Stream",
+            (),
+            {
+                "report": type("Report", (), {"nfe": 1, "early_stopped": False}),
+                "run": lambda self: None,
+                "chunk": lambda self: chunk,
+            },
+        )()
 
 
 @pytest.fixture(scope="module")
@@ -339,8 +378,11 @@ def test_the_behavioural_reaction_tells_a_copying_policy_from_a_reacting_one(scr
     assert summary["reaction_behaviour_mean_ms"] == pytest.approx(1e3 * react["reaction_behaviour"])
     assert summary["behaviour_check"]["not_before_timing"]
     assert summarize(plan, [off])["responded_fraction"] is None
-    result = {"config": {"task": "reaction", "clock": "virtual", "episodes": 2, "seed": 1},
-              "profile": {"name": prof.name}, "modes": {"async": summary}}
+    result = {
+        "config": {"task": "reaction", "clock": "virtual", "episodes": 2, "seed": 1},
+        "profile": {"name": prof.name},
+        "modes": {"async": summary},
+    }
     header, row = format_table(result).splitlines()[1:3]
     assert "behav ms" in header and "resp" in header
     assert f"{summary['reaction_behaviour_mean_ms']:.1f}" in row and " 0.50 " in row

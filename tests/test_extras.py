@@ -37,18 +37,22 @@ def _fresh(monkeypatch, *modules: str) -> None:
 def _check(err: MissingExtraError, feature: str, extra: str, package: str) -> None:
     assert isinstance(err, FasterError) and isinstance(err, ImportError)
     assert (err.feature, err.extra, err.name) == (feature, extra, package)
-    assert str(err) == (f"{feature} needs the '{extra}' extra: pip install 'faster[{extra}]' "
-                        f"(no module named '{package}')")
+    assert str(err) == (
+        f"{feature} needs the '{extra}' extra: pip install 'faster[{extra}]' (no module named '{package}')"
+    )
 
 
-@pytest.mark.parametrize("package, module, extra", [
-    ("msgpack", "faster.serving.protocol", "serve"),
-    ("websockets", "faster.serving.server", "serve"),
-    ("websockets", "faster.serving.ws_client", "serve"),
-    ("torch", "faster.policy.model", "policy"),
-    ("safetensors", "faster.policy.checkpoint", "policy"),
-    ("mujoco", "faster.sim.arm", "sim"),
-])
+@pytest.mark.parametrize(
+    "package, module, extra",
+    [
+        ("msgpack", "faster.serving.protocol", "serve"),
+        ("websockets", "faster.serving.server", "serve"),
+        ("websockets", "faster.serving.ws_client", "serve"),
+        ("torch", "faster.policy.model", "policy"),
+        ("safetensors", "faster.policy.checkpoint", "policy"),
+        ("mujoco", "faster.sim.arm", "sim"),
+    ],
+)
 def test_importing_a_module_without_its_extra_names_the_extra(monkeypatch, package, module, extra):
     pytest.importorskip(package)  # the module imports cleanly where it is installed
     importlib.import_module(module)
@@ -73,8 +77,9 @@ def test_the_command_line_names_the_command_and_the_extra_in_one_line(monkeypatc
     _fresh(monkeypatch, "faster.serving.server", "faster.serving.protocol")
     assert faster.cli.main(["serve", "--port", "0"]) == 2
     err = capsys.readouterr().err
-    assert err == ("faster: error: faster serve needs the 'serve' extra: pip install 'faster[serve]' "
-                   "(no module named 'msgpack')\n")
+    assert err == (
+        "faster: error: faster serve needs the 'serve' extra: pip install 'faster[serve]' (no module named 'msgpack')\n"
+    )
 
 
 def test_other_import_errors_go_through_unchanged(monkeypatch):

@@ -71,7 +71,7 @@ def test_no_module_imports_itself_back():
     def visit(m: str, path: list[str]) -> None:
         state[m] = 1
         for t in graph[m]:
-            assert state.get(t) != 1, " -> ".join(path[path.index(t):] + [m, t]) if t in path else (m, t)
+            assert state.get(t) != 1, " -> ".join(path[path.index(t) :] + [m, t]) if t in path else (m, t)
             if not state.get(t):
                 visit(t, path + [m])
         state[m] = 2
@@ -87,10 +87,12 @@ def test_the_server_does_not_import_the_robot_client():
 
 
 def test_the_robot_side_and_the_command_line_import_no_torch():
-    code = ("import sys, faster, faster.cli, faster.policy, faster.policy.config, faster.runtime.client, "
-            "faster.runtime.plan, faster.runtime.wall_clock, faster.runtime.virtual_clock\n"
-            "faster.cli.build_parser()\n"
-            "assert 'torch' not in sys.modules, sorted(m for m in sys.modules if m.startswith('faster'))")
+    code = (
+        "import sys, faster, faster.cli, faster.policy, faster.policy.config, faster.runtime.client, "
+        "faster.runtime.plan, faster.runtime.wall_clock, faster.runtime.virtual_clock\n"
+        "faster.cli.build_parser()\n"
+        "assert 'torch' not in sys.modules, sorted(m for m in sys.modules if m.startswith('faster'))"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
 
@@ -102,19 +104,27 @@ def test_every_public_name_still_imports_from_faster():
 
 
 def _text_files():
-    tracked = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
-                             capture_output=True, text=True).stdout.split()
+    tracked = subprocess.run(
+        ["git", "ls-files", "--cached", "--others", "--exclude-standard"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.split()
     for rel in tracked:
         path = ROOT / rel
-        if path.suffix in (".py", ".md", ".rs", ".pyi", ".toml", ".txt") and path.is_file() \
-                and path != Path(__file__).resolve():
+        if (
+            path.suffix in (".py", ".md", ".rs", ".pyi", ".toml", ".txt")
+            and path.is_file()
+            and path != Path(__file__).resolve()
+        ):
             yield rel, path.read_text(errors="replace")
 
 
 def test_nothing_points_outside_the_repo():
     outside = re.compile("DESIGN" + r"\.md|" + "faster-" + "paper|shared/" + "paper")
-    found = [f"{rel}:{n}" for rel, text in _text_files() for n, line in enumerate(text.splitlines(), 1)
-             if outside.search(line)]
+    found = [
+        f"{rel}:{n}"
+        for rel, text in _text_files()
+        for n, line in enumerate(text.splitlines(), 1)
+        if outside.search(line)
+    ]
     assert not found, found
 
 

@@ -53,8 +53,11 @@ def test_the_registry_holds_the_papers_modes():
 @pytest.mark.parametrize("name", MODES)
 def test_plan_mode_follows_the_attributes(name, profile):
     m = get_mode(name)
-    prof = LatencyProfile("hand", t_vlm=0.05, t_ae=0.03, t_full=0.2, network=0.004, rtc_factor=1.4) \
-        if profile == "hand" else PROFILES[profile]
+    prof = (
+        LatencyProfile("hand", t_vlm=0.05, t_ae=0.03, t_full=0.2, network=0.004, rtc_factor=1.4)
+        if profile == "hand"
+        else PROFILES[profile]
+    )
     sched = HorizonAwareSchedule(H, 10)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -76,7 +79,9 @@ def test_plan_mode_follows_the_attributes(name, profile):
     if m.early_stop:  # s fits the early-stopped inference
         assert plan.execution_horizon == analysis.early_stop_s_min(
             lambda s: prof.t_vlm + sched.steps_to_finalize(plan.delay, s) * prof.t_ae + prof.network,
-            dt_ctrl=DT, s_max=H - plan.delay)
+            dt_ctrl=DT,
+            s_max=H - plan.delay,
+        )
     else:
         assert plan.execution_horizon == analysis.s_min(ttfa, DT)
     if m.streamed and profile != "none":  # d grew until every streamed action is on time (or warned)
@@ -91,8 +96,9 @@ def test_the_client_does_what_the_mode_says(name, scripted_backend, run_ticks):
     m = get_mode(name)
     d, s, h = (0 if m.waits else 3), 3, 12
     cfg = ClientConfig(name, d, s, action_dim=2, prefix_length=m.prefix_length(h, s))
-    assert cfg.spec is m and cfg.prefix_rows(d) == (0 if not m.sends_prefix else max(d, h - s) if
-                                                    m.prefix is Prefix.GUIDE else d)
+    assert cfg.spec is m and cfg.prefix_rows(d) == (
+        0 if not m.sends_prefix else max(d, h - s) if m.prefix is Prefix.GUIDE else d
+    )
     client = RobotClient(cfg, scripted_backend(2.5 * DT, horizon=h))
     got = run_ticks(client, 14)
     reqs = client.backend.requests
@@ -127,8 +133,13 @@ def test_the_request_and_the_client_config_follow_the_attributes(name):
     plan = plan_mode(name, PROFILES["xvla-4060"], HorizonAwareSchedule(H, 10))
     policy = SimpleNamespace(config=SimpleNamespace(horizon=H, action_dim=8))
     cfg = client_config(plan, policy, adapt_delay=DelayEstimatorConfig())
-    assert (cfg.mode, cfg.delay, cfg.execution_horizon, cfg.action_dim, cfg.dt_ctrl) == \
-        (name, plan.delay, plan.execution_horizon, 8, plan.dt_ctrl)
+    assert (cfg.mode, cfg.delay, cfg.execution_horizon, cfg.action_dim, cfg.dt_ctrl) == (
+        name,
+        plan.delay,
+        plan.execution_horizon,
+        8,
+        plan.dt_ctrl,
+    )
     assert cfg.prefix_length == (H - plan.execution_horizon if m.prefix is Prefix.GUIDE else None)
     assert (cfg.adapt_delay is None) == m.waits
     assert client_config(plan, policy, dt_ctrl=0.05).dt_ctrl == 0.05
@@ -140,10 +151,15 @@ def test_an_unknown_mode_is_refused_everywhere_with_the_registry(capsys):
     from faster.studies.evaluation import EvalConfig
 
     sched = HorizonAwareSchedule(H, 10)
-    calls = [lambda: get_mode("fast"), lambda: ClientConfig("fast", 1, 1, 2),
-             lambda: plan_mode("fast", PROFILES["none"], sched), lambda: analysis.reaction_bounds("fast", 0.1, 0.1),
-             lambda: mode_arguments("fast", Request(0, 0, 0.0, {}, 0, None, None)),
-             lambda: VirtualClockBackend(None, PROFILES["none"], "fast"), lambda: WallClockBackend(None, "fast")]
+    calls = [
+        lambda: get_mode("fast"),
+        lambda: ClientConfig("fast", 1, 1, 2),
+        lambda: plan_mode("fast", PROFILES["none"], sched),
+        lambda: analysis.reaction_bounds("fast", 0.1, 0.1),
+        lambda: mode_arguments("fast", Request(0, 0, 0.0, {}, 0, None, None)),
+        lambda: VirtualClockBackend(None, PROFILES["none"], "fast"),
+        lambda: WallClockBackend(None, "fast"),
+    ]
     for call in calls:
         with pytest.raises(InvalidArgumentError, match="unknown mode 'fast'") as err:
             call()
@@ -154,9 +170,11 @@ def test_an_unknown_mode_is_refused_everywhere_with_the_registry(capsys):
         EvalConfig(policies={"fast": "x"})
     import faster.cli
 
-    for argv in (["eval", "--task", "reaction", "--modes", "sync,fast"],
-                 ["demo", "--modes", "fast"],
-                 ["dagger", "--task", "pick", "--policy", "p", "--mode", "fast", "--out", "o"]):
+    for argv in (
+        ["eval", "--task", "reaction", "--modes", "sync,fast"],
+        ["demo", "--modes", "fast"],
+        ["dagger", "--task", "pick", "--policy", "p", "--mode", "fast", "--out", "o"],
+    ):
         with pytest.raises(SystemExit) as exit_:
             faster.cli.build_parser().parse_args(argv)
         assert exit_.value.code == 2
@@ -203,8 +221,16 @@ def test_drive_runs_hold_tick_step_observe(scripted_backend):
 
 def test_a_new_mode_is_one_registry_entry(monkeypatch, request, scripted_backend, run_ticks):
     """HAS sampled as a whole chunk that stops early (no streaming): only a registry entry."""
-    new = ExecutionMode("has-chunk", "HAS, whole chunk", "has", streamed=False, prefix=Prefix.CONDITION,
-                        early_stop=True, switch=Switch.TAKEOVER, policy="faster")
+    new = ExecutionMode(
+        "has-chunk",
+        "HAS, whole chunk",
+        "has",
+        streamed=False,
+        prefix=Prefix.CONDITION,
+        early_stop=True,
+        switch=Switch.TAKEOVER,
+        policy="faster",
+    )
     monkeypatch.setitem(modes._REGISTRY, new.name, new)
     from faster.cli import _mode_list
     from faster.studies.evaluation import EvalConfig
@@ -215,8 +241,9 @@ def test_a_new_mode_is_one_registry_entry(monkeypatch, request, scripted_backend
     sched = HorizonAwareSchedule(H, 10)
     plan = plan_mode("has-chunk", prof, sched)
     assert plan.ttfa == prof.chunk_latency("has") and plan.delay == int(math.ceil(plan.ttfa / DT - 1e-9))
-    client = RobotClient(ClientConfig("has-chunk", plan.delay, plan.execution_horizon, 2),
-                         scripted_backend(plan.ttfa, H))
+    client = RobotClient(
+        ClientConfig("has-chunk", plan.delay, plan.execution_horizon, 2), scripted_backend(plan.ttfa, H)
+    )
     run_ticks(client, 12)
     r = client.backend.requests[1]
     assert r.prefix is not None and len(r.prefix) == plan.delay and r.horizon == plan.execution_horizon

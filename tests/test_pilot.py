@@ -9,8 +9,9 @@ from faster.training.data import EpisodeDataset, synthetic_episodes
 
 
 def _dataset(policy):
-    return EpisodeDataset(synthetic_episodes(3, seed=5, state_dim=policy.config.state_dim,
-                                             action_dim=policy.config.action_dim))
+    return EpisodeDataset(
+        synthetic_episodes(3, seed=5, state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
+    )
 
 
 def test_straightness_and_deviation_follow_their_definitions(tiny):
@@ -68,10 +69,20 @@ def test_the_study_command_prints_tables_and_writes_a_plot(tmp_path, capsys):
 
     data = tmp_path / "heldout"
     policy = load_policy("reaction")
-    write_dataset(data, synthetic_episodes(2, seed=3, state_dim=policy.config.state_dim,
-                                           action_dim=policy.config.action_dim, image_size=policy.config.image_size))
-    assert faster.cli.main(["study", "--data", str(data), "--samples", "4", "--out", str(tmp_path / "o"),
-                            "--no-progress"]) == 0
+    write_dataset(
+        data,
+        synthetic_episodes(
+            2,
+            seed=3,
+            state_dim=policy.config.state_dim,
+            action_dim=policy.config.action_dim,
+            image_size=policy.config.image_size,
+        ),
+    )
+    assert (
+        faster.cli.main(["study", "--data", str(data), "--samples", "4", "--out", str(tmp_path / "o"), "--no-progress"])
+        == 0
+    )
     out = capsys.readouterr().out
     assert "Straightness S(A)" in out and "Hit times u_i" in out and "early straighter" in out
     assert (tmp_path / "o" / "pilot_reaction_faster_constant.png").stat().st_size > 0

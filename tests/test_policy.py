@@ -45,8 +45,9 @@ def tiny(tiny_policy):
 
 def batch_inputs(cfg: PolicyConfig, b: int = 2, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
-    images = torch.randint(0, 256, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), generator=g,
-                           dtype=torch.uint8)
+    images = torch.randint(
+        0, 256, (b, cfg.num_cameras, cfg.image_size, cfg.image_size, 3), generator=g, dtype=torch.uint8
+    )
     tokens = torch.randint(0, 257, (b, cfg.max_prompt_tokens), generator=g)
     state = torch.randn(b, cfg.state_dim, generator=g)
     x = torch.randn(b, cfg.horizon, cfg.action_dim, generator=g)
@@ -185,8 +186,11 @@ def test_checkpoint_errors_name_what_is_wrong(tmp_path, tiny):
     (ck2 / "model.safetensors").write_bytes(b"\x00" * 20)
     with pytest.raises(CheckpointError, match="safetensors"):
         load_checkpoint(ck2)
-    save_checkpoint(tmp_path / "ck4", tiny.model, state_dict={k: v for k, v in tiny.model.state_dict().items()
-                                                               if not k.startswith("action_out")})
+    save_checkpoint(
+        tmp_path / "ck4",
+        tiny.model,
+        state_dict={k: v for k, v in tiny.model.state_dict().items() if not k.startswith("action_out")},
+    )
     with pytest.raises(CheckpointError, match="missing tensors"):
         load_checkpoint(tmp_path / "ck4")
     zero_std = {**tiny.model.state_dict(), "action_std": torch.zeros(tiny.config.action_dim)}
@@ -307,8 +311,7 @@ def test_the_prompt_may_be_bytes_or_a_0d_array(tiny):
     text = obs["prompt"]
     tokens = validate_observation(obs, tiny.config)["tokens"]
     expected = tiny.infer(obs, seed=3)
-    for prompt in (np.array(text), np.array(text.encode()), np.array(text, dtype=object), text.encode(),
-                   np.str_(text)):
+    for prompt in (np.array(text), np.array(text.encode()), np.array(text, dtype=object), text.encode(), np.str_(text)):
         np.testing.assert_array_equal(validate_observation({**obs, "prompt": prompt}, tiny.config)["tokens"], tokens)
     np.testing.assert_array_equal(tiny.infer({**obs, "prompt": np.array(text)}, seed=3), expected)
     other = validate_observation({**obs, "prompt": np.array("another task")}, tiny.config)["tokens"]

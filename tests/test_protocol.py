@@ -31,15 +31,31 @@ TIMING = ReplyTiming(ttfa_ms=1.5, total_ms=9.0, queue_ms=0.25, steps=4, early_st
 
 
 def _metadata() -> MetadataFrame:
-    return MetadataFrame(protocol=PROTOCOL, model="m", action_dim=A, horizon=H, steps=10, schedule="has",
-                         schedules=("has", "constant", "rtc"), alpha=0.6, control_rate=30.0, max_delay=5,
-                         observation_spec={"state": {"shape": [4], "dtype": "float32", "required": True}},
-                         control_fields=("stream", "delay"), latency_profile=None, max_message_bytes=4096)
+    return MetadataFrame(
+        protocol=PROTOCOL,
+        model="m",
+        action_dim=A,
+        horizon=H,
+        steps=10,
+        schedule="has",
+        schedules=("has", "constant", "rtc"),
+        alpha=0.6,
+        control_rate=30.0,
+        max_delay=5,
+        observation_spec={"state": {"shape": [4], "dtype": "float32", "required": True}},
+        control_fields=("stream", "delay"),
+        latency_profile=None,
+        max_message_bytes=4096,
+    )
 
 
 def _obs():
-    return {"images": np.zeros((1, 16, 16, 3), np.uint8), "state": np.arange(4, dtype=np.float32),
-            "prompt": "pick", "time": 0.5}
+    return {
+        "images": np.zeros((1, 16, 16, 3), np.uint8),
+        "state": np.arange(4, dtype=np.float32),
+        "prompt": "pick",
+        "time": 0.5,
+    }
 
 
 def _partial() -> PartialFrame:
@@ -59,29 +75,82 @@ def test_each_frame_puts_on_the_wire_the_bytes_the_hand_built_maps_did():
     prefix = np.full((2, A), 0.1, np.float32)
     obs = _obs()
     expected = {
-        "partial": (p.encode(), {"type": "partial", "request_id": 7, "indices": np.array([2, 3], np.int64),
-                                 "actions": np.arange(6, dtype=np.float32).reshape(2, 3),
-                                 "finalized_at": np.array([5.0, 5.5])}),
-        "final (streaming)": (FinalFrame(7, 2, TIMING, infer_ms=9.0).encode(),
-                              {"type": "final", "request_id": 7, "timing": timing,
-                               "server_timing": {"infer_ms": 9.0}, "valid": 2}),
-        "final (chunk)": (_chunk().encode(),
-                          {"type": "final", "request_id": "r1", "timing": timing, "server_timing": {"infer_ms": 9.0},
-                           "actions": np.ones((2, A), np.float32), "valid": 2, "finalized_at": 12.5}),
-        "error": (ErrorFrame(ErrorCode.BAD_DELAY, "no", 3).encode(),
-                  {"type": "error", "error": {"code": "bad_delay", "message": "no"}, "request_id": 3}),
+        "partial": (
+            p.encode(),
+            {
+                "type": "partial",
+                "request_id": 7,
+                "indices": np.array([2, 3], np.int64),
+                "actions": np.arange(6, dtype=np.float32).reshape(2, 3),
+                "finalized_at": np.array([5.0, 5.5]),
+            },
+        ),
+        "final (streaming)": (
+            FinalFrame(7, 2, TIMING, infer_ms=9.0).encode(),
+            {"type": "final", "request_id": 7, "timing": timing, "server_timing": {"infer_ms": 9.0}, "valid": 2},
+        ),
+        "final (chunk)": (
+            _chunk().encode(),
+            {
+                "type": "final",
+                "request_id": "r1",
+                "timing": timing,
+                "server_timing": {"infer_ms": 9.0},
+                "actions": np.ones((2, A), np.float32),
+                "valid": 2,
+                "finalized_at": 12.5,
+            },
+        ),
+        "error": (
+            ErrorFrame(ErrorCode.BAD_DELAY, "no", 3).encode(),
+            {"type": "error", "error": {"code": "bad_delay", "message": "no"}, "request_id": 3},
+        ),
         "cancel": (CancelFrame(4).encode(), {"cancel": 4}),
-        "request": (RequestFrame.of({**obs, "time": np.float64(0.5)}, 9, stream=True, schedule="has", delay=2,
-                                    prefix=prefix.astype(np.float64), horizon=4, seed=11).encode(),
-                    {**obs, "request_id": 9, "stream": True, "schedule": "has", "delay": 2, "action_prefix": prefix,
-                     "horizon": 4, "seed": 11}),
-        "request (no prefix: no delay)": (RequestFrame.of(obs, 9, delay=3).encode(),
-                                          {**obs, "request_id": 9, "stream": False}),
-        "metadata": (_metadata().encode(),
-                     {"protocol": PROTOCOL, "model": "m", "action_dim": A, "horizon": H, "steps": 10,
-                      "schedule": "has", "schedules": ["has", "constant", "rtc"], "alpha": 0.6, "control_rate": 30.0,
-                      "max_delay": 5, "observation_spec": _metadata().observation_spec,
-                      "control_fields": ["stream", "delay"], "latency_profile": None, "max_message_bytes": 4096}),
+        "request": (
+            RequestFrame.of(
+                {**obs, "time": np.float64(0.5)},
+                9,
+                stream=True,
+                schedule="has",
+                delay=2,
+                prefix=prefix.astype(np.float64),
+                horizon=4,
+                seed=11,
+            ).encode(),
+            {
+                **obs,
+                "request_id": 9,
+                "stream": True,
+                "schedule": "has",
+                "delay": 2,
+                "action_prefix": prefix,
+                "horizon": 4,
+                "seed": 11,
+            },
+        ),
+        "request (no prefix: no delay)": (
+            RequestFrame.of(obs, 9, delay=3).encode(),
+            {**obs, "request_id": 9, "stream": False},
+        ),
+        "metadata": (
+            _metadata().encode(),
+            {
+                "protocol": PROTOCOL,
+                "model": "m",
+                "action_dim": A,
+                "horizon": H,
+                "steps": 10,
+                "schedule": "has",
+                "schedules": ["has", "constant", "rtc"],
+                "alpha": 0.6,
+                "control_rate": 30.0,
+                "max_delay": 5,
+                "observation_spec": _metadata().observation_spec,
+                "control_fields": ["stream", "delay"],
+                "latency_profile": None,
+                "max_message_bytes": 4096,
+            },
+        ),
     }
     for name, (encoded, by_hand) in expected.items():
         assert encoded == packb(by_hand), name
@@ -120,10 +189,18 @@ def _same(a, b) -> None:
             assert x == y, name
 
 
-@pytest.mark.parametrize("frame", [_metadata(), _partial(), FinalFrame(None, 0, ReplyTiming(None, 1.0, 0.0, 1, False),
-                                                                        infer_ms=1.0),
-                                   _chunk(), ErrorFrame(ErrorCode.QUEUE_FULL, "wait", "abc"), ErrorFrame("x", "y")],
-                         ids=lambda f: type(f).__name__)
+@pytest.mark.parametrize(
+    "frame",
+    [
+        _metadata(),
+        _partial(),
+        FinalFrame(None, 0, ReplyTiming(None, 1.0, 0.0, 1, False), infer_ms=1.0),
+        _chunk(),
+        ErrorFrame(ErrorCode.QUEUE_FULL, "wait", "abc"),
+        ErrorFrame("x", "y"),
+    ],
+    ids=lambda f: type(f).__name__,
+)
 def test_every_server_frame_round_trips(frame):
     back = decode_server_frame(frame.encode())
     _same(frame, back)
@@ -169,8 +246,12 @@ def _server_cases():
         "non_finite": packb({**p, "actions": np.full((2, A), np.nan, np.float32)}),
         "bad_argument:index": packb({**p, "indices": np.array([-1, 0])}),
         "bad_type:request_id": packb({**p, "request_id": [1]}),
-        "bad_array": packb({**{k: v for k, v in p.items() if k != "actions"},
-                           "actions": {b"__ndarray__": True, b"data": b"\x00" * 3, b"dtype": "<f4", b"shape": [2, 3]}}),
+        "bad_array": packb(
+            {
+                **{k: v for k, v in p.items() if k != "actions"},
+                "actions": {b"__ndarray__": True, b"data": b"\x00" * 3, b"dtype": "<f4", b"shape": [2, 3]},
+            }
+        ),
         "missing_field:finalized_at": packb({k: v for k, v in c.items() if k != "finalized_at"}),
         "bad_shape:valid": packb({**c, "valid": 3}),
         "bad_type:valid": packb({**c, "valid": "2"}),
@@ -261,11 +342,14 @@ def _one_frame_server(frame: bytes):
     return server
 
 
-@pytest.mark.parametrize("frame,code,text", [
-    (packb({**_metadata().to_map(), "gpu": "h100"}), "bad_reply", "unknown_field"),
-    (_partial().encode(), "bad_reply", "not its metadata"),
-    (ErrorFrame(ErrorCode.INTERNAL, "the model is gone").encode(), "internal", "the model is gone"),
-])
+@pytest.mark.parametrize(
+    "frame,code,text",
+    [
+        (packb({**_metadata().to_map(), "gpu": "h100"}), "bad_reply", "unknown_field"),
+        (_partial().encode(), "bad_reply", "not its metadata"),
+        (ErrorFrame(ErrorCode.INTERNAL, "the model is gone").encode(), "internal", "the model is gone"),
+    ],
+)
 def test_the_policy_client_refuses_a_bad_first_frame_clearly(frame, code, text):
     from faster.serving.ws_client import PolicyClient
 

@@ -36,12 +36,19 @@ def test_metadata_frame_and_healthz(server, tiny):
     with PolicyClient(server.uri) as c:
         m = c.metadata
     cfg = tiny.config
-    assert (m["action_dim"], m["horizon"], m["steps"], m["control_rate"]) == (cfg.action_dim, cfg.horizon,
-                                                                              cfg.num_steps, 30.0)
+    assert (m["action_dim"], m["horizon"], m["steps"], m["control_rate"]) == (
+        cfg.action_dim,
+        cfg.horizon,
+        cfg.num_steps,
+        30.0,
+    )
     assert m["schedule"] == tiny.default_schedule
     spec = m["observation_spec"]
-    assert spec["images"] == {"shape": [cfg.num_cameras, cfg.image_size, cfg.image_size, 3], "dtype": "uint8",
-                              "required": True}
+    assert spec["images"] == {
+        "shape": [cfg.num_cameras, cfg.image_size, cfg.image_size, 3],
+        "dtype": "uint8",
+        "required": True,
+    }
     assert spec["state"]["shape"] == [cfg.state_dim] and spec["state"]["dtype"] == "float32"
     with urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=5) as r:
         assert r.status == 200
@@ -136,12 +143,20 @@ def _bad_frames(policy):
         "bad_frame": b"\xc1\x00 not msgpack",
         "text_frame": "a text frame",
         "bad_type": packb([1, 2, 3]),
-        "bad_array": raw({**{k: v for k, v in good.items() if k != "state"},
-                          "images": _ndarray_map(obs["images"].tobytes(), "|u1", obs["images"].shape),
-                          "state": _ndarray_map(b"\x00" * 8, "|O", [1])}),
-        "bad_array:shape": raw({k: v for k, v in good.items() if k not in ("images", "state")}
-                               | {"images": _ndarray_map(obs["images"].tobytes()[:-3], "|u1", obs["images"].shape),
-                                  "state": _ndarray_map(state.tobytes(), "<f4", state.shape)}),
+        "bad_array": raw(
+            {
+                **{k: v for k, v in good.items() if k != "state"},
+                "images": _ndarray_map(obs["images"].tobytes(), "|u1", obs["images"].shape),
+                "state": _ndarray_map(b"\x00" * 8, "|O", [1]),
+            }
+        ),
+        "bad_array:shape": raw(
+            {k: v for k, v in good.items() if k not in ("images", "state")}
+            | {
+                "images": _ndarray_map(obs["images"].tobytes()[:-3], "|u1", obs["images"].shape),
+                "state": _ndarray_map(state.tobytes(), "<f4", state.shape),
+            }
+        ),
         "missing_field": packb({k: v for k, v in good.items() if k != "state"}),
         "unknown_field": with_(gripper_force=1.0),
         "bad_shape": with_(images=np.zeros((1, cfg.image_size + 1, cfg.image_size, 3), np.uint8)),
@@ -183,9 +198,11 @@ def test_time_and_prompt_may_be_0d_arrays_as_the_observation_spec_says(server, t
 
     obs = _obs(tiny)
     assert server.metadata.observation_spec["time"]["shape"] == []
-    variants = [{"time": np.array(0.25), "prompt": np.array(obs["prompt"])},  # as built from the spec
-                {"time": np.array(3, np.int64), "prompt": np.array(obs["prompt"].encode())},  # a bytes array
-                {"time": np.float32(0.25), "prompt": np.str_(obs["prompt"])}]  # numpy scalars
+    variants = [
+        {"time": np.array(0.25), "prompt": np.array(obs["prompt"])},  # as built from the spec
+        {"time": np.array(3, np.int64), "prompt": np.array(obs["prompt"].encode())},  # a bytes array
+        {"time": np.float32(0.25), "prompt": np.str_(obs["prompt"])},
+    ]  # numpy scalars
     with PolicyClient(server.uri) as c:
         expected = c.infer(obs, seed=5)["actions"]
         for k, fields in enumerate(variants):
@@ -344,8 +361,9 @@ def test_the_robot_holds_reconnects_and_resumes_when_the_server_is_killed_and_re
                 reconnected_at.append(backend.now())
             return bool(reconnected_at) and backend.now() > reconnected_at[0] + 2.0
 
-        client, backend, executed = _run_robot(policy, lambda: f"ws://127.0.0.1:{port}", 120, d=5, s=10,
-                                               events={40: kill, 60: restart}, until=back)
+        client, backend, executed = _run_robot(
+            policy, lambda: f"ws://127.0.0.1:{port}", 120, d=5, s=10, events={40: kill, 60: restart}, until=back
+        )
     finally:
         box["server"].stop()
     assert restarted.is_set()
@@ -391,8 +409,14 @@ def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny,
             assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
             assert srv.stats.cancelled == 1 and srv.stats.completed == 0  # the server stopped it too
             # fault injection: the reply to request 0 comes anyway, late
-            late = FinalFrame(0, h, ReplyTiming(1.0, 2.0, 0.0, 10, False), infer_ms=2.0,
-                              actions=np.ones((h, dim), np.float32), finalized_at=time.time()).encode()
+            late = FinalFrame(
+                0,
+                h,
+                ReplyTiming(1.0, 2.0, 0.0, 10, False),
+                infer_ms=2.0,
+                actions=np.ones((h, dim), np.float32),
+                finalized_at=time.time(),
+            ).encode()
             backend._loop.call_soon_threadsafe(backend._on_frame, late)
             wait_until(lambda: backend.counts["ignored"] >= 1, 10, "the backend to drop the late reply")
         finally:

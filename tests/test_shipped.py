@@ -66,8 +66,10 @@ def test_rollout_command_runs_the_shipped_policy_and_writes_json(tmp_path):
     from faster.cli import main
 
     out = tmp_path / "r.json"
-    assert main(["rollout", "--task", "reaction", "--episodes", "2", "--seed", "7", "--json", str(out),
-                 "--no-progress"]) == 0
+    assert (
+        main(["rollout", "--task", "reaction", "--episodes", "2", "--seed", "7", "--json", str(out), "--no-progress"])
+        == 0
+    )
     result = json.loads(out.read_text())
     assert result["agent"] == "policy" and len(result["scores"]) == 2
     assert set(result["scores"]) <= {0.0, 0.5, 1.0}

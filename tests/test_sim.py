@@ -180,9 +180,9 @@ def test_dart_labels_are_the_experts_while_perturbed_actions_run():
     ran = np.stack([e.action for e in lag_env.executed])
     lab = lagged["episode"].actions
     if lag:
-        np.testing.assert_array_equal(ran[launch:launch + lag], np.repeat(ran[launch - 1:launch], lag, 0))
+        np.testing.assert_array_equal(ran[launch : launch + lag], np.repeat(ran[launch - 1 : launch], lag, 0))
         assert np.abs(lab[launch] - ran[launch]).max() > 0.05  # the expert already answers the launch
-    np.testing.assert_array_equal(ran[launch + lag:], lab[launch + lag:])
+    np.testing.assert_array_equal(ran[launch + lag :], lab[launch + lag :])
     with pytest.raises(ValueError):
         Perturbation(noise=-1.0)
     env.close()
@@ -212,8 +212,9 @@ def _same_dataset(a, b):
     ma, mb = dict(da.meta), dict(db.meta)
     assert ma.pop("command").replace(str(a), "OUT") == mb.pop("command").replace(str(b), "OUT")
     assert ma == mb
-    assert [e["file"] for e in json.loads((a / "dataset.json").read_text())["episodes"]] == \
-        [e["file"] for e in json.loads((b / "dataset.json").read_text())["episodes"]]
+    assert [e["file"] for e in json.loads((a / "dataset.json").read_text())["episodes"]] == [
+        e["file"] for e in json.loads((b / "dataset.json").read_text())["episodes"]
+    ]
     assert len(da) == len(db)
     for x, y in zip(da.episodes, db.episodes):
         assert (x.seed, x.prompt) == (y.seed, y.prompt)
@@ -326,7 +327,7 @@ def test_a_suppressed_event_keeps_the_ball_on_its_launcher():
     real, quiet = sim.make("reaction"), ReactionEnv(suppress_event=True)
     seed = 2
     obs_r, obs_q = real.reset(seed), quiet.reset(seed)
-    start = quiet.data.qpos[quiet.ball_qpos:quiet.ball_qpos + 3].copy()
+    start = quiet.data.qpos[quiet.ball_qpos : quiet.ball_qpos + 3].copy()
     np.testing.assert_array_equal(start, quiet.start)
     while not quiet.info.done:
         if not real.info.done and real.info.event_time is None:  # up to the launch: the same episode
@@ -338,7 +339,7 @@ def test_a_suppressed_event_keeps_the_ball_on_its_launcher():
         obs_q = quiet.observe()
         # held on the launcher at every physics step: it never moves (but for the one step of gravity,
         # g / 600^2 = 27 um, since the last hold, as before a launch)
-        np.testing.assert_allclose(quiet.data.qpos[quiet.ball_qpos:quiet.ball_qpos + 3], start, rtol=0, atol=5e-5)
+        np.testing.assert_allclose(quiet.data.qpos[quiet.ball_qpos : quiet.ball_qpos + 3], start, rtol=0, atol=5e-5)
         assert quiet.info.event_time is None and np.all(obs_q["state"][18:21] == 0)  # no crossing predicted
     assert real.info.event_time is not None  # the same seed without suppression launches
     assert quiet.time == pytest.approx(quiet.max_time) and quiet.info.score == 0.0

@@ -118,8 +118,9 @@ def test_velocity_fn_gets_the_schedule_taus_once_per_step():
     sched = HorizonAwareSchedule(H, N)
     calls: list = []
     target = torch.zeros(H, D)
-    stream = StreamingSampler(exact_field(target, calls), sched).stream(torch.randn(H, D), delay=2,
-                                                                         prefix=torch.zeros(2, D))
+    stream = StreamingSampler(exact_field(target, calls), sched).stream(
+        torch.randn(H, D), delay=2, prefix=torch.zeros(2, D)
+    )
     list(stream)
     table = sched.timestep_table(2)
     assert len(calls) == N
@@ -134,7 +135,8 @@ def test_early_stop_after_steps_to_finalize(delay, s):
     target = torch.randn(H, D)
     calls: list = []
     stream = StreamingSampler(exact_field(target, calls), sched).stream(
-        torch.randn(H, D), delay=delay, prefix=target[:delay], horizon=s)
+        torch.randn(H, D), delay=delay, prefix=target[:delay], horizon=s
+    )
     events = list(stream)
     stop = sched.steps_to_finalize(delay, s)
     assert len(calls) == stop == stream.report.nfe
@@ -160,7 +162,8 @@ def test_batch_streams_rows_together():
     target = torch.randn(b, H, D)
     calls: list = []
     stream = StreamingSampler(exact_field(target, calls), HorizonAwareSchedule(H, N)).stream(
-        torch.randn(b, H, D), delay=1, prefix=target[:, :1])
+        torch.randn(b, H, D), delay=1, prefix=target[:, :1]
+    )
     events = list(stream)
     assert calls[0].shape == (b, H)
     assert all(e.action.shape == (b, D) for e in events)
@@ -261,7 +264,8 @@ def test_lazy_exports():
 def test_cuda_tensors_update_on_the_device():
     target = torch.randn(H, D, device="cuda")
     stream = StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N)).stream(
-        torch.randn(H, D, device="cuda"), delay=2, prefix=target[:2], horizon=4)
+        torch.randn(H, D, device="cuda"), delay=2, prefix=target[:2], horizon=4
+    )
     events = list(stream)
     assert events and all(isinstance(e.action, np.ndarray) for e in events)
     for e in events:

@@ -22,9 +22,24 @@ from faster.training.train import draw_training_times, flow_matching_loss, prefi
 
 
 def tiny_config(tmp_path, name="run", **kw) -> TrainConfig:
-    base = dict(data="synthetic", out=str(tmp_path / name), preset="tiny", steps=300, batch_size=32, lr=1e-3,
-                warmup_steps=20, ema_decay=0.99, val_every=100, val_batches=2, save_every=1000, seed=0,
-                num_threads=1, progress=False, synthetic_episodes=48, max_delay=3)
+    base = dict(
+        data="synthetic",
+        out=str(tmp_path / name),
+        preset="tiny",
+        steps=300,
+        batch_size=32,
+        lr=1e-3,
+        warmup_steps=20,
+        ema_decay=0.99,
+        val_every=100,
+        val_batches=2,
+        save_every=1000,
+        seed=0,
+        num_threads=1,
+        progress=False,
+        synthetic_episodes=48,
+        max_delay=3,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -33,9 +48,12 @@ def test_loss_ignores_the_prefix_tokens():
     cfg = policy_config("tiny")
     net = PolicyNet(cfg)
     b, h, d = 3, cfg.horizon, cfg.action_dim
-    batch = {"images": torch.zeros(b, 1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8),
-             "tokens": torch.zeros(b, cfg.max_prompt_tokens, dtype=torch.long),
-             "state": torch.zeros(b, cfg.state_dim), "actions": torch.randn(b, h, d)}
+    batch = {
+        "images": torch.zeros(b, 1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8),
+        "tokens": torch.zeros(b, cfg.max_prompt_tokens, dtype=torch.long),
+        "state": torch.zeros(b, cfg.state_dim),
+        "actions": torch.randn(b, h, d),
+    }
     mask = torch.ones(b, h, dtype=torch.bool)
     mask[:, :2] = False
     tau = torch.rand(b, h)
@@ -57,8 +75,9 @@ def test_loss_ignores_the_prefix_tokens():
     torch.testing.assert_close(base, target)
 
     # a perturbed prefix moves the prefix tokens only, and leaves the loss's targets alone
-    pert = prefix_perturbation(torch.Generator().manual_seed(0), TrainConfig(data="", out="", prefix_noise=1.0),
-                               (b, h, d))
+    pert = prefix_perturbation(
+        torch.Generator().manual_seed(0), TrainConfig(data="", out="", prefix_noise=1.0), (b, h, d)
+    )
     assert pert.shape == (b, h, d) and float(pert.abs().max()) > 0
     noisy = flow_matching_loss(model, batch, tau, mask, eps, net, pert)
     torch.testing.assert_close(seen["x"][:, :2], batch["actions"][:, :2] + pert[:, :2])
@@ -85,9 +104,12 @@ def test_a_stale_prefix_is_the_demonstration_lagged_and_only_the_prefix_sees_it(
     cfg = policy_config("tiny", action_dim=8)
     net = PolicyNet(cfg)
     b, h = 2, cfg.horizon
-    full = {"images": torch.zeros(b, 1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8),
-            "tokens": torch.zeros(b, cfg.max_prompt_tokens, dtype=torch.long), "state": torch.zeros(b, cfg.state_dim),
-            "actions": torch.randn(b, h, 8)}
+    full = {
+        "images": torch.zeros(b, 1, cfg.image_size, cfg.image_size, 3, dtype=torch.uint8),
+        "tokens": torch.zeros(b, cfg.max_prompt_tokens, dtype=torch.long),
+        "state": torch.zeros(b, cfg.state_dim),
+        "actions": torch.randn(b, h, 8),
+    }
     mask = torch.ones(b, h, dtype=torch.bool)
     mask[:, :3] = False
     tau = torch.rand(b, h)
@@ -162,8 +184,8 @@ def test_the_independent_schedule_draws_a_flow_time_per_token_and_keeps_the_pref
     tau, mask = trainer._timesteps(draws)
     d = draws["delay"]
     for b in range(50):
-        assert (tau[b, : d[b]] == 0).all() and not mask[b, : d[b]].any() and mask[b, d[b]:].all()
-        np.testing.assert_allclose(tau[b, d[b]:].numpy(), tokens[b, d[b]:], rtol=1e-6)
+        assert (tau[b, : d[b]] == 0).all() and not mask[b, : d[b]].any() and mask[b, d[b] :].all()
+        np.testing.assert_allclose(tau[b, d[b] :].numpy(), tokens[b, d[b] :], rtol=1e-6)
     result = train(tiny_config(tmp_path, name="indep", independent=True, steps=100))  # it trains
     assert result["history"][-1]["val_has"] < result["history"][0]["val_has"]
 
@@ -194,8 +216,9 @@ def test_tiny_preset_learns_synthetic_chunks(tmp_path, mix_p, tiny_policy):
         assert last[key] < 0.5 * first[key], (key, first, last)
     # The trained policy samples the demonstrated chunk far better than the untrained one.
     policy = load_policy(result["out"])
-    ds = EpisodeDataset(synthetic_episodes(4, seed=99, state_dim=policy.config.state_dim,
-                                           action_dim=policy.config.action_dim))
+    ds = EpisodeDataset(
+        synthetic_episodes(4, seed=99, state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
+    )
     # an instance of its own: it takes the trained policy's normalization
     untrained = tiny_policy(fresh=True, state_dim=policy.config.state_dim, action_dim=policy.config.action_dim)
     stats = {k: v for k, v in policy.model.state_dict().items() if "_mean" in k or "_std" in k}
@@ -210,8 +233,9 @@ def test_tiny_preset_learns_synthetic_chunks(tmp_path, mix_p, tiny_policy):
 
 
 def test_same_seed_same_run_and_exact_resume(tmp_path):
-    kw = dict(steps=12, lr_schedule="constant", warmup_steps=0, val_every=6, save_every=6, synthetic_episodes=8,
-              batch_size=8)
+    kw = dict(
+        steps=12, lr_schedule="constant", warmup_steps=0, val_every=6, save_every=6, synthetic_episodes=8, batch_size=8
+    )
     a = train(tiny_config(tmp_path, "a", **kw))
     b = train(tiny_config(tmp_path, "b", **kw))
     assert a["history"] == b["history"]
@@ -231,12 +255,20 @@ def test_rank_streams_continue_where_they_were_saved_including_the_aggregates():
     from faster.training.state import RankStreams
 
     def streams(seed):
-        return RankStreams(np.random.default_rng(seed), np.random.default_rng(seed + 1),
-                           torch.Generator().manual_seed(seed + 2), np.random.default_rng(seed + 3))
+        return RankStreams(
+            np.random.default_rng(seed),
+            np.random.default_rng(seed + 1),
+            torch.Generator().manual_seed(seed + 2),
+            np.random.default_rng(seed + 3),
+        )
 
     def draw(s):
-        return (s.loader.integers(0, 1 << 30, 4).tolist(), s.draws.random(3).tolist(),
-                torch.randn(3, generator=s.noise).tolist(), s.aggregate.integers(0, 1 << 30, 4).tolist())
+        return (
+            s.loader.integers(0, 1 << 30, 4).tolist(),
+            s.draws.random(3).tolist(),
+            torch.randn(3, generator=s.noise).tolist(),
+            s.aggregate.integers(0, 1 << 30, 4).tolist(),
+        )
 
     a = streams(0)
     draw(a)
@@ -276,10 +308,37 @@ def test_a_resume_refuses_state_files_that_disagree(tmp_path):
 def test_ddp_two_processes_on_gloo(tmp_path):
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "faster.training.train", "--data", "synthetic", "--out", str(out), "--preset", "tiny", "--steps", "6",
-           "--batch-size", "4", "--val-every", "3", "--val-batches", "1", "--synthetic-episodes", "6",
-           "--num-threads", "1", "--no-progress", "--device", "cpu"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc_per_node",
+        "2",
+        "-m",
+        "faster.training.train",
+        "--data",
+        "synthetic",
+        "--out",
+        str(out),
+        "--preset",
+        "tiny",
+        "--steps",
+        "6",
+        "--batch-size",
+        "4",
+        "--val-every",
+        "3",
+        "--val-batches",
+        "1",
+        "--synthetic-episodes",
+        "6",
+        "--num-threads",
+        "1",
+        "--no-progress",
+        "--device",
+        "cpu",
+    ]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     state = json.loads((out / "train_state.json").read_text())
@@ -289,7 +348,7 @@ def test_ddp_two_processes_on_gloo(tmp_path):
     assert rngs[0]["loader_rng"] != rngs[1]["loader_rng"]  # each rank draws its own batches
     # Resume both ranks from their own streams.
     steps = cmd.index("--steps") + 1
-    resume = cmd[:steps] + ["9"] + cmd[steps + 1:] + ["--resume"]
+    resume = cmd[:steps] + ["9"] + cmd[steps + 1 :] + ["--resume"]
     proc = subprocess.run(resume, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     assert json.loads((out / "train_state.json").read_text())["step"] == 9
@@ -320,8 +379,12 @@ def test_relative_chunks_subtract_the_state_at_their_start():
 
 # ----------------------------------------------------------------- fine-tuning, multi-task, delays
 def _dataset(tmp_path, name, seed, prompt):
-    eps = [e.__class__(images=e.images, state=e.state, actions=e.actions, timestamps=e.timestamps, prompt=prompt,
-                       seed=e.seed) for e in synthetic_episodes(12, seed=seed, length=20)]
+    eps = [
+        e.__class__(
+            images=e.images, state=e.state, actions=e.actions, timestamps=e.timestamps, prompt=prompt, seed=e.seed
+        )
+        for e in synthetic_episodes(12, seed=seed, length=20)
+    ]
     return str(write_dataset(tmp_path / name, eps, meta={"task": name}))
 
 
@@ -336,15 +399,27 @@ def test_fine_tuning_starts_from_the_checkpoint_weights_and_normalization(tmp_pa
     assert base_meta["episodes"]["val"] == 4  # the last 2 of each task validate (10% rounded up, per source)
 
     # zero steps of learning rate: the fine-tuned model is the base (weights and normalization)
-    ft_cfg = tiny_config(tmp_path, "ft0", data=a, init=base["out"], steps=1, lr=1e-12, warmup_steps=0, ema_decay=0.0,
-                         init_normalization="init")
+    ft_cfg = tiny_config(
+        tmp_path,
+        "ft0",
+        data=a,
+        init=base["out"],
+        steps=1,
+        lr=1e-12,
+        warmup_steps=0,
+        ema_decay=0.0,
+        init_normalization="init",
+    )
     ft = train(ft_cfg)
     net, meta = load_checkpoint(ft["out"])
     for k, v in base_net.state_dict().items():
         torch.testing.assert_close(net.state_dict()[k], v, atol=1e-6, rtol=0)
     # the default: the base's weights with the fine-tuning data's own normalization
-    renorm, _ = load_checkpoint(train(tiny_config(tmp_path, "ft1", data=a, init=base["out"], steps=1, lr=1e-12,
-                                                  warmup_steps=0, ema_decay=0.0))["out"])
+    renorm, _ = load_checkpoint(
+        train(tiny_config(tmp_path, "ft1", data=a, init=base["out"], steps=1, lr=1e-12, warmup_steps=0, ema_decay=0.0))[
+            "out"
+        ]
+    )
     own = EpisodeDataset.load(a).normalization()
     norm_keys = ("state_mean", "state_std", "action_mean", "action_std")
     for k in norm_keys:
@@ -371,8 +446,10 @@ def test_multi_task_datasets_must_share_their_interface(tmp_path):
     from faster.training.data import load_datasets
 
     a = _dataset(tmp_path, "a", 1, "task a")
-    other = [e.__class__(images=e.images, state=e.state, actions=e.actions[:, :4], timestamps=e.timestamps)
-             for e in synthetic_episodes(3, seed=3, length=20)]
+    other = [
+        e.__class__(images=e.images, state=e.state, actions=e.actions[:, :4], timestamps=e.timestamps)
+        for e in synthetic_episodes(3, seed=3, length=20)
+    ]
     c = str(write_dataset(tmp_path / "c", other))
     with pytest.raises(ShapeError, match="trained together"):
         load_datasets(f"{a},{c}")
@@ -402,8 +479,9 @@ def test_every_run_delay_gets_at_least_its_uniform_share():
 def test_prefix_dropout_puts_noise_in_the_prefix_and_leaves_the_targets(tmp_path):
     from faster.training.train import _Trainer
 
-    tr = _Trainer(tiny_config(tmp_path, prefix_dropout=1.0, stale_prefix=2, max_delay=3, steps=1, batch_size=8,
-                              mix_p=0.0))  # constant schedule: tau = 0 on the prefix only
+    tr = _Trainer(
+        tiny_config(tmp_path, prefix_dropout=1.0, stale_prefix=2, max_delay=3, steps=1, batch_size=8, mix_p=0.0)
+    )  # constant schedule: tau = 0 on the prefix only
     seen = {}
     inner = tr.model.forward
 

@@ -17,8 +17,16 @@ import numpy as np
 
 from .errors import InvalidArgumentError, NonFiniteError, ShapeError
 
-__all__ = ["is_int", "check_delay", "check_execution_horizon", "check_prefix_shape", "check_prefix_rows",
-           "check_prefix_given", "check_prefix_finite", "check_prefix"]
+__all__ = [
+    "is_int",
+    "check_delay",
+    "check_execution_horizon",
+    "check_prefix_shape",
+    "check_prefix_rows",
+    "check_prefix_given",
+    "check_prefix_finite",
+    "check_prefix",
+]
 
 
 def is_int(value: Any) -> bool:
@@ -40,8 +48,9 @@ def check_execution_horizon(s: Any, delay: int, horizon: int) -> int | None:
     if s is None:
         return None
     if not is_int(s) or not 1 <= s <= horizon - delay:
-        raise InvalidArgumentError(f"horizon (execution horizon s) must be an int in [1, {horizon - delay}] "
-                                   f"for delay {delay}, got {s!r}")
+        raise InvalidArgumentError(
+            f"horizon (execution horizon s) must be an int in [1, {horizon - delay}] for delay {delay}, got {s!r}"
+        )
     return int(s)
 
 
@@ -49,13 +58,15 @@ def _want(delay: int | str, action_dim: int, batch: int | None) -> str:
     return " or ".join([f"[{delay}, {action_dim}]"] + ([f"[{batch}, {delay}, {action_dim}]"] if batch else []))
 
 
-def check_prefix_shape(shape: Any, action_dim: int, *, batch: int | None = None, delay: int | str = "d",
-                       name: str = "prefix") -> None:
+def check_prefix_shape(
+    shape: Any, action_dim: int, *, batch: int | None = None, delay: int | str = "d", name: str = "prefix"
+) -> None:
     """A prefix is [L, D] (or [B, L, D] when ``batch`` B is given); its length L is checked by
     :func:`check_prefix_rows`. Else :class:`~faster.errors.ShapeError`."""
     shape = tuple(int(n) for n in shape)
     ok = (len(shape) == 2 and shape[1] == action_dim) or (
-        batch is not None and len(shape) == 3 and shape[0] == batch and shape[2] == action_dim)
+        batch is not None and len(shape) == 3 and shape[0] == batch and shape[2] == action_dim
+    )
     if not ok:
         raise ShapeError(f"{name}: expected shape {_want(delay, action_dim, batch)}, got {list(shape)}")
 
@@ -67,11 +78,13 @@ def check_prefix_rows(rows: int, delay: int, *, at_least: bool = False, name: st
         rule = "be at least" if at_least else "equal"
         raise ShapeError(f"{name}: its length {rows} must {rule} the delay {delay}")
 
+
 def check_prefix_given(given: bool, delay: int, action_dim: int | str = "D", name: str = "prefix") -> None:
     """A delay d > 0 needs its prefix; else :class:`~faster.errors.InvalidArgumentError`."""
     if not given and delay > 0:
-        raise InvalidArgumentError(f"delay={delay} needs {name}: the {delay} actions executed during inference "
-                                   f"([{delay}, {action_dim}])")
+        raise InvalidArgumentError(
+            f"delay={delay} needs {name}: the {delay} actions executed during inference ([{delay}, {action_dim}])"
+        )
 
 
 def check_prefix_finite(finite: bool, name: str = "prefix") -> None:
@@ -84,8 +97,16 @@ def _np_all_finite(prefix: Any) -> bool:
     return bool(np.isfinite(prefix).all())
 
 
-def check_prefix(prefix: Any, delay: int, action_dim: int, *, batch: int | None = None, at_least: bool = False,
-                 all_finite: Callable[[Any], bool] = _np_all_finite, name: str = "prefix") -> None:
+def check_prefix(
+    prefix: Any,
+    delay: int,
+    action_dim: int,
+    *,
+    batch: int | None = None,
+    at_least: bool = False,
+    all_finite: Callable[[Any], bool] = _np_all_finite,
+    name: str = "prefix",
+) -> None:
     """All of the prefix checks, in order: given when d > 0, shape [d, D] (or [B, d, D]), d rows
     (``at_least``: >= d), finite (``all_finite(prefix)``; numpy's by default, pass torch's for
     tensors). ``prefix`` None is fine when d == 0."""

@@ -12,8 +12,9 @@ HIT_TOLERANCE: float
 ArrayLike = Any  # numpy.ndarray or a CPU torch tensor
 
 class Schedule:
-    def __new__(cls, kind: Literal["has", "constant"], horizon: int, steps: int, alpha: float = 0.6,
-                u0: float | None = None) -> Schedule: ...
+    def __new__(
+        cls, kind: Literal["has", "constant"], horizon: int, steps: int, alpha: float = 0.6, u0: float | None = None
+    ) -> Schedule: ...
     @property
     def horizon(self) -> int: ...
     @property

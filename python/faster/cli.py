@@ -34,8 +34,15 @@ def _mode_list(text: str) -> tuple[str, ...]:
 def _demo(args: argparse.Namespace) -> int:
     from .studies import demo
 
-    return demo.main(modes=args.modes, episodes=args.episodes, profile=args.profile,
-                     seed=args.seed, out=args.out, video=not args.no_video, progress=not args.no_progress)
+    return demo.main(
+        modes=args.modes,
+        episodes=args.episodes,
+        profile=args.profile,
+        seed=args.seed,
+        out=args.out,
+        video=not args.no_video,
+        progress=not args.no_progress,
+    )
 
 
 def _study(args: argparse.Namespace) -> int:
@@ -55,8 +62,9 @@ def _study(args: argparse.Namespace) -> int:
     name = args.checkpoint
     task = name.split("/")[0] if (name in shipped_checkpoints() or f"{name}/faster" in shipped_checkpoints()) else None
     if args.data is None and task is None:
-        raise InvalidArgumentError("--data is needed for a checkpoint directory "
-                                   "(the held-out demonstrations of its task)")
+        raise InvalidArgumentError(
+            "--data is needed for a checkpoint directory (the held-out demonstrations of its task)"
+        )
     if args.data is None:  # the shipped checkpoint's task: collected on the first run (about a minute)
         from .sim.rollout import heldout_dataset
 
@@ -64,12 +72,20 @@ def _study(args: argparse.Namespace) -> int:
     else:
         data = Path(args.data)
         if not (data / "dataset.json").is_file():
-            raise InvalidArgumentError(f"no held-out demonstrations at {data} (no dataset.json): pass a dataset "
-                                       "directory (`faster collect ... --out DIR`), or leave --data out for a shipped "
-                                       "checkpoint's data/TASK-heldout")
+            raise InvalidArgumentError(
+                f"no held-out demonstrations at {data} (no dataset.json): pass a dataset "
+                "directory (`faster collect ... --out DIR`), or leave --data out for a shipped "
+                "checkpoint's data/TASK-heldout"
+            )
     policy = load_policy(name)
-    result = pilot.pilot_study(policy, EpisodeDataset.load(data), samples=args.samples, seed=args.seed,
-                               schedule=args.schedule, progress=not args.no_progress)
+    result = pilot.pilot_study(
+        policy,
+        EpisodeDataset.load(data),
+        samples=args.samples,
+        seed=args.seed,
+        schedule=args.schedule,
+        progress=not args.no_progress,
+    )
     result.update(checkpoint=name, data=str(data), summary=pilot.summary(result))
     print(f"{name} on {data}")
     print(pilot.format_tables(result))
@@ -77,8 +93,11 @@ def _study(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     stem = f"pilot_{name.replace('/', '_')}_{args.schedule}"
     (out / f"{stem}.json").write_text(json.dumps(result, indent=2))
-    png = pilot.plot(result, out / f"{stem}.png", title=f"pilot study: {name}, {args.schedule} schedule, "
-                                                        f"{result['samples']} held-out samples")
+    png = pilot.plot(
+        result,
+        out / f"{stem}.png",
+        title=f"pilot study: {name}, {args.schedule} schedule, {result['samples']} held-out samples",
+    )
     print(f"wrote {out / (stem + '.json')} and {png}")
     return 0
 
@@ -92,16 +111,26 @@ def _serve(args: argparse.Namespace) -> int:
 def _schedule_demo(args: argparse.Namespace) -> int:
     from .studies import schedule_demo
 
-    return schedule_demo.main(horizon=args.horizon, steps=args.steps, alpha=args.alpha, delay=args.delay,
-                     execution_horizon=args.execution_horizon, action_dim=args.action_dim, seed=args.seed)
+    return schedule_demo.main(
+        horizon=args.horizon,
+        steps=args.steps,
+        alpha=args.alpha,
+        delay=args.delay,
+        execution_horizon=args.execution_horizon,
+        action_dim=args.action_dim,
+        seed=args.seed,
+    )
 
 
 def _schedule(args: argparse.Namespace) -> int:
     from . import ConstantSchedule, HorizonAwareSchedule
     from .studies.schedule_demo import grid
 
-    sched = (ConstantSchedule(args.horizon, args.steps) if args.constant
-             else HorizonAwareSchedule(args.horizon, args.steps, alpha=args.alpha, u0=args.u0))
+    sched = (
+        ConstantSchedule(args.horizon, args.steps)
+        if args.constant
+        else HorizonAwareSchedule(args.horizon, args.steps, alpha=args.alpha, u0=args.u0)
+    )
     print(repr(sched))
     print(grid(sched, args.delay))
     return 0
@@ -116,10 +145,20 @@ def _train(args: argparse.Namespace) -> int:
 def _dagger(args: argparse.Namespace) -> int:
     from .training.dagger import DaggerConfig, collect, summary_table
 
-    run = collect(DaggerConfig(task=args.task, policy=args.policy, mode=args.mode, out=args.out,
-                               profiles=tuple(p for p in args.profiles.split(",") if p), episodes=args.episodes,
-                               seed=args.seed, max_per_episode=args.max_per_episode, jobs=args.jobs,
-                               progress=not args.no_progress))
+    run = collect(
+        DaggerConfig(
+            task=args.task,
+            policy=args.policy,
+            mode=args.mode,
+            out=args.out,
+            profiles=tuple(p for p in args.profiles.split(",") if p),
+            episodes=args.episodes,
+            seed=args.seed,
+            max_per_episode=args.max_per_episode,
+            jobs=args.jobs,
+            progress=not args.no_progress,
+        )
+    )
     print(summary_table([run]))
     print(f"-> {args.out} ({run['file']})")
     return 0
@@ -136,15 +175,19 @@ def _presets(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     names = args.preset or preset_names()
     print(f"torch {torch.__version__}, {args.threads} thread(s), batch 1, medians of {args.repeats} after warm-up")
-    print(f"{'preset':<10} {'arch':<7} {'backbone':>10} {'expert':>10} {'t_VLM ms':>9} {'t_AE ms':>8} "
-          f"{'t_VLM/t_AE':>10} {'ideal TTFA ratio':>17}")
+    print(
+        f"{'preset':<10} {'arch':<7} {'backbone':>10} {'expert':>10} {'t_VLM ms':>9} {'t_AE ms':>8} "
+        f"{'t_VLM/t_AE':>10} {'ideal TTFA ratio':>17}"
+    )
     for name in names:
         policy = load_policy(preset=name)
         counts = policy.model.num_parameters()
         t = measure_model_timing(policy, repeats=args.repeats)
         ideal = ideal_ttfa_ratio(t.t_vlm, t.t_ae, policy.config.num_steps)
-        print(f"{name:<10} {policy.config.architecture:<7} {counts['backbone']:>10,} {counts['expert']:>10,} "
-              f"{t.t_vlm * 1e3:>9.2f} {t.t_ae * 1e3:>8.2f} {t.ratio:>10.2f} {ideal:>17.2f}")
+        print(
+            f"{name:<10} {policy.config.architecture:<7} {counts['backbone']:>10,} {counts['expert']:>10,} "
+            f"{t.t_vlm * 1e3:>9.2f} {t.t_ae * 1e3:>8.2f} {t.ratio:>10.2f} {ideal:>17.2f}"
+        )
     return 0
 
 
@@ -152,16 +195,28 @@ def _collect(args: argparse.Namespace) -> int:
     from .sim.rollout import Perturbation, collect
 
     try:
-        result = collect(args.task, args.episodes, args.out, seed=args.seed, image_size=args.image_size,
-                         progress=not args.no_progress, workers=args.workers,
-                         perturbation=Perturbation(noise=args.noise, event_lag=args.event_lag))
+        result = collect(
+            args.task,
+            args.episodes,
+            args.out,
+            seed=args.seed,
+            image_size=args.image_size,
+            progress=not args.no_progress,
+            workers=args.workers,
+            perturbation=Perturbation(noise=args.noise, event_lag=args.event_lag),
+        )
     except KeyboardInterrupt:
-        print(f"faster collect: interrupted; {args.out} keeps the episodes done: rerun the same command to collect "
-              "the rest", file=sys.stderr)
+        print(
+            f"faster collect: interrupted; {args.out} keeps the episodes done: rerun the same command to collect "
+            "the rest",
+            file=sys.stderr,
+        )
         return 130
     resumed = f"; {result['resumed']} of them were there already" if result["resumed"] else ""
-    print(f"wrote {result['episodes']} expert episodes ({result['tried']} tried, expert mean score "
-          f"{result['expert_mean']:.3f}{resumed}) to {result['out']}")
+    print(
+        f"wrote {result['episodes']} expert episodes ({result['tried']} tried, expert mean score "
+        f"{result['expert_mean']:.3f}{resumed}) to {result['out']}"
+    )
     return 0
 
 
@@ -173,11 +228,20 @@ def _rollout(args: argparse.Namespace) -> int:
         from .policy.policy import load_policy
 
         policy = load_policy(args.checkpoint or f"{args.task}/faster")
-    result = rollout(args.task, args.episodes, seed=args.seed, policy=policy, execution_horizon=args.execution_horizon,
-                     schedule=args.schedule, progress=not args.no_progress)
+    result = rollout(
+        args.task,
+        args.episodes,
+        seed=args.seed,
+        policy=policy,
+        execution_horizon=args.execution_horizon,
+        schedule=args.schedule,
+        progress=not args.no_progress,
+    )
     lo, hi = result["score_ci"]
-    print(f"{args.task} {result['agent']}: score {result['score_mean']:.3f} (95% CI {lo:.3f}-{hi:.3f}) "
-          f"over {args.episodes} episodes from seed {args.seed}")
+    print(
+        f"{args.task} {result['agent']}: score {result['score_mean']:.3f} (95% CI {lo:.3f}-{hi:.3f}) "
+        f"over {args.episodes} episodes from seed {args.seed}"
+    )
     if args.json:
         write_json(result, args.json)
     return 0
@@ -201,10 +265,21 @@ def _eval(args: argparse.Namespace) -> int:
             policies[_mode_name(mode)] = ckpt
         except argparse.ArgumentTypeError as exc:
             raise SystemExit(f"faster eval: --policy: {exc}") from None
-    cfg = EvalConfig(task=args.task, modes=args.modes,
-                     profile=args.profile, episodes=args.episodes, seed=args.seed, delay=args.delay,
-                     execution_horizon=args.execution_horizon, network_ms=args.network_ms, clock=args.clock,
-                     policies=policies, jobs=args.jobs, progress=not args.no_progress, behaviour=args.behaviour)
+    cfg = EvalConfig(
+        task=args.task,
+        modes=args.modes,
+        profile=args.profile,
+        episodes=args.episodes,
+        seed=args.seed,
+        delay=args.delay,
+        execution_horizon=args.execution_horizon,
+        network_ms=args.network_ms,
+        clock=args.clock,
+        policies=policies,
+        jobs=args.jobs,
+        progress=not args.no_progress,
+        behaviour=args.behaviour,
+    )
     result = evaluate(cfg)
     print(format_table(result))
     if args.json:
@@ -260,16 +335,22 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--alpha", type=float, default=0.6, help="HAS shape exponent")
         p.add_argument("--delay", type=int, default=2, help="prefix length d")
 
-    p = sub.add_parser("demo", help="the main job: policy servers drive the MuJoCo arm in real time "
-                                    "(sync, async, FASTER), table + plot + video")
-    p.add_argument("--modes", type=_mode_list, default="sync,async,faster",
-                   help=f"comma-separated, of {','.join(MODES)}")
+    p = sub.add_parser(
+        "demo",
+        help="the main job: policy servers drive the MuJoCo arm in real time "
+        "(sync, async, FASTER), table + plot + video",
+    )
+    p.add_argument(
+        "--modes", type=_mode_list, default="sync,async,faster", help=f"comma-separated, of {','.join(MODES)}"
+    )
     p.add_argument("--episodes", type=int, default=3, help="episodes per mode")
-    p.add_argument("--profile", default="xvla-4060",
-                   help="latency profile the servers emulate (faster.runtime.latency)")
+    p.add_argument(
+        "--profile", default="xvla-4060", help="latency profile the servers emulate (faster.runtime.latency)"
+    )
     p.add_argument("--seed", type=int, default=1000, help="first episode seed")
-    p.add_argument("--out", default="out/demo",
-                   help="directory for demo.json, demo.png, demo_side_by_side.gif, faster_episode.gif")
+    p.add_argument(
+        "--out", default="out/demo", help="directory for demo.json, demo.png, demo_side_by_side.gif, faster_episode.gif"
+    )
     p.add_argument("--no-video", action="store_true", help="skip the GIFs (side by side, and the FASTER pane alone)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_demo)
@@ -287,15 +368,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_serve)
 
-    p = sub.add_parser("study", help="the pilot study (Section 3.2): straightness and clean-estimate deviation "
-                                     "per action index, and HAS hit times")
+    p = sub.add_parser(
+        "study",
+        help="the pilot study (Section 3.2): straightness and clean-estimate deviation "
+        "per action index, and HAS hit times",
+    )
     p.add_argument("--checkpoint", default="reaction/faster", help="checkpoint directory or shipped name")
-    p.add_argument("--data", default=None, help="held-out demonstrations (default data/TASK-heldout, collected "
-                                                "there first if missing: 20 expert episodes from seed 50000)")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="held-out demonstrations (default data/TASK-heldout, collected "
+        "there first if missing: 20 expert episodes from seed 50000)",
+    )
     p.add_argument("--samples", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--schedule", default="constant", choices=["constant", "has"],
-                   help="the sampler analysed (the pilot: the conventional constant schedule)")
+    p.add_argument(
+        "--schedule",
+        default="constant",
+        choices=["constant", "has"],
+        help="the sampler analysed (the pilot: the conventional constant schedule)",
+    )
     p.add_argument("--out", default="out/study", help="directory for pilot_*.json and .png")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_study)
@@ -319,14 +411,19 @@ def build_parser() -> argparse.ArgumentParser:
     add_train_arguments(p)
     p.set_defaults(func=_train)
 
-    p = sub.add_parser("dagger", help="on-policy aggregation: run a policy in its mode under latency, record each "
-                       "request's observation and prefix, label it with the expert's actions from that state")
+    p = sub.add_parser(
+        "dagger",
+        help="on-policy aggregation: run a policy in its mode under latency, record each "
+        "request's observation and prefix, label it with the expert's actions from that state",
+    )
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
     p.add_argument("--policy", required=True, help="checkpoint directory or shipped name")
-    p.add_argument("--mode", type=_mode_name, required=True,
-                   help=f"the mode the policy is evaluated in ({', '.join(MODES)})")
-    p.add_argument("--profiles", default="pi05-4060",
-                   help="comma-separated latency profiles, episodes cycle through them")
+    p.add_argument(
+        "--mode", type=_mode_name, required=True, help=f"the mode the policy is evaluated in ({', '.join(MODES)})"
+    )
+    p.add_argument(
+        "--profiles", default="pi05-4060", help="comma-separated latency profiles, episodes cycle through them"
+    )
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=200_000, help="first seed (keep apart from evaluation seeds)")
     p.add_argument("--max-per-episode", type=int, default=64)
@@ -342,10 +439,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--workers", type=int, default=1, help="parallel processes (same result)")
-    p.add_argument("--noise", type=float, default=0.0,
-                   help="DART: std (rad) of noise on the executed joint targets; labels stay the expert's")
-    p.add_argument("--event-lag", type=int, default=0,
-                   help="DART: after the launch, the old command runs U{0..N} more steps; labels stay the expert's")
+    p.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="DART: std (rad) of noise on the executed joint targets; labels stay the expert's",
+    )
+    p.add_argument(
+        "--event-lag",
+        type=int,
+        default=0,
+        help="DART: after the launch, the old command runs U{0..N} more steps; labels stay the expert's",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_collect)
 
@@ -357,8 +462,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--execution-horizon", type=int, default=4, help="actions executed per chunk")
-    p.add_argument("--schedule", choices=["has", "constant"], default=None,
-                   help="default: the policy's own (HAS after mixed training, constant for p = 0)")
+    p.add_argument(
+        "--schedule",
+        choices=["has", "constant"],
+        default=None,
+        help="default: the policy's own (HAS after mixed training, constant for p = 0)",
+    )
     p.add_argument("--json", help="write score_mean, score_ci and per-episode scores here")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_rollout)
@@ -368,20 +477,37 @@ def build_parser() -> argparse.ArgumentParser:
 
     p.add_argument("--task", choices=["reaction", "pick"], required=True)
     p.add_argument("--modes", type=_mode_list, default=",".join(MODES), help=f"comma-separated, of {','.join(MODES)}")
-    p.add_argument("--profile", default="xvla-4060", choices=[*PROFILES, "measured"],
-                   help="latency on the virtual clock (measured: this machine's cost of the model)")
-    p.add_argument("--clock", choices=["virtual", "wall"], default="virtual",
-                   help="wall: the real model in real time (plans d and s from the measured cost)")
+    p.add_argument(
+        "--profile",
+        default="xvla-4060",
+        choices=[*PROFILES, "measured"],
+        help="latency on the virtual clock (measured: this machine's cost of the model)",
+    )
+    p.add_argument(
+        "--clock",
+        choices=["virtual", "wall"],
+        default="virtual",
+        help="wall: the real model in real time (plans d and s from the measured cost)",
+    )
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--delay", type=int, default=None, help="override d (default: the paper's rule per mode)")
     p.add_argument("--execution-horizon", type=int, default=None, help="override s (default: s_min per mode)")
     p.add_argument("--network-ms", type=float, default=0.0, help="one-way network delay added to every reply")
-    p.add_argument("--policy", action="append", default=[], metavar="MODE=CHECKPOINT",
-                   help="another checkpoint for a mode (default: TASK/plain, TASK/rtc-train, TASK/faster)")
+    p.add_argument(
+        "--policy",
+        action="append",
+        default=[],
+        metavar="MODE=CHECKPOINT",
+        help="another checkpoint for a mode (default: TASK/plain, TASK/rtc-train, TASK/faster)",
+    )
     p.add_argument("--jobs", type=int, default=1, help="parallel processes (virtual clock only)")
-    p.add_argument("--behaviour", action=argparse.BooleanOptionalAction, default=True,
-                   help="the behavioural reaction time (a counterfactual run of each reaction episode)")
+    p.add_argument(
+        "--behaviour",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the behavioural reaction time (a counterfactual run of each reaction episode)",
+    )
     p.add_argument("--json", help="write the results here (per mode under modes.<mode>)")
     p.add_argument("--plot", help="write a PNG of reaction times and scores here")
     p.add_argument("--no-progress", action="store_true")

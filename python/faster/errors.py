@@ -91,7 +91,8 @@ class MissingExtraError(FasterError, ImportError):
     ``[project.optional-dependencies]`` in pyproject.toml)."""
 
     def __init__(self, feature: str, extra: str, name: str):
-        super().__init__(f"{feature} needs the {extra!r} extra: pip install 'faster[{extra}]' "
-                         f"(no module named {name!r})", name=name)
+        super().__init__(
+            f"{feature} needs the {extra!r} extra: pip install 'faster[{extra}]' (no module named {name!r})", name=name
+        )
         self.feature = feature
         self.extra = extra

@@ -20,8 +20,9 @@ def default_u0(steps: int) -> float:
     return (steps - 1) / steps
 
 
-def hit_times(horizon: int, steps: int, alpha: float = 0.6, u0: float | None = None, delay: int = 0,
-              constant: bool = False) -> np.ndarray:
+def hit_times(
+    horizon: int, steps: int, alpha: float = 0.6, u0: float | None = None, delay: int = 0, constant: bool = False
+) -> np.ndarray:
     """Hit times u_i, eq. supp2 (eq. 5 when delay = 0); 1 on the prefix, 0 under the constant schedule."""
     u0 = default_u0(steps) if u0 is None else u0
     i = np.arange(horizon)
@@ -59,11 +60,12 @@ def finalize_steps(table: np.ndarray, delay: int = 0) -> np.ndarray:
 
 def steps_to_finalize(finalize: np.ndarray, delay: int, horizon: int) -> int:
     """Early stop: Euler steps until every index in [d, d + s - 1] is final (Alg. 2)."""
-    return int(finalize[delay:delay + horizon].max())
+    return int(finalize[delay : delay + horizon].max())
 
 
-def training_timesteps(u_of_delay, rho: np.ndarray, delay: np.ndarray, use_has: np.ndarray,
-                       horizon: int) -> tuple[np.ndarray, np.ndarray]:
+def training_timesteps(
+    u_of_delay, rho: np.ndarray, delay: np.ndarray, use_has: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Alg. 1: per row, HAS (hit times ``u_of_delay(d)``) if flagged else constant; prefix tau = 0.
 
     Returns float32 tau [B, H] and the bool loss mask 1(i >= d) [B, H] (eq. supp3).

@@ -41,8 +41,13 @@ _STATS = ("state_mean", "state_std", "action_mean", "action_std")
 _HALF = (torch.float16, torch.bfloat16)
 
 
-def save_checkpoint(path: str | Path, model: PolicyNet, meta: dict[str, Any] | None = None,
-                    state_dict: dict[str, torch.Tensor] | None = None, dtype: torch.dtype = torch.float32) -> Path:
+def save_checkpoint(
+    path: str | Path,
+    model: PolicyNet,
+    meta: dict[str, Any] | None = None,
+    state_dict: dict[str, torch.Tensor] | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> Path:
     """Writes ``model`` (or ``state_dict``, e.g. EMA weights) and its config to directory ``path``.
 
     ``dtype=torch.float16`` (or bfloat16) stores the weights at half size; the normalization
@@ -52,8 +57,11 @@ def save_checkpoint(path: str | Path, model: PolicyNet, meta: dict[str, Any] | N
     if meta is not None and not isinstance(meta, dict):
         raise CheckpointError(f"checkpoint meta must be a dict, got {type(meta).__name__}")
     try:
-        doc_text = json.dumps({"format": FORMAT, "version": VERSION, "policy": model.cfg.to_dict(), "meta": meta or {}},
-                              indent=2, sort_keys=True)
+        doc_text = json.dumps(
+            {"format": FORMAT, "version": VERSION, "policy": model.cfg.to_dict(), "meta": meta or {}},
+            indent=2,
+            sort_keys=True,
+        )
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint meta is not JSON-serializable: {exc}") from None
     out.mkdir(parents=True, exist_ok=True)
@@ -115,8 +123,9 @@ def check_state_dict(model: PolicyNet, tensors: dict[str, torch.Tensor], source:
         want, got = expected[name], tensors[name]
         if tuple(got.shape) != tuple(want.shape):
             problems.append(f"{name!r} has shape {list(got.shape)}, the config expects {list(want.shape)}")
-        elif got.dtype != want.dtype and not (got.dtype in _HALF and want.dtype == torch.float32
-                                               and name not in _STATS):
+        elif got.dtype != want.dtype and not (
+            got.dtype in _HALF and want.dtype == torch.float32 and name not in _STATS
+        ):
             problems.append(f"{name!r} has dtype {got.dtype}, expected {want.dtype}")
         elif got.is_floating_point() and not bool(torch.isfinite(got).all()):
             problems.append(f"{name!r} holds NaN or inf")

@@ -80,44 +80,76 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         need = _checker("PolicyConfig")
 
-        need(self.architecture in ("cached", "joint"),
-             f"architecture must be 'cached' or 'joint', got {self.architecture!r}")
+        need(
+            self.architecture in ("cached", "joint"),
+            f"architecture must be 'cached' or 'joint', got {self.architecture!r}",
+        )
+
         def is_int(value: Any) -> bool:
             return isinstance(value, int) and not isinstance(value, bool)
 
         # Upper bounds keep a hostile or mistyped config from allocating an absurd network.
-        for name, cap in (("num_cameras", 16), ("image_size", 1024), ("state_dim", 4096), ("action_dim", 1024),
-                          ("horizon", 1024), ("max_prompt_tokens", 4096), ("width", 8192), ("depth", 128),
-                          ("num_heads", 128), ("head_dim", 1024), ("expert_width", 8192), ("expert_depth", 128),
-                          ("time_embed_dim", 8192), ("num_steps", 1000)):
+        for name, cap in (
+            ("num_cameras", 16),
+            ("image_size", 1024),
+            ("state_dim", 4096),
+            ("action_dim", 1024),
+            ("horizon", 1024),
+            ("max_prompt_tokens", 4096),
+            ("width", 8192),
+            ("depth", 128),
+            ("num_heads", 128),
+            ("head_dim", 1024),
+            ("expert_width", 8192),
+            ("expert_depth", 128),
+            ("time_embed_dim", 8192),
+            ("num_steps", 1000),
+        ):
             value = getattr(self, name)
             need(is_int(value) and 1 <= value <= cap, f"{name} must be an int in [1, {cap}], got {value!r}")
         need(self.horizon >= 2, f"horizon must be >= 2, got {self.horizon}")
-        need(is_int(self.relative_action_dims)
-             and 0 <= self.relative_action_dims <= min(self.action_dim, self.state_dim),
-             f"relative_action_dims must be in [0, min(action_dim, state_dim)], got {self.relative_action_dims}")
-        need(self.time_embed_dim % 2 == 0,
-             f"time_embed_dim must be even (sin and cos halves), got {self.time_embed_dim}")
-        need(len(self.stem_channels) >= 1 and all(is_int(c) and 1 <= c <= 8192 for c in self.stem_channels),
-             f"stem_channels must be ints in [1, 8192], got {self.stem_channels}")
+        need(
+            is_int(self.relative_action_dims)
+            and 0 <= self.relative_action_dims <= min(self.action_dim, self.state_dim),
+            f"relative_action_dims must be in [0, min(action_dim, state_dim)], got {self.relative_action_dims}",
+        )
+        need(
+            self.time_embed_dim % 2 == 0, f"time_embed_dim must be even (sin and cos halves), got {self.time_embed_dim}"
+        )
+        need(
+            len(self.stem_channels) >= 1 and all(is_int(c) and 1 <= c <= 8192 for c in self.stem_channels),
+            f"stem_channels must be ints in [1, 8192], got {self.stem_channels}",
+        )
         stride = 2 ** (len(self.stem_channels) + 1)
-        need(self.image_size % stride == 0,
-             f"image_size {self.image_size} must be a multiple of {stride} (the stem's stride)")
-        need(isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 64,
-             f"mlp_ratio must be in (0, 64], got {self.mlp_ratio}")
+        need(
+            self.image_size % stride == 0,
+            f"image_size {self.image_size} must be a multiple of {stride} (the stem's stride)",
+        )
+        need(
+            isinstance(self.mlp_ratio, (int, float)) and 0 < self.mlp_ratio <= 64,
+            f"mlp_ratio must be in (0, 64], got {self.mlp_ratio}",
+        )
         need(isinstance(self.alpha, (int, float)) and 0 < self.alpha <= 1, f"alpha must be in (0, 1], got {self.alpha}")
-        need(self.u0 is None or (isinstance(self.u0, (int, float)) and 0 <= self.u0 < 1),
-             f"u0 must be in [0, 1), got {self.u0}")
+        need(
+            self.u0 is None or (isinstance(self.u0, (int, float)) and 0 <= self.u0 < 1),
+            f"u0 must be in [0, 1), got {self.u0}",
+        )
         need(isinstance(self.extra, dict), "extra must be a dict")
         if self.architecture == "joint":
-            need(self.expert_width == self.width and self.expert_depth == self.depth,
-                 "a 'joint' model is one transformer: expert_width/expert_depth must equal width/depth")
+            need(
+                self.expert_width == self.width and self.expert_depth == self.depth,
+                "a 'joint' model is one transformer: expert_width/expert_depth must equal width/depth",
+            )
         if self.architecture == "cached":
-            need(self.expert_depth == len(self.expert_kv_layers),
-                 f"expert_kv_layers {self.expert_kv_layers} must name one backbone layer per expert layer "
-                 f"({self.expert_depth})")
-            need(all(0 <= k < self.depth for k in self.expert_kv_layers),
-                 f"expert_kv_layers {self.expert_kv_layers} must index backbone layers 0..{self.depth - 1}")
+            need(
+                self.expert_depth == len(self.expert_kv_layers),
+                f"expert_kv_layers {self.expert_kv_layers} must name one backbone layer per expert layer "
+                f"({self.expert_depth})",
+            )
+            need(
+                all(0 <= k < self.depth for k in self.expert_kv_layers),
+                f"expert_kv_layers {self.expert_kv_layers} must index backbone layers 0..{self.depth - 1}",
+            )
 
     # -- derived sizes
     @property
@@ -165,19 +197,60 @@ class PolicyConfig:
 #: Network shapes by name. Interface fields (cameras, sizes, dims) are filled in from the data.
 PRESETS: dict[str, dict[str, Any]] = {
     # For tests and CI: trains in seconds.
-    "tiny": dict(width=64, depth=2, num_heads=2, head_dim=32, mlp_ratio=2.0, stem_channels=(8, 16, 32),
-                 expert_width=32, expert_depth=2, expert_kv_layers=(0, 1), time_embed_dim=32, horizon=8),
+    "tiny": dict(
+        width=64,
+        depth=2,
+        num_heads=2,
+        head_dim=32,
+        mlp_ratio=2.0,
+        stem_channels=(8, 16, 32),
+        expert_width=32,
+        expert_depth=2,
+        expert_kv_layers=(0, 1),
+        time_embed_dim=32,
+        horizon=8,
+    ),
     # Learns the simulation tasks on a 2-core CPU; small enough that six shipped checkpoints stay
     # under 20 MB in float16 (~0.9M backbone + 0.4M expert parameters).
-    "default": dict(width=128, depth=4, num_heads=4, head_dim=32, mlp_ratio=4.0, stem_channels=(32, 64, 128),
-                    expert_width=64, expert_depth=4, expert_kv_layers=(0, 1, 2, 3), time_embed_dim=64),
+    "default": dict(
+        width=128,
+        depth=4,
+        num_heads=4,
+        head_dim=32,
+        mlp_ratio=4.0,
+        stem_channels=(32, 64, 128),
+        expert_width=64,
+        expert_depth=4,
+        expert_kv_layers=(0, 1, 2, 3),
+        time_embed_dim=64,
+    ),
     # pi0.5-like cost split: a deep, wide backbone and a light expert on every 5th layer (t_VLM/t_AE ~ 9).
-    "vlm-heavy": dict(width=256, depth=10, num_heads=8, head_dim=32, mlp_ratio=4.0, stem_channels=(32, 64, 128),
-                      expert_width=96, expert_depth=2, expert_kv_layers=(4, 9), time_embed_dim=64),
+    "vlm-heavy": dict(
+        width=256,
+        depth=10,
+        num_heads=8,
+        head_dim=32,
+        mlp_ratio=4.0,
+        stem_channels=(32, 64, 128),
+        expert_width=96,
+        expert_depth=2,
+        expert_kv_layers=(4, 9),
+        time_embed_dim=64,
+    ),
     # X-VLA-like: no cache, the whole transformer over prefix + action tokens at every step (t_VLM/t_AE < 1).
-    "ae-heavy": dict(architecture="joint", width=192, depth=4, num_heads=6, head_dim=32, mlp_ratio=4.0,
-                     stem_channels=(32, 64, 128), expert_width=192, expert_depth=4, expert_kv_layers=(),
-                     time_embed_dim=64),
+    "ae-heavy": dict(
+        architecture="joint",
+        width=192,
+        depth=4,
+        num_heads=6,
+        head_dim=32,
+        mlp_ratio=4.0,
+        stem_channels=(32, 64, 128),
+        expert_width=192,
+        expert_depth=4,
+        expert_kv_layers=(),
+        time_embed_dim=64,
+    ),
 }
 
 
@@ -259,30 +332,43 @@ class TrainConfig:
         need(0.0 <= self.mix_p <= 1.0, f"mix_p must be in [0, 1], got {self.mix_p}")
         need(self.max_delay >= 0, f"max_delay must be >= 0, got {self.max_delay}")
         need(self.rho_dist in ("beta", "uniform"), f"rho_dist must be 'beta' or 'uniform', got {self.rho_dist!r}")
-        need(math.isfinite(self.prefix_noise) and self.prefix_noise >= 0,
-             f"prefix_noise must be finite and >= 0, got {self.prefix_noise}")
+        need(
+            math.isfinite(self.prefix_noise) and self.prefix_noise >= 0,
+            f"prefix_noise must be finite and >= 0, got {self.prefix_noise}",
+        )
         need(self.stale_prefix >= 0, f"stale_prefix must be >= 0, got {self.stale_prefix}")
         need(0.0 <= self.prefix_dropout <= 1.0, f"prefix_dropout must be in [0, 1], got {self.prefix_dropout}")
-        need(self.init_normalization in ("data", "init"),
-             f"init_normalization must be 'data' or 'init', got {self.init_normalization!r}")
+        need(
+            self.init_normalization in ("data", "init"),
+            f"init_normalization must be 'data' or 'init', got {self.init_normalization!r}",
+        )
         need(self.delay_dist in ("uniform", "exp"), f"delay_dist must be 'uniform' or 'exp', got {self.delay_dist!r}")
-        need(all(isinstance(d, int) and 0 <= d <= self.max_delay for d in self.run_delays),
-             f"run_delays must be ints in [0, max_delay = {self.max_delay}], got {list(self.run_delays)}")
+        need(
+            all(isinstance(d, int) and 0 <= d <= self.max_delay for d in self.run_delays),
+            f"run_delays must be ints in [0, max_delay = {self.max_delay}], got {list(self.run_delays)}",
+        )
         need(0.0 <= self.run_delay_weight <= 1.0, f"run_delay_weight must be in [0, 1], got {self.run_delay_weight}")
-        need(0.0 < self.aggregate_fraction < 1.0,
-             f"aggregate_fraction must be in (0, 1), got {self.aggregate_fraction}")
-        need(self.lr_schedule in ("cosine", "constant"),
-             f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}")
+        need(
+            0.0 < self.aggregate_fraction < 1.0, f"aggregate_fraction must be in (0, 1), got {self.aggregate_fraction}"
+        )
+        need(
+            self.lr_schedule in ("cosine", "constant"),
+            f"lr_schedule must be 'cosine' or 'constant', got {self.lr_schedule!r}",
+        )
         need(0.0 <= self.ema_decay < 1.0, f"ema_decay must be in [0, 1), got {self.ema_decay}")
         need(self.lr > 0 and self.grad_clip > 0, "lr and grad_clip must be > 0")
-        need(min(self.log_every, self.val_every, self.save_every, self.val_batches) >= 1,
-             "log_every, val_every, save_every and val_batches must be >= 1")
+        need(
+            min(self.log_every, self.val_every, self.save_every, self.val_batches) >= 1,
+            "log_every, val_every, save_every and val_batches must be >= 1",
+        )
         need(0.0 <= self.min_lr_ratio <= 1.0, f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio}")
         need(0.0 <= self.val_fraction < 1.0, f"val_fraction must be in [0, 1), got {self.val_fraction}")
         need(self.warmup_steps >= 0 and self.weight_decay >= 0, "warmup_steps and weight_decay must be >= 0")
         need(self.synthetic_episodes >= 2, "synthetic_episodes must be >= 2 (one is held out for validation)")
-        need(self.save_dtype in ("float32", "float16", "bfloat16"),
-             f"save_dtype must be float32, float16 or bfloat16, got {self.save_dtype!r}")
+        need(
+            self.save_dtype in ("float32", "float16", "bfloat16"),
+            f"save_dtype must be float32, float16 or bfloat16, got {self.save_dtype!r}",
+        )
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -318,8 +404,12 @@ def add_train_arguments(parser) -> None:
         else:
             parser.add_argument(flag, type=type(value), default=value)
     parser.add_argument("--horizon", type=int, default=None, help="chunk length H (default: the preset's)")
-    parser.add_argument("--relative-action-dims", type=int, default=0,
-                        help="predict the first k action dims as offsets from the first k state dims")
+    parser.add_argument(
+        "--relative-action-dims",
+        type=int,
+        default=0,
+        help="predict the first k action dims as offsets from the first k state dims",
+    )
 
 
 def config_from_args(args) -> TrainConfig:

@@ -122,8 +122,9 @@ class ExpertBlock(nn.Module):
         self.out = nn.Linear(cfg.attn_dim, width)
         self.mlp = Mlp(width, cfg.mlp_ratio)
 
-    def forward(self, h: torch.Tensor, mod: torch.Tensor,
-                prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    def forward(
+        self, h: torch.Tensor, mod: torch.Tensor, prefix_kv: tuple[torch.Tensor, torch.Tensor] | None = None
+    ) -> torch.Tensor:
         s1, b1, g1, s2, b2, g2 = mod.chunk(6, dim=-1)
         y = _rms(h) * (1 + s1) + b1
         q, k, v = (_heads(t, self.num_heads) for t in self.qkv(y).chunk(3, dim=-1))
@@ -251,23 +252,28 @@ class PolicyNet(nn.Module):
         mods = self.modulation(F.silu(cond))
         ew = cfg.expert_width
         for k, block in enumerate(self.expert):
-            mod = mods[..., k * 6 * ew:(k + 1) * 6 * ew]
+            mod = mods[..., k * 6 * ew : (k + 1) * 6 * ew]
             h = block(h, mod, cache.kv[k] if cache.kv else None)
         if cfg.architecture == "joint":
             h = h[:, -h_len:]
             mods = mods[:, -h_len:]
-        scale, shift = mods[..., -2 * ew:].chunk(2, dim=-1)
+        scale, shift = mods[..., -2 * ew :].chunk(2, dim=-1)
         return self.action_out(_rms(h) * (1 + scale) + shift)
 
-    def forward(self, images: torch.Tensor, tokens: torch.Tensor, state: torch.Tensor,
-                x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, images: torch.Tensor, tokens: torch.Tensor, state: torch.Tensor, x: torch.Tensor, tau: torch.Tensor
+    ) -> torch.Tensor:
         """Training forward: encode + one velocity evaluation per sample."""
         return self.velocity(self.encode(images, tokens, state), x, tau)
 
     # ---------------------------------------------------------------------------- normalization
     def set_normalization(self, state_mean, state_std, action_mean, action_std) -> None:
-        for name, value in (("state_mean", state_mean), ("state_std", state_std),
-                            ("action_mean", action_mean), ("action_std", action_std)):
+        for name, value in (
+            ("state_mean", state_mean),
+            ("state_std", state_std),
+            ("action_mean", action_mean),
+            ("action_std", action_std),
+        ):
             buf = getattr(self, name)
             t = torch.as_tensor(value, dtype=buf.dtype).reshape(buf.shape)
             if name.endswith("std"):
@@ -285,8 +291,16 @@ class PolicyNet(nn.Module):
 
     def num_parameters(self) -> dict[str, int]:
         """Parameter counts: the backbone side (stem, embeddings, backbone) and the action expert."""
-        expert_prefixes = ("expert.", "action_in.", "state_in.", "action_pos", "time_mlp.", "modulation.",
-                           "action_out.", "null_time")
+        expert_prefixes = (
+            "expert.",
+            "action_in.",
+            "state_in.",
+            "action_pos",
+            "time_mlp.",
+            "modulation.",
+            "action_out.",
+            "null_time",
+        )
         counts = {"backbone": 0, "expert": 0}
         for name, p in self.named_parameters():
             counts["expert" if name.startswith(expert_prefixes) else "backbone"] += p.numel()

@@ -30,8 +30,14 @@ from .. import _core
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
 from .config import PolicyConfig
 
-__all__ = ["OBSERVATION_KEYS", "validate_observation", "tokenize_prompt", "prompt_text", "observation_time",
-           "example_observation"]
+__all__ = [
+    "OBSERVATION_KEYS",
+    "validate_observation",
+    "tokenize_prompt",
+    "prompt_text",
+    "observation_time",
+    "example_observation",
+]
 
 OBSERVATION_KEYS = ("images", "state", "prompt", "time")
 _REQUIRED = ("images", "state")
@@ -52,8 +58,9 @@ def prompt_text(prompt: Any) -> str:
         if value.dtype.kind not in "USO":
             raise DTypeError(f"observation['prompt'] must be a str, got an array of dtype {value.dtype}")
         if value.ndim != 0:
-            raise ShapeError(f"observation['prompt'] must be one string (shape []), got an array of shape "
-                             f"{list(value.shape)}")
+            raise ShapeError(
+                f"observation['prompt'] must be one string (shape []), got an array of shape {list(value.shape)}"
+            )
         value = value.item()
     if isinstance(value, str):
         return value
@@ -142,8 +149,10 @@ def validate_observation(obs: Mapping[str, Any], cfg: PolicyConfig) -> dict[str,
     if images.ndim == 3 and c == 1:
         images = images[None]
     if images.shape != (c, s, s, 3):
-        raise ShapeError(f"observation['images']: expected shape [{c}, {s}, {s}, 3] (cameras, height, width, RGB), "
-                         f"got {list(images.shape)}")
+        raise ShapeError(
+            f"observation['images']: expected shape [{c}, {s}, {s}, 3] (cameras, height, width, RGB), "
+            f"got {list(images.shape)}"
+        )
 
     state = _array(obs["state"], "state")
     if state.dtype.kind not in "fiu":  # bool ("b") is not a state
@@ -180,4 +189,3 @@ def example_observation(cfg: PolicyConfig, seed: int = 0, prompt: str = "reach t
         "state": np.zeros(cfg.state_dim, dtype=np.float32),
         "prompt": prompt,
     }
-

@@ -71,8 +71,13 @@ def resolve_checkpoint(path: str | Path) -> Path:
 class Policy:
     """A :class:`~faster.policy.model.PolicyNet` ready to act: see the module docstring."""
 
-    def __init__(self, model: PolicyNet, device: str | torch.device = "cpu", meta: dict[str, Any] | None = None,
-                 rtc_beta: float = 5.0):
+    def __init__(
+        self,
+        model: PolicyNet,
+        device: str | torch.device = "cpu",
+        meta: dict[str, Any] | None = None,
+        rtc_beta: float = 5.0,
+    ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval().requires_grad_(False)
         self.meta = dict(meta or {})
@@ -153,8 +158,9 @@ class Policy:
         if prefix is None:
             return None
         p = _as_tensor(prefix, "prefix").detach().to(torch.float32)
-        check_prefix(p, delay, cfg.action_dim, at_least=schedule == "rtc",
-                     all_finite=lambda t: bool(torch.isfinite(t).all()))
+        check_prefix(
+            p, delay, cfg.action_dim, at_least=schedule == "rtc", all_finite=lambda t: bool(torch.isfinite(t).all())
+        )
         k = cfg.relative_action_dims
         if k:  # robot units -> the model's offsets from the observed state
             p = p.clone()
@@ -172,9 +178,18 @@ class Policy:
         return torch.randn(cfg.horizon, cfg.action_dim, generator=gen).to(self.device)
 
     # ------------------------------------------------------------------------------------- API
-    def stream(self, observation: Mapping[str, Any], delay: int = 0, prefix: Any = None, horizon: int | None = None,
-               schedule: str = "has", *, noise: Any = None, seed: int | None = None,
-               cancel: Any = None) -> Stream:
+    def stream(
+        self,
+        observation: Mapping[str, Any],
+        delay: int = 0,
+        prefix: Any = None,
+        horizon: int | None = None,
+        schedule: str = "has",
+        *,
+        noise: Any = None,
+        seed: int | None = None,
+        cancel: Any = None,
+    ) -> Stream:
         """Runs the backbone once, then streams the chunk's actions as they become final.
 
         ``delay`` d and ``prefix`` [d, D] (the actions the robot executes during inference):
@@ -189,11 +204,18 @@ class Policy:
         cfg = self.config
         delay = check_delay(delay, cfg.horizon)
         horizon = check_execution_horizon(horizon, delay, cfg.horizon)
-        if (schedule != "rtc" and self.max_trained_delay is not None and delay > self.max_trained_delay
-                and not self._warned_delay):
+        if (
+            schedule != "rtc"
+            and self.max_trained_delay is not None
+            and delay > self.max_trained_delay
+            and not self._warned_delay
+        ):
             self._warned_delay = True
-            warnings.warn(f"delay {delay} exceeds the largest prefix this policy was trained with "
-                          f"({self.max_trained_delay}); its actions are out of distribution", stacklevel=2)
+            warnings.warn(
+                f"delay {delay} exceeds the largest prefix this policy was trained with "
+                f"({self.max_trained_delay}); its actions are out of distribution",
+                stacklevel=2,
+            )
         arrays = validate_observation(observation, cfg)
         check_prefix_given(prefix is not None, delay, cfg.action_dim)
         prefix_n = self._prefix(prefix, delay, schedule, arrays["state"])
@@ -230,16 +252,28 @@ class Policy:
         stream.report.encode_time = time.perf_counter() - t_enc
         return stream
 
-    def infer(self, observation: Mapping[str, Any], delay: int = 0, prefix: Any = None, schedule: str = "has", *,
-              noise: Any = None, seed: int | None = None) -> np.ndarray:
+    def infer(
+        self,
+        observation: Mapping[str, Any],
+        delay: int = 0,
+        prefix: Any = None,
+        schedule: str = "has",
+        *,
+        noise: Any = None,
+        seed: int | None = None,
+    ) -> np.ndarray:
         """The whole chunk, float32 [H, D] in robot units (all N steps; the prefix rows hold the prefix)."""
         stream = self.stream(observation, delay, prefix, None, schedule, noise=noise, seed=seed)
         stream.run()
         return stream.chunk()
 
 
-def load_policy(path: str | Path | None = None, preset: str | None = None, device: str | torch.device = "cpu",
-                **config_overrides: Any) -> Policy:
+def load_policy(
+    path: str | Path | None = None,
+    preset: str | None = None,
+    device: str | torch.device = "cpu",
+    **config_overrides: Any,
+) -> Policy:
     """A ready policy.
 
     ``path``: a checkpoint directory (``config.json`` + ``model.safetensors``) or the name of a
@@ -260,7 +294,9 @@ def load_policy(path: str | Path | None = None, preset: str | None = None, devic
     if path is None:
         path = default_checkpoint_path()
         if not (Path(path) / "config.json").is_file():
-            raise CheckpointError(f"no default checkpoint ships with this build yet (looked in {path}); "
-                                  "train one with `faster train` and pass its directory, or use preset=...")
+            raise CheckpointError(
+                f"no default checkpoint ships with this build yet (looked in {path}); "
+                "train one with `faster train` and pass its directory, or use preset=..."
+            )
     model, meta = load_checkpoint(resolve_checkpoint(path), device=device)
     return Policy(model, device=device, meta=meta)

@@ -75,30 +75,42 @@ class RTCSampler:
         self.schedule = schedule
         self.beta = float(beta)
 
-    def stream(self, noise: Any, delay: int = 0, prefix: Any = None, horizon: int | None = None, *,
-               start_time: float | None = None, action_map=None) -> Stream:
+    def stream(
+        self,
+        noise: Any,
+        delay: int = 0,
+        prefix: Any = None,
+        horizon: int | None = None,
+        *,
+        start_time: float | None = None,
+        action_map=None,
+    ) -> Stream:
         h = self.schedule.horizon
         s = h - delay if horizon is None else int(horizon)
         if not 0 <= delay < h:
             raise InvalidArgumentError(f"delay must be in [0, {h - 1}], got {delay}")
         if not 1 <= s <= h - delay:
-            raise InvalidArgumentError(f"horizon (execution horizon s) must be in [1, {h - delay}] for delay {delay}, "
-                                       f"got {s}")
+            raise InvalidArgumentError(
+                f"horizon (execution horizon s) must be in [1, {h - delay}] for delay {delay}, got {s}"
+            )
         if prefix is None:
             if delay > 0:
-                raise InvalidArgumentError(f"delay={delay} needs the previous chunk's overlap as prefix "
-                                           f"([>= {delay}, D])")
+                raise InvalidArgumentError(
+                    f"delay={delay} needs the previous chunk's overlap as prefix ([>= {delay}, D])"
+                )
             return StreamingSampler(self.velocity_fn, self.schedule).stream(
-                noise, 0, None, None, start_time=start_time, action_map=action_map)
+                noise, 0, None, None, start_time=start_time, action_map=action_map
+            )
         y = _as_tensor(prefix, "prefix").detach().to(torch.float32)
         noise_t = _as_tensor(noise, "noise")
         if y.ndim != 2 or y.shape[-1] != noise_t.shape[-1] or not delay <= y.shape[0] <= h:
-            raise ShapeError(f"prefix: expected shape [L, D={noise_t.shape[-1]}] with {delay} <= L <= {h}, "
-                             f"got {list(y.shape)}")
+            raise ShapeError(
+                f"prefix: expected shape [L, D={noise_t.shape[-1]}] with {delay} <= L <= {h}, got {list(y.shape)}"
+            )
         if not bool(torch.isfinite(y).all()):
             raise NonFiniteError("prefix holds NaN or inf")
         w = prefix_weights(delay, s, h)
-        w[y.shape[0]:] = 0.0
+        w[y.shape[0] :] = 0.0
         device = noise_t.device
         with torch.inference_mode(False):  # plain tensors: the guidance differentiates through them
             target = torch.zeros(h, y.shape[1], device=device)

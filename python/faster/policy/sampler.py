@@ -84,9 +84,13 @@ class StreamReport:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "ttfa": self.ttfa, "nfe": self.nfe, "num_steps": self.num_steps, "encode_time": self.encode_time,
+            "ttfa": self.ttfa,
+            "nfe": self.nfe,
+            "num_steps": self.num_steps,
+            "encode_time": self.encode_time,
             "step_time_median": float(np.median(self.step_times)) if self.step_times else None,
-            "total": self.total, "early_stopped": self.early_stopped,
+            "total": self.total,
+            "early_stopped": self.early_stopped,
         }
 
 
@@ -133,17 +137,26 @@ class StreamingSampler:
         if not callable(velocity_fn):
             raise InvalidArgumentError("velocity_fn must be callable as velocity_fn(actions, tau)")
         if not isinstance(schedule, _core.Schedule):
-            raise InvalidArgumentError("schedule must be a HorizonAwareSchedule or ConstantSchedule, "
-                                       f"got {type(schedule).__name__}")
+            raise InvalidArgumentError(
+                f"schedule must be a HorizonAwareSchedule or ConstantSchedule, got {type(schedule).__name__}"
+            )
         if update not in ("auto", "rust", "torch"):
             raise InvalidArgumentError(f"update must be 'auto', 'rust' or 'torch', got {update!r}")
         self.velocity_fn = velocity_fn
         self.schedule = schedule
         self.update = update
 
-    def stream(self, noise: Any, delay: int = 0, prefix: Any = None, horizon: int | None = None, *,
-               start_time: float | None = None, emit_from: int | None = None,
-               action_map: Callable[[np.ndarray], np.ndarray] | None = None) -> Stream:
+    def stream(
+        self,
+        noise: Any,
+        delay: int = 0,
+        prefix: Any = None,
+        horizon: int | None = None,
+        *,
+        start_time: float | None = None,
+        emit_from: int | None = None,
+        action_map: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> Stream:
         """Starts one sampling call; arguments are checked now, the steps run as you iterate.
 
         Args:
@@ -185,8 +198,17 @@ class StreamingSampler:
             raise InvalidArgumentError(f"emit_from must be in [{d}, {h - 1}], got {emit_from}")
         if self.update == "rust" and device.type != "cpu":
             raise InvalidArgumentError(f"update='rust' needs CPU tensors; the noise is on {device}")
-        return Stream(self.velocity_fn, self.schedule, run, x, None if d == 0 else prefix_t, t0,
-                      on_cpu=device.type == "cpu" and self.update != "torch", emit_from=first, action_map=action_map)
+        return Stream(
+            self.velocity_fn,
+            self.schedule,
+            run,
+            x,
+            None if d == 0 else prefix_t,
+            t0,
+            on_cpu=device.type == "cpu" and self.update != "torch",
+            emit_from=first,
+            action_map=action_map,
+        )
 
 
 class Stream(Iterator[StreamEvent]):
@@ -207,9 +229,19 @@ class Stream(Iterator[StreamEvent]):
         chunk = stream.chunk()               # [H, D]; rows not final after an early stop are NaN
     """
 
-    def __init__(self, velocity_fn: VelocityFn, schedule: Schedule, run: Any, x: torch.Tensor,
-                 prefix: torch.Tensor | None, start_time: float, *, on_cpu: bool, emit_from: int,
-                 action_map: Callable[[np.ndarray], np.ndarray] | None = None):
+    def __init__(
+        self,
+        velocity_fn: VelocityFn,
+        schedule: Schedule,
+        run: Any,
+        x: torch.Tensor,
+        prefix: torch.Tensor | None,
+        start_time: float,
+        *,
+        on_cpu: bool,
+        emit_from: int,
+        action_map: Callable[[np.ndarray], np.ndarray] | None = None,
+    ):
         """Built by :meth:`StreamingSampler.stream`, which checks the arguments: ``run`` the
         core's ``SamplingRun``, ``x`` the float32 contiguous live buffer (noise with the prefix
         rows set), ``prefix`` the d held rows (None for d = 0), ``on_cpu`` whether the update

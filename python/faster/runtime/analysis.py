@@ -26,8 +26,16 @@ from collections.abc import Callable
 
 from .modes import MODES, get_mode
 
-__all__ = ["DT_CTRL_MS", "MODES", "delay", "s_min", "early_stop_s_min", "reaction_bounds", "expected_reaction_time",
-           "prob_faster"]
+__all__ = [
+    "DT_CTRL_MS",
+    "MODES",
+    "delay",
+    "s_min",
+    "early_stop_s_min",
+    "reaction_bounds",
+    "expected_reaction_time",
+    "prob_faster",
+]
 
 DT_CTRL_MS = 1000.0 / 30.0
 _EPS = 1e-9  # t_infer = 3 control periods exactly is 3 periods, not ceil(3.0000000001) = 4

@@ -143,8 +143,9 @@ class RobotClient:
             if est.max_delay is None:  # the chunk must hold s actions after the prefix
                 horizon = getattr(backend, "horizon", None)
                 if horizon is None:
-                    raise InvalidArgumentError("adapt_delay needs max_delay (H - s) when the backend does not "
-                                               "report the policy's horizon")
+                    raise InvalidArgumentError(
+                        "adapt_delay needs max_delay (H - s) when the backend does not report the policy's horizon"
+                    )
                 est = replace(est, max_delay=max(0, int(horizon) - config.execution_horizon))
             self.estimator = DelayEstimator(config.delay, est)
         self._failures = 0  # requests given up in a row (a backoff for the next one)
@@ -219,8 +220,9 @@ class RobotClient:
             prefix = np.stack(rows)
         # FASTER stops early once [d, d + s) are final; RTC guides softly over the overlap after s
         horizon = cfg.execution_horizon if self._spec.sends_horizon else None
-        request = Request(self._ids, step, float(observation.get("time", step * cfg.dt_ctrl)), observation, d, prefix,
-                          horizon)
+        request = Request(
+            self._ids, step, float(observation.get("time", step * cfg.dt_ctrl)), observation, d, prefix, horizon
+        )
         self._ids += 1
         self.stats.requests += 1
         with self._lock:
@@ -309,9 +311,16 @@ class Driven(NamedTuple):
     overruns: int
 
 
-def drive(env, client: RobotClient, seed: int, *, start: Callable[[], Any] | None = None,
-          pace: Callable[[int], int] | None = None, each: Callable[[int], Any] | None = None,
-          max_ticks: int | None = None) -> Driven:
+def drive(
+    env,
+    client: RobotClient,
+    seed: int,
+    *,
+    start: Callable[[], Any] | None = None,
+    pace: Callable[[int], int] | None = None,
+    each: Callable[[int], Any] | None = None,
+    max_ticks: int | None = None,
+) -> Driven:
     """Runs one episode of ``env`` (a :mod:`faster.sim` environment, reset to ``seed``) under
     ``client``. ``start()`` runs once after the reset (a real-time backend's t = 0); then every
     tick k = 0, 1, ...: ``pace(k)`` (the wall clock: wait for tick k's time; it returns the

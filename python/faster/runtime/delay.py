@@ -85,7 +85,10 @@ class DelayEstimator:
         if not self._samples:
             d = self.initial
         else:
-            d = int(math.ceil(float(np.percentile(np.asarray(self._samples, np.float64), self.config.percentile,
-                                                  method="higher"))))
+            d = int(
+                math.ceil(
+                    float(np.percentile(np.asarray(self._samples, np.float64), self.config.percentile, method="higher"))
+                )
+            )
         cap = self.config.max_delay
         return d if cap is None else min(d, cap)

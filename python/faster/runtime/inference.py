@@ -39,6 +39,7 @@ __all__ = ["Produced", "generate", "mode_arguments", "run_request"]
 
 _OBS_KEYS = ("images", "state", "prompt")
 
+
 @dataclass(frozen=True)
 class Produced:
     """A delivery as the policy produces it: ``step`` is the 1-based Euler step that made it final
@@ -60,9 +61,20 @@ def _wait_until(t0: float, at: float, cancel: threading.Event | None) -> None:
         time.sleep(left)
 
 
-def generate(policy, observation: Mapping[str, Any], request_id: int, *, schedule: str = "has", streamed: bool = True,
-             delay: int = 0, prefix: Any = None, horizon: int | None = None, seed: int | None = None,
-             pad=None, cancel: threading.Event | None = None) -> Iterator[Produced]:
+def generate(
+    policy,
+    observation: Mapping[str, Any],
+    request_id: int,
+    *,
+    schedule: str = "has",
+    streamed: bool = True,
+    delay: int = 0,
+    prefix: Any = None,
+    horizon: int | None = None,
+    seed: int | None = None,
+    pad=None,
+    cancel: threading.Event | None = None,
+) -> Iterator[Produced]:
     """Runs one request lazily: each :class:`Produced` comes out when computed (and, with
     ``pad``, not before the profile says), the last one with ``delivery.done``. Streamed: one
     delivery per final action, then an empty one that is done. Not streamed: one delivery with
@@ -70,8 +82,9 @@ def generate(policy, observation: Mapping[str, Any], request_id: int, *, schedul
     Raises :class:`~faster.errors.CancelledError` when ``cancel`` is set."""
     t0 = time.perf_counter()
     obs = {k: observation[k] for k in _OBS_KEYS if k in observation}
-    stream = policy.stream(obs, delay=delay, prefix=prefix, horizon=horizon, schedule=schedule, seed=seed,
-                           cancel=cancel)
+    stream = policy.stream(
+        obs, delay=delay, prefix=prefix, horizon=horizon, schedule=schedule, seed=seed, cancel=cancel
+    )
     report = stream.report
     dim = policy.config.action_dim
     if streamed:
@@ -80,10 +93,15 @@ def generate(policy, observation: Mapping[str, Any], request_id: int, *, schedul
             last = event.step
             if pad is not None:
                 _wait_until(t0, pad.t_vlm + event.step * pad.t_ae, cancel)
-            yield Produced(Delivery(request_id, np.array([event.index]), event.action[None]), event.step, report.nfe,
-                           report)
-        yield Produced(Delivery(request_id, np.zeros(0, np.int64), np.zeros((0, dim), np.float32), done=True), last,
-                       report.nfe, report)
+            yield Produced(
+                Delivery(request_id, np.array([event.index]), event.action[None]), event.step, report.nfe, report
+            )
+        yield Produced(
+            Delivery(request_id, np.zeros(0, np.int64), np.zeros((0, dim), np.float32), done=True),
+            last,
+            report.nfe,
+            report,
+        )
         return
     stream.run()  # with ``cancel`` set, the next step raises
     chunk = stream.chunk()
@@ -100,8 +118,10 @@ def mode_arguments(mode: str, request: Request) -> dict[str, Any]:
     return get_mode(mode).request_arguments(request)
 
 
-def run_request(policy, mode: str, request: Request, seed: int, pad=None,
-                cancel: threading.Event | None = None) -> Iterator[Produced]:
+def run_request(
+    policy, mode: str, request: Request, seed: int, pad=None, cancel: threading.Event | None = None
+) -> Iterator[Produced]:
     """Runs ``request`` as ``mode`` does (:func:`mode_arguments`), lazily."""
-    return generate(policy, request.observation, request.id, seed=seed, pad=pad, cancel=cancel,
-                    **mode_arguments(mode, request))
+    return generate(
+        policy, request.observation, request.id, seed=seed, pad=pad, cancel=cancel, **mode_arguments(mode, request)
+    )

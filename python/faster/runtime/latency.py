@@ -122,5 +122,10 @@ def measured_profile(policy, repeats: int = 30) -> LatencyProfile:
                 runs[schedule].append(time.perf_counter() - t0)
     factor = statistics.median(runs["rtc"]) / statistics.median(runs["constant"])
     steps = cfg.num_steps
-    return LatencyProfile("measured", t_vlm=timing.t_vlm, t_ae=timing.t_ae, t_full=timing.t_vlm + steps * timing.t_ae,
-                          rtc_factor=max(1.0, factor))
+    return LatencyProfile(
+        "measured",
+        t_vlm=timing.t_vlm,
+        t_ae=timing.t_ae,
+        t_full=timing.t_vlm + steps * timing.t_ae,
+        rtc_factor=max(1.0, factor),
+    )

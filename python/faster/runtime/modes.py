@@ -86,8 +86,9 @@ class ExecutionMode:
 
     def __post_init__(self) -> None:
         if not isinstance(self.prefix, Prefix) or not isinstance(self.switch, Switch):
-            raise InvalidArgumentError(f"{self.name}: prefix must be a Prefix and switch a Switch, got "
-                                       f"{self.prefix!r}, {self.switch!r}")
+            raise InvalidArgumentError(
+                f"{self.name}: prefix must be a Prefix and switch a Switch, got {self.prefix!r}, {self.switch!r}"
+            )
 
     @property
     def waits(self) -> bool:
@@ -127,23 +128,70 @@ class ExecutionMode:
         request) by which this mode runs ``request``: its schedule, streaming, and the delay,
         prefix and horizon it uses."""
         prefix = request.prefix if self.sends_prefix else None
-        return {"schedule": self.schedule, "streamed": self.streamed,
-                "delay": request.delay if prefix is not None else 0, "prefix": prefix,
-                "horizon": request.horizon if self.sends_horizon else None}
+        return {
+            "schedule": self.schedule,
+            "streamed": self.streamed,
+            "delay": request.delay if prefix is not None else 0,
+            "prefix": prefix,
+            "horizon": request.horizon if self.sends_horizon else None,
+        }
 
 
-_REGISTRY: dict[str, ExecutionMode] = {m.name: m for m in (
-    ExecutionMode("sync", "sync", "constant", streamed=False, prefix=Prefix.NONE, early_stop=False,
-                  switch=Switch.WAIT, policy="plain"),
-    ExecutionMode("async", "async (naive)", "constant", streamed=False, prefix=Prefix.NONE, early_stop=False,
-                  switch=Switch.TAKEOVER, policy="plain"),
-    ExecutionMode("rtc", "RTC", "rtc", streamed=False, prefix=Prefix.GUIDE, early_stop=False,
-                  switch=Switch.TAKEOVER, policy="plain"),
-    ExecutionMode("ttrtc", "training-time RTC", "constant", streamed=False, prefix=Prefix.CONDITION, early_stop=False,
-                  switch=Switch.TAKEOVER, policy="rtc-train"),
-    ExecutionMode("faster", "FASTER", "has", streamed=True, prefix=Prefix.CONDITION, early_stop=True,
-                  switch=Switch.TAKEOVER, policy="faster"),
-)}
+_REGISTRY: dict[str, ExecutionMode] = {
+    m.name: m
+    for m in (
+        ExecutionMode(
+            "sync",
+            "sync",
+            "constant",
+            streamed=False,
+            prefix=Prefix.NONE,
+            early_stop=False,
+            switch=Switch.WAIT,
+            policy="plain",
+        ),
+        ExecutionMode(
+            "async",
+            "async (naive)",
+            "constant",
+            streamed=False,
+            prefix=Prefix.NONE,
+            early_stop=False,
+            switch=Switch.TAKEOVER,
+            policy="plain",
+        ),
+        ExecutionMode(
+            "rtc",
+            "RTC",
+            "rtc",
+            streamed=False,
+            prefix=Prefix.GUIDE,
+            early_stop=False,
+            switch=Switch.TAKEOVER,
+            policy="plain",
+        ),
+        ExecutionMode(
+            "ttrtc",
+            "training-time RTC",
+            "constant",
+            streamed=False,
+            prefix=Prefix.CONDITION,
+            early_stop=False,
+            switch=Switch.TAKEOVER,
+            policy="rtc-train",
+        ),
+        ExecutionMode(
+            "faster",
+            "FASTER",
+            "has",
+            streamed=True,
+            prefix=Prefix.CONDITION,
+            early_stop=True,
+            switch=Switch.TAKEOVER,
+            policy="faster",
+        ),
+    )
+}
 
 REGISTRY: Mapping[str, ExecutionMode] = MappingProxyType(_REGISTRY)
 """Every mode by name, in the order the tables list them (read-only)."""

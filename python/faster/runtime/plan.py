@@ -92,8 +92,14 @@ def _ceil(x: float) -> int:
     return int(math.ceil(x - 1e-9))
 
 
-def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 / 30, delay: int | None = None,
-              execution_horizon: int | None = None) -> ModePlan:
+def plan_mode(
+    mode: str,
+    profile: LatencyProfile,
+    schedule,
+    dt_ctrl: float = 1 / 30,
+    delay: int | None = None,
+    execution_horizon: int | None = None,
+) -> ModePlan:
     """d and s by the paper's rules: d = the first index that can arrive in time
     (``ceil(TTFA / dt)``; 0 for a mode that waits, whatever ``delay`` says), s = s_min(t_infer).
 
@@ -119,11 +125,14 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
         # the client sends the next request once the last action is in: network included
         return analysis.early_stop_s_min(
             lambda s: profile.t_vlm + schedule.steps_to_finalize(d, s) * profile.t_ae + profile.network,
-            dt_ctrl=dt_ctrl, s_max=max(1, h - d))
+            dt_ctrl=dt_ctrl,
+            s_max=max(1, h - d),
+        )
 
     if d >= h:
-        raise InvalidArgumentError(f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute "
-                                   f"(latency {ttfa:.3f} s)")
+        raise InvalidArgumentError(
+            f"{mode}: delay {d} leaves nothing of a chunk of {h} to execute (latency {ttfa:.3f} s)"
+        )
     s = horizon_for(d)
     if spec.streamed and not spec.waits and delay is None:
         for cand in range(d, h):
@@ -135,32 +144,43 @@ def plan_mode(mode: str, profile: LatencyProfile, schedule, dt_ctrl: float = 1 /
                 d, s = cand, s_c
                 break
         else:
-            warnings.warn(f"{mode}: no delay lets every streamed action of [d, d + s) reach its tick under "
-                          f"{profile.name}; the robot will stall on the late ones", stacklevel=2)
+            warnings.warn(
+                f"{mode}: no delay lets every streamed action of [d, d + s) reach its tick under "
+                f"{profile.name}; the robot will stall on the late ones",
+                stacklevel=2,
+            )
     if not spec.waits and d + s > h:
-        raise InvalidArgumentError(f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: "
-                                   "the chunk runs out before the next")
+        raise InvalidArgumentError(
+            f"{mode}: d + s = {d} + {s} exceeds the horizon {h}: the chunk runs out before the next"
+        )
     if spec.waits and s > h:
         raise InvalidArgumentError(f"{mode}: s = {s} exceeds the horizon {h}")
     return ModePlan(mode, ttfa, d, 0 if spec.waits else analysis.delay(ttfa, dt_ctrl), s, dt_ctrl)
 
 
-def streamed_on_time(profile: LatencyProfile, schedule, delay: int, execution_horizon: int,
-                     dt_ctrl: float = 1 / 30) -> list[bool]:
+def streamed_on_time(
+    profile: LatencyProfile, schedule, delay: int, execution_horizon: int, dt_ctrl: float = 1 / 30
+) -> list[bool]:
     """For each index i of ``[d, d + s)`` of a streamed chunk: whether it arrives by tick i."""
     steps = schedule.finalize_steps(delay)
     arrive = profile.stream_times(steps)
     return [bool(arrive[i] <= i * dt_ctrl + 1e-9) for i in range(delay, min(delay + execution_horizon, len(steps)))]
 
 
-def client_config(plan: ModePlan, policy, dt_ctrl: float | None = None,
-                  adapt_delay: DelayEstimatorConfig | None = None) -> ClientConfig:
+def client_config(
+    plan: ModePlan, policy, dt_ctrl: float | None = None, adapt_delay: DelayEstimatorConfig | None = None
+) -> ClientConfig:
     """The :class:`~faster.runtime.client.ClientConfig` that runs ``plan`` with ``policy`` (for
     its horizon H and action size): the plan's d and s, the mode's prefix length (RTC: the
     overlap, ``H - s``), the control period (default the plan's) and ``adapt_delay`` (dropped
     for a mode that waits: its d is 0)."""
     spec = plan.spec
-    return ClientConfig(plan.mode, plan.delay, plan.execution_horizon, action_dim=policy.config.action_dim,
-                        dt_ctrl=plan.dt_ctrl if dt_ctrl is None else dt_ctrl,
-                        prefix_length=spec.prefix_length(policy.config.horizon, plan.execution_horizon),
-                        adapt_delay=None if spec.waits else adapt_delay)
+    return ClientConfig(
+        plan.mode,
+        plan.delay,
+        plan.execution_horizon,
+        action_dim=policy.config.action_dim,
+        dt_ctrl=plan.dt_ctrl if dt_ctrl is None else dt_ctrl,
+        prefix_length=spec.prefix_length(policy.config.horizon, plan.execution_horizon),
+        adapt_delay=None if spec.waits else adapt_delay,
+    )

@@ -28,6 +28,7 @@ from .modes import get_mode
 
 __all__ = ["VirtualClockBackend"]
 
+
 class VirtualClockBackend:
     """Runs each request with the real policy at once, and releases each delivery at the time
     ``profile`` says it would exist on that GPU (see the module)."""

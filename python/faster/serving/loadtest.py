@@ -22,8 +22,15 @@ from .ws_client import PolicyClient
 __all__ = ["load_test"]
 
 
-def load_test(uri: str, policy, clients: int = 8, duration: float = 30.0, delay: int = 2, execution_horizon: int = 4,
-              token: str | None = None) -> dict[str, Any]:
+def load_test(
+    uri: str,
+    policy,
+    clients: int = 8,
+    duration: float = 30.0,
+    delay: int = 2,
+    execution_horizon: int = 4,
+    token: str | None = None,
+) -> dict[str, Any]:
     """Runs the load test (see the module) and returns its report: requests, actions,
     misordered, errors, latency p50 / p99 / max in ms."""
     cfg = policy.config
@@ -45,13 +52,18 @@ def load_test(uri: str, policy, clients: int = 8, duration: float = 30.0, delay:
         try:
             while time.monotonic() < deadline:
                 got = []
-                for index, _action, finalized in client.stream(obs, schedule="has", delay=delay, prefix=prefix,
-                                                               horizon=execution_horizon):
+                for index, _action, finalized in client.stream(
+                    obs, schedule="has", delay=delay, prefix=prefix, horizon=execution_horizon
+                ):
                     got.append(index)
                     st["latency"].append(time.time() - finalized)
-                ok = (got == sorted(set(got)) and got[:1] == [delay]
-                      and set(range(delay, delay + execution_horizon)) <= set(got)
-                      and client.last_final is not None and client.last_final.valid == len(got))
+                ok = (
+                    got == sorted(set(got))
+                    and got[:1] == [delay]
+                    and set(range(delay, delay + execution_horizon)) <= set(got)
+                    and client.last_final is not None
+                    and client.last_final.valid == len(got)
+                )
                 st["misordered"] += not ok
                 st["requests"] += 1
                 st["actions"] += len(got)
@@ -70,7 +82,8 @@ def load_test(uri: str, policy, clients: int = 8, duration: float = 30.0, delay:
     elapsed = time.monotonic() - t0
     lat = np.concatenate([np.asarray(s["latency"], np.float64) for s in stats]) if clients else np.zeros(0)
     return {
-        "clients": clients, "duration_s": elapsed,
+        "clients": clients,
+        "duration_s": elapsed,
         "requests": int(sum(s["requests"] for s in stats)),
         "requests_per_client": [s["requests"] for s in stats],
         "actions": int(sum(s["actions"] for s in stats)),

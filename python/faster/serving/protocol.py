@@ -54,10 +54,32 @@ from .._checks import (
 )
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
 
-__all__ = ["PROTOCOL", "ErrorCode", "ProtocolError", "FrameError", "packb", "unpackb", "observation_spec", "metadata",
-           "MetadataFrame", "PartialFrame", "FinalFrame", "ReplyTiming", "ErrorFrame", "RequestFrame", "CancelFrame",
-           "ServerFrame", "ClientFrame", "decode_server_frame", "decode_client_frame", "InferenceRequest",
-           "parse_request", "code_for", "CONTROL_FIELDS", "SCHEDULES"]
+__all__ = [
+    "PROTOCOL",
+    "ErrorCode",
+    "ProtocolError",
+    "FrameError",
+    "packb",
+    "unpackb",
+    "observation_spec",
+    "metadata",
+    "MetadataFrame",
+    "PartialFrame",
+    "FinalFrame",
+    "ReplyTiming",
+    "ErrorFrame",
+    "RequestFrame",
+    "CancelFrame",
+    "ServerFrame",
+    "ClientFrame",
+    "decode_server_frame",
+    "decode_client_frame",
+    "InferenceRequest",
+    "parse_request",
+    "code_for",
+    "CONTROL_FIELDS",
+    "SCHEDULES",
+]
 
 PROTOCOL = "faster/1"
 SCHEDULES = ("has", "constant", "rtc")
@@ -68,20 +90,20 @@ _REFUSED_KINDS = "OVc"  # object, void (structured/raw) and complex: as openpi
 class ErrorCode(str, enum.Enum):
     """The ``code`` of an error frame."""
 
-    BAD_FRAME = "bad_frame"          # not msgpack, or trailing bytes
-    TEXT_FRAME = "text_frame"        # a text frame (the protocol is binary)
-    TOO_LARGE = "too_large"          # over the server's max message size
-    BAD_TYPE = "bad_type"            # not a map, or a field of the wrong type
-    BAD_ARRAY = "bad_array"          # an ndarray map that is malformed, refused or inconsistent
+    BAD_FRAME = "bad_frame"  # not msgpack, or trailing bytes
+    TEXT_FRAME = "text_frame"  # a text frame (the protocol is binary)
+    TOO_LARGE = "too_large"  # over the server's max message size
+    BAD_TYPE = "bad_type"  # not a map, or a field of the wrong type
+    BAD_ARRAY = "bad_array"  # an ndarray map that is malformed, refused or inconsistent
     MISSING_FIELD = "missing_field"
     UNKNOWN_FIELD = "unknown_field"
     BAD_SHAPE = "bad_shape"
     BAD_DTYPE = "bad_dtype"
     NON_FINITE = "non_finite"
-    BAD_DELAY = "bad_delay"          # delay and action_prefix disagree, or d outside [0, H)
+    BAD_DELAY = "bad_delay"  # delay and action_prefix disagree, or d outside [0, H)
     BAD_ARGUMENT = "bad_argument"
-    QUEUE_FULL = "queue_full"        # too many requests of this client waiting
-    INTERNAL = "internal"            # the server failed (the message says how); not the client's fault
+    QUEUE_FULL = "queue_full"  # too many requests of this client waiting
+    INTERNAL = "internal"  # the server failed (the message says how); not the client's fault
 
 
 def code_for(exc: Exception) -> ErrorCode:
@@ -100,8 +122,12 @@ def _pack_default(obj: Any) -> Any:
     if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
         raise DTypeError(f"arrays of dtype {obj.dtype} are not sent (object, void and complex are refused)")
     if isinstance(obj, np.ndarray):
-        return {b"__ndarray__": True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
-                b"shape": list(obj.shape)}
+        return {
+            b"__ndarray__": True,
+            b"data": np.ascontiguousarray(obj).tobytes(),
+            b"dtype": obj.dtype.str,
+            b"shape": list(obj.shape),
+        }
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise DTypeError(f"cannot send an object of type {type(obj).__name__}")
@@ -121,8 +147,9 @@ def _dtype(value: Any) -> np.dtype:
     except (TypeError, ValueError):
         raise ProtocolError(ErrorCode.BAD_ARRAY, f"unknown dtype {value!r}") from None
     if dtype.kind in _REFUSED_KINDS or dtype.hasobject:
-        raise ProtocolError(ErrorCode.BAD_ARRAY,
-                            f"dtype {value!r} is refused (object, void and complex are not accepted)")
+        raise ProtocolError(
+            ErrorCode.BAD_ARRAY, f"dtype {value!r} is refused (object, void and complex are not accepted)"
+        )
     return dtype
 
 
@@ -133,18 +160,25 @@ def _unpack_hook(obj: dict) -> Any:
     if is_array:
         keys = {k.decode() if isinstance(k, bytes) else k for k in obj}
         if keys != {"__ndarray__", "data", "dtype", "shape"}:
-            raise ProtocolError(ErrorCode.BAD_ARRAY,
-                                f"an ndarray map has keys __ndarray__, data, dtype, shape; got {sorted(keys)}")
+            raise ProtocolError(
+                ErrorCode.BAD_ARRAY, f"an ndarray map has keys __ndarray__, data, dtype, shape; got {sorted(keys)}"
+            )
         data, shape, dtype = _get(obj, "data"), _get(obj, "shape"), _dtype(_get(obj, "dtype"))
         if not isinstance(data, bytes):
             raise ProtocolError(ErrorCode.BAD_ARRAY, f"an ndarray's data must be bytes, got {type(data).__name__}")
-        if (not isinstance(shape, (list, tuple)) or len(shape) > 32
-                or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)):
+        if (
+            not isinstance(shape, (list, tuple))
+            or len(shape) > 32
+            or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in shape)
+        ):
             raise ProtocolError(ErrorCode.BAD_ARRAY, f"an ndarray's shape must be a list of ints >= 0, got {shape!r}")
         count = math.prod(shape)
         if count * dtype.itemsize != len(data):
-            raise ProtocolError(ErrorCode.BAD_ARRAY, f"an ndarray of shape {list(shape)} and dtype {dtype.str} needs "
-                                                     f"{count * dtype.itemsize} bytes, got {len(data)}")
+            raise ProtocolError(
+                ErrorCode.BAD_ARRAY,
+                f"an ndarray of shape {list(shape)} and dtype {dtype.str} needs "
+                f"{count * dtype.itemsize} bytes, got {len(data)}",
+            )
         return np.frombuffer(data, dtype=dtype).reshape(shape).copy()  # writable, owns its memory
     dtype, data = _dtype(_get(obj, "dtype")), _get(obj, "data")
     try:
@@ -212,8 +246,9 @@ def _check_map(msg: Any, kind: str, required: tuple[str, ...], optional: tuple[s
         raise ProtocolError(ErrorCode.BAD_TYPE, f"{kind} frame keys must be strings, got {bad_keys[:3]!r}")
     unknown = sorted(k for k in msg if k not in required and k not in optional)
     if unknown:
-        raise ProtocolError(ErrorCode.UNKNOWN_FIELD, f"unknown fields {unknown} in a {kind} frame; it has "
-                                                     f"{list(required + optional)}")
+        raise ProtocolError(
+            ErrorCode.UNKNOWN_FIELD, f"unknown fields {unknown} in a {kind} frame; it has {list(required + optional)}"
+        )
     missing = [k for k in required if k not in msg]
     if missing:
         raise ProtocolError(ErrorCode.MISSING_FIELD, f"the {kind} frame is missing {missing}")
@@ -232,8 +267,9 @@ def _array(kind: str, key: str, value: Any, kinds: str, ndim: int) -> np.ndarray
     if value.dtype.kind not in kinds:
         raise ProtocolError(ErrorCode.BAD_DTYPE, f"{kind} frame: {key} has dtype {value.dtype}")
     if value.ndim != ndim:
-        raise ProtocolError(ErrorCode.BAD_SHAPE, f"{kind} frame: {key} must have {ndim} dimension(s), got shape "
-                                                 f"{list(value.shape)}")
+        raise ProtocolError(
+            ErrorCode.BAD_SHAPE, f"{kind} frame: {key} must have {ndim} dimension(s), got shape {list(value.shape)}"
+        )
     return value
 
 
@@ -298,8 +334,9 @@ class MetadataFrame:
     def from_map(cls, msg: Any) -> MetadataFrame:
         names = tuple(f.name for f in fields(cls))
         if isinstance(msg, dict) and "protocol" in msg and msg["protocol"] != PROTOCOL:
-            raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"the server speaks {msg['protocol']!r}; this client "
-                                                        f"speaks {PROTOCOL!r}")
+            raise ProtocolError(
+                ErrorCode.BAD_ARGUMENT, f"the server speaks {msg['protocol']!r}; this client speaks {PROTOCOL!r}"
+            )
         _check_map(msg, "metadata", names)
         k = "metadata"
         for key in ("model", "schedule"):
@@ -309,11 +346,21 @@ class MetadataFrame:
         for key in ("alpha", "control_rate"):
             _want(k, key, msg[key], _is_number(msg[key]), "a number")
         for key in ("schedules", "control_fields"):
-            _want(k, key, msg[key], isinstance(msg[key], (list, tuple)) and all(isinstance(v, str) for v in msg[key]),
-                  "a list of strings")
+            _want(
+                k,
+                key,
+                msg[key],
+                isinstance(msg[key], (list, tuple)) and all(isinstance(v, str) for v in msg[key]),
+                "a list of strings",
+            )
         _want(k, "max_delay", msg["max_delay"], msg["max_delay"] is None or _is_int(msg["max_delay"]), "an int or nil")
-        _want(k, "latency_profile", msg["latency_profile"],
-              msg["latency_profile"] is None or isinstance(msg["latency_profile"], str), "a string or nil")
+        _want(
+            k,
+            "latency_profile",
+            msg["latency_profile"],
+            msg["latency_profile"] is None or isinstance(msg["latency_profile"], str),
+            "a string or nil",
+        )
         _want(k, "observation_spec", msg["observation_spec"], isinstance(msg["observation_spec"], dict), "a map")
         return cls(**{**msg, "schedules": tuple(msg["schedules"]), "control_fields": tuple(msg["control_fields"])})
 
@@ -334,12 +381,18 @@ class PartialFrame:
     def __post_init__(self) -> None:
         object.__setattr__(self, "indices", np.asarray(self.indices, np.int64).reshape(-1))
         object.__setattr__(self, "actions", np.asarray(self.actions, np.float32))
-        object.__setattr__(self, "finalized_at",
-                           np.broadcast_to(np.asarray(self.finalized_at, np.float64), len(self.indices)).copy())
+        object.__setattr__(
+            self, "finalized_at", np.broadcast_to(np.asarray(self.finalized_at, np.float64), len(self.indices)).copy()
+        )
 
     def to_map(self) -> dict[str, Any]:
-        return {"type": self.KIND, "request_id": self.request_id, "indices": self.indices, "actions": self.actions,
-                "finalized_at": self.finalized_at}
+        return {
+            "type": self.KIND,
+            "request_id": self.request_id,
+            "indices": self.indices,
+            "actions": self.actions,
+            "finalized_at": self.finalized_at,
+        }
 
     def encode(self) -> bytes:
         return packb(self.to_map())
@@ -353,13 +406,17 @@ class PartialFrame:
         actions = _array(k, "actions", msg["actions"], "f", 2)
         finalized = _array(k, "finalized_at", msg["finalized_at"], "f", 1)
         if not len(actions) == len(finalized) == len(indices):
-            raise ProtocolError(ErrorCode.BAD_SHAPE, f"partial frame: {len(indices)} indices, {len(actions)} actions "
-                                                     f"and {len(finalized)} times; they must match")
+            raise ProtocolError(
+                ErrorCode.BAD_SHAPE,
+                f"partial frame: {len(indices)} indices, {len(actions)} actions "
+                f"and {len(finalized)} times; they must match",
+            )
         if (indices < 0).any():
             raise ProtocolError(ErrorCode.BAD_ARGUMENT, "partial frame: a chunk index is negative")
         if not np.isfinite(actions).all():
-            raise ProtocolError(ErrorCode.NON_FINITE, "partial frame: an action holds NaN or inf (only final "
-                                                      "actions are sent)")
+            raise ProtocolError(
+                ErrorCode.NON_FINITE, "partial frame: an action holds NaN or inf (only final actions are sent)"
+            )
         return cls(msg["request_id"], indices, actions, finalized)
 
 
@@ -422,8 +479,12 @@ class FinalFrame:
         return np.arange(self.valid, dtype=np.int64) if self.chunk else np.zeros(0, np.int64)
 
     def to_map(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"type": self.KIND, "request_id": self.request_id, "timing": self.timing.to_map(),
-                               "server_timing": {"infer_ms": self.infer_ms}}
+        out: dict[str, Any] = {
+            "type": self.KIND,
+            "request_id": self.request_id,
+            "timing": self.timing.to_map(),
+            "server_timing": {"infer_ms": self.infer_ms},
+        }
         if self.chunk:
             out.update(actions=self.actions, valid=self.valid, finalized_at=self.finalized_at)
         else:
@@ -451,8 +512,9 @@ class FinalFrame:
             if len(actions) != valid:
                 raise ProtocolError(ErrorCode.BAD_SHAPE, f"final frame: {len(actions)} actions, valid says {valid}")
             if not np.isfinite(actions).all():
-                raise ProtocolError(ErrorCode.NON_FINITE, "final frame: an action holds NaN or inf (only final "
-                                                          "actions are sent)")
+                raise ProtocolError(
+                    ErrorCode.NON_FINITE, "final frame: an action holds NaN or inf (only final actions are sent)"
+                )
             _want(k, "finalized_at", finalized, _is_number(finalized), "a number")
         return cls(msg["request_id"], int(valid), timing, server["infer_ms"], actions, finalized)
 
@@ -472,8 +534,7 @@ class ErrorFrame:
         object.__setattr__(self, "code", str(getattr(self.code, "value", self.code)))
 
     def to_map(self) -> dict[str, Any]:
-        return {"type": self.KIND, "error": {"code": self.code, "message": self.message},
-                "request_id": self.request_id}
+        return {"type": self.KIND, "error": {"code": self.code, "message": self.message}, "request_id": self.request_id}
 
     def encode(self) -> bytes:
         return packb(self.to_map())
@@ -505,8 +566,10 @@ def decode_server_frame(data: bytes | bytearray | memoryview | str) -> ServerFra
     if kind is None and "protocol" in msg:
         return MetadataFrame.from_map(msg)
     if not isinstance(kind, str) or kind not in _SERVER_FRAMES:
-        raise ProtocolError(ErrorCode.BAD_TYPE, f"unknown frame type {kind!r}; a server sends the metadata frame "
-                                                f"and {list(_SERVER_FRAMES)} frames")
+        raise ProtocolError(
+            ErrorCode.BAD_TYPE,
+            f"unknown frame type {kind!r}; a server sends the metadata frame and {list(_SERVER_FRAMES)} frames",
+        )
     return _SERVER_FRAMES[kind].from_map(msg)
 
 
@@ -547,17 +610,33 @@ class RequestFrame:
     seed: int | None = None
 
     @classmethod
-    def of(cls, observation: Mapping[str, Any], request_id: Any, *, stream: bool = False,
-           schedule: str | None = None, delay: int = 0, prefix: Any = None, horizon: int | None = None,
-           seed: int | None = None) -> RequestFrame:
+    def of(
+        cls,
+        observation: Mapping[str, Any],
+        request_id: Any,
+        *,
+        stream: bool = False,
+        schedule: str | None = None,
+        delay: int = 0,
+        prefix: Any = None,
+        horizon: int | None = None,
+        seed: int | None = None,
+    ) -> RequestFrame:
         """A request for ``observation``: ``delay`` travels only with its ``prefix``; numpy
         scalars for ``time`` go as floats, the prefix as float32."""
         obs = {k: observation[k] for k in ("images", "state", "prompt", "time") if k in observation}
         if isinstance(obs.get("time"), (np.floating, np.integer)):
             obs["time"] = float(obs["time"])
-        return cls(obs, request_id, bool(stream), schedule, None if prefix is None else int(delay),
-                   None if prefix is None else np.asarray(prefix, np.float32),
-                   None if horizon is None else int(horizon), None if seed is None else int(seed))
+        return cls(
+            obs,
+            request_id,
+            bool(stream),
+            schedule,
+            None if prefix is None else int(delay),
+            None if prefix is None else np.asarray(prefix, np.float32),
+            None if horizon is None else int(horizon),
+            None if seed is None else int(seed),
+        )
 
     def to_map(self) -> dict[str, Any]:
         out = {k: self.observation[k] for k in ("images", "state", "prompt", "time") if k in self.observation}
@@ -585,9 +664,12 @@ class RequestFrame:
         request_id = _check_request_id(msg.get("request_id"))
         unknown = sorted(k for k in msg if k not in OBSERVATION_KEYS and k not in CONTROL_FIELDS)
         if unknown:
-            raise ProtocolError(ErrorCode.UNKNOWN_FIELD, f"unknown fields {unknown}; a request has the observation "
-                                                         f"keys {list(OBSERVATION_KEYS)} and the control fields "
-                                                         f"{list(CONTROL_FIELDS)}")
+            raise ProtocolError(
+                ErrorCode.UNKNOWN_FIELD,
+                f"unknown fields {unknown}; a request has the observation "
+                f"keys {list(OBSERVATION_KEYS)} and the control fields "
+                f"{list(CONTROL_FIELDS)}",
+            )
         missing = [k for k in ("images", "state") if k not in msg]
         if missing:
             raise ProtocolError(ErrorCode.MISSING_FIELD, f"the request is missing {missing}")
@@ -602,17 +684,19 @@ class RequestFrame:
                 observation_time(msg["time"])  # a number, a numpy scalar or a 0-d array (the spec's shape [])
             except InvalidArgumentError as exc:
                 raise ProtocolError(ErrorCode.BAD_TYPE, str(exc)) from None
-        seed = _int(msg.get("seed"), "seed", 0, 2 ** 63 - 1)
+        seed = _int(msg.get("seed"), "seed", 0, 2**63 - 1)
         prefix = msg.get("action_prefix")
         if prefix is not None:
             if not isinstance(prefix, np.ndarray):
-                raise ProtocolError(ErrorCode.BAD_TYPE, f"action_prefix must be an ndarray [d, action_dim], "
-                                                        f"got {type(prefix).__name__}")
+                raise ProtocolError(
+                    ErrorCode.BAD_TYPE, f"action_prefix must be an ndarray [d, action_dim], got {type(prefix).__name__}"
+                )
             if prefix.dtype.kind != "f":
                 raise ProtocolError(ErrorCode.BAD_DTYPE, f"action_prefix must be float, got dtype {prefix.dtype}")
             if prefix.ndim != 2:
-                raise ProtocolError(ErrorCode.BAD_SHAPE, f"action_prefix: expected shape [d, action_dim], "
-                                                         f"got {list(prefix.shape)}")
+                raise ProtocolError(
+                    ErrorCode.BAD_SHAPE, f"action_prefix: expected shape [d, action_dim], got {list(prefix.shape)}"
+                )
             _refuse(ErrorCode.NON_FINITE, check_prefix_finite, bool(np.isfinite(prefix).all()), "action_prefix")
         delay = _int(msg.get("delay"), "delay", 0)
         horizon = _int(msg.get("horizon"), "horizon", 1)
@@ -632,8 +716,9 @@ class FrameError(ProtocolError):
         self.request_id = request_id
 
 
-def decode_client_frame(data: bytes | bytearray | memoryview | str,
-                        max_message_bytes: int | None = None) -> ClientFrame:
+def decode_client_frame(
+    data: bytes | bytearray | memoryview | str, max_message_bytes: int | None = None
+) -> ClientFrame:
     """A frame from a client, checked as far as it can be without the policy: a
     :class:`CancelFrame` or a :class:`RequestFrame`. A text frame, one over
     ``max_message_bytes``, bad msgpack, a malformed array or field, an unknown or missing field
@@ -697,24 +782,44 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
     delay = _refuse(ErrorCode.BAD_DELAY, check_delay, delay, cfg.horizon)
     _refuse(ErrorCode.BAD_DELAY, check_prefix_given, prefix is not None, delay, cfg.action_dim, "action_prefix")
     if prefix is not None:
-        _refuse(ErrorCode.BAD_DELAY, check_prefix_rows, len(prefix), delay, at_least=schedule == "rtc",
-                name="action_prefix")
-    horizon = _refuse(ErrorCode.BAD_ARGUMENT, check_execution_horizon, _int(frame.horizon, "horizon"), delay,
-                      cfg.horizon)
+        _refuse(
+            ErrorCode.BAD_DELAY, check_prefix_rows, len(prefix), delay, at_least=schedule == "rtc", name="action_prefix"
+        )
+    horizon = _refuse(
+        ErrorCode.BAD_ARGUMENT, check_execution_horizon, _int(frame.horizon, "horizon"), delay, cfg.horizon
+    )
     try:
         validate_observation(frame.observation, cfg)
     except InvalidArgumentError as exc:
         raise ProtocolError(code_for(exc), str(exc)) from None
-    return InferenceRequest(dict(frame.observation), frame.stream, schedule, delay,
-                            None if prefix is None or (delay == 0 and schedule != "rtc") else prefix.astype(np.float32),
-                            horizon, frame.request_id, frame.seed)
+    return InferenceRequest(
+        dict(frame.observation),
+        frame.stream,
+        schedule,
+        delay,
+        None if prefix is None or (delay == 0 and schedule != "rtc") else prefix.astype(np.float32),
+        horizon,
+        frame.request_id,
+        frame.seed,
+    )
 
 
 def metadata(policy, name: str, control_rate: float, profile: str | None, max_message_bytes: int) -> MetadataFrame:
     """The metadata frame of a server of ``policy``."""
     cfg = policy.config
     return MetadataFrame(
-        protocol=PROTOCOL, model=name, action_dim=cfg.action_dim, horizon=cfg.horizon, steps=cfg.num_steps,
-        schedule=policy.default_schedule, schedules=SCHEDULES, alpha=cfg.alpha, control_rate=control_rate,
-        max_delay=policy.max_trained_delay, observation_spec=observation_spec(cfg), control_fields=CONTROL_FIELDS,
-        latency_profile=profile, max_message_bytes=max_message_bytes)
+        protocol=PROTOCOL,
+        model=name,
+        action_dim=cfg.action_dim,
+        horizon=cfg.horizon,
+        steps=cfg.num_steps,
+        schedule=policy.default_schedule,
+        schedules=SCHEDULES,
+        alpha=cfg.alpha,
+        control_rate=control_rate,
+        max_delay=policy.max_trained_delay,
+        observation_spec=observation_spec(cfg),
+        control_fields=CONTROL_FIELDS,
+        latency_profile=profile,
+        max_message_bytes=max_message_bytes,
+    )

@@ -111,9 +111,9 @@ class ServerStats:
     """Counters, updated from the event loop and the model thread (through :meth:`add`)."""
 
     connections: int = 0
-    requests: int = 0        # accepted for inference
+    requests: int = 0  # accepted for inference
     completed: int = 0
-    cancelled: int = 0       # their client went away (or cancelled them) first
+    cancelled: int = 0  # their client went away (or cancelled them) first
     actions_sent: int = 0
     errors: collections.Counter = field(default_factory=collections.Counter)  # error frames by code
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -126,8 +126,14 @@ class ServerStats:
                 self.errors[name] += n
 
     def as_dict(self) -> dict[str, Any]:
-        return {"connections": self.connections, "requests": self.requests, "completed": self.completed,
-                "cancelled": self.cancelled, "actions_sent": self.actions_sent, "errors": dict(self.errors)}
+        return {
+            "connections": self.connections,
+            "requests": self.requests,
+            "completed": self.completed,
+            "cancelled": self.cancelled,
+            "actions_sent": self.actions_sent,
+            "errors": dict(self.errors),
+        }
 
 
 MAX_OUTGOING = 1024  # frames waiting to go out on one connection; a client that does not read is dropped
@@ -271,9 +277,17 @@ class PolicyServer:
         self._stop = asyncio.Event()
         self._queue = _FairQueue()
         worker = asyncio.create_task(self._worker())
-        async with serve(self._handler, cfg.host, cfg.port, process_request=self._process_request,
-                         max_size=2 * cfg.max_message_bytes, ping_interval=cfg.ping_interval,
-                         ping_timeout=cfg.ping_timeout, compression=None, max_queue=64) as server:
+        async with serve(
+            self._handler,
+            cfg.host,
+            cfg.port,
+            process_request=self._process_request,
+            max_size=2 * cfg.max_message_bytes,
+            ping_interval=cfg.ping_interval,
+            ping_timeout=cfg.ping_timeout,
+            compression=None,
+            max_queue=64,
+        ) as server:
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             if on_listening is not None:
@@ -292,7 +306,7 @@ class PolicyServer:
         auth = request.headers.get("Authorization", "")
         for scheme in ("Bearer ", "Api-Key "):
             if auth.startswith(scheme):
-                offered = auth[len(scheme):].strip()
+                offered = auth[len(scheme) :].strip()
         if offered and hmac.compare_digest(offered.encode(), token.encode()):
             return None
         self.stats.add("unauthorized")
@@ -335,8 +349,9 @@ class PolicyServer:
             self._handle(conn, message)
         except Exception as exc:  # noqa: BLE001 - a hole in the checks: still an error frame, never a crash
             log.exception("unexpected failure on a request")
-            self._refuse(conn, ErrorCode.INTERNAL,
-                         f"the server could not handle the frame: {type(exc).__name__}: {exc}")
+            self._refuse(
+                conn, ErrorCode.INTERNAL, f"the server could not handle the frame: {type(exc).__name__}: {exc}"
+            )
 
     def _cancel(self, conn: _Connection, request_id: Any) -> None:
         """``{"cancel": request_id}``: drops that request of this connection (waiting or running)."""
@@ -358,8 +373,12 @@ class PolicyServer:
         except ProtocolError as exc:
             return self._refuse(conn, exc.code, exc.message, request_id)
         if conn.queued >= cfg.max_queued:
-            return self._refuse(conn, ErrorCode.QUEUE_FULL, f"{conn.queued} requests of this connection are waiting "
-                                                            f"(at most {cfg.max_queued})", request_id)
+            return self._refuse(
+                conn,
+                ErrorCode.QUEUE_FULL,
+                f"{conn.queued} requests of this connection are waiting (at most {cfg.max_queued})",
+                request_id,
+            )
         conn.queued += 1
         self.stats.add("requests")
         job = _Job(conn, request, time.perf_counter())
@@ -398,9 +417,19 @@ class PolicyServer:
         seed = req.seed if req.seed is not None else self.config.seed * 1_000_003 + next(self._seeds)
         try:
             report = None
-            for produced in generate(self.policy, req.observation, req.request_id, schedule=req.schedule,
-                                     streamed=req.stream, delay=req.delay, prefix=req.prefix, horizon=req.horizon,
-                                     seed=seed, pad=self._pad, cancel=job.cancel):
+            for produced in generate(
+                self.policy,
+                req.observation,
+                req.request_id,
+                schedule=req.schedule,
+                streamed=req.stream,
+                delay=req.delay,
+                prefix=req.prefix,
+                horizon=req.horizon,
+                seed=seed,
+                pad=self._pad,
+                cancel=job.cancel,
+            ):
                 d, report = produced.delivery, produced.report
                 n = len(d.indices)
                 if n and ttfa is None:
@@ -412,14 +441,19 @@ class PolicyServer:
                     self.stats.add("actions_sent", n)
                 if d.done:
                     total = time.perf_counter() - start
-                    timing = ReplyTiming(ttfa_ms=None if ttfa is None else ttfa * 1e3, total_ms=total * 1e3,
-                                         queue_ms=(start - job.received) * 1e3, steps=produced.nfe,
-                                         early_stopped=bool(report is not None and report.early_stopped))
+                    timing = ReplyTiming(
+                        ttfa_ms=None if ttfa is None else ttfa * 1e3,
+                        total_ms=total * 1e3,
+                        queue_ms=(start - job.received) * 1e3,
+                        steps=produced.nfe,
+                        early_stopped=bool(report is not None and report.early_stopped),
+                    )
                     if req.stream:
                         final = FinalFrame(req.request_id, sent, timing, infer_ms=total * 1e3)
                     else:
-                        final = FinalFrame(req.request_id, n, timing, infer_ms=total * 1e3, actions=d.actions,
-                                           finalized_at=now)
+                        final = FinalFrame(
+                            req.request_id, n, timing, infer_ms=total * 1e3, actions=d.actions, finalized_at=now
+                        )
                         self.stats.add("actions_sent", n)
                     self.stats.add("completed")  # before the reply: a client that has it sees it counted
                     send(final.encode())
@@ -449,16 +483,34 @@ def run_cli(args) -> int:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     policy = load_policy(args.checkpoint, device=device)
     name = str(args.checkpoint or "reaction/faster")
-    config = ServerConfig(host=args.host, port=args.port, token=args.token, max_message_bytes=args.max_message_bytes,
-                          ping_interval=args.ping_interval or None, ping_timeout=args.ping_interval or None,
-                          profile=args.profile, seed=args.seed)
+    config = ServerConfig(
+        host=args.host,
+        port=args.port,
+        token=args.token,
+        max_message_bytes=args.max_message_bytes,
+        ping_interval=args.ping_interval or None,
+        ping_timeout=args.ping_interval or None,
+        profile=args.profile,
+        seed=args.seed,
+    )
     server = PolicyServer(policy, config, name=name)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
     def listening(port: int) -> None:
-        print(json.dumps({"listening": f"ws://{args.host}:{port}", "port": port, "model": name,
-                          "checkpoint": str(resolve_checkpoint(args.checkpoint or "reaction/faster")),
-                          "device": device, "profile": args.profile, "auth": args.token is not None}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "listening": f"ws://{args.host}:{port}",
+                    "port": port,
+                    "model": name,
+                    "checkpoint": str(resolve_checkpoint(args.checkpoint or "reaction/faster")),
+                    "device": device,
+                    "profile": args.profile,
+                    "auth": args.token is not None,
+                }
+            ),
+            flush=True,
+        )
 
     server.run(on_listening=listening)
     print(json.dumps({"stopped": True, **server.stats.as_dict()}), file=sys.stderr, flush=True)

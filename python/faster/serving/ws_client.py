@@ -66,12 +66,29 @@ def _headers(token: str | None) -> dict[str, str] | None:
     return None if token is None else {"Authorization": f"Bearer {token}"}
 
 
-def wire_request(observation: Mapping[str, Any], request_id: Any, *, stream: bool = False, schedule: str | None = None,
-                 delay: int = 0, prefix: Any = None, horizon: int | None = None, seed: int | None = None) -> dict:
+def wire_request(
+    observation: Mapping[str, Any],
+    request_id: Any,
+    *,
+    stream: bool = False,
+    schedule: str | None = None,
+    delay: int = 0,
+    prefix: Any = None,
+    horizon: int | None = None,
+    seed: int | None = None,
+) -> dict:
     """The request map: the observation's keys plus the control fields that are set
     (:meth:`RequestFrame.of <faster.serving.protocol.RequestFrame.of>`, as a map)."""
-    return RequestFrame.of(observation, request_id, stream=stream, schedule=schedule, delay=delay, prefix=prefix,
-                           horizon=horizon, seed=seed).to_map()
+    return RequestFrame.of(
+        observation,
+        request_id,
+        stream=stream,
+        schedule=schedule,
+        delay=delay,
+        prefix=prefix,
+        horizon=horizon,
+        seed=seed,
+    ).to_map()
 
 
 def _decode(message: Any) -> ServerFrame:
@@ -96,11 +113,11 @@ class PolicyClient:
     map (as openpi's ``get_server_metadata()``); ``metadata_frame``: the same, a
     :class:`~faster.serving.protocol.MetadataFrame`."""
 
-    def __init__(self, uri: str, token: str | None = None, open_timeout: float = 10.0,
-                 max_size: int | None = 64 << 20):
+    def __init__(self, uri: str, token: str | None = None, open_timeout: float = 10.0, max_size: int | None = 64 << 20):
         try:
-            self._ws = connect_sync(uri, additional_headers=_headers(token), open_timeout=open_timeout,
-                                    max_size=max_size, compression=None).__enter__()
+            self._ws = connect_sync(
+                uri, additional_headers=_headers(token), open_timeout=open_timeout, max_size=max_size, compression=None
+            ).__enter__()
         except (OSError, TimeoutError) as exc:
             raise ServerError("unreachable", f"cannot connect to {uri}: {exc}") from None
         except Exception as exc:  # websockets.InvalidStatus (401), InvalidHandshake
@@ -152,8 +169,9 @@ class PolicyClient:
         self.last_final = frame
         return frame.to_map()
 
-    def stream(self, observation: Mapping[str, Any], timeout: float = 60.0,
-               **control: Any) -> Iterator[tuple[int, np.ndarray, float]]:
+    def stream(
+        self, observation: Mapping[str, Any], timeout: float = 60.0, **control: Any
+    ) -> Iterator[tuple[int, np.ndarray, float]]:
         """Streaming mode: yields ``(index, action, finalized_at)`` as each final action
         arrives; the final frame (:class:`~faster.serving.protocol.FinalFrame`) is kept in
         :attr:`last_final`."""
@@ -179,15 +197,24 @@ class WebsocketBackend(EpisodeClock):
     the server's ``finalized_at`` (seconds; both clocks are this machine's on loopback).
     """
 
-    def __init__(self, uri: str, mode: str, seed: int = 0, token: str | None = None, request_timeout: float = 2.0,
-                 backoff: tuple[float, float] = (0.05, 1.0), connect_timeout: float | None = 30.0,
-                 clock: Callable[[], float] = time.perf_counter):
+    def __init__(
+        self,
+        uri: str,
+        mode: str,
+        seed: int = 0,
+        token: str | None = None,
+        request_timeout: float = 2.0,
+        backoff: tuple[float, float] = (0.05, 1.0),
+        connect_timeout: float | None = 30.0,
+        clock: Callable[[], float] = time.perf_counter,
+    ):
         from ..runtime.modes import get_mode
 
         get_mode(mode)  # an unknown name: InvalidArgumentError listing the registry
         if not request_timeout > 0 or not 0 < backoff[0] <= backoff[1]:
-            raise InvalidArgumentError(f"need request_timeout > 0 and 0 < backoff[0] <= backoff[1]; got "
-                                       f"{request_timeout}, {backoff}")
+            raise InvalidArgumentError(
+                f"need request_timeout > 0 and 0 < backoff[0] <= backoff[1]; got {request_timeout}, {backoff}"
+            )
         self.uri, self.mode, self.seed, self.token = uri, mode, seed, token
         self.request_timeout, self.backoff = request_timeout, backoff
         self.clock = clock
@@ -198,8 +225,15 @@ class WebsocketBackend(EpisodeClock):
         self.metadata_frame: MetadataFrame | None = None
         self.reports: list[dict[str, Any]] = []
         self.delivery_latency: list[float] = []
-        self.counts = {"connects": 0, "disconnects": 0, "timeouts": 0, "errors": 0, "ignored": 0, "failed_sends": 0,
-                       "sink_errors": 0}
+        self.counts = {
+            "connects": 0,
+            "disconnects": 0,
+            "timeouts": 0,
+            "errors": 0,
+            "ignored": 0,
+            "failed_sends": 0,
+            "sink_errors": 0,
+        }
         self.last_error: str | None = None
         self._connected = threading.Event()
         self._closing = False
@@ -214,8 +248,9 @@ class WebsocketBackend(EpisodeClock):
     # ------------------------------------------------------------------------ lifecycle
     def wait_connected(self, timeout: float) -> None:
         if not self._connected.wait(timeout):
-            raise ServerError("unreachable", f"no policy server at {self.uri} after {timeout:.1f} s "
-                                             f"(last error: {self.last_error})")
+            raise ServerError(
+                "unreachable", f"no policy server at {self.uri} after {timeout:.1f} s (last error: {self.last_error})"
+            )
 
     @property
     def connected(self) -> bool:
@@ -268,9 +303,16 @@ class WebsocketBackend(EpisodeClock):
 
     def submit(self, request: Request) -> None:
         args = mode_arguments(self.mode, request)
-        frame = RequestFrame.of(request.observation, request.id, stream=args["streamed"], schedule=args["schedule"],
-                                delay=args["delay"], prefix=args["prefix"], horizon=args["horizon"],
-                                seed=self.seed * 1_000_003 + request.id).encode()  # packed here, on the control thread
+        frame = RequestFrame.of(
+            request.observation,
+            request.id,
+            stream=args["streamed"],
+            schedule=args["schedule"],
+            delay=args["delay"],
+            prefix=args["prefix"],
+            horizon=args["horizon"],
+            seed=self.seed * 1_000_003 + request.id,
+        ).encode()  # packed here, on the control thread
         self._loop.call_soon_threadsafe(self._send, request.id, frame, self.clock())
 
     def poll(self, now: float) -> list[Delivery]:
@@ -341,16 +383,23 @@ class WebsocketBackend(EpisodeClock):
             info["ttfa"] = arrived - info["submitted"]
         if isinstance(frame, FinalFrame):
             self._pending.pop(rid, None)
-            self.reports.append({"request": rid, "ttfa": info["ttfa"], "finish": arrived - info["submitted"],
-                                 "server": frame.timing.to_map()})
+            self.reports.append(
+                {
+                    "request": rid,
+                    "ttfa": info["ttfa"],
+                    "finish": arrived - info["submitted"],
+                    "server": frame.timing.to_map(),
+                }
+            )
             actions = frame.actions if frame.chunk else np.zeros((0, 0), np.float32)
             self._deliver(Delivery(rid, indices, actions, done=True))
         else:
             self._deliver(Delivery(rid, indices, frame.actions))
         if frame.finalized_at is not None and len(indices):  # finalized on the server -> in the buffer
             in_buffer = time.time()
-            self.delivery_latency.extend((in_buffer - np.broadcast_to(np.asarray(frame.finalized_at, np.float64),
-                                                                      len(indices))).tolist())
+            self.delivery_latency.extend(
+                (in_buffer - np.broadcast_to(np.asarray(frame.finalized_at, np.float64), len(indices))).tolist()
+            )
 
     async def _watchdog(self) -> None:
         while True:
@@ -371,8 +420,15 @@ class WebsocketBackend(EpisodeClock):
         wait = self.backoff[0]
         while not self._closing:
             try:
-                async with connect_async(self.uri, additional_headers=_headers(self.token), open_timeout=5,
-                                         compression=None, max_size=64 << 20, ping_interval=5, ping_timeout=5) as ws:
+                async with connect_async(
+                    self.uri,
+                    additional_headers=_headers(self.token),
+                    open_timeout=5,
+                    compression=None,
+                    max_size=64 << 20,
+                    ping_interval=5,
+                    ping_timeout=5,
+                ) as ws:
                     self.metadata_frame = _metadata(_decode(await ws.recv()))
                     self._ws = ws
                     self.counts["connects"] += 1

@@ -12,8 +12,17 @@ from __future__ import annotations
 
 from .arm import ACTION_DIM, CONTROL_HZ, STATE_DIM, SUBSTEPS, ArmEnv, EpisodeInfo, ExecutedAction
 
-__all__ = ["make", "TASKS", "ArmEnv", "EpisodeInfo", "ExecutedAction", "ACTION_DIM", "STATE_DIM", "CONTROL_HZ",
-           "SUBSTEPS"]
+__all__ = [
+    "make",
+    "TASKS",
+    "ArmEnv",
+    "EpisodeInfo",
+    "ExecutedAction",
+    "ACTION_DIM",
+    "STATE_DIM",
+    "CONTROL_HZ",
+    "SUBSTEPS",
+]
 
 TASKS = ("reaction", "pick")
 

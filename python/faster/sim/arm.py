@@ -83,8 +83,11 @@ class ArmEnv:
         self.arm_dof = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
         self.arm_range = np.array([m.jnt_range[m.joint(j).id] for j in ARM_JOINTS])
         self.has_gripper = self.task == "pick"
-        self.finger_qpos = (np.array([m.jnt_qposadr[m.joint(j).id] for j in FINGER_JOINTS])
-                            if self.has_gripper else np.array([], dtype=int))
+        self.finger_qpos = (
+            np.array([m.jnt_qposadr[m.joint(j).id] for j in FINGER_JOINTS])
+            if self.has_gripper
+            else np.array([], dtype=int)
+        )
         lo = np.concatenate([m.actuator_ctrlrange[:7, 0], [0.0]])
         hi = np.concatenate([m.actuator_ctrlrange[:7, 1], [GRIPPER_OPEN]])
         # The joint limits are tighter than the actuators' ctrlrange for some joints: clip to both.
@@ -140,8 +143,9 @@ class ArmEnv:
             self.before_substep()
             mujoco.mj_step(self.model, self.data)
             # MuJoCo resets the state itself on NaN/huge values and counts a warning: catch both.
-            if self._instability_count() != bad_before or not (np.isfinite(self.data.qpos).all()
-                                                                and np.isfinite(self.data.qvel).all()):
+            if self._instability_count() != bad_before or not (
+                np.isfinite(self.data.qpos).all() and np.isfinite(self.data.qvel).all()
+            ):
                 self.info.done, self.info.failure, self.info.score = True, "unstable", 0.0
                 # Back to the state before this control period: time and pose never jump backwards
                 # to the model's defaults, and the arm is reported where it last was.
@@ -164,8 +168,14 @@ class ArmEnv:
 
     def _instability_count(self) -> int:
         w = self.data.warning
-        return sum(int(w[int(k)].number) for k in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                                                   mujoco.mjtWarning.mjWARN_BADQACC))
+        return sum(
+            int(w[int(k)].number)
+            for k in (
+                mujoco.mjtWarning.mjWARN_BADQPOS,
+                mujoco.mjtWarning.mjWARN_BADQVEL,
+                mujoco.mjtWarning.mjWARN_BADQACC,
+            )
+        )
 
     def hold_action(self) -> np.ndarray:
         """The command that keeps the arm where it is commanded now (what a client holds with)."""
@@ -175,8 +185,9 @@ class ArmEnv:
     def state(self) -> np.ndarray:
         d = self.data
         grip = float(d.qpos[self.finger_qpos].mean()) if self.has_gripper else 0.0
-        return np.concatenate([d.qpos[self.arm_qpos], d.qvel[self.arm_dof], [grip],
-                               self.task_state()]).astype(np.float32)
+        return np.concatenate([d.qpos[self.arm_qpos], d.qvel[self.arm_dof], [grip], self.task_state()]).astype(
+            np.float32
+        )
 
     def render(self, camera: str, size: int | None = None) -> np.ndarray:
         """An RGB image uint8 [size, size, 3] from ``camera`` (no shadows, reflections or MSAA)."""
@@ -200,8 +211,18 @@ class ArmEnv:
         self._renderers.clear()
 
     # --------------------------------------------------------------------- inverse kinematics
-    def solve_ik(self, site: str, target_pos, z_axis=None, x_axis=None, q_init=None, iters: int = 80,
-                 damping: float = 0.03, q_ref=None, null_gain: float = 0.2) -> np.ndarray:
+    def solve_ik(
+        self,
+        site: str,
+        target_pos,
+        z_axis=None,
+        x_axis=None,
+        q_init=None,
+        iters: int = 80,
+        damping: float = 0.03,
+        q_ref=None,
+        null_gain: float = 0.2,
+    ) -> np.ndarray:
         """Arm joint angles that put ``site`` at ``target_pos`` with its z (and x) axis along the
         given world directions (damped least squares on a scratch copy; the episode is untouched).
         The redundant freedom is spent staying near ``q_ref`` (default: the ready pose)."""
@@ -228,7 +249,7 @@ class ArmEnv:
             mujoco.mj_jacSite(m, s, jacp, jacr, sid)
             rows = [jacp[:, self.arm_dof]] + [jacr[:, self.arm_dof]] * (len(errs) - 1)
             jac = np.vstack(rows)
-            pinv = jac.T @ np.linalg.inv(jac @ jac.T + damping ** 2 * np.eye(jac.shape[0]))
+            pinv = jac.T @ np.linalg.inv(jac @ jac.T + damping**2 * np.eye(jac.shape[0]))
             dq = pinv @ err
             if ref is not None:  # null-space pull toward the reference posture
                 dq += (np.eye(7) - pinv @ jac) @ (null_gain * (ref - q))

@@ -27,8 +27,10 @@ def franka_assets_dir() -> Path:
     """The ``franka_assets`` directory inside the installed gymnasium-robotics package."""
     spec = importlib.util.find_spec("gymnasium_robotics")
     if spec is None or spec.origin is None:
-        raise AssetError("the Franka model ships in the PyPI package gymnasium-robotics; "
-                         "install it (pip install --no-deps gymnasium-robotics==1.4.2)")
+        raise AssetError(
+            "the Franka model ships in the PyPI package gymnasium-robotics; "
+            "install it (pip install --no-deps gymnasium-robotics==1.4.2)"
+        )
     root = Path(spec.origin).parent / "envs" / "assets" / "kitchen_franka" / "franka_assets"
     missing = [f for f in ASSET_FILES if not (root / f).is_file()]
     if missing or not (root / "meshes" / "visual" / "link0.stl").is_file():

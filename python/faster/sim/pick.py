@@ -32,9 +32,16 @@ SPAWN = {"x": (0.42, 0.6), "y": (-0.02, 0.22), "yaw": (-np.pi / 4, np.pi / 4)}
 DOWN = [0.0, 0.0, -1.0]
 
 # The expert's phases: (name, seconds, target height of the grasp point, gripper opening).
-PHASES = (("above", 1.0, 0.14, GRIPPER_OPEN), ("descend", 0.8, CUBE_HALF, GRIPPER_OPEN), ("close", 0.5, CUBE_HALF, 0.0),
-          ("lift", 0.7, 0.18, 0.0), ("carry", 1.1, 0.18, 0.0), ("lower", 0.5, 0.11, 0.0),
-          ("release", 0.5, 0.11, GRIPPER_OPEN), ("retreat", 0.6, 0.25, GRIPPER_OPEN))
+PHASES = (
+    ("above", 1.0, 0.14, GRIPPER_OPEN),
+    ("descend", 0.8, CUBE_HALF, GRIPPER_OPEN),
+    ("close", 0.5, CUBE_HALF, 0.0),
+    ("lift", 0.7, 0.18, 0.0),
+    ("carry", 1.1, 0.18, 0.0),
+    ("lower", 0.5, 0.11, 0.0),
+    ("release", 0.5, 0.11, GRIPPER_OPEN),
+    ("retreat", 0.6, 0.25, GRIPPER_OPEN),
+)
 
 
 RETREAT_Z = 0.2  # the grasp point's height (m) above which the gripper has left the bin (the expert retreats to 0.25)
@@ -69,8 +76,9 @@ class PickEnv(ArmEnv):
 
     def home_configuration(self) -> np.ndarray:
         q0 = np.array([0.0, -0.2, 0.0, -2.2, 0.0, 2.0, 0.0])
-        return self.solve_ik("end_effector", [0.45, 0.05, 0.25], z_axis=DOWN, x_axis=[0, 1, 0], q_init=q0,
-                             iters=300, q_ref=q0)
+        return self.solve_ik(
+            "end_effector", [0.45, 0.05, 0.25], z_axis=DOWN, x_axis=[0, 1, 0], q_init=q0, iters=300, q_ref=q0
+        )
 
     def reset_task(self) -> None:
         r, m, d = self.rng, self.model, self.data
@@ -79,8 +87,8 @@ class PickEnv(ArmEnv):
         self.cube_geom = m.geom("cube").id
         self.finger_bodies = {m.body("panda0_leftfinger").id, m.body("panda0_rightfinger").id}
         x, y, yaw = (r.uniform(*SPAWN[k]) for k in ("x", "y", "yaw"))
-        d.qpos[self.cube_qpos:self.cube_qpos + 3] = [x, y, CUBE_HALF]
-        d.qpos[self.cube_qpos + 3:self.cube_qpos + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        d.qpos[self.cube_qpos : self.cube_qpos + 3] = [x, y, CUBE_HALF]
+        d.qpos[self.cube_qpos + 3 : self.cube_qpos + 7] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
         self.spawn = np.array([x, y, CUBE_HALF])
         self.touched = False
         self.lifted = False
@@ -91,11 +99,11 @@ class PickEnv(ArmEnv):
         self.info.details.update(spawn=[x, y, yaw], completion_time=None)
 
     def cube_yaw(self) -> float:
-        w, _, _, z = self.data.qpos[self.cube_qpos + 3:self.cube_qpos + 7]
+        w, _, _, z = self.data.qpos[self.cube_qpos + 3 : self.cube_qpos + 7]
         return float(2 * np.arctan2(z, w))
 
     def task_state(self) -> np.ndarray:
-        p = self.data.qpos[self.cube_qpos:self.cube_qpos + 3]
+        p = self.data.qpos[self.cube_qpos : self.cube_qpos + 3]
         yaw = self.cube_yaw()
         return np.concatenate([p, [np.sin(4 * yaw), np.cos(4 * yaw), 0.0]])
 
@@ -118,13 +126,14 @@ class PickEnv(ArmEnv):
         return False
 
     def update_score(self) -> None:
-        p = self.data.qpos[self.cube_qpos:self.cube_qpos + 3]
+        p = self.data.qpos[self.cube_qpos : self.cube_qpos + 3]
         moved = np.linalg.norm(p[:2] - self.spawn[:2]) > 0.01
         grasp = 1.0 if self.lifted else (0.5 if (self.touched or moved) else 0.0)
         dx, dy = p[0] - BIN_CENTER[0], p[1] - BIN_CENTER[1]
-        speed = float(np.linalg.norm(self.data.qvel[self.cube_dof:self.cube_dof + 3]))
-        inside = (abs(dx) < BIN_INNER / 2 and abs(dy) < BIN_INNER / 2 and p[2] < 0.05
-                  and not self._held() and speed < 0.05)  # resting there, let go
+        speed = float(np.linalg.norm(self.data.qvel[self.cube_dof : self.cube_dof + 3]))
+        inside = (
+            abs(dx) < BIN_INNER / 2 and abs(dy) < BIN_INNER / 2 and p[2] < 0.05 and not self._held() and speed < 0.05
+        )  # resting there, let go
         near = np.hypot(dx, dy) < 0.12
         place = 1.0 if inside else (0.5 if near else 0.0)
         score = self.info.score = 0.5 * (grasp + place)
@@ -166,7 +175,8 @@ class PickEnv(ArmEnv):
         h = prev_h + frac * (height - prev_h) if name in ("above", "descend", "lift", "lower", "retreat") else height
         yaw_g = self._grasp_yaw
         x_axis = [-np.sin(yaw_g), np.cos(yaw_g), 0.0]  # fingers close across the cube's faces
-        q = self.solve_ik("end_effector", [xy[0], xy[1], h], z_axis=DOWN, x_axis=x_axis, q_init=self._expert_q,
-                          iters=40)
+        q = self.solve_ik(
+            "end_effector", [xy[0], xy[1], h], z_axis=DOWN, x_axis=x_axis, q_init=self._expert_q, iters=40
+        )
         self._expert_q = q
         return np.concatenate([q, [grip]]).astype(np.float32)

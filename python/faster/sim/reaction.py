@@ -43,8 +43,14 @@ __all__ = ["ReactionEnv", "predict_crossing"]
 PLANE_X = 0.55
 LINE_X = 1.0
 GRAVITY = 9.81
-LAUNCH = {"time": (0.6, 1.6), "y": (-0.25, 0.25), "z": (0.45, 0.65), "target_y": (-0.2, 0.2),
-          "target_z": (0.4, 0.65), "flight": (0.6, 1.0)}
+LAUNCH = {
+    "time": (0.6, 1.6),
+    "y": (-0.25, 0.25),
+    "z": (0.45, 0.65),
+    "target_y": (-0.2, 0.2),
+    "target_z": (0.4, 0.65),
+    "flight": (0.6, 1.0),
+}
 
 
 def predict_crossing(pos, vel) -> tuple[float, float, float] | None:
@@ -56,7 +62,7 @@ def predict_crossing(pos, vel) -> tuple[float, float, float] | None:
     if vx > -0.5 or x < PLANE_X - 0.05:
         return None
     t = (PLANE_X - x) / vx
-    return y + vy * t, z + vz * t - 0.5 * GRAVITY * t ** 2, t
+    return y + vy * t, z + vz * t - 0.5 * GRAVITY * t**2, t
 
 
 def _tracked(values) -> np.ndarray:
@@ -104,14 +110,16 @@ class ReactionEnv(ArmEnv):
 
     def _hold_ball(self) -> None:
         d = self.data
-        d.qpos[self.ball_qpos:self.ball_qpos + 3] = self.start
-        d.qpos[self.ball_qpos + 3:self.ball_qpos + 7] = [1, 0, 0, 0]
-        d.qvel[self.ball_dof:self.ball_dof + 6] = 0
+        d.qpos[self.ball_qpos : self.ball_qpos + 3] = self.start
+        d.qpos[self.ball_qpos + 3 : self.ball_qpos + 7] = [1, 0, 0, 0]
+        d.qvel[self.ball_dof : self.ball_dof + 6] = 0
 
     def ball(self) -> tuple[np.ndarray, np.ndarray]:
         """The tracked ball: position and velocity at the state vector's (float32) precision."""
         d = self.data
-        return _tracked(d.qpos[self.ball_qpos:self.ball_qpos + 3]), _tracked(d.qvel[self.ball_dof:self.ball_dof + 3])
+        return _tracked(d.qpos[self.ball_qpos : self.ball_qpos + 3]), _tracked(
+            d.qvel[self.ball_dof : self.ball_dof + 3]
+        )
 
     def task_state(self) -> np.ndarray:
         pos, vel = self.ball()
@@ -122,7 +130,7 @@ class ReactionEnv(ArmEnv):
         if not self.launched:
             if not self.suppress_event and self.time + 1e-12 >= self.launch_time:
                 self.launched = True
-                self.data.qvel[self.ball_dof:self.ball_dof + 3] = self.launch_velocity
+                self.data.qvel[self.ball_dof : self.ball_dof + 3] = self.launch_velocity
                 self.info.event_time = self.time  # when the ball really starts to move
             else:
                 self._hold_ball()
@@ -137,7 +145,7 @@ class ReactionEnv(ArmEnv):
                 if {int(c.geom1), int(c.geom2)} == {self.ball_geom, self.paddle_geom}:
                     self.hit_time = self.time
                     break
-        ball = d.qpos[self.ball_qpos:self.ball_qpos + 3]
+        ball = d.qpos[self.ball_qpos : self.ball_qpos + 3]
         if ball[2] < 0.03:  # on the floor
             self.landing_x = float(ball[0])
 
@@ -171,7 +179,10 @@ class ReactionEnv(ArmEnv):
             tilt = float(np.clip(0.3 + 1.0 * (0.55 - hit[2]), 0.2, 0.55))  # open the face more for low balls
             normal = [np.cos(tilt), 0.0, np.sin(tilt)]
             q_swing = self.solve_ik("paddle", hit + [self.swing_dx, 0, 0.01], z_axis=normal, q_init=q_pre)
-            self._plan = {"hit": hit, "pre": np.concatenate([q_pre, [0.0]]).astype(np.float32),
-                          "swing": np.concatenate([q_swing, [0.0]]).astype(np.float32)}
+            self._plan = {
+                "hit": hit,
+                "pre": np.concatenate([q_pre, [0.0]]).astype(np.float32),
+                "swing": np.concatenate([q_swing, [0.0]]).astype(np.float32),
+            }
         self._plan["action"] = self._plan["swing"] if t_cross < self.swing_lead else self._plan["pre"]
         return self._plan["action"]

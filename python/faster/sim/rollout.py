@@ -27,8 +27,19 @@ from ..errors import InvalidArgumentError, ShapeError
 from ..training.data import INDEX_FILE, PROGRESS_FILE, Episode, _dims, _write_text, write_episode, write_index
 from . import CONTROL_HZ, make
 
-__all__ = ["run_episode", "synchronous_actor", "collect", "heldout_dataset", "HELDOUT_SEED", "HELDOUT_EPISODES",
-           "rollout", "bootstrap_ci", "paired_bootstrap_ci", "write_video", "Perturbation"]
+__all__ = [
+    "run_episode",
+    "synchronous_actor",
+    "collect",
+    "heldout_dataset",
+    "HELDOUT_SEED",
+    "HELDOUT_EPISODES",
+    "rollout",
+    "bootstrap_ci",
+    "paired_bootstrap_ci",
+    "write_video",
+    "Perturbation",
+]
 
 
 @dataclass(frozen=True)
@@ -106,8 +117,9 @@ def paired_bootstrap_ci(a, b, level: float = 0.95, resamples: int = 10000, seed:
     return float(diff.mean()), lo, hi
 
 
-def synchronous_actor(policy, execution_horizon: int,
-                      schedule: str | None = None) -> Callable[[dict[str, Any]], np.ndarray]:
+def synchronous_actor(
+    policy, execution_horizon: int, schedule: str | None = None
+) -> Callable[[dict[str, Any]], np.ndarray]:
     """Synchronous inference with no latency: a new chunk from the current observation whenever
     the last one's first ``execution_horizon`` actions are used up (noise seeded by the step).
     ``schedule`` None: the one the policy was trained for (``policy.default_schedule``)."""
@@ -125,9 +137,14 @@ def synchronous_actor(policy, execution_horizon: int,
     return act
 
 
-def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], record: bool = False,
-                frame: Callable[[], np.ndarray] | None = None,
-                perturbation: Perturbation | None = None) -> dict[str, Any]:
+def run_episode(
+    env,
+    seed: int,
+    act: Callable[[dict[str, Any]], np.ndarray],
+    record: bool = False,
+    frame: Callable[[], np.ndarray] | None = None,
+    perturbation: Perturbation | None = None,
+) -> dict[str, Any]:
     """One episode; ``act(observation) -> action [8]`` is called every control period.
 
     Recorded labels are what ran, clipped to the joint limits; with a ``perturbation`` they are
@@ -149,11 +166,23 @@ def run_episode(env, seed: int, act: Callable[[dict[str, Any]], np.ndarray], rec
             actions.append(label)
             stamps.append(obs["time"])
         obs = env.observe()
-    out = {"seed": seed, "score": env.info.score, "failure": env.info.failure, "event_time": env.info.event_time,
-           "steps": len(env.executed), "details": env.info.details}
+    out = {
+        "seed": seed,
+        "score": env.info.score,
+        "failure": env.info.failure,
+        "event_time": env.info.event_time,
+        "steps": len(env.executed),
+        "details": env.info.details,
+    }
     if record:
-        out["episode"] = Episode(images=np.stack(images), state=np.stack(states), actions=np.stack(actions),
-                                 timestamps=np.array(stamps), prompt=env.prompt, seed=seed)
+        out["episode"] = Episode(
+            images=np.stack(images),
+            state=np.stack(states),
+            actions=np.stack(actions),
+            timestamps=np.array(stamps),
+            prompt=env.prompt,
+            seed=seed,
+        )
     if frame is not None:
         out["frames"] = frames
     return out
@@ -176,8 +205,9 @@ def _worker_episode(args: tuple[int, Perturbation]) -> tuple[int, float, Episode
 
 
 @contextmanager
-def _expert_episodes(task: str, image_size: int, perturbation: Perturbation, seeds: range,
-                     workers: int) -> Iterator[Iterator[tuple[int, float, Episode]]]:
+def _expert_episodes(
+    task: str, image_size: int, perturbation: Perturbation, seeds: range, workers: int
+) -> Iterator[Iterator[tuple[int, float, Episode]]]:
     """``(seed, score, episode)`` for each seed, in seed order, as each is done: in this process,
     or from ``workers`` processes one seed at a time (those still running are stopped on exit)."""
     if workers <= 1:
@@ -195,8 +225,10 @@ def _expert_episodes(task: str, image_size: int, perturbation: Perturbation, see
 
 def _describe(request: dict[str, Any]) -> str:
     p = request.get("perturbation") or {}
-    return (f"task {request.get('task')}, seed {request.get('seed')}, image size {request.get('image_size')}, "
-            f"min score {request.get('min_score')}, noise {p.get('noise')}, event lag {p.get('event_lag')}")
+    return (
+        f"task {request.get('task')}, seed {request.get('seed')}, image size {request.get('image_size')}, "
+        f"min score {request.get('min_score')}, noise {p.get('noise')}, event lag {p.get('event_lag')}"
+    )
 
 
 def _collected(out: Path, request: dict[str, Any]) -> tuple[list[float], list[dict[str, Any]], list[int] | None]:
@@ -206,19 +238,28 @@ def _collected(out: Path, request: dict[str, Any]) -> tuple[list[float], list[di
     if progress.is_file():  # interrupted (perhaps while extending a finished dataset): it has the most
         doc = json.loads(progress.read_text())
         if doc.get("request") != request:
-            raise InvalidArgumentError(f"{out} holds an unfinished collection of another command "
-                                       f"({_describe(doc.get('request') or {})}), not this one ({_describe(request)}): "
-                                       "rerun that command to finish it, or choose another --out")
+            raise InvalidArgumentError(
+                f"{out} holds an unfinished collection of another command "
+                f"({_describe(doc.get('request') or {})}), not this one ({_describe(request)}): "
+                "rerun that command to finish it, or choose another --out"
+            )
         scores, entries, dims = doc["scores"], doc["episodes"], doc["dims"]
     elif index.is_file():
         doc = json.loads(index.read_text())
         meta = doc.get("meta") or {}
         if meta.get("collect") != request:
-            made = (_describe(meta["collect"]) if isinstance(meta.get("collect"), dict)
-                    else f"made by `{meta['command']}`" if "command" in meta else "not made by `faster collect`")
-            raise InvalidArgumentError(f"{out} already holds a dataset ({made}) that this collection "
-                                       f"({_describe(request)}) cannot resume or extend: "
-                                       "delete it or choose another --out")
+            made = (
+                _describe(meta["collect"])
+                if isinstance(meta.get("collect"), dict)
+                else f"made by `{meta['command']}`"
+                if "command" in meta
+                else "not made by `faster collect`"
+            )
+            raise InvalidArgumentError(
+                f"{out} already holds a dataset ({made}) that this collection "
+                f"({_describe(request)}) cannot resume or extend: "
+                "delete it or choose another --out"
+            )
         scores, entries = meta["expert_scores_all"], doc["episodes"]
         dims = [doc["num_cameras"], doc["image_size"], doc["state_dim"], doc["action_dim"]]
     elif out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -227,13 +268,23 @@ def _collected(out: Path, request: dict[str, Any]) -> tuple[list[float], list[di
         return [], [], None
     missing = [e["file"] for e in entries if not (out / e["file"]).is_file()]
     if missing:
-        raise InvalidArgumentError(f"{out} lacks episode files its index lists ({missing[:3]}): "
-                                   "delete it and collect again")
+        raise InvalidArgumentError(
+            f"{out} lacks episode files its index lists ({missing[:3]}): delete it and collect again"
+        )
     return [float(x) for x in scores], list(entries), dims
 
 
-def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size: int = 64, progress: bool = True,
-            min_score: float = 1.0, workers: int = 1, perturbation: Perturbation | None = None) -> dict[str, Any]:
+def collect(
+    task: str,
+    episodes: int,
+    out: str | Path,
+    seed: int = 0,
+    image_size: int = 64,
+    progress: bool = True,
+    min_score: float = 1.0,
+    workers: int = 1,
+    perturbation: Perturbation | None = None,
+) -> dict[str, Any]:
     """The expert's episodes on seeds seed, seed+1, ...; keeps the first ``episodes`` of them
     (in seed order) that score >= min_score, trying at most ``3 * episodes + 10`` seeds.
     ``workers`` > 1 runs seeds in parallel processes, one seed at a time each (the result is the
@@ -250,23 +301,32 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size
         from tqdm import tqdm
 
     p = perturbation or Perturbation()
-    request = {"task": task, "seed": int(seed), "image_size": int(image_size), "min_score": float(min_score),
-               "perturbation": asdict(p)}
+    request = {
+        "task": task,
+        "seed": int(seed),
+        "image_size": int(image_size),
+        "min_score": float(min_score),
+        "perturbation": asdict(p),
+    }
     if episodes < 1:
         raise InvalidArgumentError(f"episodes must be >= 1, got {episodes}")
     out = Path(out)
     scores, entries, dims = _collected(out, request)
     if len(entries) > episodes:
-        raise InvalidArgumentError(f"{out} already holds {len(entries)} episodes of this collection, more than the "
-                                   f"{episodes} asked for: ask for at least {len(entries)}, or choose another --out")
+        raise InvalidArgumentError(
+            f"{out} already holds {len(entries)} episodes of this collection, more than the "
+            f"{episodes} asked for: ask for at least {len(entries)}, or choose another --out"
+        )
     resumed, tried = len(entries), len(scores)
     seeds = range(seed + len(scores), seed + 3 * episodes + 10)
     if len(entries) < episodes and len(seeds):
         out.mkdir(parents=True, exist_ok=True)
         for stale in out.glob("*.tmp"):  # a write that an interruption cut short
             stale.unlink()
-        with (tqdm(total=episodes, initial=len(entries), desc=f"collect {task}", disable=not progress) as bar,
-              _expert_episodes(task, image_size, p, seeds, workers) as results):
+        with (
+            tqdm(total=episodes, initial=len(entries), desc=f"collect {task}", disable=not progress) as bar,
+            _expert_episodes(task, image_size, p, seeds, workers) as results,
+        ):
             for s, score, ep in results:
                 scores.append(score)
                 if score >= min_score:
@@ -276,30 +336,50 @@ def collect(task: str, episodes: int, out: str | Path, seed: int = 0, image_size
                     dims = this
                     entries.append(write_episode(out, len(entries), ep))
                     bar.update(1)
-                _write_text(out / PROGRESS_FILE, json.dumps({"request": request, "scores": scores, "episodes": entries,
-                                                             "dims": dims}))
+                _write_text(
+                    out / PROGRESS_FILE,
+                    json.dumps({"request": request, "scores": scores, "episodes": entries, "dims": dims}),
+                )
                 if len(entries) == episodes:
                     break
     if not entries:
-        raise InvalidArgumentError(f"the expert scored >= {min_score} on none of seeds "
-                                   f"{seed}..{seed + len(scores) - 1}")
+        raise InvalidArgumentError(
+            f"the expert scored >= {min_score} on none of seeds {seed}..{seed + len(scores) - 1}"
+        )
     if len(scores) > tried or (out / PROGRESS_FILE).is_file():  # else it was finished before: nothing to write
-        meta = {"task": task, "expert": "scripted", "seeds": [e["seed"] for e in entries], "expert_scores_all": scores,
-                "image_size": image_size, "perturbation": asdict(p), "collect": request,
-                "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"
-                           + (f" --noise {p.noise} --event-lag {p.event_lag}" if p.active else "")}
+        meta = {
+            "task": task,
+            "expert": "scripted",
+            "seeds": [e["seed"] for e in entries],
+            "expert_scores_all": scores,
+            "image_size": image_size,
+            "perturbation": asdict(p),
+            "collect": request,
+            "command": f"faster collect --task {task} --episodes {episodes} --seed {seed} --out {out}"
+            + (f" --noise {p.noise} --event-lag {p.event_lag}" if p.active else ""),
+        }
         write_index(out, entries, dims, fps=CONTROL_HZ, meta=meta)
         (out / PROGRESS_FILE).unlink(missing_ok=True)
-    return {"out": str(out), "episodes": len(entries), "tried": len(scores), "expert_mean": float(np.mean(scores)),
-            "resumed": resumed}
+    return {
+        "out": str(out),
+        "episodes": len(entries),
+        "tried": len(scores),
+        "expert_mean": float(np.mean(scores)),
+        "resumed": resumed,
+    }
 
 
 HELDOUT_SEED = 50_000  # the held-out demonstrations (`make data`): far from training and evaluation seeds
 HELDOUT_EPISODES = 20
 
 
-def heldout_dataset(task: str, out: str | Path | None = None, episodes: int | None = None, workers: int | None = None,
-                    progress: bool = True) -> Path:
+def heldout_dataset(
+    task: str,
+    out: str | Path | None = None,
+    episodes: int | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> Path:
     """The directory of ``task``'s held-out demonstrations (``data/TASK-heldout`` by default);
     when it holds no dataset yet they are collected into it first, as ``make data`` does:
     ``episodes`` (default :data:`HELDOUT_EPISODES`) expert episodes from seed
@@ -310,15 +390,31 @@ def heldout_dataset(task: str, out: str | Path | None = None, episodes: int | No
     out = Path(out if out is not None else f"data/{task}-heldout")
     if not (out / INDEX_FILE).is_file():
         n = HELDOUT_EPISODES if episodes is None else episodes
-        print(f"no held-out demonstrations at {out}: collecting {n} expert episodes of {task} from seed {HELDOUT_SEED}",
-              flush=True)
-        collect(task, n, out, seed=HELDOUT_SEED, progress=progress,
-                workers=min(2, os.cpu_count() or 1) if workers is None else workers)
+        print(
+            f"no held-out demonstrations at {out}: collecting {n} expert episodes of {task} from seed {HELDOUT_SEED}",
+            flush=True,
+        )
+        collect(
+            task,
+            n,
+            out,
+            seed=HELDOUT_SEED,
+            progress=progress,
+            workers=min(2, os.cpu_count() or 1) if workers is None else workers,
+        )
     return out
 
 
-def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_horizon: int = 4,
-            schedule: str | None = None, progress: bool = True, image_size: int = 64) -> dict[str, Any]:
+def rollout(
+    task: str,
+    episodes: int,
+    seed: int = 0,
+    policy=None,
+    execution_horizon: int = 4,
+    schedule: str | None = None,
+    progress: bool = True,
+    image_size: int = 64,
+) -> dict[str, Any]:
     """Scores of the expert (policy None) or of a policy run synchronously with no latency
     (``schedule`` None: the policy's own, HAS for mixed-trained, constant for p = 0)."""
     with requires("sim", __name__):
@@ -332,15 +428,30 @@ def rollout(task: str, episodes: int, seed: int = 0, policy=None, execution_hori
         results.append({key: r[key] for key in ("seed", "score", "failure", "event_time", "steps")})
     env.close()
     scores = [r["score"] for r in results]
-    return {"task": task, "agent": "expert" if policy is None else "policy", "episodes": episodes, "seed": seed,
-            "execution_horizon": None if policy is None else execution_horizon,
-            "schedule": None if policy is None else (schedule or policy.default_schedule),
-            "score_mean": float(np.mean(scores)), "score_ci": list(bootstrap_ci(scores)), "scores": scores,
-            "episodes_detail": results}
+    return {
+        "task": task,
+        "agent": "expert" if policy is None else "policy",
+        "episodes": episodes,
+        "seed": seed,
+        "execution_horizon": None if policy is None else execution_horizon,
+        "schedule": None if policy is None else (schedule or policy.default_schedule),
+        "score_mean": float(np.mean(scores)),
+        "score_ci": list(bootstrap_ci(scores)),
+        "scores": scores,
+        "episodes_detail": results,
+    }
 
 
-def write_video(task: str, seed: int, path: str | Path, size: int = 240, camera: str = "main", policy=None,
-                execution_horizon: int = 4, fps: float = 15.0) -> Path:
+def write_video(
+    task: str,
+    seed: int,
+    path: str | Path,
+    size: int = 240,
+    camera: str = "main",
+    policy=None,
+    execution_horizon: int = 4,
+    fps: float = 15.0,
+) -> Path:
     """Renders one episode (the expert's, or a policy's) to an animated GIF (every other frame)."""
     with requires("sim", __name__):
         from PIL import Image

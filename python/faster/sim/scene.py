@@ -43,15 +43,22 @@ def look_at(pos, target, up=(0.0, 0.0, 1.0)) -> str:
 def _xml(task: str) -> str:
     fa = franka_assets_dir()
     if task == "reaction":
-        cameras = (f'<camera name="main" pos="-0.9 -0.9 1.2" xyaxes="{look_at((-0.9, -0.9, 1.2), (1.0, 0.0, 0.45))}" '
-                   'fovy="60"/>')
-        cameras += (f'<camera name="side" pos="1.0 -2.0 0.8" xyaxes="{look_at((1.0, -2.0, 0.8), (1.0, 0.0, 0.5))}" '
-                    'fovy="60"/>')
+        cameras = (
+            f'<camera name="main" pos="-0.9 -0.9 1.2" xyaxes="{look_at((-0.9, -0.9, 1.2), (1.0, 0.0, 0.45))}" '
+            'fovy="60"/>'
+        )
+        cameras += (
+            f'<camera name="side" pos="1.0 -2.0 0.8" xyaxes="{look_at((1.0, -2.0, 0.8), (1.0, 0.0, 0.5))}" fovy="60"/>'
+        )
     else:
-        cameras = (f'<camera name="main" pos="1.25 0.0 1.0" xyaxes="{look_at((1.25, 0.0, 1.0), (0.45, -0.1, 0.0))}" '
-                   'fovy="55"/>')
-        cameras += (f'<camera name="side" pos="0.45 -1.1 0.7" '
-                    f'xyaxes="{look_at((0.45, -1.1, 0.7), (0.45, -0.1, 0.05))}" fovy="55"/>')
+        cameras = (
+            f'<camera name="main" pos="1.25 0.0 1.0" xyaxes="{look_at((1.25, 0.0, 1.0), (0.45, -0.1, 0.0))}" '
+            'fovy="55"/>'
+        )
+        cameras += (
+            f'<camera name="side" pos="0.45 -1.1 0.7" '
+            f'xyaxes="{look_at((0.45, -1.1, 0.7), (0.45, -0.1, 0.05))}" fovy="55"/>'
+        )
     return f"""
 <mujoco model="faster_{task}">
   <include file="{fa}/assets.xml"/>
@@ -100,31 +107,77 @@ def build_model(task: str):
         # Held like a bat: the handle continues the flange (link7 z), the face's normal is link7 x.
         face = [0.7071068, 0, 0.7071068, 0]  # the cylinder's axis (its normal) along the body's x
         paddle = link7.add_body(name="paddle", pos=[0, 0, 0.20], gravcomp=1.0)
-        paddle.add_geom(name="paddle_handle", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.015, 0.05, 0],
-                        pos=[0, 0, -0.1], rgba=[0.3, 0.2, 0.1, 1], mass=0.05, contype=0, conaffinity=0)
-        paddle.add_geom(name="paddle_face", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[0.09, 0.006, 0], quat=face,
-                        rgba=[0.85, 0.1, 0.1, 1], mass=0.08, priority=1, solref=[0.008, 0.15],
-                        friction=[0.3, 0.005, 0.0001])
+        paddle.add_geom(
+            name="paddle_handle",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[0.015, 0.05, 0],
+            pos=[0, 0, -0.1],
+            rgba=[0.3, 0.2, 0.1, 1],
+            mass=0.05,
+            contype=0,
+            conaffinity=0,
+        )
+        paddle.add_geom(
+            name="paddle_face",
+            type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+            size=[0.09, 0.006, 0],
+            quat=face,
+            rgba=[0.85, 0.1, 0.1, 1],
+            mass=0.08,
+            priority=1,
+            solref=[0.008, 0.15],
+            friction=[0.3, 0.005, 0.0001],
+        )
         paddle.add_site(name="paddle", pos=[0.006, 0, 0], quat=face, size=[0.01, 0, 0])
         ball = spec.worldbody.add_body(name="ball", pos=[2.4, 0, 0.5])
         ball.add_freejoint(name="ball")
-        ball.add_geom(name="ball", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.02, 0, 0], mass=0.0027,
-                      rgba=[1.0, 0.65, 0.0, 1], priority=1, solref=[0.008, 0.15], friction=[0.3, 0.005, 0.0001])
+        ball.add_geom(
+            name="ball",
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[0.02, 0, 0],
+            mass=0.0027,
+            rgba=[1.0, 0.65, 0.0, 1],
+            priority=1,
+            solref=[0.008, 0.15],
+            friction=[0.3, 0.005, 0.0001],
+        )
         launcher = spec.worldbody.add_body(name="launcher", pos=[2.45, 0, 0.25])
-        launcher.add_geom(name="launcher", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.05, 0.12, 0.25],
-                          rgba=[0.2, 0.4, 0.8, 1], contype=0, conaffinity=0)
+        launcher.add_geom(
+            name="launcher",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.05, 0.12, 0.25],
+            rgba=[0.2, 0.4, 0.8, 1],
+            contype=0,
+            conaffinity=0,
+        )
     else:
         cube = spec.worldbody.add_body(name="cube", pos=[0.5, 0.1, 0.02])
         cube.add_freejoint(name="cube")
-        cube.add_geom(name="cube", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, 0.02], mass=0.05,
-                      rgba=[0.1, 0.7, 0.2, 1], friction=[1.5, 0.01, 0.0001], condim=4)
+        cube.add_geom(
+            name="cube",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.02, 0.02, 0.02],
+            mass=0.05,
+            rgba=[0.1, 0.7, 0.2, 1],
+            friction=[1.5, 0.01, 0.0001],
+            condim=4,
+        )
         bx, by = BIN_CENTER
         half = BIN_INNER / 2 + BIN_WALL[0]
         tw, th = BIN_WALL
-        walls = [((bx + half, by), (tw, half + tw)), ((bx - half, by), (tw, half + tw)),
-                 ((bx, by + half), (half + tw, tw)), ((bx, by - half), (half + tw, tw))]
+        walls = [
+            ((bx + half, by), (tw, half + tw)),
+            ((bx - half, by), (tw, half + tw)),
+            ((bx, by + half), (half + tw, tw)),
+            ((bx, by - half), (half + tw, tw)),
+        ]
         bin_body = spec.worldbody.add_body(name="bin", pos=[0, 0, 0])
         for k, ((x, y), (sx, sy)) in enumerate(walls):
-            bin_body.add_geom(name=f"bin_wall{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx, sy, th], pos=[x, y, th],
-                              rgba=[0.55, 0.4, 0.25, 1])
+            bin_body.add_geom(
+                name=f"bin_wall{k}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                size=[sx, sy, th],
+                pos=[x, y, th],
+                rgba=[0.55, 0.4, 0.25, 1],
+            )
     return spec.compile()

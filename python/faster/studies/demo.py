@@ -46,10 +46,29 @@ class ServerProcess:
     """``faster serve`` in a child process on a free loopback port (its own interpreter, so the
     model does not share a GIL with the control loop)."""
 
-    def __init__(self, checkpoint: str, profile: str | None = None, token: str | None = None, port: int = 0,
-                 extra: list[str] | None = None, startup_timeout: float = 120.0):
-        cmd = [sys.executable, "-m", "faster", "serve", "--host", "127.0.0.1", "--port", str(port),
-               "--checkpoint", checkpoint, "--threads", "1"]
+    def __init__(
+        self,
+        checkpoint: str,
+        profile: str | None = None,
+        token: str | None = None,
+        port: int = 0,
+        extra: list[str] | None = None,
+        startup_timeout: float = 120.0,
+    ):
+        cmd = [
+            sys.executable,
+            "-m",
+            "faster",
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--checkpoint",
+            checkpoint,
+            "--threads",
+            "1",
+        ]
         if profile:
             cmd += ["--profile", profile]
         if token:
@@ -113,15 +132,34 @@ def write_videos(panes: dict[str, Pane], out: Path, dt_ctrl: float = 1 / 30) -> 
     single = None
     if "faster" in panes:
         single = str(save_gif(compose_side_by_side([panes["faster"]], **timing), out / "faster_episode.gif", fps=fps))
-    return {"path": str(side), "faster_episode": single, "fps": fps, "frames": len(images),
-            "size": list(images[0].size), "bytes": side.stat().st_size,
-            "panes": {mode: {"frames": len(p.frames), "launch_s": p.launch_time,
-                             "response_s": p.response_time, "reaction_ms": None if p.reaction is None
-                             else 1e3 * p.reaction} for mode, p in panes.items()}}
+    return {
+        "path": str(side),
+        "faster_episode": single,
+        "fps": fps,
+        "frames": len(images),
+        "size": list(images[0].size),
+        "bytes": side.stat().st_size,
+        "panes": {
+            mode: {
+                "frames": len(p.frames),
+                "launch_s": p.launch_time,
+                "response_s": p.response_time,
+                "reaction_ms": None if p.reaction is None else 1e3 * p.reaction,
+            }
+            for mode, p in panes.items()
+        },
+    }
 
 
-def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060", seed: int = 1000,
-             out: str | Path = "out/demo", video: bool = True, progress: bool = True) -> dict[str, Any]:
+def run_demo(
+    modes=DEMO_MODES,
+    episodes: int = 3,
+    profile_name: str = "xvla-4060",
+    seed: int = 1000,
+    out: str | Path = "out/demo",
+    video: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Runs the demo (see the module); returns the result in
     :func:`faster.studies.evaluation.evaluate`'s layout, plus per-mode delivery latency and
     connection counts, and (``video``) the side-by-side video's layout under ``side_by_side`` (None
@@ -148,10 +186,19 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     seeds = list(range(seed, seed + episodes))
-    result: dict[str, Any] = {"config": {"task": "reaction", "modes": list(modes), "profile": profile_name,
-                                         "episodes": episodes, "seed": seed, "clock": "websocket"},
-                              "profile": {"name": prof.name, "t_vlm": prof.t_vlm, "t_ae": prof.t_ae,
-                                          "t_full": prof.t_full}, "dt_ctrl": 1 / 30, "modes": {}}
+    result: dict[str, Any] = {
+        "config": {
+            "task": "reaction",
+            "modes": list(modes),
+            "profile": profile_name,
+            "episodes": episodes,
+            "seed": seed,
+            "clock": "websocket",
+        },
+        "profile": {"name": prof.name, "t_vlm": prof.t_vlm, "t_ae": prof.t_ae, "t_full": prof.t_full},
+        "dt_ctrl": 1 / 30,
+        "modes": {},
+    }
     panes: dict[str, Pane] = {}
     for mode in modes:
         spec = REGISTRY[mode]
@@ -166,29 +213,45 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
         launch = None
         try:
             with ServerProcess(checkpoint, profile=profile_name) as server:
-                for j, s in enumerate(tqdm(seeds, desc=f"demo {mode} (d={plan.delay}, s={plan.execution_horizon})",
-                                           disable=not progress)):
+                for j, s in enumerate(
+                    tqdm(seeds, desc=f"demo {mode} (d={plan.delay}, s={plan.execution_horizon})", disable=not progress)
+                ):
                     # the first episode (the same seed in every mode) is recorded for the video
-                    rows.append(run_closed_loop_episode(recorder if recorder and j == 0 else env, s, plan, policy,
-                                                        prof, server=server.uri, adapt_delay=adapt))
+                    rows.append(
+                        run_closed_loop_episode(
+                            recorder if recorder and j == 0 else env,
+                            s,
+                            plan,
+                            policy,
+                            prof,
+                            server=server.uri,
+                            adapt_delay=adapt,
+                        )
+                    )
                     if recorder and j == 0:
                         launch = env.info.event_time
             if recorder:  # rendered once the server is gone, out of any control loop
-                panes[mode] = Pane(spec.label, recorder.render_frames(VIDEO_SIZE, every=VIDEO_EVERY),
-                                   launch_time=launch, reaction=response_delay(rows[0]))
+                panes[mode] = Pane(
+                    spec.label,
+                    recorder.render_frames(VIDEO_SIZE, every=VIDEO_EVERY),
+                    launch_time=launch,
+                    reaction=response_delay(rows[0]),
+                )
         finally:
             env.close()
         summary = summarize(plan, rows)
         lat50 = [r["delivery_latency_p50"] for r in rows if r.get("delivery_latency_p50") is not None]
         lat99 = [r["delivery_latency_p99"] for r in rows if r.get("delivery_latency_p99") is not None]
-        summary.update({
-            "checkpoint": checkpoint,
-            "delivery_latency_p50_ms": float(np.median(lat50)) * 1e3 if lat50 else None,
-            "delivery_latency_p99_ms": float(np.max(lat99)) * 1e3 if lat99 else None,
-            "delay_final": [r["delay_final"] for r in rows],
-            "failed_requests": int(sum(r["failed_requests"] for r in rows)),
-            "ignored_replies": int(sum(r["ignored"] for r in rows)),
-        })
+        summary.update(
+            {
+                "checkpoint": checkpoint,
+                "delivery_latency_p50_ms": float(np.median(lat50)) * 1e3 if lat50 else None,
+                "delivery_latency_p99_ms": float(np.max(lat99)) * 1e3 if lat99 else None,
+                "delay_final": [r["delay_final"] for r in rows],
+                "failed_requests": int(sum(r["failed_requests"] for r in rows)),
+                "ignored_replies": int(sum(r["ignored"] for r in rows)),
+            }
+        )
         result["modes"][mode] = summary
     side = write_videos(panes, out) if panes else None
     result["side_by_side"] = None if side is None else {"seed": seeds[0], **side}
@@ -197,28 +260,42 @@ def run_demo(modes=DEMO_MODES, episodes: int = 3, profile_name: str = "xvla-4060
 
 
 def format_network(result: dict[str, Any]) -> str:
-    lines = [f"{'mode':<7} {'delivery p50 ms':>16} {'p99 ms':>8} {'period ms':>10} {'d (estimated)':>14} "
-             f"{'failed':>7} {'late replies':>13}"]
+    lines = [
+        f"{'mode':<7} {'delivery p50 ms':>16} {'p99 ms':>8} {'period ms':>10} {'d (estimated)':>14} "
+        f"{'failed':>7} {'late replies':>13}"
+    ]
     for mode, r in result["modes"].items():
         p50 = "-" if r["delivery_latency_p50_ms"] is None else f"{r['delivery_latency_p50_ms']:.2f}"
         p99 = "-" if r["delivery_latency_p99_ms"] is None else f"{r['delivery_latency_p99_ms']:.2f}"
-        lines.append(f"{mode:<7} {p50:>16} {p99:>8} {1e3 * result['dt_ctrl']:>10.1f} "
-                     f"{','.join(map(str, r['delay_final'])):>14} {r['failed_requests']:>7} {r['ignored_replies']:>13}")
+        lines.append(
+            f"{mode:<7} {p50:>16} {p99:>8} {1e3 * result['dt_ctrl']:>10.1f} "
+            f"{','.join(map(str, r['delay_final'])):>14} {r['failed_requests']:>7} {r['ignored_replies']:>13}"
+        )
     return "\n".join(lines)
 
 
-def main(modes=DEMO_MODES, episodes: int = 3, profile: str = "xvla-4060", seed: int = 1000, out: str = "out/demo",
-         video: bool = True, progress: bool = True) -> int:
+def main(
+    modes=DEMO_MODES,
+    episodes: int = 3,
+    profile: str = "xvla-4060",
+    seed: int = 1000,
+    out: str = "out/demo",
+    video: bool = True,
+    progress: bool = True,
+) -> int:
     """`faster demo`: runs :func:`run_demo`, prints its tables, writes demo.json and demo.png
     (and, with ``video``, demo_side_by_side.gif and faster_episode.gif)."""
     from ..runtime.latency import profile as named_profile
     from .evaluation import format_table, plot
 
     prof = named_profile(profile)
-    print(f"FASTER demo: the shipped reaction policies behind `faster serve` on loopback, the MuJoCo arm at 30 Hz in "
-          f"wall-clock time.\nThe server emulates the latency profile {profile} (backbone {prof.t_vlm * 1e3:.1f} ms, "
-          f"expert step {prof.t_ae * 1e3:.1f} ms, whole chunk {prof.t_full * 1e3:.1f} ms): our CPU model is faster "
-          f"than a VLA on that GPU, so each pass is padded to those durations.\n", flush=True)
+    print(
+        f"FASTER demo: the shipped reaction policies behind `faster serve` on loopback, the MuJoCo arm at 30 Hz in "
+        f"wall-clock time.\nThe server emulates the latency profile {profile} (backbone {prof.t_vlm * 1e3:.1f} ms, "
+        f"expert step {prof.t_ae * 1e3:.1f} ms, whole chunk {prof.t_full * 1e3:.1f} ms): our CPU model is faster "
+        f"than a VLA on that GPU, so each pass is padded to those durations.\n",
+        flush=True,
+    )
     t0 = time.perf_counter()
     result = run_demo(modes, episodes, profile, seed, out, video, progress)
     print(format_table(result))
@@ -228,8 +305,14 @@ def main(modes=DEMO_MODES, episodes: int = 3, profile: str = "xvla-4060", seed: 
     (out_dir / "demo.json").write_text(json.dumps(result, indent=2, default=float))
     png = plot(result, out_dir / "demo.png")
     side = result["side_by_side"]
-    videos = [] if side is None else [f"{side['path']} ({len(side['panes'])} panes, seed {side['seed']}, "
-                                      f"{side['size'][0]}x{side['size'][1]}, {side['frames']} frames)"]
+    videos = (
+        []
+        if side is None
+        else [
+            f"{side['path']} ({len(side['panes'])} panes, seed {side['seed']}, "
+            f"{side['size'][0]}x{side['size'][1]}, {side['frames']} frames)"
+        ]
+    )
     videos += [result["video"]] if result["video"] else []
     print(f"\nwrote {', '.join([str(out_dir / 'demo.json'), str(png), *videos])} in {time.perf_counter() - t0:.0f} s")
     return 0

@@ -60,8 +60,16 @@ from ..runtime.modes import MODES, REGISTRY, get_mode
 from ..runtime.plan import ModePlan, client_config, plan_mode
 from ..runtime.virtual_clock import VirtualClockBackend
 
-__all__ = ["evaluate_mode", "EvalConfig", "evaluate", "format_table", "plot", "CLOCKS",
-           "behavioural_reaction", "BEHAVIOUR_THRESHOLD_RAD"]
+__all__ = [
+    "evaluate_mode",
+    "EvalConfig",
+    "evaluate",
+    "format_table",
+    "plot",
+    "CLOCKS",
+    "behavioural_reaction",
+    "BEHAVIOUR_THRESHOLD_RAD",
+]
 
 CLOCKS = ("virtual", "wall")
 MAX_REACTION_S = 3.0  # how long the loop runs on after the episode, to time a late reaction
@@ -80,15 +88,22 @@ def _smoothness(actions: np.ndarray, switches: list[int], dt: float) -> dict[str
     """Mean squared jerk of the commanded joint targets (rad/s^3) and the mean jump (rad, max
     over joints) at the ticks where a new chunk's first action ran, against the step before."""
     a = actions[:, :7].astype(np.float64)
-    jerk = np.diff(a, n=3, axis=0) / dt ** 3 if len(a) > 3 else np.zeros((0, 7))
+    jerk = np.diff(a, n=3, axis=0) / dt**3 if len(a) > 3 else np.zeros((0, 7))
     jumps = [float(np.abs(a[k] - a[k - 1]).max()) for k in switches if 0 < k < len(a)]
-    return {"jerk_rms": float(np.sqrt((jerk ** 2).mean())) if jerk.size else 0.0,
-            "switch_jump": float(np.mean(jumps)) if jumps else 0.0}
+    return {
+        "jerk_rms": float(np.sqrt((jerk**2).mean())) if jerk.size else 0.0,
+        "switch_jump": float(np.mean(jumps)) if jumps else 0.0,
+    }
 
 
-def behavioural_reaction(executed, counterfactual, event_time: float,
-                         threshold: float = BEHAVIOUR_THRESHOLD_RAD, dt_ctrl: float = 1 / 30,
-                         times=None) -> float | None:
+def behavioural_reaction(
+    executed,
+    counterfactual,
+    event_time: float,
+    threshold: float = BEHAVIOUR_THRESHOLD_RAD,
+    dt_ctrl: float = 1 / 30,
+    times=None,
+) -> float | None:
     """The behavioural reaction time (s): from ``event_time`` to the first control period
     whose executed arm command (row k runs at ``times[k]``, default ``k * dt_ctrl``; columns
     0-6, the joints) differs from the counterfactual one by more than ``threshold`` rad on
@@ -102,8 +117,9 @@ def behavioural_reaction(executed, counterfactual, event_time: float,
         if x.ndim != 2 or x.shape[1] < 7:
             raise ShapeError(f"{name}: expected commands [T, >= 7], got {list(x.shape)}")
     if not (math.isfinite(event_time) and math.isfinite(threshold) and threshold >= 0):
-        raise InvalidArgumentError(f"event_time and threshold must be finite (threshold >= 0), got "
-                                   f"{event_time}, {threshold}")
+        raise InvalidArgumentError(
+            f"event_time and threshold must be finite (threshold >= 0), got {event_time}, {threshold}"
+        )
     n = min(len(a), len(b))
     if times is not None and len(times) < n:
         raise ShapeError(f"times: {len(times)} for {n} compared commands")
@@ -113,8 +129,10 @@ def behavioural_reaction(executed, counterfactual, event_time: float,
     k = int(over[0])
     t = float(times[k]) if times is not None else k * dt_ctrl
     if t <= event_time + 1e-9:
-        raise InvalidArgumentError(f"the commands differ by more than {threshold} rad at t = {t:.4f} s, not after "
-                                   f"the event at {event_time:.4f} s: the counterfactual is not the same episode")
+        raise InvalidArgumentError(
+            f"the commands differ by more than {threshold} rad at t = {t:.4f} s, not after "
+            f"the event at {event_time:.4f} s: the counterfactual is not the same episode"
+        )
     return t - event_time
 
 
@@ -132,8 +150,16 @@ def _twin(env):
     return twin
 
 
-def _counterfactual(twin, seed: int, cfg: ClientConfig, plan: ModePlan, policy, profile: LatencyProfile,
-                    reference: np.ndarray, threshold: float) -> np.ndarray:
+def _counterfactual(
+    twin,
+    seed: int,
+    cfg: ClientConfig,
+    plan: ModePlan,
+    policy,
+    profile: LatencyProfile,
+    reference: np.ndarray,
+    threshold: float,
+) -> np.ndarray:
     """The commands of the counterfactual episode: ``seed`` on ``twin`` with the event
     suppressed, the same client configuration and backend seed. It runs no longer than
     ``reference`` (the real episode's commands) and stops at the first command that leaves
@@ -148,10 +174,21 @@ def _counterfactual(twin, seed: int, cfg: ClientConfig, plan: ModePlan, policy, 
     return np.stack([e.action for e in twin.executed]) if twin.executed else np.zeros((0, reference.shape[1]))
 
 
-def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: LatencyProfile,
-                            dt_ctrl: float = 1 / 30, clock: str = "virtual", server: str | None = None,
-                            adapt_delay=None, frames: list | None = None, frame_size: int = 200,
-                            behaviour: bool = True, twin=None) -> dict[str, Any]:
+def run_closed_loop_episode(
+    env,
+    seed: int,
+    plan: ModePlan,
+    policy,
+    profile: LatencyProfile,
+    dt_ctrl: float = 1 / 30,
+    clock: str = "virtual",
+    server: str | None = None,
+    adapt_delay=None,
+    frames: list | None = None,
+    frame_size: int = 200,
+    behaviour: bool = True,
+    twin=None,
+) -> dict[str, Any]:
     """One episode of ``plan.mode``, on the virtual clock (inference takes what ``profile``
     says) or the wall clock (the real model, in real time); returns score, reaction time,
     stalls, smoothness and what each request cost.
@@ -192,16 +229,30 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
             frames.append(env.render("main", frame_size))
 
     try:
-        obs, k, overruns = drive(env, client, seed, start=backend.start if wall else None,
-                                 pace=(lambda k: pace(backend, k, dt_ctrl)) if wall else None, each=render)
+        obs, k, overruns = drive(
+            env,
+            client,
+            seed,
+            start=backend.start if wall else None,
+            pace=(lambda k: pace(backend, k, dt_ctrl)) if wall else None,
+            each=render,
+        )
         st = client.stats
-        episode_stats = {"stall_fraction": client.stall_fraction, "ticks": st.ticks, "requests": st.requests,
-                         "dropped_late": st.dropped_late, "failed_requests": st.failed_requests,
-                         "ignored": st.ignored, "delay_final": client.delay, "switches": list(st.chunk_switches)}
+        episode_stats = {
+            "stall_fraction": client.stall_fraction,
+            "ticks": st.ticks,
+            "requests": st.requests,
+            "dropped_late": st.dropped_late,
+            "failed_requests": st.failed_requests,
+            "ignored": st.ignored,
+            "delay_final": client.delay,
+            "switches": list(st.chunk_switches),
+        }
         event = env.info.event_time
         if event is not None:
-            reaction = next((e.time - event for e in env.executed if e.obs_time is not None and e.obs_time > event),
-                            None)
+            reaction = next(
+                (e.time - event for e in env.executed if e.obs_time is not None and e.obs_time > event), None
+            )
         # The episode can end (the ball has passed) before a slow mode reacts. The reaction time
         # depends only on the timing, so the loop runs on, with the last images and state, until
         # the first action computed from an observation after the event would have run.
@@ -222,13 +273,19 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
     extra = {}
     if server is not None:
         lat = backend.delivery_latency
-        extra = {"delivery_latency_p50": float(np.percentile(lat, 50)) if lat else None,
-                 "delivery_latency_p99": float(np.percentile(lat, 99)) if lat else None,
-                 "connection": dict(backend.counts)}
+        extra = {
+            "delivery_latency_p50": float(np.percentile(lat, 50)) if lat else None,
+            "delivery_latency_p99": float(np.percentile(lat, 99)) if lat else None,
+            "connection": dict(backend.counts),
+        }
     # behaviour_pre_event_deviation: the largest command difference up to the launch, 0.0 unless
     # the counterfactual is not the same episode; behaviour_ticks: the counterfactual's cost
-    behavioural: dict[str, Any] = {"reaction_behaviour": None, "responded": None,
-                                   "behaviour_pre_event_deviation": None, "behaviour_ticks": 0}
+    behavioural: dict[str, Any] = {
+        "reaction_behaviour": None,
+        "responded": None,
+        "behaviour_pre_event_deviation": None,
+        "behaviour_ticks": 0,
+    }
     event = env.info.event_time
     if behaviour and clock == "virtual" and server is None and event is not None and _has_event(env):
         own = twin is None
@@ -241,20 +298,40 @@ def run_closed_loop_episode(env, seed: int, plan: ModePlan, policy, profile: Lat
         times = [e.time for e in env.executed]
         before = [k for k in range(min(len(actions), len(counter))) if times[k] <= event + 1e-9]
         react_b = behavioural_reaction(actions, counter, event, BEHAVIOUR_THRESHOLD_RAD, dt_ctrl, times)
-        behavioural = {"reaction_behaviour": react_b, "responded": react_b is not None,
-                       "behaviour_pre_event_deviation": float(np.abs(actions[before, :7] - counter[before, :7]).max())
-                       if before else None,
-                       "behaviour_ticks": len(counter)}
-    return {**extra, "seed": seed, "score": env.info.score, "failure": env.info.failure, "reaction": reaction,
-            "reaction_after_end": reaction_after_end, **behavioural,
-            "completion_time": env.info.details.get("completion_time"),
-            **{k: v for k, v in episode_stats.items() if k != "switches"}, "overruns": overruns,
-            "ttfa_median": float(np.median(ttfas)) if ttfas else None,
-            **_smoothness(actions, episode_stats["switches"], dt_ctrl)}
+        behavioural = {
+            "reaction_behaviour": react_b,
+            "responded": react_b is not None,
+            "behaviour_pre_event_deviation": float(np.abs(actions[before, :7] - counter[before, :7]).max())
+            if before
+            else None,
+            "behaviour_ticks": len(counter),
+        }
+    return {
+        **extra,
+        "seed": seed,
+        "score": env.info.score,
+        "failure": env.info.failure,
+        "reaction": reaction,
+        "reaction_after_end": reaction_after_end,
+        **behavioural,
+        "completion_time": env.info.details.get("completion_time"),
+        **{k: v for k, v in episode_stats.items() if k != "switches"},
+        "overruns": overruns,
+        "ttfa_median": float(np.median(ttfas)) if ttfas else None,
+        **_smoothness(actions, episode_stats["switches"], dt_ctrl),
+    }
 
 
-def _episodes(task: str, plan: ModePlan, policy, profile: LatencyProfile, seeds, clock: str = "virtual",
-              progress: bool = False, behaviour: bool = True) -> list[dict[str, Any]]:
+def _episodes(
+    task: str,
+    plan: ModePlan,
+    policy,
+    profile: LatencyProfile,
+    seeds,
+    clock: str = "virtual",
+    progress: bool = False,
+    behaviour: bool = True,
+) -> list[dict[str, Any]]:
     with requires("policy", __name__):
         from tqdm import tqdm
 
@@ -263,8 +340,10 @@ def _episodes(task: str, plan: ModePlan, policy, profile: LatencyProfile, seeds,
     env = make(task, image_size=policy.config.image_size)
     twin = _twin(env) if behaviour and clock == "virtual" and _has_event(env) else None
     try:
-        return [run_closed_loop_episode(env, seed, plan, policy, profile, clock=clock, behaviour=behaviour, twin=twin)
-                for seed in tqdm(list(seeds), desc=f"{task} {plan.mode}", disable=not progress)]
+        return [
+            run_closed_loop_episode(env, seed, plan, policy, profile, clock=clock, behaviour=behaviour, twin=twin)
+            for seed in tqdm(list(seeds), desc=f"{task} {plan.mode}", disable=not progress)
+        ]
     finally:
         env.close()
         if twin is not None:
@@ -297,29 +376,41 @@ def summarize(plan: ModePlan, rows: list[dict[str, Any]]) -> dict[str, Any]:
     both = [(r["reaction_behaviour"], r["reaction"]) for r in measured if r["responded"] and r["reaction"] is not None]
     completion = [r["completion_time"] for r in rows if r.get("completion_time") is not None]
     return {
-        "ttfa_ms": plan.ttfa * 1e3, "ttfa_measured_ms": float(np.median(ttfas)) if ttfas else None,
-        "d": plan.delay, "d_paper": plan.delay_paper, "s": plan.execution_horizon,
-        "reaction_ms": reactions, "reaction_mean_ms": mean,
+        "ttfa_ms": plan.ttfa * 1e3,
+        "ttfa_measured_ms": float(np.median(ttfas)) if ttfas else None,
+        "d": plan.delay,
+        "d_paper": plan.delay_paper,
+        "s": plan.execution_horizon,
+        "reaction_ms": reactions,
+        "reaction_mean_ms": mean,
         "reaction_range_ms": [float(np.min(reactions)), float(np.max(reactions))] if reactions else None,
-        "expected_reaction_ms": expected, "reaction_bounds_ms": [lo * 1e3, hi * 1e3],
+        "expected_reaction_ms": expected,
+        "reaction_bounds_ms": [lo * 1e3, hi * 1e3],
         "expected_reaction_client_ms": plan.expected_reaction_client * 1e3,
         "reaction_bounds_client_ms": [clo * 1e3, chi * 1e3],
-        "model_check": None if mean is None else {
+        "model_check": None
+        if mean is None
+        else {
             "mean_rel_err": (mean - expected) / expected if expected > 0 else None,
             "client_mean_rel_err": (mean / (plan.expected_reaction_client * 1e3) - 1)
-            if plan.expected_reaction_client > 0 else None,
+            if plan.expected_reaction_client > 0
+            else None,
             "mean_within_10pct": bool(abs(mean - expected) <= 0.1 * expected) if expected > 0 else None,
-            "range_within_bounds": bool(min(reactions) >= lo * 1e3 - 1e-6
-                                        and max(reactions) <= hi * 1e3 + period + 1e-6),
-            "range_within_client_bounds": bool(min(reactions) >= clo * 1e3 - 1e-6
-                                               and max(reactions) <= chi * 1e3 + period + 1e-6),
+            "range_within_bounds": bool(
+                min(reactions) >= lo * 1e3 - 1e-6 and max(reactions) <= hi * 1e3 + period + 1e-6
+            ),
+            "range_within_client_bounds": bool(
+                min(reactions) >= clo * 1e3 - 1e-6 and max(reactions) <= chi * 1e3 + period + 1e-6
+            ),
         },
         "reaction_behaviour_ms": behave,
         "reaction_behaviour_mean_ms": float(np.mean(behave)) if behave else None,
         "reaction_behaviour_range_ms": [float(np.min(behave)), float(np.max(behave))] if behave else None,
         "responded_fraction": len(behave) / len(measured) if measured else None,
         "behaviour_threshold_rad": BEHAVIOUR_THRESHOLD_RAD if measured else None,
-        "behaviour_check": None if not behave else {
+        "behaviour_check": None
+        if not behave
+        else {
             "not_before_timing": bool(all(b >= t - 1e-6 for b, t in both)),
             "mean_minus_timing_ms": float(np.mean([1e3 * (b - t) for b, t in both])) if both else None,
             "above_client_lower_bound": bool(min(behave) >= clo * 1e3 - 1e-6),
@@ -331,17 +422,29 @@ def summarize(plan: ModePlan, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "jerk_rms": float(np.mean([r["jerk_rms"] for r in rows])),
         "switch_jump": float(np.mean([r["switch_jump"] for r in rows])),
         "overruns": int(sum(r.get("overruns", 0) for r in rows)),
-        "score_mean": float(np.mean(scores)), "score_ci": list(bootstrap_ci(scores)), "scores": scores,
+        "score_mean": float(np.mean(scores)),
+        "score_ci": list(bootstrap_ci(scores)),
+        "scores": scores,
         "episodes": rows,
     }
 
 
-def evaluate_mode(task: str, plan: ModePlan, policy, profile: LatencyProfile, episodes: int, seed: int = 1000,
-                  progress: bool = True, clock: str = "virtual", behaviour: bool = True) -> dict[str, Any]:
+def evaluate_mode(
+    task: str,
+    plan: ModePlan,
+    policy,
+    profile: LatencyProfile,
+    episodes: int,
+    seed: int = 1000,
+    progress: bool = True,
+    clock: str = "virtual",
+    behaviour: bool = True,
+) -> dict[str, Any]:
     """``episodes`` seeded episodes of one mode (seeds ``seed .. seed + episodes - 1``);
     ``behaviour``: also the behavioural reaction time (see the module)."""
-    return summarize(plan, _episodes(task, plan, policy, profile, range(seed, seed + episodes), clock, progress,
-                                     behaviour))
+    return summarize(
+        plan, _episodes(task, plan, policy, profile, range(seed, seed + episodes), clock, progress, behaviour)
+    )
 
 
 # ------------------------------------------------------------------------------- the study
@@ -377,8 +480,9 @@ class EvalConfig:
         if self.clock not in CLOCKS:
             raise InvalidArgumentError(f"clock must be one of {list(CLOCKS)}, got {self.clock!r}")
         if self.clock == "wall" and self.jobs != 1:
-            raise InvalidArgumentError("the wall clock runs one episode at a time (jobs=1): parallel jobs would "
-                                       "slow each other's inference")
+            raise InvalidArgumentError(
+                "the wall clock runs one episode at a time (jobs=1): parallel jobs would slow each other's inference"
+            )
         if self.episodes < 1 or self.jobs < 1:
             raise InvalidArgumentError(f"episodes and jobs must be >= 1, got {self.episodes}, {self.jobs}")
         if not (math.isfinite(self.network_ms) and self.network_ms >= 0):
@@ -433,27 +537,44 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         from tqdm import tqdm
 
     prof = resolve_profile(cfg)
-    plans = {m: plan_mode(m, prof, _policy(cfg.checkpoint(m)).schedule("has"), delay=cfg.delay,  # d = 0 if it waits
-                          execution_horizon=cfg.execution_horizon) for m in cfg.modes}
+    plans = {
+        m: plan_mode(
+            m,
+            prof,
+            _policy(cfg.checkpoint(m)).schedule("has"),
+            delay=cfg.delay,  # d = 0 if it waits
+            execution_horizon=cfg.execution_horizon,
+        )
+        for m in cfg.modes
+    }
     seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     rows: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.modes}
     if cfg.jobs == 1:
         for m in cfg.modes:
-            rows[m] = _episodes(cfg.task, plans[m], _policy(cfg.checkpoint(m)), prof, seeds, cfg.clock, cfg.progress,
-                                cfg.behaviour)
+            rows[m] = _episodes(
+                cfg.task, plans[m], _policy(cfg.checkpoint(m)), prof, seeds, cfg.clock, cfg.progress, cfg.behaviour
+            )
     else:
         per = max(1, math.ceil(cfg.episodes / (2 * cfg.jobs)))  # a few slices per worker keeps them all busy
-        jobs = [(cfg.task, m, cfg.checkpoint(m), plans[m], prof, seeds[i:i + per], cfg.behaviour)
-                for m in cfg.modes for i in range(0, len(seeds), per)]
-        with multiprocessing.get_context("spawn").Pool(cfg.jobs) as pool, \
-                tqdm(total=len(seeds) * len(cfg.modes), desc=f"{cfg.task} {prof.name}",
-                     disable=not cfg.progress) as bar:
+        jobs = [
+            (cfg.task, m, cfg.checkpoint(m), plans[m], prof, seeds[i : i + per], cfg.behaviour)
+            for m in cfg.modes
+            for i in range(0, len(seeds), per)
+        ]
+        with (
+            multiprocessing.get_context("spawn").Pool(cfg.jobs) as pool,
+            tqdm(total=len(seeds) * len(cfg.modes), desc=f"{cfg.task} {prof.name}", disable=not cfg.progress) as bar,
+        ):
             for m, part in pool.imap(_job, jobs):  # in job order: each mode's seeds stay sorted
                 rows[m] += part
                 bar.update(len(part))
     config = {**asdict(cfg), "modes": list(cfg.modes)}
-    return {"config": config, "profile": asdict(prof), "dt_ctrl": 1 / 30,
-            "modes": {m: {"checkpoint": cfg.checkpoint(m), **summarize(plans[m], rows[m])} for m in cfg.modes}}
+    return {
+        "config": config,
+        "profile": asdict(prof),
+        "dt_ctrl": 1 / 30,
+        "modes": {m: {"checkpoint": cfg.checkpoint(m), **summarize(plans[m], rows[m])} for m in cfg.modes},
+    }
 
 
 def format_table(result: dict[str, Any]) -> str:
@@ -463,27 +584,37 @@ def format_table(result: dict[str, Any]) -> str:
     episodes that responded; ``resp``: the fraction that did; ``-`` where not measured),
     stalls, smoothness, the score with its CI and the mean completion time (``done s``, pick)."""
     cfg = result["config"]
-    lines = [f"{cfg['task']}, profile {result['profile']['name']}, {cfg['clock']} clock, {cfg['episodes']} episodes "
-             f"from seed {cfg['seed']}",
-             f"{'mode':<7} {'d':>3} {'s':>3} {'TTFA ms':>8} {'react ms':>9} {'E[react]':>9} {'err':>6} "
-             f"{'E[tick]':>8} {'range ms':>13} {'behav ms':>9} {'resp':>5} {'stall':>6} {'jerk':>7} {'jump':>6} "
-             f"{'score':>6} {'95% CI':>13} {'done s':>7}"]
+    lines = [
+        f"{cfg['task']}, profile {result['profile']['name']}, {cfg['clock']} clock, {cfg['episodes']} episodes "
+        f"from seed {cfg['seed']}",
+        f"{'mode':<7} {'d':>3} {'s':>3} {'TTFA ms':>8} {'react ms':>9} {'E[react]':>9} {'err':>6} "
+        f"{'E[tick]':>8} {'range ms':>13} {'behav ms':>9} {'resp':>5} {'stall':>6} {'jerk':>7} {'jump':>6} "
+        f"{'score':>6} {'95% CI':>13} {'done s':>7}",
+    ]
     for mode, r in result["modes"].items():
         measured = cfg["clock"] != "virtual" and r["ttfa_measured_ms"] is not None
         ttfa = r["ttfa_measured_ms"] if measured else r["ttfa_ms"]
         react = "-" if r["reaction_mean_ms"] is None else f"{r['reaction_mean_ms']:.1f}"
-        err = "-" if not r["model_check"] or r["model_check"]["mean_rel_err"] is None \
+        err = (
+            "-"
+            if not r["model_check"] or r["model_check"]["mean_rel_err"] is None
             else f"{100 * r['model_check']['mean_rel_err']:+.0f}%"
-        rng = ("-" if r["reaction_range_ms"] is None
-               else f"{r['reaction_range_ms'][0]:.0f}-{r['reaction_range_ms'][1]:.0f}")
+        )
+        rng = (
+            "-"
+            if r["reaction_range_ms"] is None
+            else f"{r['reaction_range_ms'][0]:.0f}-{r['reaction_range_ms'][1]:.0f}"
+        )
         behav = "-" if r.get("reaction_behaviour_mean_ms") is None else f"{r['reaction_behaviour_mean_ms']:.1f}"
         resp = "-" if r.get("responded_fraction") is None else f"{r['responded_fraction']:.2f}"
         done = "-" if r.get("completion_time_mean_s") is None else f"{r['completion_time_mean_s']:.2f}"
         lo, hi = r["score_ci"]
-        lines.append(f"{mode:<7} {r['d']:>3} {r['s']:>3} {ttfa:>8.1f} {react:>9} {r['expected_reaction_ms']:>9.1f} "
-                     f"{err:>6} {r['expected_reaction_client_ms']:>8.1f} {rng:>13} {behav:>9} {resp:>5} "
-                     f"{r['stall_fraction']:>6.3f} {r['jerk_rms']:>7.0f} {r['switch_jump']:>6.3f} "
-                     f"{r['score_mean']:>6.3f} {f'[{lo:.2f}, {hi:.2f}]':>13} {done:>7}")
+        lines.append(
+            f"{mode:<7} {r['d']:>3} {r['s']:>3} {ttfa:>8.1f} {react:>9} {r['expected_reaction_ms']:>9.1f} "
+            f"{err:>6} {r['expected_reaction_client_ms']:>8.1f} {rng:>13} {behav:>9} {resp:>5} "
+            f"{r['stall_fraction']:>6.3f} {r['jerk_rms']:>7.0f} {r['switch_jump']:>6.3f} "
+            f"{r['score_mean']:>6.3f} {f'[{lo:.2f}, {hi:.2f}]':>13} {done:>7}"
+        )
     return "\n".join(lines)
 
 
@@ -506,14 +637,23 @@ def plot(result: dict[str, Any], path: str | Path) -> Path:
         ax_r.scatter(samples, y + rng.uniform(-0.2, 0.2, len(samples)), s=9, color="#d1495b", zorder=2)
         behave = np.asarray(r.get("reaction_behaviour_ms") or [])
         if behave.size:
-            ax_r.scatter(behave, y + rng.uniform(-0.2, 0.2, len(behave)), s=12, facecolors="none",
-                         edgecolors="#2a9d8f", linewidths=0.8, zorder=2)
+            ax_r.scatter(
+                behave,
+                y + rng.uniform(-0.2, 0.2, len(behave)),
+                s=12,
+                facecolors="none",
+                edgecolors="#2a9d8f",
+                linewidths=0.8,
+                zorder=2,
+            )
     ax_r.set_yticks(range(len(modes)), modes)
     ax_r.set_xlabel("reaction time (ms): timing (dots), behavioural (rings); model bounds (band), E[t_react] (bar)")
     ax_r.invert_yaxis()
     means = [result["modes"][m]["score_mean"] for m in modes]
-    err = [[mu - result["modes"][m]["score_ci"][0] for mu, m in zip(means, modes)],
-           [result["modes"][m]["score_ci"][1] - mu for mu, m in zip(means, modes)]]
+    err = [
+        [mu - result["modes"][m]["score_ci"][0] for mu, m in zip(means, modes)],
+        [result["modes"][m]["score_ci"][1] - mu for mu, m in zip(means, modes)],
+    ]
     ax_s.bar(modes, means, yerr=err, capsize=4, color="#4c72b0")
     ax_s.set_ylim(0, 1.05)
     ax_s.set_ylabel("score (95% bootstrap CI)")

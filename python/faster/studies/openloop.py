@@ -37,8 +37,9 @@ def held_out_samples(policy, dataset: EpisodeDataset, count: int, seed: int = 0)
         yield obs, item, noise
 
 
-def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: int = 0,
-                     schedules=("has", "constant")) -> dict[str, Any]:
+def open_loop_errors(
+    policy, dataset: EpisodeDataset, chunks: int = 200, seed: int = 0, schedules=("has", "constant")
+) -> dict[str, Any]:
     """Mean absolute error per action index between the sampled chunk and the demonstrated
     one, under each schedule, for ``chunks`` held-out samples (:func:`held_out_samples`), with
     standard errors."""
@@ -52,11 +53,14 @@ def open_loop_errors(policy, dataset: EpisodeDataset, chunks: int = 200, seed: i
     for s in schedules:
         err = np.stack(errors[s])
         chunk = err.mean(1)  # per chunk: the indices of one chunk are not independent samples
-        out[s] = {"mae": err.mean(0).tolist(), "sem": (err.std(0) / np.sqrt(len(err))).tolist(),
-                  "mean": float(err.mean()), "mean_sem": float(chunk.std(ddof=1) / np.sqrt(len(chunk)))
-                  if len(chunk) > 1 else 0.0, "mean_0_3": float(err[:, :4].mean()),
-                  "mean_0_3_sem": float(err[:, :4].mean(1).std(ddof=1) / np.sqrt(len(chunk)))
-                  if len(chunk) > 1 else 0.0}
+        out[s] = {
+            "mae": err.mean(0).tolist(),
+            "sem": (err.std(0) / np.sqrt(len(err))).tolist(),
+            "mean": float(err.mean()),
+            "mean_sem": float(chunk.std(ddof=1) / np.sqrt(len(chunk))) if len(chunk) > 1 else 0.0,
+            "mean_0_3": float(err[:, :4].mean()),
+            "mean_0_3_sem": float(err[:, :4].mean(1).std(ddof=1) / np.sqrt(len(chunk))) if len(chunk) > 1 else 0.0,
+        }
     return out
 
 
@@ -66,8 +70,10 @@ def format_table(result: dict[str, Any]) -> str:
     for i in range(result["horizon"]):
         h, c = result["has"]["mae"][i], result["constant"]["mae"][i]
         lines.append(f"{i:>5} {h:>10.4f} {c:>10.4f} {h / c:>9.2f}")
-    lines.append(f"{'mean':>5} {result['has']['mean']:>10.4f} {result['constant']['mean']:>10.4f} "
-                 f"{result['has']['mean'] / result['constant']['mean']:>9.2f}")
+    lines.append(
+        f"{'mean':>5} {result['has']['mean']:>10.4f} {result['constant']['mean']:>10.4f} "
+        f"{result['has']['mean'] / result['constant']['mean']:>9.2f}"
+    )
     return "\n".join(lines)
 
 

@@ -61,8 +61,9 @@ def _paths(policy, obs, noise: np.ndarray, schedule: str) -> tuple[np.ndarray, n
     return np.stack(xs), np.stack(vs), table, x.numpy()
 
 
-def pilot_study(policy, dataset, samples: int = 200, seed: int = 0, schedule: str = "constant",
-                progress: bool = True) -> dict[str, Any]:
+def pilot_study(
+    policy, dataset, samples: int = 200, seed: int = 0, schedule: str = "constant", progress: bool = True
+) -> dict[str, Any]:
     """Straightness and clean-estimate deviation per action index (see the module)."""
     with requires("policy", __name__):
         from tqdm import tqdm
@@ -89,7 +90,10 @@ def pilot_study(policy, dataset, samples: int = 200, seed: int = 0, schedule: st
     diff = late - early
     u = {f"{a:.1f}": [float(x) for x in _hit_times(policy, a)] for a in ALPHAS}
     return {
-        "samples": n, "schedule": schedule, "horizon": policy.config.horizon, "steps": policy.config.num_steps,
+        "samples": n,
+        "schedule": schedule,
+        "horizon": policy.config.horizon,
+        "steps": policy.config.num_steps,
         "straightness": {"mean": s.mean(0).tolist(), "sem": (s.std(0, ddof=1) / np.sqrt(n)).tolist()},
         "deviation": {"mean": dev.mean(0).tolist(), "sem": (dev.std(0, ddof=1) / np.sqrt(n)).tolist()},
         "late_minus_early": {"mean": float(diff.mean()), "sem": float(diff.std(ddof=1) / np.sqrt(n))},
@@ -114,13 +118,16 @@ def summary(result: dict[str, Any], early: int = 5) -> dict[str, Any]:
     idx = np.arange(len(s))
     rho = float(np.corrcoef(rank, idx)[0, 1])
     first_steps = dev[: max(1, len(dev) // 2)].mean(0)
-    return {"straightness_early": float(s[:early].mean()), "straightness_late": float(s[-early:].mean()),
-            "straightness_ratio_late_over_early": float(s[-early:].mean() / max(s[:early].mean(), 1e-12)),
-            "straightness_spearman_with_index": rho,
-            "deviation_first_half_early": float(first_steps[:early].mean()),
-            "deviation_first_half_late": float(first_steps[-early:].mean()),
-            # shown only if the per-sample difference (last 5 minus first 5 indices) exceeds 2 SEM
-            "early_straighter": bool(result["late_minus_early"]["mean"] > 2 * result["late_minus_early"]["sem"])}
+    return {
+        "straightness_early": float(s[:early].mean()),
+        "straightness_late": float(s[-early:].mean()),
+        "straightness_ratio_late_over_early": float(s[-early:].mean() / max(s[:early].mean(), 1e-12)),
+        "straightness_spearman_with_index": rho,
+        "deviation_first_half_early": float(first_steps[:early].mean()),
+        "deviation_first_half_late": float(first_steps[-early:].mean()),
+        # shown only if the per-sample difference (last 5 minus first 5 indices) exceeds 2 SEM
+        "early_straighter": bool(result["late_minus_early"]["mean"] > 2 * result["late_minus_early"]["sem"]),
+    }
 
 
 def format_tables(result: dict[str, Any], indices=None) -> str:
@@ -131,18 +138,26 @@ def format_tables(result: dict[str, Any], indices=None) -> str:
     s, se = np.asarray(result["straightness"]["mean"]), np.asarray(result["straightness"]["sem"])
     dev, dse = np.asarray(result["deviation"]["mean"]), np.asarray(result["deviation"]["sem"])
     head = "index      " + " ".join(f"{i:>13}" for i in indices)
-    lines = [f"Straightness S(A) per action index ({result['schedule']} schedule, {result['samples']} samples, "
-             f"mean +- 2 SEM; 0 = straight)", head,
-             "S(A)       " + " ".join(f"{s[i]:>6.3f}+-{2 * se[i]:<5.3f}" for i in indices), "",
-             "Deviation || x0_hat - A^0 || per sampling step (rows) and action index (columns), mean +- 2 SEM", head]
+    lines = [
+        f"Straightness S(A) per action index ({result['schedule']} schedule, {result['samples']} samples, "
+        f"mean +- 2 SEM; 0 = straight)",
+        head,
+        "S(A)       " + " ".join(f"{s[i]:>6.3f}+-{2 * se[i]:<5.3f}" for i in indices),
+        "",
+        "Deviation || x0_hat - A^0 || per sampling step (rows) and action index (columns), mean +- 2 SEM",
+        head,
+    ]
     for j in range(len(dev)):
         lines.append(f"step {j + 1:>2}    " + " ".join(f"{dev[j, i]:>6.3f}+-{2 * dse[j, i]:<5.3f}" for i in indices))
     sm = summary(result)
-    lines += ["", f"early indices (0-4) vs late ({h - 5}-{h - 1}): S = {sm['straightness_early']:.4f} vs "
-                  f"{sm['straightness_late']:.4f} (late / early = {sm['straightness_ratio_late_over_early']:.2f}); "
-                  f"Spearman(S, index) = {sm['straightness_spearman_with_index']:+.2f}; late - early = "
-                  f"{result['late_minus_early']['mean']:.4f} +- {2 * result['late_minus_early']['sem']:.4f} (2 SEM); "
-                  f"early straighter: {'yes' if sm['early_straighter'] else 'not shown'}"]
+    lines += [
+        "",
+        f"early indices (0-4) vs late ({h - 5}-{h - 1}): S = {sm['straightness_early']:.4f} vs "
+        f"{sm['straightness_late']:.4f} (late / early = {sm['straightness_ratio_late_over_early']:.2f}); "
+        f"Spearman(S, index) = {sm['straightness_spearman_with_index']:+.2f}; late - early = "
+        f"{result['late_minus_early']['mean']:.4f} +- {2 * result['late_minus_early']['sem']:.4f} (2 SEM); "
+        f"early straighter: {'yes' if sm['early_straighter'] else 'not shown'}",
+    ]
     u = result["hit_times"]
     lines += ["", "Hit times u_i (eq. 5, d = 0) per alpha", "alpha  " + " ".join(f"{i:>6}" for i in indices)]
     for a, row in u.items():

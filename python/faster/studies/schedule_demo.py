@@ -68,8 +68,15 @@ def grid(schedule, delay: int) -> str:
     return "\n".join(lines)
 
 
-def main(horizon: int = 16, steps: int = 10, alpha: float = 0.6, delay: int = 2, execution_horizon: int = 5,
-         action_dim: int = 7, seed: int = 0) -> int:
+def main(
+    horizon: int = 16,
+    steps: int = 10,
+    alpha: float = 0.6,
+    delay: int = 2,
+    execution_horizon: int = 5,
+    action_dim: int = 7,
+    seed: int = 0,
+) -> int:
     has = HorizonAwareSchedule(horizon, steps, alpha=alpha)
     const = ConstantSchedule(horizon, steps)
     print(f"FASTER demo: {has!r}, delay d={delay}, execution horizon s={execution_horizon}\n")
@@ -95,7 +102,7 @@ def main(horizon: int = 16, steps: int = 10, alpha: float = 0.6, delay: int = 2,
             print(f"{name:<10} {step:>4} {secs * 1e6:>8.0f}  {new}")
             if new and first_step is None:
                 first_step = step
-        err = float(np.abs(x[delay:delay + execution_horizon] - target[delay:delay + execution_horizon]).max())
+        err = float(np.abs(x[delay : delay + execution_horizon] - target[delay : delay + execution_horizon]).max())
         summary.append((name, first_step, step, err))
     print(f"\n{'schedule':<10} {'steps to 1st action':>20} {'steps run (early stop)':>23} {'max |a - target|':>17}")
     for name, first, total, err in summary:

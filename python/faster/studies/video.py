@@ -143,8 +143,14 @@ def pane_frame(pane: Pane, k: int, t0: float = 1 / 30, frame_dt: float = 1 / 15,
     launched = pane.launch_time is not None and k >= _first_frame_at(pane.launch_time, t0, frame_dt)
     respond = pane.response_time
     r = None if respond is None else _first_frame_at(respond, t0, frame_dt)
-    return PaneFrame(t=t, source=min(k, last), ended=k > last, launched=launched,
-                     responded=r is not None and k >= r, flash=r is not None and r <= k < r + flash_frames)
+    return PaneFrame(
+        t=t,
+        source=min(k, last),
+        ended=k > last,
+        launched=launched,
+        responded=r is not None and k >= r,
+        flash=r is not None and r <= k < r + flash_frames,
+    )
 
 
 def _font(size: int):
@@ -157,8 +163,9 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
-def compose_side_by_side(panes: Sequence[Pane], t0: float = 1 / 30, frame_dt: float = 1 / 15,
-                         flash_frames: int = 3, font_size: int = 16) -> list:
+def compose_side_by_side(
+    panes: Sequence[Pane], t0: float = 1 / 30, frame_dt: float = 1 / 15, flash_frames: int = 3, font_size: int = 16
+) -> list:
     """The side-by-side video as PIL RGB images, one per composite frame: pane i (left to
     right) shows ``panes[i]`` at the frame's simulated time ``t0 + k * frame_dt``, under
     ``HEADER`` px of labels (the mode; the clock; "ball launched"; "ended" once it holds its
@@ -176,7 +183,7 @@ def compose_side_by_side(panes: Sequence[Pane], t0: float = 1 / 30, frame_dt: fl
         raise InvalidArgumentError(f"panes without frames: {[p.label for p in panes if not p.frames]}")
     if len(shapes) != 1:
         raise InvalidArgumentError(f"the panes' frames differ in shape: {sorted(shapes)}")
-    (h, w, _), = shapes
+    ((h, w, _),) = shapes
     n = max(len(p.frames) for p in panes)
     for p in panes:  # a late response flashes on the held last frame, and the video ends after it
         if p.response_time is not None:
@@ -194,8 +201,9 @@ def compose_side_by_side(panes: Sequence[Pane], t0: float = 1 / 30, frame_dt: fl
             x = i * pane_w
             if f.flash:
                 draw.rectangle([x, HEADER, x + pane_w - 1, pane_h - 1], fill=FLASH)
-            img.paste(Image.fromarray(np.ascontiguousarray(p.frames[f.source], dtype=np.uint8)),
-                      (x + BORDER, HEADER + BORDER))
+            img.paste(
+                Image.fromarray(np.ascontiguousarray(p.frames[f.source], dtype=np.uint8)), (x + BORDER, HEADER + BORDER)
+            )
             draw.text((x + BORDER, 3), p.label, fill=TEXT, font=font)
             draw.text((x + pane_w - BORDER, 3), f"t = {f.t:.2f} s", fill=TEXT, font=font, anchor="ra")
             if f.launched:
@@ -204,8 +212,9 @@ def compose_side_by_side(panes: Sequence[Pane], t0: float = 1 / 30, frame_dt: fl
                 draw.text((x + pane_w - BORDER, 3 + line), "ended", fill=DIM, font=small, anchor="ra")
             if f.responded:
                 late = " (after the end)" if _first_frame_at(p.response_time, t0, frame_dt) >= len(p.frames) else ""
-                draw.text((x + BORDER, 3 + 2 * line), f"responds +{1e3 * p.reaction:.0f} ms{late}", fill=RESPONSE,
-                          font=font)
+                draw.text(
+                    (x + BORDER, 3 + 2 * line), f"responds +{1e3 * p.reaction:.0f} ms{late}", fill=RESPONSE, font=font
+                )
         images.append(img)
     return images
 

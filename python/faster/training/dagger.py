@@ -59,8 +59,17 @@ from ..runtime.messages import Request  # noqa: E402
 from ..runtime.modes import get_mode  # noqa: E402
 from ..runtime.plan import client_config  # noqa: E402
 
-__all__ = ["snapshot", "restore", "expert_chunk", "RecordingBackend", "DaggerConfig", "collect", "AggregateLoader",
-           "FORMAT", "VERSION"]
+__all__ = [
+    "snapshot",
+    "restore",
+    "expert_chunk",
+    "RecordingBackend",
+    "DaggerConfig",
+    "collect",
+    "AggregateLoader",
+    "FORMAT",
+    "VERSION",
+]
 
 FORMAT = "faster-aggregate"
 VERSION = 1
@@ -183,11 +192,20 @@ def _record_episode(env, labeler, policy, plan, profile, seed: int, max_rows: in
         prefix = request.prefix[: request.delay] if conditioned and request.prefix is not None else None
         label = expert_chunk(labeler, snapshot(env), prefix, h)
         obs = request.observation
-        rows.append({"images": np.asarray(obs["images"], np.uint8), "state": np.asarray(obs["state"], np.float32),
-                     "actions": label, "delay": 0 if prefix is None else len(prefix), "prompt": str(obs["prompt"])})
+        rows.append(
+            {
+                "images": np.asarray(obs["images"], np.uint8),
+                "state": np.asarray(obs["state"], np.float32),
+                "actions": label,
+                "delay": 0 if prefix is None else len(prefix),
+                "prompt": str(obs["prompt"]),
+            }
+        )
 
-    client = RobotClient(client_config(plan, policy),
-                         RecordingBackend(VirtualClockBackend(policy, profile, plan.mode, seed=seed), on_submit))
+    client = RobotClient(
+        client_config(plan, policy),
+        RecordingBackend(VirtualClockBackend(policy, profile, plan.mode, seed=seed), on_submit),
+    )
     drive(env, client, seed)
     if len(rows) > max_rows:
         keep = np.linspace(0, len(rows) - 1, max_rows).round().astype(int)
@@ -219,8 +237,16 @@ def _collect_part(args) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
             plan = plan_mode(cfg.mode, prof, policy.schedule("has"))
             rows = _record_episode(env, labeler, policy, plan, prof, seed, cfg.max_per_episode)
             out += rows
-            episodes.append({"seed": seed, "profile": name, "d": plan.delay, "s": plan.execution_horizon,
-                             "chunks": len(rows), "score": float(env.info.score)})
+            episodes.append(
+                {
+                    "seed": seed,
+                    "profile": name,
+                    "d": plan.delay,
+                    "s": plan.execution_horizon,
+                    "chunks": len(rows),
+                    "score": float(env.info.score),
+                }
+            )
     finally:
         env.close()
         labeler.close()
@@ -233,16 +259,22 @@ def _read_index(root: Path, pcfg) -> dict[str, Any]:
     if (index.get("format"), index.get("version")) != (FORMAT, VERSION):
         raise InvalidArgumentError(f"{root / INDEX_FILE}: not a {FORMAT} v{VERSION} index")
     if (index["horizon"], index["action_dim"]) != (pcfg.horizon, pcfg.action_dim):
-        raise ShapeError(f"{root} holds chunks of H = {index['horizon']}, D = {index['action_dim']}; the "
-                         f"policy makes H = {pcfg.horizon}, D = {pcfg.action_dim}")
+        raise ShapeError(
+            f"{root} holds chunks of H = {index['horizon']}, D = {index['action_dim']}; the "
+            f"policy makes H = {pcfg.horizon}, D = {pcfg.action_dim}"
+        )
     return index
 
 
 def _write_chunks(path: Path, rows: list[dict[str, Any]]) -> None:
-    np.savez_compressed(path, images=np.stack([r["images"] for r in rows]), state=np.stack([r["state"] for r in rows]),
-                        actions=np.stack([r["actions"] for r in rows]),
-                        delay=np.array([r["delay"] for r in rows], np.int64),
-                        prompt=np.array([r["prompt"] for r in rows], dtype="<U64"))
+    np.savez_compressed(
+        path,
+        images=np.stack([r["images"] for r in rows]),
+        state=np.stack([r["state"] for r in rows]),
+        actions=np.stack([r["actions"] for r in rows]),
+        delay=np.array([r["delay"] for r in rows], np.int64),
+        prompt=np.array([r["prompt"] for r in rows], dtype="<U64"),
+    )
 
 
 def collect(cfg: DaggerConfig) -> dict[str, Any]:
@@ -257,12 +289,21 @@ def collect(cfg: DaggerConfig) -> dict[str, Any]:
     pcfg, _ = read_config(resolve_checkpoint(cfg.policy))
     out = Path(cfg.out)  # made only once there is something to write (make sees a partial run as none)
     index_path = out / INDEX_FILE
-    index = _read_index(out, pcfg) if index_path.is_file() else {
-        "format": FORMAT, "version": VERSION, "horizon": pcfg.horizon, "action_dim": pcfg.action_dim, "files": [],
-        "runs": []}
+    index = (
+        _read_index(out, pcfg)
+        if index_path.is_file()
+        else {
+            "format": FORMAT,
+            "version": VERSION,
+            "horizon": pcfg.horizon,
+            "action_dim": pcfg.action_dim,
+            "files": [],
+            "runs": [],
+        }
+    )
     seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     per = max(1, math.ceil(len(seeds) / cfg.jobs))
-    parts = [(cfg, seeds[i:i + per], cfg.progress and i == 0) for i in range(0, len(seeds), per)]
+    parts = [(cfg, seeds[i : i + per], cfg.progress and i == 0) for i in range(0, len(seeds), per)]
     if cfg.jobs == 1:
         results = [_collect_part(p) for p in parts]
     else:
@@ -275,9 +316,17 @@ def collect(cfg: DaggerConfig) -> dict[str, Any]:
     name = f"chunks_{len(index['files']):03d}.npz"
     out.mkdir(parents=True, exist_ok=True)
     _write_chunks(out / name, rows)
-    run = {"task": cfg.task, "policy": str(cfg.policy), "mode": cfg.mode, "profiles": list(cfg.profiles),
-           "seeds": [cfg.seed, cfg.seed + cfg.episodes - 1], "file": name, "chunks": len(rows),
-           "score_mean": float(np.mean([e["score"] for e in episodes])), "episodes": episodes}
+    run = {
+        "task": cfg.task,
+        "policy": str(cfg.policy),
+        "mode": cfg.mode,
+        "profiles": list(cfg.profiles),
+        "seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
+        "file": name,
+        "chunks": len(rows),
+        "score_mean": float(np.mean([e["score"] for e in episodes])),
+        "episodes": episodes,
+    }
     index["files"].append(name)
     index["runs"].append(run)
     tmp = index_path.with_suffix(".tmp")
@@ -310,15 +359,20 @@ class AggregateLoader:
         self.delay = np.concatenate(parts["delay"]).astype(np.int64)
         prompts = np.concatenate(parts["prompt"])
         self.tokens = np.stack([tokenize_prompt(str(p), pcfg.max_prompt_tokens) for p in prompts])
-        if self.images.shape[1:] != (pcfg.num_cameras, pcfg.image_size, pcfg.image_size, 3) \
-                or self.state.shape[1] != pcfg.state_dim:
-            raise ShapeError(f"aggregated observations {list(self.images.shape[1:])}, state {self.state.shape[1]} do "
-                             "not match the policy")
+        if (
+            self.images.shape[1:] != (pcfg.num_cameras, pcfg.image_size, pcfg.image_size, 3)
+            or self.state.shape[1] != pcfg.state_dim
+        ):
+            raise ShapeError(
+                f"aggregated observations {list(self.images.shape[1:])}, state {self.state.shape[1]} do "
+                "not match the policy"
+            )
         if not (np.isfinite(self.actions).all() and np.isfinite(self.state).all()):
             raise InvalidArgumentError("aggregated chunks hold NaN or inf")
         if (self.delay < 0).any() or (self.delay >= pcfg.horizon).any():
-            raise InvalidArgumentError(f"aggregated delays must be in [0, H), "
-                                       f"got {self.delay.min()}..{self.delay.max()}")
+            raise InvalidArgumentError(
+                f"aggregated delays must be in [0, H), got {self.delay.min()}..{self.delay.max()}"
+            )
         self.rng = np.random.default_rng(seed)
 
     def __len__(self) -> int:
@@ -326,14 +380,21 @@ class AggregateLoader:
 
     def sample(self, m: int) -> dict[str, np.ndarray]:
         idx = self.rng.integers(0, len(self), size=m)
-        return {"images": self.images[idx], "tokens": self.tokens[idx], "state": self.state[idx],
-                "actions": self.actions[idx], "delay": self.delay[idx]}
+        return {
+            "images": self.images[idx],
+            "tokens": self.tokens[idx],
+            "state": self.state[idx],
+            "actions": self.actions[idx],
+            "delay": self.delay[idx],
+        }
 
 
 def summary_table(runs: Sequence[dict[str, Any]]) -> str:
     """One line per aggregation run: task, mode, profiles, episodes, chunks, the score while collecting."""
     lines = [f"{'task':<9} {'mode':<7} {'profiles':<22} {'episodes':>8} {'chunks':>7} {'score':>6}"]
     for r in runs:
-        lines.append(f"{r['task']:<9} {r['mode']:<7} {','.join(r['profiles']):<22} {len(r['episodes']):>8} "
-                     f"{r['chunks']:>7} {r['score_mean']:>6.3f}")
+        lines.append(
+            f"{r['task']:<9} {r['mode']:<7} {','.join(r['profiles']):<22} {len(r['episodes']):>8} "
+            f"{r['chunks']:>7} {r['score_mean']:>6.3f}"
+        )
     return "\n".join(lines)

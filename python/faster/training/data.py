@@ -36,8 +36,18 @@ import numpy as np
 from ..errors import InvalidArgumentError, ShapeError
 from ..policy.observation import tokenize_prompt
 
-__all__ = ["Episode", "EpisodeDataset", "ChunkLoader", "write_dataset", "write_episode", "write_index",
-           "synthetic_episodes", "load_datasets", "FORMAT", "VERSION"]
+__all__ = [
+    "Episode",
+    "EpisodeDataset",
+    "ChunkLoader",
+    "write_dataset",
+    "write_episode",
+    "write_index",
+    "synthetic_episodes",
+    "load_datasets",
+    "FORMAT",
+    "VERSION",
+]
 
 FORMAT = "faster-episodes"
 VERSION = 1
@@ -57,8 +67,9 @@ class Episode:
     def __post_init__(self) -> None:
         t = self.actions.shape[0]
         if self.images.dtype != np.uint8 or self.images.ndim != 5 or self.images.shape[-1] != 3:
-            raise ShapeError(f"episode images: expected uint8 [T, C, S, S, 3], "
-                             f"got {self.images.dtype} {list(self.images.shape)}")
+            raise ShapeError(
+                f"episode images: expected uint8 [T, C, S, S, 3], got {self.images.dtype} {list(self.images.shape)}"
+            )
         for name in ("images", "state", "timestamps"):
             if getattr(self, name).shape[0] != t:
                 raise ShapeError(f"episode {name} has {getattr(self, name).shape[0]} steps, actions have {t}")
@@ -97,28 +108,50 @@ def write_episode(path: str | Path, index: int, ep: Episode) -> dict[str, Any]:
     """Writes ``ep`` as episode ``index`` of the dataset directory ``path`` (atomically, see
     the module docstring); returns its entry of ``dataset.json``'s ``episodes`` list."""
     name = f"episode_{index:06d}.npz"
-    _replace(Path(path) / name, lambda f: np.savez_compressed(
-        f, images=ep.images, state=ep.state.astype(np.float32), actions=ep.actions.astype(np.float32),
-        timestamps=ep.timestamps.astype(np.float64)))
+    _replace(
+        Path(path) / name,
+        lambda f: np.savez_compressed(
+            f,
+            images=ep.images,
+            state=ep.state.astype(np.float32),
+            actions=ep.actions.astype(np.float32),
+            timestamps=ep.timestamps.astype(np.float64),
+        ),
+    )
     return {"file": name, "length": ep.length, "seed": ep.seed, "prompt": ep.prompt}
 
 
-def write_index(path: str | Path, entries: Sequence[dict[str, Any]], dims: Sequence[int], fps: float = 30.0,
-                meta: dict[str, Any] | None = None) -> Path:
+def write_index(
+    path: str | Path,
+    entries: Sequence[dict[str, Any]],
+    dims: Sequence[int],
+    fps: float = 30.0,
+    meta: dict[str, Any] | None = None,
+) -> Path:
     """Writes ``dataset.json`` for episode files already written (:func:`write_episode`'s
     ``entries``); ``dims`` is (cameras, image size, state_dim, action_dim). Returns the path."""
     if not entries:
         raise InvalidArgumentError("a dataset needs at least one episode")
     c, size, state_dim, action_dim = (int(d) for d in dims)
-    doc = {"format": FORMAT, "version": VERSION, "fps": float(fps), "num_cameras": c, "image_size": size,
-           "state_dim": state_dim, "action_dim": action_dim, "episodes": list(entries), "meta": meta or {}}
+    doc = {
+        "format": FORMAT,
+        "version": VERSION,
+        "fps": float(fps),
+        "num_cameras": c,
+        "image_size": size,
+        "state_dim": state_dim,
+        "action_dim": action_dim,
+        "episodes": list(entries),
+        "meta": meta or {},
+    }
     out = Path(path)
     _write_text(out / INDEX_FILE, json.dumps(doc, indent=2))
     return out
 
 
-def write_dataset(path: str | Path, episodes: Iterable[Episode], fps: float = 30.0,
-                  meta: dict[str, Any] | None = None) -> Path:
+def write_dataset(
+    path: str | Path, episodes: Iterable[Episode], fps: float = 30.0, meta: dict[str, Any] | None = None
+) -> Path:
     """Writes ``episodes`` as a dataset directory (see the module docstring); returns its path."""
     out = Path(path)
     out.mkdir(parents=True, exist_ok=True)
@@ -138,8 +171,13 @@ def write_dataset(path: str | Path, episodes: Iterable[Episode], fps: float = 30
 class EpisodeDataset:
     """All episodes of a dataset directory, in memory (the project's datasets are small)."""
 
-    def __init__(self, episodes: Sequence[Episode], fps: float = 30.0, meta: dict[str, Any] | None = None,
-                 sources: Sequence[int] | None = None):
+    def __init__(
+        self,
+        episodes: Sequence[Episode],
+        fps: float = 30.0,
+        meta: dict[str, Any] | None = None,
+        sources: Sequence[int] | None = None,
+    ):
         if not episodes:
             raise InvalidArgumentError("a dataset needs at least one episode")
         self.episodes = list(episodes)
@@ -161,8 +199,10 @@ class EpisodeDataset:
         index_path = root / INDEX_FILE
         if not index_path.is_file():
             if (root / PROGRESS_FILE).is_file():
-                raise InvalidArgumentError(f"{root} is a collection that has not finished (no {INDEX_FILE} yet): "
-                                           "rerun its `faster collect` command to finish it")
+                raise InvalidArgumentError(
+                    f"{root} is a collection that has not finished (no {INDEX_FILE} yet): "
+                    "rerun its `faster collect` command to finish it"
+                )
             raise InvalidArgumentError(f"{root} is not a dataset: no {INDEX_FILE}")
         doc = json.loads(index_path.read_text())
         if doc.get("format") != FORMAT or doc.get("version") != VERSION:
@@ -170,9 +210,16 @@ class EpisodeDataset:
         episodes = []
         for entry in doc["episodes"]:
             with np.load(root / entry["file"], allow_pickle=False) as z:
-                episodes.append(Episode(images=z["images"], state=z["state"], actions=z["actions"],
-                                        timestamps=z["timestamps"], prompt=entry.get("prompt", ""),
-                                        seed=entry.get("seed")))
+                episodes.append(
+                    Episode(
+                        images=z["images"],
+                        state=z["state"],
+                        actions=z["actions"],
+                        timestamps=z["timestamps"],
+                        prompt=entry.get("prompt", ""),
+                        seed=entry.get("seed"),
+                    )
+                )
         return cls(episodes, fps=doc.get("fps", 30.0), meta=doc.get("meta"))
 
     def __len__(self) -> int:
@@ -190,8 +237,10 @@ class EpisodeDataset:
         for k, ds in enumerate(datasets):
             this = (ds.num_cameras, ds.image_size, ds.state_dim, ds.action_dim, ds.fps)
             if this != shape:
-                raise ShapeError(f"dataset {k} has (cameras, size, state_dim, action_dim, fps) {this}, "
-                                 f"dataset 0 has {shape}: they cannot be trained together")
+                raise ShapeError(
+                    f"dataset {k} has (cameras, size, state_dim, action_dim, fps) {this}, "
+                    f"dataset 0 has {shape}: they cannot be trained together"
+                )
             episodes += ds.episodes
             sources += [k] * len(ds.episodes)
             metas.append(ds.meta)
@@ -210,7 +259,7 @@ class EpisodeDataset:
             n = len(idx)
             n_val = min(n - 1, max(1, int(np.ceil(val_fraction * n)))) if n > 1 else 0
             train_idx += idx[: n - n_val]
-            val_idx += idx[n - n_val:] if n_val else idx
+            val_idx += idx[n - n_val :] if n_val else idx
         if not train_idx:
             train_idx = val_idx
 
@@ -223,8 +272,12 @@ class EpisodeDataset:
         """Mean and standard deviation of state and actions over every step."""
         state = np.concatenate([e.state for e in self.episodes])
         actions = np.concatenate([e.actions for e in self.episodes])
-        return {"state_mean": state.mean(0), "state_std": state.std(0),
-                "action_mean": actions.mean(0), "action_std": actions.std(0)}
+        return {
+            "state_mean": state.mean(0),
+            "state_std": state.std(0),
+            "action_mean": actions.mean(0),
+            "action_std": actions.std(0),
+        }
 
 
 def load_datasets(spec: str) -> EpisodeDataset:
@@ -245,8 +298,9 @@ class ChunkLoader:
     episode's first action repeated before its start), for stale-prefix training.
     """
 
-    def __init__(self, dataset: EpisodeDataset, horizon: int, max_prompt_tokens: int, seed: int = 0,
-                 relative_dims: int = 0):
+    def __init__(
+        self, dataset: EpisodeDataset, horizon: int, max_prompt_tokens: int, seed: int = 0, relative_dims: int = 0
+    ):
         self.dataset = dataset
         self.horizon = horizon
         self.relative_dims = relative_dims  # chunks' first k dims relative to the state at their start
@@ -265,8 +319,12 @@ class ChunkLoader:
         if self.relative_dims:
             actions = actions.copy()
             actions[:, : self.relative_dims] -= ep.state[t, : self.relative_dims]
-        out = {"images": ep.images[t], "tokens": self._tokens[episode], "state": ep.state[t],
-               "actions": actions[lookback:]}
+        out = {
+            "images": ep.images[t],
+            "tokens": self._tokens[episode],
+            "state": ep.state[t],
+            "actions": actions[lookback:],
+        }
         if lookback:
             out["history"] = actions[:lookback]
         return out
@@ -287,8 +345,16 @@ class ChunkLoader:
         return {k: np.stack([it[k] for it in items]) for k in items[0]}
 
 
-def synthetic_episodes(num_episodes: int, *, state_dim: int = 14, action_dim: int = 8, image_size: int = 64,
-                       num_cameras: int = 1, length: int = 40, seed: int = 0) -> list[Episode]:
+def synthetic_episodes(
+    num_episodes: int,
+    *,
+    state_dim: int = 14,
+    action_dim: int = 8,
+    image_size: int = 64,
+    num_cameras: int = 1,
+    length: int = 40,
+    seed: int = 0,
+) -> list[Episode]:
     """A toy reaching task with a known answer, for tests and smoke runs of the trainer.
 
     Each episode draws a goal g in [-1, 1]^D and a start p_0; the expert moves a fraction of
@@ -313,8 +379,16 @@ def synthetic_episodes(num_episodes: int, *, state_dim: int = 14, action_dim: in
         img = np.full((num_cameras, image_size, image_size, 3), 30, dtype=np.uint8)
         r = int((goal[0] + 1) / 2 * (image_size - 8))
         c = int((goal[1 % action_dim] + 1) / 2 * (image_size - 8))
-        img[:, r:r + 8, c:c + 8] = 230
+        img[:, r : r + 8, c : c + 8] = 230
         images = np.repeat(img[None], length, axis=0)
-        episodes.append(Episode(images=images, state=np.stack(states), actions=np.stack(actions),
-                                timestamps=np.arange(length) / 30.0, prompt="reach the goal", seed=seed * 100003 + k))
+        episodes.append(
+            Episode(
+                images=images,
+                state=np.stack(states),
+                actions=np.stack(actions),
+                timestamps=np.arange(length) / 30.0,
+                prompt="reach the goal",
+                seed=seed * 100003 + k,
+            )
+        )
     return episodes

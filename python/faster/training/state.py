@@ -44,11 +44,38 @@ STATE_FILE = "train_state.safetensors"
 STATE_JSON = "train_state.json"
 
 # Fields that must not change across a resume (the rest, e.g. steps or val_every, may).
-RESUME_FIXED = ("data", "init", "aggregate", "aggregate_fraction", "run_delays", "run_delay_weight", "preset", "model",
-                "batch_size", "mix_p", "independent", "max_delay", "delay_dist", "prefix_noise", "stale_prefix",
-                "prefix_dropout", "alpha", "u0", "num_steps", "rho_dist", "seed", "lr", "min_lr_ratio",
-                "lr_schedule", "warmup_steps", "weight_decay", "grad_clip", "ema_decay", "synthetic_episodes",
-                "val_fraction")
+RESUME_FIXED = (
+    "data",
+    "init",
+    "aggregate",
+    "aggregate_fraction",
+    "run_delays",
+    "run_delay_weight",
+    "preset",
+    "model",
+    "batch_size",
+    "mix_p",
+    "independent",
+    "max_delay",
+    "delay_dist",
+    "prefix_noise",
+    "stale_prefix",
+    "prefix_dropout",
+    "alpha",
+    "u0",
+    "num_steps",
+    "rho_dist",
+    "seed",
+    "lr",
+    "min_lr_ratio",
+    "lr_schedule",
+    "warmup_steps",
+    "weight_decay",
+    "grad_clip",
+    "ema_decay",
+    "synthetic_episodes",
+    "val_fraction",
+)
 
 _DEFAULTS = TrainConfig(data="", out="")
 
@@ -80,8 +107,12 @@ class RankStreams:
     aggregate: np.random.Generator | None = None
 
     def to_json(self, step: int) -> dict[str, Any]:
-        doc = {"step": step, "loader_rng": self.loader.bit_generator.state, "draw_rng": self.draws.bit_generator.state,
-               "noise_rng": base64.b64encode(self.noise.get_state().numpy().tobytes()).decode()}
+        doc = {
+            "step": step,
+            "loader_rng": self.loader.bit_generator.state,
+            "draw_rng": self.draws.bit_generator.state,
+            "noise_rng": base64.b64encode(self.noise.get_state().numpy().tobytes()).decode(),
+        }
         if self.aggregate is not None:
             doc["aggregate_rng"] = self.aggregate.bit_generator.state
         return doc
@@ -106,8 +137,16 @@ class TrainingState:
     the last validation; ``resumed_from`` is the step a resume started at (None for a fresh run).
     """
 
-    def __init__(self, out: str | Path, net: torch.nn.Module, opt: torch.optim.Optimizer,
-                 ema: dict[str, torch.Tensor] | None, streams: RankStreams, rank: int = 0, world: int = 1):
+    def __init__(
+        self,
+        out: str | Path,
+        net: torch.nn.Module,
+        opt: torch.optim.Optimizer,
+        ema: dict[str, torch.Tensor] | None,
+        streams: RankStreams,
+        rank: int = 0,
+        world: int = 1,
+    ):
         self.out = Path(out)
         self.net, self.opt, self.ema, self.streams = net, opt, ema, streams
         self.rank, self.world = rank, world
@@ -134,8 +173,9 @@ class TrainingState:
     def save(self, cfg: TrainConfig, meta: dict[str, Any]) -> None:
         """Rank 0: the shipped checkpoint (EMA weights, in ``cfg.save_dtype``) and the exact
         training state (weights, EMA, optimizer moments, counters)."""
-        save_checkpoint(self.out, self.net, meta=meta, state_dict=self.shipped_state_dict(),
-                        dtype=getattr(torch, cfg.save_dtype))
+        save_checkpoint(
+            self.out, self.net, meta=meta, state_dict=self.shipped_state_dict(), dtype=getattr(torch, cfg.save_dtype)
+        )
         tensors: dict[str, torch.Tensor] = {}
         for k, v in self.net.state_dict().items():
             tensors[f"model/{k}"] = v.detach().cpu().contiguous()
@@ -148,8 +188,13 @@ class TrainingState:
                 for key, value in self.opt.state.get(p, {}).items():
                     tensors[f"opt/{names[id(p)]}/{key}"] = torch.as_tensor(value).detach().cpu().contiguous()
         _replace(self.out / STATE_FILE, lambda p: save_file(tensors, str(p)))
-        doc = {"step": self.step, "history": self.history, "recent": self.recent, "train_config": cfg.to_dict(),
-               "world_size": self.world}
+        doc = {
+            "step": self.step,
+            "history": self.history,
+            "recent": self.recent,
+            "train_config": cfg.to_dict(),
+            "world_size": self.world,
+        }
         _replace(self.out / STATE_JSON, lambda p: p.write_text(json.dumps(doc)))
 
     # --------------------------------------------------------------------------- resuming
@@ -170,15 +215,17 @@ class TrainingState:
             if norm(saved.get(key, getattr(_DEFAULTS, key))) != norm(getattr(cfg, key)):  # (older runs: the default)
                 raise CheckpointError(f"cannot resume {out}: {key} was {saved.get(key)!r}, now {getattr(cfg, key)!r}")
         if doc.get("world_size") != self.world:
-            raise CheckpointError(f"cannot resume {out}: it ran on {doc.get('world_size')} process(es), "
-                                  f"now {self.world}")
+            raise CheckpointError(
+                f"cannot resume {out}: it ran on {doc.get('world_size')} process(es), now {self.world}"
+            )
         rng_path = out / rng_file(self.rank)
         if not rng_path.is_file():
             raise CheckpointError(f"cannot resume {out}: {rng_path.name} is missing")
         rng = json.loads(rng_path.read_text())
         if rng.get("step") != doc["step"]:
-            raise CheckpointError(f"cannot resume {out}: {rng_path.name} is from step {rng.get('step')}, "
-                                  f"the state from {doc['step']}")
+            raise CheckpointError(
+                f"cannot resume {out}: {rng_path.name} is from step {rng.get('step')}, the state from {doc['step']}"
+            )
         tensors = load_file(str(out / STATE_FILE))
         self.net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model/")})
         if self.ema is not None:

@@ -80,8 +80,17 @@ from ..schedule import HorizonAwareSchedule
 from .data import ChunkLoader, EpisodeDataset, load_datasets, synthetic_episodes
 from .state import RankStreams, TrainingState
 
-__all__ = ["TrainConfig", "train", "flow_matching_loss", "draw_training_times", "prefix_perturbation",
-           "stale_prefix_actions", "delay_probabilities", "load_init", "main"]
+__all__ = [
+    "TrainConfig",
+    "train",
+    "flow_matching_loss",
+    "draw_training_times",
+    "prefix_perturbation",
+    "stale_prefix_actions",
+    "delay_probabilities",
+    "load_init",
+    "main",
+]
 
 
 # ------------------------------------------------------------------------------------ the loss
@@ -157,9 +166,16 @@ def stale_prefix_actions(batch: dict[str, torch.Tensor], lag: torch.Tensor) -> t
     return torch.gather(seq, 1, idx.unsqueeze(-1).expand(-1, -1, seq.shape[-1]))
 
 
-def flow_matching_loss(model, batch: dict[str, torch.Tensor], tau: torch.Tensor, mask: torch.Tensor,
-                       eps: torch.Tensor, net: PolicyNet, prefix_perturbation: torch.Tensor | None = None,
-                       prefix_actions: torch.Tensor | None = None) -> torch.Tensor:
+def flow_matching_loss(
+    model,
+    batch: dict[str, torch.Tensor],
+    tau: torch.Tensor,
+    mask: torch.Tensor,
+    eps: torch.Tensor,
+    net: PolicyNet,
+    prefix_perturbation: torch.Tensor | None = None,
+    prefix_actions: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Eq. supp5. ``model`` is ``net`` or its DDP wrapper; ``batch`` holds unnormalized tensors;
     tau [B, H] (0 on the prefix), mask [B, H] (i >= d), eps [B, H, D] ~ N(0, I).
     The prefix tokens hold the demonstration's actions, or ``prefix_actions`` [B, H, D]
@@ -215,8 +231,14 @@ def _lr_factor(step: int, cfg: TrainConfig) -> float:
 def _load_data(cfg: TrainConfig) -> EpisodeDataset:
     if cfg.data == "synthetic":
         pc = policy_config(cfg.preset, **cfg.model)
-        eps = synthetic_episodes(cfg.synthetic_episodes, state_dim=pc.state_dim, action_dim=pc.action_dim,
-                                 image_size=pc.image_size, num_cameras=pc.num_cameras, seed=cfg.seed)
+        eps = synthetic_episodes(
+            cfg.synthetic_episodes,
+            state_dim=pc.state_dim,
+            action_dim=pc.action_dim,
+            image_size=pc.image_size,
+            num_cameras=pc.num_cameras,
+            seed=cfg.seed,
+        )
         return EpisodeDataset(eps, meta={"task": "synthetic-reach"})
     return load_datasets(cfg.data)
 
@@ -273,16 +295,26 @@ class _Trainer:
             self.net.load_state_dict(init_state)
         else:
             overrides = dict(cfg.model)
-            overrides.update(num_cameras=data.num_cameras, image_size=data.image_size, state_dim=data.state_dim,
-                             action_dim=data.action_dim, num_steps=cfg.num_steps, alpha=cfg.alpha, u0=cfg.u0)
+            overrides.update(
+                num_cameras=data.num_cameras,
+                image_size=data.image_size,
+                state_dim=data.state_dim,
+                action_dim=data.action_dim,
+                num_steps=cfg.num_steps,
+                alpha=cfg.alpha,
+                u0=cfg.u0,
+            )
             self.pcfg = policy_config(cfg.preset, **overrides)
             self.net = PolicyNet(self.pcfg)
         if not cfg.init or cfg.init_normalization == "data":
             stats = data.normalization()
             k = self.pcfg.relative_action_dims
             if k:  # normalize the relative actions the model is trained on
-                stats.update(ChunkLoader(data, self.pcfg.horizon, self.pcfg.max_prompt_tokens,
-                                         relative_dims=k).action_normalization(seed=cfg.seed))
+                stats.update(
+                    ChunkLoader(
+                        data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, relative_dims=k
+                    ).action_normalization(seed=cfg.seed)
+                )
             self.net.set_normalization(**stats)
         self.net.to(self.device)
         self.model = self.net
@@ -292,13 +324,21 @@ class _Trainer:
         decay, no_decay = [], []
         for name, p in self.net.named_parameters():
             (no_decay if p.ndim < 2 or name.endswith("_pos") or "null_time" in name else decay).append(p)
-        self.opt = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
-                                      {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr, betas=(0.9, 0.95))
+        self.opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=cfg.lr,
+            betas=(0.9, 0.95),
+        )
         self.ema = {k: p.detach().clone() for k, p in self.net.named_parameters()} if cfg.ema_decay > 0 else None
         self.schedule = HorizonAwareSchedule(self.pcfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0)
         rank_seed = cfg.seed + 7919 * self.dd.rank
-        self.loader = ChunkLoader(self.train_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=rank_seed,
-                                  relative_dims=self.pcfg.relative_action_dims)
+        self.loader = ChunkLoader(
+            self.train_data,
+            self.pcfg.horizon,
+            self.pcfg.max_prompt_tokens,
+            seed=rank_seed,
+            relative_dims=self.pcfg.relative_action_dims,
+        )
         self.aggregate = None
         if cfg.aggregate:
             from .dagger import AggregateLoader
@@ -306,17 +346,25 @@ class _Trainer:
             if self.pcfg.relative_action_dims:
                 raise InvalidArgumentError("aggregated chunks hold absolute actions: relative_action_dims must be 0")
             self.aggregate = AggregateLoader(cfg.aggregate, self.pcfg, seed=rank_seed + 3)
-        self.streams = RankStreams(loader=self.loader.rng, draws=np.random.default_rng(rank_seed + 1),
-                                   noise=torch.Generator().manual_seed(rank_seed + 2),
-                                   aggregate=None if self.aggregate is None else self.aggregate.rng)
+        self.streams = RankStreams(
+            loader=self.loader.rng,
+            draws=np.random.default_rng(rank_seed + 1),
+            noise=torch.Generator().manual_seed(rank_seed + 2),
+            aggregate=None if self.aggregate is None else self.aggregate.rng,
+        )
         self.state = TrainingState(cfg.out, self.net, self.opt, self.ema, self.streams, self.dd.rank, self.dd.world)
         self._val = self._make_val_set()
 
     # -- validation set: fixed chunks, noise and times, evaluated under both schedules
     def _make_val_set(self) -> list[dict[str, Any]]:
         cfg = self.cfg
-        loader = ChunkLoader(self.val_data, self.pcfg.horizon, self.pcfg.max_prompt_tokens, seed=cfg.seed + 104729,
-                             relative_dims=self.pcfg.relative_action_dims)
+        loader = ChunkLoader(
+            self.val_data,
+            self.pcfg.horizon,
+            self.pcfg.max_prompt_tokens,
+            seed=cfg.seed + 104729,
+            relative_dims=self.pcfg.relative_action_dims,
+        )
         rng = np.random.default_rng(cfg.seed + 15485863)
         gen = torch.Generator().manual_seed(cfg.seed + 3)
         out = []
@@ -332,8 +380,9 @@ class _Trainer:
             prefix = np.arange(self.pcfg.horizon)[None, :] < np.asarray(draws["delay"])[:, None]
             tau = np.where(prefix, 0.0, draws["tau_tokens"]).astype(np.float32)
             return torch.from_numpy(tau).to(self.device), torch.from_numpy(~prefix).to(self.device)
-        tau, mask = self.schedule.training_timesteps(draws["rho"], draws["delay"],
-                                                     draws["use_has"] if use_has is None else use_has)
+        tau, mask = self.schedule.training_timesteps(
+            draws["rho"], draws["delay"], draws["use_has"] if use_has is None else use_has
+        )
         return torch.from_numpy(tau).to(self.device), torch.from_numpy(mask).to(self.device)
 
     @torch.no_grad()
@@ -387,7 +436,7 @@ class _Trainer:
         if agg_delay is not None:
             m = len(agg_delay)
             draws["delay"] = np.concatenate([draws["delay"][: cfg.batch_size - m], agg_delay])
-            on_policy[cfg.batch_size - m:] = True
+            on_policy[cfg.batch_size - m :] = True
         tau, mask = self._timesteps(draws)
         eps = torch.randn(cfg.batch_size, self.pcfg.horizon, self.pcfg.action_dim, generator=noise).to(self.device)
         pert = prefix_perturbation(noise, cfg, eps.shape).to(self.device) if cfg.prefix_noise > 0 else None
@@ -399,7 +448,7 @@ class _Trainer:
             lag[on_policy] = 0
             stale = stale_prefix_actions(batch, lag.to(self.device))
         if cfg.prefix_dropout > 0:  # those samples' prefix rows become noise: x_prefix = eps
-            drop = ((torch.rand(cfg.batch_size, generator=noise) < cfg.prefix_dropout) & ~on_policy)
+            drop = (torch.rand(cfg.batch_size, generator=noise) < cfg.prefix_dropout) & ~on_policy
             drop = drop.view(-1, 1, 1).to(self.device)
             swap = eps - self.net.normalize_actions(batch["actions"] if stale is None else stale)
             pert = torch.where(drop, swap, torch.zeros_like(eps) if pert is None else pert)
@@ -413,8 +462,10 @@ class _Trainer:
             dist.all_reduce(flag, op=dist.ReduceOp.MIN)
             finite = bool(flag.item() == 1.0)
         if not finite:
-            raise InvalidArgumentError(f"the training loss became {value} at step {st.step + 1} (on some rank); "
-                                       "nothing was updated; lower lr or check the data")
+            raise InvalidArgumentError(
+                f"the training loss became {value} at step {st.step + 1} (on some rank); "
+                "nothing was updated; lower lr or check the data"
+            )
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.net.parameters(), cfg.grad_clip)
@@ -440,13 +491,21 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
         print(f"resumed {cfg.out} at step {st.step}", file=sys.stderr)
     meta = dict(meta or {})
     if tr.init_meta is not None:
-        meta["init"] = {"checkpoint": cfg.init, "train_config": tr.init_meta.get("train_config"),
-                        "step": tr.init_meta.get("step")}
+        meta["init"] = {
+            "checkpoint": cfg.init,
+            "train_config": tr.init_meta.get("train_config"),
+            "step": tr.init_meta.get("step"),
+        }
     meta["delay_probabilities"] = [round(float(p), 6) for p in delay_probabilities(cfg, tr.pcfg.horizon)]
-    meta.update(train_config=cfg.to_dict(), parameters=tr.net.num_parameters(), world_size=dd.world,
-                episodes={"train": len(tr.train_data), "val": len(tr.val_data)})
-    bar = tqdm(total=cfg.steps, initial=st.step, disable=not (cfg.progress and dd.main), desc="train",
-               dynamic_ncols=True)
+    meta.update(
+        train_config=cfg.to_dict(),
+        parameters=tr.net.num_parameters(),
+        world_size=dd.world,
+        episodes={"train": len(tr.train_data), "val": len(tr.val_data)},
+    )
+    bar = tqdm(
+        total=cfg.steps, initial=st.step, disable=not (cfg.progress and dd.main), desc="train", dynamic_ncols=True
+    )
     started = time.perf_counter()
     if st.step == 0 and dd.main:
         st.history.append({"step": 0, **tr.validate()})
@@ -459,8 +518,10 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
             entry = {"step": st.step, "train": float(np.mean(st.recent)), **tr.validate()}
             st.recent = []
             st.history.append(entry)
-            bar.write(f"step {st.step}: train {entry['train']:.4f}  val(HAS) {entry['val_has']:.4f}  "
-                      f"val(constant) {entry['val_constant']:.4f}")
+            bar.write(
+                f"step {st.step}: train {entry['train']:.4f}  val(HAS) {entry['val_has']:.4f}  "
+                f"val(constant) {entry['val_constant']:.4f}"
+            )
         if st.step % cfg.save_every == 0 or st.step == cfg.steps:
             st.save_streams()
             if dd.main:
@@ -469,9 +530,16 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
     if dd.enabled:
         dist.barrier()
     seconds = time.perf_counter() - started
-    result = {"history": st.history, "final": st.history[-1] if st.history else {}, "out": cfg.out,
-              "steps": st.step, "seconds": seconds, "rank": dd.rank, "world_size": dd.world,
-              "resumed_from": st.resumed_from}
+    result = {
+        "history": st.history,
+        "final": st.history[-1] if st.history else {},
+        "out": cfg.out,
+        "steps": st.step,
+        "seconds": seconds,
+        "rank": dd.rank,
+        "world_size": dd.world,
+        "resumed_from": st.resumed_from,
+    }
     if dd.enabled:
         dist.destroy_process_group()
     return result
@@ -482,9 +550,11 @@ def run_cli(args) -> int:
     result = train(cfg, meta={"command": " ".join(sys.argv)})
     if result["rank"] == 0:
         final = result["final"]
-        print(f"trained {result['steps']} steps in {result['seconds']:.1f} s -> {Path(cfg.out) / CONFIG_FILE}; "
-              f"val(HAS) {final.get('val_has', float('nan')):.4f} "
-              f"val(constant) {final.get('val_constant', float('nan')):.4f}")
+        print(
+            f"trained {result['steps']} steps in {result['seconds']:.1f} s -> {Path(cfg.out) / CONFIG_FILE}; "
+            f"val(HAS) {final.get('val_has', float('nan')):.4f} "
+            f"val(constant) {final.get('val_constant', float('nan')):.4f}"
+        )
     return 0
 
 
