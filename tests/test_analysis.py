@@ -13,6 +13,7 @@ from faster.runtime.analysis import (
     prob_faster,
     reaction_bounds,
     s_min,
+    ticks_to_cover,
 )
 
 # Table 2: (model, gpu) -> {method: (TTFA ms, s_min, E[t_react] ms)}. Sync and async infer the whole
@@ -94,6 +95,8 @@ def test_table1_formulas_and_delay():
     assert (delay(2.5 * DT_CTRL_MS), s_min(2.5 * DT_CTRL_MS)) == (2, 3)
     assert (delay(3 * DT_CTRL_MS), s_min(3 * DT_CTRL_MS)) == (3, 3)
     assert s_min(0.0) == 1
+    # the ticks an inference spans: ceil, exact multiples stay, an instant one spans none
+    assert [ticks_to_cover(k * DT_CTRL_MS) for k in (0, 1, 2.5, 3)] == [0, 1, 3, 3]
 
 
 def test_prob_faster_is_exact():

@@ -87,6 +87,7 @@ torch = pytest.importorskip("torch")
 pytest.importorskip("msgpack")
 
 import faster  # noqa: E402
+from faster.policy.rtc import RTCSampler  # noqa: E402
 from faster.policy.sampler import StreamingSampler  # noqa: E402
 from faster.serving.protocol import RequestFrame, decode_client_frame, packb, parse_request  # noqa: E402
 
@@ -111,6 +112,7 @@ def test_policy_sampler_and_server_refuse_the_same_input_alike(tiny):
     cfg = tiny.config
     obs = tiny.example_observation()
     sampler = StreamingSampler(lambda x, tau: torch.zeros_like(x), faster.HorizonAwareSchedule(cfg.horizon, 4))
+    rtc = RTCSampler(lambda x, tau: torch.zeros_like(x), faster.ConstantSchedule(cfg.horizon, 4))
     for name, delay, prefix, horizon, error, code in _cases(cfg.horizon, cfg.action_dim):
         kwargs = {"prefix": prefix, "horizon": horizon} | ({} if delay is None else {"delay": delay})
         with pytest.raises(error) as by_policy:
@@ -121,6 +123,13 @@ def test_policy_sampler_and_server_refuse_the_same_input_alike(tiny):
                 **{**kwargs, "prefix": None if prefix is None else torch.from_numpy(prefix)},
             )
         assert type(by_policy.value) is error and type(by_sampler.value) is error, name
+        if name != "rows_differ":  # inference-time RTC takes the previous chunk's whole overlap (>= d rows)
+            with pytest.raises(error) as by_rtc:
+                rtc.stream(
+                    torch.randn(cfg.horizon, cfg.action_dim),
+                    **{**kwargs, "prefix": None if prefix is None else torch.from_numpy(prefix)},
+                )
+            assert type(by_rtc.value) is error, name
 
         fields = {k: v for k, v in (("delay", delay), ("action_prefix", prefix), ("horizon", horizon)) if v is not None}
         with pytest.raises(ProtocolError) as by_server:
@@ -137,3 +146,11 @@ def test_what_passes_the_checks_runs(tiny):
     assert events[0].index == d and all(np.isfinite(e.action).all() for e in events)
     req = parse_request(RequestFrame.of(obs, 1, delay=d, prefix=prefix, horizon=s), tiny)
     assert (req.delay, req.horizon, req.prefix.shape) == (d, s, prefix.shape)
+
+
+def test_the_schedules_are_named_once():
+    from faster.policy import SCHEDULES as by_policy
+    from faster.schedule import SCHEDULES
+    from faster.serving.protocol import SCHEDULES as by_protocol
+
+    assert by_policy is SCHEDULES and by_protocol is SCHEDULES

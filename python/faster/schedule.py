@@ -16,9 +16,13 @@ import numpy as np
 from . import _core
 from ._arrays import batch_vector
 
-__all__ = ["HorizonAwareSchedule", "ConstantSchedule", "Schedule"]
+__all__ = ["HorizonAwareSchedule", "ConstantSchedule", "Schedule", "SCHEDULES"]
 
 Schedule = _core.Schedule
+
+# The sampling schedules a policy streams with (Policy.stream, the server's `schedule` field):
+# HAS (FASTER), constant (the plain flow model, Training-time RTC) and inference-time RTC.
+SCHEDULES = ("has", "constant", "rtc")
 
 
 class _TrainingMixin:

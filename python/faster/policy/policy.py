@@ -29,7 +29,7 @@ with requires("policy", __name__):
 
 from .._checks import check_delay, check_execution_horizon, check_prefix, check_prefix_given
 from ..errors import CancelledError, CheckpointError, InvalidArgumentError, ShapeError
-from ..schedule import ConstantSchedule, HorizonAwareSchedule
+from ..schedule import SCHEDULES, ConstantSchedule, HorizonAwareSchedule
 from .checkpoint import load_checkpoint
 from .config import PolicyConfig, policy_config
 from .model import PolicyNet, PrefixCache
@@ -38,8 +38,6 @@ from .rtc import RTCSampler
 from .sampler import Stream, StreamingSampler, _as_tensor
 
 __all__ = ["Policy", "load_policy", "default_checkpoint_path", "shipped_checkpoints", "resolve_checkpoint", "SCHEDULES"]
-
-SCHEDULES = ("has", "constant", "rtc")
 
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"  # faster/checkpoints, package data

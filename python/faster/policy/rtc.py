@@ -26,7 +26,8 @@ from .._extras import requires
 with requires("policy", __name__):
     import torch
 
-from ..errors import InvalidArgumentError, NonFiniteError, ShapeError
+from .._checks import check_delay, check_execution_horizon, check_prefix
+from ..errors import InvalidArgumentError, ShapeError
 from ..schedule import ConstantSchedule
 from .sampler import Stream, StreamingSampler, VelocityFn, _as_tensor
 
@@ -86,29 +87,19 @@ class RTCSampler:
         action_map=None,
     ) -> Stream:
         h = self.schedule.horizon
-        s = h - delay if horizon is None else int(horizon)
-        if not 0 <= delay < h:
-            raise InvalidArgumentError(f"delay must be in [0, {h - 1}], got {delay}")
-        if not 1 <= s <= h - delay:
-            raise InvalidArgumentError(
-                f"horizon (execution horizon s) must be in [1, {h - delay}] for delay {delay}, got {s}"
-            )
-        if prefix is None:
-            if delay > 0:
-                raise InvalidArgumentError(
-                    f"delay={delay} needs the previous chunk's overlap as prefix ([>= {delay}, D])"
-                )
+        delay = check_delay(delay, h)
+        s = check_execution_horizon(horizon, delay, h)
+        s = h - delay if s is None else s
+        noise_t = _as_tensor(noise, "noise")
+        y = None if prefix is None else _as_tensor(prefix, "prefix").detach().to(torch.float32)
+        # the previous chunk's overlap: at least d rows (faster._checks), at most a chunk
+        check_prefix(y, delay, noise_t.shape[-1], at_least=True, all_finite=lambda t: bool(torch.isfinite(t).all()))
+        if y is None:
             return StreamingSampler(self.velocity_fn, self.schedule).stream(
                 noise, 0, None, None, start_time=start_time, action_map=action_map
             )
-        y = _as_tensor(prefix, "prefix").detach().to(torch.float32)
-        noise_t = _as_tensor(noise, "noise")
-        if y.ndim != 2 or y.shape[-1] != noise_t.shape[-1] or not delay <= y.shape[0] <= h:
-            raise ShapeError(
-                f"prefix: expected shape [L, D={noise_t.shape[-1]}] with {delay} <= L <= {h}, got {list(y.shape)}"
-            )
-        if not bool(torch.isfinite(y).all()):
-            raise NonFiniteError("prefix holds NaN or inf")
+        if y.shape[0] > h:
+            raise ShapeError(f"prefix: its length {y.shape[0]} must be at most the horizon {h}")
         w = prefix_weights(delay, s, h)
         w[y.shape[0] :] = 0.0
         device = noise_t.device

@@ -30,6 +30,7 @@ __all__ = [
     "DT_CTRL_MS",
     "MODES",
     "delay",
+    "ticks_to_cover",
     "s_min",
     "early_stop_s_min",
     "reaction_bounds",
@@ -54,9 +55,15 @@ def delay(t_infer: float, dt_ctrl: float = DT_CTRL_MS) -> int:
     return int(math.floor(_ratio(t_infer, dt_ctrl) + _EPS))
 
 
+def ticks_to_cover(t_infer: float, dt_ctrl: float = DT_CTRL_MS) -> int:
+    """``ceil(t_infer / dt_ctrl)``: the control ticks that pass while an inference of
+    ``t_infer`` runs (the delay d of Table 1; 0 for an instant one)."""
+    return int(math.ceil(_ratio(t_infer, dt_ctrl) - _EPS))
+
+
 def s_min(t_infer: float, dt_ctrl: float = DT_CTRL_MS) -> int:
     """Minimum execution horizon, ``ceil(t_infer / dt_ctrl)`` (Table 1); at least 1."""
-    return max(1, int(math.ceil(_ratio(t_infer, dt_ctrl) - _EPS)))
+    return max(1, ticks_to_cover(t_infer, dt_ctrl))
 
 
 def early_stop_s_min(finish_time: Callable[[int], float], dt_ctrl: float = DT_CTRL_MS, s_max: int = 1024) -> int:

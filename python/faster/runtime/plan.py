@@ -15,7 +15,6 @@ evaluation holds its measurements against.
 
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass
 
@@ -64,7 +63,7 @@ class ModePlan:
         d (a mode that waits, sync: the tick its chunk arrives, ``ceil(ttfa / dt)``). The paper's
         model counts the TTFA itself; the two differ by the rounding up to a tick (and by any d
         the streaming deadline added)."""
-        ticks = _ceil(self.ttfa / self.dt_ctrl) if self.spec.waits else self.delay
+        ticks = analysis.ticks_to_cover(self.ttfa, self.dt_ctrl) if self.spec.waits else self.delay
         return ticks * self.dt_ctrl
 
     @property
@@ -86,10 +85,6 @@ class ModePlan:
     def expected_reaction_client(self) -> float:
         """The same model with t_infer = :attr:`t_first`, the tick the fresh action runs."""
         return analysis.expected_reaction_time(self.mode, self.t_first, self.t_exec)
-
-
-def _ceil(x: float) -> int:
-    return int(math.ceil(x - 1e-9))
 
 
 def plan_mode(
@@ -114,7 +109,7 @@ def plan_mode(
     """
     spec = get_mode(mode)
     ttfa = spec.first_action_latency(profile)
-    d = 0 if spec.waits else (_ceil(ttfa / dt_ctrl) if delay is None else delay)
+    d = 0 if spec.waits else (analysis.ticks_to_cover(ttfa, dt_ctrl) if delay is None else delay)
     h = schedule.horizon
 
     def horizon_for(d: int) -> int:

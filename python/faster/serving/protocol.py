@@ -53,6 +53,7 @@ from .._checks import (
     check_prefix_shape,
 )
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
+from ..schedule import SCHEDULES
 
 __all__ = [
     "PROTOCOL",
@@ -82,7 +83,6 @@ __all__ = [
 ]
 
 PROTOCOL = "faster/1"
-SCHEDULES = ("has", "constant", "rtc")
 CONTROL_FIELDS = ("stream", "delay", "action_prefix", "horizon", "schedule", "request_id", "seed")
 _REFUSED_KINDS = "OVc"  # object, void (structured/raw) and complex: as openpi
 
