@@ -61,7 +61,7 @@ SAMPLING = {"has": "HAS", "constant": "constant", None: ""}
 # the study's cells (task, profile), in the README's order
 STUDY_CELLS = (("reaction", "xvla-4060"), ("reaction", "xvla-4090"), ("reaction", "pi05-4060"), ("pick", "pi05-4060"))
 FINETUNE_CELLS = (("reaction", "xvla-4060"), ("reaction", "pi05-4060"))
-LONG_CELLS = tuple(("reaction", p) for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060"))
+RUN_CELLS = tuple((t, p) for t in TASKS for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060"))
 REMEDY_LABELS = {
     "stale-noise": "fine-tuned from the base, stale + noisy prefixes (r0)",
     "dagger": "+ one round of aggregation and 1000 more steps (runs/ft)",
@@ -312,47 +312,59 @@ def prefix_remedies() -> str:
     return "\n".join(lines)
 
 
-def long_sync() -> str:
-    """runs/long, synchronous (``long/eval_sync.json``: reaction, ``long/eval_sync_pick.json``: pick)."""
-    lines = _head("task", "seeds", *AGENTS, "90% of the expert")
-    for path in ("long/eval_sync.json", "long/eval_sync_pick.json"):
-        result = _load(path)
-        by_agent = {r["agent"]: r for r in result["rows"]}
-        cells = [f"{by_agent[a]['score_mean']:.3f} {_ci(*by_agent[a]['score_ci'])}" for a in AGENTS]
-        lines.append(
-            _row(result["rows"][0]["task"], result["episodes"], *cells, f"{0.9 * by_agent['expert']['score_mean']:.3f}")
-        )
-    return "\n".join(lines)
+def run_sync(run: str) -> Callable[[], str]:
+    """A ``make policies-*`` run synchronously (``RUN/eval_sync.json``: reaction,
+    ``RUN/eval_sync_pick.json``: pick), against issue 14's bar of 90% of the expert."""
+
+    def render() -> str:
+        lines = _head("task", "seeds", *AGENTS, "90% of the expert")
+        for path in (f"{run}/eval_sync.json", f"{run}/eval_sync_pick.json"):
+            result = _load(path)
+            by_agent = {r["agent"]: r for r in result["rows"]}
+            cells = [
+                f"{by_agent[a]['score_mean']:.3f} {_ci(*by_agent[a]['score_ci'])}" if a in by_agent else "-"
+                for a in AGENTS
+            ]
+            bar = f"{0.9 * by_agent['expert']['score_mean']:.3f}" if "expert" in by_agent else "-"
+            lines.append(_row(result["rows"][0]["task"], result["episodes"], *cells, bar))
+        return "\n".join(lines)
+
+    return render
 
 
-def long_latency() -> str:
-    """runs/long in closed loop (``long/eval_latency.json``; the seeds from each cell's file)."""
-    cells = _summary("long/eval_latency.json")
-    lines = _head(
-        "cell",
-        "seeds",
-        "sync",
-        "async",
-        "rtc",
-        "ttrtc",
-        "FASTER",
-        "minus async",
-        "minus ttrtc",
-        "minus rtc",
-        "behavioural ms: faster / async / ttrtc (responded)",
-    )
-    for task, profile in LONG_CELLS:
-        c = cells[task, profile]
-        seeds = _load(f"long/eval_latency/{task}-{profile}.json")["config"]["episodes"]
-        scores = [f"{c['scores'][m][0]:.3f}" for m in ("sync", "async", "rtc", "ttrtc", "faster")]
-        diffs = [_diff(c["faster_minus"][m], bold=True) for m in ("async", "ttrtc", "rtc")]
-        resp = " / ".join(f"{c['responded_fraction'][m]:.2f}" for m in ("faster", "async", "ttrtc"))
-        lines.append(
-            _row(
-                _cell_label(task, profile), seeds, *scores, *diffs, f"{_behaviour(c['reaction_behaviour_ms'])} ({resp})"
-            )
+def run_latency(run: str) -> Callable[[], str]:
+    """A ``make policies-*`` run in closed loop (``RUN/eval_latency.json``; the seeds from each
+    cell's file), the cells run, in :data:`RUN_CELLS`' order."""
+
+    def render() -> str:
+        cells = _summary(f"{run}/eval_latency.json")
+        lines = _head(
+            "cell",
+            "seeds",
+            "sync",
+            "async",
+            "rtc",
+            "ttrtc",
+            "FASTER",
+            "minus async",
+            "minus ttrtc",
+            "minus rtc",
+            "behavioural ms: faster / async / ttrtc (responded)",
         )
-    return "\n".join(lines)
+        for task, profile in [c for c in RUN_CELLS if c in cells]:
+            c = cells[task, profile]
+            seeds = _load(f"{run}/eval_latency/{task}-{profile}.json")["config"]["episodes"]
+            scores = [f"{c['scores'][m][0]:.3f}" for m in ("sync", "async", "rtc", "ttrtc", "faster")]
+            diffs = [_diff(c["faster_minus"][m], bold=True) for m in ("async", "ttrtc", "rtc")]
+            if c["reaction_behaviour_ms"].get("faster") is None:  # pick: no event, no reaction time
+                behaviour = "-"
+            else:
+                resp = " / ".join(f"{c['responded_fraction'][m]:.2f}" for m in ("faster", "async", "ttrtc"))
+                behaviour = f"{_behaviour(c['reaction_behaviour_ms'])} ({resp})"
+            lines.append(_row(_cell_label(task, profile), seeds, *scores, *diffs, behaviour))
+        return "\n".join(lines)
+
+    return render
 
 
 def demo() -> str:
@@ -441,8 +453,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/eval_latency.json": factors,
     "benches/results/finetune/eval_latency.json": finetune,
     "benches/results/prefix_remedies_reaction.json": prefix_remedies,
-    "benches/results/long/eval_sync*.json": long_sync,
-    "benches/results/long/eval_latency.json": long_latency,
+    "benches/results/long/eval_sync*.json": run_sync("long"),
+    "benches/results/long/eval_latency.json": run_latency("long"),
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,
