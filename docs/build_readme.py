@@ -449,6 +449,7 @@ def report() -> str:
 TABLES: dict[str, Callable[[], str]] = {
     "benches/results/report.json#presets": presets,
     "benches/results/eval_sync.json": eval_sync,
+    "benches/results/openloop_*.json": openloop,
     "benches/results/eval_latency/*.json": study,
     "benches/results/eval_latency.json": factors,
     "benches/results/finetune/eval_latency.json": finetune,
@@ -464,9 +465,7 @@ TABLES: dict[str, Callable[[], str]] = {
 }
 # renderers whose results files are not committed yet (the README's table stays hand-written until
 # they are; then put it between markers and move the key to TABLES)
-PENDING: dict[str, Callable[[], str]] = {
-    "benches/results/openloop_*.json": openloop,
-}
+PENDING: dict[str, Callable[[], str]] = {}
 
 
 def regions(text: str) -> dict[str, str]:
