@@ -213,7 +213,8 @@ $(RUNS)/long/pick/%: | $(RUNS)/ft/pick/%
 #    which squash a task's range: pick's joint 1 action std 2.1x, a cube coordinate's state std 17x
 #    its own) at the from-scratch learning rate: pick NORM_pick steps on the demonstrations;
 #    reaction NORM_reaction steps on the demonstrations plus the variant's own aggregate (stage 3,
-#    collected in its own mode) at a quarter of each batch.
+#    collected in its own mode) at a quarter of each batch. 30,000 steps in all: about 75 minutes
+#    on the 2 cores, two at a time (`make -j2 policies-norm`).
 NORM_POLICIES := $(foreach t,reaction pick,$(RUNS)/norm/$(t)/faster $(RUNS)/norm/$(t)/rtc-train $(RUNS)/norm/$(t)/plain)
 NORM_COMMON := $(FT_COMMON) --init-normalization data --lr 1e-3 --warmup-steps 200
 NORM_pick := $(NORM_COMMON) --steps 6000

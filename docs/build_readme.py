@@ -456,6 +456,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/prefix_remedies_reaction.json": prefix_remedies,
     "benches/results/long/eval_sync*.json": run_sync("long"),
     "benches/results/long/eval_latency.json": run_latency("long"),
+    "benches/results/norm/eval_sync*.json": run_sync("norm"),
+    "benches/results/norm/eval_latency.json": run_latency("norm"),
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,
