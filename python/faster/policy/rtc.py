@@ -96,7 +96,7 @@ class RTCSampler:
         check_prefix(y, delay, noise_t.shape[-1], at_least=True, all_finite=lambda t: bool(torch.isfinite(t).all()))
         if y is None:
             return StreamingSampler(self.velocity_fn, self.schedule).stream(
-                noise, 0, None, None, start_time=start_time, action_map=action_map
+                noise_t, 0, None, None, start_time=start_time, action_map=action_map
             )
         if y.shape[0] > h:
             raise ShapeError(f"prefix: its length {y.shape[0]} must be at most the horizon {h}")
