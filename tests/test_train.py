@@ -232,6 +232,46 @@ def test_tiny_preset_learns_synthetic_chunks(tmp_path, mix_p, tiny_policy):
     assert np.mean(errs["trained"]) < 0.5 * np.mean(errs["untrained"]), errs
 
 
+def test_the_finalized_tokens_can_leave_the_loss_and_constant_rows_do_not_notice(tmp_path):
+    from faster.training.train import _Trainer as Trainer, loss_mask
+
+    cfg = tiny_config(tmp_path, steps=2, max_delay=3, final_token_loss=False)
+    trainer = Trainer(cfg)
+    h = trainer.pcfg.horizon
+    draws = draw_training_times(np.random.default_rng(0), 400, cfg, horizon=h)
+    has = np.asarray(draws["use_has"])
+    assert has.any() and (~has).any()
+    tau, mask = trainer._timesteps(draws)
+    _, full = trainer._timesteps(draws, final_token_loss=True)
+    d = np.asarray(draws["delay"])
+    idx = np.arange(h)[None, :]
+    np.testing.assert_array_equal(full.numpy(), idx >= d[:, None])  # eq. supp3
+    np.testing.assert_array_equal(mask.numpy(), full.numpy() & (tau.numpy() > 0))
+    assert (full & ~mask)[torch.from_numpy(has)].any()  # HAS rows lose their finalized tokens ...
+    assert not (full & ~mask)[torch.from_numpy(~has)].any()  # ... constant rows lose none
+    assert loss_mask(tau, full, True) is full
+
+    # the finalized tokens' loss: a clean input and the target eps - a, which no model can predict
+    batch = {k: torch.from_numpy(v) for k, v in trainer.loader.sample(400).items()}
+    eps = torch.randn(400, h, trainer.pcfg.action_dim, generator=torch.Generator().manual_seed(1))
+    final = full & ~mask
+    rows = final.any(-1)  # (the loss averages per row over its tokens, then over the rows)
+    sub = {k: v[rows] for k, v in batch.items()}
+    oracle = lambda images, tokens, state, x, t: -trainer.net.normalize_actions(sub["actions"])  # noqa: E731
+    err = flow_matching_loss(oracle, sub, tau[rows], final[rows], eps[rows], trainer.net)
+    assert 0.8 < float(err) < 1.2  # E|eps|^2 per element
+
+    # with no HAS rows (Training-time RTC, the plain policy) the flag changes nothing: the same run
+    kw = dict(steps=8, mix_p=0.0, val_every=4, synthetic_episodes=8, batch_size=8)
+    a = train(tiny_config(tmp_path, "a", **kw))
+    b = train(tiny_config(tmp_path, "b", final_token_loss=False, **kw))
+    for x, y in zip(a["history"], b["history"]):
+        assert x["val_constant"] == y["val_constant"] and x.get("train") == y.get("train")
+    pa, pb = load_policy(a["out"]), load_policy(b["out"])
+    for (k, va), (_, vb) in zip(pa.model.state_dict().items(), pb.model.state_dict().items()):
+        torch.testing.assert_close(va, vb, rtol=0, atol=0, msg=k)
+
+
 def test_same_seed_same_run_and_exact_resume(tmp_path):
     kw = dict(
         steps=12, lr_schedule="constant", warmup_steps=0, val_every=6, save_every=6, synthetic_episodes=8, batch_size=8

@@ -307,6 +307,10 @@ class TrainConfig:
     prefix_noise: float = 0.0  # max scale of the prefix perturbation (normalized units; train.prefix_perturbation)
     stale_prefix: int = 0  # the prefix is the plan of L ~ U{0..stale_prefix} steps earlier (train.stale_prefix_actions)
     prefix_dropout: float = 0.0  # per sample, the probability that the prefix holds noise instead (ChauffeurNet-style)
+    # Eq. supp5 as written keeps the finalized tokens (i >= d with tau_i = 0: HAS rows with
+    # rho <= u_i) in the loss; their target eps - a is unpredictable (an irreducible 1 per element)
+    # and their velocity is never used by the sampler. False masks them (train.loss_mask).
+    final_token_loss: bool = True
     alpha: float = 0.6
     u0: float | None = None
     independent: bool = False  # Diffusion Forcing's schedule: each token's tau drawn on its own (mix_p unused)

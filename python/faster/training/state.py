@@ -61,6 +61,7 @@ RESUME_FIXED = (
     "prefix_noise",
     "stale_prefix",
     "prefix_dropout",
+    "final_token_loss",
     "alpha",
     "u0",
     "num_steps",

@@ -9,6 +9,14 @@ timesteps tau [B, H] (eq. supp4, prefix tau = 0) and the loss mask ``i >= d`` (e
 the loss is eq. supp5: the squared velocity error on the non-prefix tokens, averaged per sample
 over those tokens (and the action dimensions), then over the batch.
 
+Finalized tokens (``final_token_loss``, :func:`loss_mask`): on a HAS row a token i >= d with
+rho <= u_i has tau_i = 0, the clean action. Eq. supp5 keeps it in the loss, but its target
+eps - a cannot be predicted from a clean input (an irreducible 1 per element, about 0.23 of the
+HAS loss at H = 30, N = 10, alpha = 0.6) and the sampler never uses a velocity at tau_i = 0 (its
+step there is 0). ``final_token_loss = False`` masks those tokens, which removes that noise from
+the gradient and leaves constant rows (tau_i = rho > 0) unchanged. Validation reports
+``val_has_live``, the HAS loss over the tokens with tau_i > 0, in either case.
+
 ``mix_p = 0`` is the Training-time RTC baseline; ``mix_p = 0, max_delay = 0`` the plain model.
 
 Fine-tuning (``init``, ``faster train --init CKPT``): the paper's Alg. 1 fine-tunes a pretrained
@@ -88,6 +96,7 @@ __all__ = [
     "prefix_perturbation",
     "stale_prefix_actions",
     "delay_probabilities",
+    "loss_mask",
     "load_init",
     "main",
 ]
@@ -164,6 +173,12 @@ def stale_prefix_actions(batch: dict[str, torch.Tensor], lag: torch.Tensor) -> t
     seq = torch.cat([hist, actions], dim=1)  # rows t - k .. t + h - 1
     idx = (k - lag.long()).unsqueeze(1) + torch.arange(h, device=seq.device).unsqueeze(0)  # [B, H]
     return torch.gather(seq, 1, idx.unsqueeze(-1).expand(-1, -1, seq.shape[-1]))
+
+
+def loss_mask(tau: torch.Tensor, mask: torch.Tensor, final_token_loss: bool = True) -> torch.Tensor:
+    """The tokens eq. supp5 averages over: ``mask`` (i >= d, eq. supp3), less the finalized ones
+    (tau_i = 0) unless ``final_token_loss``."""
+    return mask if final_token_loss else mask & (tau > 0)
 
 
 def flow_matching_loss(
@@ -375,15 +390,19 @@ class _Trainer:
             out.append({"batch": batch, "draws": draws, "eps": eps})
         return out
 
-    def _timesteps(self, draws: dict[str, np.ndarray], use_has: np.ndarray | None = None):
+    def _timesteps(self, draws: dict[str, np.ndarray], use_has: np.ndarray | None = None, final_token_loss=None):
+        """tau [B, H] and the loss mask (:func:`loss_mask`; ``final_token_loss`` None: the run's)."""
         if use_has is None and "tau_tokens" in draws:  # independent per token; the prefix is clean (tau 0)
             prefix = np.arange(self.pcfg.horizon)[None, :] < np.asarray(draws["delay"])[:, None]
             tau = np.where(prefix, 0.0, draws["tau_tokens"]).astype(np.float32)
-            return torch.from_numpy(tau).to(self.device), torch.from_numpy(~prefix).to(self.device)
-        tau, mask = self.schedule.training_timesteps(
-            draws["rho"], draws["delay"], draws["use_has"] if use_has is None else use_has
-        )
-        return torch.from_numpy(tau).to(self.device), torch.from_numpy(mask).to(self.device)
+            tau, mask = torch.from_numpy(tau), torch.from_numpy(~prefix)
+        else:
+            tau, mask = self.schedule.training_timesteps(
+                draws["rho"], draws["delay"], draws["use_has"] if use_has is None else use_has
+            )
+            tau, mask = torch.from_numpy(tau), torch.from_numpy(mask)
+        keep = self.cfg.final_token_loss if final_token_loss is None else final_token_loss
+        return tau.to(self.device), loss_mask(tau, mask, keep).to(self.device)
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
@@ -394,11 +413,11 @@ class _Trainer:
                 p.copy_(self.ema[k])
         self.net.eval()
         result = {}
-        for name, flag in (("val_has", True), ("val_constant", False)):
+        for name, flag, keep in (("val_has", True, None), ("val_has_live", True, False), ("val_constant", False, None)):
             losses = []
             for item in self._val:
                 b = len(item["draws"]["rho"])
-                tau, mask = self._timesteps(item["draws"], np.full(b, flag))
+                tau, mask = self._timesteps(item["draws"], np.full(b, flag), keep)
                 batch = _to_tensors(item["batch"], self.device)
                 eps = item["eps"].to(self.device)
                 losses.append(float(flow_matching_loss(self.net, batch, tau, mask, eps, self.net)))
@@ -520,7 +539,7 @@ def train(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any
             st.history.append(entry)
             bar.write(
                 f"step {st.step}: train {entry['train']:.4f}  val(HAS) {entry['val_has']:.4f}  "
-                f"val(constant) {entry['val_constant']:.4f}"
+                f"val(HAS, tau > 0) {entry['val_has_live']:.4f}  val(constant) {entry['val_constant']:.4f}"
             )
         if st.step % cfg.save_every == 0 or st.step == cfg.steps:
             st.save_streams()
