@@ -164,6 +164,23 @@ def summary_plot(cells: list[dict], path: Path) -> Path:
     return path
 
 
+def merge_modes(old: dict, new: dict) -> dict:
+    """``old``'s cell with ``new``'s modes put in (rerun on the same task, profile, seeds and
+    episodes; a paired comparison needs the same seeds), in the study's mode order."""
+    for key in ("task", "profile", "episodes", "seed", "clock", "delay", "execution_horizon", "network_ms"):
+        if old["config"].get(key) != new["config"].get(key):
+            raise SystemExit(
+                f"--update: {key} differs ({old['config'].get(key)!r} on disk, {new['config'].get(key)!r} now)"
+            )
+    merged = {**old, "config": dict(old["config"]), "modes": dict(old["modes"])}
+    merged["modes"].update(new["modes"])
+    order = [m for m in MODES if m in merged["modes"]]
+    merged["modes"] = {m: merged["modes"][m] for m in order}
+    merged["config"]["modes"] = order
+    merged["config"]["policies"] = {**old["config"].get("policies", {}), **new["config"].get("policies", {})}
+    return merged
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--episodes", type=int, default=100)
@@ -179,6 +196,11 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--cells", nargs="*", default=CELLS, help="TASK:PROFILE cells to run (default: all)")
     parser.add_argument("--summary-only", action="store_true", help="rebuild the summary from the cells on disk")
+    parser.add_argument(
+        "--update",
+        action="store_true",
+        help="rerun only --modes and replace them in each cell's file on disk (same seeds and episodes)",
+    )
     args = parser.parse_args()
     results = Path(args.out) if args.out else RESULTS
     outdir = results / "eval_latency"
@@ -200,8 +222,10 @@ def main() -> None:
                     behaviour=args.behaviour,
                 )
             )
-            print(format_table(result), flush=True)
             path = outdir / f"{task}-{prof}.json"
+            if args.update and path.exists():
+                result = merge_modes(json.loads(path.read_text()), result)
+            print(format_table(result), flush=True)
             path.write_text(json.dumps(result, indent=1))
             print(f"wrote {path} and {plot(result, path.with_suffix('.png'))}", flush=True)
     order = {c: i for i, c in enumerate(CELLS)}
