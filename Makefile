@@ -7,7 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 
-.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg study docs ablation
+.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-scratch study docs ablation
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -58,19 +58,21 @@ bench: develop
 	$(PY) benches/report.py
 	$(PY) docs/build_readme.py
 
-# The measurements in the README: synchronous scores (about 10 min) and the closed-loop study
-# under latency (about 40 min), on 2 cores.
+# The measurements in the README with the shipped policies: synchronous scores, 100 seeds (about
+# 30 min), and issue 14's closed-loop study under latency, six cells x five modes x 100 seeds
+# (about 2 hours), on 2 cores.
 study: develop
-	$(PY) benches/eval_sync.py --jobs 2
+	$(PY) benches/eval_sync.py --episodes 100 --jobs 2
 	$(PY) benches/eval_latency.py --jobs 2
 	$(PY) docs/build_readme.py
 
-# The demonstrations and the shipped policies (python/faster/checkpoints), exactly as committed.
-# About 15 minutes of collection (2 workers), then 6 x 6000 training steps (the time per step:
-# README "Benchmarks" 6, measured alone; `make -j2 policies` trains two at a time, each somewhat
-# slower).
+# The demonstrations (about 15 minutes of collection, 2 workers), then the policies: from scratch
+# (`make policies-scratch`, the first recipe: 6 x 6000 training steps at H = 24; the time per step:
+# README "Benchmarks" 6) and the fine-tuning stages 1-8 below. `make policies` (at the end) copies
+# the shipped ones out of those stages into python/faster/checkpoints.
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
+RUNS := runs
 TRAIN := --preset default --steps 6000 --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 \
 	--seed 0 --num-threads 1 --no-progress
 
@@ -100,7 +102,7 @@ DART_pick :=
 # demonstration lagged by U{0..12} steps plus noise of scale U(0, 0.3) (train.py docstring): a
 # model trained on exact prefixes followed its own stale plan in closed loop.
 # Pick keeps the first recipe (d ~ U{0..10}, exact prefixes).
-POLICIES := $(foreach t,reaction pick,$(CKPT)/$(t)/faster $(CKPT)/$(t)/rtc-train $(CKPT)/$(t)/plain)
+SCRATCH_POLICIES := $(foreach t,reaction pick,$(RUNS)/scratch/$(t)/faster $(RUNS)/scratch/$(t)/rtc-train $(RUNS)/scratch/$(t)/plain)
 PREFIX_reaction := --max-delay 12 --delay-dist exp --stale-prefix 12 --prefix-noise 0.3
 PREFIX_pick := --max-delay 10
 VARIANT_reaction_faster := --mix-p 0.5 $(PREFIX_reaction)
@@ -110,12 +112,12 @@ VARIANT_pick_rtc-train := --mix-p 0 $(PREFIX_pick)
 VARIANT_reaction_plain := --mix-p 0 --max-delay 0
 VARIANT_pick_plain := --mix-p 0 --max-delay 0
 
-policies: $(POLICIES)
+policies-scratch: $(SCRATCH_POLICIES)
 
-$(CKPT)/reaction/%: | data/reaction/dataset.json
+$(RUNS)/scratch/reaction/%: | data/reaction/dataset.json
 	$(FASTER) train --data data/reaction --out $@ $(TRAIN) $(VARIANT_reaction_$*)
 
-$(CKPT)/pick/%: | data/pick/dataset.json
+$(RUNS)/scratch/pick/%: | data/pick/dataset.json
 	$(FASTER) train --data data/pick --out $@ $(TRAIN) $(VARIANT_pick_$*)
 
 
@@ -141,7 +143,6 @@ $(CKPT)/pick/%: | data/pick/dataset.json
 # training steps: the 5000-step base, 6 fine-tunes of 2000 and 3 x 1000 on the aggregates (the time
 # per step: README "Benchmarks" 6, measured alone at H = 24; H = 30 and two jobs at once are slower;
 # `make -j2 policies-ft` runs two at a time).
-RUNS := runs
 H := 30
 FT_COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress
 # Stages 2-5 were trained (and measured) with the base's normalization; stage 6 recomputes it per task.
@@ -246,6 +247,47 @@ $(RUNS)/agg-pick/%: | $(RUNS)/norm/pick/%
 
 $(RUNS)/norm-agg/pick/%: | $(RUNS)/agg-pick/%
 	$(FASTER) train --init $(RUNS)/norm/pick/$* --data data/pick --aggregate $(RUNS)/agg-pick/$* --out $@ $(NORM_AGG) $(call variant,pick,$*)
+
+# 8. runs/live/TASK/VARIANT, runs/live-agg/pick/VARIANT: stages 6 and 7 again with the finalized
+#    tokens (HAS rows, tau_i = 0 after their hit time) masked out of the loss (--no-final-token-loss,
+#    faster/training/train.py): their target is unpredictable noise, about 0.23 of the HAS loss,
+#    and the sampler never uses their velocity. Constant-schedule rows have no such token, so for
+#    rtc-train and plain this would reproduce runs/norm and runs/norm-agg bit for bit (the loss,
+#    the draws and the data are the same; tests/test_train.py checks it); only faster is trained
+#    anew. About 45 minutes on the 2 cores (`make -j2 policies-live`). Chosen on tuning seeds
+#    (5000..5039; benches/results/live/tuning): level on pick, better on reaction.
+LIVE := --no-final-token-loss
+LIVE_POLICIES := $(RUNS)/live/reaction/faster $(RUNS)/live-agg/pick/faster
+.PRECIOUS: $(RUNS)/live/reaction/% $(RUNS)/live/pick/% $(RUNS)/agg-live/pick/% $(RUNS)/live-agg/pick/%
+policies-live: $(LIVE_POLICIES)
+
+$(RUNS)/live/reaction/%: | $(RUNS)/agg/reaction/%
+	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(NORM_reaction) $(call variant,reaction,$*) $(LIVE)
+
+$(RUNS)/live/pick/%: | $(RUNS)/base
+	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(NORM_pick) $(call variant,pick,$*) $(LIVE)
+
+$(RUNS)/agg-live/pick/%: | $(RUNS)/live/pick/%
+	$(FASTER) dagger --task pick --policy $(RUNS)/live/pick/$* --mode $(MODE_$*) \
+	  --profiles $(PROFILES_pick) --episodes $(DAGGER_EPISODES) --seed 300000 --out $@ --no-progress
+
+$(RUNS)/live-agg/pick/%: | $(RUNS)/agg-live/pick/%
+	$(FASTER) train --init $(RUNS)/live/pick/$* --data data/pick --aggregate $(RUNS)/agg-live/pick/$* --out $@ $(NORM_AGG) $(call variant,pick,$*) $(LIVE)
+
+# The shipped policies (python/faster/checkpoints/TASK/VARIANT): the weights and config of the
+# stage each comes from, copied (the training state stays in runs/). Every variant of a task has
+# the same base, demonstrations, budget, seeds and aggregation round (the README's "The shipped
+# policies" states the recipe per variant). `make -j2 policies` runs the whole chain from `make
+# data`: about 2.5 hours on the 2 cores.
+SHIP_reaction/faster := $(RUNS)/live/reaction/faster
+SHIP_reaction/rtc-train := $(RUNS)/norm/reaction/rtc-train
+SHIP_reaction/plain := $(RUNS)/norm/reaction/plain
+SHIP_pick/faster := $(RUNS)/live-agg/pick/faster
+SHIP_pick/rtc-train := $(RUNS)/norm-agg/pick/rtc-train
+SHIP_pick/plain := $(RUNS)/norm-agg/pick/plain
+SHIPPED := reaction/faster reaction/rtc-train reaction/plain pick/faster pick/rtc-train pick/plain
+policies: $(addprefix $(CKPT)/,$(SHIPPED))
+$(foreach n,$(SHIPPED),$(eval $(CKPT)/$(n): | $(SHIP_$(n)) ; mkdir -p $$@ && cp $(SHIP_$(n))/model.safetensors $(SHIP_$(n))/config.json $$@/))
 
 clean:
 	rm -rf $(VENV) target

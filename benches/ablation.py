@@ -20,9 +20,10 @@ existing runs.
 
 ``--init CKPT`` reruns the rows as fine-tuning, as the paper's Tables 5-6 do (issue 14): each row
 starts from CKPT (the constant-schedule base, ``runs/base``) and trains ``--steps`` steps with the
-fine-tuning recipe of the Makefile's ``FT`` and ``prefix`` for pick (H = 30, lr 5e-4, stale and
-noisy prefixes, run delays 0,2,8), into ``runs/ablation-ft/<row>``; the results are written as
-benches/results/ablation_finetune.{json,md,png}.
+shipped pick policies' fine-tuning recipe (the Makefile's ``NORM_pick``, ``prefix`` for pick and
+``LIVE``: H = 30, the task's own normalization, lr 1e-3 with 200 warm-up steps, stale and noisy
+prefixes, run delays 0,2,8, the finalized tokens out of the loss; no aggregation round), into
+``runs/ablation-ft/<row>``; the results are written as benches/results/ablation_finetune.{json,md,png}.
 """
 
 from __future__ import annotations
@@ -54,11 +55,12 @@ ROWS = {  # name: (training options, sampling schedule, alpha)
     "p1": ("--alpha 0.7 --mix-p 1", "has", 0.7),
     "independent": ("--alpha 0.7 --independent", "has", 0.7),
 }
-# the fine-tuning recipe (Makefile: FT_COMMON, FT, prefix for pick), with --init and the ablated options
+# the shipped fine-tuning recipe (Makefile: FT_COMMON, NORM_pick, prefix for pick, LIVE), with --init
+# and the ablated options
 FT_TRAIN = (
-    "--preset default --batch-size 32 --lr 5e-4 --warmup-steps 100 --horizon 30 --save-dtype float16 "
-    "--seed 0 --num-threads 1 --no-progress --max-delay 10 --delay-dist exp --run-delays 0,2,8 "
-    "--stale-prefix 10 --prefix-noise 0.3"
+    "--preset default --batch-size 32 --horizon 30 --save-dtype float16 --seed 0 --num-threads 1 --no-progress "
+    "--init-normalization data --lr 1e-3 --warmup-steps 200 --max-delay 10 --delay-dist exp --run-delays 0,2,8 "
+    "--stale-prefix 10 --prefix-noise 0.3 --no-final-token-loss"
 )
 EVALS = [  # (row label, run, schedule)
     ("alpha = 0.4 (p = 0.5)", "alpha0.4", "has"),

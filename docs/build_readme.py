@@ -63,7 +63,11 @@ AGENT_LABELS = {
 }
 SAMPLING = {"has": "HAS", "constant": "constant", None: ""}
 # the study's cells (task, profile), in the README's order
-STUDY_CELLS = (("reaction", "xvla-4060"), ("reaction", "xvla-4090"), ("reaction", "pi05-4060"), ("pick", "pi05-4060"))
+# issue 14's study of the shipped policies (benches/eval_latency.py's CELLS, in its order)
+STUDY_CELLS = (
+    *(("reaction", p) for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060")),
+    *(("pick", p) for p in ("pi05-4090", "pi05-4060")),
+)
 FINETUNE_CELLS = (("reaction", "xvla-4060"), ("reaction", "pi05-4060"))
 RUN_CELLS = tuple((t, p) for t in TASKS for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060"))
 REMEDY_LABELS = {
@@ -90,7 +94,7 @@ ARCHITECTURES = {
     "vlm-heavy": "cached, expert on every 5th layer",
     "ae-heavy": "joint: no cache, full attention each step",
 }
-OPENLOOP_INDICES = (0, 1, 2, 3, 5, 8, 12, 16, 20, 23)
+OPENLOOP_INDICES = (0, 1, 2, 3, 5, 8, 12, 16, 20, 24, 29)
 
 
 def _load(path: str):
@@ -392,6 +396,57 @@ def tuning_diagnostics(pattern: str) -> Callable[[], str]:
     return render
 
 
+# issue 14's stage 8, on tuning seeds: (task, cell, the finalized tokens in the loss, out of it)
+LIVE_PAIRS = (
+    ("reaction", "none", "norm/tuning_reaction_faster_has.json", "live/tuning/sync_reaction_live.json"),
+    *(
+        ("reaction", p, f"live/tuning/reaction_{p}_norm.json", f"live/tuning/reaction_{p}_live.json")
+        for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060")
+    ),
+    ("pick", "none", "norm-agg/diag/sync_pick_faster_has.json", "live/tuning/sync_pick_live.json"),
+    ("pick", "pi05-4090", "live/tuning/pick_pi05-4090_norm-agg.json", "live/tuning/pick_pi05-4090_live-agg.json"),
+    ("pick", "pi05-4060", "norm-agg/diag/tuning_pick_faster_policy.json", "live/tuning/pick_pi05-4060_live.json"),
+)
+
+
+def _faster_run(path: str) -> tuple[list[float], int]:
+    """The FASTER policy's scores and first seed in a ``faster eval --json`` (its faster mode) or
+    ``faster rollout --json`` file."""
+    r = _load(path)
+    if "modes" in r:
+        return r["modes"]["faster"]["scores"], r["config"]["seed"]
+    return r["scores"], r["seed"]
+
+
+def live_tuning() -> str:
+    """Stage 8 on tuning seeds: the FASTER policy trained with the finalized tokens in the loss
+    (runs/norm, runs/norm-agg) and out of it (runs/live, runs/live-agg), the same seeds, paired."""
+    from faster.sim.rollout import paired_bootstrap_ci
+
+    lines = _head("task", "cell", "seeds", "in the loss", "out of the loss", "out minus in, paired 95% CI")
+    for task, profile, old, new in LIVE_PAIRS:
+        (a, seed_a), (b, seed_b) = _faster_run(old), _faster_run(new)
+        if (seed_a, len(a)) != (seed_b, len(b)):
+            raise ValueError(f"{old} and {new} ran different seeds")
+        diff = paired_bootstrap_ci(b, a)
+        cell = "synchronous (s = 4)" if profile == "none" else PROFILE_LABELS[profile]
+        seeds = f"{seed_a}..{seed_a + len(a) - 1}"
+        means = (f"{sum(a) / len(a):.3f}", f"{sum(b) / len(b):.3f}")
+        lines.append(_row(task, cell, seeds, *means, _diff(list(diff), bold=True)))
+    return "\n".join(lines)
+
+
+def final_tokens() -> str:
+    """Eq. supp5 on held-out demonstrations split by token kind (``benches/final_tokens.py``)."""
+    lines = _head("checkpoint", "finalized tokens", "HAS, every token i >= d", "HAS, tokens with tau > 0", "constant")
+    for r in _load("live/final_tokens.json")["rows"]:
+        kept = "in the loss" if r["final_token_loss"] else "out of the loss"
+        lines.append(
+            _row(f"`{r['checkpoint']}`", kept, f"{r['has_all']:.4f}", f"{r['has_live']:.4f}", f"{r['constant']:.4f}")
+        )
+    return "\n".join(lines)
+
+
 def eval_wall() -> str:
     """``faster eval --clock wall`` (``eval_wall.json``): per mode, the TTFA the plan assumed (the
     policy's cost measured alone) against what the requests took in the loop, and the score."""
@@ -497,6 +552,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/openloop_*.json": openloop,
     "benches/results/eval_latency/*.json": study,
     "benches/results/eval_latency.json": factors,
+    "benches/results/eval_latency.json#paired": run_latency("."),
     "benches/results/eval_wall.json": eval_wall,
     "benches/results/finetune/eval_sync.json": run_sync("finetune"),
     "benches/results/finetune/eval_latency.json": finetune,
@@ -508,6 +564,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/norm-agg/eval_sync*.json": run_sync("norm-agg"),
     "benches/results/norm-agg/eval_latency.json": run_latency("norm-agg"),
     "benches/results/norm-agg/diag/tuning_*.json": tuning_diagnostics("norm-agg/diag/tuning_*.json"),
+    "benches/results/live/tuning/*.json": live_tuning,
+    "benches/results/live/final_tokens.json": final_tokens,
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,

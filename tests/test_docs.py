@@ -44,12 +44,12 @@ def test_the_open_loop_renderer_has_the_readme_table_s_layout():
     results = {}
     for task in builder.TASKS:
         rows = {label.split(": ", 1)[1]: values for label, *values in cells[2:] if label.startswith(f"{task}: ")}
-        result = {"chunks": 200, "horizon": 24}
+        result = {"chunks": 200, "horizon": 30}
         for schedule, label in (("has", "HAS"), ("constant", "constant")):
-            mae = [0.5] * 24  # the indices the table leaves out must not matter
+            mae = [0.5] * 30  # the indices the table leaves out must not matter
             for i, v in zip(indices, rows[label]):
                 mae[i] = float(v)
-            result[schedule] = {"mae": mae, "sem": [0.0] * 24, "mean": float(rows[label][-1])}
+            result[schedule] = {"mae": mae, "sem": [0.0] * 30, "mean": float(rows[label][-1])}
         results[task] = result
     rendered = builder.openloop_table(results).splitlines()
     assert len(rendered) == len(shown)

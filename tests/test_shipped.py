@@ -43,8 +43,8 @@ def test_shipped_checkpoint_acts_on_a_simulator_observation(name):
 
 @pytest.mark.parametrize("name", sorted(EXPECTED))
 def test_each_shipped_checkpoint_is_what_its_make_rule_trains(name):
-    """`make policies` reproduces the shipped files: the command recorded in each checkpoint is
-    the one its Makefile rule runs today."""
+    """`make policies` reproduces the shipped files: each is copied from a stage's run, and the
+    command recorded in the checkpoint is the one that stage's Makefile rule runs today."""
     import shutil
     import subprocess
     from pathlib import Path
@@ -54,9 +54,12 @@ def test_each_shipped_checkpoint_is_what_its_make_rule_trains(name):
     root = Path(__file__).resolve().parents[1]
     target = f"python/faster/checkpoints/{name}"
     dry = subprocess.run(["make", "-n", "-B", target], cwd=root, capture_output=True, text=True, check=True).stdout
-    (rule,) = [line.strip() for line in dry.splitlines() if " train " in line and target in line]
+    (copy,) = [line.split() for line in dry.splitlines() if line.startswith("mkdir -p " + target)]
+    source = copy[copy.index("cp") + 1].rsplit("/", 1)[0]  # cp SRC/model.safetensors SRC/config.json TARGET/
+    assert copy[-1].rstrip("/") == target and copy[copy.index("cp") + 2] == f"{source}/config.json"
+    (rule,) = [line.split() for line in dry.splitlines() if " train " in line and f"--out {source} " in line + " "]
     recorded = load_policy(name).meta["command"]
-    assert recorded.split() == rule.split()
+    assert recorded.split() == rule
 
 
 @pytest.mark.slow
