@@ -9,7 +9,7 @@ Sections (``benches/results/report.md`` and ``report.png``; the JSON beside them
 1. the sampler's bookkeeping per Euler step, Rust through the bindings vs the numpy reference
    (``bench_bookkeeping.py``);
 2. the bookkeeping's share of a real sampling step: the Rust per-step cost at the shipped
-   policy's shape (H = 24, D = 8) against one expert step of each preset (t_AE, measured in
+   policy's shape (its H and D: 30 and 8) against one expert step of each preset (t_AE, measured in
    the same run);
 3. TTFA, HAS vs constant, per preset, against the ideal ratio (``bench_ttfa.py``); each row also
    keeps the preset's architecture and backbone / expert parameter counts, so that this section's

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -60,6 +62,54 @@ def test_each_shipped_checkpoint_is_what_its_make_rule_trains(name):
     (rule,) = [line.split() for line in dry.splitlines() if " train " in line and f"--out {source} " in line + " "]
     recorded = load_policy(name).meta["command"]
     assert recorded.split() == rule
+
+
+# what a variant may set itself (the table of README "The shipped policies"); all else is shared
+VARIANT_OPTIONS = {
+    "mix_p",
+    "max_delay",
+    "delay_dist",
+    "run_delays",
+    "stale_prefix",
+    "prefix_noise",
+    "prefix_dropout",
+    "final_token_loss",
+    "independent",
+}
+
+
+def _lineage(meta: dict) -> list[dict]:
+    """A checkpoint's training configs, newest first: its own, then each init's that recorded one."""
+    chain, m = [meta["train_config"]], meta.get("init")
+    while m is not None and "train_config" in m:
+        chain.append(m["train_config"])
+        m = m.get("init")
+    return chain
+
+
+@pytest.mark.parametrize("task", ["reaction", "pick"])
+def test_every_variant_of_a_task_gets_the_same_recipe_but_its_own_options(task):
+    """Issue 14's fairness: the same base, demonstrations, steps, learning rates, seeds and rounds
+    at every stage, each round collected by the variant itself; and every delay a prefix variant's
+    cells run has at least its uniform share 1/(d_max + 1) of the training samples."""
+    metas = {v: load_policy(f"{task}/{v}").meta for v in ("faster", "rtc-train", "plain")}
+    chains = {v: _lineage(m) for v, m in metas.items()}
+    assert len({len(c) for c in chains.values()}) == 1
+    for level in range(len(chains["faster"])):
+        configs = {v: c[level] for v, c in chains.items()}
+        shared = set(configs["faster"]) - VARIANT_OPTIONS - {"out", "init", "aggregate"}
+        for key in shared:
+            assert len({json.dumps(c.get(key), sort_keys=True) for c in configs.values()}) == 1, (level, key)
+        assert len({bool(c["aggregate"]) for c in configs.values()}) == 1
+        for v, c in configs.items():  # each round was collected in the variant's own mode
+            assert not c["aggregate"] or c["aggregate"].rstrip("/").endswith("/" + v)
+    # one base for all: the oldest recorded config is the base's, or a stage fine-tuned from it
+    assert all("runs/base" in (c[-1]["out"], c[-1]["init"]) for c in chains.values())
+    for v in ("faster", "rtc-train"):
+        cfg, probs = metas[v]["train_config"], metas[v]["delay_probabilities"]
+        assert cfg["run_delays"] and len(probs) == cfg["max_delay"] + 1
+        for d in cfg["run_delays"]:
+            assert probs[d] >= 1 / (cfg["max_delay"] + 1) - 1e-6, (v, d)
 
 
 @pytest.mark.slow
