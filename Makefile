@@ -6,8 +6,9 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
+RUNS := runs
 
-.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-scratch study docs ablation
+.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-scratch study docs ablation ablation-ft
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -50,6 +51,11 @@ docs: develop
 ablation: develop data
 	$(PY) benches/ablation.py --jobs 2
 
+# The same rows as fine-tuning from the base (issue 14; benches/results/ablation_finetune.*): 6 x 2000
+# steps with the shipped pick recipe, about 40 minutes on the 2 cores with the evaluations.
+ablation-ft: develop data | $(RUNS)/base
+	$(PY) benches/ablation.py --init $(RUNS)/base --steps 2000 --jobs 2
+
 # The benchmark report (benches/results/report.{md,png,json}): criterion first (its medians feed
 # the report's buffer row), then every Python-side figure side by side; also the README's presets
 # and delivery tables (docs/build_readme.py). About 10 minutes.
@@ -72,7 +78,6 @@ study: develop
 # the shipped ones out of those stages into python/faster/checkpoints.
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
-RUNS := runs
 TRAIN := --preset default --steps 6000 --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 \
 	--seed 0 --num-threads 1 --no-progress
 

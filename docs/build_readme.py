@@ -535,9 +535,10 @@ def pilot_deviation() -> str:
     return "\n".join(lines)
 
 
-def ablation() -> str:
-    """Tables 5-6 on pick (``benches/ablation.py``'s own table)."""
-    return _bench("ablation").markdown_table(_load("ablation.json")["rows"])
+def ablation(stem: str = "ablation") -> Callable[[], str]:
+    """Tables 5-6 on pick (``benches/ablation.py``'s own table): from scratch (``ablation.json``)
+    or as fine-tuning from the base (``--init``: ``ablation_finetune.json``)."""
+    return lambda: _bench("ablation").markdown_table(_load(f"{stem}.json")["rows"])
 
 
 def report() -> str:
@@ -570,7 +571,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/report.json#delivery": delivery,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,
     "benches/results/study/pilot_*.json#deviation": pilot_deviation,
-    "benches/results/ablation.json": ablation,
+    "benches/results/ablation.json": ablation(),
+    "benches/results/ablation_finetune.json": ablation("ablation_finetune"),
     "benches/results/report.json": report,
 }
 
