@@ -1,0 +1,49 @@
+"""The study scripts' own logic (benches/ are scripts, loaded here as modules)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(f"benches_{name}", ROOT / "benches" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _cell(modes: dict, **config) -> dict:
+    cfg = {"task": "pick", "profile": "pi05-4060", "episodes": 3, "seed": 1000, "clock": "virtual"}
+    cfg.update(config)
+    cfg.update(modes=list(modes), policies={m: f"runs/x/{m}" for m in modes})
+    return {"config": cfg, "modes": {m: {"score_mean": v} for m, v in modes.items()}}
+
+
+def test_an_update_replaces_only_the_rerun_modes_and_keeps_the_study_order():
+    merge = _script("eval_latency").merge_modes
+    old = _cell({"sync": 0.1, "async": 0.2, "faster": 0.3})
+    new = _cell({"faster": 0.9})
+    new["config"]["policies"] = {"faster": "runs/y/faster"}
+    merged = merge(old, new)
+    assert list(merged["modes"]) == ["sync", "async", "faster"] == merged["config"]["modes"]
+    assert merged["modes"]["faster"]["score_mean"] == 0.9 and merged["modes"]["sync"]["score_mean"] == 0.1
+    assert merged["config"]["policies"] == {"sync": "runs/x/sync", "async": "runs/x/async", "faster": "runs/y/faster"}
+    assert old["modes"]["faster"]["score_mean"] == 0.3  # the file's copy is not touched
+    added = merge(old, _cell({"rtc": 0.5}))  # a mode the cell lacked goes to its place
+    assert list(added["modes"]) == ["sync", "async", "rtc", "faster"]
+
+
+@pytest.mark.parametrize(
+    "key, value", [("episodes", 4), ("seed", 5000), ("profile", "pi05-4090"), ("task", "reaction")]
+)
+def test_an_update_on_other_seeds_or_another_cell_is_refused(key, value):
+    merge = _script("eval_latency").merge_modes
+    with pytest.raises(SystemExit, match=key):
+        merge(_cell({"sync": 0.1, "faster": 0.3}), _cell({"faster": 0.9}, **{key: value}))
