@@ -259,7 +259,7 @@ $(RUNS)/norm-agg/pick/%: | $(RUNS)/agg-pick/%
 #    and the sampler never uses their velocity. Constant-schedule rows have no such token, so for
 #    rtc-train and plain this would reproduce runs/norm and runs/norm-agg bit for bit (the loss,
 #    the draws and the data are the same; tests/test_train.py checks it); only faster is trained
-#    anew. About 45 minutes on the 2 cores (`make -j2 policies-live`). Chosen on tuning seeds
+#    anew. About 35 minutes on the 2 cores (`make -j2 policies-live`). Chosen on tuning seeds
 #    (5000..5039; benches/results/live/tuning): level on pick, better on reaction.
 LIVE := --no-final-token-loss
 LIVE_POLICIES := $(RUNS)/live/reaction/faster $(RUNS)/live-agg/pick/faster

@@ -567,6 +567,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/norm-agg/diag/tuning_*.json": tuning_diagnostics("norm-agg/diag/tuning_*.json"),
     "benches/results/live/tuning/*.json": live_tuning,
     "benches/results/live/final_tokens.json": final_tokens,
+    "benches/results/live/diag/tuning_*.json": tuning_diagnostics("live/diag/tuning_*.json"),
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,
