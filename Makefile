@@ -8,7 +8,7 @@ PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 RUNS := runs
 
-.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-scratch study docs ablation ablation-ft
+.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-lag policies-scratch study docs ablation ablation-ft
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -278,6 +278,21 @@ $(RUNS)/agg-live/pick/%: | $(RUNS)/live/pick/%
 
 $(RUNS)/live-agg/pick/%: | $(RUNS)/agg-live/pick/%
 	$(FASTER) train --init $(RUNS)/live/pick/$* --data data/pick --aggregate $(RUNS)/agg-live/pick/$* --out $@ $(NORM_AGG) $(call variant,pick,$*) $(LIVE)
+
+# 9. reaction: runs/lag/reaction/VARIANT for the two prefix variants: the stage they ship from (6 for
+#    rtc-train, 8 for faster) with perception-lagged expert prefixes (--perception-lag DMAX: the plan
+#    the expert would have made from an observation U{0..d_max} steps older; on reaction the
+#    pre-launch hold while that observation predates the launch) in place of the lagged
+#    demonstration (--stale-prefix), all else equal (the noise, the aggregate, the budget). The
+#    best remedy of benches/prefix_remedies.py on tuning seeds. plain has no prefix: unchanged.
+#    About 30 minutes on the 2 cores (`make -j2 policies-lag`).
+lag_prefix = $(subst --stale-prefix,--perception-lag,$(1))
+LAG_POLICIES := $(RUNS)/lag/reaction/faster $(RUNS)/lag/reaction/rtc-train
+.PRECIOUS: $(RUNS)/lag/reaction/%
+policies-lag: $(LAG_POLICIES)
+
+$(RUNS)/lag/reaction/%: | $(RUNS)/agg/reaction/%
+	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(NORM_reaction) $(call lag_prefix,$(call variant,reaction,$*)) $(if $(filter faster,$*),$(LIVE))
 
 # The shipped policies (python/faster/checkpoints/TASK/VARIANT): the weights and config of the
 # stage each comes from, copied (the training state stays in runs/). Every variant of a task has

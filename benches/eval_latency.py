@@ -12,6 +12,9 @@ CI over the shared seeds; it checks the study's targets (issue 14) and writes
 benches/results/eval_latency.json and eval_latency.png.
 
 The reported seeds start at 1000; recipes are tuned on other seeds (``--seed 5000 --out DIR``).
+``--horizons FILE`` runs each mode of a cell at the execution horizon that FILE names for it
+(``{"TASK:PROFILE": {"mode": s}}``, as benches/tune_horizon.py writes it from tuning seeds); a
+mode it does not name keeps the paper's s_min.
 """
 
 from __future__ import annotations
@@ -174,6 +177,10 @@ def merge_modes(old: dict, new: dict) -> dict:
             )
     merged = {**old, "config": dict(old["config"]), "modes": dict(old["modes"])}
     merged["modes"].update(new["modes"])
+    # a rerun mode takes its new s override (or none); the others keep theirs
+    horizons = {m: s for m, s in old["config"].get("execution_horizons", {}).items() if m not in new["modes"]}
+    horizons.update({m: s for m, s in new["config"].get("execution_horizons", {}).items() if m in new["modes"]})
+    merged["config"]["execution_horizons"] = {m: horizons[m] for m in MODES if m in horizons}
     order = [m for m in MODES if m in merged["modes"]]
     merged["modes"] = {m: merged["modes"][m] for m in order}
     merged["config"]["modes"] = order
@@ -197,6 +204,11 @@ def main() -> None:
     parser.add_argument("--cells", nargs="*", default=CELLS, help="TASK:PROFILE cells to run (default: all)")
     parser.add_argument("--summary-only", action="store_true", help="rebuild the summary from the cells on disk")
     parser.add_argument(
+        "--horizons",
+        default=None,
+        help="JSON of tuned execution horizons per cell and mode (benches/results/horizon/choice.json)",
+    )
+    parser.add_argument(
         "--update",
         action="store_true",
         help="rerun only --modes and replace them in each cell's file on disk (same seeds and episodes)",
@@ -205,6 +217,7 @@ def main() -> None:
     results = Path(args.out) if args.out else RESULTS
     outdir = results / "eval_latency"
     outdir.mkdir(parents=True, exist_ok=True)
+    tuned = json.loads(Path(args.horizons).read_text()) if args.horizons else {}
     if not args.summary_only:
         for cell in args.cells:
             task, prof = cell.split(":")
@@ -220,6 +233,7 @@ def main() -> None:
                     modes=modes,
                     policies=policies,
                     behaviour=args.behaviour,
+                    execution_horizons={m: s for m, s in tuned.get(cell, {}).items() if m in modes},
                 )
             )
             path = outdir / f"{task}-{prof}.json"

@@ -10,13 +10,19 @@ unless it says otherwise):
 - ``exact``: the demonstration's own prefix (the paper's and Training-time RTC's recipe);
 - ``stale-noise``: the prefix lagged by U{0..d_max} steps plus noise (`runs/r0/TASK/faster`);
 - ``dropout``: ``stale-noise`` plus prefix dropout 0.3 (ChauffeurNet's past-motion dropout);
+- ``perception``: perception-lagged expert prefixes, the plan the expert would have made from the
+  observation K ~ U{0..d_max} steps older (``--perception-lag``, in place of the lagged
+  demonstration; no noise): on reaction the pre-launch hold while that observation predates the
+  launch; on pick (no event) it is ``exact``;
+- ``perception-noise``: ``perception`` plus the prefix noise of ``stale-noise``;
 - ``dagger``: ``stale-noise`` plus one round of on-policy aggregation (`runs/ft/TASK/faster`:
   r0 trained on for the Makefile's DAGGER_FT steps with half of each batch on-policy);
 - ``scratch``: ``stale-noise`` trained from scratch (no base; lr 1e-3 and 200 warm-up steps, as
   the earlier from-scratch recipe), the same steps: what the base buys.
 
 Needs `make policies-ft` (the base, r0 and the aggregated runs); the runs it adds
-stay in runs/remedies (uncommitted). Writes benches/results/prefix_remedies_TASK.{json,png} and
+stay in runs/remedies (uncommitted; ``scratch`` too: runs/scratch is `make policies-scratch`'s).
+Writes benches/results/prefix_remedies_TASK.{json,png} and
 prints the table: per remedy and cell the score with its 95% CI, the behavioural reaction time
 and the fraction of episodes whose arm responded, and the synchronous (d = 0) score.
 """
@@ -40,7 +46,13 @@ CELLS = {"reaction": ["pi05-4060", "xvla-4060"], "pick": ["pi05-4060"]}
 
 
 def make_variables(task: str) -> dict[str, str]:
-    """The fine-tuning command of the Makefile's r0 rule for TASK/faster, as make expands it."""
+    """The fine-tuning command every remedy starts from: the one that trained runs/r0/TASK/faster
+    (the ``stale-noise`` row), so rows added later keep the recipe of the rows already in the
+    table even where the Makefile's r0 rule changed since; without that run, the r0 rule as make
+    expands it."""
+    recorded = checkpoint(task, "stale-noise")
+    if (recorded / "config.json").is_file() and trained_by(recorded):
+        return {"command": trained_by(recorded)}
     dry = subprocess.run(
         ["make", "-n", "-B", f"runs/r0/{task}/faster"], cwd=ROOT, capture_output=True, text=True, check=True
     ).stdout
@@ -62,6 +74,11 @@ def remedy_commands(task: str) -> dict[str, list[str] | None]:
     out["stale-noise"] = None  # runs/r0/TASK/faster
     out["dropout"] = base + ["--prefix-dropout", "0.3"]
     out["dagger"] = None  # runs/ft/TASK/faster
+    lag = base[base.index("--stale-prefix") + 1]
+    out["perception"] = exact + ["--perception-lag", lag]
+    noisy = [a for a in base]
+    noisy[noisy.index("--stale-prefix")] = "--perception-lag"
+    out["perception-noise"] = noisy
     scratch = [a for a in base]
     i = scratch.index("--init")
     del scratch[i : i + 2]
@@ -79,8 +96,6 @@ def checkpoint(task: str, remedy: str) -> Path:
         return ROOT / "runs" / "r0" / task / "faster"
     if remedy == "dagger":
         return ROOT / "runs" / "ft" / task / "faster"
-    if remedy == "scratch":
-        return ROOT / "runs" / "scratch" / task / "faster"
     return ROOT / "runs" / "remedies" / task / remedy
 
 
@@ -165,7 +180,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=5000, help="tuning seeds (never the reported 1000 on)")
     parser.add_argument("--jobs", type=int, default=2)
-    parser.add_argument("--remedies", default="exact,stale-noise,dropout,dagger,scratch")
+    parser.add_argument("--remedies", default="exact,stale-noise,dropout,perception,perception-noise,dagger,scratch")
     args = parser.parse_args()
     cmds = remedy_commands(args.task)
     remedies = args.remedies.split(",")

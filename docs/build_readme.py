@@ -76,6 +76,8 @@ REMEDY_LABELS = {
     "scratch": "the same recipe from scratch, same 2000 steps",
     "exact": "exact demonstration prefixes (the paper's recipe)",
     "dropout": "r0 + prefix dropout 0.3",
+    "perception": "perception-lagged expert prefixes, no noise",
+    "perception-noise": "r0 with perception-lagged expert prefixes in place of the lagged demonstration",
 }
 PILOT_POLICIES = ("reaction_faster", "reaction_plain", "pick_plain")
 PILOT_DEVIATION = ("reaction_faster", "pick_plain")
@@ -294,12 +296,18 @@ def prefix_remedies() -> str:
         "recipe",
         *[f"{x} score [95% CI]" for x in labels],
         f"behavioural ms ({' / '.join(x.split('/')[0] for x in labels)})",
+        "minus r0, paired [95% CI] per cell",
         "sync, d = 0",
     )
+    from faster.sim.rollout import paired_bootstrap_ci
+
+    r0 = report["remedies"]["stale-noise"]
     for name, row in report["remedies"].items():
         scores = [f"{row[c]['score']:.3f} {_ci(*row[c]['ci'])}" for c in cells]
         behav = " / ".join(f"{row[c]['reaction_behaviour_ms']:.0f}" for c in cells)
-        lines.append(_row(REMEDY_LABELS[name], *scores, behav, f"{row['sync']:.3f}"))
+        diffs = [paired_bootstrap_ci(row[c]["scores"], r0[c]["scores"]) for c in cells]
+        paired = "-" if row is r0 else " / ".join(_diff(list(d), True) for d in diffs)
+        lines.append(_row(REMEDY_LABELS[name], *scores, behav, paired, f"{row['sync']:.3f}"))
     return "\n".join(lines)
 
 

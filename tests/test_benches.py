@@ -38,6 +38,12 @@ def test_an_update_replaces_only_the_rerun_modes_and_keeps_the_study_order():
     assert old["modes"]["faster"]["score_mean"] == 0.3  # the file's copy is not touched
     added = merge(old, _cell({"rtc": 0.5}))  # a mode the cell lacked goes to its place
     assert list(added["modes"]) == ["sync", "async", "rtc", "faster"]
+    # execution horizons: a rerun mode takes its new override (or loses its old one), the rest keep theirs
+    tuned = _cell({"sync": 0.1, "async": 0.2, "faster": 0.3})
+    tuned["config"]["execution_horizons"] = {"sync": 14, "faster": 18}
+    rerun = _cell({"async": 0.4, "faster": 0.5})
+    rerun["config"]["execution_horizons"] = {"async": 10, "sync": 99}  # sync is not rerun: ignored
+    assert merge(tuned, rerun)["config"]["execution_horizons"] == {"sync": 14, "async": 10}
 
 
 @pytest.mark.parametrize(

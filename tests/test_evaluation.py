@@ -63,6 +63,36 @@ def test_eval_config_rejects_bad_input():
         EvalConfig(network_ms=float("nan"))
     with pytest.raises(InvalidArgumentError, match="unknown modes"):
         EvalConfig(policies={"fast": "x"})
+    with pytest.raises(InvalidArgumentError, match="execution_horizons: unknown modes"):
+        EvalConfig(execution_horizons={"fast": 3})
+    with pytest.raises(InvalidArgumentError, match="ints >= 1"):
+        EvalConfig(execution_horizons={"faster": 0})
+
+
+def test_an_execution_horizon_per_mode_wins_over_the_rule_and_the_one_for_every_mode():
+    from faster.cli import _execution_horizons
+    from faster.studies.evaluation import mode_plans, resolve_profile
+
+    cfg = EvalConfig(task="pick", profile="pi05-4060", modes=("async", "faster"), execution_horizons={"faster": 14})
+    plans = mode_plans(cfg, resolve_profile(cfg))
+    ruled = mode_plans(EvalConfig(task="pick", profile="pi05-4060", modes=("async", "faster")), resolve_profile(cfg))
+    assert plans["faster"].execution_horizon == 14 != ruled["faster"].execution_horizon
+    assert plans["async"] == ruled["async"]  # the other mode keeps its s_min
+    both = EvalConfig(
+        task="pick",
+        profile="pi05-4060",
+        modes=("async", "faster"),
+        execution_horizon=12,
+        execution_horizons={"faster": 14},
+    )
+    assert {m: p.execution_horizon for m, p in mode_plans(both, resolve_profile(both)).items()} == {
+        "async": 12,
+        "faster": 14,
+    }
+    assert _execution_horizons("faster=14,async=10") == (None, {"faster": 14, "async": 10})
+    assert _execution_horizons("9") == (9, {}) and _execution_horizons(None) == (None, {})
+    with pytest.raises(SystemExit, match="MODE=S"):
+        _execution_horizons("fast=3")
 
 
 # ------------------------------------------------------------------------------ wall clock

@@ -117,6 +117,21 @@ def test_reaction_records_the_launch_and_scores_a_miss_as_zero():
     assert env.info.score == 0.0 and env.info.details["hit_time"] is None
 
 
+def test_the_event_step_is_the_first_observation_of_the_flying_ball_and_the_expert_holds_before_it(tmp_path):
+    env = sim.make("reaction")
+    r = run_episode(env, 7, env.expert_action, record=True)
+    ep = r["episode"]
+    e = sim.event_step(ep.prompt, ep.state)
+    launch = env.info.event_time
+    assert e is not None and ep.timestamps[e - 1] < launch <= ep.timestamps[e]  # the first capture after it
+    np.testing.assert_array_equal(ep.actions[:e], np.repeat(ep.actions[:1], e, 0))  # one pre-launch course
+    assert np.abs(ep.actions[e] - ep.actions[e - 1]).max() > 0.05  # ... which the expert leaves at once
+    quiet = np.zeros_like(ep.state)
+    assert sim.event_step(ep.prompt, quiet) is None  # the ball never flew
+    assert sim.event_step("put the cube in the bin", ep.state) is None  # pick has no event
+    env.close()
+
+
 def test_bad_actions(env):
     obs = env.reset(0)
     with pytest.raises(ShapeError, match="action"):

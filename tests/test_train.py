@@ -130,6 +130,63 @@ def test_a_stale_prefix_is_the_demonstration_lagged_and_only_the_prefix_sees_it(
     assert torch.isfinite(clean)
 
 
+def test_a_perception_lagged_prefix_holds_the_pre_event_course_until_the_lagged_observation_saw_the_event():
+    from faster.training.data import NO_EVENT
+    from faster.training.train import perception_lagged_actions
+
+    eps_ = synthetic_episodes(1, length=40, seed=2)
+    loader = ChunkLoader(EpisodeDataset(eps_), horizon=8, max_prompt_tokens=8, seed=0, events=[20])
+    acts = eps_[0].actions
+    items = [loader.chunk(0, t) for t in (15, 24, 35)]  # the event at chunk row 5, -4, -15
+    assert [int(it["event"]) for it in items] == [5, -4, -15]
+    np.testing.assert_array_equal(items[0]["hold"], acts[19])  # the last action before the event
+    batch = {k: torch.from_numpy(np.stack([it[k] for it in items])) for k in ("actions", "event", "hold")}
+    for lag, unseen in ((0, (True, False, False)), (4, (True, False, False)), (5, (True, True, False))):
+        out = perception_lagged_actions(batch, torch.full((3,), lag))
+        for b, (t, hidden) in enumerate(zip((15, 24, 35), unseen)):
+            want = acts[np.clip(np.arange(t, t + 8), 0, 39)]  # (the last action repeated past the end)
+            if hidden:  # the observation at t - lag predates step 20: the rows from it on hold acts[19]
+                want[max(0, 20 - t) :] = acts[19]
+            np.testing.assert_array_equal(out[b].numpy(), want)
+    none = ChunkLoader(EpisodeDataset(eps_), horizon=8, max_prompt_tokens=8, events=[None]).chunk(0, 3)
+    assert int(none["event"]) == NO_EVENT
+    with pytest.raises(InvalidArgumentError, match="event steps"):
+        ChunkLoader(EpisodeDataset(eps_), horizon=8, max_prompt_tokens=8, events=[1, 2])
+    with pytest.raises(InvalidArgumentError, match="set one of them"):
+        TrainConfig(data="s", out="x", stale_prefix=2, perception_lag=2)
+
+
+def test_the_trainer_feeds_the_perception_lagged_prefix(tmp_path, monkeypatch):
+    import faster.sim
+    from faster.training.train import _to_tensors, _Trainer, perception_lagged_actions
+
+    monkeypatch.setattr(faster.sim, "event_step", lambda prompt, state: len(state) // 2)
+    tr = _Trainer(tiny_config(tmp_path, perception_lag=6, max_delay=5, steps=1, batch_size=16, mix_p=0.0))
+    assert tr.loader.events == [len(e.state) // 2 for e in tr.train_data.episodes]
+    seen = {}
+    inner = tr.model.forward
+
+    def spy(images, tokens, state, x, tau):
+        seen["x"], seen["tau"] = x.detach().clone(), tau.detach().clone()
+        return inner(images, tokens, state, x, tau)
+
+    tr.model.forward = spy
+    loader_state, noise_state = tr.loader.rng.bit_generator.state, tr.streams.noise.get_state()
+    tr.train_step()
+    # replay the step: its batch, then its noise (eps first, then the lags)
+    tr.loader.rng.bit_generator.state = loader_state
+    batch = _to_tensors(tr.loader.sample(16), torch.device("cpu"))
+    tr.streams.noise.set_state(noise_state)
+    torch.randn(16, tr.pcfg.horizon, tr.pcfg.action_dim, generator=tr.streams.noise)
+    lag = torch.randint(0, 7, (16,), generator=tr.streams.noise)
+    want = tr.net.normalize_actions(perception_lagged_actions(batch, lag))
+    prefix = seen["tau"] == 0
+    assert prefix.any()
+    torch.testing.assert_close(seen["x"][prefix], want[prefix])
+    demo = tr.net.normalize_actions(batch["actions"])
+    assert not torch.allclose(want[prefix], demo[prefix])  # some rows were hidden from the event
+
+
 def test_prefix_noise_is_an_offset_shared_by_the_rows_plus_smaller_row_noise():
     gen = torch.Generator().manual_seed(1)
     pert = prefix_perturbation(gen, TrainConfig(data="", out="", prefix_noise=0.5), (4000, 8, 3))

@@ -21,6 +21,23 @@ def _mode_name(text: str) -> str:
     return name
 
 
+def _execution_horizons(text: str | None) -> tuple[int | None, dict[str, int]]:
+    """``faster eval --execution-horizon``: ``S`` for every mode, or ``MODE=S,MODE=S`` per mode;
+    returns (s for every mode or None, {mode: s})."""
+    if text is None or not str(text).strip():
+        return None, {}
+    try:
+        if "=" not in text:
+            return int(text), {}
+        per_mode = {}
+        for item in text.split(","):
+            mode, _, s = item.partition("=")
+            per_mode[_mode_name(mode)] = int(s)
+        return None, per_mode
+    except (ValueError, argparse.ArgumentTypeError) as exc:
+        raise SystemExit(f"faster eval: --execution-horizon takes S or MODE=S,...: {text!r} ({exc})") from None
+
+
 def _mode_list(text: str) -> tuple[str, ...]:
     """Comma-separated modes of the registry, for argparse."""
     from .runtime.modes import REGISTRY
@@ -269,6 +286,7 @@ def _eval(args: argparse.Namespace) -> int:
             policies[_mode_name(mode)] = ckpt
         except argparse.ArgumentTypeError as exc:
             raise SystemExit(f"faster eval: --policy: {exc}") from None
+    every, per_mode = _execution_horizons(args.execution_horizon)
     cfg = EvalConfig(
         task=args.task,
         modes=args.modes,
@@ -276,7 +294,8 @@ def _eval(args: argparse.Namespace) -> int:
         episodes=args.episodes,
         seed=args.seed,
         delay=args.delay,
-        execution_horizon=args.execution_horizon,
+        execution_horizon=every,
+        execution_horizons=per_mode,
         network_ms=args.network_ms,
         clock=args.clock,
         policies=policies,
@@ -496,7 +515,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--delay", type=int, default=None, help="override d (default: the paper's rule per mode)")
-    p.add_argument("--execution-horizon", type=int, default=None, help="override s (default: s_min per mode)")
+    p.add_argument(
+        "--execution-horizon",
+        default=None,
+        metavar="S or MODE=S,...",
+        help="override s for every mode, or per mode (faster=14,async=10; default: s_min per mode)",
+    )
     p.add_argument("--network-ms", type=float, default=0.0, help="one-way network delay added to every reply")
     p.add_argument(
         "--policy",

@@ -307,6 +307,9 @@ class TrainConfig:
     prefix_noise: float = 0.0  # max scale of the prefix perturbation (normalized units; train.prefix_perturbation)
     stale_prefix: int = 0  # the prefix is the plan of L ~ U{0..stale_prefix} steps earlier (train.stale_prefix_actions)
     prefix_dropout: float = 0.0  # per sample, the probability that the prefix holds noise instead (ChauffeurNet-style)
+    # the prefix is the expert's plan from the observation K ~ U{0..perception_lag} steps older
+    # (train.perception_lagged_actions); not with stale_prefix
+    perception_lag: int = 0
     # Eq. supp5 as written keeps the finalized tokens (i >= d with tau_i = 0: HAS rows with
     # rho <= u_i) in the loss; their target eps - a is unpredictable (an irreducible 1 per element)
     # and their velocity is never used by the sampler. False masks them (train.loss_mask).
@@ -341,6 +344,11 @@ class TrainConfig:
             f"prefix_noise must be finite and >= 0, got {self.prefix_noise}",
         )
         need(self.stale_prefix >= 0, f"stale_prefix must be >= 0, got {self.stale_prefix}")
+        need(self.perception_lag >= 0, f"perception_lag must be >= 0, got {self.perception_lag}")
+        need(
+            not (self.perception_lag and self.stale_prefix),
+            "stale_prefix and perception_lag are two models of the same prefix: set one of them",
+        )
         need(0.0 <= self.prefix_dropout <= 1.0, f"prefix_dropout must be in [0, 1], got {self.prefix_dropout}")
         need(
             self.init_normalization in ("data", "init"),

@@ -14,6 +14,7 @@ from .arm import ACTION_DIM, CONTROL_HZ, STATE_DIM, SUBSTEPS, ArmEnv, EpisodeInf
 
 __all__ = [
     "make",
+    "event_step",
     "TASKS",
     "ArmEnv",
     "EpisodeInfo",
@@ -40,3 +41,14 @@ def make(task: str, image_size: int = 64, cameras: tuple[str, ...] = ("main",), 
 
         return PickEnv(image_size=image_size, cameras=cameras, render=render)
     raise InvalidArgumentError(f"unknown task {task!r}; choose one of {list(TASKS)}")
+
+
+def event_step(prompt: str, state):
+    """The step of a recorded episode (its prompt, its states [T, STATE_DIM]) from which the
+    scripted expert's plan depends on the task's event, or None where there is none: reaction,
+    the first observation of the launched ball (:func:`faster.sim.reaction.event_step`); pick and
+    any other prompt, None (the cube waits still until grasped and the expert is a timed script,
+    so its plan from an older observation is the plan it made)."""
+    from .reaction import ReactionEnv, event_step as reaction_event
+
+    return reaction_event(state) if prompt == ReactionEnv.prompt else None

@@ -38,7 +38,7 @@ with requires("sim", __name__):
 
 from .arm import ArmEnv
 
-__all__ = ["ReactionEnv", "predict_crossing"]
+__all__ = ["ReactionEnv", "predict_crossing", "event_step"]
 
 PLANE_X = 0.55
 LINE_X = 1.0
@@ -63,6 +63,17 @@ def predict_crossing(pos, vel) -> tuple[float, float, float] | None:
         return None
     t = (PLANE_X - x) / vx
     return y + vy * t, z + vz * t - 0.5 * GRAVITY * t**2, t
+
+
+def event_step(state: np.ndarray) -> int | None:
+    """The first step of a recorded episode whose observation shows the ball in flight toward the
+    robot (the tracker's predicted crossing, ``state[:, 18:21]``, nonzero), or None if it never
+    flew. Before it :meth:`ReactionEnv.expert_action` holds the ready pose; from it on the expert's
+    plan depends on the launch, so a plan made from an observation before this step holds the
+    ready pose throughout (the perception-lagged prefix of
+    :func:`faster.training.train.perception_lagged_actions`)."""
+    flying = np.abs(np.asarray(state)[:, 18:21]).sum(axis=1) > 0
+    return int(np.argmax(flying)) if flying.any() else None
 
 
 def _tracked(values) -> np.ndarray:

@@ -453,10 +453,12 @@ class EvalConfig:
     """One closed-loop comparison: ``modes`` on ``task`` under latency ``profile`` (a name of
     :data:`faster.runtime.latency.PROFILES` or ``measured``), the same ``episodes`` seeds from
     ``seed`` for every mode. ``delay`` / ``execution_horizon`` override the paper's rules for every
-    mode; ``network_ms`` adds a one-way delay to each reply; ``policies`` overrides the checkpoint
-    per mode (``{"faster": "path/to/ckpt"}``); ``jobs`` processes share the episodes (virtual clock
-    only: the wall clock needs the machine to itself). ``behaviour``: also the behavioural reaction
-    time (virtual clock, reaction task; it simulates each episode a second time with the ball never
+    mode, ``execution_horizons`` s per mode (``{"faster": 14}``; it wins over
+    ``execution_horizon``: an execution horizon tuned per mode); ``network_ms`` adds a one-way
+    delay to each reply; ``policies`` overrides the checkpoint per mode (``{"faster":
+    "path/to/ckpt"}``); ``jobs`` processes share the episodes (virtual clock only: the wall
+    clock needs the machine to itself). ``behaviour``: also the behavioural reaction time
+    (virtual clock, reaction task; it simulates each episode a second time with the ball never
     launched, up to the arm's response: see the module)."""
 
     task: str = "reaction"
@@ -466,6 +468,7 @@ class EvalConfig:
     seed: int = 1000
     delay: int | None = None
     execution_horizon: int | None = None
+    execution_horizons: dict[str, int] = field(default_factory=dict)
     network_ms: float = 0.0
     clock: str = "virtual"
     policies: dict[str, str] = field(default_factory=dict)
@@ -487,9 +490,13 @@ class EvalConfig:
             raise InvalidArgumentError(f"episodes and jobs must be >= 1, got {self.episodes}, {self.jobs}")
         if not (math.isfinite(self.network_ms) and self.network_ms >= 0):
             raise InvalidArgumentError(f"network_ms must be finite and >= 0, got {self.network_ms}")
-        unknown = set(self.policies) - set(REGISTRY)
-        if unknown:
-            raise InvalidArgumentError(f"policies: unknown modes {sorted(unknown)}; choose from {list(REGISTRY)}")
+        for name, per_mode in (("policies", self.policies), ("execution_horizons", self.execution_horizons)):
+            unknown = set(per_mode) - set(REGISTRY)
+            if unknown:
+                raise InvalidArgumentError(f"{name}: unknown modes {sorted(unknown)}; choose from {list(REGISTRY)}")
+        bad_s = {m: s for m, s in self.execution_horizons.items() if not (isinstance(s, int) and s >= 1)}
+        if bad_s or (self.execution_horizon is not None and self.execution_horizon < 1):
+            raise InvalidArgumentError(f"execution horizons must be ints >= 1, got {bad_s or self.execution_horizon}")
 
     def checkpoint(self, mode: str) -> str:
         """The checkpoint ``mode`` runs: its override in ``policies``, else the shipped
@@ -528,6 +535,22 @@ def resolve_profile(cfg: EvalConfig) -> LatencyProfile:
     return prof.with_network(prof.network + cfg.network_ms / 1e3) if cfg.network_ms else prof
 
 
+def mode_plans(cfg: EvalConfig, prof: LatencyProfile) -> dict[str, ModePlan]:
+    """Each mode's d and s under ``prof`` (:func:`~faster.runtime.plan.plan_mode`), with the
+    overrides of ``cfg``: its ``delay`` (d = 0 if the mode waits) and its execution horizon, per
+    mode where ``execution_horizons`` names the mode."""
+    return {
+        m: plan_mode(
+            m,
+            prof,
+            _policy(cfg.checkpoint(m)).schedule("has"),
+            delay=cfg.delay,
+            execution_horizon=cfg.execution_horizons.get(m, cfg.execution_horizon),
+        )
+        for m in cfg.modes
+    }
+
+
 def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     """Runs every mode of ``cfg``; returns ``{"config", "profile", "modes": {mode: summary}}``
     (the summary of :func:`summarize`)."""
@@ -537,16 +560,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
         from tqdm import tqdm
 
     prof = resolve_profile(cfg)
-    plans = {
-        m: plan_mode(
-            m,
-            prof,
-            _policy(cfg.checkpoint(m)).schedule("has"),
-            delay=cfg.delay,  # d = 0 if it waits
-            execution_horizon=cfg.execution_horizon,
-        )
-        for m in cfg.modes
-    }
+    plans = mode_plans(cfg, prof)
     seeds = list(range(cfg.seed, cfg.seed + cfg.episodes))
     rows: dict[str, list[dict[str, Any]]] = {m: [] for m in cfg.modes}
     if cfg.jobs == 1:

@@ -40,6 +40,7 @@ __all__ = [
     "Episode",
     "EpisodeDataset",
     "ChunkLoader",
+    "NO_EVENT",
     "write_dataset",
     "write_episode",
     "write_index",
@@ -52,6 +53,7 @@ __all__ = [
 FORMAT = "faster-episodes"
 VERSION = 1
 INDEX_FILE = "dataset.json"
+NO_EVENT = 1 << 30  # ChunkLoader's ``event`` of an episode without one: never inside a chunk
 PROGRESS_FILE = "collect.json"  # a collection in progress (faster.sim.rollout.collect)
 
 
@@ -295,12 +297,25 @@ class ChunkLoader:
     ``sample(batch)`` returns numpy ``images`` uint8 [B, C, S, S, 3], ``tokens`` int64 [B, L],
     ``state`` float32 [B, state_dim] and ``actions`` float32 [B, H, action_dim] (unnormalized);
     with ``lookback=K`` also ``history`` [B, K, action_dim], the K actions before the chunk (the
-    episode's first action repeated before its start), for stale-prefix training.
+    episode's first action repeated before its start), for stale-prefix training. With ``events``
+    (per episode, the step of its event or None: :func:`faster.sim.event_step`) also ``event``
+    int64 [B], the event's step relative to the chunk's start (:data:`NO_EVENT` for none), and
+    ``hold`` [B, action_dim], the episode's last action before it (the pre-event course), for
+    perception-lagged prefixes.
     """
 
     def __init__(
-        self, dataset: EpisodeDataset, horizon: int, max_prompt_tokens: int, seed: int = 0, relative_dims: int = 0
+        self,
+        dataset: EpisodeDataset,
+        horizon: int,
+        max_prompt_tokens: int,
+        seed: int = 0,
+        relative_dims: int = 0,
+        events: Sequence[int | None] | None = None,
     ):
+        if events is not None and len(events) != len(dataset.episodes):
+            raise InvalidArgumentError(f"{len(events)} event steps for {len(dataset.episodes)} episodes")
+        self.events = None if events is None else list(events)
         self.dataset = dataset
         self.horizon = horizon
         self.relative_dims = relative_dims  # chunks' first k dims relative to the state at their start
@@ -327,6 +342,13 @@ class ChunkLoader:
         }
         if lookback:
             out["history"] = actions[:lookback]
+        if self.events is not None:
+            step = self.events[episode]
+            hold = ep.actions[max(0, (t if step is None else step) - 1)].copy()
+            if self.relative_dims:
+                hold[: self.relative_dims] -= ep.state[t, : self.relative_dims]
+            out["event"] = np.int64(NO_EVENT if step is None else step - t)
+            out["hold"] = hold
         return out
 
     def action_normalization(self, samples: int = 4096, seed: int = 0) -> dict[str, np.ndarray]:

@@ -60,6 +60,7 @@ RESUME_FIXED = (
     "delay_dist",
     "prefix_noise",
     "stale_prefix",
+    "perception_lag",
     "prefix_dropout",
     "final_token_loss",
     "alpha",
@@ -98,7 +99,7 @@ class RankStreams:
     """One rank's random streams. ``loader``: which demonstration windows (the
     :class:`~faster.training.data.ChunkLoader`'s generator); ``draws``: Alg. 1's per-sample rho,
     delay d and schedule (:func:`~faster.training.train.draw_training_times`); ``noise``: eps
-    ~ N(0, I) of eq. supp5, the prefix perturbation, the stale-prefix lags and the prefix
+    ~ N(0, I) of eq. supp5, the prefix perturbation, the stale-prefix and perception lags and the prefix
     dropout; ``aggregate``: which on-policy chunks (:class:`~faster.training.dagger.AggregateLoader`),
     when the run has an aggregate."""
 

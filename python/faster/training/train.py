@@ -42,6 +42,12 @@ options make training see that (the targets stay the demonstration's):
 - ``stale_prefix = K``: the prefix lags the demonstration by L ~ U{0..K} steps (row j is the
   action at t - L + j), like a plan that fell behind or was made before an event (a ball's
   launch) and still holds its old course;
+- ``perception_lag = K``: the prefix is the plan the expert would have made from the observation
+  K' ~ U{0..K} steps older (:func:`perception_lagged_actions`): the demonstration where that
+  observation already showed the episode's event (:func:`faster.sim.event_step`), else the
+  pre-event course held through the prefix. A deployed policy's prefix was planned from an
+  observation s steps older; this is that lag with the expert as the planner (on pick, with no
+  event, it is the demonstration's own prefix);
 - ``prefix_noise = sigma``: an offset shared by the prefix rows plus row noise, of scale
   U(0, sigma) in normalized units;
 - ``prefix_dropout = q``: with probability q per sample the prefix rows hold N(0, I) noise (in
@@ -85,7 +91,7 @@ from ..policy.checkpoint import CONFIG_FILE
 from ..policy.config import PolicyConfig, TrainConfig, config_from_args, policy_config
 from ..policy.model import PolicyNet
 from ..schedule import HorizonAwareSchedule
-from .data import ChunkLoader, EpisodeDataset, load_datasets, synthetic_episodes
+from .data import NO_EVENT, ChunkLoader, EpisodeDataset, load_datasets, synthetic_episodes
 from .state import RankStreams, TrainingState
 
 __all__ = [
@@ -95,6 +101,7 @@ __all__ = [
     "draw_training_times",
     "prefix_perturbation",
     "stale_prefix_actions",
+    "perception_lagged_actions",
     "delay_probabilities",
     "loss_mask",
     "load_init",
@@ -173,6 +180,19 @@ def stale_prefix_actions(batch: dict[str, torch.Tensor], lag: torch.Tensor) -> t
     seq = torch.cat([hist, actions], dim=1)  # rows t - k .. t + h - 1
     idx = (k - lag.long()).unsqueeze(1) + torch.arange(h, device=seq.device).unsqueeze(0)  # [B, H]
     return torch.gather(seq, 1, idx.unsqueeze(-1).expand(-1, -1, seq.shape[-1]))
+
+
+def perception_lagged_actions(batch: dict[str, torch.Tensor], lag: torch.Tensor) -> torch.Tensor:
+    """The plan the scripted expert would have made from the observation ``lag`` [B] steps older
+    than the chunk's, [B, H, D]: with the event at step e of the chunk (``batch["event"]``,
+    :class:`~faster.training.data.ChunkLoader`), an observation at -lag < e had not seen it, so
+    rows j >= e hold the pre-event action (``batch["hold"]``); otherwise (e <= -lag, or no
+    event) the plan is the demonstration's. Exact for the reaction expert, which holds the ready
+    pose until it sees the ball fly and is deterministic after (:func:`faster.sim.event_step`)."""
+    actions, event = batch["actions"], batch["event"].long()
+    j = torch.arange(actions.shape[1], device=actions.device).unsqueeze(0)  # [1, H]
+    unseen = (event > -lag.long()).unsqueeze(1) & (j >= event.unsqueeze(1))  # [B, H]
+    return torch.where(unseen.unsqueeze(-1), batch["hold"].unsqueeze(1).expand_as(actions), actions)
 
 
 def loss_mask(tau: torch.Tensor, mask: torch.Tensor, final_token_loss: bool = True) -> torch.Tensor:
@@ -347,12 +367,18 @@ class _Trainer:
         self.ema = {k: p.detach().clone() for k, p in self.net.named_parameters()} if cfg.ema_decay > 0 else None
         self.schedule = HorizonAwareSchedule(self.pcfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0)
         rank_seed = cfg.seed + 7919 * self.dd.rank
+        events = None
+        if cfg.perception_lag:
+            from ..sim import event_step
+
+            events = [event_step(e.prompt, e.state) for e in self.train_data.episodes]
         self.loader = ChunkLoader(
             self.train_data,
             self.pcfg.horizon,
             self.pcfg.max_prompt_tokens,
             seed=rank_seed,
             relative_dims=self.pcfg.relative_action_dims,
+            events=events,
         )
         self.aggregate = None
         if cfg.aggregate:
@@ -439,6 +465,9 @@ class _Trainer:
         agg = self.aggregate.sample(m)
         # an on-policy chunk's prefix is exactly what the client sent: no lag (history = row 0)
         agg["history"] = np.repeat(agg["actions"][:, :1], demo["history"].shape[1], axis=1)
+        if "event" in demo:  # ... and no perception lag either
+            agg["event"] = np.full(m, NO_EVENT, dtype=np.int64)
+            agg["hold"] = agg["actions"][:, 0]
         batch = {k: np.concatenate([demo[k], agg[k]]) for k in demo}
         if not cfg.stale_prefix:
             batch.pop("history")
@@ -466,6 +495,10 @@ class _Trainer:
             lag = torch.randint(0, cfg.stale_prefix + 1, (cfg.batch_size,), generator=noise)
             lag[on_policy] = 0
             stale = stale_prefix_actions(batch, lag.to(self.device))
+        elif cfg.perception_lag > 0:
+            lag = torch.randint(0, cfg.perception_lag + 1, (cfg.batch_size,), generator=noise)
+            lag[on_policy] = 0
+            stale = perception_lagged_actions(batch, lag.to(self.device))
         if cfg.prefix_dropout > 0:  # those samples' prefix rows become noise: x_prefix = eps
             drop = (torch.rand(cfg.batch_size, generator=noise) < cfg.prefix_dropout) & ~on_policy
             drop = drop.view(-1, 1, 1).to(self.device)
