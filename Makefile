@@ -283,9 +283,12 @@ $(RUNS)/live-agg/pick/%: | $(RUNS)/agg-live/pick/%
 #    rtc-train, 8 for faster) with perception-lagged expert prefixes (--perception-lag DMAX: the plan
 #    the expert would have made from an observation U{0..d_max} steps older; on reaction the
 #    pre-launch hold while that observation predates the launch) in place of the lagged
-#    demonstration (--stale-prefix), all else equal (the noise, the aggregate, the budget). The
+#    demonstration (--stale-prefix), all else equal (the noise, the aggregate, the budget): the
 #    best remedy of benches/prefix_remedies.py on tuning seeds. plain has no prefix: unchanged.
-#    About 30 minutes on the 2 cores (`make -j2 policies-lag`).
+#    Each prefix variant ships the one of the two prefix models that is better on the mean of its
+#    own tuning cells (benches/results/lag/tuning, README): rtc-train this one (+0.06), faster
+#    stage 8's lagged demonstration (this one -0.03). About 25 minutes on the 2 cores
+#    (`make -j2 policies-lag`).
 lag_prefix = $(subst --stale-prefix,--perception-lag,$(1))
 LAG_POLICIES := $(RUNS)/lag/reaction/faster $(RUNS)/lag/reaction/rtc-train
 .PRECIOUS: $(RUNS)/lag/reaction/%
@@ -300,7 +303,7 @@ $(RUNS)/lag/reaction/%: | $(RUNS)/agg/reaction/%
 # policies" states the recipe per variant). `make -j2 policies` runs the whole chain from `make
 # data`: about 2.5 hours on the 2 cores.
 SHIP_reaction/faster := $(RUNS)/live/reaction/faster
-SHIP_reaction/rtc-train := $(RUNS)/norm/reaction/rtc-train
+SHIP_reaction/rtc-train := $(RUNS)/lag/reaction/rtc-train
 SHIP_reaction/plain := $(RUNS)/norm/reaction/plain
 SHIP_pick/faster := $(RUNS)/live-agg/pick/faster
 SHIP_pick/rtc-train := $(RUNS)/norm-agg/pick/rtc-train

@@ -10,9 +10,10 @@ naive async, the same for every mode but FASTER's early-stopped one, whose grid 
 same value so the grids are equal), 40 episodes from seed 5000 (the study reports seeds 1000 on).
 Each point is one `faster eval --modes MODE --execution-horizon S` run with the shipped policies,
 saved as benches/results/horizon/TASK_PROFILE_MODE_sS.json (a point already on disk is not rerun).
-Per mode the s with the best mean score is chosen (the smaller s on a tie); the choices go to
-benches/results/horizon/choice.json, which `benches/eval_latency.py --horizons` reads, and the
-table and plot to benches/results/horizon/summary.{json,png}.
+Per mode the s with the best mean score is chosen (the smaller s on a tie); the choices of every
+cell with points on disk go to benches/results/horizon/choice.json, which
+`benches/eval_latency.py --horizons` reads, and the table and plot to
+benches/results/horizon/summary.{json,png}.
 """
 
 from __future__ import annotations
@@ -81,9 +82,17 @@ def summarize(cells: list[str]) -> dict:
     return out
 
 
+def _int_keys(summary: dict) -> dict:
+    """``summary`` with its grids keyed by int s again (JSON keys are strings)."""
+    return {
+        cell: {m: {"grid": {int(s): v for s, v in r["grid"].items()}, "chosen": r["chosen"]} for m, r in rows.items()}
+        for cell, rows in summary.items()
+    }
+
+
 def table(summary: dict) -> str:
     lines = []
-    for cell, rows in summary.items():
+    for cell, rows in _int_keys(summary).items():
         grid = sorted({s for r in rows.values() for s in r["grid"]})
         lines += [f"{cell} (40 tuning seeds from {SEED}; bold: chosen)", ""]
         lines += ["| mode | " + " | ".join(f"s = {s}" for s in grid) + " |", "|---" * (len(grid) + 1) + "|"]
@@ -110,7 +119,7 @@ def figure(summary: dict, path: Path) -> Path:
     from faster._plotting import save_figure
 
     fig, axes = plt.subplots(1, len(summary), figsize=(5 * len(summary), 3.4), squeeze=False)
-    for ax, (cell, rows) in zip(axes[0], summary.items()):
+    for ax, (cell, rows) in zip(axes[0], _int_keys(summary).items()):
         for mode, r in rows.items():
             s = sorted(r["grid"])
             v = [r["grid"][k][0] for k in s]
@@ -140,7 +149,7 @@ def main() -> None:
         with ThreadPoolExecutor(args.jobs) as pool:
             for path in pool.map(lambda p: run_point(*p), todo):
                 print(f"have {path.relative_to(ROOT)}", flush=True)
-    summary = summarize(args.cells)
+    summary = {c: r for c, r in summarize(CELLS).items() if r}  # every cell with points on disk
     choice = {cell: {m: r["chosen"] for m, r in rows.items()} for cell, rows in summary.items()}
     (OUT / "choice.json").write_text(json.dumps(choice, indent=1))
     (OUT / "summary.json").write_text(json.dumps(summary, indent=1))

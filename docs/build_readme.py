@@ -418,12 +418,61 @@ LIVE_PAIRS = (
 
 
 def _faster_run(path: str) -> tuple[list[float], int]:
-    """The FASTER policy's scores and first seed in a ``faster eval --json`` (its faster mode) or
-    ``faster rollout --json`` file."""
+    """The policy's scores and first seed in a ``faster eval --json`` (its faster mode, else its
+    one mode) or ``faster rollout --json`` file."""
     r = _load(path)
     if "modes" in r:
-        return r["modes"]["faster"]["scores"], r["config"]["seed"]
+        modes = r["modes"]
+        mode = modes["faster"] if "faster" in modes else next(iter(modes.values()))  # FASTER's, else its one mode
+        return mode["scores"], r["config"]["seed"]
     return r["scores"], r["seed"]
+
+
+LAG_PROFILES = ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060")
+# (variant, cell, its shipped stage's file, the stage-9 file), under benches/results
+LAG_PAIRS = (
+    ("faster", "none", "live/tuning/sync_reaction_live.json", "lag/tuning/sync_reaction_faster_lag.json"),
+    *(
+        ("faster", p, f"live/tuning/reaction_{p}_live.json", f"lag/tuning/reaction_{p}_faster_lag.json")
+        for p in LAG_PROFILES
+    ),
+    (
+        "rtc-train",
+        "none",
+        "lag/tuning/sync_reaction_rtc-train_norm.json",
+        "lag/tuning/sync_reaction_rtc-train_lag.json",
+    ),
+    *(
+        ("rtc-train", p, f"lag/tuning/reaction_{p}_ttrtc_norm.json", f"lag/tuning/reaction_{p}_ttrtc_lag.json")
+        for p in LAG_PROFILES
+    ),
+)
+
+
+def lag_tuning() -> str:
+    """Stage 9 on tuning seeds: each reaction prefix variant with the lagged demonstration
+    (its shipped stage) against perception-lagged expert prefixes (runs/lag), in its own mode,
+    the same seeds, paired."""
+    from faster.sim.rollout import paired_bootstrap_ci
+
+    lines = _head(
+        "variant (mode)", "cell", "seeds", "lagged demonstration", "perception-lagged", "minus, paired 95% CI"
+    )
+    for variant, profile, old, new in LAG_PAIRS:
+        (a, seed_a), (b, seed_b) = _faster_run(old), _faster_run(new)
+        if (seed_a, len(a)) != (seed_b, len(b)):
+            raise ValueError(f"{old} and {new} ran different seeds")
+        diff = paired_bootstrap_ci(b, a)
+        cell = "synchronous (s = 4)" if profile == "none" else PROFILE_LABELS[profile]
+        name = "faster (FASTER)" if variant == "faster" else "rtc-train (Training-time RTC)"
+        means = (f"{sum(a) / len(a):.3f}", f"{sum(b) / len(b):.3f}")
+        lines.append(_row(name, cell, f"{seed_a}..{seed_a + len(a) - 1}", *means, _diff(list(diff), bold=True)))
+    return "\n".join(lines)
+
+
+def horizon_tuning() -> str:
+    """The execution horizon per mode on tuning seeds (``benches/tune_horizon.py``)."""
+    return _bench("tune_horizon").table(_load("horizon/summary.json")).strip()
 
 
 def live_tuning() -> str:
@@ -575,6 +624,8 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/norm-agg/diag/tuning_*.json": tuning_diagnostics("norm-agg/diag/tuning_*.json"),
     "benches/results/live/tuning/*.json": live_tuning,
     "benches/results/live/final_tokens.json": final_tokens,
+    "benches/results/lag/tuning/*.json": lag_tuning,
+    "benches/results/horizon/summary.json": horizon_tuning,
     "benches/results/live/diag/tuning_*.json": tuning_diagnostics("live/diag/tuning_*.json"),
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,

@@ -53,3 +53,11 @@ def test_an_update_on_other_seeds_or_another_cell_is_refused(key, value):
     merge = _script("eval_latency").merge_modes
     with pytest.raises(SystemExit, match=key):
         merge(_cell({"sync": 0.1, "faster": 0.3}), _cell({"faster": 0.9}, **{key: value}))
+
+
+def test_the_tuned_execution_horizon_is_the_best_mean_and_the_smaller_on_a_tie():
+    tune = _script("tune_horizon")
+    assert tune.choose({10: 0.7, 14: 0.8}) == 14 and tune.choose({10: 0.8, 14: 0.8}) == 10
+    summary = {"pick:pi05-4060": {"faster": {"grid": {"10": [0.7, 0.6, 0.8], "14": [0.8, 0.7, 0.9]}, "chosen": 14}}}
+    row = [line for line in tune.table(summary).splitlines() if line.startswith("| faster")][0]
+    assert row == "| faster | 0.700 [0.60, 0.80] | **0.800 [0.70, 0.90]** |"  # JSON's string keys read back

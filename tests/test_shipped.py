@@ -71,6 +71,7 @@ VARIANT_OPTIONS = {
     "delay_dist",
     "run_delays",
     "stale_prefix",
+    "perception_lag",
     "prefix_noise",
     "prefix_dropout",
     "final_token_loss",
