@@ -69,12 +69,13 @@ bench: develop
 # (about 2 hours), on 2 cores.
 study: develop
 	$(PY) benches/eval_sync.py --episodes 100 --jobs 2
-	$(PY) benches/eval_latency.py --jobs 2
+	$(PY) benches/tune_horizon.py --jobs 2
+	$(PY) benches/eval_latency.py --jobs 2 --horizons benches/results/horizon/choice.json
 	$(PY) docs/build_readme.py
 
 # The demonstrations (about 15 minutes of collection, 2 workers), then the policies: from scratch
 # (`make policies-scratch`, the first recipe: 6 x 6000 training steps at H = 24; the time per step:
-# README "Benchmarks" 6) and the fine-tuning stages 1-8 below. `make policies` (at the end) copies
+# README "Benchmarks" 6) and the fine-tuning stages 1-9 below. `make policies` (at the end) copies
 # the shipped ones out of those stages into python/faster/checkpoints.
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
