@@ -253,6 +253,37 @@ def test_rtc_weights_and_guidance():
     assert 0 < guidance_weight(0.3) <= 5.0
 
 
+@pytest.mark.parametrize("inference_mode", [False, True])
+def test_stop_gradient_rtc_equals_the_vjp_version_when_the_jacobian_is_the_identity(inference_mode):
+    from faster.policy.rtc import RTCSampler
+
+    h, dim, d, s = 12, 3, 2, 4
+    gen = torch.Generator().manual_seed(3)
+    drift = torch.randn(h, dim, generator=gen)
+    mix = torch.randn(dim, dim, generator=gen)
+    noise = torch.randn(h, dim, generator=gen)
+    prefix = torch.randn(h - s, dim, generator=gen)
+    schedule = faster.ConstantSchedule(h, 5)
+
+    def chunk(velocity, stop_gradient):
+        sampler = RTCSampler(velocity, schedule, stop_gradient=stop_gradient)
+        with torch.inference_mode(inference_mode):
+            stream = sampler.stream(noise.clone(), delay=d, prefix=prefix, horizon=s)
+            stream.run()
+        return stream.chunk()
+
+    constant_in_x = lambda x, tau: drift * (1 + tau.reshape(-1)[-1])  # noqa: E731 - dv/dx = 0: J = I
+    np.testing.assert_allclose(chunk(constant_in_x, True), chunk(constant_in_x, False), rtol=1e-6, atol=1e-6)
+    linear = lambda x, tau: x @ mix + drift  # noqa: E731 - J = I - tau * mix^T: the two differ
+    assert np.abs(chunk(linear, True) - chunk(linear, False)).max() > 1e-3
+    unguided = RTCSampler(constant_in_x, schedule).stream(noise.clone())  # no prefix: plain sampling
+    unguided.run()
+    assert (
+        np.abs(chunk(constant_in_x, True)[:d] - prefix[:d].numpy()).mean()
+        < np.abs(unguided.chunk()[:d] - prefix[:d].numpy()).mean()
+    )  # and it pulls the overlap toward the previous chunk
+
+
 def test_rtc_pulls_the_overlap_toward_the_previous_chunk(tiny):
     cfg = tiny.config
     obs = tiny.example_observation()

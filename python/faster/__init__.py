@@ -13,7 +13,7 @@ Public API::
 With torch (imported on first use, so the core above stays light)::
 
     faster.StreamingSampler(velocity_fn, schedule)         # Alg. 2, streaming + early stop
-    faster.RTCSampler(velocity_fn, schedule, beta=5.0)     # inference-time RTC baseline
+    faster.RTCSampler(velocity_fn, schedule, beta=5.0)     # inference-time RTC baseline (stop_gradient=True: no VJP)
     faster.load_policy(path=None, preset=None)             # -> faster.Policy
     faster.PolicyConfig, faster.policy_config(preset, ...) # presets: tiny, default, vlm-heavy, ae-heavy
     faster.training.train.train(TrainConfig(...))          # mixed-schedule training (Alg. 1)

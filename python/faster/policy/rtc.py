@@ -12,6 +12,14 @@ guidance weight ``w = min(beta, (1 - t) / t / r^2)``, ``r^2 = (1 - t)^2 / (t^2 +
 in the Kinetix convention ``t = 1 - tau`` (t = 1 clean), beta = 5. It needs autograd through
 the model (no ``torch.inference_mode``), and the model sees no prefix tokens: every index gets
 tau = rho.
+
+``stop_gradient=True`` is the cheaper correction without the VJP: the clean estimate's
+dependence on x through the model is cut (v is a constant), so J = I and
+
+    g = W * (Y - x0_hat)
+
+one model call per step and no backward pass. It equals the VJP version exactly where the
+velocity does not depend on x (dv/dx = 0, so J = I), and approximates it elsewhere.
 """
 
 from __future__ import annotations
@@ -67,7 +75,9 @@ class RTCSampler:
     weight. Events start at index d (the first action the robot will execute from this chunk).
     """
 
-    def __init__(self, velocity_fn: VelocityFn, schedule: ConstantSchedule, beta: float = 5.0):
+    def __init__(
+        self, velocity_fn: VelocityFn, schedule: ConstantSchedule, beta: float = 5.0, stop_gradient: bool = False
+    ):
         if schedule.kind != "constant":
             raise InvalidArgumentError("inference-time RTC samples with the constant schedule")
         if not beta > 0:
@@ -75,6 +85,7 @@ class RTCSampler:
         self.velocity_fn = velocity_fn
         self.schedule = schedule
         self.beta = float(beta)
+        self.stop_gradient = bool(stop_gradient)
 
     def stream(
         self,
@@ -109,6 +120,11 @@ class RTCSampler:
             weights = torch.from_numpy(w).to(device).unsqueeze(-1)
         base, beta = self.velocity_fn, self.beta
 
+        def guided_stop_gradient(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            v = base(x, tau)
+            g = (target - (x - tau.unsqueeze(-1) * v)) * weights  # J = I: v held constant
+            return v - guidance_weight(float(tau.reshape(-1)[-1]), beta) * g
+
         def guided(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
             # Works even inside a caller's torch.inference_mode(): RTC needs autograd.
             with torch.inference_mode(False), torch.enable_grad():
@@ -121,5 +137,5 @@ class RTCSampler:
             gw = guidance_weight(float(tau.reshape(-1)[-1]), beta)
             return (v - gw * g).detach()
 
-        sampler = StreamingSampler(guided, self.schedule)
+        sampler = StreamingSampler(guided_stop_gradient if self.stop_gradient else guided, self.schedule)
         return sampler.stream(noise, 0, None, None, start_time=start_time, emit_from=delay, action_map=action_map)
