@@ -288,7 +288,7 @@ $(RUNS)/live-agg/pick/%: | $(RUNS)/agg-live/pick/%
 #    best remedy of benches/prefix_remedies.py on tuning seeds. plain has no prefix: unchanged.
 #    Each prefix variant ships the one of the two prefix models that is better on the mean of its
 #    own tuning cells (benches/results/lag/tuning, README): rtc-train this one (+0.06), faster
-#    stage 8's lagged demonstration (this one -0.03). About 25 minutes on the 2 cores
+#    stage 8's lagged demonstration (this one -0.035). About 25 minutes on the 2 cores
 #    (`make -j2 policies-lag`).
 lag_prefix = $(subst --stale-prefix,--perception-lag,$(1))
 LAG_POLICIES := $(RUNS)/lag/reaction/faster $(RUNS)/lag/reaction/rtc-train
