@@ -160,7 +160,15 @@ def test_each_sampling_schedule_says_its_table_and_whether_it_guides(tiny):
     from faster.runtime.latency import profile
     from faster.schedule import SCHEDULES, sampling_schedule
 
-    assert [sampling_schedule(s).guided for s in SCHEDULES] == [False, False, True]  # has, constant, rtc
+    # has, constant, rtc, rtc-sg: which guide, and which pay a VJP per step
+    assert [
+        (sampling_schedule(s).guided, sampling_schedule(s).guided and sampling_schedule(s).vjp) for s in SCHEDULES
+    ] == [
+        (False, False),
+        (False, False),
+        (True, True),
+        (True, False),
+    ]
     for s in SCHEDULES:  # the policy's timestep table of each
         assert tiny.schedule(s) is tiny.schedule(sampling_schedule(s).timesteps)
     with pytest.raises(InvalidArgumentError, match="schedule must be one of"):
@@ -171,4 +179,5 @@ def test_each_sampling_schedule_says_its_table_and_whether_it_guides(tiny):
 
     p = replace(profile("pi05-4060"), rtc_factor=1.5)  # only the guided schedule pays the VJP's factor
     assert p.chunk_latency("rtc") == pytest.approx(1.5 * p.chunk_latency("constant"))
+    assert p.chunk_latency("rtc-sg") == p.chunk_latency("constant")  # the stop-gradient one does not
     assert p.chunk_latency("constant") == p.chunk_latency("has")

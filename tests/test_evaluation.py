@@ -195,6 +195,7 @@ def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actio
 def test_every_mode_end_to_end_through_the_cli_with_the_shipped_policies(tmp_path):
     pytest.importorskip("mujoco")
     from faster.cli import main
+    from faster.runtime.modes import MODES
 
     out, png = tmp_path / "eval.json", tmp_path / "eval.png"
     rc = main(
@@ -217,7 +218,7 @@ def test_every_mode_end_to_end_through_the_cli_with_the_shipped_policies(tmp_pat
     )
     assert rc == 0
     result = json.loads(out.read_text())
-    assert list(result["modes"]) == ["sync", "async", "rtc", "ttrtc", "faster"]
+    assert list(result["modes"]) == list(MODES) and "rtc-sg" in MODES  # every mode of the registry, in its order
     for mode, r in result["modes"].items():
         for key in (
             "ttfa_ms",

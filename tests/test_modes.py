@@ -29,18 +29,19 @@ H = 32  # long enough for every mode under every profile (xvla-4060 async: d + s
 
 
 def test_the_registry_holds_the_papers_modes():
-    assert MODES == ("sync", "async", "rtc", "ttrtc", "faster") == tuple(REGISTRY)
+    assert MODES == ("sync", "async", "rtc", "rtc-sg", "ttrtc", "faster") == tuple(REGISTRY)
     table = {m.name: (m.schedule, m.streamed, m.prefix, m.early_stop, m.switch, m.policy) for m in REGISTRY.values()}
     assert table == {
         "sync": ("constant", False, Prefix.NONE, False, Switch.WAIT, "plain"),
         "async": ("constant", False, Prefix.NONE, False, Switch.TAKEOVER, "plain"),
         "rtc": ("rtc", False, Prefix.GUIDE, False, Switch.TAKEOVER, "plain"),
+        "rtc-sg": ("rtc-sg", False, Prefix.GUIDE, False, Switch.TAKEOVER, "plain"),
         "ttrtc": ("constant", False, Prefix.CONDITION, False, Switch.TAKEOVER, "rtc-train"),
         "faster": ("has", True, Prefix.CONDITION, True, Switch.TAKEOVER, "faster"),
     }
     for name, m in REGISTRY.items():
         assert get_mode(name) is m and m.name == name and m.label
-        assert m.schedule in ("has", "constant", "rtc")  # faster.policy.policy.SCHEDULES
+        assert m.schedule in ("has", "constant", "rtc", "rtc-sg")  # faster.schedule.SCHEDULES
         for task in ("reaction", "pick"):  # the variant it runs ships for every task
             assert (Path(faster.__file__).parent / "checkpoints" / task / m.policy / "config.json").is_file()
     with pytest.raises(TypeError):

@@ -30,14 +30,18 @@ class SamplingSchedule:
     ``"constant"``: every index at the global timestep); ``guided`` marks inference-time RTC's
     guided sampling (its Alg. 1 in the RTC paper): the prefix is a guidance target of at least
     ``d`` rows rather than a clean conditioning of exactly ``d``, the delay may be 0 with a prefix,
-    and each step needs the expert's vector-Jacobian product (the latency model's ``rtc_factor``)."""
+    and each step needs the expert's vector-Jacobian product (the latency model's ``rtc_factor``)
+    unless ``vjp`` is False: the stop-gradient correction (``RTCSampler(stop_gradient=True)``),
+    one expert call per step like unguided sampling."""
 
     name: str
     timesteps: str
     guided: bool = False
+    vjp: bool = True
 
 
-# HAS (FASTER), constant (the plain flow model, Training-time RTC) and inference-time RTC; a new
+# HAS (FASTER), constant (the plain flow model, Training-time RTC) and inference-time RTC (with
+# the VJP, and with a stop-gradient); a new
 # schedule is one entry here (and its sampler in Policy.stream)
 _SAMPLING = {
     s.name: s
@@ -45,6 +49,7 @@ _SAMPLING = {
         SamplingSchedule("has", "has"),
         SamplingSchedule("constant", "constant"),
         SamplingSchedule("rtc", "constant", guided=True),
+        SamplingSchedule("rtc-sg", "constant", guided=True, vjp=False),
     )
 }
 SCHEDULES = tuple(_SAMPLING)

@@ -238,9 +238,11 @@ class Policy:
                 raise CancelledError("the generation was cancelled")
             return slot["fn"](x, tau)
 
-        grad_ready = spec.guided  # the guidance differentiates through the expert
+        grad_ready = spec.guided and spec.vjp  # the guidance differentiates through the expert
         if spec.guided:
-            sampler = RTCSampler(velocity, self._schedules[spec.timesteps], beta=self.rtc_beta)
+            sampler = RTCSampler(
+                velocity, self._schedules[spec.timesteps], beta=self.rtc_beta, stop_gradient=not spec.vjp
+            )
         else:
             sampler = StreamingSampler(velocity, self._schedules[spec.timesteps])
         stream = sampler.stream(noise_t, int(delay), prefix_n, horizon, start_time=t0, action_map=unnormalize)

@@ -9,7 +9,8 @@ wall clock, the websocket server); each mode's registry entry
 - ``sync`` and ``async``: the constant schedule, no prefix, the whole chunk;
 - ``ttrtc``: the constant schedule conditioned on the prefix (Training-time RTC);
 - ``rtc``: inference-time RTC, guided toward the prefix (the previous chunk's overlap), with
-  the soft weights of Black et al. between d and s.
+  the soft weights of Black et al. between d and s; ``rtc-sg`` the same with a stop-gradient
+  (no VJP through the expert).
 
 A whole chunk is delivered once, at the end, and holds only final actions: after an early
 stop its unfinished tail is cut off, never sent as if it were valid.

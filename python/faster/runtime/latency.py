@@ -62,7 +62,8 @@ class LatencyProfile:
         """When a whole chunk sampled with ``schedule`` (a policy schedule: ``"constant"``,
         ``"has"``, ``"rtc"``) has all arrived, after the inference starts: ``t_full``, times
         ``rtc_factor`` for inference-time RTC's guided sampling, plus the network."""
-        return self.t_full * (self.rtc_factor if sampling_schedule(schedule).guided else 1.0) + self.network
+        spec = sampling_schedule(schedule)
+        return self.t_full * (self.rtc_factor if spec.guided and spec.vjp else 1.0) + self.network
 
     def stream_times(self, finalize_steps) -> np.ndarray:
         """Availability time of each index (after the start) given its 1-based finalize step;

@@ -13,6 +13,7 @@ docs/guide.md, "Adding an execution mode").
 | sync     | constant | no       | none      | no         | wait     | plain     |
 | async    | constant | no       | none      | no         | takeover | plain     |
 | rtc      | rtc      | no       | guide     | no         | takeover | plain     |
+| rtc-sg   | rtc-sg   | no       | guide     | no         | takeover | plain     |
 | ttrtc    | constant | no       | condition | no         | takeover | rtc-train |
 | faster   | has      | yes      | condition | yes        | takeover | faster    |
 
@@ -164,6 +165,16 @@ _REGISTRY: dict[str, ExecutionMode] = {
             "rtc",
             "RTC",
             "rtc",
+            streamed=False,
+            prefix=Prefix.GUIDE,
+            early_stop=False,
+            switch=Switch.TAKEOVER,
+            policy="plain",
+        ),
+        ExecutionMode(
+            "rtc-sg",
+            "RTC (stop-gradient)",
+            "rtc-sg",
             streamed=False,
             prefix=Prefix.GUIDE,
             early_stop=False,

@@ -10,7 +10,7 @@ openpi's websocket protocol, which any ``openpi-client`` speaks, extended for st
 - a request (:class:`RequestFrame`) is an observation map (``images``, ``state``, ``prompt``,
   ``time``) plus optional control fields: ``stream`` (bool), ``delay`` d, ``action_prefix``
   [d, A] (prefix conditioning), ``horizon`` s (early stop once ``[d, d + s)`` are final),
-  ``schedule`` (``"has"``, ``"constant"``, ``"rtc"``), ``request_id`` (echoed back), ``seed``;
+  ``schedule`` (``"has"``, ``"constant"``, ``"rtc"``, ``"rtc-sg"``), ``request_id`` (echoed back), ``seed``;
 - chunk mode (the default; openpi's): one reply ``{"type": "final", "actions": [n, A], "valid": n,
   ...}`` (:class:`FinalFrame`) holding only final actions (all H of them, or ``[0, d + s)``
   after an early stop);
