@@ -284,33 +284,33 @@ def test_stop_gradient_rtc_equals_the_vjp_version_when_the_jacobian_is_the_ident
     )  # and it pulls the overlap toward the previous chunk
 
 
-def test_the_stop_gradient_rtc_schedule_streams_the_stop_gradient_sampler_and_costs_no_vjp(tiny):
+def test_the_stop_gradient_rtc_schedule_is_not_the_vjp_one_and_costs_no_vjp(tiny):
     from faster.runtime.latency import LatencyProfile
 
-    cfg = tiny.config
-    obs = tiny.example_observation()
-    d, s = 2, 3
-    noise = torch.randn(cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(4))
-    target = np.full((cfg.horizon - s, cfg.action_dim), 0.7, dtype=np.float32)
-    sg = tiny.stream(obs, delay=d, prefix=target, horizon=s, schedule="rtc-sg", noise=noise)
-    vjp = tiny.stream(obs, delay=d, prefix=target, horizon=s, schedule="rtc", noise=noise)
-    sg.run()
-    vjp.run()
-    plain = tiny.infer(obs, schedule="constant", noise=noise)
-    assert np.abs(sg.chunk()[:d] - 0.7).mean() < 0.5 * np.abs(plain[:d] - 0.7).mean()  # it guides
-    assert np.abs(sg.chunk() - vjp.chunk()).max() > 1e-6  # and is not the VJP version
+    obs, d, s, noise, target = _rtc_case(tiny)
+    chunks = {}
+    for schedule in ("rtc", "rtc-sg"):
+        stream = tiny.stream(obs, delay=d, prefix=target, horizon=s, schedule=schedule, noise=noise)
+        stream.run()
+        chunks[schedule] = stream.chunk()
+    assert np.abs(chunks["rtc-sg"] - chunks["rtc"]).max() > 1e-6
     hand = LatencyProfile("hand", t_vlm=0.05, t_ae=0.03, t_full=0.2, rtc_factor=1.5)
     assert hand.chunk_latency("rtc") == pytest.approx(0.3) and hand.chunk_latency("rtc-sg") == pytest.approx(0.2)
 
 
-def test_rtc_pulls_the_overlap_toward_the_previous_chunk(tiny):
+def _rtc_case(tiny):
+    """An observation, d = 2, s = 3, seeded noise and a previous chunk's overlap of 0.7s."""
     cfg = tiny.config
-    obs = tiny.example_observation()
-    d, s = 2, 3
     noise = torch.randn(cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(1))
-    target = np.full((cfg.horizon - s, cfg.action_dim), 0.7, dtype=np.float32)
+    return tiny.example_observation(), 2, 3, noise, np.full((cfg.horizon - 3, cfg.action_dim), 0.7, dtype=np.float32)
+
+
+@pytest.mark.parametrize("schedule", ["rtc", "rtc-sg"])
+def test_rtc_pulls_the_overlap_toward_the_previous_chunk(tiny, schedule):
+    cfg = tiny.config
+    obs, d, s, noise, target = _rtc_case(tiny)
     plain = tiny.infer(obs, schedule="constant", noise=noise)
-    stream = tiny.stream(obs, delay=d, prefix=target, horizon=s, schedule="rtc", noise=noise)
+    stream = tiny.stream(obs, delay=d, prefix=target, horizon=s, schedule=schedule, noise=noise)
     events = list(stream)
     assert [e.index for e in events] == list(range(d, cfg.horizon))
     assert {e.step for e in events} == {cfg.num_steps}
