@@ -449,25 +449,31 @@ LAG_PAIRS = (
 )
 
 
+def _paired_tuning(pairs, columns: tuple[str, str, str, str], label: Callable[[str], str] = str) -> str:
+    """One row per ``(key, cell, old file, new file)`` of ``pairs``: ``label(key)``, the cell, the
+    seeds, both means and new minus old with a paired 95% CI (the two files must have run the same
+    seeds). ``columns``: the headers of the key, the old, the new and the difference."""
+    from faster.sim.rollout import paired_bootstrap_ci
+
+    lines = _head(columns[0], "cell", "seeds", *columns[1:])
+    for key, profile, old, new in pairs:
+        (a, seed_a), (b, seed_b) = _faster_run(old), _faster_run(new)
+        if (seed_a, len(a)) != (seed_b, len(b)):
+            raise ValueError(f"{old} and {new} ran different seeds")
+        cell = "synchronous (s = 4)" if profile == "none" else PROFILE_LABELS[profile]
+        means = (f"{sum(a) / len(a):.3f}", f"{sum(b) / len(b):.3f}")
+        diff = _diff(list(paired_bootstrap_ci(b, a)), bold=True)
+        lines.append(_row(label(key), cell, f"{seed_a}..{seed_a + len(a) - 1}", *means, diff))
+    return "\n".join(lines)
+
+
 def lag_tuning() -> str:
     """Stage 9 on tuning seeds: each reaction prefix variant with the lagged demonstration
     (its shipped stage) against perception-lagged expert prefixes (runs/lag), in its own mode,
     the same seeds, paired."""
-    from faster.sim.rollout import paired_bootstrap_ci
-
-    lines = _head(
-        "variant (mode)", "cell", "seeds", "lagged demonstration", "perception-lagged", "minus, paired 95% CI"
-    )
-    for variant, profile, old, new in LAG_PAIRS:
-        (a, seed_a), (b, seed_b) = _faster_run(old), _faster_run(new)
-        if (seed_a, len(a)) != (seed_b, len(b)):
-            raise ValueError(f"{old} and {new} ran different seeds")
-        diff = paired_bootstrap_ci(b, a)
-        cell = "synchronous (s = 4)" if profile == "none" else PROFILE_LABELS[profile]
-        name = "faster (FASTER)" if variant == "faster" else "rtc-train (Training-time RTC)"
-        means = (f"{sum(a) / len(a):.3f}", f"{sum(b) / len(b):.3f}")
-        lines.append(_row(name, cell, f"{seed_a}..{seed_a + len(a) - 1}", *means, _diff(list(diff), bold=True)))
-    return "\n".join(lines)
+    modes = {"faster": "faster (FASTER)", "rtc-train": "rtc-train (Training-time RTC)"}
+    columns = ("variant (mode)", "lagged demonstration", "perception-lagged", "minus, paired 95% CI")
+    return _paired_tuning(LAG_PAIRS, columns, modes.__getitem__)
 
 
 def horizon_tuning() -> str:
@@ -478,19 +484,7 @@ def horizon_tuning() -> str:
 def live_tuning() -> str:
     """Stage 8 on tuning seeds: the FASTER policy trained with the finalized tokens in the loss
     (runs/norm, runs/norm-agg) and out of it (runs/live, runs/live-agg), the same seeds, paired."""
-    from faster.sim.rollout import paired_bootstrap_ci
-
-    lines = _head("task", "cell", "seeds", "in the loss", "out of the loss", "out minus in, paired 95% CI")
-    for task, profile, old, new in LIVE_PAIRS:
-        (a, seed_a), (b, seed_b) = _faster_run(old), _faster_run(new)
-        if (seed_a, len(a)) != (seed_b, len(b)):
-            raise ValueError(f"{old} and {new} ran different seeds")
-        diff = paired_bootstrap_ci(b, a)
-        cell = "synchronous (s = 4)" if profile == "none" else PROFILE_LABELS[profile]
-        seeds = f"{seed_a}..{seed_a + len(a) - 1}"
-        means = (f"{sum(a) / len(a):.3f}", f"{sum(b) / len(b):.3f}")
-        lines.append(_row(task, cell, seeds, *means, _diff(list(diff), bold=True)))
-    return "\n".join(lines)
+    return _paired_tuning(LIVE_PAIRS, ("task", "in the loss", "out of the loss", "out minus in, paired 95% CI"))
 
 
 def final_tokens() -> str:

@@ -156,6 +156,19 @@ def test_a_perception_lagged_prefix_holds_the_pre_event_course_until_the_lagged_
         TrainConfig(data="s", out="x", stale_prefix=2, perception_lag=2)
 
 
+def _spy_on_inputs(trainer) -> dict:
+    """Records the noisy chunk x and the timesteps tau of the trainer's next forward pass."""
+    seen = {}
+    inner = trainer.model.forward
+
+    def spy(images, tokens, state, x, tau):
+        seen["x"], seen["tau"] = x.detach().clone(), tau.detach().clone()
+        return inner(images, tokens, state, x, tau)
+
+    trainer.model.forward = spy
+    return seen
+
+
 def test_the_trainer_feeds_the_perception_lagged_prefix(tmp_path, monkeypatch):
     import faster.sim
     from faster.training.train import _to_tensors, _Trainer, perception_lagged_actions
@@ -163,14 +176,7 @@ def test_the_trainer_feeds_the_perception_lagged_prefix(tmp_path, monkeypatch):
     monkeypatch.setattr(faster.sim, "event_step", lambda prompt, state: len(state) // 2)
     tr = _Trainer(tiny_config(tmp_path, perception_lag=6, max_delay=5, steps=1, batch_size=16, mix_p=0.0))
     assert tr.loader.events == [len(e.state) // 2 for e in tr.train_data.episodes]
-    seen = {}
-    inner = tr.model.forward
-
-    def spy(images, tokens, state, x, tau):
-        seen["x"], seen["tau"] = x.detach().clone(), tau.detach().clone()
-        return inner(images, tokens, state, x, tau)
-
-    tr.model.forward = spy
+    seen = _spy_on_inputs(tr)
     loader_state, noise_state = tr.loader.rng.bit_generator.state, tr.streams.noise.get_state()
     tr.train_step()
     # replay the step: its batch, then its noise (eps first, then the lags)
@@ -579,14 +585,7 @@ def test_prefix_dropout_puts_noise_in_the_prefix_and_leaves_the_targets(tmp_path
     tr = _Trainer(
         tiny_config(tmp_path, prefix_dropout=1.0, stale_prefix=2, max_delay=3, steps=1, batch_size=8, mix_p=0.0)
     )  # constant schedule: tau = 0 on the prefix only
-    seen = {}
-    inner = tr.model.forward
-
-    def spy(images, tokens, state, x, tau):
-        seen["x"], seen["tau"] = x.detach().clone(), tau.detach().clone()
-        return inner(images, tokens, state, x, tau)
-
-    tr.model.forward = spy
+    seen = _spy_on_inputs(tr)
     gen_state = tr.streams.noise.get_state()
     tr.train_step()
     # replay the step's noise: eps is the first draw of the step

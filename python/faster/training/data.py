@@ -344,7 +344,8 @@ class ChunkLoader:
             out["history"] = actions[:lookback]
         if self.events is not None:
             step = self.events[episode]
-            hold = ep.actions[max(0, (t if step is None else step) - 1)].copy()
+            # the last pre-event action (without an event no row is ever replaced: any row does)
+            hold = ep.actions[t if step is None else max(0, step - 1)].copy()
             if self.relative_dims:
                 hold[: self.relative_dims] -= ep.state[t, : self.relative_dims]
             out["event"] = np.int64(NO_EVENT if step is None else step - t)
