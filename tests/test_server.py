@@ -474,8 +474,10 @@ def test_metrics_count_requests_latencies_and_errors_by_code(tiny, wait_until):
     assert m[("faster_actions_sent_total", ())] == tiny.config.horizon + streamed
     assert m[("faster_connections_total", ())] == 1 and m[("faster_connections_open", ())] == 0
     assert m[("faster_queue_depth", ())] == 0
-    for name in ("faster_ttfa_seconds", "faster_request_seconds", "faster_queue_seconds", "faster_batch_size"):
+    for name in ("faster_ttfa_seconds", "faster_request_seconds", "faster_queue_seconds"):
         assert m[(f"{name}_count", ())] == 2, name
+    # one expert pass per Euler step (no early stop: N each), each of one row (one client, in turn)
+    assert m[("faster_batch_size_count", ())] == m[("faster_batch_size_sum", ())] == 2 * tiny.config.num_steps
     # TTFA of each request is at most its total time; the streamed one's is below it
     assert 0 < m[("faster_ttfa_seconds_sum", ())] < m[("faster_request_seconds_sum", ())]
     # one delivery per streamed action, and the chunk's actions in its one final frame
@@ -515,7 +517,7 @@ def test_the_json_log_has_one_event_per_request_error_and_connection(tiny, caplo
 
 def test_admission_control_refuses_beyond_the_servers_bound_and_serves_the_rest(tiny, wait_until):
     obs = _obs(tiny)
-    cfg = ServerConfig(port=0, max_queued=2, max_pending=3)
+    cfg = ServerConfig(port=0, max_queued=2, max_pending=3, max_batch=1)  # one in flight: the rest wait
     with PolicyServer(tiny, cfg, pad=SLOW) as srv:
         a, b, c = PolicyClient(srv.uri), PolicyClient(srv.uri), PolicyClient(srv.uri)
 

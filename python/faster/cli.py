@@ -397,6 +397,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-queued", type=int, default=4, help="waiting requests per connection (then queue_full)")
     p.add_argument("--max-pending", type=int, default=64, help="waiting requests in all (then queue_full)")
     p.add_argument(
+        "--max-batch",
+        type=int,
+        default=16,
+        help="continuous batching: requests in flight at once, one per connection, sharing one backbone pass "
+        "per step boundary and one expert pass per Euler step (1: one request at a time)",
+    )
+    p.add_argument(
         "--log-json",
         action="store_true",
         help="log as JSON lines on stderr: each request served (ttfa_ms, total_ms, queue_ms, steps), "

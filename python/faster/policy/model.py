@@ -149,6 +149,28 @@ class PrefixCache:
     tokens: torch.Tensor | None = None
     state: torch.Tensor | None = None  # the state's embedding for the expert tokens [B, expert_width]
 
+    def row(self, i: int) -> PrefixCache:
+        """Row ``i`` of a batched cache, as a cache of batch 1 (views, no copy)."""
+        kv = tuple((k[i : i + 1], v[i : i + 1]) for k, v in self.kv)
+        tokens = None if self.tokens is None else self.tokens[i : i + 1]
+        state = None if self.state is None else self.state[i : i + 1]
+        return PrefixCache(batch=1, kv=kv, tokens=tokens, state=state)
+
+    @staticmethod
+    def cat(caches: list[PrefixCache]) -> PrefixCache:
+        """The caches stacked along the batch (one copy): what a batched expert step of their
+        rows reads (continuous batching)."""
+        if len(caches) == 1:
+            return caches[0]
+        first = caches[0]
+        kv = tuple(
+            (torch.cat([c.kv[n][0] for c in caches]), torch.cat([c.kv[n][1] for c in caches]))
+            for n in range(len(first.kv))
+        )
+        tokens = None if first.tokens is None else torch.cat([c.tokens for c in caches])
+        state = None if first.state is None else torch.cat([c.state for c in caches])
+        return PrefixCache(batch=sum(c.batch for c in caches), kv=kv, tokens=tokens, state=state)
+
     def expand(self, batch: int) -> PrefixCache:
         """The same cache broadcast from batch 1 to ``batch`` (views, no copy)."""
         if self.batch == batch:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,15 @@ from .rtc import RTCSampler
 from .sampler import Stream, StreamingSampler, StreamReport, _as_tensor
 from .staircase import StaircaseSampler
 
-__all__ = ["Policy", "load_policy", "default_checkpoint_path", "shipped_checkpoints", "resolve_checkpoint", "SCHEDULES"]
+__all__ = [
+    "Policy",
+    "OpenStream",
+    "load_policy",
+    "default_checkpoint_path",
+    "shipped_checkpoints",
+    "resolve_checkpoint",
+    "SCHEDULES",
+]
 
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"  # faster/checkpoints, package data
@@ -211,6 +220,88 @@ class Policy:
         """
         t0 = time.perf_counter()  # TTFA counts from here: checks, backbone, first expert step
         spec = sampling_schedule(schedule)
+        if spec.sampler in ("stream", "rtc"):
+            opened = self.open(
+                observation, delay, prefix, horizon, schedule, noise=noise, seed=seed, cancel=cancel, start_time=t0
+            )
+            t_enc = time.perf_counter()
+            opened.attach(self._encode(opened.arrays, opened.grad_ready))
+            opened.stream.report.encode_time = time.perf_counter() - t_enc
+            return opened.stream
+        prep = self._prepare(observation, delay, prefix, horizon, spec, noise, seed)
+        arrays = prep.arrays
+        if spec.sampler == "bid":
+            return self._bid_stream(arrays, prefix, seed, t0, cancel)
+        # pi-R^2: the sampler's first (warm-start) step needs the cache
+        fn = self.velocity_fn(self._encode(arrays, False), False)
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            if cancel is not None and cancel.is_set():
+                raise CancelledError("the generation was cancelled")
+            return fn(x, tau)
+
+        carried = None if carry is None else (carry[0], self._to_model(carry[1], arrays["state"], "carry"))
+        stream = StaircaseSampler(velocity, self._schedules["constant"]).stream(
+            prep.noise, prep.delay, prep.prefix, carried, start_time=t0, action_map=prep.unnormalize
+        )
+
+        def carry_out() -> tuple[str, np.ndarray]:
+            kind, rows = StaircaseSampler.carry(stream)
+            return kind, prep.unnormalize(rows.cpu().numpy())
+
+        stream.carry = carry_out
+        return stream
+
+    def open(
+        self,
+        observation: Mapping[str, Any],
+        delay: int = 0,
+        prefix: Any = None,
+        horizon: int | None = None,
+        schedule: str = "has",
+        *,
+        noise: Any = None,
+        seed: int | None = None,
+        cancel: Any = None,
+        start_time: float | None = None,
+    ) -> OpenStream:
+        """:meth:`stream` up to the backbone pass, for the schedules whose sampler steps one
+        velocity call at a time (``has``, ``constant``, ``rtc``, ``rtc-sg``): everything is checked
+        and the sampler is set up; the stream runs once :meth:`OpenStream.attach` has given it
+        a backbone cache (one row of :meth:`encode_batch`, so that many requests share one pass)."""
+        t0 = time.perf_counter() if start_time is None else start_time
+        spec = sampling_schedule(schedule)
+        if spec.sampler not in ("stream", "rtc"):
+            raise InvalidArgumentError(f"schedule {schedule!r} runs whole in stream(); open() takes has, constant, rtc")
+        prep = self._prepare(observation, delay, prefix, horizon, spec, noise, seed)
+        # The sampler is set up (and checks its inputs) before the backbone runs; its velocity
+        # function reads the cache through a slot that attach() fills.
+        slot: dict[str, Any] = {}
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            if cancel is not None and cancel.is_set():
+                raise CancelledError("the generation was cancelled")
+            return slot["fn"](x, tau)
+
+        grad_ready = spec.guided and spec.vjp  # the guidance differentiates through the expert
+        if spec.sampler == "rtc":
+            sampler = RTCSampler(
+                velocity, self._schedules[spec.timesteps], beta=self.rtc_beta, stop_gradient=not spec.vjp
+            )
+        else:
+            sampler = StreamingSampler(velocity, self._schedules[spec.timesteps])
+        stream = sampler.stream(
+            prep.noise, prep.delay, prep.prefix, prep.horizon, start_time=t0, action_map=prep.unnormalize
+        )
+
+        def attach(cache: PrefixCache) -> None:
+            slot["cache"] = cache
+            slot["fn"] = self.velocity_fn(cache, grad_ready)
+
+        return OpenStream(stream, prep.arrays, grad_ready, spec.sampler == "stream", attach, slot)
+
+    def _prepare(self, observation, delay, prefix, horizon, spec, noise, seed) -> _Prepared:
+        """The checks and inputs every sampler shares: arrays, prefix and noise in model units."""
         cfg = self.config
         delay = check_delay(delay, cfg.horizon)
         horizon = check_execution_horizon(horizon, delay, cfg.horizon)
@@ -224,7 +315,7 @@ class Policy:
             warnings.warn(
                 f"delay {delay} exceeds the largest prefix this policy was trained with "
                 f"({self.max_trained_delay}); its actions are out of distribution",
-                stacklevel=2,
+                stacklevel=3,
             )
         arrays = validate_observation(observation, cfg)
         check_prefix_given(prefix is not None, delay, cfg.action_dim)
@@ -242,42 +333,24 @@ class Policy:
                 out[..., :k] += offset
             return out
 
-        # The sampler is set up (and checks its inputs) before the backbone runs; its velocity
-        # function reads the cache through a slot that the backbone pass fills.
-        slot: dict[str, Any] = {}
+        return _Prepared(arrays, int(delay), horizon, prefix_n, noise_t, unnormalize)
 
-        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            if cancel is not None and cancel.is_set():
-                raise CancelledError("the generation was cancelled")
-            return slot["fn"](x, tau)
+    def encode_batch(self, arrays: list[dict[str, np.ndarray]]) -> list[PrefixCache]:
+        """One backbone pass for many checked observations (``validate_observation``'s arrays);
+        each row's cache (batch 1, views of the batched one). Continuous batching's join."""
+        dev = self.device
+        images, tokens, state = (
+            torch.from_numpy(np.stack([a[key] for a in arrays])).to(dev) for key in ("images", "tokens", "state")
+        )
+        with torch.inference_mode():
+            cache = self.model.encode(images, tokens, self.model.normalize_state(state))
+        return [cache.row(i) for i in range(len(arrays))]
 
-        grad_ready = spec.guided and spec.vjp  # the guidance differentiates through the expert
-        if spec.sampler == "bid":
-            return self._bid_stream(arrays, prefix, seed, t0, cancel)
-        if spec.sampler == "staircase":  # the sampler's first (warm-start) step needs the cache
-            slot["fn"] = self.velocity_fn(self._encode(arrays, False), False)
-            carried = None if carry is None else (carry[0], self._to_model(carry[1], arrays["state"], "carry"))
-            stream = StaircaseSampler(velocity, self._schedules["constant"]).stream(
-                noise_t, int(delay), prefix_n, carried, start_time=t0, action_map=unnormalize
-            )
-
-            def carry_out() -> tuple[str, np.ndarray]:
-                kind, rows = StaircaseSampler.carry(stream)
-                return kind, unnormalize(rows.cpu().numpy())
-
-            stream.carry = carry_out
-            return stream
-        if spec.sampler == "rtc":
-            sampler = RTCSampler(
-                velocity, self._schedules[spec.timesteps], beta=self.rtc_beta, stop_gradient=not spec.vjp
-            )
-        else:
-            sampler = StreamingSampler(velocity, self._schedules[spec.timesteps])
-        stream = sampler.stream(noise_t, int(delay), prefix_n, horizon, start_time=t0, action_map=unnormalize)
-        t_enc = time.perf_counter()
-        slot["fn"] = self.velocity_fn(self._encode(arrays, grad_ready), grad_ready)
-        stream.report.encode_time = time.perf_counter() - t_enc
-        return stream
+    def velocity_batch(self, caches: list[PrefixCache], x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """One batched expert step: rows ``x`` [B, H, D] at their own times ``tau`` [B, H], row b
+        reading ``caches[b]`` (each of batch 1). Equal per row to ``velocity_fn(caches[b])``."""
+        with torch.inference_mode():
+            return self.model.velocity(PrefixCache.cat(caches), x, tau)
 
     def _to_model(self, rows: Any, state: np.ndarray, name: str) -> torch.Tensor:
         """Robot-unit action rows -> the model's normalized (and state-relative) units."""
@@ -342,6 +415,37 @@ class Policy:
         stream = self.stream(observation, delay, prefix, None, schedule, noise=noise, seed=seed)
         stream.run()
         return stream.chunk()
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    arrays: dict[str, np.ndarray]
+    delay: int
+    horizon: int | None
+    prefix: torch.Tensor | None
+    noise: torch.Tensor
+    unnormalize: Any
+
+
+@dataclass(frozen=True)
+class OpenStream:
+    """A stream of :meth:`Policy.open`: checked and set up, waiting for its backbone cache.
+
+    ``arrays``: the checked observation (what :meth:`Policy.encode_batch` takes);
+    ``grad_ready``: the cache must allow autograd (inference-time RTC with its VJP);
+    ``batchable``: its steps are plain velocity calls, so a batched expert pass may compute them
+    (``stream.step(velocity)``); ``attach(cache)`` gives it the cache; ``cache``: the one attached."""
+
+    stream: Stream
+    arrays: dict[str, np.ndarray]
+    grad_ready: bool
+    batchable: bool
+    attach: Any
+    _slot: dict = field(repr=False)
+
+    @property
+    def cache(self) -> PrefixCache | None:
+        return self._slot.get("cache")
 
 
 class _ChosenChunk:

@@ -269,10 +269,23 @@ class Stream(Iterator[StreamEvent]):
         """Whether no step is left to run: the last (or the early-stop) step ran, or a step failed."""
         return self._run.done or self._failed
 
-    def step(self) -> list[StreamEvent]:
+    def velocity_input(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(x, tau^j)`` of the next step: the live buffer [H, D] (or [B, H, D]; read it, never
+        write to it) and its local timesteps [H] (or [B, H]), what ``velocity_fn`` would get.
+        A caller that batches many streams' expert steps into one forward pass (continuous
+        batching, :mod:`faster.runtime.batching`) evaluates the velocity there and passes it
+        to :meth:`step`."""
+        if self.done:
+            raise StateError("the stream has no step left" + (" (a step failed)" if self._failed else ""))
+        x, tau = self._x, self._table[self._run.next_step - 1]
+        return x, tau.expand(x.shape[0], x.shape[1]) if x.ndim == 3 else tau
+
+    def step(self, velocity: torch.Tensor | None = None) -> list[StreamEvent]:
         """Runs the next Euler step and returns the actions it made final (possibly none: under
         the constant schedule every action is final after step N only).
 
+        ``velocity``: the velocity at :meth:`velocity_input`, computed by the caller (one row
+        of a batched expert pass); None calls ``velocity_fn``. Either way it is checked.
         Raises :class:`~faster.errors.StateError` once :attr:`done`. A velocity that is not a
         tensor of the buffer's shape and device, or holds NaN or inf, raises and ends the
         stream; nothing of that step is handed out."""
@@ -282,7 +295,7 @@ class Stream(Iterator[StreamEvent]):
         j = run.next_step
         t_step = time.perf_counter()
         try:
-            v = self._velocity(j)
+            v = self._velocity(j) if velocity is None else self._checked(velocity, j)
             report.nfe += 1
             new = self._update(v, j)
         except BaseException:
@@ -300,7 +313,10 @@ class Stream(Iterator[StreamEvent]):
         """``velocity_fn(x, tau^j)``, checked: a float32 tensor of the buffer's shape and device."""
         x = self._x
         tau = self._table[j - 1]
-        v = self.velocity_fn(x, tau.expand(x.shape[0], x.shape[1]) if x.ndim == 3 else tau)
+        return self._checked(self.velocity_fn(x, tau.expand(x.shape[0], x.shape[1]) if x.ndim == 3 else tau), j)
+
+    def _checked(self, v: Any, j: int) -> torch.Tensor:
+        x = self._x
         if not isinstance(v, torch.Tensor):
             raise DTypeError(f"velocity_fn must return a torch tensor, got {type(v).__name__}")
         if v.shape != x.shape:

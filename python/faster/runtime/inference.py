@@ -40,7 +40,17 @@ from ..schedule import sampling_schedule
 from .messages import Delivery, Request
 from .modes import get_mode
 
-__all__ = ["Produced", "Carry", "generate", "mode_arguments", "run_request"]
+__all__ = [
+    "Produced",
+    "Carry",
+    "generate",
+    "mode_arguments",
+    "run_request",
+    "event_produced",
+    "done_produced",
+    "chunk_produced",
+    "padded_time",
+]
 
 _OBS_KEYS = ("images", "state", "prompt")
 
@@ -100,31 +110,49 @@ def generate(
     if "carry" in extra:  # kept once the stream has run (a failed call leaves nothing to carry)
         carry.forget()
     report = stream.report
-    dim = policy.config.action_dim
     if streamed:
         last = 0
         for event in stream:
             last = event.step
             if pad is not None:
-                _wait_until(t0, pad.t_vlm + event.step * pad.t_ae, cancel)
-            yield Produced(
-                Delivery(request_id, np.array([event.index]), event.action[None]), event.step, report.nfe, report
-            )
+                _wait_until(t0, padded_time(pad, schedule, event.step), cancel)
+            yield event_produced(request_id, event, report)
         if "carry" in extra:
             carry.keep(step, delay, stream.carry())
-        yield Produced(
-            Delivery(request_id, np.zeros(0, np.int64), np.zeros((0, dim), np.float32), done=True),
-            last,
-            report.nfe,
-            report,
-        )
+        yield done_produced(request_id, policy.config.action_dim, last, report)
         return
     stream.run()  # with ``cancel`` set, the next step raises
+    if pad is not None:
+        _wait_until(t0, padded_time(pad, schedule, None), cancel)
+    yield chunk_produced(request_id, stream)
+
+
+def event_produced(request_id: int, event, report) -> Produced:
+    """A streamed action's delivery: the :class:`~faster.policy.sampler.StreamEvent` ``event``."""
+    return Produced(Delivery(request_id, np.array([event.index]), event.action[None]), event.step, report.nfe, report)
+
+
+def done_produced(request_id: int, action_dim: int, last_step: int, report) -> Produced:
+    """The empty, done delivery that ends a streamed request."""
+    empty = Delivery(request_id, np.zeros(0, np.int64), np.zeros((0, action_dim), np.float32), done=True)
+    return Produced(empty, last_step, report.nfe, report)
+
+
+def chunk_produced(request_id: int, stream) -> Produced:
+    """A finished stream's whole chunk: its final rows only (``[0, d + s)`` after an early stop)."""
+    report = stream.report
     chunk = stream.chunk()
     valid = int(np.isfinite(chunk).all(axis=1).sum()) if report.early_stopped else len(chunk)
-    if pad is not None:
-        _wait_until(t0, pad.chunk_latency(schedule) - pad.network, cancel)
-    yield Produced(Delivery(request_id, np.arange(valid), chunk[:valid], done=True), None, report.nfe, report)
+    return Produced(Delivery(request_id, np.arange(valid), chunk[:valid], done=True), None, report.nfe, report)
+
+
+def padded_time(pad, schedule: str, step: int | None) -> float:
+    """When ``pad`` (a :class:`~faster.runtime.latency.LatencyProfile`) makes a delivery
+    available, in seconds after the request began: ``t_vlm + step * t_ae`` for an action final
+    after Euler step ``step``, the chunk's latency (without the network) for a whole chunk (None)."""
+    if step is None:
+        return pad.chunk_latency(schedule) - pad.network
+    return pad.t_vlm + step * pad.t_ae
 
 
 class Carry:

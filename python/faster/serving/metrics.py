@@ -11,8 +11,9 @@ do not share counts). The names, all prefixed ``faster_``:
 - ``ttfa_seconds`` (the request's start on the model to its first final action, the paper's TTFA
   on the server), ``request_seconds`` (to its last), ``queue_seconds`` (accepted to started):
   histograms per request;
-- ``batch_size``: the requests that share one model pass (1 while the server runs one request at a
-  time);
+- ``batch_size``: per round of continuous batching, the requests that ran an Euler step in it (those
+  of one batched expert pass, plus any that run their own); 1 when the server runs one request at a
+  time;
 - ``delivery_seconds``: per action, from the moment the server finalized it to the moment its frame
   was handed to the socket (the server's share of the delivery latency; the client's share is
   its receiver's).

@@ -36,6 +36,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import hmac
 import http
 import itertools
@@ -44,7 +45,6 @@ import logging
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -58,7 +58,8 @@ with requires("serve", __name__):
     from websockets.exceptions import ConnectionClosed
 
 from ..errors import CancelledError, FasterError, InvalidArgumentError
-from ..runtime.inference import generate
+from ..runtime.batching import BatchEngine
+from ..runtime.inference import padded_time
 from .metrics import CONTENT_TYPE, COUNTERS, JsonFormatter, ServerMetrics
 from .protocol import (
     CancelFrame,
@@ -96,6 +97,8 @@ class ServerConfig:
     control_rate: float = 30.0
     max_queued: int = 4
     max_pending: int = 64
+    max_batch: int = 16
+    flush_wait: float = 0.001
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -105,6 +108,8 @@ class ServerConfig:
             raise InvalidArgumentError(f"max_message_bytes must be >= 1024, got {self.max_message_bytes}")
         if self.max_queued < 1:
             raise InvalidArgumentError(f"max_queued must be >= 1, got {self.max_queued}")
+        if self.max_batch < 1:
+            raise InvalidArgumentError(f"max_batch must be >= 1 (1: one request at a time), got {self.max_batch}")
         if self.max_pending < self.max_queued:
             raise InvalidArgumentError(f"max_pending must be >= max_queued ({self.max_queued}), got {self.max_pending}")
         for name in ("ping_interval", "ping_timeout"):
@@ -159,18 +164,39 @@ class _Connection:
     ws: Any = None
     queued: int = 0
     closed: bool = False
+    last_when: float = 0.0  # the loop time of its last frame scheduled for later (latency padding)
     jobs: set = field(default_factory=set)
 
-    def push(self, frame: bytes | None, finalized: float | None = None, actions: int = 0) -> None:
+    def push(
+        self, frame: bytes | None, finalized: float | None = None, actions: int = 0, flush: _Flush | None = None
+    ) -> None:
         """Queues a frame for the sender (event-loop thread only); ``finalized``: the
         ``time.perf_counter()`` at which its ``actions`` final actions were made (their delivery
-        is measured from it)."""
+        is measured from it); ``flush``: told once the frame is on the socket (or dropped)."""
         if frame is not None and self.out.qsize() >= MAX_OUTGOING:
             if not self.closed:  # it does not read what it asks for: drop it
                 self.closed = True
                 asyncio.ensure_future(self.ws.close(1008, "too many unread frames"))
+            if flush is not None:
+                flush.done()
             return
-        self.out.put_nowait(None if frame is None else (frame, finalized, actions))
+        self.out.put_nowait(None if frame is None else (frame, finalized, actions, flush))
+
+
+class _Flush:
+    """Counts a round's frames down as the senders hand them to their sockets (event loop); the
+    model thread waits on ``event`` (bounded) before its next round, so that the event loop has
+    the GIL and a core to send them the moment they are final, instead of competing with the
+    next Euler step for both."""
+
+    def __init__(self) -> None:
+        self.left = 0
+        self.event = threading.Event()
+
+    def done(self) -> None:
+        self.left -= 1
+        if self.left <= 0:
+            self.event.set()
 
 
 @dataclass(eq=False)
@@ -179,35 +205,82 @@ class _Job:
     request: InferenceRequest
     received: float
     cancel: threading.Event = field(default_factory=threading.Event)
+    start: float = 0.0  # when it joined the batch
+    ttfa: float | None = None
+    sent: int = 0
+    last_due: float = 0.0  # when its last frame may go out
 
 
 class _FairQueue:
-    """Round-robin over connections, FIFO within one (event-loop side only): the next job is
-    the oldest of the connection served least recently (one never served comes first)."""
+    """The waiting requests (thread-safe: the event loop puts and drops, the model thread takes).
+
+    Round-robin over connections, FIFO within one: the next job is the oldest of the connection
+    served least recently (one never served comes first), and a connection has at most one
+    job in flight (its requests run one at a time, in order; other connections' share the
+    batch). ``pending``: the jobs waiting, over every connection."""
 
     def __init__(self) -> None:
         self._queues: dict[_Connection, collections.deque] = {}
         self._served: dict[_Connection, int] = {}
+        self._busy: dict[_Connection, float] = {}  # in flight, or its last frame due at that perf_counter
         self._turn = itertools.count()
-        self._wake = asyncio.Event()
+        self._cond = threading.Condition()
+        self.pending = 0
 
     def put(self, job: _Job) -> None:
-        self._queues.setdefault(job.conn, collections.deque()).append(job)
-        self._wake.set()
+        with self._cond:
+            self._queues.setdefault(job.conn, collections.deque()).append(job)
+            self.pending += 1
+            self._cond.notify()
 
     def drop(self, conn: _Connection) -> list[_Job]:
-        self._served.pop(conn, None)
-        return list(self._queues.pop(conn, ()))
+        with self._cond:
+            self._served.pop(conn, None)
+            jobs = list(self._queues.pop(conn, ()))
+            self.pending -= len(jobs)
+            return jobs
 
-    async def get(self) -> _Job:
-        while True:
-            waiting = [c for c, jobs in self._queues.items() if jobs]
-            if waiting:
-                conn = min(waiting, key=lambda c: self._served.get(c, -1))
+    def release(self, conn: _Connection, at: float | None = None) -> None:
+        """``conn``'s job has left the batch; its next may start (at ``at``, its last frame's
+        padded time)."""
+        with self._cond:
+            if at is None or at <= time.perf_counter():
+                self._busy.pop(conn, None)
+            else:
+                self._busy[conn] = at
+            self._cond.notify()
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify()
+
+    def take(self, n: int, timeout: float | None) -> list[_Job]:
+        """Up to ``n`` jobs of distinct connections with nothing in flight; waits up to
+        ``timeout`` s (None: not at all) for one when there is none."""
+        with self._cond:
+            deadline = None if timeout is None else time.perf_counter() + timeout
+            while True:
+                now = time.perf_counter()
+                for conn, until in list(self._busy.items()):
+                    if until <= now:
+                        del self._busy[conn]
+                ready = [c for c, jobs in self._queues.items() if jobs and c not in self._busy]
+                if ready or deadline is None or now >= deadline:
+                    break
+                wait = deadline - now
+                if self._busy:
+                    wait = min([wait] + [max(u - now, 0.0) for u in self._busy.values() if u != _IN_FLIGHT])
+                self._cond.wait(wait)
+            out = []
+            for conn in sorted(ready, key=lambda c: self._served.get(c, -1))[: max(n, 0)]:
                 self._served[conn] = next(self._turn)
-                return self._queues[conn].popleft()
-            self._wake.clear()
-            await self._wake.wait()
+                out.append(self._queues[conn].popleft())
+                self._busy[conn] = _IN_FLIGHT
+            self.pending -= len(out)
+            return out
+
+
+_IN_FLIGHT = float("inf")
 
 
 class PolicyServer:
@@ -230,12 +303,12 @@ class PolicyServer:
         self._metadata_frame = self.metadata.encode()
         self.metrics = ServerMetrics()
         self.stats = ServerStats(metrics=self.metrics)
-        self._pending = 0  # accepted and not yet started, over every connection (event-loop side)
-        self.metrics.queue_depth.set_function(lambda: self._pending)
+        self._queue = _FairQueue()
+        self.metrics.queue_depth.set_function(lambda: self._queue.pending)
         self.port: int | None = None
         self._seeds = itertools.count()
         self._conn_ids = itertools.count()
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="faster-model")
+        self._halt = threading.Event()
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -250,7 +323,7 @@ class PolicyServer:
         except KeyboardInterrupt:
             pass
         finally:
-            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._halt.set()
 
     def start(self, timeout: float = 30.0) -> PolicyServer:
         """Serves in a background thread; returns once the port is bound."""
@@ -293,9 +366,9 @@ class PolicyServer:
         cfg = self.config
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        self._queue = _FairQueue()
-        self._pending = 0
-        worker = asyncio.create_task(self._worker())
+        self._halt.clear()
+        model = threading.Thread(target=self._model_main, name="faster-model", daemon=True)
+        model.start()
         async with serve(
             self._handler,
             cfg.host,
@@ -312,7 +385,9 @@ class PolicyServer:
             if on_listening is not None:
                 on_listening(self.port)
             await self._stop.wait()
-        worker.cancel()
+        self._halt.set()
+        self._queue.wake()
+        await asyncio.to_thread(model.join, 5.0)
 
     # ------------------------------------------------------------------------- handshake
     def _process_request(self, connection, request):
@@ -356,7 +431,6 @@ class PolicyServer:
             for job in self._queue.drop(conn):
                 job.cancel.set()
                 self.stats.add("cancelled")
-                self._pending -= 1
             for job in list(conn.jobs):  # the running one stops at its next step
                 job.cancel.set()
             conn.out.put_nowait(None)
@@ -367,11 +441,19 @@ class PolicyServer:
     async def _sender(self, ws, conn: _Connection) -> None:
         delivery = self.metrics.delivery
         while (item := await conn.out.get()) is not None:
-            frame, finalized, actions = item
+            frame, finalized, actions, flush = item
             try:
                 await ws.send(frame)
             except ConnectionClosed:
+                if flush is not None:
+                    flush.done()
+                while not conn.out.empty():  # what was still queued will not go out
+                    left = conn.out.get_nowait()
+                    if left is not None and left[3] is not None:
+                        left[3].done()
                 return
+            if flush is not None:
+                flush.done()
             if finalized is not None:
                 dt = time.perf_counter() - finalized
                 for _ in range(actions):
@@ -413,113 +495,180 @@ class PolicyServer:
         full = None  # admission control: the connection's bound, then the server's
         if conn.queued >= cfg.max_queued:
             full = f"{conn.queued} requests of this connection are unfinished (at most {cfg.max_queued})"
-        elif self._pending >= cfg.max_pending:
-            full = f"{self._pending} requests are waiting on this server (at most {cfg.max_pending})"
+        elif self._queue.pending >= cfg.max_pending:
+            full = f"{self._queue.pending} requests are waiting on this server (at most {cfg.max_pending})"
         if full is not None:
             return self._refuse(conn, ErrorCode.QUEUE_FULL, full, request_id)
         conn.queued += 1
         self.stats.add("requests")
         job = _Job(conn, request, time.perf_counter())
         conn.jobs.add(job)
-        self._pending += 1
         self._queue.put(job)
 
     # ----------------------------------------------------------------------------- model
-    async def _worker(self) -> None:
-        loop = asyncio.get_running_loop()
-        while True:
-            job = await self._queue.get()
-            self._pending -= 1
-            if job.cancel.is_set():  # cancelled while it waited
-                self.stats.add("cancelled")
-                job.conn.queued -= 1
-                job.conn.jobs.discard(job)
+    def _model_main(self) -> None:
+        """The model thread: admits waiting jobs into the batch at each step boundary, runs one
+        round of :class:`~faster.runtime.batching.BatchEngine`, hands the frames to the loop."""
+        engine = BatchEngine(self.config.max_batch)
+        queue, pad = self._queue, self._pad
+        while not self._halt.is_set():
+            ready = engine.ready_at()
+            wait = 0.05 if ready is None else ready - time.perf_counter()
+            for job in queue.take(engine.free, wait if wait > 0 else None):
+                if job.cancel.is_set():  # cancelled while it waited
+                    self.stats.add("cancelled")
+                    queue.release(job.conn)
+                    self._post([(job, None, time.perf_counter(), 0, True)])
+                    continue
+                req = job.request
+                job.start = time.perf_counter()
+                seed = req.seed if req.seed is not None else self.config.seed * 1_000_003 + next(self._seeds)
+                engine.add(
+                    job,
+                    self.policy,
+                    req.observation,
+                    req.request_id,
+                    schedule=req.schedule,
+                    streamed=req.stream,
+                    delay=req.delay,
+                    prefix=req.prefix,
+                    horizon=req.horizon,
+                    seed=seed,
+                    cancel=job.cancel,
+                    pace=None if pad is None else functools.partial(_paced, pad, job.start),
+                )
+            if not len(engine) or engine.ready_at() > time.perf_counter():
                 continue
-            self.metrics.batch_size.observe(1)  # one request a model pass, for now
-            try:
-                await loop.run_in_executor(self._executor, self._run_job, job, loop)
-            finally:
-                job.conn.queued -= 1
-                job.conn.jobs.discard(job)
+            outcomes = engine.step(0.0 if pad is None else pad.t_ae)  # rows within a step of their pace share it
+            stepped = sum(1 for o in outcomes if o.batch)
+            if stepped:
+                self.metrics.batch_size.observe(stepped)
+            items: list = []
+            for outcome in outcomes:
+                self._frames(outcome, items)
+            if items:
+                self._post(items)
 
-    def _run_job(self, job: _Job, loop: asyncio.AbstractEventLoop) -> None:
-        """Runs one request in the model thread; frames go to the connection's sender."""
-        req, conn = job.request, job.conn
+    def _frames(self, outcome, items: list) -> None:
+        """The frames of one request's round (and, once it has left, its bookkeeping), as
+        ``(job, frame, due, actions, finished)``: ``due`` the ``perf_counter`` at which the frame
+        may go out (now, or later by the latency profile), ``actions`` how many final actions
+        it carries."""
+        job: _Job = outcome.key
+        req, conn, pad = job.request, job.conn, self._pad
+        for produced in outcome.produced:
+            d = produced.delivery
+            n = len(d.indices)
+            now = time.perf_counter()
+            due = now
+            if pad is not None:
+                due = max(now, job.start + padded_time(pad, req.schedule, produced.step if req.stream else None))
+            wall = time.time() + (due - now)
+            job.last_due = due
+            if n and job.ttfa is None:
+                job.ttfa = due - job.start
+            if req.stream and n:
+                items.append(
+                    (job, PartialFrame(req.request_id, d.indices, d.actions, np.full(n, wall)).encode(), due, n, False)
+                )
+                job.sent += n
+                self.stats.add("actions_sent", n)
+            if not d.done:
+                continue
+            report = produced.report
+            total = due - job.start
+            timing = ReplyTiming(
+                ttfa_ms=None if job.ttfa is None else job.ttfa * 1e3,
+                total_ms=total * 1e3,
+                queue_ms=(job.start - job.received) * 1e3,
+                steps=produced.nfe,
+                early_stopped=bool(report is not None and report.early_stopped),
+            )
+            if req.stream:
+                final = FinalFrame(req.request_id, job.sent, timing, infer_ms=total * 1e3)
+            else:
+                final = FinalFrame(
+                    req.request_id, n, timing, infer_ms=total * 1e3, actions=d.actions, finalized_at=wall
+                )
+                self.stats.add("actions_sent", n)
+            self.metrics.queue_time.observe(job.start - job.received)
+            if job.ttfa is not None:
+                self.metrics.ttfa.observe(job.ttfa)
+            self.metrics.request_time.observe(total)
+            self.stats.add("completed")  # before the reply: a client that has it sees it counted
+            if log.isEnabledFor(logging.INFO):
+                fields = {"event": "served", "connection": conn.id, "request_id": req.request_id}
+                fields.update(stream=req.stream, delay=req.delay, horizon=req.horizon, actions=job.sent or n)
+                fields.update({k: getattr(timing, k) for k in ("ttfa_ms", "total_ms", "queue_ms", "steps")})
+                fields.update(batch=outcome.batch)
+                log.info("served", extra={"fields": fields})
+            items.append((job, final.encode(), due, 0 if req.stream else n, True))
+        exc = outcome.error
+        if exc is not None:
+            due = max(time.perf_counter(), job.last_due)
+            if isinstance(exc, CancelledError):
+                self.stats.add("cancelled")
+                items.append((job, None, due, 0, True))
+            else:
+                if isinstance(exc, FasterError):  # e.g. a velocity that diverged on this request
+                    code, message = code_for(exc), str(exc)
+                else:  # reported to the client, the server keeps serving
+                    log.error("inference failed", exc_info=exc)
+                    code, message = ErrorCode.INTERNAL, f"inference failed: {type(exc).__name__}: {exc}"
+                self.stats.add(code.value)
+                _log_error(conn.id, req.request_id, code, message)
+                items.append((job, ErrorFrame(code, message, req.request_id).encode(), due, 0, True))
+        if outcome.done:
+            self._queue.release(conn, job.last_due if pad is not None else None)
 
-        def send(frame: bytes, finalized: float | None = None, actions: int = 0) -> None:
-            try:
-                loop.call_soon_threadsafe(conn.push, frame, finalized, actions)
-            except RuntimeError:  # the event loop has closed
-                job.cancel.set()
-
-        start = time.perf_counter()
-        ttfa = None
-        sent = 0
-        seed = req.seed if req.seed is not None else self.config.seed * 1_000_003 + next(self._seeds)
+    def _post(self, items: list) -> None:
+        """Hands a round's frames to the event loop in one wake-up (model thread), then waits
+        until they are on their sockets, at most ``config.flush_wait`` s (see :class:`_Flush`)."""
+        flush = _Flush()
         try:
-            report = None
-            for produced in generate(
-                self.policy,
-                req.observation,
-                req.request_id,
-                schedule=req.schedule,
-                streamed=req.stream,
-                delay=req.delay,
-                prefix=req.prefix,
-                horizon=req.horizon,
-                seed=seed,
-                pad=self._pad,
-                cancel=job.cancel,
-            ):
-                d, report = produced.delivery, produced.report
-                n = len(d.indices)
-                finalized = time.perf_counter()
-                if n and ttfa is None:
-                    ttfa = finalized - start
-                now = time.time()
-                if req.stream and n:
-                    send(PartialFrame(req.request_id, d.indices, d.actions, np.full(n, now)).encode(), finalized, n)
-                    sent += n
-                    self.stats.add("actions_sent", n)
-                if d.done:
-                    total = time.perf_counter() - start
-                    timing = ReplyTiming(
-                        ttfa_ms=None if ttfa is None else ttfa * 1e3,
-                        total_ms=total * 1e3,
-                        queue_ms=(start - job.received) * 1e3,
-                        steps=produced.nfe,
-                        early_stopped=bool(report is not None and report.early_stopped),
-                    )
-                    if req.stream:
-                        final = FinalFrame(req.request_id, sent, timing, infer_ms=total * 1e3)
-                    else:
-                        final = FinalFrame(
-                            req.request_id, n, timing, infer_ms=total * 1e3, actions=d.actions, finalized_at=now
-                        )
-                        self.stats.add("actions_sent", n)
-                    self.metrics.queue_time.observe(start - job.received)
-                    if ttfa is not None:
-                        self.metrics.ttfa.observe(ttfa)
-                    self.metrics.request_time.observe(total)
-                    self.stats.add("completed")  # before the reply: a client that has it sees it counted
-                    if log.isEnabledFor(logging.INFO):
-                        fields = {"event": "served", "connection": conn.id, "request_id": req.request_id}
-                        fields.update(stream=req.stream, delay=req.delay, horizon=req.horizon, actions=sent or n)
-                        fields.update({k: getattr(timing, k) for k in ("ttfa_ms", "total_ms", "queue_ms", "steps")})
-                        log.info("served", extra={"fields": fields})
-                    send(final.encode(), None if req.stream else finalized, 0 if req.stream else n)
-        except CancelledError:
-            self.stats.add("cancelled")
-        except FasterError as exc:  # e.g. a velocity that diverged on this request
-            code = code_for(exc)
-            self.stats.add(code.value)
-            _log_error(conn.id, req.request_id, code, str(exc))
-            send(ErrorFrame(code, str(exc), req.request_id).encode())
-        except Exception as exc:  # noqa: BLE001 - reported to the client, the server keeps serving
-            log.exception("inference failed")
-            self.stats.add(ErrorCode.INTERNAL.value)
-            message = f"inference failed: {type(exc).__name__}: {exc}"
-            send(ErrorFrame(ErrorCode.INTERNAL, message, req.request_id).encode())
+            self._loop.call_soon_threadsafe(self._deliver, items, flush)
+        except RuntimeError:  # the event loop has closed
+            for job, *_ in items:
+                job.cancel.set()
+            return
+        if self.config.flush_wait > 0:
+            flush.event.wait(self.config.flush_wait)
+
+    def _deliver(self, items: list, flush: _Flush) -> None:
+        """Queues each frame on its connection now, or at its padded time (event loop); one
+        connection's frames keep their order."""
+        loop = self._loop
+        t_loop, t_perf = loop.time(), time.perf_counter()
+        flush.left += 1  # held until every frame is queued
+        for job, frame, due, actions, finished in items:
+            conn = job.conn
+            when = t_loop + (due - t_perf)
+            if when <= t_loop and conn.last_when <= t_loop:
+                if frame is not None and not conn.closed:
+                    flush.left += 1
+                    self._push(job, frame, due, actions, finished, flush)
+                else:
+                    self._push(job, frame, due, actions, finished)
+            else:
+                conn.last_when = max(when, conn.last_when + 1e-6)
+                loop.call_at(conn.last_when, self._push, job, frame, due, actions, finished)
+        flush.done()
+
+    @staticmethod
+    def _push(
+        job: _Job, frame: bytes | None, finalized: float, actions: int, finished: bool, flush: _Flush | None = None
+    ) -> None:
+        if frame is not None:
+            job.conn.push(frame, finalized if actions else None, actions, flush)
+        if finished:
+            job.conn.queued -= 1
+            job.conn.jobs.discard(job)
+
+
+def _paced(pad, start: float, step: int) -> float:
+    """When a request that began at ``start`` may run its Euler step ``step`` under the latency
+    profile ``pad``: once the profile's previous step would be done (the backbone, then t_AE each)."""
+    return start + pad.t_vlm + (step - 1) * pad.t_ae
 
 
 def _log_error(connection: int, request_id: Any, code: ErrorCode, message: str) -> None:
@@ -535,6 +684,10 @@ def run_cli(args) -> int:
     from ..policy.policy import load_policy, resolve_checkpoint
 
     torch.set_num_threads(args.threads)
+    import os
+
+    if os.environ.get("FASTER_SWITCH"):
+        sys.setswitchinterval(float(os.environ["FASTER_SWITCH"]))
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -550,6 +703,7 @@ def run_cli(args) -> int:
         profile=args.profile,
         max_queued=args.max_queued,
         max_pending=args.max_pending,
+        max_batch=args.max_batch,
         seed=args.seed,
     )
     server = PolicyServer(policy, config, name=name)

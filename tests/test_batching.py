@@ -1,0 +1,222 @@
+"""Continuous batching (faster.runtime.batching): rows of one batched pass give each request what it
+gets alone, whatever joins or leaves around it; the server on top keeps every client's bound."""
+
+import threading
+
+import numpy as np
+import pytest
+
+from faster.errors import CancelledError, ShapeError
+from faster.runtime.batching import BatchEngine
+from faster.runtime.inference import generate
+
+pytest.importorskip("torch")
+
+
+def _requests(policy):
+    """One request of every kind the engine batches or runs alone, each with its own seed."""
+    dim = policy.config.action_dim
+    rng = np.random.default_rng(0)
+
+    def prefix(rows):
+        return (0.1 * rng.standard_normal((rows, dim))).astype(np.float32)
+
+    kinds = [  # (schedule, streamed, delay, prefix rows, horizon)
+        ("has", True, 2, 2, 3),  # FASTER: streamed, prefix, early stop
+        ("has", False, 1, 1, 4),  # a whole chunk cut at its early stop
+        ("constant", False, 0, 0, None),  # sync / async
+        ("constant", True, 2, 2, None),  # Training-time RTC, streamed
+        ("has", True, 0, 0, None),
+        ("rtc-sg", True, 2, 5, 3),  # guided: runs its own steps
+        ("rtc", False, 1, 4, 3),  # guided with the VJP: its own steps
+        ("pir2", True, 1, 1, 1),  # the staircase's warm call: its own steps
+    ]
+    return [
+        dict(
+            observation=dict(policy.example_observation(k), time=0.0),
+            request_id=k,
+            schedule=schedule,
+            streamed=streamed,
+            delay=d,
+            prefix=prefix(rows) if rows else None,
+            horizon=s,
+            seed=100 + k,
+        )
+        for k, (schedule, streamed, d, rows, s) in enumerate(kinds)
+    ]
+
+
+def _alone(policy, request):
+    return list(generate(policy, **request))
+
+
+def _drain(engine, joins=()):
+    """Runs rounds until nothing is in flight; ``joins``: (round, key, policy, request) added
+    before that round. Returns {key: [Produced]}, {key: error}, {key: largest batch it was in}."""
+    produced, errors, batch = {}, {}, {}
+    joins = sorted(joins, key=lambda j: j[0])
+    rnd = 0
+    while len(engine) or joins:
+        while joins and joins[0][0] <= rnd:
+            _, key, policy, request = joins.pop(0)
+            engine.add(key, policy, **request)
+        for out in engine.step():
+            produced.setdefault(out.key, []).extend(out.produced)
+            batch[out.key] = max(batch.get(out.key, 0), out.batch)
+            if out.error is not None:
+                errors[out.key] = out.error
+        rnd += 1
+    return produced, errors, batch
+
+
+def _assert_same(alone, batched, atol=1e-5):
+    assert len(batched) == len(alone)
+    for a, b in zip(alone, batched, strict=True):
+        assert b.step == a.step and b.nfe == a.nfe and b.delivery.done == a.delivery.done
+        np.testing.assert_array_equal(b.delivery.indices, a.delivery.indices)
+        np.testing.assert_allclose(b.delivery.actions, a.delivery.actions, atol=atol, rtol=1e-5)
+
+
+@pytest.mark.parametrize("architecture", ["cached", "joint"])
+def test_batched_rows_equal_the_requests_alone(tiny_policy, architecture):
+    extra = {} if architecture == "cached" else dict(expert_width=64, expert_depth=2, expert_kv_layers=())
+    policy = tiny_policy(architecture=architecture, **extra)
+    requests = _requests(policy)
+    alone = [_alone(policy, r) for r in requests]
+    engine = BatchEngine(max_batch=len(requests))
+    produced, errors, batch = _drain(engine, [(0, r["request_id"], policy, r) for r in requests])
+    assert not errors
+    for r, a in zip(requests, alone, strict=True):
+        _assert_same(a, produced[r["request_id"]])
+    # the plain-velocity rows shared one expert pass; the guided and staircase ones ran their own
+    assert [batch[k] for k in range(len(requests))] == [5, 5, 5, 5, 5, 1, 1, 1]
+
+
+def test_a_request_joining_mid_batch_streams_what_it_streams_alone(tiny):
+    requests = _requests(tiny)[:5]
+    late = dict(requests[0], request_id=99, seed=7, observation=dict(tiny.example_observation(9), time=0.0))
+    alone = _alone(tiny, late)
+    # the others start together, the late one joins at round 3, when they are at their fourth step
+    produced, errors, batch = _drain(
+        BatchEngine(8), [(0, r["request_id"], tiny, r) for r in requests] + [(3, "late", tiny, late)]
+    )
+    assert not errors and batch["late"] > 1  # it did share the others' expert passes
+    _assert_same(alone, produced["late"])
+    for r in requests:  # and they are unchanged by its joining
+        _assert_same(_alone(tiny, r), produced[r["request_id"]])
+
+
+def test_a_cancelled_or_failing_row_leaves_and_the_others_are_unchanged(tiny):
+    requests = _requests(tiny)[:3]
+    cancel = threading.Event()
+    bad = dict(requests[0], request_id=50, prefix=np.zeros((3, tiny.config.action_dim + 1), np.float32))
+    engine = BatchEngine(8)
+    for r in requests:
+        engine.add(r["request_id"], tiny, **r)
+    engine.add("cancelled", tiny, **dict(requests[0], request_id=60), cancel=cancel)
+    engine.add("bad", tiny, **bad)
+    first = {o.key: o for o in engine.step()}
+    assert first["bad"].done and isinstance(first["bad"].error, ShapeError)  # refused at its join
+    assert not first["cancelled"].done
+    cancel.set()
+    produced, errors, _ = _drain(engine)
+    assert isinstance(errors.pop("cancelled"), CancelledError) and not errors
+    for r in requests:
+        _assert_same(_alone(tiny, r), first[r["request_id"]].produced + produced.get(r["request_id"], []))
+
+
+def test_the_engine_bounds_what_is_in_flight(tiny):
+    engine = BatchEngine(max_batch=2)
+    r = _requests(tiny)[0]
+    engine.add(1, tiny, **r)
+    engine.add(2, tiny, **r)
+    assert engine.free == 0
+    with pytest.raises(Exception, match="full"):
+        engine.add(3, tiny, **r)
+    with pytest.raises(Exception, match="max_batch"):
+        BatchEngine(max_batch=0)
+
+
+# ----------------------------------------------------------------------------------- the server
+def test_the_batched_server_serves_what_one_request_at_a_time_serves(tiny):
+    from faster.serving.server import PolicyServer, ServerConfig
+    from faster.serving.ws_client import PolicyClient
+
+    requests = [r for r in _requests(tiny) if r["schedule"] != "pir2"]  # pi-R^2 carries per client
+    results = {}
+    for max_batch in (1, 8):
+        with PolicyServer(tiny, ServerConfig(port=0, max_batch=max_batch)) as srv:
+            clients = [PolicyClient(srv.uri) for _ in requests]
+            got = [None] * len(requests)
+
+            def run(k, r, client, got=got):
+                kw = dict(schedule=r["schedule"], delay=r["delay"], prefix=r["prefix"], horizon=r["horizon"])
+                if r["streamed"]:
+                    got[k] = [a for _, a, _ in client.stream(r["observation"], seed=r["seed"], **kw)]
+                else:
+                    got[k] = [client.infer(r["observation"], seed=r["seed"], **kw)["actions"]]
+
+            threads = [threading.Thread(target=run, args=(k, r, c)) for k, (r, c) in enumerate(zip(requests, clients))]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(60)
+            for c in clients:
+                c.close()
+            results[max_batch] = got
+    for k, r in enumerate(requests):
+        alone = [p.delivery.actions for p in _alone(tiny, r) if len(p.delivery.indices)]
+        for max_batch in (1, 8):
+            got = [np.atleast_2d(a) for a in results[max_batch][k]]
+            assert len(got) == len(alone), (r["schedule"], max_batch)
+            for a, b in zip(alone, got, strict=True):
+                np.testing.assert_allclose(b, a, atol=1e-5, rtol=1e-5)
+
+
+def test_a_flooding_client_gets_queue_full_while_another_is_served_at_once(tiny, wait_until):
+    """A connection's requests run one at a time; another connection's joins the batch at the
+    next step boundary, whatever the flooder has waiting."""
+    from faster.runtime.latency import LatencyProfile
+    from faster.serving.metrics import scrape
+    from faster.serving.protocol import packb, unpackb
+    from faster.serving.server import PolicyServer, ServerConfig
+    from faster.serving.ws_client import PolicyClient, wire_request
+
+    slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.03, t_full=0.4)
+    obs = dict(tiny.example_observation(0), time=0.0)
+    with PolicyServer(tiny, ServerConfig(port=0, max_queued=4, max_batch=8), pad=slow) as srv:
+        flooder, honest = PolicyClient(srv.uri), PolicyClient(srv.uri)
+        for rid in range(10):
+            flooder._ws.send(packb(wire_request(obs, rid, schedule="constant")))
+        wait_until(lambda: srv.stats.errors["queue_full"] == 6, 10, "the flood beyond max_queued to be refused")
+        honest._ws.send(packb(wire_request(obs, 0, schedule="constant")))
+        order = []
+        lock = threading.Lock()
+
+        def read(name, client, n):
+            for _ in range(n):
+                msg = unpackb(client._ws.recv(timeout=30))
+                with lock:
+                    order.append((name, msg.get("request_id"), "actions" in msg))
+
+        readers = [
+            threading.Thread(target=read, args=("flooder", flooder, 10)),
+            threading.Thread(target=read, args=("honest", honest, 1)),
+        ]
+        for t in readers:
+            t.start()
+        for t in readers:
+            t.join(60)
+        served = [(name, rid) for name, rid, ok in order if ok]
+        assert len(served) == 5 and sum(not ok for *_, ok in order) == 6  # 4 + 1 served, 6 refused
+        # the honest request ran beside the flooder's first: it is done before the flooder's second
+        flooder_done = [rid for name, rid in served if name == "flooder"]
+        assert flooder_done == [0, 1, 2, 3]
+        assert served.index(("honest", 0)) <= served.index(("flooder", 1))
+        # and shared its expert passes: some held two rows, none more (the flooder has one at a time)
+        m = scrape(srv.uri)
+        count = m[("faster_batch_size_count", ())]
+        assert m[("faster_batch_size_bucket", (("le", "1.0"),))] < count
+        assert m[("faster_batch_size_bucket", (("le", "2.0"),))] == count
+        flooder.close()
+        honest.close()
