@@ -56,6 +56,9 @@ from .._extras import requires
 with requires("serve", __name__):
     from websockets.asyncio.server import serve
     from websockets.exceptions import ConnectionClosed
+    from websockets.protocol import State
+
+    _OPEN = State.OPEN
 
 from ..errors import CancelledError, FasterError, InvalidArgumentError
 from ..runtime.batching import BatchEngine
@@ -98,7 +101,6 @@ class ServerConfig:
     max_queued: int = 4
     max_pending: int = 64
     max_batch: int = 16
-    flush_wait: float = 0.001
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -162,41 +164,50 @@ class _Connection:
     id: int
     out: asyncio.Queue
     ws: Any = None
+    delivery: Any = None  # the server's per-action delivery histogram
     queued: int = 0
     closed: bool = False
+    sending: bool = False  # the sender is writing a frame (it may wait for the socket to drain)
     last_when: float = 0.0  # the loop time of its last frame scheduled for later (latency padding)
     jobs: set = field(default_factory=set)
 
-    def push(
-        self, frame: bytes | None, finalized: float | None = None, actions: int = 0, flush: _Flush | None = None
-    ) -> None:
-        """Queues a frame for the sender (event-loop thread only); ``finalized``: the
-        ``time.perf_counter()`` at which its ``actions`` final actions were made (their delivery
-        is measured from it); ``flush``: told once the frame is on the socket (or dropped)."""
+    def push(self, frame: bytes | None, finalized: float | None = None, actions: int = 0) -> None:
+        """Sends a frame (event loop only): written to the socket at once when nothing of this
+        connection waits to go out, else queued for its sender (``None``: the sender ends).
+        ``finalized``: the ``time.perf_counter()`` at which its ``actions`` final actions were
+        made (their delivery is measured from it)."""
+        if frame is not None and not self.sending and self.out.empty() and self._write(frame):
+            self.delivered(finalized, actions)
+            return
         if frame is not None and self.out.qsize() >= MAX_OUTGOING:
             if not self.closed:  # it does not read what it asks for: drop it
                 self.closed = True
                 asyncio.ensure_future(self.ws.close(1008, "too many unread frames"))
-            if flush is not None:
-                flush.done()
             return
-        self.out.put_nowait(None if frame is None else (frame, finalized, actions, flush))
+        self.out.put_nowait(None if frame is None else (frame, finalized, actions))
 
+    def _write(self, frame: bytes) -> bool:
+        """The frame onto the socket now, as ``ws.send`` does without its coroutine: the
+        websocket protocol frames it and the transport writes it (its own buffer if the socket
+        is full). False (nothing written) when the connection is not open or is being
+        drained: the sender then sends it, in order."""
+        ws = self.ws
+        protocol = getattr(ws, "protocol", None)
+        if protocol is None or getattr(ws, "paused", True) or protocol.state is not _OPEN:
+            return False
+        try:
+            protocol.send_binary(frame)
+        except Exception:  # noqa: BLE001 - not sendable now: the sender's send will say why
+            return False
+        with contextlib.suppress(Exception):  # a transport that fails closes the connection: its reader sees it
+            ws.send_data()
+        return True
 
-class _Flush:
-    """Counts a round's frames down as the senders hand them to their sockets (event loop); the
-    model thread waits on ``event`` (bounded) before its next round, so that the event loop has
-    the GIL and a core to send them the moment they are final, instead of competing with the
-    next Euler step for both."""
-
-    def __init__(self) -> None:
-        self.left = 0
-        self.event = threading.Event()
-
-    def done(self) -> None:
-        self.left -= 1
-        if self.left <= 0:
-            self.event.set()
+    def delivered(self, finalized: float | None, actions: int) -> None:
+        if finalized is not None and self.delivery is not None:
+            dt = time.perf_counter() - finalized
+            for _ in range(actions):
+                self.delivery.observe(dt)
 
 
 @dataclass(eq=False)
@@ -212,75 +223,67 @@ class _Job:
 
 
 class _FairQueue:
-    """The waiting requests (thread-safe: the event loop puts and drops, the model thread takes).
-
-    Round-robin over connections, FIFO within one: the next job is the oldest of the connection
-    served least recently (one never served comes first), and a connection has at most one
-    job in flight (its requests run one at a time, in order; other connections' share the
-    batch). ``pending``: the jobs waiting, over every connection."""
+    """The waiting requests (event loop only). Round-robin over connections, FIFO within one:
+    the next job is the oldest of the connection served least recently (one never served comes
+    first), and a connection has at most one job in flight (its requests run one at a time, in
+    order; other connections' share the batch). ``pending``: the jobs waiting, over every
+    connection; ``wake`` is set when one may be taken."""
 
     def __init__(self) -> None:
         self._queues: dict[_Connection, collections.deque] = {}
         self._served: dict[_Connection, int] = {}
         self._busy: dict[_Connection, float] = {}  # in flight, or its last frame due at that perf_counter
         self._turn = itertools.count()
-        self._cond = threading.Condition()
         self.pending = 0
+        self.wake = asyncio.Event()
 
     def put(self, job: _Job) -> None:
-        with self._cond:
-            self._queues.setdefault(job.conn, collections.deque()).append(job)
-            self.pending += 1
-            self._cond.notify()
+        self._queues.setdefault(job.conn, collections.deque()).append(job)
+        self.pending += 1
+        self.wake.set()
 
     def drop(self, conn: _Connection) -> list[_Job]:
-        with self._cond:
-            self._served.pop(conn, None)
-            jobs = list(self._queues.pop(conn, ()))
-            self.pending -= len(jobs)
-            return jobs
+        self._served.pop(conn, None)
+        jobs = list(self._queues.pop(conn, ()))
+        self.pending -= len(jobs)
+        return jobs
 
     def release(self, conn: _Connection, at: float | None = None) -> None:
         """``conn``'s job has left the batch; its next may start (at ``at``, its last frame's
         padded time)."""
-        with self._cond:
-            if at is None or at <= time.perf_counter():
-                self._busy.pop(conn, None)
-            else:
-                self._busy[conn] = at
-            self._cond.notify()
+        if at is None or at <= time.perf_counter():
+            self._busy.pop(conn, None)
+            self.wake.set()
+        else:
+            self._busy[conn] = at
 
-    def wake(self) -> None:
-        with self._cond:
-            self._cond.notify()
+    def next_release(self) -> float | None:
+        """The earliest padded time at which a held connection's next job may start."""
+        return min((u for u in self._busy.values() if u != _IN_FLIGHT), default=None)
 
-    def take(self, n: int, timeout: float | None) -> list[_Job]:
-        """Up to ``n`` jobs of distinct connections with nothing in flight; waits up to
-        ``timeout`` s (None: not at all) for one when there is none."""
-        with self._cond:
-            deadline = None if timeout is None else time.perf_counter() + timeout
-            while True:
-                now = time.perf_counter()
-                for conn, until in list(self._busy.items()):
-                    if until <= now:
-                        del self._busy[conn]
-                ready = [c for c, jobs in self._queues.items() if jobs and c not in self._busy]
-                if ready or deadline is None or now >= deadline:
-                    break
-                wait = deadline - now
-                if self._busy:
-                    wait = min([wait] + [max(u - now, 0.0) for u in self._busy.values() if u != _IN_FLIGHT])
-                self._cond.wait(wait)
-            out = []
-            for conn in sorted(ready, key=lambda c: self._served.get(c, -1))[: max(n, 0)]:
-                self._served[conn] = next(self._turn)
-                out.append(self._queues[conn].popleft())
-                self._busy[conn] = _IN_FLIGHT
-            self.pending -= len(out)
-            return out
+    def can_take(self) -> bool:
+        """Whether :meth:`take` would return a job now."""
+        now = time.perf_counter()
+        return any(jobs and self._busy.get(c, 0.0) <= now for c, jobs in self._queues.items())
+
+    def take(self, n: int) -> list[_Job]:
+        """Up to ``n`` jobs of distinct connections with nothing in flight."""
+        now = time.perf_counter()
+        for conn, until in list(self._busy.items()):
+            if until <= now:
+                del self._busy[conn]
+        ready = [c for c, jobs in self._queues.items() if jobs and c not in self._busy]
+        out = []
+        for conn in sorted(ready, key=lambda c: self._served.get(c, -1))[: max(n, 0)]:
+            self._served[conn] = next(self._turn)
+            out.append(self._queues[conn].popleft())
+            self._busy[conn] = _IN_FLIGHT
+        self.pending -= len(out)
+        return out
 
 
 _IN_FLIGHT = float("inf")
+_YIELDS = 3  # loop iterations between rounds: a frame read during a round reaches its handler
 
 
 class PolicyServer:
@@ -308,7 +311,6 @@ class PolicyServer:
         self.port: int | None = None
         self._seeds = itertools.count()
         self._conn_ids = itertools.count()
-        self._halt = threading.Event()
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -318,12 +320,8 @@ class PolicyServer:
     # ------------------------------------------------------------------------------ running
     def run(self, on_listening=None) -> None:
         """Serves until interrupted (Ctrl-C) or :meth:`stop`; ``on_listening(port)`` once bound."""
-        try:
+        with contextlib.suppress(KeyboardInterrupt):
             asyncio.run(self._main(on_listening))
-        except KeyboardInterrupt:
-            pass
-        finally:
-            self._halt.set()
 
     def start(self, timeout: float = 30.0) -> PolicyServer:
         """Serves in a background thread; returns once the port is bound."""
@@ -366,9 +364,8 @@ class PolicyServer:
         cfg = self.config
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        self._halt.clear()
-        model = threading.Thread(target=self._model_main, name="faster-model", daemon=True)
-        model.start()
+        self._queue = _FairQueue()  # its wake event belongs to this loop
+        model = asyncio.create_task(self._model_loop())
         async with serve(
             self._handler,
             cfg.host,
@@ -385,9 +382,7 @@ class PolicyServer:
             if on_listening is not None:
                 on_listening(self.port)
             await self._stop.wait()
-        self._halt.set()
-        self._queue.wake()
-        await asyncio.to_thread(model.join, 5.0)
+        model.cancel()
 
     # ------------------------------------------------------------------------- handshake
     def _process_request(self, connection, request):
@@ -415,7 +410,7 @@ class PolicyServer:
 
     # ------------------------------------------------------------------------ connections
     async def _handler(self, ws) -> None:
-        conn = _Connection(next(self._conn_ids), asyncio.Queue(), ws)
+        conn = _Connection(next(self._conn_ids), asyncio.Queue(), ws, self.metrics.delivery)
         self.stats.add("connections")
         self.metrics.open_connections.inc()
         log.info("connected", extra={"fields": {"event": "connected", "connection": conn.id}})
@@ -439,25 +434,17 @@ class PolicyServer:
             log.info("disconnected", extra={"fields": {"event": "disconnected", "connection": conn.id}})
 
     async def _sender(self, ws, conn: _Connection) -> None:
-        delivery = self.metrics.delivery
+        """Sends what :meth:`_Connection.push` could not write at once, in order."""
         while (item := await conn.out.get()) is not None:
-            frame, finalized, actions, flush = item
+            frame, finalized, actions = item
+            conn.sending = True
             try:
                 await ws.send(frame)
             except ConnectionClosed:
-                if flush is not None:
-                    flush.done()
-                while not conn.out.empty():  # what was still queued will not go out
-                    left = conn.out.get_nowait()
-                    if left is not None and left[3] is not None:
-                        left[3].done()
                 return
-            if flush is not None:
-                flush.done()
-            if finalized is not None:
-                dt = time.perf_counter() - finalized
-                for _ in range(actions):
-                    delivery.observe(dt)
+            finally:
+                conn.sending = False
+            conn.delivered(finalized, actions)
 
     def _refuse(self, conn: _Connection, code: ErrorCode, message: str, request_id: Any = None) -> None:
         self.stats.add(ErrorCode(code).value)
@@ -506,19 +493,21 @@ class PolicyServer:
         self._queue.put(job)
 
     # ----------------------------------------------------------------------------- model
-    def _model_main(self) -> None:
-        """The model thread: admits waiting jobs into the batch at each step boundary, runs one
-        round of :class:`~faster.runtime.batching.BatchEngine`, hands the frames to the loop."""
+    async def _model_loop(self) -> None:
+        """The model, on the event loop: at each step boundary it admits waiting jobs into the
+        batch and runs one round of :class:`~faster.runtime.batching.BatchEngine`, then lets the
+        loop send the round's frames and read new requests before the next round. One thread
+        does both, so a frame leaves the moment its round ends, with no hand-off between threads
+        and no wait for the GIL; a request that arrives during a round joins at the next."""
         engine = BatchEngine(self.config.max_batch)
         queue, pad = self._queue, self._pad
-        while not self._halt.is_set():
-            ready = engine.ready_at()
-            wait = 0.05 if ready is None else ready - time.perf_counter()
-            for job in queue.take(engine.free, wait if wait > 0 else None):
+        lookahead = 0.0 if pad is None else pad.t_ae  # rows within a step of their pace share it
+        while True:
+            for job in queue.take(engine.free):
                 if job.cancel.is_set():  # cancelled while it waited
                     self.stats.add("cancelled")
                     queue.release(job.conn)
-                    self._post([(job, None, time.perf_counter(), 0, True)])
+                    self._push(job, None, time.perf_counter(), 0, True)
                     continue
                 req = job.request
                 job.start = time.perf_counter()
@@ -537,17 +526,25 @@ class PolicyServer:
                     cancel=job.cancel,
                     pace=None if pad is None else functools.partial(_paced, pad, job.start),
                 )
-            if not len(engine) or engine.ready_at() > time.perf_counter():
+            ready, now = engine.ready_at(), time.perf_counter()
+            if ready is None or ready > now:  # nothing to run now: wait for a job, a release or a pace
+                waits = [t - now for t in (ready, queue.next_release()) if t is not None]
+                queue.wake.clear()
+                if engine.free and queue.can_take():
+                    continue
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(queue.wake.wait(), max(min(waits), 0.0) if waits else None)
                 continue
-            outcomes = engine.step(0.0 if pad is None else pad.t_ae)  # rows within a step of their pace share it
+            outcomes = engine.step(lookahead)
             stepped = sum(1 for o in outcomes if o.batch)
             if stepped:
                 self.metrics.batch_size.observe(stepped)
-            items: list = []
-            for outcome in outcomes:
+            for outcome in outcomes:  # each request's frames out before the next's are made
+                items: list = []
                 self._frames(outcome, items)
-            if items:
-                self._post(items)
+                self._deliver(items)
+            for _ in range(_YIELDS):  # the senders write; the readers take in what came during the round
+                await asyncio.sleep(0)
 
     def _frames(self, outcome, items: list) -> None:
         """The frames of one request's round (and, once it has left, its bookkeeping), as
@@ -556,25 +553,38 @@ class PolicyServer:
         it carries."""
         job: _Job = outcome.key
         req, conn, pad = job.request, job.conn, self._pad
+        now = time.perf_counter()
+        if req.stream:  # one frame for the actions this round's step made final (one step: one time)
+            made = [p for p in outcome.produced if len(p.delivery.indices)]
+            if made:
+                due = now
+                if pad is not None:
+                    due = max(now, job.start + padded_time(pad, req.schedule, made[-1].step))
+                job.last_due = due
+                if job.ttfa is None:
+                    job.ttfa = due - job.start
+                indices = np.concatenate([p.delivery.indices for p in made])
+                actions = np.concatenate([p.delivery.actions for p in made])
+                n = len(indices)
+                wall = time.time() + (due - now)
+                items.append(
+                    (job, PartialFrame(req.request_id, indices, actions, np.full(n, wall)).encode(), due, n, False)
+                )
+                job.sent += n
+                self.stats.add("actions_sent", n)
         for produced in outcome.produced:
             d = produced.delivery
+            if not d.done:
+                continue
             n = len(d.indices)
-            now = time.perf_counter()
             due = now
             if pad is not None:
                 due = max(now, job.start + padded_time(pad, req.schedule, produced.step if req.stream else None))
+            due = max(due, job.last_due)
             wall = time.time() + (due - now)
             job.last_due = due
             if n and job.ttfa is None:
                 job.ttfa = due - job.start
-            if req.stream and n:
-                items.append(
-                    (job, PartialFrame(req.request_id, d.indices, d.actions, np.full(n, wall)).encode(), due, n, False)
-                )
-                job.sent += n
-                self.stats.add("actions_sent", n)
-            if not d.done:
-                continue
             report = produced.report
             total = due - job.start
             timing = ReplyTiming(
@@ -621,45 +631,24 @@ class PolicyServer:
         if outcome.done:
             self._queue.release(conn, job.last_due if pad is not None else None)
 
-    def _post(self, items: list) -> None:
-        """Hands a round's frames to the event loop in one wake-up (model thread), then waits
-        until they are on their sockets, at most ``config.flush_wait`` s (see :class:`_Flush`)."""
-        flush = _Flush()
-        try:
-            self._loop.call_soon_threadsafe(self._deliver, items, flush)
-        except RuntimeError:  # the event loop has closed
-            for job, *_ in items:
-                job.cancel.set()
-            return
-        if self.config.flush_wait > 0:
-            flush.event.wait(self.config.flush_wait)
-
-    def _deliver(self, items: list, flush: _Flush) -> None:
-        """Queues each frame on its connection now, or at its padded time (event loop); one
-        connection's frames keep their order."""
+    def _deliver(self, items: list) -> None:
+        """Queues each frame on its connection now, or at its padded time; one connection's
+        frames keep their order."""
         loop = self._loop
         t_loop, t_perf = loop.time(), time.perf_counter()
-        flush.left += 1  # held until every frame is queued
         for job, frame, due, actions, finished in items:
             conn = job.conn
             when = t_loop + (due - t_perf)
             if when <= t_loop and conn.last_when <= t_loop:
-                if frame is not None and not conn.closed:
-                    flush.left += 1
-                    self._push(job, frame, due, actions, finished, flush)
-                else:
-                    self._push(job, frame, due, actions, finished)
+                self._push(job, frame, due, actions, finished)
             else:
                 conn.last_when = max(when, conn.last_when + 1e-6)
                 loop.call_at(conn.last_when, self._push, job, frame, due, actions, finished)
-        flush.done()
 
     @staticmethod
-    def _push(
-        job: _Job, frame: bytes | None, finalized: float, actions: int, finished: bool, flush: _Flush | None = None
-    ) -> None:
+    def _push(job: _Job, frame: bytes | None, finalized: float, actions: int, finished: bool) -> None:
         if frame is not None:
-            job.conn.push(frame, finalized if actions else None, actions, flush)
+            job.conn.push(frame, finalized if actions else None, actions)
         if finished:
             job.conn.queued -= 1
             job.conn.jobs.discard(job)
