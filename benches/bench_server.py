@@ -14,6 +14,10 @@ both on this machine's clock:
    (:func:`faster.serving.loadtest.load_test`): requests served, actions delivered, p50 / p99, and
    whether anything was lost or misordered.
 
+3. the floor: a bare websocket frame from one process to another in the one robot's pattern, its
+   sender idle, then computing 1 ms before each frame (an Euler step): :func:`floor`, the physical
+   limit of this machine's loopback and scheduler.
+
 Beside each, the server's own share of that latency (issue 17): its ``/metrics``
 ``faster_delivery_seconds`` histogram, from the moment an action was finalized in the model thread
 to the moment its frame was handed to the socket on the event loop (``server_share``: the count,
@@ -71,6 +75,69 @@ def one_robot(uri: str, policy, requests: int, d: int = ROBOT_DELAY, s: int = RO
         "p50_ms": float(np.percentile(warm, 50)),
         "p99_ms": float(np.percentile(warm, 99)),
         "max_ms": float(warm.max()),
+    }
+
+
+def _floor_sender(port, busy_ms: float, frames: int, gap_s: float, requests: int) -> None:
+    """The floor's server (a child process): per "request", ``frames`` frames, each after
+    ``busy_ms`` of computation (an Euler step), then ``gap_s`` idle; each frame its send time."""
+    import asyncio
+    import time
+
+    from websockets.asyncio.server import serve
+
+    async def handler(ws) -> None:
+        await ws.recv()
+        for _ in range(requests):
+            for _ in range(frames):
+                t = time.perf_counter()
+                while time.perf_counter() - t < busy_ms / 1e3:
+                    pass
+                await ws.send(str(time.time()).encode())
+                await asyncio.sleep(0)
+            await asyncio.sleep(gap_s)
+        await ws.close()
+
+    async def main() -> None:
+        async with serve(handler, "127.0.0.1", 0, compression=None) as server:
+            port.value = server.sockets[0].getsockname()[1]
+            await server.wait_closed()
+
+    asyncio.run(main())
+
+
+def floor(busy_ms: float, requests: int = 100, frames: int = 5, gap_s: float = 4 * DT) -> dict:
+    """The physical limit of this machine's loopback: a bare websocket frame from one process to
+    another (no msgpack, no policy, a blocking receiver), sent in the one robot's pattern
+    (``frames`` frames a request, a request every ``gap_s``) by a sender that computes
+    ``busy_ms`` before each (0: idle between frames). Returns p50 / p99 of send to receipt, ms."""
+    import multiprocessing as mp
+    import time
+
+    from websockets.sync.client import connect
+
+    port = mp.get_context("spawn").Value("i", 0)
+    proc = mp.get_context("spawn").Process(target=_floor_sender, args=(port, busy_ms, frames, gap_s, requests))
+    proc.start()
+    try:
+        deadline = time.monotonic() + 60
+        while port.value == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        lat = []
+        with connect(f"ws://127.0.0.1:{port.value}", compression=None) as ws:
+            ws.send(b"go")
+            for message in ws:
+                lat.append(time.time() - float(message))
+    finally:
+        proc.join(10)
+        if proc.is_alive():
+            proc.kill()
+    warm = np.asarray(lat[frames * 3 :]) * 1e3
+    return {
+        "busy_ms": busy_ms,
+        "frames": int(warm.size),
+        "p50_ms": float(np.percentile(warm, 50)),
+        "p99_ms": float(np.percentile(warm, 99)),
     }
 
 
@@ -137,7 +204,8 @@ def measure(requests: int = 200, clients: int = 8, duration: float = 30.0) -> di
         robot["server_share"] = server_share(first)
         load = load_test(server.uri, policy, clients=clients, duration=duration)
         load["server_share"] = server_share(scrape_delivery(server.uri), first)
-    return {"control_period_ms": DT * 1e3, "robot": robot, "load": load}
+    floors = [floor(busy, requests) for busy in (0.0, 1.0)]  # idle sender; one computing 1 ms a step
+    return {"control_period_ms": DT * 1e3, "robot": robot, "load": load, "floor": floors}
 
 
 def histogram(ax, result: dict) -> None:
@@ -177,6 +245,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{run}: the server's share (finalized -> handed to the socket): "
                 f"mean {share['mean_ms']:.2f} ms; {under}"
             )
+    for f in result["floor"]:
+        print(
+            f"floor (a bare websocket frame between two processes, the sender computing {f['busy_ms']:g} ms "
+            f"before each): p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms"
+        )
     lost = load["misordered"] + load["errors"]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

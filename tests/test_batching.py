@@ -220,3 +220,62 @@ def test_a_flooding_client_gets_queue_full_while_another_is_served_at_once(tiny,
         assert m[("faster_batch_size_bucket", (("le", "2.0"),))] == count
         flooder.close()
         honest.close()
+
+
+def test_one_server_serves_several_policies_by_name(tiny, tiny_policy):
+    from faster.serving.server import PolicyServer, ServerConfig
+    from faster.serving.ws_client import PolicyClient, ServerError
+
+    other = tiny_policy(horizon=12)  # another H: each request is checked against its own policy
+    obs = dict(tiny.example_observation(0), time=0.0)
+    with PolicyServer({"small": tiny, "long": other}, ServerConfig(port=0)) as srv, PolicyClient(srv.uri) as c:
+        meta = c.metadata_frame
+        assert list(meta.policies) == ["small", "long"] and meta.model == "small"
+        assert meta.policies["long"]["horizon"] == 12 and meta.horizon == tiny.config.horizon
+        for name, policy in (("small", tiny), ("long", other), (None, tiny)):
+            got = c.infer(obs, schedule="constant", seed=3, policy=name)["actions"]
+            np.testing.assert_allclose(got, policy.infer(obs, schedule="constant", seed=3), atol=1e-5)
+        prefix = np.zeros((9, tiny.config.action_dim), np.float32)  # d = 9: fits H = 12, not H = 8
+        assert len(list(c.stream(obs, delay=9, prefix=prefix, policy="long"))) == 12 - 9
+        with pytest.raises(ServerError, match="bad_delay"):
+            list(c.stream(obs, delay=9, prefix=prefix, policy="small"))
+        with pytest.raises(ServerError, match="unknown policy 'nope'"):
+            c.infer(obs, policy="nope")
+    with pytest.raises(Exception, match="non-empty mapping"):
+        PolicyServer({})
+
+
+def test_rows_of_several_policies_share_a_round_each_in_its_own_pass(tiny, tiny_policy):
+    other = tiny_policy(horizon=12)
+    requests = [(tiny, r) for r in _requests(tiny)[:3]] + [
+        (other, dict(r, request_id=10 + k)) for k, r in enumerate(_requests(other)[:2])
+    ]
+    produced, errors, batch = _drain(BatchEngine(8), [(0, r["request_id"], p, r) for p, r in requests])
+    assert not errors
+    for policy, r in requests:
+        _assert_same(_alone(policy, r), produced[r["request_id"]])
+    assert [batch[r["request_id"]] for _, r in requests] == [3, 3, 3, 2, 2]
+
+
+def test_faster_serve_serves_the_policies_it_is_given_by_name():
+    from faster.errors import InvalidArgumentError
+    from faster.policy import load_policy
+    from faster.serving.server import _named_checkpoint
+    from faster.serving.ws_client import PolicyClient
+    from faster.studies.demo import ServerProcess
+
+    assert _named_checkpoint("arm=pick/rtc-train") == ("arm", "pick/rtc-train") and _named_checkpoint("pick") == (
+        "pick",
+        "pick",
+    )
+    for bad in ("=pick", "arm="):
+        with pytest.raises(InvalidArgumentError, match="NAME=CHECKPOINT"):
+            _named_checkpoint(bad)
+    with ServerProcess(None, extra=["--policy", "catch=reaction", "--policy", "pick=pick", "--max-batch", "4"]) as srv:
+        assert set(srv.info["policies"]) == {"catch", "pick"} and srv.info["model"] == "catch"
+        pick = load_policy("pick")
+        obs = dict(pick.example_observation(1), time=0.0)
+        with PolicyClient(srv.uri) as c:
+            assert list(c.metadata_frame.policies) == ["catch", "pick"]
+            got = c.infer(obs, schedule="constant", seed=5, policy="pick")["actions"]
+        np.testing.assert_allclose(got, pick.infer(obs, schedule="constant", seed=5), atol=1e-4)

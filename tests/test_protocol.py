@@ -46,6 +46,7 @@ def _metadata() -> MetadataFrame:
         control_fields=("stream", "delay"),
         latency_profile=None,
         max_message_bytes=4096,
+        policies={"m": dict(action_dim=A, horizon=H, steps=10, schedule="has", max_delay=5, observation_spec={})},
     )
 
 
@@ -116,6 +117,7 @@ def test_each_frame_puts_on_the_wire_the_bytes_the_hand_built_maps_did():
                 prefix=prefix.astype(np.float64),
                 horizon=4,
                 seed=11,
+                policy="pick",
             ).encode(),
             {
                 **obs,
@@ -126,6 +128,7 @@ def test_each_frame_puts_on_the_wire_the_bytes_the_hand_built_maps_did():
                 "action_prefix": prefix,
                 "horizon": 4,
                 "seed": 11,
+                "policy": "pick",
             },
         ),
         "request (no prefix: no delay)": (
@@ -149,6 +152,16 @@ def test_each_frame_puts_on_the_wire_the_bytes_the_hand_built_maps_did():
                 "control_fields": ["stream", "delay"],
                 "latency_profile": None,
                 "max_message_bytes": 4096,
+                "policies": {
+                    "m": {
+                        "action_dim": A,
+                        "horizon": H,
+                        "steps": 10,
+                        "schedule": "has",
+                        "max_delay": 5,
+                        "observation_spec": {},
+                    }
+                },
             },
         ),
     }
@@ -260,9 +273,11 @@ def _server_cases():
         "missing_field:server_timing": packb({**c, "server_timing": {}}),
         "bad_type:error": packb({"type": "error", "error": "boom", "request_id": None}),
         "bad_type:error_code": packb({"type": "error", "error": {"code": 1, "message": "m"}, "request_id": None}),
-        "bad_argument:protocol": packb({**meta, "protocol": "faster/2"}),
+        "bad_argument:protocol": packb({**meta, "protocol": "faster/1"}),  # before the policies
         "unknown_field:metadata": packb({**meta, "gpu": "h100"}),
         "bad_type:metadata": packb({**meta, "horizon": "8"}),
+        "bad_type:policies": packb({**meta, "policies": {"a": {"horizon": 8}}}),
+        "missing_field:policies": packb({k: v for k, v in meta.items() if k != "policies"}),
     }
 
 

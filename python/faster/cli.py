@@ -387,6 +387,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000, help="0 picks a free port (printed on the first line)")
     p.add_argument("--checkpoint", default=None, help="checkpoint directory or shipped name (default reaction/faster)")
+    p.add_argument(
+        "--policy",
+        action="append",
+        metavar="NAME=CHECKPOINT",
+        help="serve several policies, each by its name (repeat; a request picks one with its 'policy' field, "
+        "the first serves those that name none); instead of --checkpoint",
+    )
     p.add_argument("--token", default=None, help="require this token (Authorization: Bearer / Api-Key, or ?token=)")
     p.add_argument("--max-message-bytes", type=int, default=4 << 20)
     p.add_argument("--ping-interval", type=float, default=20.0, help="seconds; 0 turns keep-alive pings off")

@@ -445,6 +445,7 @@ class OpenStream:
 
     @property
     def cache(self) -> PrefixCache | None:
+        """The backbone cache :meth:`attach` gave it (None before)."""
         return self._slot.get("cache")
 
 

@@ -34,7 +34,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -79,11 +79,12 @@ __all__ = [
     "parse_request",
     "code_for",
     "CONTROL_FIELDS",
+    "POLICY_FIELDS",
     "SCHEDULES",
 ]
 
-PROTOCOL = "faster/1"
-CONTROL_FIELDS = ("stream", "delay", "action_prefix", "horizon", "schedule", "request_id", "seed")
+PROTOCOL = "faster/2"  # 2: the metadata lists the served policies; a request may name one
+CONTROL_FIELDS = ("stream", "delay", "action_prefix", "horizon", "schedule", "request_id", "seed", "policy")
 _REFUSED_KINDS = "OVc"  # object, void (structured/raw) and complex: as openpi
 
 
@@ -298,13 +299,19 @@ def _refuse(code: ErrorCode, check: Callable[..., Any], *args: Any, **kwargs: An
 
 
 # ------------------------------------------------------------------------- server -> client
+POLICY_FIELDS = ("action_dim", "horizon", "steps", "schedule", "max_delay", "observation_spec")
+"""What the metadata frame says of each served policy (``policies``)."""
+
+
 @dataclass(frozen=True)
 class MetadataFrame:
     """The frame the server sends on connect (openpi's ``get_server_metadata()``): the served
     model, its H (``horizon``), N (``steps``), default and accepted schedules, the HAS
     ``alpha`` (eq. 5), the control rate, the largest trained delay d (``max_delay``), the
     observation spec, the request's control fields, the emulated latency profile and the
-    largest frame it reads."""
+    largest frame it reads. ``policies``: every policy the server serves, by the name a request
+    gives in ``policy`` (:data:`POLICY_FIELDS` of each); the fields above are those of the
+    first, the default (``model`` is its name)."""
 
     protocol: str
     model: str
@@ -320,11 +327,13 @@ class MetadataFrame:
     control_fields: tuple[str, ...]
     latency_profile: str | None
     max_message_bytes: int
+    policies: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def to_map(self) -> dict[str, Any]:
         """The frame as the map on the wire (and as openpi's client returns it)."""
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         out["schedules"], out["control_fields"] = list(self.schedules), list(self.control_fields)
+        out["policies"] = {k: dict(v) for k, v in self.policies.items()}
         return out
 
     def encode(self) -> bytes:
@@ -362,6 +371,17 @@ class MetadataFrame:
             "a string or nil",
         )
         _want(k, "observation_spec", msg["observation_spec"], isinstance(msg["observation_spec"], dict), "a map")
+        policies = msg["policies"]
+        _want(
+            k,
+            "policies",
+            policies,
+            isinstance(policies, dict)
+            and all(
+                isinstance(n, str) and isinstance(v, dict) and set(v) == set(POLICY_FIELDS) for n, v in policies.items()
+            ),
+            f"a map of policy names to maps of {list(POLICY_FIELDS)}",
+        )
         return cls(**{**msg, "schedules": tuple(msg["schedules"]), "control_fields": tuple(msg["control_fields"])})
 
 
@@ -608,6 +628,7 @@ class RequestFrame:
     action_prefix: np.ndarray | None = None
     horizon: int | None = None
     seed: int | None = None
+    policy: str | None = None
 
     @classmethod
     def of(
@@ -621,6 +642,7 @@ class RequestFrame:
         prefix: Any = None,
         horizon: int | None = None,
         seed: int | None = None,
+        policy: str | None = None,
     ) -> RequestFrame:
         """A request for ``observation``: ``delay`` travels only with its ``prefix``; numpy
         scalars for ``time`` go as floats, the prefix as float32."""
@@ -636,13 +658,14 @@ class RequestFrame:
             None if prefix is None else np.asarray(prefix, np.float32),
             None if horizon is None else int(horizon),
             None if seed is None else int(seed),
+            policy,
         )
 
     def to_map(self) -> dict[str, Any]:
         out = {k: self.observation[k] for k in ("images", "state", "prompt", "time") if k in self.observation}
         out["request_id"] = self.request_id
         out["stream"] = self.stream
-        for key in ("schedule", "delay", "action_prefix", "horizon", "seed"):
+        for key in ("schedule", "delay", "action_prefix", "horizon", "seed", "policy"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         return out
@@ -700,8 +723,11 @@ class RequestFrame:
             _refuse(ErrorCode.NON_FINITE, check_prefix_finite, bool(np.isfinite(prefix).all()), "action_prefix")
         delay = _int(msg.get("delay"), "delay", 0)
         horizon = _int(msg.get("horizon"), "horizon", 1)
+        policy = msg.get("policy")
+        if policy is not None and not isinstance(policy, str):
+            raise ProtocolError(ErrorCode.BAD_TYPE, f"policy must be a string (a name), got {type(policy).__name__}")
         observation = {k: msg[k] for k in OBSERVATION_KEYS if k in msg}
-        return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed)
+        return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed, policy)
 
 
 ClientFrame = RequestFrame | CancelFrame
@@ -760,6 +786,7 @@ class InferenceRequest:
     horizon: int | None
     request_id: Any
     seed: int | None
+    policy: str | None = None  # the name the request gave (None: the server's default)
 
 
 def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
@@ -800,12 +827,22 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
         horizon,
         frame.request_id,
         frame.seed,
+        frame.policy,
     )
 
 
-def metadata(policy, name: str, control_rate: float, profile: str | None, max_message_bytes: int) -> MetadataFrame:
-    """The metadata frame of a server of ``policy``."""
+def metadata(
+    policy,
+    name: str,
+    control_rate: float,
+    profile: str | None,
+    max_message_bytes: int,
+    policies: Mapping[str, Any] | None = None,
+) -> MetadataFrame:
+    """The metadata frame of a server of ``policy`` (called ``name``), or of ``policies`` (name
+    to policy; the first is ``policy``, the default)."""
     cfg = policy.config
+    served = dict(policies) if policies else {name: policy}
     return MetadataFrame(
         protocol=PROTOCOL,
         model=name,
@@ -821,4 +858,15 @@ def metadata(policy, name: str, control_rate: float, profile: str | None, max_me
         control_fields=CONTROL_FIELDS,
         latency_profile=profile,
         max_message_bytes=max_message_bytes,
+        policies={
+            n: {
+                "action_dim": p.config.action_dim,
+                "horizon": p.config.horizon,
+                "steps": p.config.num_steps,
+                "schedule": p.default_schedule,
+                "max_delay": p.max_trained_delay,
+                "observation_spec": observation_spec(p.config),
+            }
+            for n, p in served.items()
+        },
     )

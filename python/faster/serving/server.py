@@ -7,12 +7,20 @@ A websocket server (asyncio) speaking :mod:`faster.serving.protocol`: openpi's c
 unchanged ``openpi_client.websocket_client_policy.WebsocketClientPolicy`` works, and the
 streaming mode, in which each action goes out the moment its Euler step makes it final.
 
-- Inference runs off the event loop, in one worker thread per model, one request at a time.
-  Waiting requests are served round-robin across connections (each connection's own in
-  order), so a client that sends many cannot starve the others; each connection may have at
-  most ``max_queued`` unfinished (its running one included), and the server at most
+- Continuous batching (:mod:`faster.runtime.batching`): up to ``max_batch`` requests are in flight
+  at once, one per connection; those that came in during a round share one backbone pass at the
+  next step boundary, and every running one shares one expert pass per Euler step (per policy),
+  each with its own schedule, prefix, Euler step and early stop. The rounds run on the event loop,
+  between its I/O, so a round's frames are on their sockets the moment it ends. ``max_batch=1``
+  is sequential serving (one request at a time).
+- Waiting requests are admitted round-robin across connections (each connection's own in
+  order, one at a time), so a client that sends many cannot starve the others: another
+  connection's request joins at the next step boundary. Each connection may have at most
+  ``max_queued`` unfinished (its running one included), and the server at most
   ``max_pending`` waiting in all (admission
   control: a request beyond either gets a ``queue_full`` error frame and nothing of it runs).
+- Several policies: ``PolicyServer({"name": policy, ...})`` (``faster serve --policy
+  NAME=CHECKPOINT ...``); a request picks one with ``policy``, the metadata frame lists them.
 - A connection that goes away cancels its running generation at the next Euler step (and its
   waiting ones at once), which frees the model for the next client.
 - A bad frame gets an error frame (:class:`~faster.serving.protocol.ErrorCode`); nothing of it runs,
@@ -25,7 +33,9 @@ streaming mode, in which each action goes out the moment its Euler step makes it
   since reading it would be unbounded).
 - ``profile``: pad each backbone pass and expert step to a GPU's durations
   (:mod:`faster.runtime.latency`), so that this machine's small model keeps a real VLA's timing in
-  wall-clock time (see :func:`faster.runtime.inference.generate`).
+  wall-clock time: each request's step j runs no earlier than t_VLM + (j - 1) t_AE after its
+  start and its frames go out at :func:`faster.runtime.inference.padded_time` (a GPU on which a
+  small batch costs what one request does).
 - ``GET /metrics``: the Prometheus text exposition of :mod:`faster.serving.metrics` (requests,
   time to first action, queue depth, per-action delivery, errors by code); it asks for the
   token when the server has one.
@@ -45,6 +55,7 @@ import logging
 import sys
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import parse_qs, urlsplit
@@ -287,22 +298,38 @@ _YIELDS = 3  # loop iterations between rounds: a frame read during a round reach
 
 
 class PolicyServer:
-    """Serves one policy. :meth:`run` blocks (the CLI); :meth:`start` / :meth:`stop` run it in
-    a background thread (tests, benchmarks, the demo). ``metadata``: the
+    """Serves a policy, or several by name. :meth:`run` blocks (the CLI); :meth:`start` /
+    :meth:`stop` run it in a background thread (tests, benchmarks, the demo). ``metadata``: the
     :class:`~faster.serving.protocol.MetadataFrame` it sends on connect."""
 
     def __init__(self, policy, config: ServerConfig = ServerConfig(), name: str | None = None, pad=None):
-        """``pad``: a :class:`~faster.runtime.latency.LatencyProfile` to emulate (default: the
-        config's named ``profile``, if any)."""
+        """``policy``: a :class:`~faster.policy.policy.Policy` (called ``name``), or a mapping of
+        names to policies: a request picks one with ``policy``, the first serves the requests that
+        name none. Each policy's requests share their own batched passes. ``pad``: a
+        :class:`~faster.runtime.latency.LatencyProfile` to emulate (default: the config's named
+        ``profile``, if any)."""
         from ..runtime.latency import profile as named_profile
 
-        self.policy = policy
+        if isinstance(policy, Mapping):
+            if not policy or not all(isinstance(k, str) and k for k in policy):
+                raise InvalidArgumentError("policies: a non-empty mapping of names (strings) to policies")
+            self.policies = dict(policy)
+            name = name or next(iter(self.policies))
+            if name not in self.policies:
+                raise InvalidArgumentError(f"name {name!r} is not among the policies {list(self.policies)}")
+            self.policies = {name: self.policies[name], **self.policies}  # the default first
+        else:
+            name = name or "faster-policy"
+            self.policies = {name: policy}
+        self.name = name
+        self.policy = self.policies[name]
         self.config = config
-        self.name = name or "faster-policy"
         if pad is None and config.profile not in (None, "none"):
             pad = named_profile(config.profile)
         self._pad = pad
-        self.metadata = metadata(policy, self.name, config.control_rate, config.profile, config.max_message_bytes)
+        self.metadata = metadata(
+            self.policy, self.name, config.control_rate, config.profile, config.max_message_bytes, self.policies
+        )
         self._metadata_frame = self.metadata.encode()
         self.metrics = ServerMetrics()
         self.stats = ServerStats(metrics=self.metrics)
@@ -475,8 +502,12 @@ class PolicyServer:
         if isinstance(frame, CancelFrame):
             return self._cancel(conn, frame.request_id)
         request_id = frame.request_id
+        policy = self.policies.get(self.name if frame.policy is None else frame.policy)
+        if policy is None:
+            message = f"unknown policy {frame.policy!r}; this server serves {list(self.policies)}"
+            return self._refuse(conn, ErrorCode.BAD_ARGUMENT, message, request_id)
         try:
-            request = parse_request(frame, self.policy)
+            request = parse_request(frame, policy)
         except ProtocolError as exc:
             return self._refuse(conn, exc.code, exc.message, request_id)
         full = None  # admission control: the connection's bound, then the server's
@@ -514,7 +545,7 @@ class PolicyServer:
                 seed = req.seed if req.seed is not None else self.config.seed * 1_000_003 + next(self._seeds)
                 engine.add(
                     job,
-                    self.policy,
+                    self.policies[self.name if req.policy is None else req.policy],
                     req.observation,
                     req.request_id,
                     schedule=req.schedule,
@@ -610,7 +641,7 @@ class PolicyServer:
                 fields = {"event": "served", "connection": conn.id, "request_id": req.request_id}
                 fields.update(stream=req.stream, delay=req.delay, horizon=req.horizon, actions=job.sent or n)
                 fields.update({k: getattr(timing, k) for k in ("ttfa_ms", "total_ms", "queue_ms", "steps")})
-                fields.update(batch=outcome.batch)
+                fields.update(batch=outcome.batch, policy=req.policy or self.name)
                 log.info("served", extra={"fields": fields})
             items.append((job, final.encode(), due, 0 if req.stream else n, True))
         exc = outcome.error
@@ -665,6 +696,16 @@ def _log_error(connection: int, request_id: Any, code: ErrorCode, message: str) 
     log.info("error frame: %s", message, extra={"fields": fields})
 
 
+def _named_checkpoint(spec: str) -> tuple[str, str]:
+    """``NAME=CHECKPOINT`` (``faster serve --policy``), or a bare checkpoint named by itself."""
+    name, sep, checkpoint = spec.partition("=")
+    if not sep:
+        return spec, spec
+    if not name or not checkpoint:
+        raise InvalidArgumentError(f"--policy takes NAME=CHECKPOINT, got {spec!r}")
+    return name, checkpoint
+
+
 def run_cli(args) -> int:
     """``faster serve``: loads the policy, prints one JSON line once listening, serves."""
     with requires("policy", "faster serve"):
@@ -680,8 +721,15 @@ def run_cli(args) -> int:
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    policy = load_policy(args.checkpoint, device=device)
-    name = str(args.checkpoint or "reaction/faster")
+    named = [_named_checkpoint(spec) for spec in args.policy or ()]
+    if named and args.checkpoint is not None:
+        raise InvalidArgumentError("pass --checkpoint (one policy) or --policy NAME=CHECKPOINT (several), not both")
+    if not named:
+        named = [(str(args.checkpoint or "reaction/faster"), args.checkpoint)]
+    if len({n for n, _ in named}) != len(named):
+        raise InvalidArgumentError(f"each --policy needs its own name, got {[n for n, _ in named]}")
+    policies = {n: load_policy(c, device=device) for n, c in named}
+    name = named[0][0]
     config = ServerConfig(
         host=args.host,
         port=args.port,
@@ -695,7 +743,7 @@ def run_cli(args) -> int:
         max_batch=args.max_batch,
         seed=args.seed,
     )
-    server = PolicyServer(policy, config, name=name)
+    server = PolicyServer(policies, config, name=name)
     if args.log_json:  # one JSON object per line: every request served, error frame, connection
         handler = logging.StreamHandler()
         handler.setFormatter(JsonFormatter())
@@ -710,7 +758,8 @@ def run_cli(args) -> int:
                     "listening": f"ws://{args.host}:{port}",
                     "port": port,
                     "model": name,
-                    "checkpoint": str(resolve_checkpoint(args.checkpoint or "reaction/faster")),
+                    "checkpoint": str(resolve_checkpoint(named[0][1] or "reaction/faster")),
+                    "policies": {n: str(resolve_checkpoint(c or "reaction/faster")) for n, c in named},
                     "device": device,
                     "profile": args.profile,
                     "auth": args.token is not None,

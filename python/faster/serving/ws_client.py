@@ -76,6 +76,7 @@ def wire_request(
     prefix: Any = None,
     horizon: int | None = None,
     seed: int | None = None,
+    policy: str | None = None,
 ) -> dict:
     """The request map: the observation's keys plus the control fields that are set
     (:meth:`RequestFrame.of <faster.serving.protocol.RequestFrame.of>`, as a map)."""
@@ -88,6 +89,7 @@ def wire_request(
         prefix=prefix,
         horizon=horizon,
         seed=seed,
+        policy=policy,
     ).to_map()
 
 

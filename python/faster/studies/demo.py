@@ -48,7 +48,7 @@ class ServerProcess:
 
     def __init__(
         self,
-        checkpoint: str,
+        checkpoint: str | None,
         profile: str | None = None,
         token: str | None = None,
         port: int = 0,
@@ -64,11 +64,11 @@ class ServerProcess:
             "127.0.0.1",
             "--port",
             str(port),
-            "--checkpoint",
-            checkpoint,
             "--threads",
             "1",
         ]
+        if checkpoint is not None:  # else: extra names them (--policy NAME=CHECKPOINT ...)
+            cmd += ["--checkpoint", checkpoint]
         if profile:
             cmd += ["--profile", profile]
         if token:
