@@ -2,9 +2,11 @@
 
     .venv/bin/python benches/bench_batching.py [--duration 20] [--max-batch 16]
 
-Two ``faster serve`` processes in turn, each serving the shipped reaction policy (one torch thread,
-no latency padding): ``--max-batch 1``, one request at a time (round-robin over connections: the
-server before continuous batching), then ``--max-batch 16``, continuous batching. Against each,
+Three ``faster serve`` processes in turn, each serving the shipped reaction policy (one torch thread,
+no latency padding): the server as it was before continuous batching (``--before``, a git
+revision: one request at a time in a worker thread), this server with ``--max-batch 1`` (one
+request at a time, on the event loop: sequential serving), and with ``--max-batch 16``
+(continuous batching). Against each,
 from one asyncio client process (:func:`faster.serving.loadtest.fleet_test`), each time to first
 action measured at the client (request sent to its first partial frame in), FASTER requests with
 d = 2, s = 4:
@@ -34,23 +36,86 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 RESULTS = Path(__file__).resolve().parent / "results"
 RUNS = (("alone", 1, 4), ("fleet", 16, 4), ("back_to_back", 8, None))  # (name, robots, every k ticks)
+SERVERS = ("before", "sequential", "batched")
+BEFORE = "d13472a"  # the last commit before continuous batching (issue 17's starting point)
 
 
-def measure(duration: float = 20.0, max_batch: int = 16, checkpoint: str = "reaction") -> dict:
-    """Both servers, the three runs each: ``{"sequential": {run: fleet_test(...)}, "batched": ...}``
-    plus the ratios the targets read (:func:`verdict`)."""
+def snapshot(rev: str) -> Path:
+    """The package as it was at ``rev`` (``git archive``), with this build's native core: its
+    ``python/`` directory, for ``PYTHONPATH``."""
+    import shutil
+    import subprocess
+    import tempfile
+
+    import faster
+
+    root = Path(__file__).resolve().parents[1]
+    out = Path(tempfile.mkdtemp(prefix=f"faster-{rev}-"))
+    archive = subprocess.run(["git", "archive", rev, "python"], cwd=root, check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(out)], input=archive, check=True)
+    for lib in Path(faster.__file__).parent.glob("_core*"):
+        if lib.suffix in (".so", ".pyd"):
+            shutil.copy2(lib, out / "python" / "faster" / lib.name)
+    return out / "python"
+
+
+def compute_limit(policy, batches=(1, 8), delay: int = 2, horizon: int = 4, repeats: int = 40) -> dict:
+    """The model's own bound on requests/s, in this process (one torch thread): per batch size B,
+    B requests in lockstep, one batched backbone pass and then the ``steps`` batched expert passes
+    of one FASTER request (HAS, d = ``delay``, early stop at s = ``horizon``); the fastest of
+    ``repeats`` (a bound: this VM's timing jitters by tens of percent), and B over its time.
+    Nothing of the server is in it: no wire, no frames, no Euler bookkeeping."""
+    import time
+
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(1)
+    cfg = policy.config
+    obs = dict(policy.example_observation(0), time=0.0)
+    prefix = np.zeros((delay, cfg.action_dim), np.float32)
+    stream = policy.stream(obs, delay=delay, prefix=prefix, horizon=horizon, schedule="has", seed=0)
+    stream.run()
+    steps = stream.report.nfe
+    out = {"steps_per_request": steps, "batches": {}}
+    for b in batches:
+        opened = [policy.open(obs, delay, prefix, horizon, "has", seed=k) for k in range(b)]
+        x = torch.stack([o.stream.velocity_input()[0] for o in opened])
+        tau = torch.stack([o.stream.velocity_input()[1] for o in opened])
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            caches = policy.encode_batch([o.arrays for o in opened])
+            for _ in range(steps):
+                policy.velocity_batch(caches, x, tau)
+            best = min(best, time.perf_counter() - t0)
+        out["batches"][str(b)] = {"request_ms": best * 1e3, "requests_per_s": b / best}
+    return out
+
+
+def measure(
+    duration: float = 20.0, max_batch: int = 16, checkpoint: str = "reaction", before: str | None = BEFORE
+) -> dict:
+    """The servers, the three runs each: ``{"sequential": {run: fleet_test(...)}, "batched": ...,
+    "before": ...}`` plus the ratios the targets read (:func:`verdict`). ``before``: a git revision
+    whose server (one request at a time in a worker thread: the server before continuous batching)
+    runs too, from a snapshot of its package (None: not)."""
     from faster.policy import load_policy
     from faster.serving.loadtest import fleet_test
     from faster.studies.demo import ServerProcess
 
     policy = load_policy(checkpoint)
-    out: dict = {"duration_s": duration, "checkpoint": checkpoint, "max_batch": max_batch}
-    for server, batch in (("sequential", 1), ("batched", max_batch)):
-        with ServerProcess(checkpoint, extra=["--max-batch", str(batch)]) as proc:
+    out: dict = {"duration_s": duration, "checkpoint": checkpoint, "max_batch": max_batch, "before_rev": before}
+    servers = [("sequential", ["--max-batch", "1"], None), ("batched", ["--max-batch", str(max_batch)], None)]
+    if before is not None:
+        servers.insert(0, ("before", [], {"PYTHONPATH": str(snapshot(before))}))
+    for server, extra, env in servers:
+        with ServerProcess(checkpoint, extra=extra, env=env) as proc:
             fleet_test(proc.uri, policy, 4, 2.0, every=None, warmup=0.0)  # warm-up: not kept
             out[server] = {
                 name: fleet_test(proc.uri, policy, robots, duration, every=every) for name, robots, every in RUNS
             }
+    out["compute_limit"] = compute_limit(policy)
     out["verdict"] = verdict(out)
     return out
 
@@ -61,15 +126,26 @@ def verdict(result: dict) -> dict:
     b, s = result["batched"], result["sequential"]
     alone = b["alone"]["ttfa_p90_ms"]
     fleet = b["fleet"]
-    return {
+    out = {
         "fleet_p90_over_alone": fleet["ttfa_p90_worst_ms"] / alone,
         "fleet_stalls": fleet["late_actions"] + fleet["overruns"],
         "back_to_back_p90_over_alone": b["back_to_back"]["ttfa_p90_ms"] / alone,
         "throughput_over_sequential": b["back_to_back"]["requests_per_s"] / s["back_to_back"]["requests_per_s"],
         "sequential_fleet_p90_over_alone": s["fleet"]["ttfa_p90_worst_ms"] / s["alone"]["ttfa_p90_ms"],
         "sequential_fleet_stalls": s["fleet"]["late_actions"] + s["fleet"]["overruns"],
-        "lost": sum(r["errors"] + r["misordered"] for server in (b, s) for r in server.values()),
+        "lost": sum(
+            r["errors"] + r["misordered"] for server in SERVERS if server in result for r in result[server].values()
+        ),
     }
+    limit = result.get("compute_limit", {}).get("batches", {})
+    if "1" in limit and "8" in limit:  # what batching can give at most, on this machine's model
+        out["compute_limit_ratio"] = limit["8"]["requests_per_s"] / limit["1"]["requests_per_s"]
+        out["batched_of_limit"] = b["back_to_back"]["requests_per_s"] / limit["8"]["requests_per_s"]
+    if "before" in result:
+        out["throughput_over_before"] = (
+            b["back_to_back"]["requests_per_s"] / result["before"]["back_to_back"]["requests_per_s"]
+        )
+    return out
 
 
 def table(result: dict) -> str:
@@ -84,10 +160,11 @@ def table(result: dict) -> str:
         "back_to_back": "8 clients back to back",
     }
     for name, _, _ in RUNS:
-        for server in ("sequential", "batched"):
+        for server in (k for k in SERVERS if k in result):
             r = result[server][name]
+            label = f"before ({result['before_rev']})" if server == "before" else server
             rows.append(
-                f"| {labels[name]} | {server} | {r['requests_per_s']:.1f} | {r['ttfa_p50_ms']:.1f} ms | "
+                f"| {labels[name]} | {label} | {r['requests_per_s']:.1f} | {r['ttfa_p50_ms']:.1f} ms | "
                 f"{r['ttfa_p90_ms']:.1f} ms | {r['ttfa_p90_worst_ms']:.1f} ms | {r['late_actions']} / {r['overruns']} |"
             )
     return "\n".join(rows)
@@ -105,12 +182,31 @@ def targets(result: dict) -> str:
             v["back_to_back_p90_over_alone"] <= 2.5,
         ),
         (
-            "8 back to back: >= 3x the requests/s of sequential serving",
+            "8 back to back: >= 3x the requests/s of sequential serving (this server, --max-batch 1)",
             v["throughput_over_sequential"],
             v["throughput_over_sequential"] >= 3.0,
         ),
     ]
-    return "\n".join(f"- {what}: {value:.2f} -> {'holds' if ok else 'MISSED'}" for what, value, ok in lines)
+    if "throughput_over_before" in v:
+        lines.append(
+            (
+                f"8 back to back: >= 3x the requests/s of the server before batching ({result['before_rev']})",
+                v["throughput_over_before"],
+                v["throughput_over_before"] >= 3.0,
+            )
+        )
+    text = "\n".join(f"- {what}: {value:.2f} -> {'holds' if ok else 'MISSED'}" for what, value, ok in lines)
+    limit = result.get("compute_limit")
+    if limit and "compute_limit_ratio" in v:
+        b1, b8 = limit["batches"]["1"], limit["batches"]["8"]
+        text += (
+            f"\n- the model's own bound ({limit['steps_per_request']} expert steps a request, no server): "
+            f"{b1['requests_per_s']:.0f} requests/s one at a time ({b1['request_ms']:.2f} ms a request), "
+            f"{b8['requests_per_s']:.0f} at batch 8 ({b8['request_ms']:.2f} ms for 8): batching can give at most "
+            f"{v['compute_limit_ratio']:.2f}x on this CPU; the batched server runs at "
+            f"{v['batched_of_limit']:.0%} of its bound"
+        )
+    return text
 
 
 def plot(result: dict, path: Path) -> None:
@@ -121,20 +217,26 @@ def plot(result: dict, path: Path) -> None:
     import numpy as np
 
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(10, 3.4), gridspec_kw={"width_ratios": [3, 1.2]})
-    width = 0.4
-    for k, (server, color) in enumerate((("sequential", "#8c8c8c"), ("batched", "#4c72b0"))):
+    shown = [
+        (k, c) for k, c in (("before", "#c9c9c9"), ("sequential", "#8c8c8c"), ("batched", "#4c72b0")) if k in result
+    ]
+    width = 0.8 / len(shown)
+    for k, (server, color) in enumerate(shown):
         p90 = [r["ttfa_p90_ms"] for r in result[server]["fleet"]["per_robot"]]
-        ax.bar(np.arange(len(p90)) + (k - 0.5) * width, p90, width, color=color, label=f"{server} server")
+        label = f"before ({result['before_rev']})" if server == "before" else f"{server} server"
+        ax.bar(np.arange(len(p90)) + (k - (len(shown) - 1) / 2) * width, p90, width, color=color, label=label)
     alone = result["batched"]["alone"]["ttfa_p90_ms"]
     ax.axhline(1.5 * alone, color="#d1495b", lw=1.5, label=f"1.5x one robot alone ({1.5 * alone:.1f} ms)")
     ax.set_yscale("log")
     ax.set_xlabel("robot (16 at 30 Hz, a request every 4 ticks)")
     ax.set_ylabel("p90 time to first action (ms)")
     ax.legend(fontsize=8)
-    rps = [result[s]["back_to_back"]["requests_per_s"] for s in ("sequential", "batched")]
-    bx.bar([0, 1], rps, color=["#8c8c8c", "#4c72b0"])
-    bx.axhline(3 * rps[0], color="#d1495b", lw=1.5, label="3x sequential")
-    bx.set_xticks([0, 1], ["sequential", "batched"])
+    rps = [result[k]["back_to_back"]["requests_per_s"] for k, _ in shown]
+    bx.bar(range(len(shown)), rps, color=[c for _, c in shown])
+    bx.axhline(
+        3 * result["sequential"]["back_to_back"]["requests_per_s"], color="#d1495b", lw=1.5, label="3x sequential"
+    )
+    bx.set_xticks(range(len(shown)), [k for k, _ in shown])
     bx.set_ylabel("requests/s, 8 clients back to back")
     bx.legend(fontsize=8)
     fig.tight_layout()
@@ -146,9 +248,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=20.0, help="seconds per run")
     p.add_argument("--max-batch", type=int, default=16)
+    p.add_argument("--before", default=BEFORE, help="also the server of this git revision ('none': not)")
     p.add_argument("--out", default=str(RESULTS / "batching.json"))
     args = p.parse_args(argv)
-    result = measure(args.duration, args.max_batch)
+    result = measure(args.duration, args.max_batch, before=None if args.before == "none" else args.before)
     print(table(result))
     print(targets(result))
     out = Path(args.out)

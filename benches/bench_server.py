@@ -167,6 +167,11 @@ def server_share(after: dict, before: dict | None = None) -> dict:
     return {"actions": int(n), "mean_ms": (after["sum"] - before["sum"]) / n * 1e3, "under_ms": under}
 
 
+def _sender(floor_run: dict) -> str:
+    busy = floor_run["busy_ms"]
+    return "idle" if busy == 0 else f"computing {busy:g} ms before each"
+
+
 def table(result: dict) -> str:
     """The markdown table of :func:`main`'s result (``server.json``): per run, requests, actions,
     p50 / p99 and p99 against the control period, and what the load test lost or misordered."""
@@ -186,6 +191,13 @@ def table(result: dict) -> str:
                 f"{load['latency_p99_ms']:.2f} ms | "
                 f"{load['latency_p99_ms'] / period:.3f} | {load['misordered'] + load['errors']} |"
             ),
+        ]
+        + [
+            (
+                f"| floor: a bare websocket frame between two processes, the sender {_sender(f)} | - | "
+                f"{f['frames']} | {f['p50_ms']:.2f} ms | {f['p99_ms']:.2f} ms | {f['p99_ms'] / period:.3f} | - |"
+            )
+            for f in result.get("floor", ())
         ]
     )
 

@@ -612,6 +612,14 @@ def delivery() -> str:
     return _bench("bench_server").table(_bench("report").delivery_result(_load("report.json")))
 
 
+def batching() -> str:
+    """Continuous batching against sequential serving (``benches/bench_batching.py``'s own table
+    and its targets)."""
+    bench = _bench("bench_batching")
+    result = _load("batching.json")
+    return bench.table(result) + "\n\n" + bench.targets(result)
+
+
 def _pilot(policy: str) -> dict:
     return _load(f"study/pilot_{policy}_constant.json")
 
@@ -683,6 +691,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/live/diag/tuning_*.json": tuning_diagnostics("live/diag/tuning_*.json"),
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,
+    "benches/results/batching.json": batching,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,
     "benches/results/study/pilot_*.json#deviation": pilot_deviation,
     "benches/results/ablation.json": ablation(),

@@ -90,3 +90,31 @@ def test_the_servers_share_of_the_delivery_is_read_from_its_metrics(tiny):
         assert fractions == sorted(fractions) and fractions[0] >= 0 and fractions[-1] == 1.0  # cumulative
         assert s["mean_ms"] > 0
     assert bs.server_share(first, first) == {"actions": 0, "mean_ms": None, "under_ms": {}}
+
+
+def test_the_batching_bench_reads_its_targets_off_the_same_runs(tiny):
+    """The verdict's ratios on a real (short) fleet run against an in-process server, and the
+    model's compute bound on the tiny policy."""
+    from faster.serving.loadtest import fleet_test
+    from faster.serving.server import PolicyServer, ServerConfig
+
+    bb = _script("bench_batching")
+    result = {"before_rev": None}
+    for server, batch in (("sequential", 1), ("batched", 4)):
+        with PolicyServer(tiny, ServerConfig(port=0, max_batch=batch)) as srv:
+            result[server] = {
+                name: fleet_test(srv.uri, tiny, robots, 1.5, every=every, warmup=0.3, delay=1, execution_horizon=2)
+                for name, robots, every in (("alone", 1, 4), ("fleet", 3, 4), ("back_to_back", 2, None))
+            }
+    for runs in (result["sequential"], result["batched"]):
+        assert all(r["requests"] > 0 and r["errors"] == 0 and r["misordered"] == 0 for r in runs.values())
+        assert len(runs["fleet"]["per_robot"]) == 3
+    result["compute_limit"] = bb.compute_limit(tiny, delay=1, horizon=2, repeats=3)
+    v = bb.verdict(result)
+    b, s = result["batched"], result["sequential"]
+    assert v["throughput_over_sequential"] == b["back_to_back"]["requests_per_s"] / s["back_to_back"]["requests_per_s"]
+    assert v["fleet_p90_over_alone"] == b["fleet"]["ttfa_p90_worst_ms"] / b["alone"]["ttfa_p90_ms"]
+    assert v["lost"] == 0 and v["compute_limit_ratio"] > 0
+    lines = bb.table(result).splitlines()
+    assert len(lines) == 2 + 3 * 2  # header, rule, three runs on two servers
+    assert bb.targets(result).count("->") == 4

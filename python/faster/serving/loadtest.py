@@ -125,7 +125,7 @@ def fleet_test(
 
     from websockets.asyncio.client import connect
 
-    from .protocol import ErrorFrame, FinalFrame, MetadataFrame, PartialFrame, RequestFrame, decode_server_frame
+    from .protocol import ErrorFrame, FinalFrame, PartialFrame, RequestFrame, decode_server_frame
 
     cfg = policy.config
     period = 1.0 / control_rate
@@ -140,8 +140,7 @@ def fleet_test(
             stats["errors"] += 1
             return
         try:
-            meta = decode_server_frame(await ws.recv())
-            if not isinstance(meta, MetadataFrame):
+            if not isinstance(await ws.recv(), bytes):  # the metadata frame (any protocol version)
                 stats["errors"] += 1
                 return
             phase = 0.0 if every is None else (k / robots) * every * period

@@ -54,6 +54,7 @@ class ServerProcess:
         port: int = 0,
         extra: list[str] | None = None,
         startup_timeout: float = 120.0,
+        env: dict[str, str] | None = None,
     ):
         cmd = [
             sys.executable,
@@ -74,7 +75,7 @@ class ServerProcess:
         if token:
             cmd += ["--token", token]
         cmd += extra or []
-        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
         line = ""
         deadline = time.monotonic() + startup_timeout
