@@ -1,6 +1,6 @@
 """Continuous batching against sequential serving, side by side in one run (issue 17).
 
-    .venv/bin/python benches/bench_batching.py [--duration 20] [--max-batch 16]
+    .venv/bin/python benches/bench_batching.py [--duration 10] [--repeats 3] [--max-batch 16]
 
 Three ``faster serve`` processes in turn, each serving the shipped reaction policy (one torch thread,
 no latency padding): the server as it was before continuous batching (``--before``, a git
@@ -18,7 +18,9 @@ d = 2, s = 4:
 The targets: at 16 robots every robot's p90 at most 1.5x one robot alone, and no stalls (an action
 in after the tick that executes it, or a request still open at its robot's next one); back to back
 p90 at most 2.5x one robot alone and at least 3x the requests/s of sequential serving. "Alone" is
-the same server's run 1.
+the same server's run 1. Each server's three runs are repeated (``--repeats``, the servers in turn
+each time) and the table gives the medians over the repeats (this VM's speed drifts by tens of
+percent over minutes).
 
 Prints the table and writes benches/results/batching.json and batching.png (per robot, its p90 at
 16 robots on both servers, against 1.5x alone; and the back-to-back throughput).
@@ -94,29 +96,61 @@ def compute_limit(policy, batches=(1, 8), delay: int = 2, horizon: int = 4, repe
 
 
 def measure(
-    duration: float = 20.0, max_batch: int = 16, checkpoint: str = "reaction", before: str | None = BEFORE
+    duration: float = 10.0,
+    max_batch: int = 16,
+    checkpoint: str = "reaction",
+    before: str | None = BEFORE,
+    repeats: int = 3,
 ) -> dict:
-    """The servers, the three runs each: ``{"sequential": {run: fleet_test(...)}, "batched": ...,
-    "before": ...}`` plus the ratios the targets read (:func:`verdict`). ``before``: a git revision
-    whose server (one request at a time in a worker thread: the server before continuous batching)
-    runs too, from a snapshot of its package (None: not)."""
+    """The servers, the three runs each, ``repeats`` times (the servers in turn each time, so a
+    slow spell of this VM falls on all of them): ``{"sequential": {run: summary}, "batched": ...,
+    "before": ...}`` (:func:`merge`; every repeat's :func:`~faster.serving.loadtest.fleet_test`
+    in ``"repeats"``) plus the ratios the targets read (:func:`verdict`). ``before``: a git
+    revision whose server (one request at a time in a worker thread: the server before
+    continuous batching) runs too, from a snapshot of its package (None: not)."""
     from faster.policy import load_policy
     from faster.serving.loadtest import fleet_test
     from faster.studies.demo import ServerProcess
 
     policy = load_policy(checkpoint)
-    out: dict = {"duration_s": duration, "checkpoint": checkpoint, "max_batch": max_batch, "before_rev": before}
+    out: dict = {
+        "duration_s": duration,
+        "repeats_n": repeats,
+        "checkpoint": checkpoint,
+        "max_batch": max_batch,
+        "before_rev": before,
+    }
     servers = [("sequential", ["--max-batch", "1"], None), ("batched", ["--max-batch", str(max_batch)], None)]
     if before is not None:
         servers.insert(0, ("before", [], {"PYTHONPATH": str(snapshot(before))}))
-    for server, extra, env in servers:
-        with ServerProcess(checkpoint, extra=extra, env=env) as proc:
-            fleet_test(proc.uri, policy, 4, 2.0, every=None, warmup=0.0)  # warm-up: not kept
-            out[server] = {
-                name: fleet_test(proc.uri, policy, robots, duration, every=every) for name, robots, every in RUNS
-            }
+    runs: dict[str, list] = {server: [] for server, _, _ in servers}
+    for _ in range(repeats):
+        for server, extra, env in servers:
+            with ServerProcess(checkpoint, extra=extra, env=env) as proc:
+                fleet_test(proc.uri, policy, 4, 2.0, every=None, warmup=0.0)  # warm-up: not kept
+                runs[server].append(
+                    {name: fleet_test(proc.uri, policy, robots, duration, every=every) for name, robots, every in RUNS}
+                )
+    for server, reps in runs.items():
+        out[server] = {name: merge([rep[name] for rep in reps]) for name, _, _ in RUNS}
+    out["repeats"] = runs
     out["compute_limit"] = compute_limit(policy)
     out["verdict"] = verdict(out)
+    return out
+
+
+def merge(reps: list[dict]) -> dict:
+    """Repeats of one run as one: the median of each rate and percentile, the sum of each count,
+    and the per-robot rows of the repeat whose worst p90 is the median."""
+    import numpy as np
+
+    out = dict(reps[0])
+    for key in ("requests_per_s", "ttfa_p50_ms", "ttfa_p90_ms", "ttfa_p99_ms", "ttfa_p90_worst_ms"):
+        out[key] = float(np.median([r[key] for r in reps]))
+    for key in ("requests", "late_actions", "overruns", "errors", "misordered"):
+        out[key] = int(sum(r[key] for r in reps))
+    ranked = sorted(reps, key=lambda r: r["ttfa_p90_worst_ms"])
+    out["per_robot"] = ranked[len(ranked) // 2]["per_robot"]
     return out
 
 
@@ -246,12 +280,14 @@ def plot(result: dict, path: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=20.0, help="seconds per run")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds per run")
+    p.add_argument("--repeats", type=int, default=3, help="each server's three runs, this many times in turn")
     p.add_argument("--max-batch", type=int, default=16)
     p.add_argument("--before", default=BEFORE, help="also the server of this git revision ('none': not)")
     p.add_argument("--out", default=str(RESULTS / "batching.json"))
     args = p.parse_args(argv)
-    result = measure(args.duration, args.max_batch, before=None if args.before == "none" else args.before)
+    before = None if args.before == "none" else args.before
+    result = measure(args.duration, args.max_batch, before=before, repeats=args.repeats)
     print(table(result))
     print(targets(result))
     out = Path(args.out)
