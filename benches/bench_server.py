@@ -122,6 +122,8 @@ def floor(busy_ms: float, requests: int = 100, frames: int = 5, gap_s: float = 4
     try:
         deadline = time.monotonic() + 60
         while port.value == 0 and time.monotonic() < deadline:
+            if not proc.is_alive():
+                raise RuntimeError(f"the floor's sender exited (code {proc.exitcode}) before it listened")
             time.sleep(0.01)
         lat = []
         with connect(f"ws://127.0.0.1:{port.value}", compression=None) as ws:

@@ -110,7 +110,7 @@ def test_the_batching_bench_reads_its_targets_off_the_same_runs(tiny):
         assert all(r["requests"] > 0 and r["errors"] == 0 and r["misordered"] == 0 for r in runs.values())
         assert len(runs["fleet"]["per_robot"]) == 3
     result["compute_limit"] = bb.compute_limit(tiny, delay=1, horizon=2, repeats=3)
-    v = bb.verdict(result)
+    v = result["verdict"] = bb.verdict(result)
     b, s = result["batched"], result["sequential"]
     assert v["throughput_over_sequential"] == b["back_to_back"]["requests_per_s"] / s["back_to_back"]["requests_per_s"]
     assert v["fleet_p90_over_alone"] == b["fleet"]["ttfa_p90_worst_ms"] / b["alone"]["ttfa_p90_ms"]

@@ -47,6 +47,7 @@ import asyncio
 import collections
 import contextlib
 import functools
+import heapq
 import hmac
 import http
 import itertools
@@ -112,6 +113,7 @@ class ServerConfig:
     max_queued: int = 4
     max_pending: int = 64
     max_batch: int = 16
+    yield_after_write: float = 1e-4
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -294,6 +296,7 @@ class _FairQueue:
 
 
 _IN_FLIGHT = float("inf")
+_TIMER_SLACK = 0.0015  # s: a padded frame's timer fires this early, then sleeps to its time
 _YIELDS = 3  # loop iterations between rounds: a frame read during a round reaches its handler
 
 
@@ -392,6 +395,8 @@ class PolicyServer:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         self._queue = _FairQueue()  # its wake event belongs to this loop
+        self._scheduled: list[float] = []  # the due times of the padded frames not yet out (a heap)
+        self._written = False  # a frame went out since the last round
         model = asyncio.create_task(self._model_loop())
         async with serve(
             self._handler,
@@ -533,6 +538,7 @@ class PolicyServer:
         engine = BatchEngine(self.config.max_batch)
         queue, pad = self._queue, self._pad
         lookahead = 0.0 if pad is None else pad.t_ae  # rows within a step of their pace share it
+        round_time = 0.0  # the last round's
         while True:
             for job in queue.take(engine.free):
                 if job.cancel.is_set():  # cancelled while it waited
@@ -566,6 +572,16 @@ class PolicyServer:
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(queue.wake.wait(), max(min(waits), 0.0) if waits else None)
                 continue
+            if self._scheduled and self._scheduled[0] - now < 2 * round_time:
+                # a padded frame falls due before this round would end: it goes out first
+                await asyncio.sleep(max(self._scheduled[0] - now, 0.0))
+                continue
+            if self._written and self.config.yield_after_write > 0:
+                # The CPU to the receivers of what was just written: a waking receiver is often put
+                # on this busy CPU (same machine, loopback), where it would wait out the next round.
+                self._written = False
+                time.sleep(self.config.yield_after_write)
+            t_round = time.perf_counter()
             outcomes = engine.step(lookahead)
             stepped = sum(1 for o in outcomes if o.batch)
             if stepped:
@@ -574,6 +590,7 @@ class PolicyServer:
                 items: list = []
                 self._frames(outcome, items)
                 self._deliver(items)
+            round_time = time.perf_counter() - t_round
             for _ in range(_YIELDS):  # the senders write; the readers take in what came during the round
                 await asyncio.sleep(0)
 
@@ -672,14 +689,25 @@ class PolicyServer:
             when = t_loop + (due - t_perf)
             if when <= t_loop and conn.last_when <= t_loop:
                 self._push(job, frame, due, actions, finished)
-            else:
+            else:  # the loop's timers fire up to a millisecond late (epoll's resolution): wake early
                 conn.last_when = max(when, conn.last_when + 1e-6)
-                loop.call_at(conn.last_when, self._push, job, frame, due, actions, finished)
+                due = t_perf + (conn.last_when - t_loop)
+                heapq.heappush(self._scheduled, due)
+                loop.call_at(conn.last_when - _TIMER_SLACK, self._push_at, job, frame, due, actions, finished)
 
-    @staticmethod
-    def _push(job: _Job, frame: bytes | None, finalized: float, actions: int, finished: bool) -> None:
+    def _push_at(self, job: _Job, frame: bytes | None, due: float, actions: int, finished: bool) -> None:
+        """:meth:`_push` at ``due`` (``perf_counter``), from a timer set up to ``_TIMER_SLACK`` early
+        (the timers fire in the order of their times, so this one's is the earliest scheduled)."""
+        heapq.heappop(self._scheduled)
+        left = due - time.perf_counter()
+        if left > 0:
+            time.sleep(left)
+        self._push(job, frame, due, actions, finished)
+
+    def _push(self, job: _Job, frame: bytes | None, finalized: float, actions: int, finished: bool) -> None:
         if frame is not None:
             job.conn.push(frame, finalized if actions else None, actions)
+            self._written = True
         if finished:
             job.conn.queued -= 1
             job.conn.jobs.discard(job)
