@@ -401,7 +401,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1, ...")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-queued", type=int, default=4, help="waiting requests per connection (then queue_full)")
+    p.add_argument(
+        "--max-queued",
+        type=int,
+        default=4,
+        help="unfinished requests per connection, its running one included (then queue_full)",
+    )
     p.add_argument("--max-pending", type=int, default=64, help="waiting requests in all (then queue_full)")
     p.add_argument(
         "--max-batch",

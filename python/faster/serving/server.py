@@ -100,7 +100,11 @@ log = logging.getLogger("faster.serving.server")
 @dataclass(frozen=True)
 class ServerConfig:
     """Where and how the server listens. ``port`` 0 picks a free port (:attr:`PolicyServer.port`);
-    ``ping_interval`` / ``ping_timeout`` in seconds (None: no keep-alive pings)."""
+    ``ping_interval`` / ``ping_timeout`` in seconds (None: no keep-alive pings). ``max_batch``:
+    requests in flight at once, sharing their passes (continuous batching; 1: one at a time);
+    ``yield_after_write``: seconds the model gives its CPU up after writing frames, before its
+    next round, so that a receiver on this machine (loopback) woken on this CPU runs first
+    (0: never; across machines it only costs)."""
 
     host: str = "127.0.0.1"
     port: int = 8000
