@@ -346,9 +346,12 @@ class Policy:
             cache = self.model.encode(images, tokens, self.model.normalize_state(state))
         return [cache.row(i) for i in range(len(arrays))]
 
-    def velocity_batch(self, caches: list[PrefixCache], x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        """One batched expert step: rows ``x`` [B, H, D] at their own times ``tau`` [B, H], row b
-        reading ``caches[b]`` (each of batch 1). Equal per row to ``velocity_fn(caches[b])``."""
+    def velocity_batch(self, caches: list[PrefixCache], x: Any, tau: Any) -> torch.Tensor:
+        """One batched expert step: rows ``x`` [B, H, D] at their own times ``tau`` [B, H] (or
+        lists of the B rows [H, D] and [H]), row b reading ``caches[b]`` (each of batch 1). Equal
+        per row to ``velocity_fn(caches[b])``."""
+        if not isinstance(x, torch.Tensor):
+            x, tau = torch.stack(list(x)), torch.stack(list(tau))
         with torch.inference_mode():
             return self.model.velocity(PrefixCache.cat(caches), x, tau)
 

@@ -34,11 +34,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from .._extras import requires
-
-with requires("policy", __name__):
-    import torch
-
 from ..errors import CancelledError, InvalidArgumentError
 from ..schedule import sampling_schedule
 from .inference import Carry, Produced, chunk_produced, done_produced, event_produced
@@ -229,9 +224,7 @@ class BatchEngine:
     def _batched_step(self, policy, rows: list[_Row], outcomes: dict[int, Outcome]) -> None:
         try:
             inputs = [row.stream.velocity_input() for row in rows]
-            x = torch.stack([xi for xi, _ in inputs])
-            tau = torch.stack([ti for _, ti in inputs])
-            v = policy.velocity_batch([row.cache for row in rows], x, tau)
+            v = policy.velocity_batch([row.cache for row in rows], [x for x, _ in inputs], [t for _, t in inputs])
         except BaseException as exc:  # noqa: BLE001 - the pass failed: its rows fail, the rest go on
             for row in rows:
                 out = outcomes[id(row)]
