@@ -279,3 +279,29 @@ def test_faster_serve_serves_the_policies_it_is_given_by_name():
             assert list(c.metadata_frame.policies) == ["catch", "pick"]
             got = c.infer(obs, schedule="constant", seed=5, policy="pick")["actions"]
         np.testing.assert_allclose(got, pick.infer(obs, schedule="constant", seed=5), atol=1e-4)
+
+
+def test_pi_r2_over_the_server_carries_each_connections_buffer_by_its_control_step(tiny):
+    from faster.runtime.inference import Carry
+    from faster.serving.server import PolicyServer, ServerConfig
+    from faster.serving.ws_client import PolicyClient
+
+    d, obs = 2, dict(tiny.example_observation(0), time=0.0)
+    carry = Carry()
+
+    def local(k, step, prefix):
+        got = [
+            p for p in generate(tiny, obs, k, schedule="pir2", delay=d, prefix=prefix, seed=k, carry=carry, step=step)
+        ]
+        return np.concatenate([p.delivery.actions for p in got if len(p.delivery.indices)])
+
+    with PolicyServer(tiny, ServerConfig(port=0)) as srv, PolicyClient(srv.uri) as c, PolicyClient(srv.uri) as other:
+        prefix = np.zeros((d, tiny.config.action_dim), np.float32)
+        for k, step in enumerate((0, 2, 4)):  # the warm call, then calls exactly d steps apart
+            want = local(k, step, prefix)
+            # another connection's pi-R^2 calls in between do not touch this one's carry
+            list(other.stream(obs, schedule="pir2", delay=d, prefix=prefix, seed=50 + k, step=7 * k))
+            got = np.stack([a for _, a, _ in c.stream(obs, schedule="pir2", delay=d, prefix=prefix, seed=k, step=step)])
+            assert len(got) == (tiny.config.horizon - d if k == 0 else d)  # a whole chunk, then d actions a call
+            np.testing.assert_allclose(got, want, atol=1e-5)
+            prefix = got[:d]

@@ -84,7 +84,7 @@ __all__ = [
 ]
 
 PROTOCOL = "faster/2"  # 2: the metadata lists the served policies; a request may name one
-CONTROL_FIELDS = ("stream", "delay", "action_prefix", "horizon", "schedule", "request_id", "seed", "policy")
+CONTROL_FIELDS = ("stream", "delay", "action_prefix", "horizon", "schedule", "request_id", "seed", "policy", "step")
 _REFUSED_KINDS = "OVc"  # object, void (structured/raw) and complex: as openpi
 
 
@@ -617,8 +617,9 @@ class RequestFrame:
     """A request as it travels: the observation (``images``, ``state``, optional ``prompt``
     and ``time``) and the control fields that are set (None: not sent, the server's default).
     ``delay`` d and ``action_prefix`` [d, A]: prefix conditioning (Appendix C); ``horizon``:
-    the execution horizon s of the early stop (Section 3.3). :func:`parse_request` checks one
-    against the served policy."""
+    the execution horizon s of the early stop (Section 3.3); ``policy``: which of the server's
+    policies; ``step``: the robot's control step, by which a carrying schedule (pi-R^2) continues
+    the connection's previous call. :func:`parse_request` checks one against the served policy."""
 
     observation: dict[str, Any]
     request_id: Any = None
@@ -629,6 +630,7 @@ class RequestFrame:
     horizon: int | None = None
     seed: int | None = None
     policy: str | None = None
+    step: int | None = None
 
     @classmethod
     def of(
@@ -643,6 +645,7 @@ class RequestFrame:
         horizon: int | None = None,
         seed: int | None = None,
         policy: str | None = None,
+        step: int | None = None,
     ) -> RequestFrame:
         """A request for ``observation``: ``delay`` travels only with its ``prefix``; numpy
         scalars for ``time`` go as floats, the prefix as float32."""
@@ -659,13 +662,14 @@ class RequestFrame:
             None if horizon is None else int(horizon),
             None if seed is None else int(seed),
             policy,
+            None if step is None else int(step),
         )
 
     def to_map(self) -> dict[str, Any]:
         out = {k: self.observation[k] for k in ("images", "state", "prompt", "time") if k in self.observation}
         out["request_id"] = self.request_id
         out["stream"] = self.stream
-        for key in ("schedule", "delay", "action_prefix", "horizon", "seed", "policy"):
+        for key in ("schedule", "delay", "action_prefix", "horizon", "seed", "policy", "step"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         return out
@@ -726,8 +730,9 @@ class RequestFrame:
         policy = msg.get("policy")
         if policy is not None and not isinstance(policy, str):
             raise ProtocolError(ErrorCode.BAD_TYPE, f"policy must be a string (a name), got {type(policy).__name__}")
+        step = _int(msg.get("step"), "step", 0)
         observation = {k: msg[k] for k in OBSERVATION_KEYS if k in msg}
-        return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed, policy)
+        return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed, policy, step)
 
 
 ClientFrame = RequestFrame | CancelFrame
@@ -787,6 +792,7 @@ class InferenceRequest:
     request_id: Any
     seed: int | None
     policy: str | None = None  # the name the request gave (None: the server's default)
+    step: int | None = None  # the robot's control step (a carrying schedule, pi-R^2, continues from it)
 
 
 def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
@@ -828,6 +834,7 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
         frame.request_id,
         frame.seed,
         frame.policy,
+        frame.step,
     )
 
 

@@ -74,7 +74,7 @@ with requires("serve", __name__):
 
 from ..errors import CancelledError, FasterError, InvalidArgumentError
 from ..runtime.batching import BatchEngine
-from ..runtime.inference import padded_time
+from ..runtime.inference import Carry, padded_time
 from .metrics import CONTENT_TYPE, COUNTERS, JsonFormatter, ServerMetrics
 from .protocol import (
     CancelFrame,
@@ -187,6 +187,7 @@ class _Connection:
     sending: bool = False  # the sender is writing a frame (it may wait for the socket to drain)
     last_when: float = 0.0  # the loop time of its last frame scheduled for later (latency padding)
     jobs: set = field(default_factory=set)
+    carries: dict = field(default_factory=dict)  # per policy, what its carrying schedule (pi-R^2) continues
 
     def push(self, frame: bytes | None, finalized: float | None = None, actions: int = 0) -> None:
         """Sends a frame (event loop only): written to the socket at once when nothing of this
@@ -565,6 +566,8 @@ class PolicyServer:
                     horizon=req.horizon,
                     seed=seed,
                     cancel=job.cancel,
+                    carry=None if req.step is None else job.conn.carries.setdefault(req.policy or self.name, Carry()),
+                    step=req.step or 0,
                     pace=None if pad is None else functools.partial(_paced, pad, job.start),
                 )
             ready, now = engine.ready_at(), time.perf_counter()

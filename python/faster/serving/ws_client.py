@@ -77,6 +77,7 @@ def wire_request(
     horizon: int | None = None,
     seed: int | None = None,
     policy: str | None = None,
+    step: int | None = None,
 ) -> dict:
     """The request map: the observation's keys plus the control fields that are set
     (:meth:`RequestFrame.of <faster.serving.protocol.RequestFrame.of>`, as a map)."""
@@ -90,6 +91,7 @@ def wire_request(
         horizon=horizon,
         seed=seed,
         policy=policy,
+        step=step,
     ).to_map()
 
 
@@ -314,6 +316,7 @@ class WebsocketBackend(EpisodeClock):
             prefix=args["prefix"],
             horizon=args["horizon"],
             seed=self.seed * 1_000_003 + request.id,
+            step=request.step,
         ).encode()  # packed here, on the control thread
         self._loop.call_soon_threadsafe(self._send, request.id, frame, self.clock())
 
