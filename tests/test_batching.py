@@ -305,3 +305,19 @@ def test_pi_r2_over_the_server_carries_each_connections_buffer_by_its_control_st
             assert len(got) == (tiny.config.horizon - d if k == 0 else d)  # a whole chunk, then d actions a call
             np.testing.assert_allclose(got, want, atol=1e-5)
             prefix = got[:d]
+
+
+def test_bid_over_the_server_chooses_what_the_policy_chooses(tiny_policy):
+    from faster.serving.server import PolicyServer, ServerConfig
+    from faster.serving.ws_client import PolicyClient, ServerError
+
+    policy = tiny_policy(fresh=True)
+    obs = dict(policy.example_observation(0), time=0.0)
+    prior = np.zeros((3, policy.config.action_dim), np.float32)
+    with PolicyServer(policy, ServerConfig(port=0)) as srv, PolicyClient(srv.uri) as c:
+        with pytest.raises(ServerError, match="weak policy"):
+            c.infer(obs, schedule="bid", prefix=prior, delay=0)
+        policy.weak_policy = tiny_policy(fresh=True)  # the same weights: the choice is still BID's
+        got = c.infer(obs, schedule="bid", prefix=prior, delay=0, seed=4)["actions"]
+    want = policy.stream(obs, prefix=prior, schedule="bid", seed=4).chunk()
+    np.testing.assert_allclose(got, want, atol=1e-5)

@@ -394,6 +394,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="serve several policies, each by its name (repeat; a request picks one with its 'policy' field, "
         "the first serves those that name none); instead of --checkpoint",
     )
+    p.add_argument(
+        "--weak-checkpoint",
+        default=None,
+        help="BID's weak policy (an earlier checkpoint of the served one): schedule 'bid' needs it",
+    )
     p.add_argument("--token", default=None, help="require this token (Authorization: Bearer / Api-Key, or ?token=)")
     p.add_argument("--max-message-bytes", type=int, default=4 << 20)
     p.add_argument("--ping-interval", type=float, default=20.0, help="seconds; 0 turns keep-alive pings off")

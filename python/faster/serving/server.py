@@ -765,6 +765,8 @@ def run_cli(args) -> int:
         raise InvalidArgumentError(f"each --policy needs its own name, got {[n for n, _ in named]}")
     policies = {n: load_policy(c, device=device) for n, c in named}
     name = named[0][0]
+    if args.weak_checkpoint is not None:  # BID's weak policy, for the default one
+        policies[name].weak_policy = load_policy(args.weak_checkpoint, device=device)
     config = ServerConfig(
         host=args.host,
         port=args.port,
