@@ -14,7 +14,8 @@ is one step boundary:
    (:meth:`~faster.policy.policy.Policy.velocity_batch`), and each row's own stream applies it
    (its Euler update in the core, its prefix rows held, its newly final actions streamed, its
    early stop); rows whose sampler is not a plain velocity call per step (inference-time RTC
-   with its VJP or its stop-gradient guidance, pi-R^2's staircase, BID) run their own step;
+   with its VJP or its stop-gradient guidance, pi-R^2's staircase) run their own step, and BID
+   samples its chunks whole when it joins;
 3. **leave**: a finished, failed or cancelled row leaves at once.
 
 Every mode keeps its meaning: a row's actions are those of
