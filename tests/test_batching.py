@@ -321,3 +321,22 @@ def test_bid_over_the_server_chooses_what_the_policy_chooses(tiny_policy):
         got = c.infer(obs, schedule="bid", prefix=prior, delay=0, seed=4)["actions"]
     want = policy.stream(obs, prefix=prior, schedule="bid", seed=4).chunk()
     np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients(tiny, monkeypatch, wait_until):
+    from faster.serving import server as server_module
+    from faster.serving.server import PolicyServer, ServerConfig
+    from faster.serving.ws_client import PolicyClient
+
+    def broken(self, outcome, items):
+        raise RuntimeError("a bug in the frames")
+
+    monkeypatch.setattr(server_module.PolicyServer, "_frames", broken)
+    srv = PolicyServer(tiny, ServerConfig(port=0)).start()
+    try:
+        with PolicyClient(srv.uri) as c, pytest.raises(Exception):  # noqa: B017 - it goes down with the server
+            c.infer(dict(tiny.example_observation(0), time=0.0), timeout=20)
+        wait_until(lambda: srv._thread is not None and not srv._thread.is_alive(), 20, "the server to stop")
+        assert isinstance(srv._failure, RuntimeError)
+    finally:
+        srv.stop()

@@ -403,6 +403,7 @@ class PolicyServer:
         self._scheduled: list[float] = []  # the due times of the padded frames not yet out (a heap)
         self._written = False  # a frame went out since the last round
         model = asyncio.create_task(self._model_loop())
+        model.add_done_callback(self._model_ended)
         async with serve(
             self._handler,
             cfg.host,
@@ -534,6 +535,17 @@ class PolicyServer:
         self._queue.put(job)
 
     # ----------------------------------------------------------------------------- model
+    def _model_ended(self, task: asyncio.Task) -> None:
+        """A model loop that ended other than by the server's stop is a bug: logged, and the
+        server stops rather than accept requests it would never answer."""
+        if task.cancelled():
+            return
+        exc = task.exception()
+        log.error("the model loop failed; the server stops", exc_info=exc)
+        self._failure = exc
+        if self._stop is not None:
+            self._stop.set()
+
     async def _model_loop(self) -> None:
         """The model, on the event loop: at each step boundary it admits waiting jobs into the
         batch and runs one round of :class:`~faster.runtime.batching.BatchEngine`, then lets the
