@@ -340,3 +340,32 @@ def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients
         assert isinstance(srv._failure, RuntimeError)
     finally:
         srv.stop()
+
+
+def test_a_frame_due_now_never_overtakes_an_earlier_padded_frame_of_its_connection(tiny):
+    """A round that runs past a padded frame's timer, then makes later frames of the same
+    request that are due at once: they go out after it, in order."""
+    import asyncio
+    import time
+
+    from faster.serving.server import PolicyServer, _Connection, _Job
+
+    srv = PolicyServer(tiny)
+
+    async def scenario():
+        srv._loop = asyncio.get_running_loop()
+        srv._scheduled = []
+        conn = _Connection(0, asyncio.Queue())  # no socket: every frame goes through its queue
+        job = _Job(conn, None, 0.0)
+        conn.queued = 1
+        srv._deliver([(job, b"partial k", time.perf_counter() + 0.005, 1, False)])
+        time.sleep(0.02)  # the round that blocks the loop past that frame's timer
+        now = time.perf_counter()
+        srv._deliver([(job, b"partial k+1", now, 1, False), (job, b"final", now, 0, True)])
+        while conn.out.qsize() < 3:
+            await asyncio.sleep(0.001)
+        return [conn.out.get_nowait()[0] for _ in range(3)], conn
+
+    order, conn = asyncio.run(scenario())
+    assert order == [b"partial k", b"partial k+1", b"final"]
+    assert conn.timers == 0 and conn.queued == 0 and not srv._scheduled

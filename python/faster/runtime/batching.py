@@ -211,16 +211,15 @@ class BatchEngine:
         t = time.perf_counter()
         try:
             caches = policy.encode_batch([opened.arrays for _, opened in group])
+            dt = time.perf_counter() - t
+            for (row, opened), cache in zip(group, caches, strict=True):
+                opened.attach(cache)
+                row.cache = cache
+                row.stream.report.encode_time = dt
         except BaseException as exc:  # noqa: BLE001 - the joiners of this pass fail, the rest go on
             for row, _ in group:
                 out = outcomes[id(row)]
                 out.done, out.error = True, exc
-            return
-        dt = time.perf_counter() - t
-        for (row, opened), cache in zip(group, caches, strict=True):
-            opened.attach(cache)
-            row.cache = cache
-            row.stream.report.encode_time = dt
 
     def _batched_step(self, policy, rows: list[_Row], outcomes: dict[int, Outcome]) -> None:
         try:
@@ -243,18 +242,17 @@ class BatchEngine:
         report = stream.report
         try:
             events = stream.step(velocity) if hasattr(stream, "step") and not stream.done else []
+            if row.streamed:
+                for event in events:
+                    row.last = event.step
+                    out.produced.append(event_produced(row.request_id, event, report))
+            if getattr(stream, "done", True):
+                if row.carried:
+                    row.carry.keep(row.step_at, row.args["delay"], stream.carry())
+                if row.streamed:
+                    out.produced.append(done_produced(row.request_id, row.policy.config.action_dim, row.last, report))
+                else:
+                    out.produced.append(chunk_produced(row.request_id, stream))
+                out.done = True
         except BaseException as exc:  # noqa: BLE001 - this row's error (cancelled, diverged, ...)
             out.done, out.error = True, exc
-            return
-        if row.streamed:
-            for event in events:
-                row.last = event.step
-                out.produced.append(event_produced(row.request_id, event, report))
-        if getattr(stream, "done", True):
-            out.done = True
-            if row.carried:
-                row.carry.keep(row.step_at, row.args["delay"], stream.carry())
-            if row.streamed:
-                out.produced.append(done_produced(row.request_id, row.policy.config.action_dim, row.last, report))
-            else:
-                out.produced.append(chunk_produced(row.request_id, stream))

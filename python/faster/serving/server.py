@@ -186,6 +186,7 @@ class _Connection:
     closed: bool = False
     sending: bool = False  # the sender is writing a frame (it may wait for the socket to drain)
     last_when: float = 0.0  # the loop time of its last frame scheduled for later (latency padding)
+    timers: int = 0  # its frames waiting on a timer (a frame due now goes after them)
     jobs: set = field(default_factory=set)
     carries: dict = field(default_factory=dict)  # per policy, what its carrying schedule (pi-R^2) continues
 
@@ -194,6 +195,8 @@ class _Connection:
         connection waits to go out, else queued for its sender (``None``: the sender ends).
         ``finalized``: the ``time.perf_counter()`` at which its ``actions`` final actions were
         made (their delivery is measured from it)."""
+        if frame is not None and self.closed:  # nobody reads it any more
+            return
         if frame is not None and not self.sending and self.out.empty() and self._write(frame):
             self.delivered(finalized, actions)
             return
@@ -466,6 +469,7 @@ class PolicyServer:
                 self.stats.add("cancelled")
             for job in list(conn.jobs):  # the running one stops at its next step
                 job.cancel.set()
+            self._queue.wake.set()
             conn.out.put_nowait(None)
             await sender
             self.metrics.open_connections.dec()
@@ -503,6 +507,7 @@ class PolicyServer:
         for job in list(conn.jobs):
             if job.request.request_id == request_id and not job.cancel.is_set():
                 job.cancel.set()
+        self._queue.wake.set()  # the model loop lets it go at once
 
     def _handle(self, conn: _Connection, message: Any) -> None:
         cfg = self.config
@@ -706,10 +711,11 @@ class PolicyServer:
         for job, frame, due, actions, finished in items:
             conn = job.conn
             when = t_loop + (due - t_perf)
-            if when <= t_loop and conn.last_when <= t_loop:
+            if when <= t_loop and conn.timers == 0:  # nothing of this connection waits on a timer
                 self._push(job, frame, due, actions, finished)
             else:  # the loop's timers fire up to a millisecond late (epoll's resolution): wake early
-                conn.last_when = max(when, conn.last_when + 1e-6)
+                conn.last_when = max(when, conn.last_when + 1e-6)  # after its frames already waiting
+                conn.timers += 1
                 due = t_perf + (conn.last_when - t_loop)
                 heapq.heappush(self._scheduled, due)
                 loop.call_at(conn.last_when - _TIMER_SLACK, self._push_at, job, frame, due, actions, finished)
@@ -718,6 +724,7 @@ class PolicyServer:
         """:meth:`_push` at ``due`` (``perf_counter``), from a timer set up to ``_TIMER_SLACK`` early
         (the timers fire in the order of their times, so this one's is the earliest scheduled)."""
         heapq.heappop(self._scheduled)
+        job.conn.timers -= 1
         left = due - time.perf_counter()
         if left > 0:
             time.sleep(left)
