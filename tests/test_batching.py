@@ -6,7 +6,7 @@ import threading
 import numpy as np
 import pytest
 
-from faster.errors import CancelledError, ShapeError
+from faster.errors import CancelledError, InvalidArgumentError, ShapeError
 from faster.runtime.batching import BatchEngine
 from faster.runtime.inference import generate
 
@@ -131,9 +131,9 @@ def test_the_engine_bounds_what_is_in_flight(tiny):
     engine.add(1, tiny, **r)
     engine.add(2, tiny, **r)
     assert engine.free == 0
-    with pytest.raises(Exception, match="full"):
+    with pytest.raises(InvalidArgumentError, match="full"):
         engine.add(3, tiny, **r)
-    with pytest.raises(Exception, match="max_batch"):
+    with pytest.raises(InvalidArgumentError, match="max_batch"):
         BatchEngine(max_batch=0)
 
 
@@ -241,7 +241,7 @@ def test_one_server_serves_several_policies_by_name(tiny, tiny_policy):
             list(c.stream(obs, delay=9, prefix=prefix, policy="small"))
         with pytest.raises(ServerError, match="unknown policy 'nope'"):
             c.infer(obs, policy="nope")
-    with pytest.raises(Exception, match="non-empty mapping"):
+    with pytest.raises(InvalidArgumentError, match="non-empty mapping"):
         PolicyServer({})
 
 
@@ -324,6 +324,8 @@ def test_bid_over_the_server_chooses_what_the_policy_chooses(tiny_policy):
 
 
 def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients(tiny, monkeypatch, wait_until):
+    from websockets.exceptions import ConnectionClosed
+
     from faster.serving import server as server_module
     from faster.serving.server import PolicyServer, ServerConfig
     from faster.serving.ws_client import PolicyClient
@@ -334,7 +336,7 @@ def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients
     monkeypatch.setattr(server_module.PolicyServer, "_frames", broken)
     srv = PolicyServer(tiny, ServerConfig(port=0)).start()
     try:
-        with PolicyClient(srv.uri) as c, pytest.raises(Exception):  # noqa: B017 - it goes down with the server
+        with PolicyClient(srv.uri) as c, pytest.raises(ConnectionClosed):  # it goes down with the server
             c.infer(dict(tiny.example_observation(0), time=0.0), timeout=20)
         wait_until(lambda: srv._thread is not None and not srv._thread.is_alive(), 20, "the server to stop")
         assert isinstance(srv._failure, RuntimeError)

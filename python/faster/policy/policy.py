@@ -235,10 +235,7 @@ class Policy:
         # pi-R^2: the sampler's first (warm-start) step needs the cache
         fn = self.velocity_fn(self._encode(arrays, False), False)
 
-        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            if cancel is not None and cancel.is_set():
-                raise CancelledError("the generation was cancelled")
-            return fn(x, tau)
+        velocity = _cancellable(fn, cancel)
 
         carried = None if carry is None else (carry[0], self._to_model(carry[1], arrays["state"], "carry"))
         stream = StaircaseSampler(velocity, self._schedules["constant"]).stream(
@@ -278,10 +275,7 @@ class Policy:
         # function reads the cache through a slot that attach() fills.
         slot: dict[str, Any] = {}
 
-        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            if cancel is not None and cancel.is_set():
-                raise CancelledError("the generation was cancelled")
-            return slot["fn"](x, tau)
+        velocity = _cancellable(lambda x, tau: slot["fn"](x, tau), cancel)
 
         grad_ready = spec.guided and spec.vjp  # the guidance differentiates through the expert
         if spec.sampler == "rtc":
@@ -298,7 +292,7 @@ class Policy:
             slot["cache"] = cache
             slot["fn"] = self.velocity_fn(cache, grad_ready)
 
-        return OpenStream(stream, prep.arrays, grad_ready, spec.sampler == "stream", attach, slot)
+        return OpenStream(stream, prep.arrays, grad_ready, attach, slot)
 
     def _prepare(self, observation, delay, prefix, horizon, spec, noise, seed) -> _Prepared:
         """The checks and inputs every sampler shares: arrays, prefix and noise in model units."""
@@ -370,10 +364,7 @@ class Policy:
         schedule: one backbone pass, K chunks in each batched expert step."""
         fn = self.velocity_fn(self._encode(arrays, False), False)
 
-        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            if cancel is not None and cancel.is_set():
-                raise CancelledError("the generation was cancelled")
-            return fn(x, tau)
+        velocity = _cancellable(fn, cancel)
 
         stream = StreamingSampler(velocity, self._schedules["constant"]).stream(noise.to(self.device))
         stream.run()
@@ -420,6 +411,18 @@ class Policy:
         return stream.chunk()
 
 
+def _cancellable(fn, cancel: Any):
+    """``fn`` as a velocity function that raises :class:`~faster.errors.CancelledError` once
+    ``cancel`` (a :class:`threading.Event`, or None) is set, before its next call."""
+
+    def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        if cancel is not None and cancel.is_set():
+            raise CancelledError("the generation was cancelled")
+        return fn(x, tau)
+
+    return velocity
+
+
 @dataclass(frozen=True)
 class _Prepared:
     arrays: dict[str, np.ndarray]
@@ -436,13 +439,13 @@ class OpenStream:
 
     ``arrays``: the checked observation (what :meth:`Policy.encode_batch` takes);
     ``grad_ready``: the cache must allow autograd (inference-time RTC with its VJP);
-    ``batchable``: its steps are plain velocity calls, so a batched expert pass may compute them
-    (``stream.step(velocity)``); ``attach(cache)`` gives it the cache; ``cache``: the one attached."""
+    ``attach(cache)`` gives it the cache; ``cache``: the one attached. Under a plain sampler
+    (``has``, ``constant``) its steps are plain velocity calls, so a batched expert pass may
+    compute them (``stream.step(velocity)``)."""
 
     stream: Stream
     arrays: dict[str, np.ndarray]
     grad_ready: bool
-    batchable: bool
     attach: Any
     _slot: dict = field(repr=False)
 

@@ -311,9 +311,7 @@ class Stream(Iterator[StreamEvent]):
 
     def _velocity(self, j: int) -> torch.Tensor:
         """``velocity_fn(x, tau^j)``, checked: a float32 tensor of the buffer's shape and device."""
-        x = self._x
-        tau = self._table[j - 1]
-        return self._checked(self.velocity_fn(x, tau.expand(x.shape[0], x.shape[1]) if x.ndim == 3 else tau), j)
+        return self._checked(self.velocity_fn(*self.velocity_input()), j)
 
     def _checked(self, v: Any, j: int) -> torch.Tensor:
         x = self._x

@@ -37,7 +37,7 @@ from typing import Any
 
 from ..errors import CancelledError, InvalidArgumentError
 from ..schedule import sampling_schedule
-from .inference import Carry, Produced, chunk_produced, done_produced, event_produced
+from .inference import Carry, Produced, carried_stream, chunk_produced, done_produced, event_produced
 
 __all__ = ["BatchEngine", "Outcome"]
 
@@ -77,8 +77,9 @@ class _Row:
     pace: Any = None
     steps: int = 0  # the steps the engine has run for it
 
-    def ready(self, now: float) -> bool:
-        return self.pace is None or self.pace(self.steps + 1) <= now
+    def next_at(self) -> float:
+        """The ``perf_counter`` before which its next step may not run (0: any time)."""
+        return 0.0 if self.pace is None else self.pace(self.steps + 1)
 
 
 class BatchEngine:
@@ -106,7 +107,7 @@ class BatchEngine:
             return 0.0
         if not self._rows:
             return None
-        return min(0.0 if row.pace is None else row.pace(row.steps + 1) for row in self._rows)
+        return min(row.next_at() for row in self._rows)
 
     @property
     def free(self) -> int:
@@ -173,7 +174,7 @@ class BatchEngine:
         groups: dict[int, tuple[Any, list[_Row]]] = {}
         for row in self._rows:
             out = outcomes[id(row)]
-            if out.done or not row.ready(now + lookahead):
+            if out.done or row.next_at() > now + lookahead:
                 continue
             row.steps += 1
             if row.cache is None:  # its sampler runs its own steps (or it has run whole)
@@ -190,21 +191,13 @@ class BatchEngine:
     def _open(self, row: _Row):
         """Sets the row's stream up; the :class:`~faster.policy.policy.OpenStream` when its
         steps join the batch (it waits for the batched backbone pass), else None."""
-        spec = sampling_schedule(row.args["schedule"])
-        if spec.sampler in ("stream", "rtc"):
+        if sampling_schedule(row.args["schedule"]).sampler == "stream":  # plain velocity calls: batched
             opened = row.policy.open(row.observation, cancel=row.cancel, start_time=row.joined, **row.args)
             row.stream = opened.stream
-            if opened.batchable:
-                return opened
-            opened.attach(row.policy._encode(opened.arrays, opened.grad_ready))
-            return None
-        extra = {}
-        if row.carry is not None and spec.carried:
-            extra["carry"] = row.carry.rows_for(row.step_at, row.args["delay"])
-            row.carried = True
-        row.stream = row.policy.stream(row.observation, cancel=row.cancel, **row.args, **extra)
-        if row.carried:  # kept once the stream has run (a failed call leaves nothing to carry)
-            row.carry.forget()
+            return opened
+        row.stream, row.carried = carried_stream(
+            row.policy, row.observation, cancel=row.cancel, carry=row.carry, step=row.step_at, **row.args
+        )
         return None
 
     def _encode(self, policy, group: list[tuple[_Row, Any]], outcomes: dict[int, Outcome]) -> None:

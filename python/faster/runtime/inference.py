@@ -1,7 +1,8 @@
 """How each execution mode runs the policy for one request (docs/design.md section 7).
 
-One function, :func:`generate`, runs every request of every backend (the virtual clock, the
-wall clock, the websocket server); each mode's registry entry
+One function, :func:`generate`, runs every request of the virtual and the wall clock (the
+websocket server runs many at once, :mod:`faster.runtime.batching`, with the same deliveries:
+:func:`event_produced`, :func:`done_produced`, :func:`chunk_produced`); each mode's registry entry
 (:meth:`faster.runtime.modes.ExecutionMode.request_arguments`) says what it asks of it:
 
 - ``faster``: HAS, the prefix of the request, streamed, early stop at ``[d, d + s)``: every
@@ -18,24 +19,22 @@ wall clock, the websocket server); each mode's registry entry
 A whole chunk is delivered once, at the end, and holds only final actions: after an early
 stop its unfinished tail is cut off, never sent as if it were valid.
 
-``pad`` (a :class:`~faster.runtime.latency.LatencyProfile`) makes this machine's fast model take a
-GPU's time: each delivery waits until the profile's availability time after the start (the
-backbone ``t_vlm`` plus ``j * t_ae`` for an action final after Euler step ``j``; ``t_full``
-for a whole chunk), as the virtual clock assumes. ``cancel`` (a :class:`threading.Event`)
-stops the generation at its next Euler step (and interrupts a pad).
+:func:`padded_time` says when a latency profile (a :class:`~faster.runtime.latency.LatencyProfile`)
+makes a delivery available (the backbone ``t_vlm`` plus ``j * t_ae`` for an action final after
+Euler step ``j``; the chunk's latency for a whole chunk), as the virtual clock assumes: the
+server holds each frame to it. ``cancel`` (a :class:`threading.Event`) stops the generation at
+its next Euler step.
 """
 
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ..errors import CancelledError as Cancelled
 from ..schedule import sampling_schedule
 from .messages import Delivery, Request
 from .modes import get_mode
@@ -44,6 +43,7 @@ __all__ = [
     "Produced",
     "Carry",
     "generate",
+    "carried_stream",
     "mode_arguments",
     "run_request",
     "event_produced",
@@ -67,13 +67,33 @@ class Produced:
     report: Any = None
 
 
-def _wait_until(t0: float, at: float, cancel: threading.Event | None) -> None:
-    left = t0 + at - time.perf_counter()
-    if cancel is not None:
-        if left > 0 and cancel.wait(left) or cancel.is_set():
-            raise Cancelled("the generation was cancelled")
-    elif left > 0:
-        time.sleep(left)
+def carried_stream(
+    policy,
+    observation: Mapping[str, Any],
+    *,
+    schedule: str = "has",
+    delay: int = 0,
+    prefix: Any = None,
+    horizon: int | None = None,
+    seed: int | None = None,
+    cancel: threading.Event | None = None,
+    carry: Carry | None = None,
+    step: int = 0,
+) -> tuple[Any, bool]:
+    """``policy.stream`` for one request, given what the client's :class:`Carry` holds for it
+    when its schedule continues the previous call's buffer (pi-R^2; ``step`` its control step).
+    Returns the stream and whether it carries: then the carry is forgotten now (a failed call
+    leaves nothing to carry) and the caller keeps ``stream.carry()`` once the stream has run."""
+    obs = {k: observation[k] for k in _OBS_KEYS if k in observation}
+    extra = {}
+    if carry is not None and sampling_schedule(schedule).carried:
+        extra["carry"] = carry.rows_for(step, delay)
+    stream = policy.stream(
+        obs, delay=delay, prefix=prefix, horizon=horizon, schedule=schedule, seed=seed, cancel=cancel, **extra
+    )
+    if extra:
+        carry.forget()
+    return stream, bool(extra)
 
 
 def generate(
@@ -87,43 +107,39 @@ def generate(
     prefix: Any = None,
     horizon: int | None = None,
     seed: int | None = None,
-    pad=None,
     cancel: threading.Event | None = None,
     carry: Carry | None = None,
     step: int = 0,
 ) -> Iterator[Produced]:
-    """Runs one request lazily: each :class:`Produced` comes out when computed (and, with
-    ``pad``, not before the profile says), the last one with ``delivery.done``. Streamed: one
-    delivery per final action, then an empty one that is done. Not streamed: one delivery with
-    the chunk's final actions (all ``H`` rows, or ``[0, d + s)`` after an early stop).
-    ``carry``: the client's :class:`Carry` for a schedule that continues its previous call's
-    buffer (pi-R^2), with ``step`` the request's control step. Raises
-    :class:`~faster.errors.CancelledError` when ``cancel`` is set."""
-    t0 = time.perf_counter()
-    obs = {k: observation[k] for k in _OBS_KEYS if k in observation}
-    extra = {}
-    if carry is not None and sampling_schedule(schedule).carried:
-        extra["carry"] = carry.rows_for(step, delay)
-    stream = policy.stream(
-        obs, delay=delay, prefix=prefix, horizon=horizon, schedule=schedule, seed=seed, cancel=cancel, **extra
+    """Runs one request lazily: each :class:`Produced` comes out when computed, the last one
+    with ``delivery.done``. Streamed: one delivery per final action, then an empty one that is
+    done. Not streamed: one delivery with the chunk's final actions (all ``H`` rows, or
+    ``[0, d + s)`` after an early stop). ``carry``: the client's :class:`Carry` for a schedule
+    that continues its previous call's buffer (pi-R^2), with ``step`` the request's control
+    step. Raises :class:`~faster.errors.CancelledError` when ``cancel`` is set."""
+    stream, carried = carried_stream(
+        policy,
+        observation,
+        schedule=schedule,
+        delay=delay,
+        prefix=prefix,
+        horizon=horizon,
+        seed=seed,
+        cancel=cancel,
+        carry=carry,
+        step=step,
     )
-    if "carry" in extra:  # kept once the stream has run (a failed call leaves nothing to carry)
-        carry.forget()
     report = stream.report
     if streamed:
         last = 0
         for event in stream:
             last = event.step
-            if pad is not None:
-                _wait_until(t0, padded_time(pad, schedule, event.step), cancel)
             yield event_produced(request_id, event, report)
-        if "carry" in extra:
+        if carried:
             carry.keep(step, delay, stream.carry())
         yield done_produced(request_id, policy.config.action_dim, last, report)
         return
     stream.run()  # with ``cancel`` set, the next step raises
-    if pad is not None:
-        _wait_until(t0, padded_time(pad, schedule, None), cancel)
     yield chunk_produced(request_id, stream)
 
 
@@ -198,7 +214,6 @@ def run_request(
     mode: str,
     request: Request,
     seed: int,
-    pad=None,
     cancel: threading.Event | None = None,
     carry: Carry | None = None,
 ) -> Iterator[Produced]:
@@ -209,7 +224,6 @@ def run_request(
         request.observation,
         request.id,
         seed=seed,
-        pad=pad,
         cancel=cancel,
         carry=carry,
         step=request.step,

@@ -141,8 +141,9 @@ class ServerConfig:
 
 @dataclass
 class ServerStats:
-    """Counters, updated from the event loop and the model thread (through :meth:`add`); each count
-    also goes to ``metrics`` (the server's Prometheus counters)."""
+    """Counters, updated on the server's event loop (through :meth:`add`, whose lock lets other
+    threads read a consistent count); each count also goes to ``metrics`` (the server's
+    Prometheus counters)."""
 
     connections: int = 0
     requests: int = 0  # accepted for inference
@@ -282,18 +283,22 @@ class _FairQueue:
         """The earliest padded time at which a held connection's next job may start."""
         return min((u for u in self._busy.values() if u != _IN_FLIGHT), default=None)
 
-    def can_take(self) -> bool:
-        """Whether :meth:`take` would return a job now."""
-        now = time.perf_counter()
-        return any(jobs and self._busy.get(c, 0.0) <= now for c, jobs in self._queues.items())
-
-    def take(self, n: int) -> list[_Job]:
-        """Up to ``n`` jobs of distinct connections with nothing in flight."""
+    def _ready(self) -> list[_Connection]:
+        """The connections with a job waiting and nothing in flight (the held ones whose time
+        has come are let go)."""
         now = time.perf_counter()
         for conn, until in list(self._busy.items()):
             if until <= now:
                 del self._busy[conn]
-        ready = [c for c, jobs in self._queues.items() if jobs and c not in self._busy]
+        return [c for c, jobs in self._queues.items() if jobs and c not in self._busy]
+
+    def can_take(self) -> bool:
+        """Whether :meth:`take` would return a job now."""
+        return bool(self._ready())
+
+    def take(self, n: int) -> list[_Job]:
+        """Up to ``n`` jobs of distinct connections with nothing in flight."""
+        ready = self._ready()
         out = []
         for conn in sorted(ready, key=lambda c: self._served.get(c, -1))[: max(n, 0)]:
             self._served[conn] = next(self._turn)
@@ -618,20 +623,25 @@ class PolicyServer:
             for _ in range(_YIELDS):  # the senders write; the readers take in what came during the round
                 await asyncio.sleep(0)
 
+    def _due(self, job: _Job, now: float, step: int | None) -> float:
+        """When a delivery of ``job`` made final after Euler step ``step`` (None: its whole
+        chunk) may go out: now, or at its padded time under the latency profile."""
+        if self._pad is None:
+            return now
+        return max(now, job.start + padded_time(self._pad, job.request.schedule, step))
+
     def _frames(self, outcome, items: list) -> None:
         """The frames of one request's round (and, once it has left, its bookkeeping), as
         ``(job, frame, due, actions, finished)``: ``due`` the ``perf_counter`` at which the frame
         may go out (now, or later by the latency profile), ``actions`` how many final actions
         it carries."""
         job: _Job = outcome.key
-        req, conn, pad = job.request, job.conn, self._pad
+        req, conn = job.request, job.conn
         now = time.perf_counter()
         if req.stream:  # one frame for the actions this round's step made final (one step: one time)
             made = [p for p in outcome.produced if len(p.delivery.indices)]
             if made:
-                due = now
-                if pad is not None:
-                    due = max(now, job.start + padded_time(pad, req.schedule, made[-1].step))
+                due = self._due(job, now, made[-1].step)
                 job.last_due = due
                 if job.ttfa is None:
                     job.ttfa = due - job.start
@@ -649,10 +659,7 @@ class PolicyServer:
             if not d.done:
                 continue
             n = len(d.indices)
-            due = now
-            if pad is not None:
-                due = max(now, job.start + padded_time(pad, req.schedule, produced.step if req.stream else None))
-            due = max(due, job.last_due)
+            due = max(self._due(job, now, produced.step if req.stream else None), job.last_due)
             wall = time.time() + (due - now)
             job.last_due = due
             if n and job.ttfa is None:
@@ -701,7 +708,7 @@ class PolicyServer:
                 _log_error(conn.id, req.request_id, code, message)
                 items.append((job, ErrorFrame(code, message, req.request_id).encode(), due, 0, True))
         if outcome.done:
-            self._queue.release(conn, job.last_due if pad is not None else None)
+            self._queue.release(conn, job.last_due if self._pad is not None else None)
 
     def _deliver(self, items: list) -> None:
         """Queues each frame on its connection now, or at its padded time; one connection's
