@@ -32,6 +32,7 @@ rendered from there, so they come from one run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -40,6 +41,8 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+
+from faster.runtime.affinity import available_cpus, pin_process, pinned  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DT = 1 / 30
@@ -106,11 +109,15 @@ def _floor_sender(port, busy_ms: float, frames: int, gap_s: float, requests: int
     asyncio.run(main())
 
 
-def floor(busy_ms: float, requests: int = 100, frames: int = 5, gap_s: float = 4 * DT) -> dict:
+def floor(
+    busy_ms: float, requests: int = 100, frames: int = 5, gap_s: float = 4 * DT, placement: dict | None = None
+) -> dict:
     """The physical limit of this machine's loopback: a bare websocket frame from one process to
     another (no msgpack, no policy, a blocking receiver), sent in the one robot's pattern
     (``frames`` frames a request, a request every ``gap_s``) by a sender that computes
-    ``busy_ms`` before each (0: idle between frames). Returns p50 / p99 of send to receipt, ms."""
+    ``busy_ms`` before each (0: idle between frames). ``placement`` (:func:`placements`): the
+    sender on its ``server_cpus`` (the caller puts this process, the receiver, on the others;
+    None: where the OS puts it). Returns p50 / p99 of send to receipt, ms."""
     import multiprocessing as mp
     import time
 
@@ -120,6 +127,8 @@ def floor(busy_ms: float, requests: int = 100, frames: int = 5, gap_s: float = 4
     proc = mp.get_context("spawn").Process(target=_floor_sender, args=(port, busy_ms, frames, gap_s, requests))
     proc.start()
     try:
+        if placement is not None:
+            pin_process(placement["server_cpus"], proc.pid)
         deadline = time.monotonic() + 60
         while port.value == 0 and time.monotonic() < deadline:
             if not proc.is_alive():
@@ -137,6 +146,7 @@ def floor(busy_ms: float, requests: int = 100, frames: int = 5, gap_s: float = 4
     warm = np.asarray(lat[frames * 3 :]) * 1e3
     return {
         "busy_ms": busy_ms,
+        "pinned": placement is not None,
         "frames": int(warm.size),
         "p50_ms": float(np.percentile(warm, 50)),
         "p99_ms": float(np.percentile(warm, 99)),
@@ -174,52 +184,103 @@ def _sender(floor_run: dict) -> str:
     return "idle" if busy == 0 else f"computing {busy:g} ms before each"
 
 
+def _where(placement: dict | None) -> str:
+    if placement is None:
+        return ""
+    server = ",".join(map(str, placement["server_cpus"]))
+    client = ",".join(map(str, placement["client_cpus"]))
+    return f"; pinned: server on CPU {server}, client on {client}"
+
+
+def _placed(result: dict) -> list[tuple[dict | None, dict]]:
+    """``(placement, runs)`` of a result: where the OS put the processes, then pinned (if run)."""
+    pinned_runs = result.get("pinned")
+    return [(None, result)] + ([(pinned_runs, pinned_runs)] if pinned_runs is not None else [])
+
+
 def table(result: dict) -> str:
-    """The markdown table of :func:`main`'s result (``server.json``): per run, requests, actions,
-    p50 / p99 and p99 against the control period, and what the load test lost or misordered."""
-    robot, load, period = result["robot"], result["load"], result["control_period_ms"]
-    return "\n".join(
-        [
-            "| run | requests | actions | p50 | p99 | p99 / control period | lost or misordered |",
-            "|---|---|---|---|---|---|---|",
+    """The markdown table of :func:`main`'s result (``server.json``): per placement (where the OS
+    puts the processes, then pinned) and run, requests, actions, p50 / p99 and p99 against the
+    control period, and what the load test lost or misordered."""
+    period = result["control_period_ms"]
+    lines = [
+        "| run | requests | actions | p50 | p99 | p99 / control period | lost or misordered |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for placement, runs in _placed(result):
+        robot, load, where = runs["robot"], runs["load"], _where(placement)
+        lines += [
             (
-                f"| 1 robot client at 30 Hz (d = {ROBOT_DELAY}, s = {ROBOT_HORIZON}) | {robot['requests']} | "
+                f"| 1 robot client at 30 Hz (d = {ROBOT_DELAY}, s = {ROBOT_HORIZON}){where} | {robot['requests']} | "
                 f"{robot['actions']} | {robot['p50_ms']:.2f} ms | {robot['p99_ms']:.2f} ms | "
                 f"{robot['p99_ms'] / period:.3f} | - |"
             ),
             (
-                f"| {load['clients']} clients streaming back to back, {load['duration_s']:.0f} s | "
+                f"| {load['clients']} clients streaming back to back, {load['duration_s']:.0f} s{where} | "
                 f"{load['requests']} | {load['actions']} | {load['latency_p50_ms']:.2f} ms | "
                 f"{load['latency_p99_ms']:.2f} ms | "
                 f"{load['latency_p99_ms'] / period:.3f} | {load['misordered'] + load['errors']} |"
             ),
         ]
-        + [
+        lines += [
             (
-                f"| floor: a bare websocket frame between two processes, the sender {_sender(f)} | - | "
+                f"| floor: a bare websocket frame between two processes, the sender {_sender(f)}{where} | - | "
                 f"{f['frames']} | {f['p50_ms']:.2f} ms | {f['p99_ms']:.2f} ms | {f['p99_ms'] / period:.3f} | - |"
             )
-            for f in result.get("floor", ())
+            for f in runs.get("floor", ())
         ]
-    )
+    return "\n".join(lines)
 
 
-def measure(requests: int = 200, clients: int = 8, duration: float = 30.0) -> dict:
-    """Both measurements against one server process (the shipped reaction policy): ``server.json``'s
-    layout, ``{"control_period_ms", "robot": one_robot(...), "load": load_test(...)}``."""
-    from faster.policy import load_policy
+def placements() -> dict[str, dict | None]:
+    """Where the server and its clients run: ``"shared"`` (None: where the OS puts them) and, on
+    a machine with two CPUs or more, ``"pinned"``: the server on the last CPU this process may
+    use (``faster serve --cpus``), the clients on the others (:mod:`faster.runtime.affinity`)."""
+    cpus = sorted(available_cpus())
+    out: dict[str, dict | None] = {"shared": None}
+    if len(cpus) >= 2:
+        out["pinned"] = {"server_cpus": cpus[-1:], "client_cpus": cpus[:-1]}
+    return out
+
+
+def _measure_at(placement: dict | None, policy, requests: int, clients: int, duration: float) -> dict:
     from faster.serving.loadtest import load_test
     from faster.studies.demo import ServerProcess
 
-    policy = load_policy("reaction")
-    with ServerProcess("reaction") as server:
+    server_cpus = None if placement is None else ",".join(map(str, placement["server_cpus"]))
+    with ServerProcess("reaction", cpus=server_cpus) as server, _clients_at(placement):
         robot = one_robot(server.uri, policy, requests)
         first = scrape_delivery(server.uri)
         robot["server_share"] = server_share(first)
         load = load_test(server.uri, policy, clients=clients, duration=duration)
         load["server_share"] = server_share(scrape_delivery(server.uri), first)
-    floors = [floor(busy, requests) for busy in (0.0, 1.0)]  # idle sender; one computing 1 ms a step
-    return {"control_period_ms": DT * 1e3, "robot": robot, "load": load, "floor": floors}
+    with _clients_at(placement):
+        floors = [floor(busy, requests, placement=placement) for busy in (0.0, 1.0)]  # idle; computing 1 ms a step
+    return {"robot": robot, "load": load, "floor": floors}
+
+
+def _clients_at(placement: dict | None):
+    """This process (the clients, the floor's receiver) on the placement's client CPUs."""
+    return contextlib.nullcontext() if placement is None else pinned(placement["client_cpus"])
+
+
+def measure(requests: int = 200, clients: int = 8, duration: float = 30.0) -> dict:
+    """Both measurements and the floor, with the processes where the OS puts them and then
+    pinned (:func:`placements`), each against its own server process (the shipped reaction
+    policy): ``server.json``'s layout, ``{"control_period_ms", "robot": one_robot(...), "load":
+    load_test(...), "floor": [floor(...), ...], "pinned": {"server_cpus", "client_cpus", "robot",
+    "load", "floor"}}`` (no ``"pinned"`` on one CPU)."""
+    from faster.policy import load_policy
+
+    policy = load_policy("reaction")
+    out: dict = {"control_period_ms": DT * 1e3}
+    for name, placement in placements().items():
+        run = _measure_at(placement, policy, requests, clients, duration)
+        if placement is None:
+            out.update(run)
+        else:
+            out[name] = {**placement, **run}
+    return out
 
 
 def histogram(ax, result: dict) -> None:
@@ -245,26 +306,22 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
 
     result = measure(args.requests, args.clients, args.duration)
-    load = result["load"]
     print(
         f"per-action delivery latency over loopback (finalized on the server -> in the client's buffer), "
         f"control period {result['control_period_ms']:.1f} ms"
     )
     print(table(result))
-    for run in ("robot", "load"):
-        share = result[run]["server_share"]
-        if share["actions"]:
-            under = ", ".join(f"{v:.0%} under {k} ms" for k, v in share["under_ms"].items() if float(k) <= 2.5)
-            print(
-                f"{run}: the server's share (finalized -> handed to the socket): "
-                f"mean {share['mean_ms']:.2f} ms; {under}"
-            )
-    for f in result["floor"]:
-        print(
-            f"floor (a bare websocket frame between two processes, the sender computing {f['busy_ms']:g} ms "
-            f"before each): p50 {f['p50_ms']:.2f} ms, p99 {f['p99_ms']:.2f} ms"
-        )
-    lost = load["misordered"] + load["errors"]
+    lost = 0
+    for placement, runs in _placed(result):
+        for run in ("robot", "load"):
+            share = runs[run]["server_share"]
+            if share["actions"]:
+                under = ", ".join(f"{v:.0%} under {k} ms" for k, v in share["under_ms"].items() if float(k) <= 2.5)
+                print(
+                    f"{run}{_where(placement)}: the server's share (finalized -> handed to the socket): "
+                    f"mean {share['mean_ms']:.2f} ms; {under}"
+                )
+        lost += runs["load"]["misordered"] + runs["load"]["errors"]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

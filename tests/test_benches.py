@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
 
 import pytest
@@ -118,3 +119,34 @@ def test_the_batching_bench_reads_its_targets_off_the_same_runs(tiny):
     lines = bb.table(result).splitlines()
     assert len(lines) == 2 + 3 * 2  # header, rule, three runs on two servers
     assert bb.targets(result).count("->") == 4
+
+
+def test_the_delivery_bench_runs_each_measurement_shared_and_pinned():
+    """A short real run of benches/bench_server.py's measurement: where the OS puts the
+    processes, then (on two CPUs or more) the server and the clients pinned apart."""
+    import sys
+
+    from faster.runtime.affinity import available_cpus
+
+    before = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    sys.path.insert(0, str(ROOT / "benches"))  # as benches/report.py imports it: the floor's child finds it
+    try:
+        import bench_server as bs
+
+        result = bs.measure(requests=5, clients=2, duration=1.0)
+    finally:
+        sys.path.remove(str(ROOT / "benches"))
+    placed = bs._placed(result)
+    runs_per_placement = 2 + 2  # the robot, the load test, the two floors
+    assert len(bs.table(result).splitlines()) == 2 + runs_per_placement * len(placed)
+    if len(available_cpus()) >= 2:
+        pinned = result["pinned"]
+        assert set(pinned["server_cpus"]).isdisjoint(pinned["client_cpus"])
+        assert set(pinned["server_cpus"]) | set(pinned["client_cpus"]) == available_cpus()
+        assert [f["pinned"] for f in pinned["floor"]] == [True, True]
+        assert [f["pinned"] for f in result["floor"]] == [False, False]
+    for _, runs in placed:
+        assert runs["robot"]["actions"] > 0 and runs["load"]["requests"] > 0
+        assert runs["load"]["misordered"] == 0 and runs["load"]["errors"] == 0
+    if before is not None:
+        assert os.sched_getaffinity(0) == before  # the clients' pin ends with their run

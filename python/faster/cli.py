@@ -405,6 +405,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", default=None, help="pad inference to a latency profile (e.g. xvla-4060)")
     p.add_argument("--device", default="auto", help="auto (cuda if available), cpu, cuda, cuda:1, ...")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument(
+        "--cpus",
+        default=None,
+        metavar="LIST",
+        help="pin the server to these CPUs (like taskset -c: 1, 0,2 or 2-3; Linux): with the robot's "
+        "control loop on others, a frame's receiver no longer waits for the server's next step",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--max-queued",

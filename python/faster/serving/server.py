@@ -769,16 +769,18 @@ def _named_checkpoint(spec: str) -> tuple[str, str]:
 
 def run_cli(args) -> int:
     """``faster serve``: loads the policy, prints one JSON line once listening, serves."""
+    cpus = None
+    if args.cpus is not None:  # before torch starts its threads: they inherit the mask
+        from ..runtime.affinity import parse_cpus, pin_process
+
+        cpus = parse_cpus(args.cpus)
+        pin_process(cpus)
     with requires("policy", "faster serve"):
         import torch
 
     from ..policy.policy import load_policy, resolve_checkpoint
 
     torch.set_num_threads(args.threads)
-    import os
-
-    if os.environ.get("FASTER_SWITCH"):
-        sys.setswitchinterval(float(os.environ["FASTER_SWITCH"]))
     device = args.device
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -826,6 +828,7 @@ def run_cli(args) -> int:
                     "device": device,
                     "profile": args.profile,
                     "auth": args.token is not None,
+                    "cpus": None if cpus is None else sorted(cpus),
                 }
             ),
             flush=True,

@@ -55,6 +55,7 @@ class ServerProcess:
         extra: list[str] | None = None,
         startup_timeout: float = 120.0,
         env: dict[str, str] | None = None,
+        cpus: str | None = None,
     ):
         cmd = [
             sys.executable,
@@ -74,6 +75,8 @@ class ServerProcess:
             cmd += ["--profile", profile]
         if token:
             cmd += ["--token", token]
+        if cpus is not None:  # the server's CPUs (faster serve --cpus)
+            cmd += ["--cpus", cpus]
         cmd += extra or []
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
