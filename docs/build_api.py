@@ -43,6 +43,7 @@ LAYERS = [
             ("faster.runtime.delay", "the online delay estimate"),
             ("faster.runtime.inference", "how each mode runs the policy"),
             ("faster.runtime.batching", "continuous batching"),
+            ("faster.runtime.affinity", "CPU pinning"),
             ("faster.runtime.latency", "latency profiles"),
             ("faster.runtime.virtual_clock", "inference on a virtual clock"),
             ("faster.runtime.wall_clock", "inference in real time"),

@@ -9,6 +9,7 @@
 - :mod:`~faster.runtime.inference`: how each mode (sync, async, rtc, ttrtc, faster) runs the policy
 - :mod:`~faster.runtime.batching`: continuous batching, many requests in one backbone pass and one
   expert pass per Euler step (the server's)
+- :mod:`~faster.runtime.affinity`: CPU pinning, the server and the control loop on CPUs of their own
 - :mod:`~faster.runtime.latency`: latency profiles (when each action of an inference is available)
 - :mod:`~faster.runtime.virtual_clock`, :mod:`~faster.runtime.wall_clock`: inference backends
 - :mod:`~faster.runtime.analysis`: the paper's reaction model (Tables 1-3)
