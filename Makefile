@@ -58,7 +58,7 @@ ablation-ft: develop data | $(RUNS)/base
 
 # The benchmark report (benches/results/report.{md,png,json}): criterion first (its medians feed
 # the report's buffer row), then every Python-side figure side by side; also the README's presets
-# and delivery tables (docs/build_readme.py). About 10 minutes.
+# and delivery tables (docs/build_readme.py). About 15 minutes.
 bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/report.py

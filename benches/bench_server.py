@@ -184,18 +184,21 @@ def _sender(floor_run: dict) -> str:
     return "idle" if busy == 0 else f"computing {busy:g} ms before each"
 
 
-def _where(placement: dict | None) -> str:
-    if placement is None:
+def _cpu_list(cpus) -> str:
+    """CPUs as ``faster serve --cpus`` takes them: ``"0,1"``."""
+    return ",".join(map(str, cpus))
+
+
+def _where(runs: dict) -> str:
+    """How a placement's rows are labelled: nothing where the OS placed the processes."""
+    if "server_cpus" not in runs:
         return ""
-    server = ",".join(map(str, placement["server_cpus"]))
-    client = ",".join(map(str, placement["client_cpus"]))
-    return f"; pinned: server on CPU {server}, client on {client}"
+    return f"; pinned: server on CPU {_cpu_list(runs['server_cpus'])}, client on {_cpu_list(runs['client_cpus'])}"
 
 
-def _placed(result: dict) -> list[tuple[dict | None, dict]]:
-    """``(placement, runs)`` of a result: where the OS put the processes, then pinned (if run)."""
-    pinned_runs = result.get("pinned")
-    return [(None, result)] + ([(pinned_runs, pinned_runs)] if pinned_runs is not None else [])
+def _placed(result: dict) -> list[dict]:
+    """The runs of a result per placement: where the OS put the processes, then pinned (if run)."""
+    return [result] + ([result["pinned"]] if "pinned" in result else [])
 
 
 def table(result: dict) -> str:
@@ -207,8 +210,8 @@ def table(result: dict) -> str:
         "| run | requests | actions | p50 | p99 | p99 / control period | lost or misordered |",
         "|---|---|---|---|---|---|---|",
     ]
-    for placement, runs in _placed(result):
-        robot, load, where = runs["robot"], runs["load"], _where(placement)
+    for runs in _placed(result):
+        robot, load, where = runs["robot"], runs["load"], _where(runs)
         lines += [
             (
                 f"| 1 robot client at 30 Hz (d = {ROBOT_DELAY}, s = {ROBOT_HORIZON}){where} | {robot['requests']} | "
@@ -247,7 +250,7 @@ def _measure_at(placement: dict | None, policy, requests: int, clients: int, dur
     from faster.serving.loadtest import load_test
     from faster.studies.demo import ServerProcess
 
-    server_cpus = None if placement is None else ",".join(map(str, placement["server_cpus"]))
+    server_cpus = None if placement is None else _cpu_list(placement["server_cpus"])
     with ServerProcess("reaction", cpus=server_cpus) as server, _clients_at(placement):
         robot = one_robot(server.uri, policy, requests)
         first = scrape_delivery(server.uri)
@@ -312,13 +315,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(table(result))
     lost = 0
-    for placement, runs in _placed(result):
+    for runs in _placed(result):
         for run in ("robot", "load"):
             share = runs[run]["server_share"]
             if share["actions"]:
                 under = ", ".join(f"{v:.0%} under {k} ms" for k, v in share["under_ms"].items() if float(k) <= 2.5)
                 print(
-                    f"{run}{_where(placement)}: the server's share (finalized -> handed to the socket): "
+                    f"{run}{_where(runs)}: the server's share (finalized -> handed to the socket): "
                     f"mean {share['mean_ms']:.2f} ms; {under}"
                 )
         lost += runs["load"]["misordered"] + runs["load"]["errors"]

@@ -145,7 +145,7 @@ def test_the_delivery_bench_runs_each_measurement_shared_and_pinned():
         assert set(pinned["server_cpus"]) | set(pinned["client_cpus"]) == available_cpus()
         assert [f["pinned"] for f in pinned["floor"]] == [True, True]
         assert [f["pinned"] for f in result["floor"]] == [False, False]
-    for _, runs in placed:
+    for runs in placed:
         assert runs["robot"]["actions"] > 0 and runs["load"]["requests"] > 0
         assert runs["load"]["misordered"] == 0 and runs["load"]["errors"] == 0
     if before is not None:
