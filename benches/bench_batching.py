@@ -1,6 +1,6 @@
 """Continuous batching against sequential serving, side by side in one run (issue 17).
 
-    .venv/bin/python benches/bench_batching.py [--duration 10] [--repeats 3] [--max-batch 16]
+    .venv/bin/python benches/bench_batching.py [--duration 10] [--repeats 3] [--max-batch 16] [--no-pin]
 
 Three ``faster serve`` processes in turn, each serving the shipped reaction policy (one torch thread,
 no latency padding): the server as it was before continuous batching (``--before``, a git
@@ -20,7 +20,9 @@ in after the tick that executes it, or a request still open at its robot's next 
 p90 at most 2.5x one robot alone and at least 3x the requests/s of sequential serving. "Alone" is
 the same server's run 1. Each server's three runs are repeated (``--repeats``, the servers in turn
 each time) and the table gives the medians over the repeats (this VM's speed drifts by tens of
-percent over minutes).
+percent over minutes). On a machine with two CPUs or more each server is pinned to the last one
+and the robots' process to the others (``--no-pin``: not), as robots on machines of their own
+would leave the server its CPU; every server gets the same placement.
 
 Prints the table and writes benches/results/batching.json and batching.png (per robot, its p90 at
 16 robots on both servers, against 1.5x alone; and the back-to-back throughput).
@@ -101,14 +103,21 @@ def measure(
     checkpoint: str = "reaction",
     before: str | None = BEFORE,
     repeats: int = 3,
+    pin: bool = True,
 ) -> dict:
     """The servers, the three runs each, ``repeats`` times (the servers in turn each time, so a
     slow spell of this VM falls on all of them): ``{"sequential": {run: summary}, "batched": ...,
     "before": ...}`` (:func:`merge`; every repeat's :func:`~faster.serving.loadtest.fleet_test`
     in ``"repeats"``) plus the ratios the targets read (:func:`verdict`). ``before``: a git
     revision whose server (one request at a time in a worker thread: the server before
-    continuous batching) runs too, from a snapshot of its package (None: not)."""
+    continuous batching) runs too, from a snapshot of its package (None: not). ``pin``: each
+    server on a CPU of its own and this process (the robots, the model's bound) on the others
+    (:func:`~faster.runtime.affinity.split_cpus`; the robots stand for other machines, so they
+    do not take the server's CPU), where the machine has two; ``"placement"`` says where."""
+    import contextlib
+
     from faster.policy import load_policy
+    from faster.runtime.affinity import pin_process, pinned, split_cpus
     from faster.serving.loadtest import fleet_test
     from faster.studies.demo import ServerProcess
 
@@ -123,18 +132,22 @@ def measure(
     servers = [("sequential", ["--max-batch", "1"], None), ("batched", ["--max-batch", str(max_batch)], None)]
     if before is not None:
         servers.insert(0, ("before", [], {"PYTHONPATH": str(snapshot(before))}))
+    split = split_cpus() if pin else None
+    out["placement"] = None if split is None else {"server_cpus": split[0], "client_cpus": split[1]}
     runs: dict[str, list] = {server: [] for server, _, _ in servers}
-    for _ in range(repeats):
-        for server, extra, env in servers:
-            with ServerProcess(checkpoint, extra=extra, env=env) as proc:
-                fleet_test(proc.uri, policy, 4, 2.0, every=None, warmup=0.0)  # warm-up: not kept
-                runs[server].append(
-                    {name: fleet_test(proc.uri, policy, robots, duration, every=every) for name, robots, every in RUNS}
-                )
+    with contextlib.nullcontext() if split is None else pinned(split[1]):
+        for _ in range(repeats):
+            for server, extra, env in servers:
+                with ServerProcess(checkpoint, extra=extra, env=env) as proc:
+                    if split is not None:  # by its pid: the old server has no --cpus
+                        pin_process(split[0], proc.proc.pid)
+                    fleet_test(proc.uri, policy, 4, 2.0, every=None, warmup=0.0)  # warm-up: not kept
+                    rep = {name: fleet_test(proc.uri, policy, n, duration, every=every) for name, n, every in RUNS}
+                    runs[server].append(rep)
+        out["compute_limit"] = compute_limit(policy)
     for server, reps in runs.items():
         out[server] = {name: merge([rep[name] for rep in reps]) for name, _, _ in RUNS}
     out["repeats"] = runs
-    out["compute_limit"] = compute_limit(policy)
     out["verdict"] = verdict(out)
     return out
 
@@ -284,10 +297,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="each server's three runs, this many times in turn")
     p.add_argument("--max-batch", type=int, default=16)
     p.add_argument("--before", default=BEFORE, help="also the server of this git revision ('none': not)")
+    p.add_argument("--no-pin", action="store_true", help="leave the servers and the robots where the OS puts them")
     p.add_argument("--out", default=str(RESULTS / "batching.json"))
     args = p.parse_args(argv)
     before = None if args.before == "none" else args.before
-    result = measure(args.duration, args.max_batch, before=before, repeats=args.repeats)
+    result = measure(args.duration, args.max_batch, before=before, repeats=args.repeats, pin=not args.no_pin)
+    placement = result["placement"]
+    if placement is not None:
+        print(f"each server pinned to CPUs {placement['server_cpus']}, the robots to {placement['client_cpus']}")
     print(table(result))
     print(targets(result))
     out = Path(args.out)

@@ -42,7 +42,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from faster.runtime.affinity import available_cpus, pin_process, pinned  # noqa: E402
+from faster.runtime.affinity import pin_process, pinned, split_cpus  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DT = 1 / 30
@@ -239,10 +239,10 @@ def placements() -> dict[str, dict | None]:
     """Where the server and its clients run: ``"shared"`` (None: where the OS puts them) and, on
     a machine with two CPUs or more, ``"pinned"``: the server on the last CPU this process may
     use (``faster serve --cpus``), the clients on the others (:mod:`faster.runtime.affinity`)."""
-    cpus = sorted(available_cpus())
     out: dict[str, dict | None] = {"shared": None}
-    if len(cpus) >= 2:
-        out["pinned"] = {"server_cpus": cpus[-1:], "client_cpus": cpus[:-1]}
+    split = split_cpus()
+    if split is not None:
+        out["pinned"] = {"server_cpus": split[0], "client_cpus": split[1]}
     return out
 
 

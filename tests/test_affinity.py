@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from faster.errors import InvalidArgumentError
-from faster.runtime.affinity import available_cpus, parse_cpus, pin_process, pinned
+from faster.runtime.affinity import available_cpus, parse_cpus, pin_process, pinned, split_cpus
 
 linux = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="CPU affinity is Linux's")
 
@@ -87,3 +87,13 @@ def test_faster_serve_cpus_pins_the_server_and_says_so():
         [sys.executable, "-m", "faster", "serve", "--port", "0", "--cpus", "0-x"], capture_output=True, text=True
     )
     assert bad.returncode != 0 and "a CPU list is like" in bad.stderr
+
+
+def test_a_benchmark_splits_the_cpus_between_its_server_and_its_clients():
+    cpus = available_cpus()
+    split = split_cpus()
+    if len(cpus) < 2:
+        assert split is None
+        return
+    server, clients = split
+    assert server == [max(cpus)] and set(clients) == cpus - {max(cpus)}

@@ -1,6 +1,8 @@
 """Continuous batching (faster.runtime.batching): rows of one batched pass give each request what it
 gets alone, whatever joins or leaves around it; the server on top keeps every client's bound."""
 
+import subprocess
+import sys
 import threading
 
 import numpy as np
@@ -261,7 +263,7 @@ def test_faster_serve_serves_the_policies_it_is_given_by_name():
     from faster.errors import InvalidArgumentError
     from faster.policy import load_policy
     from faster.serving.server import _named_checkpoint
-    from faster.serving.ws_client import PolicyClient
+    from faster.serving.ws_client import PolicyClient, ServerError
     from faster.studies.demo import ServerProcess
 
     assert _named_checkpoint("arm=pick/rtc-train") == ("arm", "pick/rtc-train") and _named_checkpoint("pick") == (
@@ -271,14 +273,30 @@ def test_faster_serve_serves_the_policies_it_is_given_by_name():
     for bad in ("=pick", "arm="):
         with pytest.raises(InvalidArgumentError, match="NAME=CHECKPOINT"):
             _named_checkpoint(bad)
-    with ServerProcess(None, extra=["--policy", "catch=reaction", "--policy", "pick=pick", "--max-batch", "4"]) as srv:
+    assert _named_checkpoint("pick", bare="catch") == ("catch", "pick")
+    with pytest.raises(InvalidArgumentError, match="--weak-checkpoint takes NAME=CHECKPOINT"):
+        _named_checkpoint("pick=", bare="catch", option="--weak-checkpoint")
+    policies = ["--policy", "catch=reaction", "--policy", "pick=pick", "--max-batch", "4"]
+    with ServerProcess(None, extra=[*policies, "--weak-checkpoint", "pick=pick"]) as srv:
         assert set(srv.info["policies"]) == {"catch", "pick"} and srv.info["model"] == "catch"
         pick = load_policy("pick")
         obs = dict(pick.example_observation(1), time=0.0)
+        prior = np.zeros((3, pick.config.action_dim), np.float32)
         with PolicyClient(srv.uri) as c:
             assert list(c.metadata_frame.policies) == ["catch", "pick"]
             got = c.infer(obs, schedule="constant", seed=5, policy="pick")["actions"]
+            bid = c.infer(obs, schedule="bid", prefix=prior, delay=0, seed=4, policy="pick")["actions"]
+            with pytest.raises(ServerError, match="weak policy"):  # the weak policy is pick's, not catch's
+                c.infer(dict(load_policy("reaction").example_observation(1), time=0.0), schedule="bid", prefix=prior)
         np.testing.assert_allclose(got, pick.infer(obs, schedule="constant", seed=5), atol=1e-4)
+        pick.weak_policy = load_policy("pick")
+        np.testing.assert_allclose(bid, pick.stream(obs, prefix=prior, schedule="bid", seed=4).chunk(), atol=1e-4)
+    bad = subprocess.run(  # a weak policy for a name it does not serve
+        [sys.executable, "-m", "faster", "serve", "--port", "0", *policies, "--weak-checkpoint", "arm=pick"],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode != 0 and "--weak-checkpoint names 'arm'" in bad.stderr
 
 
 def test_pi_r2_over_the_server_carries_each_connections_buffer_by_its_control_step(tiny):

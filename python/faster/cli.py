@@ -396,8 +396,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--weak-checkpoint",
-        default=None,
-        help="BID's weak policy (an earlier checkpoint of the served one): schedule 'bid' needs it",
+        action="append",
+        metavar="[NAME=]CHECKPOINT",
+        help="BID's weak policy (an earlier checkpoint of the served one): schedule 'bid' needs it; "
+        "NAME=CHECKPOINT for the policy of that --policy name (repeat), a bare one for the default policy",
     )
     p.add_argument("--token", default=None, help="require this token (Authorization: Bearer / Api-Key, or ?token=)")
     p.add_argument("--max-message-bytes", type=int, default=4 << 20)

@@ -19,7 +19,7 @@ from collections.abc import Iterable, Iterator
 
 from ..errors import InvalidArgumentError
 
-__all__ = ["available_cpus", "parse_cpus", "pin_process", "pinned"]
+__all__ = ["available_cpus", "parse_cpus", "pin_process", "pinned", "split_cpus"]
 
 
 def parse_cpus(spec: str) -> frozenset[int]:
@@ -43,6 +43,13 @@ def available_cpus() -> frozenset[int]:
     if hasattr(os, "sched_getaffinity"):
         return frozenset(os.sched_getaffinity(0))
     return frozenset(range(os.cpu_count() or 1))
+
+
+def split_cpus() -> tuple[list[int], list[int]] | None:
+    """A server's CPUs and its clients' on this machine, for a benchmark that runs both: the last
+    CPU this process may use for the server, the others for the clients (None: fewer than two)."""
+    cpus = sorted(available_cpus())
+    return (cpus[-1:], cpus[:-1]) if len(cpus) >= 2 else None
 
 
 def _threads(pid: int) -> list[int]:

@@ -757,13 +757,14 @@ def _log_error(connection: int, request_id: Any, code: ErrorCode, message: str) 
     log.info("error frame: %s", message, extra={"fields": fields})
 
 
-def _named_checkpoint(spec: str) -> tuple[str, str]:
-    """``NAME=CHECKPOINT`` (``faster serve --policy``), or a bare checkpoint named by itself."""
+def _named_checkpoint(spec: str, bare: str | None = None, option: str = "--policy") -> tuple[str, str]:
+    """``NAME=CHECKPOINT`` (``faster serve --policy``), or a bare checkpoint named ``bare`` (None:
+    by itself)."""
     name, sep, checkpoint = spec.partition("=")
     if not sep:
-        return spec, spec
+        return spec if bare is None else bare, spec
     if not name or not checkpoint:
-        raise InvalidArgumentError(f"--policy takes NAME=CHECKPOINT, got {spec!r}")
+        raise InvalidArgumentError(f"{option} takes NAME=CHECKPOINT, got {spec!r}")
     return name, checkpoint
 
 
@@ -793,8 +794,11 @@ def run_cli(args) -> int:
         raise InvalidArgumentError(f"each --policy needs its own name, got {[n for n, _ in named]}")
     policies = {n: load_policy(c, device=device) for n, c in named}
     name = named[0][0]
-    if args.weak_checkpoint is not None:  # BID's weak policy, for the default one
-        policies[name].weak_policy = load_policy(args.weak_checkpoint, device=device)
+    for spec in args.weak_checkpoint or ():  # BID's weak policies: NAME=CHECKPOINT, or the default's
+        weak_name, weak = _named_checkpoint(spec, bare=name, option="--weak-checkpoint")
+        if weak_name not in policies:
+            raise InvalidArgumentError(f"--weak-checkpoint names {weak_name!r}; this server serves {list(policies)}")
+        policies[weak_name].weak_policy = load_policy(weak, device=device)
     config = ServerConfig(
         host=args.host,
         port=args.port,
