@@ -1,6 +1,6 @@
 """Continuous batching against sequential serving, side by side in one run (issue 17).
 
-    .venv/bin/python benches/bench_batching.py [--duration 10] [--repeats 3] [--max-batch 16] [--no-pin]
+    .venv/bin/python benches/bench_batching.py [--duration 10] [--repeats 3] [--max-batch 16] [--pin]
 
 Three ``faster serve`` processes in turn, each serving the shipped reaction policy (one torch thread,
 no latency padding): the server as it was before continuous batching (``--before``, a git
@@ -20,9 +20,9 @@ in after the tick that executes it, or a request still open at its robot's next 
 p90 at most 2.5x one robot alone and at least 3x the requests/s of sequential serving. "Alone" is
 the same server's run 1. Each server's three runs are repeated (``--repeats``, the servers in turn
 each time) and the table gives the medians over the repeats (this VM's speed drifts by tens of
-percent over minutes). On a machine with two CPUs or more each server is pinned to the last one
-and the robots' process to the others (``--no-pin``: not), as robots on machines of their own
-would leave the server its CPU; every server gets the same placement.
+percent over minutes). With ``--pin`` (on two CPUs or more) each server is pinned to the last
+CPU and the robots' process to the others, as robots on machines of their own would leave the
+server its CPU; every server gets the same placement.
 
 Prints the table and writes benches/results/batching.json and batching.png (per robot, its p90 at
 16 robots on both servers, against 1.5x alone; and the back-to-back throughput).
@@ -103,7 +103,7 @@ def measure(
     checkpoint: str = "reaction",
     before: str | None = BEFORE,
     repeats: int = 3,
-    pin: bool = True,
+    pin: bool = False,
 ) -> dict:
     """The servers, the three runs each, ``repeats`` times (the servers in turn each time, so a
     slow spell of this VM falls on all of them): ``{"sequential": {run: summary}, "batched": ...,
@@ -297,11 +297,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=3, help="each server's three runs, this many times in turn")
     p.add_argument("--max-batch", type=int, default=16)
     p.add_argument("--before", default=BEFORE, help="also the server of this git revision ('none': not)")
-    p.add_argument("--no-pin", action="store_true", help="leave the servers and the robots where the OS puts them")
+    p.add_argument(
+        "--pin", action="store_true", help="each server on the last CPU, the robots on the others (all servers alike)"
+    )
     p.add_argument("--out", default=str(RESULTS / "batching.json"))
     args = p.parse_args(argv)
     before = None if args.before == "none" else args.before
-    result = measure(args.duration, args.max_batch, before=before, repeats=args.repeats, pin=not args.no_pin)
+    result = measure(args.duration, args.max_batch, before=before, repeats=args.repeats, pin=args.pin)
     placement = result["placement"]
     if placement is not None:
         print(f"each server pinned to CPUs {placement['server_cpus']}, the robots to {placement['client_cpus']}")
