@@ -127,6 +127,31 @@ def test_a_cancelled_or_failing_row_leaves_and_the_others_are_unchanged(tiny):
         _assert_same(_alone(tiny, r), first[r["request_id"]].produced + produced.get(r["request_id"], []))
 
 
+def test_each_row_is_handed_out_the_moment_its_step_is_done_before_the_next_rows(tiny):
+    """``made`` sees each row's outcome as soon as its Euler step's bookkeeping ends, before the
+    next row of the pass is final; ``finalized`` is when it was."""
+    import time
+
+    requests = [r for r in _requests(tiny)[:5] if r["streamed"]]
+    engine = BatchEngine(8)
+    for r in requests:
+        engine.add(r["request_id"], tiny, **r)
+    handed = 0
+    while len(engine):
+        seen: list = []  # (outcome, when made saw it)
+        t0 = time.perf_counter()
+        outcomes = engine.step(made=lambda out, seen=seen: seen.append((out, time.perf_counter())))
+        t1 = time.perf_counter()
+        assert [o.key for o, _ in seen] == [o.key for o in outcomes if o.produced]  # each once, in order
+        for out, called in seen:
+            assert t0 < out.finalized <= called <= t1
+        for (_, called), (after, _) in zip(seen, seen[1:]):
+            assert called < after.finalized  # handed out before the next row was final
+        assert all(o.finalized == 0.0 for o in outcomes if not o.produced)
+        handed += len(seen)
+    assert handed >= 2 * len(requests)  # every row was handed out, most more than once
+
+
 def test_the_engine_bounds_what_is_in_flight(tiny):
     engine = BatchEngine(max_batch=2)
     r = _requests(tiny)[0]
@@ -348,10 +373,10 @@ def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients
     from faster.serving.server import PolicyServer, ServerConfig
     from faster.serving.ws_client import PolicyClient
 
-    def broken(self, outcome, items):
+    def broken(self, outcome):
         raise RuntimeError("a bug in the frames")
 
-    monkeypatch.setattr(server_module.PolicyServer, "_frames", broken)
+    monkeypatch.setattr(server_module.PolicyServer, "_final_frames", broken)
     srv = PolicyServer(tiny, ServerConfig(port=0)).start()
     try:
         with PolicyClient(srv.uri) as c, pytest.raises(ConnectionClosed):  # it goes down with the server

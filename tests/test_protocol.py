@@ -409,3 +409,70 @@ def test_the_robots_receiver_counts_a_malformed_frame_and_delivers_nothing_of_it
     finally:
         backend.close()
         server.shutdown()
+
+
+# ------------------------------------------------------------ the partial frame's fast paths
+def _plain_cases():
+    """Partial frames as a server sends them (the fast paths' own: string ids and empty frames
+    too), then valid ones a peer may send in other dtypes."""
+    rng = np.random.default_rng(0)
+    ours = [
+        (7, np.array([2, 3]), rng.standard_normal((2, A)).astype(np.float32), np.array([5.0, 5.5])),
+        ("r-1", np.array([4]), np.ones((1, 32), np.float32), np.array([1e9])),
+        (None, np.zeros(0, np.int64), np.zeros((0, A), np.float32), np.zeros(0)),
+    ]
+    theirs = [
+        packb({**_partial().to_map(), "indices": np.array([2, 3], np.int32)}),
+        packb({**_partial().to_map(), "actions": np.ones((2, A), np.float64)}),
+        packb({**_partial().to_map(), "finalized_at": np.array([5.0, 5.5], np.float32)}),
+    ]
+    return ours, theirs
+
+
+def test_the_servers_partial_frame_bytes_are_the_frames_own():
+    from faster.serving.protocol import encode_partial
+
+    ours, _ = _plain_cases()
+    for rid, i, a, t in ours:
+        assert encode_partial(rid, i, a, t) == packb(PartialFrame(rid, i, a, t).to_map())
+    a = np.arange(12, dtype=np.float64).reshape(3, 4)[:, ::2]  # another dtype, not contiguous: as the frame
+    assert encode_partial(1, [0, 1, 2], a, 3.0 * np.ones(3)) == packb(PartialFrame(1, [0, 1, 2], a, 3.0).to_map())
+
+
+def test_the_fast_read_of_a_partial_frame_is_the_checked_read_or_none():
+    """decode_server_frame reads the server's partial frames in a few numpy calls
+    (``_plain_partial``) and everything else with every check (``_checked_server_frame``): the
+    fast read takes the server's frames, gives what the checked read gives, and steps aside for
+    every other frame, malformed or not, so an error is the same either way."""
+    from faster.serving.protocol import _checked_server_frame, _plain_partial, encode_partial
+
+    ours, theirs = _plain_cases()
+    for args in ours:
+        data = encode_partial(*args)
+        fast = _plain_partial(data)
+        assert fast is not None  # the server's frames take the fast path
+        _same(fast, _checked_server_frame(data))
+        assert all(x.flags.writeable and x.flags.owndata for x in (fast.indices, fast.actions, fast.finalized_at))
+    for data in theirs:
+        assert _plain_partial(data) is None
+        assert isinstance(decode_server_frame(data), PartialFrame)
+    for name, data in _server_cases().items():
+        if not isinstance(data, str):
+            assert _plain_partial(data) is None, name
+    rng = np.random.default_rng(1)  # corrupted bytes: never a frame the checked read refuses or reads otherwise
+    good = encode_partial(*ours[0])
+    taken = 0
+    for _ in range(3000):
+        data = bytearray(good)
+        for k in rng.integers(0, len(data), rng.integers(1, 4)):
+            data[k] = int(rng.integers(0, 256))
+        fast = _plain_partial(bytes(data))
+        try:
+            checked = _checked_server_frame(bytes(data))
+        except ProtocolError:
+            assert fast is None
+            continue
+        if fast is not None:
+            taken += 1
+            _same(fast, checked)
+    assert taken > 0  # some corruptions (in the action bytes, say) stay valid frames

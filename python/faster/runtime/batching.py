@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,7 +48,9 @@ class Outcome:
     order; ``done`` once it has left (finished, failed or cancelled); ``error`` why it failed
     (a :class:`~faster.errors.CancelledError` when cancelled); ``joined``: the
     ``time.perf_counter()`` of the round it joined in; ``batch``: the rows of the expert pass it
-    was a row of (1 when it ran its own step, 0 when no step ran)."""
+    was a row of (1 when it ran its own step, 0 when no step ran); ``finalized``: the
+    ``time.perf_counter()`` at which this round's deliveries were final (its Euler step and its
+    bookkeeping done; 0.0 when it produced none)."""
 
     key: Any
     produced: list[Produced] = field(default_factory=list)
@@ -56,6 +58,7 @@ class Outcome:
     error: BaseException | None = None
     joined: float = 0.0
     batch: int = 0
+    finalized: float = 0.0
 
 
 @dataclass(eq=False)
@@ -95,6 +98,7 @@ class BatchEngine:
         self.max_batch = int(max_batch)
         self._rows: list[_Row] = []
         self._joining: list[_Row] = []
+        self._made: Callable[[Outcome], None] | None = None  # this round's (step's ``made``)
 
     def __len__(self) -> int:
         """Requests in flight: running, and added but not yet joined."""
@@ -143,12 +147,15 @@ class BatchEngine:
         row = _Row(key, policy, request_id, observation, args, streamed, cancel, carry, step, pace=pace)
         self._joining.append(row)
 
-    def step(self, lookahead: float = 0.0) -> list[Outcome]:
+    def step(self, lookahead: float = 0.0, made: Callable[[Outcome], None] | None = None) -> list[Outcome]:
         """One round: the joiners' batched backbone pass, one batched expert step, the solo
         rows' steps; an :class:`Outcome` for every request in flight (possibly with nothing
         produced: a row that made no action final this step, or one its ``pace`` holds back).
         ``lookahead``: a row paced to step within that many seconds steps in this round
-        already (so that rows a little out of phase share their passes)."""
+        already (so that rows a little out of phase share their passes). ``made``: called with
+        each row's outcome the moment its step's bookkeeping is done, before the next row's
+        (a server sends its new actions from there: a row does not wait for the rows after it)."""
+        self._made = made
         now = time.perf_counter()
         outcomes: dict[int, Outcome] = {}
         joining, self._joining = self._joining, []
@@ -249,3 +256,7 @@ class BatchEngine:
                 out.done = True
         except BaseException as exc:  # noqa: BLE001 - this row's error (cancelled, diverged, ...)
             out.done, out.error = True, exc
+        if out.produced:
+            out.finalized = time.perf_counter()
+            if self._made is not None:
+                self._made(out)

@@ -66,6 +66,7 @@ __all__ = [
     "metadata",
     "MetadataFrame",
     "PartialFrame",
+    "encode_partial",
     "FinalFrame",
     "ReplyTiming",
     "ErrorFrame",
@@ -123,15 +124,15 @@ def _pack_default(obj: Any) -> Any:
     if isinstance(obj, (np.ndarray, np.generic)) and obj.dtype.kind in _REFUSED_KINDS:
         raise DTypeError(f"arrays of dtype {obj.dtype} are not sent (object, void and complex are refused)")
     if isinstance(obj, np.ndarray):
-        return {
-            b"__ndarray__": True,
-            b"data": np.ascontiguousarray(obj).tobytes(),
-            b"dtype": obj.dtype.str,
-            b"shape": list(obj.shape),
-        }
+        return _ndarray_map(obj)
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise DTypeError(f"cannot send an object of type {type(obj).__name__}")
+
+
+def _ndarray_map(a: np.ndarray) -> dict:
+    """openpi's map of an array (``tobytes`` is C order whatever the array's layout)."""
+    return {b"__ndarray__": True, b"data": a.tobytes(), b"dtype": a.dtype.str, b"shape": list(a.shape)}
 
 
 def _get(obj: Mapping, key: str) -> Any:
@@ -415,7 +416,7 @@ class PartialFrame:
         }
 
     def encode(self) -> bytes:
-        return packb(self.to_map())
+        return encode_partial(self.request_id, self.indices, self.actions, self.finalized_at)
 
     @classmethod
     def from_map(cls, msg: Any) -> PartialFrame:
@@ -438,6 +439,70 @@ class PartialFrame:
                 ErrorCode.NON_FINITE, "partial frame: an action holds NaN or inf (only final actions are sent)"
             )
         return cls(msg["request_id"], indices, actions, finalized)
+
+
+def encode_partial(request_id: Any, indices: np.ndarray, actions: np.ndarray, finalized_at: np.ndarray) -> bytes:
+    """The bytes of ``PartialFrame(request_id, indices, actions, finalized_at).encode()`` without
+    building the frame: the server's path, once per Euler step of every streaming request.
+    ``indices`` int64 [n], ``actions`` float32 [n, A], ``finalized_at`` float64 [n], as the
+    server makes them (other dtypes are converted as the frame would)."""
+    return msgpack.packb(
+        {
+            "type": PartialFrame.KIND,
+            "request_id": request_id,
+            "indices": _ndarray_map(np.asarray(indices, np.int64).reshape(-1)),
+            "actions": _ndarray_map(np.asarray(actions, np.float32)),
+            "finalized_at": _ndarray_map(np.asarray(finalized_at, np.float64)),
+        },
+        use_bin_type=True,
+    )
+
+
+_PARTIAL_KEYS = frozenset(("type", "request_id", "indices", "actions", "finalized_at"))
+_ARRAY_KEYS = frozenset((b"__ndarray__", b"data", b"dtype", b"shape"))
+_ITEMSIZE = {"<i8": 8, "<f4": 4, "<f8": 8}  # the partial frame's dtypes
+
+
+def _plain_array(m: Any, dtype: str, ndim: int) -> np.ndarray | None:
+    """An array map exactly as :func:`_ndarray_map` writes one, of ``dtype`` and ``ndim``
+    dimensions, as a writable array; None for anything else (the checked path decides)."""
+    if type(m) is not dict or m.keys() != _ARRAY_KEYS or m[b"__ndarray__"] is not True or m[b"dtype"] != dtype:
+        return None
+    data, shape = m[b"data"], m[b"shape"]
+    if type(data) is not bytes or type(shape) is not list or len(shape) != ndim:
+        return None
+    if not all(type(n) is int and n >= 0 for n in shape) or math.prod(shape) * _ITEMSIZE[dtype] != len(data):
+        return None
+    return np.frombuffer(data, dtype).reshape(shape).copy()
+
+
+def _plain_partial(data: bytes | bytearray | memoryview) -> PartialFrame | None:
+    """The partial frame a server of this module sends (:func:`encode_partial`), read with
+    the same checks as :meth:`PartialFrame.from_map` in a few numpy calls: the client's path,
+    once per frame. None for any frame that is not exactly such a valid partial frame: the
+    checked path then reads it, or says what is wrong with it (so an error is the same either
+    way; ``tests/test_protocol.py`` holds the two paths against each other)."""
+    try:
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:  # noqa: BLE001 - not msgpack: the checked path names the error
+        return None
+    if type(msg) is not dict or msg.keys() != _PARTIAL_KEYS or msg["type"] != PartialFrame.KIND:
+        return None
+    rid = msg["request_id"]
+    if not _valid_request_id(rid):
+        return None
+    indices = _plain_array(msg["indices"], "<i8", 1)
+    actions = _plain_array(msg["actions"], "<f4", 2)
+    finalized = _plain_array(msg["finalized_at"], "<f8", 1)
+    if indices is None or actions is None or finalized is None:
+        return None
+    n = len(indices)
+    if len(actions) != n or len(finalized) != n or (n and (indices.min() < 0 or not np.isfinite(actions).all())):
+        return None
+    frame = object.__new__(PartialFrame)  # its fields are what __post_init__ would make of them
+    for name, value in (("request_id", rid), ("indices", indices), ("actions", actions), ("finalized_at", finalized)):
+        object.__setattr__(frame, name, value)
+    return frame
 
 
 @dataclass(frozen=True)
@@ -579,6 +644,14 @@ def decode_server_frame(data: bytes | bytearray | memoryview | str) -> ServerFra
     error frame. Anything else raises :class:`ProtocolError` naming what is wrong."""
     if isinstance(data, str):
         raise ProtocolError(ErrorCode.TEXT_FRAME, "the server sent a text frame: the protocol is binary msgpack")
+    plain = _plain_partial(data)
+    if plain is not None:
+        return plain
+    return _checked_server_frame(data)
+
+
+def _checked_server_frame(data: bytes | bytearray | memoryview) -> ServerFrame:
+    """:func:`decode_server_frame` with every check spelled out (its path for all but plain partial frames)."""
     msg = unpackb(data)
     if not isinstance(msg, dict):
         raise ProtocolError(ErrorCode.BAD_TYPE, f"a frame is a msgpack map, got {type(msg).__name__}")

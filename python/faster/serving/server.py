@@ -83,11 +83,11 @@ from .protocol import (
     FinalFrame,
     FrameError,
     InferenceRequest,
-    PartialFrame,
     ProtocolError,
     ReplyTiming,
     code_for,
     decode_client_frame,
+    encode_partial,
     metadata,
     parse_request,
 )
@@ -611,14 +611,13 @@ class PolicyServer:
                 self._written = False
                 time.sleep(self.config.yield_after_write)
             t_round = time.perf_counter()
-            outcomes = engine.step(lookahead)
+            # each row's new actions go out the moment its step is done, before the next row's
+            outcomes = engine.step(lookahead, made=self._made)
+            for outcome in outcomes:  # then the final frames, and the bookkeeping of those that left
+                self._deliver(self._final_frames(outcome))
             stepped = sum(1 for o in outcomes if o.batch)
             if stepped:
                 self.metrics.batch_size.observe(stepped)
-            for outcome in outcomes:  # each request's frames out before the next's are made
-                items: list = []
-                self._frames(outcome, items)
-                self._deliver(items)
             round_time = time.perf_counter() - t_round
             for _ in range(_YIELDS):  # the senders write; the readers take in what came during the round
                 await asyncio.sleep(0)
@@ -630,36 +629,50 @@ class PolicyServer:
             return now
         return max(now, job.start + padded_time(self._pad, job.request.schedule, step))
 
-    def _frames(self, outcome, items: list) -> None:
-        """The frames of one request's round (and, once it has left, its bookkeeping), as
-        ``(job, frame, due, actions, finished)``: ``due`` the ``perf_counter`` at which the frame
-        may go out (now, or later by the latency profile), ``actions`` how many final actions
-        it carries."""
+    def _made(self, outcome) -> None:
+        """:meth:`BatchEngine.step`'s ``made``: a row's new actions onto its socket."""
+        self._deliver(self._partial_frames(outcome))
+
+    def _partial_frames(self, outcome) -> list:
+        """Streaming: the frame of the actions one request's round made final, as a list of
+        ``(job, frame, due, actions, finished)`` (:meth:`_deliver`): ``due`` the ``perf_counter``
+        at which the frame may go out (the moment its step made them final, or later by the
+        latency profile), ``actions`` how many final actions it carries. One step, one time."""
+        job: _Job = outcome.key
+        req = job.request
+        made = [p for p in outcome.produced if len(p.delivery.indices)] if req.stream else ()
+        if not made:
+            return []
+        now = time.perf_counter()
+        due = self._due(job, outcome.finalized or now, made[-1].step)
+        job.last_due = due
+        if job.ttfa is None:
+            job.ttfa = due - job.start
+        if len(made) == 1:
+            indices, actions = made[0].delivery.indices, made[0].delivery.actions
+        else:
+            indices = np.concatenate([p.delivery.indices for p in made])
+            actions = np.concatenate([p.delivery.actions for p in made])
+        n = len(indices)
+        frame = encode_partial(req.request_id, indices, actions, np.full(n, time.time() + (due - now)))
+        job.sent += n
+        self.stats.add("actions_sent", n)
+        return [(job, frame, due, n, False)]
+
+    def _final_frames(self, outcome) -> list:
+        """The final or error frame of a request that left in this round (and its bookkeeping),
+        as :meth:`_partial_frames` gives them."""
         job: _Job = outcome.key
         req, conn = job.request, job.conn
+        items: list = []
         now = time.perf_counter()
-        if req.stream:  # one frame for the actions this round's step made final (one step: one time)
-            made = [p for p in outcome.produced if len(p.delivery.indices)]
-            if made:
-                due = self._due(job, now, made[-1].step)
-                job.last_due = due
-                if job.ttfa is None:
-                    job.ttfa = due - job.start
-                indices = np.concatenate([p.delivery.indices for p in made])
-                actions = np.concatenate([p.delivery.actions for p in made])
-                n = len(indices)
-                wall = time.time() + (due - now)
-                items.append(
-                    (job, PartialFrame(req.request_id, indices, actions, np.full(n, wall)).encode(), due, n, False)
-                )
-                job.sent += n
-                self.stats.add("actions_sent", n)
+        finalized = outcome.finalized or now
         for produced in outcome.produced:
             d = produced.delivery
             if not d.done:
                 continue
             n = len(d.indices)
-            due = max(self._due(job, now, produced.step if req.stream else None), job.last_due)
+            due = max(self._due(job, finalized, produced.step if req.stream else None), job.last_due)
             wall = time.time() + (due - now)
             job.last_due = due
             if n and job.ttfa is None:
@@ -709,6 +722,7 @@ class PolicyServer:
                 items.append((job, ErrorFrame(code, message, req.request_id).encode(), due, 0, True))
         if outcome.done:
             self._queue.release(conn, job.last_due if self._pad is not None else None)
+        return items
 
     def _deliver(self, items: list) -> None:
         """Queues each frame on its connection now, or at its padded time; one connection's
