@@ -612,6 +612,12 @@ def delivery() -> str:
     return _bench("bench_server").table(_bench("report").delivery_result(_load("report.json")))
 
 
+def ab_delivery() -> str:
+    """Delivery of a checkout against an earlier revision, side by side
+    (``benches/ab_delivery.py``'s own table)."""
+    return _bench("ab_delivery").table(_load("ab_delivery.json"))
+
+
 def batching() -> str:
     """Continuous batching against sequential serving (``benches/bench_batching.py``'s own table
     and its targets)."""
@@ -691,6 +697,7 @@ TABLES: dict[str, Callable[[], str]] = {
     "benches/results/live/diag/tuning_*.json": tuning_diagnostics("live/diag/tuning_*.json"),
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,
+    "benches/results/ab_delivery.json": ab_delivery,
     "benches/results/batching.json": batching,
     "benches/results/study/pilot_*.json#straightness": pilot_straightness,
     "benches/results/study/pilot_*.json#deviation": pilot_deviation,

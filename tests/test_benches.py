@@ -150,3 +150,25 @@ def test_the_delivery_bench_runs_each_measurement_shared_and_pinned():
         assert runs["load"]["misordered"] == 0 and runs["load"]["errors"] == 0
     if before is not None:
         assert os.sched_getaffinity(0) == before  # the clients' pin ends with their run
+
+
+def test_the_side_by_side_delivery_pairs_each_repeat_and_takes_medians():
+    ab = _script("ab_delivery")
+    keys = ab.KEYS
+
+    def run(base: float, head: float) -> dict:
+        return {"base": dict.fromkeys(keys, base), "head": dict.fromkeys(keys, head)}
+
+    # the VM slows between repeats: each pair's ratio stays 0.5 while the medians drift
+    s = ab.summary([run(1.0, 0.5), run(4.0, 2.0), run(2.0, 1.0)])
+    assert s["ratio"] == dict.fromkeys(keys, 0.5)
+    assert s["base"] == dict.fromkeys(keys, 2.0) and s["head"] == dict.fromkeys(keys, 1.0)
+    assert "0.50x" in ab.table({"base_rev": "abc", "head_rev": "def", "summary": s})
+    both = ab.summary(
+        [{n: {**r[n], **{f"pinned_{k}": v for k, v in r[n].items()}} for n in r} for r in [run(1.0, 0.5)]]
+    )
+    assert both["ratio"]["pinned_load_p99_ms"] == 0.5 and "pinned" in ab.table(
+        {"base_rev": "a", "head_rev": "b", "summary": both}
+    )
+    with pytest.raises(SystemExit):  # the base revision is required
+        ab.main([])
