@@ -366,7 +366,8 @@ def test_bid_over_the_server_chooses_what_the_policy_chooses(tiny_policy):
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients(tiny, monkeypatch, wait_until):
+@pytest.mark.parametrize("where", ["_made", "_final_frames"])  # inside the engine's pass, and after it
+def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients(tiny, monkeypatch, wait_until, where):
     from websockets.exceptions import ConnectionClosed
 
     from faster.serving import server as server_module
@@ -376,11 +377,11 @@ def test_a_model_loop_that_fails_stops_the_server_instead_of_hanging_its_clients
     def broken(self, outcome):
         raise RuntimeError("a bug in the frames")
 
-    monkeypatch.setattr(server_module.PolicyServer, "_final_frames", broken)
+    monkeypatch.setattr(server_module.PolicyServer, where, broken)
     srv = PolicyServer(tiny, ServerConfig(port=0)).start()
     try:
         with PolicyClient(srv.uri) as c, pytest.raises(ConnectionClosed):  # it goes down with the server
-            c.infer(dict(tiny.example_observation(0), time=0.0), timeout=20)
+            list(c.stream(dict(tiny.example_observation(0), time=0.0), timeout=20))  # streamed: both run
         wait_until(lambda: srv._thread is not None and not srv._thread.is_alive(), 20, "the server to stop")
         assert isinstance(srv._failure, RuntimeError)
     finally:
