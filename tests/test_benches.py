@@ -156,7 +156,7 @@ def test_the_side_by_side_delivery_pairs_each_repeat_and_takes_medians():
     ab = _script("ab_delivery")
     keys = ab.KEYS
 
-    def run(base: float, head: float) -> dict:
+    def run(base: float, head: float, keys=keys) -> dict:
         return {"base": dict.fromkeys(keys, base), "head": dict.fromkeys(keys, head)}
 
     # the VM slows between repeats: each pair's ratio stays 0.5 while the medians drift
@@ -164,11 +164,8 @@ def test_the_side_by_side_delivery_pairs_each_repeat_and_takes_medians():
     assert s["ratio"] == dict.fromkeys(keys, 0.5)
     assert s["base"] == dict.fromkeys(keys, 2.0) and s["head"] == dict.fromkeys(keys, 1.0)
     assert "0.50x" in ab.table({"base_rev": "abc", "head_rev": "def", "summary": s})
-    both = ab.summary(
-        [{n: {**r[n], **{f"pinned_{k}": v for k, v in r[n].items()}} for n in r} for r in [run(1.0, 0.5)]]
-    )
-    assert both["ratio"]["pinned_load_p99_ms"] == 0.5 and "pinned" in ab.table(
-        {"base_rev": "a", "head_rev": "b", "summary": both}
-    )
+    both = ab.summary([run(1.0, 0.5, (*keys, *ab.PINNED))])  # and the pinned placement's rows
+    assert both["ratio"]["pinned_load_p99_ms"] == 0.5
+    assert "| pinned |" in ab.table({"base_rev": "a", "head_rev": "b", "summary": both})
     with pytest.raises(SystemExit):  # the base revision is required
         ab.main([])

@@ -644,7 +644,7 @@ class PolicyServer:
         if not made:
             return []
         now = time.perf_counter()
-        due = self._due(job, outcome.finalized or now, made[-1].step)
+        due = self._due(job, outcome.finalized, made[-1].step)  # set: it produced
         job.last_due = due
         if job.ttfa is None:
             job.ttfa = due - job.start
@@ -666,13 +666,12 @@ class PolicyServer:
         req, conn = job.request, job.conn
         items: list = []
         now = time.perf_counter()
-        finalized = outcome.finalized or now
         for produced in outcome.produced:
             d = produced.delivery
             if not d.done:
                 continue
             n = len(d.indices)
-            due = max(self._due(job, finalized, produced.step if req.stream else None), job.last_due)
+            due = max(self._due(job, outcome.finalized, produced.step if req.stream else None), job.last_due)
             wall = time.time() + (due - now)
             job.last_due = due
             if n and job.ttfa is None:
