@@ -71,6 +71,18 @@ LAYERS = [
         ],
     ),
     (
+        "integrations",
+        [
+            ("faster.integrations.lerobot.policy", "a LeRobot pi05 / SmolVLA policy as a faster.Policy (`wrap`)"),
+            ("faster.integrations.lerobot.experts", "the backbone and expert calls per LeRobot architecture"),
+            ("faster.integrations.lerobot.training", "Alg. 1's loss on a LeRobot policy"),
+            ("faster.integrations.lerobot.trainer", "`faster train --init lerobot:DIR`"),
+            ("faster.integrations.lerobot.loading", '`faster.load_policy("lerobot:DIR")`'),
+            ("faster.integrations.lerobot.dataset", "LeRobotDataset v3 both ways"),
+            ("faster.integrations.lerobot.tiny", "tiny offline pi05 and SmolVLA"),
+        ],
+    ),
+    (
         "studies",
         [
             ("faster.studies.evaluation", "closed-loop evaluation (`faster eval`)"),

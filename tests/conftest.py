@@ -5,6 +5,7 @@ A quick run leaves out the end-to-end tests: ``pytest -m "not slow"`` (``make te
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede any mujoco import
+os.environ["HF_HUB_OFFLINE"] = "1"  # no test may reach the Hugging Face Hub (lerobot, transformers)
 
 import time
 

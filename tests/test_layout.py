@@ -10,7 +10,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGE = ROOT / "python" / "faster"
 # In order: a module may import its own layer and the layers before it.
-LAYERS = ("core", "policy", "runtime", "serving", "sim", "training", "studies", "cli")
+LAYERS = ("core", "policy", "runtime", "serving", "sim", "training", "integrations", "studies", "cli")
 # The one import against the order: the simulator writes its demonstrations in the trainer's
 # episode format (and the trainer's on-policy aggregation drives the simulator).
 EXCEPTIONS = {("faster.sim.rollout", "faster.training.data")}

@@ -24,6 +24,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "serve": ("websockets", "msgpack", "prometheus_client"),
     "sim": ("mujoco", "PIL", "tqdm"),
     "plot": ("matplotlib",),
+    "lerobot": ("lerobot", "torch", "safetensors", "tqdm"),
 }
 
 

@@ -156,6 +156,16 @@ def _schedule(args: argparse.Namespace) -> int:
 def _train(args: argparse.Namespace) -> int:
     from .training import train
 
+    if args.init.startswith("lerobot:"):  # a LeRobot pi05 / SmolVLA checkpoint: its own loop, FASTER's loss
+        from .integrations.lerobot.trainer import train_lerobot
+
+        cfg = train.config_from_args(args)
+        result = train_lerobot(cfg, meta={"command": " ".join(sys.argv)})
+        print(
+            f"trained {result['steps']} steps in {result['seconds']:.1f} s -> {cfg.out} (a LeRobot checkpoint); "
+            f"train loss {result['final'].get('train', float('nan')):.4f}"
+        )
+        return 0
     return train.run_cli(args)
 
 

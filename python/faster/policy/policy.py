@@ -14,6 +14,7 @@ Actions, prefixes and states are in the robot's units; normalization is internal
 
 from __future__ import annotations
 
+import importlib
 import time
 import warnings
 from collections.abc import Mapping
@@ -80,6 +81,9 @@ def resolve_checkpoint(path: str | Path) -> Path:
 class Policy:
     """A :class:`~faster.policy.model.PolicyNet` ready to act: see the module docstring."""
 
+    #: The observation keys the network reads (the runtime passes only these; None: all).
+    observation_keys: tuple[str, ...] | None = ("images", "state", "prompt")
+
     def __init__(
         self,
         model: PolicyNet,
@@ -89,11 +93,16 @@ class Policy:
     ):
         self.device = torch.device(device)
         self.model = model.to(self.device).eval().requires_grad_(False)
-        self.meta = dict(meta or {})
         cfg = model.cfg
+        self._init_sampling(cfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0, meta, rtc_beta)
+
+    def _init_sampling(self, horizon: int, steps: int, alpha: float, u0: float | None, meta, rtc_beta: float) -> None:
+        """The sampling state every policy has, whatever its network: the two schedules (eq.
+        supp3-supp4), ``meta`` and what its training recorded (``meta["train_config"]``)."""
+        self.meta = dict(meta or {})
         self._schedules = {
-            "has": HorizonAwareSchedule(cfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0),
-            "constant": ConstantSchedule(cfg.horizon, cfg.num_steps),
+            "has": HorizonAwareSchedule(horizon, steps, alpha, u0),
+            "constant": ConstantSchedule(horizon, steps),
         }
         self.rtc_beta = rtc_beta
         train_cfg = self.meta.get("train_config") if isinstance(self.meta.get("train_config"), dict) else {}
@@ -130,8 +139,41 @@ class Policy:
     def encode(self, observation: Mapping[str, Any], grad_ready: bool = False) -> PrefixCache:
         """The backbone pass for one observation (batch 1). ``grad_ready``: no inference mode
         (RTC differentiates the expert through the cache)."""
-        arrays = validate_observation(observation, self.config)
-        return self._encode(arrays, grad_ready)
+        return self._encode(self.check_observation(observation), grad_ready)
+
+    # The model's side of a policy: what a policy of another network (faster.integrations) overrides.
+    def check_observation(self, observation: Mapping[str, Any]) -> dict[str, Any]:
+        """The checked observation (raises naming what is wrong): what :meth:`encode_batch` takes."""
+        return validate_observation(observation, self.config)
+
+    @property
+    def model_action_dim(self) -> int:
+        """The width of the actions the network integrates (the robot's action size here; a
+        network that pads its actions, as pi05 and SmolVLA do, integrates more)."""
+        return self.config.action_dim
+
+    def _model_rows(self, rows: torch.Tensor, arrays: dict[str, Any]) -> torch.Tensor:
+        """Robot-unit action rows [n, action_dim] (float32, a copy) -> the network's units."""
+        k = self.config.relative_action_dims
+        if k:  # robot units -> the model's offsets from the observed state
+            rows[:, :k] -= torch.from_numpy(arrays["state"][:k])
+        return self.model.normalize_actions(rows.to(self.device))
+
+    def _action_map(self, arrays: dict[str, Any]):
+        """The function from the network's action rows ([..., model_action_dim] numpy, a view of
+        the sampler's buffer) to new float32 arrays in robot units, for this observation."""
+        mean, std = self._action_stats()
+        k = self.config.relative_action_dims
+        offset = arrays["state"][:k]
+
+        def unnormalize(a: np.ndarray) -> np.ndarray:  # a: a view of the sampler's buffer
+            out = np.multiply(a, std)
+            out += mean
+            if k:  # offsets from the observed state -> robot units
+                out[..., :k] += offset
+            return out
+
+        return unnormalize
 
     def _encode(self, arrays: dict[str, np.ndarray], grad_ready: bool) -> PrefixCache:
         dev = self.device
@@ -160,33 +202,28 @@ class Policy:
 
         return velocity
 
-    def _prefix(self, prefix: Any, delay: int, guided: bool, state: np.ndarray) -> torch.Tensor | None:
-        cfg = self.config
+    def _prefix(self, prefix: Any, delay: int, guided: bool, arrays: dict[str, Any]) -> torch.Tensor | None:
         if prefix is None:
             return None
         p = _as_tensor(prefix, "prefix").detach().to(torch.float32)
         check_prefix(
             p,
             delay,
-            cfg.action_dim,
+            self.config.action_dim,
             at_least=guided,
             all_finite=lambda t: bool(torch.isfinite(t).all()),
         )
-        k = cfg.relative_action_dims
-        if k:  # robot units -> the model's offsets from the observed state
-            p = p.clone()
-            p[:, :k] -= torch.from_numpy(state[:k])
-        return self.model.normalize_actions(p.to(self.device))
+        return self._model_rows(p.clone(), arrays)
 
     def _noise(self, noise: Any, seed: int | None) -> torch.Tensor:
         cfg = self.config
         if noise is not None:
             n = _as_tensor(noise, "noise")
-            if tuple(n.shape) != (cfg.horizon, cfg.action_dim):
-                raise ShapeError(f"noise: expected shape [{cfg.horizon}, {cfg.action_dim}], got {list(n.shape)}")
+            if tuple(n.shape) != (cfg.horizon, self.model_action_dim):
+                raise ShapeError(f"noise: expected shape [{cfg.horizon}, {self.model_action_dim}], got {list(n.shape)}")
             return n if (n.device == self.device and n.dtype == torch.float32) else n.to(self.device, torch.float32)
         gen = None if seed is None else torch.Generator().manual_seed(int(seed))
-        return torch.randn(cfg.horizon, cfg.action_dim, generator=gen).to(self.device)
+        return torch.randn(cfg.horizon, self.model_action_dim, generator=gen).to(self.device)
 
     # ------------------------------------------------------------------------------------- API
     def stream(
@@ -237,7 +274,7 @@ class Policy:
 
         velocity = _cancellable(fn, cancel)
 
-        carried = None if carry is None else (carry[0], self._to_model(carry[1], arrays["state"], "carry"))
+        carried = None if carry is None else (carry[0], self._to_model(carry[1], arrays, "carry"))
         stream = StaircaseSampler(velocity, self._schedules["constant"]).stream(
             prep.noise, prep.delay, prep.prefix, carried, start_time=t0, action_map=prep.unnormalize
         )
@@ -311,23 +348,11 @@ class Policy:
                 f"({self.max_trained_delay}); its actions are out of distribution",
                 stacklevel=3,
             )
-        arrays = validate_observation(observation, cfg)
+        arrays = self.check_observation(observation)
         check_prefix_given(prefix is not None, delay, cfg.action_dim)
-        prefix_n = self._prefix(prefix, delay, spec.guided, arrays["state"])
+        prefix_n = self._prefix(prefix, delay, spec.guided, arrays)
         noise_t = self._noise(noise, seed)
-        mean, std = self._action_stats()
-
-        k = cfg.relative_action_dims
-        offset = arrays["state"][:k]
-
-        def unnormalize(a: np.ndarray) -> np.ndarray:  # a: a view of the sampler's buffer
-            out = np.multiply(a, std)
-            out += mean
-            if k:  # offsets from the observed state -> robot units
-                out[..., :k] += offset
-            return out
-
-        return _Prepared(arrays, int(delay), horizon, prefix_n, noise_t, unnormalize)
+        return _Prepared(arrays, int(delay), horizon, prefix_n, noise_t, self._action_map(arrays))
 
     def encode_batch(self, arrays: list[dict[str, np.ndarray]]) -> list[PrefixCache]:
         """One backbone pass for many checked observations (``validate_observation``'s arrays);
@@ -349,15 +374,12 @@ class Policy:
         with torch.inference_mode():
             return self.model.velocity(PrefixCache.cat(caches), x, tau)
 
-    def _to_model(self, rows: Any, state: np.ndarray, name: str) -> torch.Tensor:
+    def _to_model(self, rows: Any, arrays: dict[str, Any], name: str) -> torch.Tensor:
         """Robot-unit action rows -> the model's normalized (and state-relative) units."""
         p = _as_tensor(rows, name).detach().to(torch.float32).clone()
         if p.ndim != 2 or p.shape[1] != self.config.action_dim or bool(torch.isinf(p).any()):
             raise ShapeError(f"{name}: expected [rows, {self.config.action_dim}] without inf, got {list(p.shape)}")
-        k = self.config.relative_action_dims
-        if k:
-            p[:, :k] -= torch.from_numpy(state[:k])
-        return self.model.normalize_actions(p.to(self.device))
+        return self._model_rows(p, arrays)
 
     def _samples(self, arrays: dict[str, np.ndarray], noise: torch.Tensor, cancel: Any) -> np.ndarray:
         """Chunks [K, H, D] in robot units, one per noise row [K, H, D], with the constant
@@ -368,12 +390,7 @@ class Policy:
 
         stream = StreamingSampler(velocity, self._schedules["constant"]).stream(noise.to(self.device))
         stream.run()
-        mean, std = self._action_stats()
-        out = stream.state().cpu().numpy() * std + mean
-        k = self.config.relative_action_dims
-        if k:
-            out[..., :k] += arrays["state"][:k]
-        return out.astype(np.float32)
+        return self._action_map(arrays)(stream.state().cpu().numpy()).astype(np.float32)
 
     def _bid_stream(self, arrays, prefix: Any, seed: int | None, t0: float, cancel: Any) -> _ChosenChunk:
         weak = self.weak_policy
@@ -386,7 +403,7 @@ class Policy:
             raise InvalidArgumentError("the weak policy must have this policy's horizon and action size")
         cfg = self.config
         gen = None if seed is None else torch.Generator().manual_seed(int(seed))
-        shape = (BID_SAMPLES, cfg.horizon, cfg.action_dim)
+        shape = (BID_SAMPLES, cfg.horizon, self.model_action_dim)
         noise_strong, noise_weak = torch.randn(*shape, generator=gen), torch.randn(*shape, generator=gen)
         strong = self._samples(arrays, noise_strong, cancel)
         weak_chunks = weak._samples(arrays, noise_weak, cancel)  # the same preset: the same arrays
@@ -474,6 +491,23 @@ class _ChosenChunk:
         return self._chunk.copy()
 
 
+#: Checkpoints of other projects, by the prefix of their path: ``"PREFIX:DIR"`` is loaded by the
+#: function named here (``module:function``, imported on first use: the integrations sit above
+#: this layer), called as ``load(path, device=...)``.
+LOADERS = {"lerobot:": "faster.integrations.lerobot.loading:load"}
+
+
+def _loader_for(path: Any):
+    """The loader of ``path``'s prefix (:data:`LOADERS`), or None for this project's checkpoints."""
+    if path is None:
+        return None
+    for prefix, target in LOADERS.items():
+        if str(path).startswith(prefix):
+            module, _, name = target.partition(":")
+            return getattr(importlib.import_module(module), name)
+    return None
+
+
 def load_policy(
     path: str | Path | None = None,
     preset: str | None = None,
@@ -482,13 +516,19 @@ def load_policy(
 ) -> Policy:
     """A ready policy.
 
-    ``path``: a checkpoint directory (``config.json`` + ``model.safetensors``) or the name of a
+    ``path``: a checkpoint directory (``config.json`` + ``model.safetensors``), ``"lerobot:DIR"``
+    (a LeRobot pi05 or SmolVLA checkpoint, :mod:`faster.integrations.lerobot`) or the name of a
     shipped one (``"reaction"``, ``"pick"``, ``"reaction/rtc-train"``, ...: ``shipped_checkpoints()``);
     None with no preset: the default shipped checkpoint (``reaction/faster``). ``preset``: an untrained network of that
     preset (for benchmarks and tests), with ``config_overrides`` (e.g. ``action_dim=7``).
     """
     if path is not None and preset is not None:
         raise InvalidArgumentError("pass either path or preset, not both")
+    loader = _loader_for(path)
+    if loader is not None:  # another project's checkpoint (faster.integrations)
+        if config_overrides:
+            raise InvalidArgumentError(f"config overrides {sorted(config_overrides)} apply only with preset=...")
+        return loader(path, device=str(device))
     if preset is not None:
         cfg = policy_config(preset, **config_overrides)
         with torch.random.fork_rng(devices=[]):

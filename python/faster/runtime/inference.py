@@ -84,7 +84,8 @@ def carried_stream(
     when its schedule continues the previous call's buffer (pi-R^2; ``step`` its control step).
     Returns the stream and whether it carries: then the carry is forgotten now (a failed call
     leaves nothing to carry) and the caller keeps ``stream.carry()`` once the stream has run."""
-    obs = {k: observation[k] for k in _OBS_KEYS if k in observation}
+    keys = getattr(policy, "observation_keys", _OBS_KEYS)  # the model's inputs (None: all of them)
+    obs = dict(observation) if keys is None else {k: observation[k] for k in keys if k in observation}
     extra = {}
     if carry is not None and sampling_schedule(schedule).carried:
         extra["carry"] = carry.rows_for(step, delay)

@@ -1,0 +1,30 @@
+"""FASTER on LeRobot's flow policies (pi05, SmolVLA): wrap, fine-tune with Alg. 1, load.
+
+    from faster.integrations.lerobot import wrap
+    fp = wrap(policy)            # a LeRobot PI05Policy / SmolVLAPolicy -> a faster.Policy
+    for event in fp.stream(batch, delay=2, prefix=committed, horizon=5):
+        ...
+
+Needs the ``lerobot`` extra (``pip install 'faster[lerobot]'``; lerobot 0.7 needs Python >= 3.12).
+:mod:`.policy` wraps, :mod:`.experts` holds the per-architecture calls, :mod:`.tiny` builds
+tiny offline models for tests and experiments.
+"""
+
+from .experts import SUPPORTED
+from .loading import PREFIX, load
+from .policy import FASTER_DEFAULTS, LeRobotPolicy, LeRobotSpec, wrap
+from .training import FasterLoss, FasterLossConfig, faster_loss, save
+
+__all__ = [
+    "wrap",
+    "load",
+    "save",
+    "LeRobotPolicy",
+    "LeRobotSpec",
+    "FasterLoss",
+    "FasterLossConfig",
+    "faster_loss",
+    "FASTER_DEFAULTS",
+    "SUPPORTED",
+    "PREFIX",
+]

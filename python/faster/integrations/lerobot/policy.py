@@ -1,0 +1,254 @@
+"""A LeRobot pi05 or SmolVLA policy under FASTER: :func:`wrap` gives a :class:`faster.Policy`.
+
+    from faster.integrations.lerobot import wrap
+    fp = wrap(policy)                                   # a LeRobot PI05Policy or SmolVLAPolicy
+    chunk = fp.sample(batch, schedule="constant", noise=noise)   # == policy.predict_action_chunk
+    for event in fp.stream(batch, delay=2, prefix=committed, horizon=5):   # FASTER (Alg. 2)
+        robot.queue(event.index, event.action)
+
+The wrapped policy runs the backbone once per request (the prefix KV cache: t_VLM), then one
+expert call per Euler step with a per-token flow time (t_AE), through the same
+:class:`~faster.StreamingSampler` and Rust core as this project's own VLA: the Horizon-Aware
+Schedule, streaming, early stop at [d, d + s), action-prefix conditioning (Appendix C), and the
+other schedules of :func:`faster.schedule.sampling_schedule` (constant, inference-time RTC,
+pi-R^2's staircase; BID with a weak policy).
+
+Units: ``batch`` is the LeRobot batch dict the policy takes (what its pre-processor gives: float
+images in [0, 1] per camera key, ``observation.state``, the language token ids and mask), batch
+size 1 for :meth:`~faster.Policy.stream` (any size for :meth:`LeRobotPolicy.sample`); actions,
+prefixes and noise are in the policy's own units (normalized, as ``predict_action_chunk`` returns
+them), actions [.., action_dim] and noise [H, max_action_dim] (LeRobot pads actions to
+``max_action_dim``; a prefix is padded with zeros as its training pads the actions).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from contextlib import nullcontext
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..._extras import requires
+from ...errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
+from ...policy.policy import Policy
+from ...policy.sampler import StreamingSampler, _as_tensor
+from ...schedule import sampling_schedule
+from .experts import PrefixKV, expert_for
+
+with requires("lerobot", __name__):
+    import torch
+
+__all__ = ["LeRobotPolicy", "LeRobotSpec", "wrap", "FASTER_DEFAULTS"]
+
+#: The FASTER settings a wrapped policy samples with when its checkpoint records none (Section 3.2).
+FASTER_DEFAULTS = {"alpha": 0.6, "u0": None, "max_delay": None, "mix_p": None}
+
+
+@dataclass(frozen=True)
+class LeRobotSpec:
+    """What the sampler and the server read of a wrapped policy (the role of
+    :class:`~faster.policy.config.PolicyConfig` for this project's own VLA)."""
+
+    architecture: str
+    horizon: int
+    action_dim: int
+    model_action_dim: int
+    num_steps: int
+    alpha: float
+    u0: float | None
+    image_keys: tuple[str, ...]
+    required_keys: tuple[str, ...]
+    relative_action_dims: int = 0
+
+
+class LeRobotPolicy(Policy):
+    """A LeRobot flow policy behind :class:`faster.Policy`'s API (see the module).
+
+    ``alpha`` / ``u0``: the Horizon-Aware Schedule (eq. supp3; ``u0`` None: (N - 1) / N);
+    ``num_steps``: N (default: the policy's own); ``max_delay`` / ``mix_p``: what its FASTER
+    fine-tuning used (:mod:`faster.integrations.lerobot.training`), as recorded beside the
+    checkpoint; they set :attr:`max_trained_delay` and :attr:`default_schedule` (``"constant"``
+    for a policy never trained on HAS times, p = 0 or unknown)."""
+
+    observation_keys = None  # a LeRobot batch: every key goes to the policy (check_batch)
+
+    def __init__(
+        self,
+        policy,
+        *,
+        alpha: float = 0.6,
+        u0: float | None = None,
+        num_steps: int | None = None,
+        max_delay: int | None = None,
+        mix_p: float | None = None,
+        device: str | torch.device | None = None,
+        rtc_beta: float = 5.0,
+        meta: dict[str, Any] | None = None,
+    ):
+        self.expert = expert_for(policy)
+        self.lerobot = policy
+        if device is None:
+            device = next(policy.parameters()).device
+        self.device = torch.device(device)
+        self.model = policy.to(self.device).eval()
+        cfg = policy.config
+        steps = int(num_steps if num_steps is not None else getattr(cfg, "num_inference_steps", None) or cfg.num_steps)
+        ex = self.expert
+        image_keys = tuple(k for k, f in cfg.input_features.items() if f.type.value == "VISUAL")
+        self._spec = LeRobotSpec(
+            ex.type, ex.horizon, ex.action_dim, ex.model_action_dim, steps, float(alpha), u0, image_keys,
+            tuple(ex.required_keys()),
+        )  # fmt: skip
+        info = dict(meta or {})
+        # mix_p None (unknown): the stock policy, trained on the constant schedule only.
+        info.setdefault("train_config", {"max_delay": max_delay, "mix_p": 0.0 if mix_p is None else mix_p})
+        self._init_sampling(ex.horizon, steps, float(alpha), u0, info, rtc_beta)
+
+    @property
+    def config(self) -> LeRobotSpec:
+        return self._spec
+
+    @property
+    def model_action_dim(self) -> int:
+        return self._spec.model_action_dim
+
+    # ------------------------------------------------------------------ the model's side (hooks)
+    def check_observation(self, observation: Mapping[str, Any]) -> dict[str, torch.Tensor]:
+        """A LeRobot batch of size 1, checked: see :meth:`check_batch`."""
+        return self.check_batch(observation, single=True)
+
+    def check_batch(self, batch: Mapping[str, Any], single: bool = False) -> dict[str, torch.Tensor]:
+        """The batch's tensors on the policy's device, or a clear error naming the key: not a
+        mapping, a key the policy needs missing (the language tokens and mask; SmolVLA's state;
+        at least one camera), a value that is not a tensor or array, batch sizes that differ (or
+        not 1 with ``single``), a NaN or inf in a float input."""
+        if not isinstance(batch, Mapping):
+            raise DTypeError(f"the batch must be a dict of tensors (a LeRobot batch), got {type(batch).__name__}")
+        spec = self._spec
+        missing = [k for k in spec.required_keys if k not in batch]
+        if not any(k in batch for k in spec.image_keys):
+            missing.append(" or ".join(spec.image_keys))
+        if missing:
+            raise InvalidArgumentError(f"the batch lacks {missing} ({spec.architecture} needs them)")
+        out: dict[str, torch.Tensor] = {}
+        sizes = set()
+        for key, value in batch.items():
+            if isinstance(value, np.ndarray):
+                value = torch.from_numpy(value)
+            if not isinstance(value, torch.Tensor):
+                if key in spec.required_keys or key in spec.image_keys:
+                    raise DTypeError(f"batch[{key!r}] must be a tensor or array, got {type(value).__name__}")
+                out[key] = value  # task strings and the like pass through
+                continue
+            if value.ndim == 0:
+                raise ShapeError(f"batch[{key!r}] has no batch dimension")
+            sizes.add(int(value.shape[0]))
+            if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                raise NonFiniteError(f"batch[{key!r}] holds NaN or inf")
+            out[key] = value.to(self.device)
+        if len(sizes) > 1:
+            raise ShapeError(f"the batch's tensors have different batch sizes {sorted(sizes)}")
+        if single and sizes != {1}:
+            raise ShapeError(f"stream() takes one observation (batch size 1), got {sorted(sizes)}; sample() takes more")
+        return out
+
+    def _model_rows(self, rows: torch.Tensor, arrays: dict[str, Any]) -> torch.Tensor:
+        pad = self._spec.model_action_dim - rows.shape[-1]
+        return torch.nn.functional.pad(rows, (0, pad)).to(self.device) if pad else rows.to(self.device)
+
+    def _action_map(self, arrays: dict[str, Any]):
+        dim = self._spec.action_dim
+
+        def unpad(a: np.ndarray) -> np.ndarray:
+            return np.array(a[..., :dim], dtype=np.float32)
+
+        return unpad
+
+    def _encode(self, arrays: dict[str, torch.Tensor], grad_ready: bool) -> PrefixKV:
+        if grad_ready:  # plain tensors (not inference tensors): RTC differentiates through the expert
+            with torch.inference_mode(False), torch.no_grad():
+                return self.expert.encode(arrays)
+        with torch.inference_mode():
+            return self.expert.encode(arrays)
+
+    def encode_batch(self, arrays: list[dict[str, torch.Tensor]]) -> list[PrefixKV]:
+        keys = [k for k, v in arrays[0].items() if isinstance(v, torch.Tensor)]
+        batch = {k: torch.cat([a[k] for a in arrays]) for k in keys}
+        with torch.inference_mode():
+            kv = self.expert.encode(batch)
+        return [kv.row(i) for i in range(len(arrays))]
+
+    def velocity_fn(self, cache: PrefixKV, grad_ready: bool = False):
+        expert = self.expert
+
+        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+            single = x.ndim == 2
+            xb, tb = (x.unsqueeze(0), tau.unsqueeze(0)) if single else (x, tau)
+            with nullcontext() if grad_ready else torch.inference_mode():
+                v = expert.velocity(cache, xb, tb)
+            return v[0] if single else v
+
+        return velocity
+
+    def velocity_batch(self, caches: list[PrefixKV], x: Any, tau: Any) -> torch.Tensor:
+        if not isinstance(x, torch.Tensor):
+            x, tau = torch.stack(list(x)), torch.stack(list(tau))
+        with torch.inference_mode():
+            return self.expert.velocity(PrefixKV.cat(caches), x, tau)
+
+    def example_observation(self, seed: int = 0) -> dict[str, torch.Tensor]:
+        from .tiny import example_batch
+
+        return example_batch(self.lerobot, seed=seed)
+
+    # ------------------------------------------------------------------------------------ API
+    def sample(
+        self,
+        batch: Mapping[str, Any],
+        schedule: str = "has",
+        *,
+        noise: Any = None,
+        seed: int | None = None,
+        delay: int = 0,
+        prefix: Any = None,
+    ) -> torch.Tensor:
+        """The whole chunk [B, H, action_dim] for a batch of any size, all N steps.
+
+        ``schedule="constant"`` with the same ``noise`` [B, H, max_action_dim] is the chunk
+        ``policy.predict_action_chunk(batch, noise=noise)`` gives (the same Euler steps; to
+        float rounding). ``"has"``: the Horizon-Aware Schedule; ``delay`` d with ``prefix``
+        [B, d, action_dim] (or [d, action_dim] for every row): prefix conditioning."""
+        spec = sampling_schedule(schedule)
+        if spec.sampler != "stream":
+            raise InvalidArgumentError(
+                f"sample() runs the plain schedules (has, constant); {schedule!r} runs in stream()"
+            )
+        checked = self.check_batch(batch)
+        b = next(v.shape[0] for v in checked.values() if isinstance(v, torch.Tensor))
+        shape = (b, self._spec.horizon, self._spec.model_action_dim)
+        if noise is None:
+            gen = None if seed is None else torch.Generator().manual_seed(int(seed))
+            noise_t = torch.randn(*shape, generator=gen)
+        else:
+            noise_t = _as_tensor(noise, "noise")
+            if tuple(noise_t.shape) != shape:
+                raise ShapeError(f"noise: expected shape {list(shape)}, got {list(noise_t.shape)}")
+        prefix_t = None
+        if prefix is not None:
+            p = _as_tensor(prefix, "prefix").detach().to(torch.float32)
+            p = p.expand(b, *p.shape) if p.ndim == 2 else p
+            prefix_t = self._model_rows(p, checked)
+        kv = self._encode(checked, grad_ready=False)
+        stream = StreamingSampler(self.velocity_fn(kv), self.schedule(schedule)).stream(
+            noise_t.to(self.device, torch.float32), delay, prefix_t, action_map=self._action_map(checked)
+        )
+        stream.run()
+        return torch.from_numpy(stream.chunk())
+
+
+def wrap(policy, **settings: Any) -> LeRobotPolicy:
+    """A LeRobot ``PI05Policy`` or ``SmolVLAPolicy`` as a :class:`faster.Policy` (see the
+    module); ``settings``: :class:`LeRobotPolicy`'s (alpha, u0, num_steps, max_delay, mix_p, device)."""
+    return LeRobotPolicy(policy, **settings)
