@@ -28,6 +28,7 @@ LAYERS = [
             ("faster.policy.sampler", "StreamingSampler (Alg. 2)"),
             ("faster.policy.rtc", "inference-time RTC"),
             ("faster.policy.policy", "load_policy, Policy, the shipped checkpoints (also as `faster.policy`)"),
+            ("faster.policy.flow", "FlowPolicy: any flow model as a policy, from an encode and a velocity function"),
             ("faster.policy.config", "PolicyConfig, presets, TrainConfig"),
             ("faster.policy.model", "the torch VLA"),
             ("faster.policy.observation", "the observation format"),

@@ -187,7 +187,7 @@ def _plain_loop(velocity, noise, horizon, steps, delay, prefix):
 
 
 @pytest.mark.parametrize("arch", ARCH)
-def test_has_streams_its_first_action_after_one_expert_call_and_the_unstreamed_chunk(policies, arch):
+def test_has_streams_its_first_action_after_one_expert_call_and_the_unstreamed_chunk(policies, arch, monkeypatch):
     policy = policies[arch]
     fp = wrap(policy)
     ex = fp.expert
@@ -195,15 +195,13 @@ def test_has_streams_its_first_action_after_one_expert_call_and_the_unstreamed_c
     noise = _noise(policy, 1, seed=8)[0]
     prefix = 0.3 * torch.randn(2, A, generator=torch.Generator().manual_seed(9))
     calls = []
-    stock_velocity = ex.velocity
-    ex.velocity = lambda kv, x, tau: calls.append(1) or stock_velocity(kv, x, tau)
-    try:
-        stream = fp.stream(batch, delay=2, prefix=prefix, schedule="has", noise=noise)
-        first = stream.step()
-        assert len(calls) == 1 and [e.index for e in first] == [2] and stream.report.ttfa is not None
-        events = first + stream.run()
-    finally:
-        ex.velocity = stock_velocity
+    stock = policy.model.denoise_step  # the expert call of lerobot's own, counted
+    monkeypatch.setattr(policy.model, "denoise_step", lambda *a: calls.append(1) or stock(*a))
+    stream = fp.stream(batch, delay=2, prefix=prefix, schedule="has", noise=noise)
+    first = stream.step()
+    assert len(calls) == 1 and [e.index for e in first] == [2] and stream.report.ttfa is not None
+    events = first + stream.run()
+    monkeypatch.undo()
     assert len(calls) == 10 and [e.index for e in events] == list(range(2, 16))
     with torch.inference_mode():
         kv = ex.encode(fp.check_batch(batch))

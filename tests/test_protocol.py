@@ -46,7 +46,17 @@ def _metadata() -> MetadataFrame:
         control_fields=("stream", "delay"),
         latency_profile=None,
         max_message_bytes=4096,
-        policies={"m": dict(action_dim=A, horizon=H, steps=10, schedule="has", max_delay=5, observation_spec={})},
+        policies={
+            "m": dict(
+                action_dim=A,
+                horizon=H,
+                steps=10,
+                schedule="has",
+                schedules=["has", "constant"],
+                max_delay=5,
+                observation_spec={},
+            )
+        },
     )
 
 
@@ -158,6 +168,7 @@ def test_each_frame_puts_on_the_wire_the_bytes_the_hand_built_maps_did():
                         "horizon": H,
                         "steps": 10,
                         "schedule": "has",
+                        "schedules": ["has", "constant"],
                         "max_delay": 5,
                         "observation_spec": {},
                     }
@@ -322,15 +333,23 @@ def test_every_malformed_client_frame_is_refused_with_its_code_and_request_id(na
 
 
 def test_what_needs_the_policy_is_checked_against_it():
+    from faster.policy.observation import validate_observation
+
     class Policy:  # what parse_request reads of a policy
         class config:
             horizon, action_dim, state_dim, num_cameras, image_size, max_prompt_tokens = H, A, 4, 1, 16, 16
 
         default_schedule = "has"
+        schedules = ("has", "constant")
+
+        @classmethod
+        def check_observation(cls, observation):
+            return validate_observation(observation, cls.config)
 
     def refused(**fields):
         with pytest.raises(ProtocolError) as err:
             parse_request(decode_client_frame(packb({**RequestFrame.of(_obs(), 1).to_map(), **fields})), Policy)
+        refused.message = err.value.message
         return err.value.code
 
     assert refused(delay=1, action_prefix=np.zeros((1, A + 1), np.float32)) == "bad_shape"
@@ -338,6 +357,8 @@ def test_what_needs_the_policy_is_checked_against_it():
     assert refused(delay=2, action_prefix=np.zeros((1, A), np.float32)) == "bad_delay"
     assert refused(delay=2) == "bad_delay"  # a delay needs its prefix
     assert refused(delay=2, action_prefix=np.zeros((2, A), np.float32), horizon=H - 1) == "bad_argument"
+    assert refused(schedule="rtc") == "bad_argument"  # a schedule the policy does not run, by name
+    assert "'rtc'" in refused.message and "['has', 'constant']" in refused.message
     req = parse_request(RequestFrame.of(_obs(), 1, delay=2, prefix=np.zeros((2, A)), horizon=H - 2), Policy)
     assert (req.schedule, req.delay, req.horizon, req.prefix.shape) == ("has", 2, H - 2, (2, A))
 

@@ -14,7 +14,8 @@ With torch (imported on first use, so the core above stays light)::
 
     faster.StreamingSampler(velocity_fn, schedule)         # Alg. 2, streaming + early stop
     faster.RTCSampler(velocity_fn, schedule, beta=5.0)     # inference-time RTC baseline (stop_gradient=True: no VJP)
-    faster.load_policy(path=None, preset=None)             # -> faster.Policy
+    faster.load_policy(path=None, preset=None)             # -> faster.Policy ("lerobot:DIR": LeRobot's)
+    faster.FlowPolicy(encode, velocity, horizon=..., ...)  # your own flow model as a faster.Policy
     faster.PolicyConfig, faster.policy_config(preset, ...) # presets: tiny, default, vlm-heavy, ae-heavy
     faster.training.train.train(TrainConfig(...))          # mixed-schedule training (Alg. 1)
 
@@ -69,6 +70,7 @@ __all__ = [
     "StreamReport",
     "RTCSampler",
     "Policy",
+    "FlowPolicy",
     "load_policy",
     "PolicyConfig",
     "policy_config",
@@ -85,6 +87,7 @@ _LAZY = {
     "StreamReport": "policy.sampler",
     "RTCSampler": "policy.rtc",
     "Policy": "policy.policy",
+    "FlowPolicy": "policy.flow",
     "load_policy": "policy.policy",
     "PolicyConfig": "policy.config",
     "policy_config": "policy.config",

@@ -396,7 +396,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000, help="0 picks a free port (printed on the first line)")
-    p.add_argument("--checkpoint", default=None, help="checkpoint directory or shipped name (default reaction/faster)")
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="checkpoint directory, shipped name (default reaction/faster) or lerobot:DIR (a LeRobot pi05 / SmolVLA)",
+    )
     p.add_argument(
         "--policy",
         action="append",
@@ -410,6 +414,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="[NAME=]CHECKPOINT",
         help="BID's weak policy (an earlier checkpoint of the served one): schedule 'bid' needs it; "
         "NAME=CHECKPOINT for the policy of that --policy name (repeat), a bare one for the default policy",
+    )
+    p.add_argument(
+        "--policy-factory",
+        default=None,
+        metavar="MODULE:FUNCTION",
+        help="serve the policy FUNCTION() returns (a faster.Policy: faster.FlowPolicy wraps any flow model); "
+        "MODULE is imported from the working directory or PYTHONPATH; instead of --checkpoint",
     )
     p.add_argument("--token", default=None, help="require this token (Authorization: Bearer / Api-Key, or ?token=)")
     p.add_argument("--max-message-bytes", type=int, default=4 << 20)

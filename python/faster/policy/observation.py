@@ -37,6 +37,7 @@ __all__ = [
     "prompt_text",
     "observation_time",
     "example_observation",
+    "observation_spec",
 ]
 
 OBSERVATION_KEYS = ("images", "state", "prompt", "time")
@@ -188,4 +189,18 @@ def example_observation(cfg: PolicyConfig, seed: int = 0, prompt: str = "reach t
         "images": rng.integers(0, 256, size=(cfg.num_cameras, cfg.image_size, cfg.image_size, 3), dtype=np.uint8),
         "state": np.zeros(cfg.state_dim, dtype=np.float32),
         "prompt": prompt,
+    }
+
+
+def observation_spec(config: PolicyConfig) -> dict[str, dict[str, Any]]:
+    """Each observation key with its ``shape`` and ``dtype`` (``"str"`` for the prompt and
+    ``"float64"`` for the optional capture time, which are scalars: a plain value, a numpy
+    scalar or a 0-d array of shape ``[]``), and whether it is ``required``: what the server's
+    metadata frame gives a client (:meth:`faster.Policy.observation_spec`)."""
+    c, s = config.num_cameras, config.image_size
+    return {
+        "images": {"shape": [c, s, s, 3], "dtype": "uint8", "required": True},
+        "state": {"shape": [config.state_dim], "dtype": "float32", "required": True},
+        "prompt": {"shape": [], "dtype": "str", "required": False},
+        "time": {"shape": [], "dtype": "float64", "required": False},
     }

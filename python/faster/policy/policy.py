@@ -36,7 +36,7 @@ from .bid import BID_SAMPLES, bid_choice
 from .checkpoint import load_checkpoint
 from .config import PolicyConfig, policy_config
 from .model import PolicyNet, PrefixCache
-from .observation import example_observation, validate_observation
+from .observation import example_observation, observation_spec, validate_observation
 from .rtc import RTCSampler
 from .sampler import Stream, StreamingSampler, StreamReport, _as_tensor
 from .staircase import StaircaseSampler
@@ -83,6 +83,8 @@ class Policy:
 
     #: The observation keys the network reads (the runtime passes only these; None: all).
     observation_keys: tuple[str, ...] | None = ("images", "state", "prompt")
+    #: The sampling schedules it runs (:data:`faster.schedule.SCHEDULES`); a server refuses the others by name.
+    schedules: tuple[str, ...] = SCHEDULES
 
     def __init__(
         self,
@@ -145,6 +147,11 @@ class Policy:
     def check_observation(self, observation: Mapping[str, Any]) -> dict[str, Any]:
         """The checked observation (raises naming what is wrong): what :meth:`encode_batch` takes."""
         return validate_observation(observation, self.config)
+
+    def observation_spec(self) -> dict[str, dict[str, Any]]:
+        """Each observation key: its ``shape``, ``dtype`` and whether it is ``required`` (the
+        server's metadata frame; a request's observation keys are these)."""
+        return observation_spec(self.config)
 
     @property
     def model_action_dim(self) -> int:

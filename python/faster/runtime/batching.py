@@ -50,7 +50,9 @@ class Outcome:
     ``time.perf_counter()`` of the round it joined in; ``batch``: the rows of the expert pass it
     was a row of (1 when it ran its own step, 0 when no step ran); ``finalized``: the
     ``time.perf_counter()`` at which this round's deliveries were final (its Euler step and its
-    bookkeeping done; 0.0 when it produced none)."""
+    bookkeeping done; 0.0 when it produced none); ``model_fault``: the error came from the
+    model (its backbone pass, an expert step, or what the step returned), not from the request's
+    own checks at its join: a server bug to report as such, not the client's."""
 
     key: Any
     produced: list[Produced] = field(default_factory=list)
@@ -59,6 +61,7 @@ class Outcome:
     joined: float = 0.0
     batch: int = 0
     finalized: float = 0.0
+    model_fault: bool = False
 
 
 @dataclass(eq=False)
@@ -219,7 +222,7 @@ class BatchEngine:
         except BaseException as exc:  # noqa: BLE001 - the joiners of this pass fail, the rest go on
             for row, _ in group:
                 out = outcomes[id(row)]
-                out.done, out.error = True, exc
+                out.done, out.error, out.model_fault = True, exc, True
 
     def _batched_step(self, policy, rows: list[_Row], outcomes: dict[int, Outcome]) -> None:
         try:
@@ -228,7 +231,7 @@ class BatchEngine:
         except BaseException as exc:  # noqa: BLE001 - the pass failed: its rows fail, the rest go on
             for row in rows:
                 out = outcomes[id(row)]
-                out.done, out.error = True, exc
+                out.done, out.error, out.model_fault = True, exc, True
             return
         for i, row in enumerate(rows):
             out = outcomes[id(row)]
@@ -256,6 +259,7 @@ class BatchEngine:
                 out.done = True
         except BaseException as exc:  # noqa: BLE001 - this row's error (cancelled, diverged, ...)
             out.done, out.error = True, exc
+            out.model_fault = not isinstance(exc, CancelledError)
         if out.produced:
             out.finalized = time.perf_counter()
             if self._made is not None:

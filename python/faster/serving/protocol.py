@@ -53,6 +53,7 @@ from .._checks import (
     check_prefix_shape,
 )
 from ..errors import DTypeError, InvalidArgumentError, NonFiniteError, ProtocolError, ShapeError
+from ..policy.observation import observation_spec as observation_spec  # re-exported: the metadata's spec
 from ..schedule import SCHEDULES, sampling_schedule
 
 __all__ = [
@@ -84,7 +85,9 @@ __all__ = [
     "SCHEDULES",
 ]
 
-PROTOCOL = "faster/2"  # 2: the metadata lists the served policies; a request may name one
+# 2: the metadata lists the served policies; a request may name one. 3: each policy lists its
+# schedules, and a request's observation keys are its policy's (observation_spec).
+PROTOCOL = "faster/3"
 CONTROL_FIELDS = ("stream", "delay", "action_prefix", "horizon", "schedule", "request_id", "seed", "policy", "step")
 _REFUSED_KINDS = "OVc"  # object, void (structured/raw) and complex: as openpi
 
@@ -206,19 +209,6 @@ def unpackb(data: bytes | bytearray | memoryview) -> Any:
 
 
 # --------------------------------------------------------------------------------- metadata
-def observation_spec(config) -> dict[str, dict[str, Any]]:
-    """Each observation key with its ``shape`` and ``dtype`` (``"str"`` for the prompt and
-    ``"float64"`` for the optional capture time, which are scalars: a plain value, a numpy
-    scalar or a 0-d array of shape ``[]``)."""
-    c, s = config.num_cameras, config.image_size
-    return {
-        "images": {"shape": [c, s, s, 3], "dtype": "uint8", "required": True},
-        "state": {"shape": [config.state_dim], "dtype": "float32", "required": True},
-        "prompt": {"shape": [], "dtype": "str", "required": False},
-        "time": {"shape": [], "dtype": "float64", "required": False},
-    }
-
-
 # ------------------------------------------------------------------------------ field checks
 def _is_int(v: Any) -> bool:
     return isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_))
@@ -300,7 +290,7 @@ def _refuse(code: ErrorCode, check: Callable[..., Any], *args: Any, **kwargs: An
 
 
 # ------------------------------------------------------------------------- server -> client
-POLICY_FIELDS = ("action_dim", "horizon", "steps", "schedule", "max_delay", "observation_spec")
+POLICY_FIELDS = ("action_dim", "horizon", "steps", "schedule", "schedules", "max_delay", "observation_spec")
 """What the metadata frame says of each served policy (``policies``)."""
 
 
@@ -720,9 +710,10 @@ class RequestFrame:
         policy: str | None = None,
         step: int | None = None,
     ) -> RequestFrame:
-        """A request for ``observation``: ``delay`` travels only with its ``prefix``; numpy
-        scalars for ``time`` go as floats, the prefix as float32."""
-        obs = {k: observation[k] for k in ("images", "state", "prompt", "time") if k in observation}
+        """A request for ``observation`` (every key of it: the served policy's spec says which it
+        takes; a torch tensor goes as its numpy array): ``delay`` travels only with its
+        ``prefix``; numpy scalars for ``time`` go as floats, the prefix as float32."""
+        obs = {k: _plain(v) for k, v in observation.items()}
         if isinstance(obs.get("time"), (np.floating, np.integer)):
             obs["time"] = float(obs["time"])
         return cls(
@@ -739,7 +730,7 @@ class RequestFrame:
         )
 
     def to_map(self) -> dict[str, Any]:
-        out = {k: self.observation[k] for k in ("images", "state", "prompt", "time") if k in self.observation}
+        out = dict(self.observation)
         out["request_id"] = self.request_id
         out["stream"] = self.stream
         for key in ("schedule", "delay", "action_prefix", "horizon", "seed", "policy", "step"):
@@ -751,10 +742,14 @@ class RequestFrame:
         return packb(self.to_map())
 
     @classmethod
-    def from_map(cls, msg: Any) -> RequestFrame:
+    def from_map(cls, msg: Any, spec: Mapping[str, Any] | None = None) -> RequestFrame:
         """Checks what needs no policy (types, fields, ranges that do not depend on H); every
-        refusal is a :class:`ProtocolError`."""
+        refusal is a :class:`ProtocolError`. ``spec``: the observation spec of the policy the
+        request names (its keys and which are required; None: this project's own VLA's)."""
         from ..policy.observation import OBSERVATION_KEYS, observation_time
+
+        keys = tuple(OBSERVATION_KEYS if spec is None else spec)
+        required = ("images", "state") if spec is None else tuple(k for k, v in spec.items() if v.get("required"))
 
         if not isinstance(msg, dict):
             raise ProtocolError(ErrorCode.BAD_TYPE, f"a request is a msgpack map, got {type(msg).__name__}")
@@ -762,15 +757,15 @@ class RequestFrame:
         if bad_keys:
             raise ProtocolError(ErrorCode.BAD_TYPE, f"request keys must be strings, got {bad_keys[:3]!r}")
         request_id = _check_request_id(msg.get("request_id"))
-        unknown = sorted(k for k in msg if k not in OBSERVATION_KEYS and k not in CONTROL_FIELDS)
+        unknown = sorted(k for k in msg if k not in keys and k not in CONTROL_FIELDS)
         if unknown:
             raise ProtocolError(
                 ErrorCode.UNKNOWN_FIELD,
                 f"unknown fields {unknown}; a request has the observation "
-                f"keys {list(OBSERVATION_KEYS)} and the control fields "
+                f"keys {list(keys)} and the control fields "
                 f"{list(CONTROL_FIELDS)}",
             )
-        missing = [k for k in ("images", "state") if k not in msg]
+        missing = [k for k in required if k not in msg]
         if missing:
             raise ProtocolError(ErrorCode.MISSING_FIELD, f"the request is missing {missing}")
         stream = msg.get("stream", False)
@@ -804,8 +799,15 @@ class RequestFrame:
         if policy is not None and not isinstance(policy, str):
             raise ProtocolError(ErrorCode.BAD_TYPE, f"policy must be a string (a name), got {type(policy).__name__}")
         step = _int(msg.get("step"), "step", 0)
-        observation = {k: msg[k] for k in OBSERVATION_KEYS if k in msg}
+        observation = {k: msg[k] for k in keys if k in msg}
         return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed, policy, step)
+
+
+def _plain(value: Any) -> Any:
+    """A value as the wire takes it: a torch tensor (or anything with ``.numpy()``) as numpy."""
+    if not isinstance(value, np.ndarray) and hasattr(value, "detach") and hasattr(value, "numpy"):
+        return value.detach().cpu().numpy()
+    return value
 
 
 ClientFrame = RequestFrame | CancelFrame
@@ -821,12 +823,15 @@ class FrameError(ProtocolError):
 
 
 def decode_client_frame(
-    data: bytes | bytearray | memoryview | str, max_message_bytes: int | None = None
+    data: bytes | bytearray | memoryview | str,
+    max_message_bytes: int | None = None,
+    spec_for: Callable[[str | None], Mapping[str, Any] | None] | None = None,
 ) -> ClientFrame:
     """A frame from a client, checked as far as it can be without the policy: a
     :class:`CancelFrame` or a :class:`RequestFrame`. A text frame, one over
     ``max_message_bytes``, bad msgpack, a malformed array or field, an unknown or missing field
-    raise :class:`FrameError`."""
+    raise :class:`FrameError`. ``spec_for(name)``: the observation spec of the policy a request
+    names (None: its ``policy`` field is absent), or None for this project's own VLA's."""
     if isinstance(data, str):
         raise FrameError(ErrorCode.TEXT_FRAME, "text frames are not part of the protocol: send binary msgpack")
     if max_message_bytes is not None and len(data) > max_message_bytes:
@@ -844,8 +849,12 @@ def decode_client_frame(
                 raise FrameError(exc.code, exc.message) from None
         if _valid_request_id(msg.get("request_id")):
             request_id = msg.get("request_id")
+    spec = None
+    if spec_for is not None and isinstance(msg, dict):
+        name = msg.get("policy")
+        spec = spec_for(name) if name is None or isinstance(name, str) else None
     try:
-        return RequestFrame.from_map(msg)
+        return RequestFrame.from_map(msg, spec)
     except ProtocolError as exc:
         raise FrameError(exc.code, exc.message, request_id) from None
 
@@ -872,11 +881,14 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
     """Checks a request (a :class:`RequestFrame`, or a decoded map, checked by
     :meth:`RequestFrame.from_map` first) against the policy's H and action dimension; every
     refusal is a :class:`ProtocolError`."""
-    from ..policy.observation import validate_observation
-
-    frame = msg if isinstance(msg, RequestFrame) else RequestFrame.from_map(msg)
+    frame = msg if isinstance(msg, RequestFrame) else RequestFrame.from_map(msg, policy.observation_spec())
     cfg = policy.config
     schedule = policy.default_schedule if frame.schedule is None else frame.schedule
+    if schedule not in policy.schedules:
+        raise ProtocolError(
+            ErrorCode.BAD_ARGUMENT,
+            f"this policy does not run schedule {schedule!r}; it runs {list(policy.schedules)}",
+        )
     guided = sampling_schedule(schedule).guided
     prefix = frame.action_prefix
     if prefix is not None:
@@ -894,7 +906,7 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
         ErrorCode.BAD_ARGUMENT, check_execution_horizon, _int(frame.horizon, "horizon"), delay, cfg.horizon
     )
     try:
-        validate_observation(frame.observation, cfg)
+        policy.check_observation(frame.observation)
     except InvalidArgumentError as exc:
         raise ProtocolError(code_for(exc), str(exc)) from None
     return InferenceRequest(
@@ -930,11 +942,11 @@ def metadata(
         horizon=cfg.horizon,
         steps=cfg.num_steps,
         schedule=policy.default_schedule,
-        schedules=SCHEDULES,
+        schedules=tuple(policy.schedules),
         alpha=cfg.alpha,
         control_rate=control_rate,
         max_delay=policy.max_trained_delay,
-        observation_spec=observation_spec(cfg),
+        observation_spec=policy.observation_spec(),
         control_fields=CONTROL_FIELDS,
         latency_profile=profile,
         max_message_bytes=max_message_bytes,
@@ -945,7 +957,8 @@ def metadata(
                 "steps": p.config.num_steps,
                 "schedule": p.default_schedule,
                 "max_delay": p.max_trained_delay,
-                "observation_spec": observation_spec(p.config),
+                "observation_spec": p.observation_spec(),
+                "schedules": list(p.schedules),
             }
             for n, p in served.items()
         },

@@ -339,6 +339,8 @@ class PolicyServer:
             self.policies = {name: policy}
         self.name = name
         self.policy = self.policies[name]
+        # each policy's observation keys (a request's fields are its policy's)
+        self._specs = {n: p.observation_spec() for n, p in self.policies.items()}
         self.config = config
         if pad is None and config.profile not in (None, "none"):
             pad = named_profile(config.profile)
@@ -507,6 +509,10 @@ class PolicyServer:
                 conn, ErrorCode.INTERNAL, f"the server could not handle the frame: {type(exc).__name__}: {exc}"
             )
 
+    def _spec_for(self, name: str | None) -> dict[str, Any] | None:
+        """The observation spec of the policy a request names (None: a name not served)."""
+        return self._specs.get(self.name if name is None else name)
+
     def _cancel(self, conn: _Connection, request_id: Any) -> None:
         """``{"cancel": request_id}``: drops that request of this connection (waiting or running)."""
         for job in list(conn.jobs):
@@ -517,7 +523,7 @@ class PolicyServer:
     def _handle(self, conn: _Connection, message: Any) -> None:
         cfg = self.config
         try:
-            frame = decode_client_frame(message, cfg.max_message_bytes)
+            frame = decode_client_frame(message, cfg.max_message_bytes, self._spec_for)
         except FrameError as exc:
             return self._refuse(conn, exc.code, exc.message, exc.request_id)
         if isinstance(frame, CancelFrame):
@@ -711,11 +717,12 @@ class PolicyServer:
                 self.stats.add("cancelled")
                 items.append((job, None, due, 0, True))
             else:
-                if isinstance(exc, FasterError):  # e.g. a velocity that diverged on this request
+                if isinstance(exc, FasterError) and not outcome.model_fault:  # the request's own checks at its join
                     code, message = code_for(exc), str(exc)
-                else:  # reported to the client, the server keeps serving
-                    log.error("inference failed", exc_info=exc)
-                    code, message = ErrorCode.INTERNAL, f"inference failed: {type(exc).__name__}: {exc}"
+                else:  # the model failed (a bug of the server's, not the client's): reported, the server keeps serving
+                    model = req.policy or self.name
+                    log.error("the model %r failed", model, exc_info=exc)
+                    code, message = ErrorCode.INTERNAL, f"the model {model!r} failed: {type(exc).__name__}: {exc}"
                 self.stats.add(code.value)
                 _log_error(conn.id, req.request_id, code, message)
                 items.append((job, ErrorFrame(code, message, req.request_id).encode(), due, 0, True))
@@ -781,6 +788,58 @@ def _named_checkpoint(spec: str, bare: str | None = None, option: str = "--polic
     return name, checkpoint
 
 
+def checked_device(name: str) -> str:
+    """``--device``: ``auto`` (CUDA when there is one), or a torch device this machine has; else
+    an :class:`~faster.errors.InvalidArgumentError` that says what there is."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as exc:
+        raise InvalidArgumentError(f"--device {name!r} is not a torch device ({exc}); try auto, cpu or cuda") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise InvalidArgumentError(f"--device {name}: this machine has no CUDA device; use --device cpu (or auto)")
+        if device.index is not None and device.index >= count:
+            raise InvalidArgumentError(f"--device {name}: this machine has {count} CUDA device(s), cuda:0..{count - 1}")
+    elif device.type != "cpu":
+        raise InvalidArgumentError(f"--device {name}: the server runs on cpu or cuda")
+    return name
+
+
+def policy_from_factory(spec: str):
+    """``--policy-factory MODULE:FUNCTION``: the policy ``FUNCTION()`` returns, checked to be a
+    :class:`~faster.policy.policy.Policy` (:class:`~faster.policy.flow.FlowPolicy` wraps any
+    flow model); a bad spec, a module or function that is not there, or another return value is
+    an :class:`~faster.errors.InvalidArgumentError` naming it."""
+    import importlib
+
+    from ..policy.policy import Policy
+
+    module_name, _, function = spec.partition(":")
+    if not module_name or not function:
+        raise InvalidArgumentError(f"--policy-factory takes MODULE:FUNCTION, got {spec!r}")
+    if "" not in sys.path:
+        sys.path.insert(0, "")  # the working directory, as `python -m` has it
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise InvalidArgumentError(f"--policy-factory {spec}: cannot import {module_name!r}: {exc}") from None
+    make = getattr(module, function, None)
+    if not callable(make):
+        raise InvalidArgumentError(f"--policy-factory {spec}: {module_name} has no function {function!r}")
+    policy = make()
+    if not isinstance(policy, Policy):
+        raise InvalidArgumentError(
+            f"--policy-factory {spec} returned a {type(policy).__name__}, not a faster.Policy "
+            "(faster.FlowPolicy wraps a model)"
+        )
+    return policy
+
+
 def run_cli(args) -> int:
     """``faster serve``: loads the policy, prints one JSON line once listening, serves."""
     cpus = None
@@ -795,17 +854,22 @@ def run_cli(args) -> int:
     from ..policy.policy import load_policy, resolve_checkpoint
 
     torch.set_num_threads(args.threads)
-    device = args.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = checked_device(args.device)
     named = [_named_checkpoint(spec) for spec in args.policy or ()]
-    if named and args.checkpoint is not None:
-        raise InvalidArgumentError("pass --checkpoint (one policy) or --policy NAME=CHECKPOINT (several), not both")
-    if not named:
-        named = [(str(args.checkpoint or "reaction/faster"), args.checkpoint)]
-    if len({n for n, _ in named}) != len(named):
-        raise InvalidArgumentError(f"each --policy needs its own name, got {[n for n, _ in named]}")
-    policies = {n: load_policy(c, device=device) for n, c in named}
+    factory = getattr(args, "policy_factory", None)
+    if sum(x is not None and x != [] for x in (args.checkpoint, factory, named)) > 1:
+        raise InvalidArgumentError(
+            "pass one of --checkpoint (one policy), --policy NAME=CHECKPOINT (several) or --policy-factory"
+        )
+    if factory is not None:
+        named = [(factory.rpartition(":")[2] or factory, None)]
+        policies = {named[0][0]: policy_from_factory(factory)}
+    else:
+        if not named:
+            named = [(str(args.checkpoint or "reaction/faster"), args.checkpoint)]
+        if len({n for n, _ in named}) != len(named):
+            raise InvalidArgumentError(f"each --policy needs its own name, got {[n for n, _ in named]}")
+        policies = {n: load_policy(c, device=device) for n, c in named}
     name = named[0][0]
     for spec in args.weak_checkpoint or ():  # BID's weak policies: NAME=CHECKPOINT, or the default's
         weak_name, weak = _named_checkpoint(spec, bare=name, option="--weak-checkpoint")
@@ -840,8 +904,8 @@ def run_cli(args) -> int:
                     "listening": f"ws://{args.host}:{port}",
                     "port": port,
                     "model": name,
-                    "checkpoint": str(resolve_checkpoint(named[0][1] or "reaction/faster")),
-                    "policies": {n: str(resolve_checkpoint(c or "reaction/faster")) for n, c in named},
+                    "checkpoint": factory or str(resolve_checkpoint(named[0][1] or "reaction/faster")),
+                    "policies": {n: factory or str(resolve_checkpoint(c or "reaction/faster")) for n, c in named},
                     "device": device,
                     "profile": args.profile,
                     "auth": args.token is not None,

@@ -12,7 +12,7 @@ tiny offline models for tests and experiments.
 
 from .experts import SUPPORTED
 from .loading import PREFIX, load
-from .policy import FASTER_DEFAULTS, LeRobotPolicy, LeRobotSpec, wrap
+from .policy import FASTER_DEFAULTS, LeRobotPolicy, wrap
 from .training import FasterLoss, FasterLossConfig, faster_loss, save
 
 __all__ = [
@@ -20,7 +20,6 @@ __all__ = [
     "load",
     "save",
     "LeRobotPolicy",
-    "LeRobotSpec",
     "FasterLoss",
     "FasterLossConfig",
     "faster_loss",

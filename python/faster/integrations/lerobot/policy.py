@@ -24,55 +24,36 @@ them), actions [.., action_dim] and noise [H, max_action_dim] (LeRobot pads acti
 from __future__ import annotations
 
 from collections.abc import Mapping
-from contextlib import nullcontext
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ..._extras import requires
 from ...errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeError
-from ...policy.policy import Policy
+from ...policy.flow import FlowPolicy
 from ...policy.sampler import StreamingSampler, _as_tensor
 from ...schedule import sampling_schedule
-from .experts import PrefixKV, expert_for
+from .experts import MASK, TOKENS, PrefixKV, expert_for
 
 with requires("lerobot", __name__):
     import torch
 
-__all__ = ["LeRobotPolicy", "LeRobotSpec", "wrap", "FASTER_DEFAULTS"]
+__all__ = ["LeRobotPolicy", "wrap", "FASTER_DEFAULTS"]
 
 #: The FASTER settings a wrapped policy samples with when its checkpoint records none (Section 3.2).
 FASTER_DEFAULTS = {"alpha": 0.6, "u0": None, "max_delay": None, "mix_p": None}
 
 
-@dataclass(frozen=True)
-class LeRobotSpec:
-    """What the sampler and the server read of a wrapped policy (the role of
-    :class:`~faster.policy.config.PolicyConfig` for this project's own VLA)."""
-
-    architecture: str
-    horizon: int
-    action_dim: int
-    model_action_dim: int
-    num_steps: int
-    alpha: float
-    u0: float | None
-    image_keys: tuple[str, ...]
-    required_keys: tuple[str, ...]
-    relative_action_dims: int = 0
-
-
-class LeRobotPolicy(Policy):
-    """A LeRobot flow policy behind :class:`faster.Policy`'s API (see the module).
+class LeRobotPolicy(FlowPolicy):
+    """A LeRobot flow policy behind :class:`faster.Policy`'s API (see the module): a
+    :class:`~faster.policy.flow.FlowPolicy` whose ``encode`` is the policy's backbone prefix and
+    whose ``velocity`` is its ``denoise_step`` at per-token times (:mod:`.experts`).
 
     ``alpha`` / ``u0``: the Horizon-Aware Schedule (eq. supp3; ``u0`` None: (N - 1) / N);
     ``num_steps``: N (default: the policy's own); ``max_delay`` / ``mix_p``: what its FASTER
     fine-tuning used (:mod:`faster.integrations.lerobot.training`), as recorded beside the
     checkpoint; they set :attr:`max_trained_delay` and :attr:`default_schedule` (``"constant"``
     for a policy never trained on HAS times, p = 0 or unknown)."""
-
-    observation_keys = None  # a LeRobot batch: every key goes to the policy (check_batch)
 
     def __init__(
         self,
@@ -87,32 +68,33 @@ class LeRobotPolicy(Policy):
         rtc_beta: float = 5.0,
         meta: dict[str, Any] | None = None,
     ):
-        self.expert = expert_for(policy)
+        self.expert = ex = expert_for(policy)
         self.lerobot = policy
-        if device is None:
-            device = next(policy.parameters()).device
-        self.device = torch.device(device)
-        self.model = policy.to(self.device).eval()
         cfg = policy.config
         steps = int(num_steps if num_steps is not None else getattr(cfg, "num_inference_steps", None) or cfg.num_steps)
-        ex = self.expert
-        image_keys = tuple(k for k, f in cfg.input_features.items() if f.type.value == "VISUAL")
-        self._spec = LeRobotSpec(
-            ex.type, ex.horizon, ex.action_dim, ex.model_action_dim, steps, float(alpha), u0, image_keys,
-            tuple(ex.required_keys()),
-        )  # fmt: skip
-        info = dict(meta or {})
-        # mix_p None (unknown): the stock policy, trained on the constant schedule only.
-        info.setdefault("train_config", {"max_delay": max_delay, "mix_p": 0.0 if mix_p is None else mix_p})
-        self._init_sampling(ex.horizon, steps, float(alpha), u0, info, rtc_beta)
-
-    @property
-    def config(self) -> LeRobotSpec:
-        return self._spec
-
-    @property
-    def model_action_dim(self) -> int:
-        return self._spec.model_action_dim
+        self.image_keys = tuple(k for k, f in cfg.input_features.items() if f.type.value == "VISUAL")
+        self.required_keys = tuple(ex.required_keys())
+        spec = _observation_spec(cfg, self.image_keys, self.required_keys)
+        super().__init__(
+            ex.encode,
+            ex.velocity,
+            horizon=ex.horizon,
+            action_dim=ex.action_dim,
+            model_action_dim=ex.model_action_dim,
+            observation_spec=spec,
+            num_steps=steps,
+            alpha=alpha,
+            u0=u0,
+            max_delay=max_delay,
+            mix_p=mix_p,
+            name=ex.type,
+            module=policy,
+            device=device if device is not None else next(policy.parameters()).device,
+            split=lambda kv, n: [kv.row(i) for i in range(n)],
+            join=PrefixKV.cat,
+            rtc_beta=rtc_beta,
+            meta=meta,
+        )
 
     # ------------------------------------------------------------------ the model's side (hooks)
     def check_observation(self, observation: Mapping[str, Any]) -> dict[str, torch.Tensor]:
@@ -123,24 +105,24 @@ class LeRobotPolicy(Policy):
         """The batch's tensors on the policy's device, or a clear error naming the key: not a
         mapping, a key the policy needs missing (the language tokens and mask; SmolVLA's state;
         at least one camera), a value that is not a tensor or array, batch sizes that differ (or
-        not 1 with ``single``), a NaN or inf in a float input."""
+        not 1 with ``single``), a NaN or inf in a float input. Other keys (the task string, a
+        dataset's indices) pass through."""
         if not isinstance(batch, Mapping):
             raise DTypeError(f"the batch must be a dict of tensors (a LeRobot batch), got {type(batch).__name__}")
-        spec = self._spec
-        missing = [k for k in spec.required_keys if k not in batch]
-        if not any(k in batch for k in spec.image_keys):
-            missing.append(" or ".join(spec.image_keys))
+        missing = [k for k in self.required_keys if k not in batch]
+        if not any(k in batch for k in self.image_keys):
+            missing.append(" or ".join(self.image_keys))
         if missing:
-            raise InvalidArgumentError(f"the batch lacks {missing} ({spec.architecture} needs them)")
-        out: dict[str, torch.Tensor] = {}
+            raise InvalidArgumentError(f"the batch lacks {missing} ({self.config.architecture} needs them)")
+        out: dict[str, Any] = {}
         sizes = set()
         for key, value in batch.items():
             if isinstance(value, np.ndarray):
                 value = torch.from_numpy(value)
             if not isinstance(value, torch.Tensor):
-                if key in spec.required_keys or key in spec.image_keys:
+                if key in self.required_keys or key in self.image_keys:
                     raise DTypeError(f"batch[{key!r}] must be a tensor or array, got {type(value).__name__}")
-                out[key] = value  # task strings and the like pass through
+                out[key] = value
                 continue
             if value.ndim == 0:
                 raise ShapeError(f"batch[{key!r}] has no batch dimension")
@@ -153,50 +135,6 @@ class LeRobotPolicy(Policy):
         if single and sizes != {1}:
             raise ShapeError(f"stream() takes one observation (batch size 1), got {sorted(sizes)}; sample() takes more")
         return out
-
-    def _model_rows(self, rows: torch.Tensor, arrays: dict[str, Any]) -> torch.Tensor:
-        pad = self._spec.model_action_dim - rows.shape[-1]
-        return torch.nn.functional.pad(rows, (0, pad)).to(self.device) if pad else rows.to(self.device)
-
-    def _action_map(self, arrays: dict[str, Any]):
-        dim = self._spec.action_dim
-
-        def unpad(a: np.ndarray) -> np.ndarray:
-            return np.array(a[..., :dim], dtype=np.float32)
-
-        return unpad
-
-    def _encode(self, arrays: dict[str, torch.Tensor], grad_ready: bool) -> PrefixKV:
-        if grad_ready:  # plain tensors (not inference tensors): RTC differentiates through the expert
-            with torch.inference_mode(False), torch.no_grad():
-                return self.expert.encode(arrays)
-        with torch.inference_mode():
-            return self.expert.encode(arrays)
-
-    def encode_batch(self, arrays: list[dict[str, torch.Tensor]]) -> list[PrefixKV]:
-        keys = [k for k, v in arrays[0].items() if isinstance(v, torch.Tensor)]
-        batch = {k: torch.cat([a[k] for a in arrays]) for k in keys}
-        with torch.inference_mode():
-            kv = self.expert.encode(batch)
-        return [kv.row(i) for i in range(len(arrays))]
-
-    def velocity_fn(self, cache: PrefixKV, grad_ready: bool = False):
-        expert = self.expert
-
-        def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-            single = x.ndim == 2
-            xb, tb = (x.unsqueeze(0), tau.unsqueeze(0)) if single else (x, tau)
-            with nullcontext() if grad_ready else torch.inference_mode():
-                v = expert.velocity(cache, xb, tb)
-            return v[0] if single else v
-
-        return velocity
-
-    def velocity_batch(self, caches: list[PrefixKV], x: Any, tau: Any) -> torch.Tensor:
-        if not isinstance(x, torch.Tensor):
-            x, tau = torch.stack(list(x)), torch.stack(list(tau))
-        with torch.inference_mode():
-            return self.expert.velocity(PrefixKV.cat(caches), x, tau)
 
     def example_observation(self, seed: int = 0) -> dict[str, torch.Tensor]:
         from .tiny import example_batch
@@ -227,7 +165,7 @@ class LeRobotPolicy(Policy):
             )
         checked = self.check_batch(batch)
         b = next(v.shape[0] for v in checked.values() if isinstance(v, torch.Tensor))
-        shape = (b, self._spec.horizon, self._spec.model_action_dim)
+        shape = (b, self.config.horizon, self.model_action_dim)
         if noise is None:
             gen = None if seed is None else torch.Generator().manual_seed(int(seed))
             noise_t = torch.randn(*shape, generator=gen)
@@ -246,6 +184,23 @@ class LeRobotPolicy(Policy):
         )
         stream.run()
         return torch.from_numpy(stream.chunk())
+
+
+def _observation_spec(cfg, image_keys: tuple[str, ...], required: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """The batch keys a request carries over the wire, batch dimension 1 included (the token
+    count is the pre-processor's: -1); ``task`` an optional string. One camera of several may be
+    left out (the policy pads it), so with several none is required by itself."""
+    spec: dict[str, dict[str, Any]] = {}
+    for key, feature in cfg.input_features.items():
+        kind = feature.type.value
+        if kind == "VISUAL":
+            spec[key] = {"shape": [1, *feature.shape], "dtype": "float32", "required": len(image_keys) == 1}
+        elif kind == "STATE":
+            spec[key] = {"shape": [1, *feature.shape], "dtype": "float32", "required": key in required}
+    spec[TOKENS] = {"shape": [1, -1], "dtype": "int64", "required": True}
+    spec[MASK] = {"shape": [1, -1], "dtype": "bool", "required": True}
+    spec["task"] = {"shape": [], "dtype": "str", "required": False}
+    return spec
 
 
 def wrap(policy, **settings: Any) -> LeRobotPolicy:
