@@ -45,9 +45,15 @@ def ttfa(policy, obs, schedule: str, noise) -> float:
 
 def bench_preset(name: str, repeats: int, warmup: int, rounds: int) -> dict:
     policy = load_policy(preset=name)
+    return {"preset": name, **bench_policy(policy, repeats, warmup, rounds)}
+
+
+def bench_policy(policy, repeats: int, warmup: int, rounds: int) -> dict:
+    """TTFA under HAS and the constant schedule and the model's t_VLM, t_AE, in rounds (see the
+    module), for any faster policy (this project's presets, a wrapped LeRobot policy)."""
     cfg = policy.config
     obs = policy.example_observation()
-    noise = torch.randn(cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(0))
+    noise = torch.randn(cfg.horizon, policy.model_action_dim, generator=torch.Generator().manual_seed(0))
     for _ in range(warmup):
         ttfa(policy, obs, "has", noise)
         ttfa(policy, obs, "constant", noise)
@@ -66,7 +72,6 @@ def bench_preset(name: str, repeats: int, warmup: int, rounds: int) -> dict:
     med = statistics.median
     t_vlm, t_ae, t_has, t_const = med(vlm_all), med(ae_all), med(has_all), med(const_all)
     return {
-        "preset": name,
         "t_vlm": t_vlm,
         "t_ae": t_ae,
         "ttfa_has": t_has,
@@ -75,7 +80,7 @@ def bench_preset(name: str, repeats: int, warmup: int, rounds: int) -> dict:
         "measured": t_const / t_has,
         "efficiency": med(per_round),
         "efficiency_range": (min(per_round), max(per_round)),
-        "params": policy.model.num_parameters()["total"],
+        "params": sum(p.numel() for p in policy.model.parameters()),
     }
 
 

@@ -760,13 +760,50 @@ def _render_value(m: re.Match) -> str:
     return f"<!-- value: {key}{tail} -->{VALUES[key](arg)}<!-- /value -->"
 
 
-def build(text: str | None = None) -> str:
-    """``text`` (README.md by default) with every generated region and inline value rendered anew."""
-    text = README.read_text() if text is None else text
+def ttfa_pi05() -> str:
+    """``benches/bench_lerobot_ttfa.py``: TTFA of the wrapped LeRobot pi05 per shape, HAS vs the
+    constant schedule, against the analytic ratio; the machine line from the results file."""
+    doc = _load("ttfa_pi05.json")
+    m = doc["machine"]
+    lines = _head("shape (VLM/expert x depth @ image)", "parameters", "t_VLM", "t_AE", "TTFA, HAS",
+                  "TTFA, constant", "measured ratio", "analytic ratio", "efficiency")  # fmt: skip
+    for r in doc["rows"]:
+        lines.append(
+            _row(
+                r["shape"],
+                f"{r['params'] / 1e6:.0f}M",
+                f"{r['t_vlm'] * 1e3:.1f} ms",
+                f"{r['t_ae'] * 1e3:.1f} ms",
+                f"{r['ttfa_has'] * 1e3:.1f} ms",
+                f"{r['ttfa_constant'] * 1e3:.1f} ms",
+                f"{r['measured']:.2f}x",
+                f"{r['ideal']:.2f}x",
+                f"{r['efficiency'] * 100:.0f}%",
+            )
+        )
+    torch_version = m["torch"].split("+")[0]
+    lines.append("")
+    lines.append(
+        f"Measured on {m['cpu']} ({m['cores']} cores), torch {torch_version}, {m['threads']} thread, {m['date']}."
+    )
+    return "\n".join(lines) + "\n"
+
+
+# The pages of docs/ with generated regions, each with its own table keys (rendered as the README's).
+PAGES: dict[str, dict[str, Callable[[], str]]] = {
+    "docs/lerobot.md": {"benches/results/ttfa_pi05.json": ttfa_pi05},
+}
+
+
+def build(text: str | None = None, page: str | None = None) -> str:
+    """``text`` (README.md by default, or the ``page`` of :data:`PAGES`) with every generated
+    region and inline value rendered anew."""
+    if text is None:
+        text = README.read_text() if page is None else (ROOT / page).read_text()
     found = regions(text)
-    renderers = {**TABLES, **PENDING}
+    renderers = {**TABLES, **PENDING} if page is None else PAGES[page]
     unknown = sorted(set(found) - set(renderers))
-    missing = sorted(set(TABLES) - set(found))
+    missing = sorted(set(TABLES if page is None else renderers) - set(found))
     ready = [key for key in PENDING if key not in found and _renders(key)]
     if unknown or missing or ready:
         hint = f"; the results of {ready} are there now: put their tables between markers" if ready else ""
@@ -782,6 +819,9 @@ def build(text: str | None = None) -> str:
 def main() -> int:
     README.write_text(build())
     print(f"wrote {README}")
+    for page in PAGES:
+        (ROOT / page).write_text(build(page=page))
+        print(f"wrote {ROOT / page}")
     return 0
 
 

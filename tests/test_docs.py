@@ -31,6 +31,14 @@ def test_the_readme_tables_are_rendered_from_their_results_files():
     assert not stale and built == committed, f"README.md is stale ({stale}): run `python docs/build_readme.py`"
 
 
+def test_the_docs_pages_tables_are_rendered_from_their_results_files():
+    builder = _builder("build_readme")
+    assert builder.PAGES
+    for page in builder.PAGES:
+        committed = (ROOT / page).read_text()
+        assert builder.build(committed, page=page) == committed, f"{page} is stale: run `python docs/build_readme.py`"
+
+
 def test_the_open_loop_renderer_has_the_readme_table_s_layout():
     """The open-loop table's renderer on ``faster openloop --json`` results built from the README's
     own numbers gives the README's table: the same header, rows and cells, the ratios within the

@@ -226,6 +226,11 @@ def test_early_stop_and_the_other_modes_run_on_the_wrapped_policy(policies, arch
         assert chunk.shape == (16, A) and np.isfinite(chunk).all()
     chunk = fp.infer(batch, delay=1, prefix=prefix[:1], schedule="pir2", seed=2)
     assert chunk.shape == (16, A)
+    with pytest.raises(InvalidArgumentError, match="weak policy"):
+        fp.infer(batch, prefix=prefix, schedule="bid", seed=3)
+    fp.weak_policy = wrap(policies[arch])  # BID's weak policy (here: the same weights)
+    chunk = fp.stream(batch, prefix=prefix, schedule="bid", seed=3).chunk()
+    assert chunk.shape == (16, A) and np.isfinite(chunk).all()
 
 
 def test_the_batch_engine_batches_wrapped_rows_as_they_run_alone(policies):
@@ -344,7 +349,16 @@ def test_the_sims_demonstrations_round_trip_through_a_v3_dataset(tmp_path, use_v
     episodes = synthetic_episodes(2, state_dim=9, action_dim=A, image_size=32, length=12, seed=4)
     episodes[1] = type(episodes[1])(**{**episodes[1].__dict__, "prompt": "pick up the cube"})
     write_dataset(tmp_path / "demos", episodes, fps=30.0)
-    root = export_dataset(tmp_path / "demos", tmp_path / "v3", use_videos=use_videos, progress=False)
+    if use_videos:
+        root = export_dataset(tmp_path / "demos", tmp_path / "v3", use_videos=True, progress=False)
+    else:  # the command
+        import subprocess
+        import sys
+
+        root = tmp_path / "v3"
+        cmd = ["export-lerobot", "--data", str(tmp_path / "demos"), "--out", str(root), "--images", "--no-progress"]
+        run = subprocess.run([sys.executable, "-m", "faster", *cmd], capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0 and "LeRobotDataset v3" in run.stdout, run.stderr[-2000:]
     back = to_episodes(root)
     assert isinstance(back, EpisodeDataset) and len(back) == 2 and back.fps == 30.0
     for a, b in zip(episodes, back.episodes, strict=True):
@@ -385,7 +399,18 @@ def test_faster_train_fine_tunes_a_lerobot_checkpoint_with_alg1(vlm_dir, tmp_pat
     base = [sys.executable, "-m", "faster", "train", "--init", f"lerobot:{init}", "--data", str(tmp_path / "demos")]
     args = ["--out", str(out), "--steps", "4", "--batch-size", "4", "--warmup-steps", "1", "--log-every", "2"]
     run = subprocess.run(
-        [*base, *args, "--mix-p", "0.5", "--max-delay", "3", "--no-progress", "--num-threads", "1"],
+        [
+            *base,
+            *args,
+            "--mix-p",
+            "0.5",
+            "--max-delay",
+            "3",
+            "--no-final-token-loss",
+            "--no-progress",
+            "--num-threads",
+            "1",
+        ],
         capture_output=True,
         text=True,
         timeout=600,
@@ -395,13 +420,53 @@ def test_faster_train_fine_tunes_a_lerobot_checkpoint_with_alg1(vlm_dir, tmp_pat
     assert "a LeRobot checkpoint" in run.stdout
     settings = json.loads((out / "faster.json").read_text())
     assert settings["mix_p"] == 0.5 and settings["max_delay"] == 3 and settings["steps"] == 4
+    assert settings["final_token_loss"] is False
     assert [h["step"] for h in json.loads((out / "history.json").read_text())] == [2, 4]
     assert (out / "dataset" / "meta" / "info.json").is_file()  # the demonstrations, as v3
-    policy = load_policy(f"lerobot:{out}")
-    assert policy.default_schedule == "has" and policy.max_trained_delay == 3
-    events = policy.stream(tiny.example_batch(policy.lerobot), delay=1, prefix=np.zeros((1, A), np.float32)).run()
+    policy = load_policy(f"lerobot:{out}")  # with the processors the run saved: the robot's units
+    assert policy.default_schedule == "has" and policy.max_trained_delay == 3 and policy.robot_units
+    frame = {
+        "observation.images.cam0": np.random.default_rng(0).integers(0, 256, (32, 32, 3), dtype=np.uint8),
+        "observation.state": np.linspace(-1, 1, 9, dtype=np.float32),
+        "task": "reach the goal",
+    }
+    prefix = np.full((1, A), 0.2, np.float32)
+    events = policy.stream(frame, delay=1, prefix=prefix, seed=3).run()
     assert [e.index for e in events] == list(range(1, 16))
+    # the same by hand, in the policy's own units: the dataset's mean / std (SmolVLA's MEAN_STD)
+    stats = json.loads((out / "dataset" / "meta" / "stats.json").read_text())
+    mean, std = (np.asarray(stats["action"][k], np.float32) for k in ("mean", "std"))
+    plain = load_policy(f"lerobot:{out}", processors=False)
+    assert not plain.robot_units
+    raw = dict(
+        frame,
+        **{"observation.images.cam0": torch.from_numpy(frame["observation.images.cam0"]).permute(2, 0, 1) / 255.0},
+    )
+    batch = policy.preprocessor({k: torch.as_tensor(v) if k != "task" else v for k, v in raw.items()})
+    by_hand = plain.stream(batch, delay=1, prefix=(prefix - mean) / (std + 1e-8), seed=3).run()
+    want = np.stack([e.action for e in by_hand]) * (std + 1e-8) + mean
+    np.testing.assert_allclose(np.stack([e.action for e in events]), want, atol=1e-4, rtol=1e-4)
+    with pytest.raises(InvalidArgumentError, match="missing"):
+        policy.stream({"task": "reach the goal"})
     refused = subprocess.run(
         [*base, *args, "--stale-prefix", "3"], capture_output=True, text=True, timeout=300, env=dict(os.environ)
     )
     assert refused.returncode != 0 and "--stale-prefix" in refused.stderr
+
+
+@pytest.mark.slow
+def test_faster_serve_streams_a_lerobot_checkpoint(vlm_dir, tmp_path):
+    from faster import load_policy
+    from faster.serving.ws_client import PolicyClient
+    from faster.studies.demo import ServerProcess
+
+    ckpt = tmp_path / "smolvla"
+    save(tiny.tiny_smolvla(vlm_dir, action_dim=A, seed=5), ckpt, FasterLossConfig(mix_p=0.5, max_delay=4))
+    batch = {k: v.numpy() for k, v in tiny.example_batch(load_policy(f"lerobot:{ckpt}").lerobot, seed=2).items()}
+    prefix = np.zeros((2, A), np.float32)
+    with ServerProcess(f"lerobot:{ckpt}", extra=["--max-batch", "4"]) as srv, PolicyClient(srv.uri) as c:
+        assert c.metadata["schedule"] == "has" and c.metadata["max_delay"] == 4  # from faster.json
+        got = list(c.stream(batch, delay=2, prefix=prefix, horizon=3, seed=1))
+    want = load_policy(f"lerobot:{ckpt}").stream(batch, delay=2, prefix=prefix, horizon=3, seed=1).run()
+    assert [i for i, _, _ in got] == [e.index for e in want] == [2, 3, 4]
+    np.testing.assert_allclose(np.stack([a for _, a, _ in got]), np.stack([e.action for e in want]), atol=1e-5)

@@ -1,5 +1,5 @@
 """The `faster` command. Subcommands: ``demo``, ``serve``, ``study``, ``schedule-demo``, ``schedule``, ``train``,
-``presets``, ``collect``, ``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
+``presets``, ``collect``, ``export-lerobot``, ``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
 
 from __future__ import annotations
 
@@ -116,6 +116,16 @@ def _study(args: argparse.Namespace) -> int:
         title=f"pilot study: {name}, {args.schedule} schedule, {result['samples']} held-out samples",
     )
     print(f"wrote {out / (stem + '.json')} and {png}")
+    return 0
+
+
+def _export_lerobot(args: argparse.Namespace) -> int:
+    from .integrations.lerobot.dataset import export_dataset
+
+    root = export_dataset(
+        args.data, args.out, repo_id=args.repo_id, use_videos=not args.images, progress=not args.no_progress
+    )
+    print(f"wrote a LeRobotDataset v3 at {root}")
     return 0
 
 
@@ -543,6 +553,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_collect)
+
+    p = sub.add_parser("export-lerobot", help="demonstrations (faster collect) as a LeRobotDataset v3")
+    p.add_argument("--data", required=True, help="dataset directory (several joined by commas: one dataset)")
+    p.add_argument("--out", required=True, help="the v3 dataset's root (a new directory)")
+    p.add_argument("--repo-id", default=None, help="its name (default local/<out's name>)")
+    p.add_argument("--images", action="store_true", help="PNG frames instead of video")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_export_lerobot)
 
     p = sub.add_parser("rollout", help="the expert or a policy, synchronous, no latency; scores with a CI")
     p.add_argument("--task", choices=["reaction", "pick"], required=True)

@@ -46,7 +46,7 @@ from .policy import Policy
 with requires("policy", __name__):
     import torch
 
-__all__ = ["FlowPolicy", "FlowSpec", "split_rows", "join_rows"]
+__all__ = ["FlowPolicy", "FlowSpec", "split_rows", "join_rows", "batch_of"]
 
 _DTYPES = {"float32", "float64", "float16", "int64", "int32", "uint8", "bool", "str"}
 
@@ -77,6 +77,21 @@ def split_rows(cache: Any, n: int) -> list[Any]:
         parts = [split_rows(v, n) for v in cache]
         return [type(cache)(p[i] for p in parts) for i in range(n)]
     return [cache] * n  # a value shared by every row
+
+
+def batch_of(cache: Any) -> int | None:
+    """The rows of a cache: its first tensor's leading size (or its ``batch``), None if it has none."""
+    if isinstance(cache, torch.Tensor):
+        return int(cache.shape[0])
+    size = getattr(cache, "batch", None)
+    if isinstance(size, int):
+        return size
+    values = cache.values() if isinstance(cache, Mapping) else cache if isinstance(cache, (tuple, list)) else ()
+    for value in values:
+        size = batch_of(value)
+        if size is not None:
+            return size
+    return None
 
 
 def join_rows(rows: list[Any]) -> Any:
@@ -233,13 +248,20 @@ class FlowPolicy(Policy):
         return self._split(cache, len(arrays))
 
     def velocity_fn(self, cache: Any, grad_ready: bool = False):
-        fn = self._velocity_fn
+        fn, join = self._velocity_fn, self._join
+        rows = batch_of(cache)
+        repeated: dict[int, Any] = {}  # K samples of one observation (BID): its cache K times, made once
 
         def velocity(x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
             single = x.ndim == 2
             xb, tb = (x.unsqueeze(0), tau.unsqueeze(0)) if single else (x, tau)
+            c = cache
+            if rows == 1 and xb.shape[0] > 1:
+                c = repeated.get(xb.shape[0])
+                if c is None:
+                    c = repeated[xb.shape[0]] = join([cache] * xb.shape[0])
             with nullcontext() if grad_ready else torch.inference_mode():
-                v = fn(cache, xb, tb)
+                v = fn(c, xb, tb)
             return v[0] if single and isinstance(v, torch.Tensor) and v.ndim == 3 else v
 
         return velocity

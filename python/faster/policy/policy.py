@@ -527,15 +527,14 @@ def load_policy(
     (a LeRobot pi05 or SmolVLA checkpoint, :mod:`faster.integrations.lerobot`) or the name of a
     shipped one (``"reaction"``, ``"pick"``, ``"reaction/rtc-train"``, ...: ``shipped_checkpoints()``);
     None with no preset: the default shipped checkpoint (``reaction/faster``). ``preset``: an untrained network of that
-    preset (for benchmarks and tests), with ``config_overrides`` (e.g. ``action_dim=7``).
+    preset (for benchmarks and tests), with ``config_overrides`` (e.g. ``action_dim=7``); with
+    ``"lerobot:DIR"`` they are its loader's options (``processors=False``, ``alpha``, ``mix_p``, ...).
     """
     if path is not None and preset is not None:
         raise InvalidArgumentError("pass either path or preset, not both")
     loader = _loader_for(path)
-    if loader is not None:  # another project's checkpoint (faster.integrations)
-        if config_overrides:
-            raise InvalidArgumentError(f"config overrides {sorted(config_overrides)} apply only with preset=...")
-        return loader(path, device=str(device))
+    if loader is not None:  # another project's checkpoint (faster.integrations): the options are its loader's
+        return loader(path, device=str(device), **config_overrides)
     if preset is not None:
         cfg = policy_config(preset, **config_overrides)
         with torch.random.fork_rng(devices=[]):

@@ -42,8 +42,9 @@ def ideal_ttfa_ratio(t_vlm: float, t_ae: float, steps: int) -> float:
 def measure_model_timing(policy: Policy, repeats: int = 50, warmup: int = 10, seed: int = 0) -> ModelTiming:
     """Medians of t_VLM and t_AE on the policy's device, interleaved so drift hits both alike."""
     cfg = policy.config
-    arrays = validate_observation(policy.example_observation(seed), cfg)
-    x = torch.randn(cfg.horizon, cfg.action_dim, generator=torch.Generator().manual_seed(seed)).to(policy.device)
+    arrays = policy.check_observation(policy.example_observation(seed))
+    x = torch.randn(cfg.horizon, policy.model_action_dim, generator=torch.Generator().manual_seed(seed))
+    x = x.to(policy.device)
     tau = torch.full((cfg.horizon,), 0.5, device=policy.device)
     sync = torch.cuda.synchronize if policy.device.type == "cuda" else (lambda: None)
     t_vlm, t_ae = [], []

@@ -59,10 +59,12 @@ def checkpoint_type(directory: Path) -> str:
     return kind
 
 
-def load(path: str | Path, device: str | None = None, **settings: Any):
+def load(path: str | Path, device: str | None = None, processors: bool | None = None, **settings: Any):
     """The :class:`~faster.integrations.lerobot.LeRobotPolicy` of a LeRobot checkpoint
     directory (``path`` may carry the ``lerobot:`` prefix); ``settings`` override the recorded
-    FASTER settings (alpha, u0, num_steps, max_delay, mix_p)."""
+    FASTER settings (alpha, u0, num_steps, max_delay, mix_p). ``processors``: load LeRobot's
+    pre- and post-processors saved beside the weights, so that the policy speaks the robot's
+    units (raw frames in, unnormalized actions out); None: when the checkpoint has them."""
     text = str(path)
     directory = Path(text[len(PREFIX) :] if text.startswith(PREFIX) else text)
     kind = checkpoint_type(directory)
@@ -75,6 +77,17 @@ def load(path: str | Path, device: str | None = None, **settings: Any):
         policy = get_policy_class(kind).from_pretrained(str(directory))
     except Exception as exc:  # noqa: BLE001 - lerobot's and transformers' errors, named with the path
         raise CheckpointError(f"could not load the LeRobot {kind} checkpoint at {directory}: {exc}") from exc
+    has_processors = (directory / "policy_preprocessor.json").is_file()
+    if processors and not has_processors:
+        raise CheckpointError(f"{directory} holds no policy_preprocessor.json (LeRobot's processors)")
+    if processors or (processors is None and has_processors):
+        from lerobot.policies.factory import make_pre_post_processors
+
+        try:
+            pre, post = make_pre_post_processors(policy.config, pretrained_path=str(directory))
+        except Exception as exc:  # noqa: BLE001 - named with the path
+            raise CheckpointError(f"could not load the processors of {directory}: {exc}") from exc
+        settings = {"preprocessor": pre, "postprocessor": post, **settings}
     keys = ("alpha", "u0", "num_steps", "max_delay", "mix_p")
     chosen = {k: recorded[k] for k in keys if recorded.get(k) is not None}
     chosen.update(settings)

@@ -53,7 +53,15 @@ class LeRobotPolicy(FlowPolicy):
     ``num_steps``: N (default: the policy's own); ``max_delay`` / ``mix_p``: what its FASTER
     fine-tuning used (:mod:`faster.integrations.lerobot.training`), as recorded beside the
     checkpoint; they set :attr:`max_trained_delay` and :attr:`default_schedule` (``"constant"``
-    for a policy never trained on HAS times, p = 0 or unknown)."""
+    for a policy never trained on HAS times, p = 0 or unknown).
+
+    ``preprocessor`` / ``postprocessor``: LeRobot's pipelines of the policy
+    (``make_pre_post_processors``; a checkpoint saves them beside its weights). With them the
+    policy speaks the robot's units, as this project's own does: an observation is one raw
+    frame (each camera uint8 [H, W, 3], ``observation.state`` [S] unnormalized, ``task`` the
+    instruction; the pre-processor normalizes and tokenizes), actions and prefixes are
+    unnormalized (the post-processor's and the pre-processor's normalizer). Without them: the
+    batch the policy takes and its normalized actions (see the module)."""
 
     def __init__(
         self,
@@ -67,14 +75,23 @@ class LeRobotPolicy(FlowPolicy):
         device: str | torch.device | None = None,
         rtc_beta: float = 5.0,
         meta: dict[str, Any] | None = None,
+        preprocessor: Any = None,
+        postprocessor: Any = None,
     ):
         self.expert = ex = expert_for(policy)
         self.lerobot = policy
+        if (preprocessor is None) != (postprocessor is None):
+            raise InvalidArgumentError("pass both the preprocessor and the postprocessor, or neither")
+        self.preprocessor, self.postprocessor = preprocessor, postprocessor
+        self._normalizer = None if preprocessor is None else _normalizer_of(preprocessor)
         cfg = policy.config
         steps = int(num_steps if num_steps is not None else getattr(cfg, "num_inference_steps", None) or cfg.num_steps)
         self.image_keys = tuple(k for k, f in cfg.input_features.items() if f.type.value == "VISUAL")
         self.required_keys = tuple(ex.required_keys())
-        spec = _observation_spec(cfg, self.image_keys, self.required_keys)
+        if preprocessor is None:
+            spec = _observation_spec(cfg, self.image_keys, self.required_keys)
+        else:
+            spec = _raw_observation_spec(cfg, self.image_keys)
         super().__init__(
             ex.encode,
             ex.velocity,
@@ -96,10 +113,47 @@ class LeRobotPolicy(FlowPolicy):
             meta=meta,
         )
 
+    @property
+    def robot_units(self) -> bool:
+        """Whether it speaks the robot's units (it has LeRobot's processors)."""
+        return self.preprocessor is not None
+
     # ------------------------------------------------------------------ the model's side (hooks)
     def check_observation(self, observation: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        """A LeRobot batch of size 1, checked: see :meth:`check_batch`."""
-        return self.check_batch(observation, single=True)
+        """A LeRobot batch of size 1, checked (:meth:`check_batch`); with the processors, one raw
+        frame checked against :meth:`observation_spec`, then pre-processed."""
+        if self.preprocessor is None:
+            return self.check_batch(observation, single=True)
+        checked = super().check_observation(observation)  # the spec's shapes and dtypes, batch 1 added
+        raw: dict[str, Any] = {}
+        for key, value in checked.items():
+            if key in self.image_keys:  # uint8 [1, H, W, 3] -> float [3, H, W] in [0, 1], as LeRobot's datasets
+                value = value[0].permute(2, 0, 1).to(torch.float32) / 255.0
+            elif isinstance(value, (torch.Tensor, list)):
+                value = value[0]
+            raw[key] = value
+        raw.setdefault("task", "")
+        return self.check_batch(self.preprocessor(raw), single=True)
+
+    def _model_rows(self, rows: torch.Tensor, arrays: dict[str, Any]) -> torch.Tensor:
+        if self._normalizer is not None:  # robot units -> the policy's normalized ones
+            from lerobot.lerobot_types import TransitionKey
+            from lerobot.processor.converters import create_transition
+
+            rows = self._normalizer(create_transition(action=rows.to(self.device)))[TransitionKey.ACTION]
+        return super()._model_rows(rows, arrays)
+
+    def _action_map(self, arrays: dict[str, Any]):
+        unpad = super()._action_map(arrays)
+        post = self.postprocessor
+        if post is None:
+            return unpad
+
+        def unnormalize(a: np.ndarray) -> np.ndarray:
+            out = post(torch.from_numpy(unpad(a)))
+            return out.detach().cpu().numpy().astype(np.float32)
+
+        return unnormalize
 
     def check_batch(self, batch: Mapping[str, Any], single: bool = False) -> dict[str, torch.Tensor]:
         """The batch's tensors on the policy's device, or a clear error naming the key: not a
@@ -157,7 +211,8 @@ class LeRobotPolicy(FlowPolicy):
         ``schedule="constant"`` with the same ``noise`` [B, H, max_action_dim] is the chunk
         ``policy.predict_action_chunk(batch, noise=noise)`` gives (the same Euler steps; to
         float rounding). ``"has"``: the Horizon-Aware Schedule; ``delay`` d with ``prefix``
-        [B, d, action_dim] (or [d, action_dim] for every row): prefix conditioning."""
+        [B, d, action_dim] (or [d, action_dim] for every row): prefix conditioning. Always in
+        the policy's own units (the batch it takes, its normalized actions), processors or not."""
         spec = sampling_schedule(schedule)
         if spec.sampler != "stream":
             raise InvalidArgumentError(
@@ -177,13 +232,37 @@ class LeRobotPolicy(FlowPolicy):
         if prefix is not None:
             p = _as_tensor(prefix, "prefix").detach().to(torch.float32)
             p = p.expand(b, *p.shape) if p.ndim == 2 else p
-            prefix_t = self._model_rows(p, checked)
+            prefix_t = FlowPolicy._model_rows(self, p, checked)  # the policy's units: no normalizer
         kv = self._encode(checked, grad_ready=False)
         stream = StreamingSampler(self.velocity_fn(kv), self.schedule(schedule)).stream(
-            noise_t.to(self.device, torch.float32), delay, prefix_t, action_map=self._action_map(checked)
+            noise_t.to(self.device, torch.float32), delay, prefix_t, action_map=FlowPolicy._action_map(self, checked)
         )
         stream.run()
         return torch.from_numpy(stream.chunk())
+
+
+def _normalizer_of(preprocessor):
+    """The pre-processor's normalizer step (what normalizes ``action``), or a clear error."""
+    from lerobot.processor import NormalizerProcessorStep
+
+    for step in getattr(preprocessor, "steps", ()):
+        if isinstance(step, NormalizerProcessorStep):
+            return step
+    raise InvalidArgumentError("the preprocessor has no NormalizerProcessorStep: it cannot normalize an action prefix")
+
+
+def _raw_observation_spec(cfg, image_keys: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """One raw frame: each camera uint8 [H, W, 3], the state unnormalized, the instruction."""
+    spec: dict[str, dict[str, Any]] = {}
+    for key, feature in cfg.input_features.items():
+        kind = feature.type.value
+        if kind == "VISUAL":
+            c, h, w = feature.shape
+            spec[key] = {"shape": [h, w, c], "dtype": "uint8", "required": len(image_keys) == 1}
+        elif kind == "STATE":
+            spec[key] = {"shape": list(feature.shape), "dtype": "float32", "required": True}
+    spec["task"] = {"shape": [], "dtype": "str", "required": False}
+    return spec
 
 
 def _observation_spec(cfg, image_keys: tuple[str, ...], required: tuple[str, ...]) -> dict[str, dict[str, Any]]:

@@ -165,18 +165,22 @@ def tiny_smolvla(
 
 
 @contextlib.contextmanager
-def _tiny_gemma(width: int, depth: int, vision_width: int) -> Iterator[None]:
-    """While open, lerobot's pi05 builds Gemma configs of ``width`` / ``depth`` (8 heads of
-    ``width // 8``, one key-value head) and a one-layer vision tower projecting to the width."""
+def _tiny_gemma(width: int, depth: int, vision_width: int, expert_width: int | None = None) -> Iterator[None]:
+    """While open, lerobot's pi05 builds its PaliGemma of ``width`` and its action expert of
+    ``expert_width`` (default: ``width``), both ``depth`` layers of 8 heads of ``width // 8``
+    with one key-value head (the joint attention needs one head size; pi05's own are 2048 and
+    1024 wide with heads of 256 and MLPs 8x and 4x their width, as here), and a one-layer
+    vision tower projecting to the width."""
     from lerobot.policies.pi05 import modeling_pi05 as m
 
     original_config, original_vlm = m.get_gemma_config, m.PaliGemmaForConditionalGenerationWithPiGemma
+    ew = expert_width or width
+    sizes = {"gemma_2b": (width, 8 * width), "gemma_300m": (ew, 4 * ew)}
 
     def get_gemma_config(variant: str):
         original_config(variant)  # refuses an unknown variant as before
-        return m.GemmaConfig(
-            width=width, depth=depth, mlp_dim=2 * width, num_heads=8, num_kv_heads=1, head_dim=width // 8
-        )
+        w, mlp = sizes[variant]
+        return m.GemmaConfig(width=w, depth=depth, mlp_dim=mlp, num_heads=8, num_kv_heads=1, head_dim=width // 8)
 
     def vlm(config):
         vision = config.vision_config
@@ -202,17 +206,19 @@ def tiny_pi05(
     image_size: int = 64,
     width: int = 64,
     depth: int = 2,
+    expert_width: int | None = None,
     seed: int = 0,
     load: str | Path | None = None,
     **config: Any,
 ):
-    """A ``PI05Policy`` of lerobot's own code at ``width`` x ``depth`` (VLM and expert alike),
-    float32 on the CPU, random weights (``seed``); ``load``: a directory a tiny pi05 of the same
-    shape was saved to (``save_pretrained``), whose weights and config are loaded instead."""
+    """A ``PI05Policy`` of lerobot's own code with a PaliGemma of ``width`` x ``depth`` and an
+    expert of ``expert_width`` (default ``width``) x ``depth`` (:func:`_tiny_gemma`), float32 on
+    the CPU, random weights (``seed``); ``load``: a directory a tiny pi05 of the same shape was
+    saved to (``save_pretrained``), whose weights and config are loaded instead."""
     from lerobot.policies.pi05.configuration_pi05 import PI05Config
     from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-    with _tiny_gemma(width, depth, vision_width=32):
+    with _tiny_gemma(width, depth, vision_width=32, expert_width=expert_width):
         if load is not None:
             return PI05Policy.from_pretrained(str(load)).to(torch.float32).eval()
         inputs, outputs = _features(cameras, image_size, state_dim, action_dim)
