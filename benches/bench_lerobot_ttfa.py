@@ -28,7 +28,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import torch  # noqa: E402
 
-from bench_ttfa import bench_policy  # noqa: E402
+from bench_ttfa import bench_policy, plot  # noqa: E402
 from faster.integrations.lerobot import tiny, wrap  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -52,35 +52,6 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or "unknown"
-
-
-def plot(rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(7.5, 3.8))
-    xs = range(len(rows))
-    w = 0.38
-    ax.bar([x - w / 2 for x in xs], [r["ttfa_constant"] * 1e3 for r in rows], w, label="constant schedule")
-    ax.bar([x + w / 2 for x in xs], [r["ttfa_has"] * 1e3 for r in rows], w, label="HAS (FASTER)")
-    for x, r in zip(xs, rows):
-        ax.text(x, r["ttfa_constant"] * 1e3, f"{r['measured']:.2f}x\n(ideal {r['ideal']:.2f}x)", ha="center",
-                va="bottom", fontsize=8)  # fmt: skip
-    ax.set_xticks(list(xs), [r["shape"] for r in rows])
-    ax.set_yscale("log")
-    ax.set_ylabel("TTFA, ms (median, log scale)")
-    ax.set_title(
-        f"LeRobot pi05 under FASTER: time to first action, CPU, 1 thread (torch {torch.__version__.split('+')[0]})",
-        fontsize=9,
-    )
-    ax.legend()
-    ax.margins(y=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    print(f"wrote {path}")
 
 
 def main() -> None:
@@ -116,7 +87,9 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1) + "\n")
     print(f"wrote {args.out}")
-    plot(rows, args.out.with_suffix(".png"))
+    version = torch.__version__.split("+")[0]
+    title = f"LeRobot pi05 under FASTER: time to first action, CPU, 1 thread (torch {version})"
+    plot(rows, args.out.with_suffix(".png"), label="shape", title=title, log=True)
 
 
 if __name__ == "__main__":

@@ -84,7 +84,9 @@ def bench_policy(policy, repeats: int, warmup: int, rounds: int) -> dict:
     }
 
 
-def plot(rows: list[dict], path: Path) -> None:
+def plot(rows: list[dict], path: Path, label: str = "preset", title: str | None = None, log: bool = False) -> None:
+    """Bars of TTFA, constant schedule beside HAS, per row (labelled by ``row[label]``), with the
+    measured and ideal ratios; ``log``: a log scale (for rows of very different sizes)."""
     try:
         import matplotlib
 
@@ -93,7 +95,7 @@ def plot(rows: list[dict], path: Path) -> None:
     except ImportError:
         print("(matplotlib not installed: no plot)")
         return
-    fig, ax = plt.subplots(figsize=(7, 3.6))
+    fig, ax = plt.subplots(figsize=(7.5 if log else 7, 3.8 if log else 3.6))
     xs = range(len(rows))
     w = 0.38
     ax.bar([x - w / 2 for x in xs], [r["ttfa_constant"] * 1e3 for r in rows], w, label="constant schedule")
@@ -107,11 +109,14 @@ def plot(rows: list[dict], path: Path) -> None:
             va="bottom",
             fontsize=8,
         )
-    ax.set_xticks(list(xs), [r["preset"] for r in rows])
-    ax.set_ylabel("TTFA, ms (median)")
-    ax.set_title(f"Time to first action, CPU, 1 torch thread (torch {torch.__version__.split('+')[0]})")
+    ax.set_xticks(list(xs), [r[label] for r in rows])
+    if log:
+        ax.set_yscale("log")
+    ax.set_ylabel("TTFA, ms (median" + (", log scale)" if log else ")"))
+    version = torch.__version__.split("+")[0]
+    ax.set_title(title or f"Time to first action, CPU, 1 torch thread (torch {version})", fontsize=9 if title else None)
     ax.legend()
-    ax.margins(y=0.25)
+    ax.margins(y=0.3 if log else 0.25)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)

@@ -110,6 +110,7 @@ def test_the_guide_names_only_what_exists():
                 "RTCSampler",
                 "NonFiniteError",
                 "load_policy",
+                "FlowPolicy",
             ],
         ),
         (faster.runtime.client, ["ClientConfig", "RobotClient"]),

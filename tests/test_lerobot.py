@@ -252,6 +252,9 @@ def test_the_batch_engine_batches_wrapped_rows_as_they_run_alone(policies):
         )
         for k, (schedule, d, s) in enumerate([("has", 2, 3), ("constant", 0, None), ("has", 0, None), ("rtc-sg", 0, 3)])
     ]
+    short = requests[1]["observation"]  # a shorter prompt (LeRobot pads to the longest of a batch): padded to share
+    for key in ("observation.language.tokens", "observation.language.attention_mask"):
+        short[key] = short[key][:, :5]
     alone = [_alone(fp, r) for r in requests]
     produced, errors, batch = _drain(BatchEngine(max_batch=4), [(0, r["request_id"], fp, r) for r in requests])
     assert not errors

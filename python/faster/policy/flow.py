@@ -116,7 +116,9 @@ class FlowPolicy(Policy):
     checked against it and the server's metadata frame gives it to clients (``time``, the
     optional capture time, is always allowed). ``schedules``: the sampling schedules it runs
     (:data:`faster.schedule.SCHEDULES`; the server refuses others by name). ``module``: the
-    torch module behind the functions, moved to ``device`` and put in eval mode.
+    torch module behind the functions, moved to ``device`` and put in eval mode. ``split`` /
+    ``join``: a cache's rows and one batch of rows (default :func:`split_rows` /
+    :func:`join_rows`: tensors, tuples, lists and dicts of them, batch first).
     """
 
     observation_keys = None  # every key of the spec goes to encode
@@ -139,8 +141,8 @@ class FlowPolicy(Policy):
         name: str = "flow-policy",
         module: Any = None,
         device: str | torch.device = "cpu",
-        split: Callable[[Any, int], list[Any]] = split_rows,
-        join: Callable[[list[Any]], Any] = join_rows,
+        split: Callable[[Any, int], list[Any]] | None = None,
+        join: Callable[[list[Any]], Any] | None = None,
         rtc_beta: float = 5.0,
         meta: dict[str, Any] | None = None,
     ):
@@ -150,7 +152,8 @@ class FlowPolicy(Policy):
         if unknown or not schedules:
             raise InvalidArgumentError(f"schedules must be a non-empty subset of {list(SCHEDULES)}, got {schedules}")
         self._spec_in = _checked_spec(observation_spec)
-        self._encode_fn, self._velocity_fn, self._split, self._join = encode, velocity, split, join
+        self._encode_fn, self._velocity_fn = encode, velocity
+        self._split, self._join = split or split_rows, join or join_rows
         self.device = torch.device(device)
         self.model = module.to(self.device).eval() if module is not None else None
         self.schedules = tuple(schedules)

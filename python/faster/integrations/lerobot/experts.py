@@ -114,13 +114,23 @@ class Expert:
 
     # the backbone: what each policy's ``sample_actions`` does before its loop
     def inputs(self, batch: dict[str, torch.Tensor]) -> tuple:
+        """The policy's own preparation of a batch (images, masks, tokens, state)."""
         raise NotImplementedError
 
     def embed_prefix(self, inputs: tuple) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.model.embed_prefix(*inputs)
 
-    def encode(self, batch: dict[str, torch.Tensor]) -> PrefixKV:
+    def joint_pass(self, att_2d, positions, embeds: list, use_cache: bool, cond=None, typed: bool = False):
+        """The policy's VLM-with-expert forward over ``embeds`` ([prefix, suffix], either None),
+        as its own ``sample_actions`` (``use_cache``: the prefix pass) and ``forward`` call it."""
         raise NotImplementedError
+
+    def encode(self, batch: dict[str, torch.Tensor]) -> PrefixKV:
+        """The prefix pass (t_VLM): its padding mask and its KV cache."""
+        embs, pad_masks, att_masks = self.embed_prefix(self.inputs(batch))
+        positions = torch.cumsum(pad_masks, dim=1) - 1
+        _, kv = self.joint_pass(make_att_2d_masks(pad_masks, att_masks), positions, [embs, None], True, typed=True)
+        return PrefixKV(pad_masks, kv)
 
     def velocity(self, prefix: PrefixKV, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """``denoise_step`` at per-token times ``tau`` [B, H]; ``x`` [B, H, model_action_dim]."""
@@ -129,7 +139,15 @@ class Expert:
     def flow_velocity(self, inputs: tuple, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """The training forward: prefix and suffix in one pass (as the policy's own ``forward``),
         the velocity at per-token times ``tau`` [B, H]."""
-        raise NotImplementedError
+        prefix_embs, prefix_pad, prefix_att = self.embed_prefix(inputs)
+        suffix = self.model.embed_suffix(x, tau)  # pi05 adds its AdaRMS condition
+        suffix_embs, suffix_pad, suffix_att = suffix[:3]
+        pad = torch.cat([prefix_pad, suffix_pad], dim=1)
+        att = torch.cat([prefix_att, suffix_att], dim=1)
+        positions = torch.cumsum(pad, dim=1) - 1
+        cond = suffix[3] if len(suffix) > 3 else None
+        (_, out), _ = self.joint_pass(make_att_2d_masks(pad, att), positions, [prefix_embs, suffix_embs], False, cond)
+        return self.model.action_out_proj(out[:, -self.horizon :].to(torch.float32))
 
     def required_keys(self) -> list[str]:
         return [TOKENS, MASK]
@@ -155,40 +173,19 @@ class PI05Expert(Expert):
         states, state_masks = self.policy._prepare_memory_states(batch)
         return images, img_masks, batch[TOKENS], batch[MASK], states, state_masks
 
-    def encode(self, batch):
+    def joint_pass(self, att_2d, positions, embeds, use_cache, cond=None, typed=False):
         model = self.model
-        embs, pad_masks, att_masks = self.embed_prefix(self.inputs(batch))
-        att_2d = make_att_2d_masks(pad_masks, att_masks)
-        positions = torch.cumsum(pad_masks, dim=1) - 1
-        mask_dtype = embs.dtype if model.use_typed_attention_masks else None
-        att_4d = model._prepare_attention_masks_4d(att_2d, dtype=mask_dtype)
-        model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"
-        _, kv = model.paligemma_with_expert.forward(
-            attention_mask=att_4d,
+        dtype = embeds[0].dtype if typed and model.use_typed_attention_masks else None
+        if use_cache:  # as sample_actions sets it for the prefix pass
+            model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"
+        return model.paligemma_with_expert.forward(
+            attention_mask=model._prepare_attention_masks_4d(att_2d, dtype=dtype),
             position_ids=positions,
             past_key_values=None,
-            inputs_embeds=[embs, None],
-            use_cache=True,
+            inputs_embeds=embeds,
+            use_cache=use_cache,
+            adarms_cond=[None, cond],
         )
-        return PrefixKV(pad_masks, kv)
-
-    def flow_velocity(self, inputs, x, tau):
-        model = self.model
-        prefix_embs, prefix_pad, prefix_att = self.embed_prefix(inputs)
-        suffix_embs, suffix_pad, suffix_att, adarms_cond = model.embed_suffix(x, tau)
-        pad = torch.cat([prefix_pad, suffix_pad], dim=1)
-        att = torch.cat([prefix_att, suffix_att], dim=1)
-        att_4d = model._prepare_attention_masks_4d(make_att_2d_masks(pad, att))
-        positions = torch.cumsum(pad, dim=1) - 1
-        (_, out), _ = model.paligemma_with_expert.forward(
-            attention_mask=att_4d,
-            position_ids=positions,
-            past_key_values=None,
-            inputs_embeds=[prefix_embs, suffix_embs],
-            use_cache=False,
-            adarms_cond=[None, adarms_cond],
-        )
-        return model.action_out_proj(out[:, -self.horizon :].to(torch.float32))
 
 
 class SmolVLAExpert(Expert):
@@ -221,34 +218,14 @@ class SmolVLAExpert(Expert):
         images, img_masks, tokens, masks, state = inputs
         return self.model.embed_prefix(images, img_masks, tokens, masks, state=state)
 
-    def encode(self, batch):
-        embs, pad_masks, att_masks = self.embed_prefix(self.inputs(batch))
-        att_2d = make_att_2d_masks(pad_masks, att_masks)
-        positions = torch.cumsum(pad_masks, dim=1) - 1
-        _, kv = self.model.vlm_with_expert.forward(
+    def joint_pass(self, att_2d, positions, embeds, use_cache, cond=None, typed=False):
+        return self.model.vlm_with_expert.forward(
             attention_mask=att_2d,
             position_ids=positions,
             past_key_values=None,
-            inputs_embeds=[embs, None],
-            use_cache=True,
+            inputs_embeds=embeds,
+            use_cache=use_cache,
         )
-        return PrefixKV(pad_masks, kv)
-
-    def flow_velocity(self, inputs, x, tau):
-        model = self.model
-        prefix_embs, prefix_pad, prefix_att = self.embed_prefix(inputs)
-        suffix_embs, suffix_pad, suffix_att = model.embed_suffix(x, tau)
-        pad = torch.cat([prefix_pad, suffix_pad], dim=1)
-        att = torch.cat([prefix_att, suffix_att], dim=1)
-        positions = torch.cumsum(pad, dim=1) - 1
-        (_, out), _ = model.vlm_with_expert.forward(
-            attention_mask=make_att_2d_masks(pad, att),
-            position_ids=positions,
-            past_key_values=None,
-            inputs_embeds=[prefix_embs, suffix_embs],
-            use_cache=False,
-        )
-        return model.action_out_proj(out[:, -self.horizon :].to(torch.float32))
 
 
 SUPPORTED: dict[str, type[Expert]] = {"pi05": PI05Expert, "smolvla": SmolVLAExpert}

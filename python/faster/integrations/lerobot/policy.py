@@ -190,7 +190,26 @@ class LeRobotPolicy(FlowPolicy):
             raise ShapeError(f"stream() takes one observation (batch size 1), got {sorted(sizes)}; sample() takes more")
         return out
 
-    def example_observation(self, seed: int = 0) -> dict[str, torch.Tensor]:
+    def encode_batch(self, arrays: list[dict[str, Any]]) -> list[Any]:
+        """One backbone pass for several checked batches of one row each; prompts of different
+        token counts are padded to the longest (token 0, attention mask False, which every
+        attention of the prefix leaves out), so they share the pass."""
+        lengths = {int(a[TOKENS].shape[1]) for a in arrays}
+        if len(lengths) > 1:
+            n = max(lengths)
+            arrays = [
+                {**a, TOKENS: _pad_to(a[TOKENS], n, 0), MASK: _pad_to(a[MASK], n, False)}
+                if a[TOKENS].shape[1] < n
+                else a
+                for a in arrays
+            ]
+        return super().encode_batch(arrays)
+
+    def example_observation(self, seed: int = 0) -> dict[str, Any]:
+        """A batch the policy takes (:func:`.tiny.example_batch`), or with the processors a raw
+        frame of the spec's shapes."""
+        if self.preprocessor is not None:
+            return super().example_observation(seed)
         from .tiny import example_batch
 
         return example_batch(self.lerobot, seed=seed)
@@ -239,6 +258,12 @@ class LeRobotPolicy(FlowPolicy):
         )
         stream.run()
         return torch.from_numpy(stream.chunk())
+
+
+def _pad_to(t: torch.Tensor, n: int, value) -> torch.Tensor:
+    """``t`` [1, L] right-padded with ``value`` to [1, n]."""
+    pad = torch.full((t.shape[0], n - t.shape[1]), value, dtype=t.dtype, device=t.device)
+    return torch.cat([t, pad], dim=1)
 
 
 def _normalizer_of(preprocessor):

@@ -122,6 +122,31 @@ def _features(cameras: int, image_size: int, state_dim: int, action_dim: int) ->
     return inputs, {"action": PolicyFeature(FeatureType.ACTION, (action_dim,))}
 
 
+def _built(policy_class, config_class, seed: int, config: dict[str, Any], **fields: Any):
+    """``policy_class(config_class(**fields, **config))`` with random weights of ``seed``
+    (the global RNG left as it was), float32, in eval mode; ``fields`` adds the tiny settings
+    both architectures share: the chunk (``chunk_size``), the features, 8-wide padded state and
+    action, 8 language tokens, the CPU."""
+    cameras, image_size, state_dim, action_dim = (
+        fields.pop(k) for k in ("cameras", "image_size", "state_dim", "action_dim")
+    )
+    inputs, outputs = _features(cameras, image_size, state_dim, action_dim)
+    fields.update(
+        n_action_steps=fields["chunk_size"],
+        max_state_dim=max(state_dim, 8),
+        max_action_dim=max(action_dim, 8),
+        tokenizer_max_length=8,
+        device="cpu",
+        input_features=inputs,
+        output_features=outputs,
+    )
+    fields.update(config)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        policy = policy_class(config_class(**fields))
+    return policy.to(torch.float32).eval()
+
+
 def tiny_smolvla(
     vlm_dir: str | Path,
     *,
@@ -142,26 +167,21 @@ def tiny_smolvla(
     vlm_dir = Path(vlm_dir)
     if not (vlm_dir / "config.json").is_file():
         write_tiny_smolvlm(vlm_dir, image_size=image_size)
-    inputs, outputs = _features(cameras, image_size, state_dim, action_dim)
-    fields = dict(
+    return _built(
+        SmolVLAPolicy,
+        SmolVLAConfig,
+        seed,
+        config,
         vlm_model_name=str(vlm_dir.resolve()),
         load_vlm_weights=False,
-        chunk_size=chunk_size,
-        n_action_steps=chunk_size,
         resize_imgs_with_padding=(image_size, image_size),
         num_vlm_layers=4,
-        max_state_dim=max(state_dim, 8),
-        max_action_dim=max(action_dim, 8),
-        tokenizer_max_length=8,
-        device="cpu",
-        input_features=inputs,
-        output_features=outputs,
+        chunk_size=chunk_size,
+        cameras=cameras,
+        image_size=image_size,
+        state_dim=state_dim,
+        action_dim=action_dim,
     )
-    fields.update(config)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        policy = SmolVLAPolicy(SmolVLAConfig(**fields))
-    return policy.to(torch.float32).eval()
 
 
 @contextlib.contextmanager
@@ -221,24 +241,19 @@ def tiny_pi05(
     with _tiny_gemma(width, depth, vision_width=32, expert_width=expert_width):
         if load is not None:
             return PI05Policy.from_pretrained(str(load)).to(torch.float32).eval()
-        inputs, outputs = _features(cameras, image_size, state_dim, action_dim)
-        fields = dict(
-            chunk_size=chunk_size,
-            n_action_steps=chunk_size,
+        return _built(
+            PI05Policy,
+            PI05Config,
+            seed,
+            config,
             image_resolution=(image_size, image_size),
-            max_state_dim=max(state_dim, 8),
-            max_action_dim=max(action_dim, 8),
-            tokenizer_max_length=8,
             dtype=torch.float32,
-            device="cpu",
-            input_features=inputs,
-            output_features=outputs,
+            chunk_size=chunk_size,
+            cameras=cameras,
+            image_size=image_size,
+            state_dim=state_dim,
+            action_dim=action_dim,
         )
-        fields.update(config)
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            policy = PI05Policy(PI05Config(**fields))
-    return policy.to(torch.float32).eval()
 
 
 def example_batch(policy, batch_size: int = 1, seed: int = 0, with_actions: bool = False) -> dict[str, torch.Tensor]:
