@@ -473,3 +473,38 @@ def test_faster_serve_streams_a_lerobot_checkpoint(vlm_dir, tmp_path):
     want = load_policy(f"lerobot:{ckpt}").stream(batch, delay=2, prefix=prefix, horizon=3, seed=1).run()
     assert [i for i, _, _ in got] == [e.index for e in want] == [2, 3, 4]
     np.testing.assert_allclose(np.stack([a for _, a, _ in got]), np.stack([e.action for e in want]), atol=1e-5)
+
+
+@pytest.mark.slow
+def test_the_closed_loop_harness_drives_the_arm_with_a_lerobot_policy(vlm_dir, tmp_path):
+    """The MuJoCo arm, FASTER under a GPU's latency on the virtual clock, a SmolVLA in the
+    robot's units (its processors from a v3 dataset of the arm's state and action sizes): the
+    simulator's own observations go in, final unnormalized actions come out and are executed."""
+    pytest.importorskip("mujoco")
+    from lerobot.policies.factory import make_pre_post_processors
+
+    import faster.sim as sim
+    from faster.integrations.lerobot.dataset import export_dataset, read_dataset
+    from faster.runtime.latency import profile
+    from faster.runtime.plan import plan_mode
+    from faster.studies.evaluation import run_closed_loop_episode
+    from faster.training.data import synthetic_episodes, write_dataset
+
+    eps = synthetic_episodes(2, state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, image_size=32, length=10)
+    root = export_dataset(write_dataset(tmp_path / "demos", eps), tmp_path / "v3", progress=False)
+    policy = tiny.tiny_smolvla(vlm_dir, state_dim=sim.STATE_DIM, action_dim=sim.ACTION_DIM, image_size=32)
+    pre, post = make_pre_post_processors(policy.config, dataset_stats=read_dataset(root, horizon=16).meta.stats)
+    fp = wrap(policy, preprocessor=pre, postprocessor=post, mix_p=0.5, max_delay=6)
+    assert fp.config.image_size == 32 and fp.default_schedule == "has"
+    prof = profile("pi05-4090")
+    plan = plan_mode("faster", prof, fp.schedule("has"))
+    env = sim.make("reaction", image_size=fp.config.image_size)
+    try:
+        row = run_closed_loop_episode(env, 7, plan, fp, prof)
+        assert row["requests"] >= 2 and row["ticks"] > 0
+        executed = [e for e in env.executed if e.obs_time is not None]
+        assert executed  # the arm moved on the policy's actions
+        for e in executed:  # never before the observation it was computed from
+            assert e.obs_time <= e.time + 1e-9
+    finally:
+        env.close()

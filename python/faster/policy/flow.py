@@ -64,6 +64,9 @@ class FlowSpec:
     alpha: float
     u0: float | None
     relative_action_dims: int = 0
+    #: The cameras' square size in pixels, where the policy takes images of one (what a
+    #: simulator renders for it); None: no such camera.
+    image_size: int | None = None
 
 
 def split_rows(cache: Any, n: int) -> list[Any]:
@@ -116,7 +119,9 @@ class FlowPolicy(Policy):
     checked against it and the server's metadata frame gives it to clients (``time``, the
     optional capture time, is always allowed). ``schedules``: the sampling schedules it runs
     (:data:`faster.schedule.SCHEDULES`; the server refuses others by name). ``module``: the
-    torch module behind the functions, moved to ``device`` and put in eval mode. ``split`` /
+    torch module behind the functions, moved to ``device`` and put in eval mode. ``image_size``:
+    the square camera size it takes (the closed-loop harness renders the simulator's cameras at
+    it). ``split`` /
     ``join``: a cache's rows and one batch of rows (default :func:`split_rows` /
     :func:`join_rows`: tensors, tuples, lists and dicts of them, batch first).
     """
@@ -139,6 +144,7 @@ class FlowPolicy(Policy):
         mix_p: float | None = None,
         schedules: tuple[str, ...] = SCHEDULES,
         name: str = "flow-policy",
+        image_size: int | None = None,
         module: Any = None,
         device: str | torch.device = "cpu",
         split: Callable[[Any, int], list[Any]] | None = None,
@@ -162,7 +168,9 @@ class FlowPolicy(Policy):
             raise InvalidArgumentError(
                 f"horizon >= 2, action_dim >= 1, model_action_dim >= action_dim; got {horizon}, {action_dim}, {dm}"
             )
-        self._flow = FlowSpec(name, int(horizon), int(action_dim), dm, int(num_steps), float(alpha), u0)
+        self._flow = FlowSpec(
+            name, int(horizon), int(action_dim), dm, int(num_steps), float(alpha), u0, image_size=image_size
+        )
         info = dict(meta or {})
         # mix_p unknown: a model never trained on HAS times, sampled with the constant schedule
         info.setdefault("train_config", {"max_delay": max_delay, "mix_p": 0.0 if mix_p is None else mix_p})

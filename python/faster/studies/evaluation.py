@@ -338,7 +338,10 @@ def _episodes(
 
     from ..sim import make
 
-    env = make(task, image_size=policy.config.image_size)
+    size = getattr(policy.config, "image_size", None)
+    if size is None:
+        raise InvalidArgumentError(f"the policy takes no square camera image: the {task} task cannot render for it")
+    env = make(task, image_size=size)
     twin = _twin(env) if behaviour and clock == "virtual" and _has_event(env) else None
     try:
         return [

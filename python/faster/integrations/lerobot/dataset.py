@@ -32,6 +32,8 @@ __all__ = ["export_dataset", "read_dataset", "to_episodes", "camera_key", "STATE
 
 STATE = "observation.state"
 ACTION = "action"
+#: The task of an episode without a prompt (a LeRobot episode needs one).
+DEFAULT_TASK = "do the task"
 
 
 def camera_key(i: int) -> str:
@@ -77,7 +79,7 @@ def export_dataset(
         _repo_id(root, repo_id), fps=fps, features=features, root=root, robot_type=robot_type, use_videos=use_videos
     )
     for ep in tqdm(data.episodes, desc="export", unit="episode", disable=not progress):
-        task = ep.prompt or "do the task"
+        task = ep.prompt or DEFAULT_TASK
         for t in range(ep.length):
             frame = {camera_key(i): ep.images[t, i] for i in range(data.num_cameras)}
             frame.update({STATE: ep.state[t], ACTION: ep.actions[t], "task": task})

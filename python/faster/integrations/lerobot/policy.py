@@ -33,12 +33,13 @@ from ...errors import DTypeError, InvalidArgumentError, NonFiniteError, ShapeErr
 from ...policy.flow import FlowPolicy
 from ...policy.sampler import StreamingSampler, _as_tensor
 from ...schedule import sampling_schedule
+from .dataset import DEFAULT_TASK
 from .experts import MASK, TOKENS, PrefixKV, expert_for
 
 with requires("lerobot", __name__):
     import torch
 
-__all__ = ["LeRobotPolicy", "wrap", "FASTER_DEFAULTS"]
+__all__ = ["LeRobotPolicy", "wrap", "sim_frame", "FASTER_DEFAULTS"]
 
 #: The FASTER settings a wrapped policy samples with when its checkpoint records none (Section 3.2).
 FASTER_DEFAULTS = {"alpha": 0.6, "u0": None, "max_delay": None, "mix_p": None}
@@ -92,6 +93,8 @@ class LeRobotPolicy(FlowPolicy):
             spec = _observation_spec(cfg, self.image_keys, self.required_keys)
         else:
             spec = _raw_observation_spec(cfg, self.image_keys)
+        sizes = {tuple(cfg.input_features[k].shape[1:]) for k in self.image_keys}
+        square = len(sizes) == 1 and len(next(iter(sizes))) == 2 and len(set(next(iter(sizes)))) == 1
         super().__init__(
             ex.encode,
             ex.velocity,
@@ -105,6 +108,7 @@ class LeRobotPolicy(FlowPolicy):
             max_delay=max_delay,
             mix_p=mix_p,
             name=ex.type,
+            image_size=int(next(iter(sizes))[0]) if square else None,
             module=policy,
             device=device if device is not None else next(policy.parameters()).device,
             split=lambda kv, n: [kv.row(i) for i in range(n)],
@@ -124,6 +128,8 @@ class LeRobotPolicy(FlowPolicy):
         frame checked against :meth:`observation_spec`, then pre-processed."""
         if self.preprocessor is None:
             return self.check_batch(observation, single=True)
+        if isinstance(observation, Mapping) and "images" in observation and "images" not in self.observation_spec():
+            observation = sim_frame(observation, self.image_keys)
         checked = super().check_observation(observation)  # the spec's shapes and dtypes, batch 1 added
         raw: dict[str, Any] = {}
         for key, value in checked.items():
@@ -258,6 +264,27 @@ class LeRobotPolicy(FlowPolicy):
         )
         stream.run()
         return torch.from_numpy(stream.chunk())
+
+
+def sim_frame(observation: Mapping[str, Any], image_keys: tuple[str, ...]) -> dict[str, Any]:
+    """This project's observation (``images`` uint8 [C, S, S, 3], ``state``, ``prompt``,
+    ``time``: what the simulator and its robot client give) as the raw LeRobot frame of a policy
+    trained on its export (:func:`.dataset.export_dataset`): camera i as ``image_keys[i]``, the
+    state as ``observation.state``, the prompt as ``task``."""
+    images = np.asarray(observation["images"])
+    if images.ndim == 3:
+        images = images[None]
+    if images.ndim != 4 or images.shape[0] != len(image_keys):
+        raise ShapeError(
+            f"observation['images']: expected {len(image_keys)} cameras [C, S, S, 3], got {list(images.shape)}"
+        )
+    frame: dict[str, Any] = {key: images[i] for i, key in enumerate(image_keys)}
+    if "state" in observation:
+        frame["observation.state"] = observation["state"]
+    frame["task"] = str(observation.get("prompt", "")) or DEFAULT_TASK  # as the export names it
+    if "time" in observation:
+        frame["time"] = observation["time"]
+    return frame
 
 
 def _pad_to(t: torch.Tensor, n: int, value) -> torch.Tensor:
