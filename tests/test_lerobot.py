@@ -508,3 +508,19 @@ def test_the_closed_loop_harness_drives_the_arm_with_a_lerobot_policy(vlm_dir, t
             assert e.obs_time <= e.time + 1e-9
     finally:
         env.close()
+    # the same through `faster eval`, from a saved checkpoint with its processors
+    import json
+    import subprocess
+    import sys
+
+    ckpt = tmp_path / "ckpt"
+    save(policy, ckpt, FasterLossConfig(mix_p=0.5, max_delay=6))
+    pre.save_pretrained(ckpt)
+    post.save_pretrained(ckpt)
+    cmd = ["eval", "--task", "reaction", "--modes", "faster", "--policy", f"faster=lerobot:{ckpt}", "--episodes", "1"]
+    cmd += ["--profile", "pi05-4090", "--json", str(tmp_path / "eval.json"), "--no-progress"]
+    run = subprocess.run([sys.executable, "-m", "faster", *cmd], capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    result = json.loads((tmp_path / "eval.json").read_text())
+    episodes = result["modes"]["faster"]["episodes"]
+    assert len(episodes) == 1 and episodes[0]["seed"] == 1000 and episodes[0]["requests"] >= 2
