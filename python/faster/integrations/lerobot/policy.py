@@ -128,7 +128,7 @@ class LeRobotPolicy(FlowPolicy):
         frame checked against :meth:`observation_spec`, then pre-processed."""
         if self.preprocessor is None:
             return self.check_batch(observation, single=True)
-        if isinstance(observation, Mapping) and "images" in observation and "images" not in self.observation_spec():
+        if isinstance(observation, Mapping) and "images" in observation and "images" not in self._spec_in:
             observation = sim_frame(observation, self.image_keys)
         checked = super().check_observation(observation)  # the spec's shapes and dtypes, batch 1 added
         raw: dict[str, Any] = {}
@@ -138,7 +138,7 @@ class LeRobotPolicy(FlowPolicy):
             elif isinstance(value, (torch.Tensor, list)):
                 value = value[0]
             raw[key] = value
-        raw.setdefault("task", "")
+        raw.setdefault("task", DEFAULT_TASK)
         return self.check_batch(self.preprocessor(raw), single=True)
 
     def _model_rows(self, rows: torch.Tensor, arrays: dict[str, Any]) -> torch.Tensor:
