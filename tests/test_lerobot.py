@@ -413,6 +413,7 @@ def test_faster_train_fine_tunes_a_lerobot_checkpoint_with_alg1(vlm_dir, tmp_pat
             "--no-progress",
             "--num-threads",
             "1",
+            *("--delay-dist", "exp", "--stale-prefix", "2", "--prefix-noise", "0.3"),  # the prefix remedies
         ],
         capture_output=True,
         text=True,
@@ -423,7 +424,7 @@ def test_faster_train_fine_tunes_a_lerobot_checkpoint_with_alg1(vlm_dir, tmp_pat
     assert "a LeRobot checkpoint" in run.stdout
     settings = json.loads((out / "faster.json").read_text())
     assert settings["mix_p"] == 0.5 and settings["max_delay"] == 3 and settings["steps"] == 4
-    assert settings["final_token_loss"] is False
+    assert settings["final_token_loss"] is False and settings["stale_prefix"] == 2 and settings["prefix_noise"] == 0.3
     assert [h["step"] for h in json.loads((out / "history.json").read_text())] == [2, 4]
     assert (out / "dataset" / "meta" / "info.json").is_file()  # the demonstrations, as v3
     policy = load_policy(f"lerobot:{out}")  # with the processors the run saved: the robot's units
@@ -452,9 +453,9 @@ def test_faster_train_fine_tunes_a_lerobot_checkpoint_with_alg1(vlm_dir, tmp_pat
     with pytest.raises(InvalidArgumentError, match="missing"):
         policy.stream({"task": "reach the goal"})
     refused = subprocess.run(
-        [*base, *args, "--stale-prefix", "3"], capture_output=True, text=True, timeout=300, env=dict(os.environ)
+        [*base, *args, "--perception-lag", "3"], capture_output=True, text=True, timeout=300, env=dict(os.environ)
     )
-    assert refused.returncode != 0 and "--stale-prefix" in refused.stderr
+    assert refused.returncode != 0 and "--perception-lag" in refused.stderr
 
 
 @pytest.mark.slow
@@ -524,3 +525,51 @@ def test_the_closed_loop_harness_drives_the_arm_with_a_lerobot_policy(vlm_dir, t
     result = json.loads((tmp_path / "eval.json").read_text())
     episodes = result["modes"]["faster"]["episodes"]
     assert len(episodes) == 1 and episodes[0]["seed"] == 1000 and episodes[0]["requests"] >= 2
+
+
+@pytest.mark.parametrize("arch", ARCH)
+def test_the_prefix_remedies_change_only_what_the_prefix_tokens_hold(policies, arch):
+    """stale_prefix (the demonstration lagged by L steps) and prefix_noise act on the prefix
+    tokens' inputs only: no prefix, or a lag of 0 with no noise, gives the plain loss."""
+    policy = policies[arch]
+    k, h = 3, policy.config.chunk_size
+    chunk = tiny.example_batch(policy, batch_size=3, with_actions=True, seed=4)
+    history = torch.randn(3, k, A, generator=torch.Generator().manual_seed(5))
+    long = dict(chunk, action=torch.cat([history, chunk["action"]], dim=1))
+    tau = torch.full((3, h), 0.4)
+    prefix = torch.zeros(3, h, dtype=torch.bool)
+    prefix[:, :2] = True
+    tau[prefix] = 0.0
+    mask = ~prefix
+    noise = _noise(policy, 3, seed=6)
+
+    def loss(batch, cfg, with_prefix=True, lag=None):
+        p = prefix if with_prefix else torch.zeros_like(prefix)
+        rng = np.random.default_rng(0)
+        return faster_loss(policy, batch, cfg, rng=rng, noise=noise, tau=tau, mask=mask, prefix=p, lag=lag)[0].item()
+
+    # the same inputs give the same float (one computation); other prefix inputs move the loss
+    # (at random init by a little: the prefix reaches the other tokens through attention only)
+    plain = loss(chunk, FasterLossConfig())
+    stale = FasterLossConfig(stale_prefix=k)
+    assert loss(long, stale, lag=torch.zeros(3, dtype=torch.long)) == plain
+    assert loss(long, stale, lag=torch.full((3,), 2)) != pytest.approx(plain, rel=1e-6)
+    no_prefix = loss(chunk, FasterLossConfig(), with_prefix=False)
+    assert loss(long, stale, with_prefix=False, lag=torch.full((3,), 2)) == no_prefix
+    noisy = FasterLossConfig(prefix_noise=0.3)
+    assert loss(chunk, noisy) != pytest.approx(plain, rel=1e-6)
+    assert loss(chunk, noisy, with_prefix=False) == no_prefix
+    with pytest.raises(InvalidArgumentError, match="lookback=3"):
+        faster_loss(policy, chunk, stale, tau=tau, noise=noise)
+
+
+def test_exp_delays_draw_the_small_delays_most_often(policies):
+    from faster.integrations.lerobot.training import draw_timesteps
+
+    cfg = FasterLossConfig(max_delay=8, delay_dist="exp")
+    *_, delay = draw_timesteps(policies["pi05"], 20000, cfg, np.random.default_rng(0))
+    freq = np.bincount(delay, minlength=9) / len(delay)
+    w = np.exp(-4.0 * np.arange(9) / 8)
+    np.testing.assert_allclose(freq, w / w.sum(), atol=0.01)
+    *_, uniform = draw_timesteps(policies["pi05"], 20000, FasterLossConfig(max_delay=8), np.random.default_rng(0))
+    np.testing.assert_allclose(np.bincount(uniform, minlength=9) / 20000, np.full(9, 1 / 9), atol=0.01)

@@ -89,16 +89,22 @@ def export_dataset(
     return root
 
 
-def read_dataset(root: str | Path, horizon: int, *, repo_id: str | None = None, **kwargs: Any) -> LeRobotDataset:
+def read_dataset(
+    root: str | Path, horizon: int, *, lookback: int = 0, repo_id: str | None = None, **kwargs: Any
+) -> LeRobotDataset:
     """The local v3 dataset at ``root``, each item with the ``action`` chunk of ``horizon``
-    steps from its frame on (``action_is_pad`` past the episode's end)."""
+    steps from its frame on (``action_is_pad`` past the episode's end), after the ``lookback``
+    actions before it (the stale prefix's source; the first action repeated before the start)."""
     root = Path(root)
     if not (root / "meta" / "info.json").is_file():
         raise InvalidArgumentError(f"{root} is not a LeRobotDataset (no meta/info.json)")
     meta = LeRobotDataset(_repo_id(root, repo_id), root=root, episodes=[0]).meta
     dt = 1.0 / meta.fps
     return LeRobotDataset(
-        _repo_id(root, repo_id), root=root, delta_timestamps={ACTION: [i * dt for i in range(horizon)]}, **kwargs
+        _repo_id(root, repo_id),
+        root=root,
+        delta_timestamps={ACTION: [i * dt for i in range(-lookback, horizon)]},
+        **kwargs,
     )
 
 

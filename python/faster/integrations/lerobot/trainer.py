@@ -6,15 +6,16 @@ policy (``from_pretrained``), its pre-processor made from the fine-tuning data's
 LeRobotDataset v3 with the action chunk of each frame, AdamW with linear warm-up and a cosine
 decay (``faster train``'s ``--lr``, ``--warmup-steps``, ``--min-lr-ratio``, ``--weight-decay``,
 ``--grad-clip``), and :func:`~faster.integrations.lerobot.training.faster_loss` with
-``--mix-p``, ``--max-delay``, ``--rho-dist``, ``--final-token-loss``, ``--alpha``. ``--data``
+``--mix-p``, ``--max-delay``, ``--rho-dist``, ``--final-token-loss``, ``--alpha`` and the
+prefix remedies ``--delay-dist``, ``--run-delays``, ``--stale-prefix``, ``--prefix-noise``. ``--data``
 is a v3 dataset (``lerobot:ROOT``, or a directory holding ``meta/info.json``) or this project's
 demonstrations (``faster collect``; exported into ``OUT/dataset`` first).
 
 The result, in ``--out``: the LeRobot checkpoint (``config.json``, ``model.safetensors``), its
 pre- and post-processors, ``faster.json`` (the FASTER settings, which ``faster.load_policy
 ("lerobot:OUT")`` reads) and ``history.json`` (the loss every ``--log-every`` steps). Options of
-this project's own trainer that have no meaning here (on-policy aggregates, prefix remedies,
-staircase and independent schedules, EMA, resuming) are refused by name.
+this project's own trainer that it does not take (on-policy aggregates, prefix dropout and
+perception lag, the staircase and independent schedules, resuming) are refused by name.
 """
 
 from __future__ import annotations
@@ -42,10 +43,6 @@ __all__ = ["train_lerobot", "UNSUPPORTED"]
 #: TrainConfig fields the LeRobot trainer does not take (a value other than the default is refused).
 UNSUPPORTED = (
     "aggregate",
-    "delay_dist",
-    "run_delays",
-    "prefix_noise",
-    "stale_prefix",
     "prefix_dropout",
     "perception_lag",
     "independent",
@@ -108,7 +105,7 @@ def train_lerobot(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[
     device = torch.device(auto if cfg.device == "auto" else cfg.device)
     policy = get_policy_class(kind).from_pretrained(str(init)).float().to(device)
     root = _v3_root(cfg.data, out, cfg.progress)
-    ds = read_dataset(root, horizon=int(policy.config.chunk_size))
+    ds = read_dataset(root, horizon=int(policy.config.chunk_size), lookback=cfg.stale_prefix)
     pre, post = make_pre_post_processors(policy.config, dataset_stats=ds.meta.stats)
     loss_cfg = FasterLossConfig(
         mix_p=cfg.mix_p,
@@ -116,6 +113,11 @@ def train_lerobot(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[
         rho_dist=cfg.rho_dist,
         final_token_loss=cfg.final_token_loss,
         alpha=cfg.alpha,
+        delay_dist=cfg.delay_dist,
+        run_delays=tuple(cfg.run_delays),
+        run_delay_weight=cfg.run_delay_weight,
+        prefix_noise=cfg.prefix_noise,
+        stale_prefix=cfg.stale_prefix,
     )
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
