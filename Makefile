@@ -12,7 +12,7 @@ PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 RUNS := runs
 
-.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-lag policies-peers policies-scratch study docs ablation ablation-ft
+.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-lag policies-peers policies-scratch study docs ablation ablation-ft lerobot-policies lerobot-study
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -357,6 +357,47 @@ SHIP_pick/plain := $(RUNS)/norm-agg/pick/plain
 SHIPPED := reaction/faster reaction/rtc-train reaction/plain pick/faster pick/rtc-train pick/plain
 policies: $(addprefix $(CKPT)/,$(SHIPPED))
 $(foreach n,$(SHIPPED),$(eval $(CKPT)/$(n): | $(SHIP_$(n)) ; mkdir -p $$@ && cp $(SHIP_$(n))/model.safetensors $(SHIP_$(n))/config.json $$@/))
+
+# The LeRobot study (docs/lerobot.md): lerobot's own SmolVLA, shrunk (benches/lerobot_study.py init:
+# a 128-wide, 4-layer SmolVLM, every weight trained, H = 30), fine-tuned with `faster train --init
+# lerobot:` on the v3 export of `make data` in the shipped recipe's three variants: plain (sync,
+# naive async), rtc-train (Training-time RTC) and faster (FASTER, its final tokens out of the loss),
+# each from the same init, with the same data, budget (LR_STEPS), seeds and prefix remedies as the
+# shipped variant of its name has (`variant` above), less the on-policy aggregate the LeRobot trainer
+# does not take. Then `faster eval` of sync / async / Training-time RTC / FASTER under the two 4060
+# profiles, 100 seeds from 1000 (benches/results/lerobot/TASK_PROFILE.json). A 2-episode smoke run of
+# every stage took about a minute; at LR_STEPS one training step is about 0.13 s (batch 32 on one
+# core), one episode about 3 s.
+LR := $(RUNS)/lerobot
+LR_STEPS := 4000
+LR_TRAIN := --steps $(LR_STEPS) --batch-size 32 --lr 1e-3 --warmup-steps 200 --seed 0 --num-threads 1 --no-progress
+LR_POLICIES := $(foreach t,reaction pick,$(foreach v,plain rtc-train faster,$(LR)/$(t)/$(v)))
+LR_PROFILES := pi05-4060 xvla-4060
+.PRECIOUS: $(LR)/%/init data/%-v3/meta/info.json
+lerobot-policies: $(LR_POLICIES)
+
+data/%-v3/meta/info.json: | data/%/dataset.json
+	$(FASTER) export-lerobot --data data/$* --out data/$*-v3 --no-progress
+
+$(LR)/%/init: | data/%-v3/meta/info.json
+	$(PY) benches/lerobot_study.py init --data data/$*-v3 --out $@
+
+$(LR)/reaction/%: | $(LR)/reaction/init
+	$(FASTER) train --init lerobot:$(LR)/reaction/init --data lerobot:data/reaction-v3 --out $@ $(LR_TRAIN) \
+	  $(call variant,reaction,$*) $(if $(filter faster,$*),$(LIVE))
+
+$(LR)/pick/%: | $(LR)/pick/init
+	$(FASTER) train --init lerobot:$(LR)/pick/init --data lerobot:data/pick-v3 --out $@ $(LR_TRAIN) \
+	  $(call variant,pick,$*) $(if $(filter faster,$*),$(LIVE))
+
+lr_policies = --policy sync=lerobot:$(LR)/$(1)/plain --policy async=lerobot:$(LR)/$(1)/plain \
+  --policy ttrtc=lerobot:$(LR)/$(1)/rtc-train --policy faster=lerobot:$(LR)/$(1)/faster
+lerobot-study: lerobot-policies
+	mkdir -p benches/results/lerobot
+	for t in reaction pick; do for p in $(LR_PROFILES); do \
+	  $(FASTER) eval --task $$t --modes sync,async,ttrtc,faster $(call lr_policies,$$t) --profile $$p \
+	    --episodes 100 --seed 1000 --jobs 2 --json benches/results/lerobot/$${t}_$$p.json --no-progress || exit 1; \
+	done; done
 
 clean:
 	rm -rf $(VENV) target

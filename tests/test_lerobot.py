@@ -573,3 +573,32 @@ def test_exp_delays_draw_the_small_delays_most_often(policies):
     np.testing.assert_allclose(freq, w / w.sum(), atol=0.01)
     *_, uniform = draw_timesteps(policies["pi05"], 20000, FasterLossConfig(max_delay=8), np.random.default_rng(0))
     np.testing.assert_allclose(np.bincount(uniform, minlength=9) / 20000, np.full(9, 1 / 9), atol=0.01)
+
+
+def test_the_studys_init_is_a_smolvla_for_the_dataset_in_the_robots_units(tmp_path):
+    """benches/lerobot_study.py init: lerobot's SmolVLA for a v3 dataset's features, its VLM
+    trained too, its processors beside it: it loads in the robot's units and acts on the
+    simulator's own observation format."""
+    import importlib.util
+    import json
+    from pathlib import Path
+
+    from faster import load_policy
+    from faster.integrations.lerobot.dataset import export_dataset
+    from faster.training.data import synthetic_episodes, write_dataset
+
+    spec = importlib.util.spec_from_file_location(
+        "lerobot_study", Path(__file__).parent.parent / "benches" / "lerobot_study.py"
+    )
+    study = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(study)
+    eps = synthetic_episodes(2, state_dim=11, action_dim=5, image_size=32, length=8, num_cameras=2)
+    root = export_dataset(write_dataset(tmp_path / "demos", eps), tmp_path / "v3", progress=False)
+    out = study.init(root, tmp_path / "init", width=64, layers=2, horizon=12, seed=0)
+    assert json.loads((out / "init.json").read_text())["horizon"] == 12
+    policy = load_policy(f"lerobot:{out}")
+    assert policy.robot_units and policy.config.horizon == 12 and policy.config.action_dim == 5
+    assert not policy.lerobot.config.train_expert_only  # the VLM learns too: there is no pretrained one
+    obs = {"images": eps[0].images[0], "state": eps[0].state[0], "prompt": "reach the goal"}  # the sim's format
+    chunk = policy.infer(obs, seed=0)
+    assert chunk.shape == (12, 5) and np.isfinite(chunk).all()
