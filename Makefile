@@ -366,8 +366,9 @@ $(foreach n,$(SHIPPED),$(eval $(CKPT)/$(n): | $(SHIP_$(n)) ; mkdir -p $$@ && cp 
 # shipped variant of its name has (`variant` above), less the on-policy aggregate the LeRobot trainer
 # does not take. Then `faster eval` of sync / async / Training-time RTC / FASTER under the two 4060
 # profiles, 100 seeds from 1000 (benches/results/lerobot/TASK_PROFILE.json). A 2-episode smoke run of
-# every stage took about a minute; at LR_STEPS one training step is about 0.13 s (batch 32 on one
-# core), one episode about 3 s.
+# every stage took about a minute. A training at LR_STEPS takes more than 40 minutes of one core
+# (three pick trainings sharing the 2 cores had not finished after 40 CPU-minutes each); an
+# episode takes about 3 s. Budget about 3 hours for `make -j2 lerobot-policies lerobot-study`.
 LR := $(RUNS)/lerobot
 LR_STEPS := 4000
 LR_TRAIN := --steps $(LR_STEPS) --batch-size 32 --lr 1e-3 --warmup-steps 200 --seed 0 --num-threads 1 --no-progress
