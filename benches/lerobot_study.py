@@ -29,8 +29,6 @@ from faster.integrations.lerobot.dataset import read_dataset  # noqa: E402
 
 def init(data: Path, out: Path, width: int, layers: int, horizon: int, seed: int) -> Path:
     from lerobot.policies.factory import make_pre_post_processors
-    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
-    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     ds = read_dataset(data, horizon=horizon)
@@ -41,25 +39,21 @@ def init(data: Path, out: Path, width: int, layers: int, horizon: int, seed: int
     size = int(cams[0].shape[-1])
     vlm = tiny.write_tiny_smolvlm(out / "vlm", width=width, layers=layers, image_size=size)
     state_dim, action_dim = int(inputs["observation.state"].shape[0]), int(outputs["action"].shape[0])
-    config = SmolVLAConfig(
-        vlm_model_name=str(vlm.resolve()),
-        load_vlm_weights=False,
-        train_expert_only=False,
-        freeze_vision_encoder=False,
+    policy = tiny.tiny_smolvla(
+        vlm,
+        action_dim=action_dim,
+        state_dim=state_dim,
+        cameras=len(cams),
         chunk_size=horizon,
-        n_action_steps=horizon,
-        resize_imgs_with_padding=(size, size),
+        image_size=size,
+        seed=seed,
+        train_expert_only=False,  # no pretrained VLM here: it is trained with the expert
+        freeze_vision_encoder=False,
         num_vlm_layers=layers,
-        max_state_dim=max(state_dim, 8),
-        max_action_dim=max(action_dim, 8),
         tokenizer_max_length=16,
-        device="cpu",
-        input_features=inputs,
+        input_features=inputs,  # the dataset's own feature names
         output_features=outputs,
     )
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        policy = SmolVLAPolicy(config)
     pre, post = make_pre_post_processors(policy.config, dataset_stats=ds.meta.stats)
     policy.save_pretrained(out)
     pre.save_pretrained(out)

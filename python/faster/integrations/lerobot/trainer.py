@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -32,6 +31,7 @@ import numpy as np
 from ..._extras import requires
 from ...errors import InvalidArgumentError
 from ...policy.config import TrainConfig
+from ...training.train import _lr_factor  # the same warm-up and cosine decay as faster train
 from .loading import PREFIX
 from .training import FasterLossConfig, faster_loss, save
 
@@ -74,15 +74,6 @@ def _v3_root(data: str, out: Path, progress: bool) -> Path:
     if not (root / "meta" / "info.json").is_file():
         export_dataset(data, root, progress=progress)
     return root
-
-
-def _lr_factor(step: int, cfg: TrainConfig) -> float:
-    if cfg.warmup_steps > 0 and step < cfg.warmup_steps:
-        return (step + 1) / cfg.warmup_steps
-    if cfg.lr_schedule == "constant":
-        return 1.0
-    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
-    return cfg.min_lr_ratio + (1.0 - cfg.min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def train_lerobot(cfg: TrainConfig, meta: dict[str, Any] | None = None) -> dict[str, Any]:
