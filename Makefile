@@ -365,10 +365,10 @@ $(foreach n,$(SHIPPED),$(eval $(CKPT)/$(n): | $(SHIP_$(n)) ; mkdir -p $$@ && cp 
 # each from the same init, with the same data, budget (LR_STEPS), seeds and prefix remedies as the
 # shipped variant of its name has (`variant` above), less the on-policy aggregate the LeRobot trainer
 # does not take. Then `faster eval` of sync / async / Training-time RTC / FASTER under the two 4060
-# profiles, 100 seeds from 1000 (benches/results/lerobot/TASK_PROFILE.json). A 2-episode smoke run of
-# every stage took about a minute. A training at LR_STEPS takes more than 40 minutes of one core
-# (three pick trainings sharing the 2 cores had not finished after 40 CPU-minutes each); an
-# episode takes about 3 s. Budget about 3 hours for `make -j2 lerobot-policies lerobot-study`.
+# profiles, 100 seeds from 1000 (benches/results/lerobot/TASK_PROFILE.json). The export stores PNG
+# frames (--images): a batch of 32 random items costs 0.03 s from them and 0.5 s from AV1 video
+# (PyAV seeks per item), five times the model's own step. A step at batch 32 takes about 0.1 s of
+# one core, so a training at LR_STEPS about 7 minutes; an episode takes about 3 s.
 LR := $(RUNS)/lerobot
 LR_STEPS := 4000
 LR_TRAIN := --steps $(LR_STEPS) --batch-size 32 --lr 1e-3 --warmup-steps 200 --seed 0 --num-threads 1 --no-progress
@@ -378,9 +378,10 @@ LR_PROFILES := pi05-4060 xvla-4060
 lerobot-policies: $(LR_POLICIES)
 
 data/%-v3/meta/info.json: | data/%/dataset.json
-	$(FASTER) export-lerobot --data data/$* --out data/$*-v3 --no-progress
+	$(FASTER) export-lerobot --data data/$* --out data/$*-v3 --images --no-progress
 
-$(LR)/%/init: | data/%-v3/meta/info.json
+# A static pattern rule: the implicit rule $(LR)/TASK/% below would otherwise take TASK/init (its stem is shorter).
+$(LR)/reaction/init $(LR)/pick/init: $(LR)/%/init: | data/%-v3/meta/info.json
 	$(PY) benches/lerobot_study.py init --data data/$*-v3 --out $@
 
 $(LR)/reaction/%: | $(LR)/reaction/init
@@ -395,9 +396,9 @@ lr_policies = --policy sync=lerobot:$(LR)/$(1)/plain --policy async=lerobot:$(LR
   --policy ttrtc=lerobot:$(LR)/$(1)/rtc-train --policy faster=lerobot:$(LR)/$(1)/faster
 lerobot-study: lerobot-policies
 	mkdir -p benches/results/lerobot
-	for t in reaction pick; do for p in $(LR_PROFILES); do \
-	  $(FASTER) eval --task $$t --modes sync,async,ttrtc,faster $(call lr_policies,$$t) --profile $$p \
-	    --episodes 100 --seed 1000 --jobs 2 --json benches/results/lerobot/$${t}_$$p.json --no-progress || exit 1; \
+	for t in pick reaction; do for p in $(LR_PROFILES); do f=benches/results/lerobot/$${t}_$$p.json; \
+	  [ -f $$f ] || $(FASTER) eval --task $$t --modes sync,async,ttrtc,faster $(call lr_policies,$$t) --profile $$p \
+	    --episodes 100 --seed 1000 --jobs 2 --json $$f --no-progress || exit 1; \
 	done; done
 
 clean:

@@ -789,6 +789,49 @@ def ttfa_pi05() -> str:
     return "\n".join(lines) + "\n"
 
 
+LEROBOT_VARIANTS = {"sync": "plain", "async": "plain", "ttrtc": "rtc-train", "faster": "faster"}
+
+
+def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
+    """The LeRobot study's cell (``make lerobot-study``: benches/results/lerobot/TASK_PROFILE.json)
+    beside this project's own VLA in the same cell (benches/results/eval_latency): per mode its
+    d, s, stalls, score with its 95% CI and FASTER minus the mode, paired over the same seeds."""
+    from faster.sim.rollout import paired_bootstrap_ci
+
+    def render() -> str:
+        ours = _load(f"lerobot/{task}_{profile}.json")
+        own_path = RESULTS / f"eval_latency/{task}-{profile}.json"  # the own VLA's study has pick under pi05 only
+        own = json.loads(own_path.read_text())["modes"] if own_path.exists() else {}
+        lines = _head("mode", "SmolVLA variant", "d", "s", "stalls", "score", "FASTER minus mode (paired)",
+                      "own VLA: d, s", "own VLA: score")  # fmt: skip
+        m = ours["modes"]
+        for mode, r in m.items():
+            diff = (
+                "" if mode == "faster" else _diff(list(paired_bootstrap_ci(m["faster"]["scores"], r["scores"])), True)
+            )
+            mine = own.get(mode)
+            lines.append(
+                _row(
+                    mode,
+                    LEROBOT_VARIANTS.get(mode, ""),
+                    r["d"],
+                    r["s"],
+                    _stalls(r["stall_fraction"]),
+                    f"{_score(r['score_mean'])} {_ci(*r['score_ci'])}",
+                    diff,
+                    "" if mine is None else f"{mine['d']}, {mine['s']}",
+                    "" if mine is None else f"{_score(mine['score_mean'])} {_ci(*mine['score_ci'])}",
+                )
+            )
+        n = len(m["faster"]["scores"])
+        lines.append("")
+        both = "both models" if own else "every mode; the own VLA's study has no cell of this task and profile"
+        lines.append(f"{n} episodes per mode from seed {ours['config']['seed']}, the same seeds in {both}.")
+        return "\n".join(lines) + "\n"
+
+    return render
+
+
 # The pages of docs/ with generated regions, each with its own table keys (rendered as the README's).
 PAGES: dict[str, dict[str, Callable[[], str]]] = {
     "docs/lerobot.md": {"benches/results/ttfa_pi05.json": ttfa_pi05},
