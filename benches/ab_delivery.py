@@ -96,7 +96,9 @@ def summary(runs: list[dict]) -> dict:
 
 
 def table(result: dict) -> str:
-    s, base, head = result["summary"], result["base_rev"], result["head_rev"]
+    s = result["summary"]
+    base = result.get("base_label") or result["base_rev"]
+    head = result.get("head_label") or f"{result['head_rev']} (this checkout)"
     rows = [
         "| placement | tree | 1 robot p50 | 1 robot p99 | 8 clients p50 | 8 clients p99 |",
         "|---|---|---|---|---|---|",
@@ -104,7 +106,7 @@ def table(result: dict) -> str:
     for placement, keys in (("shared", KEYS), ("pinned", PINNED)):
         if keys[0] not in s["base"]:
             continue
-        for label, name in ((base, "base"), (f"{head} (this checkout)", "head")):
+        for label, name in ((base, "base"), (head, "head")):
             rows.append(f"| {placement} | {label} | " + " | ".join(f"{s[name][k]:.2f} ms" for k in keys) + " |")
         rows.append(
             f"| {placement} | ratio, paired median | " + " | ".join(f"{s['ratio'][k]:.2f}x" for k in keys) + " |"
@@ -115,6 +117,8 @@ def table(result: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--base", help="the earlier revision (git rev)")
+    p.add_argument("--base-label", help="what the docs call the earlier tree (what it lacks), in words")
+    p.add_argument("--head-label", help="what the docs call this checkout, in words")
     p.add_argument("--repeats", type=int, default=4)
     p.add_argument("--requests", type=int, default=100)
     p.add_argument("--duration", type=float, default=8.0)
@@ -144,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(base)], check=False)
     result = {"base_rev": rev(args.base), "head_rev": head, "runs": runs, "summary": summary(runs)}
+    from faster._machine import machine
+
+    result.update(base_label=args.base_label, head_label=args.head_label, machine=machine())
     result.update(repeats=args.repeats, requests=args.requests, duration_s=args.duration)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(table(result))

@@ -161,7 +161,7 @@ def table(rows: list[dict], steps: int, episodes: int, init: str | None = None) 
 
 def markdown_table(rows: list[dict]) -> str:
     """One line per row of ``ablation.json``: score with its CI, the open-loop MAE and that of
-    indices 0-3, each +-2 SEM over the chunks (the README's "Ablations": ``docs/build_readme.py``)."""
+    indices 0-3, each +-2 SEM over the chunks (docs/ablations.md: ``docs/build_readme.py``)."""
     lines = [
         "| row | sampling | score | 95% CI | open-loop MAE (+-2 SEM over chunks) | MAE, indices 0-3 (+-2 SEM) |",
         "|---|---|---|---|---|---|",

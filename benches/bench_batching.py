@@ -19,7 +19,7 @@ The targets: at 16 robots every robot's p90 at most 1.5x one robot alone, and no
 in after the tick that executes it, or a request still open at its robot's next one); back to back
 p90 at most 2.5x one robot alone and at least 3x the requests/s of sequential serving. "Alone" is
 the same server's run 1. Each server's three runs are repeated (``--repeats``, the servers in turn
-each time) and the table gives the medians over the repeats (this VM's speed drifts by tens of
+each time) and the table gives the medians over the repeats (a shared machine's speed drifts by tens of
 percent over minutes). With ``--pin`` (on two CPUs or more) each server is pinned to the last
 CPU and the robots' process to the others, as robots on machines of their own would leave the
 server its CPU; every server gets the same placement.
@@ -41,7 +41,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 RESULTS = Path(__file__).resolve().parent / "results"
 RUNS = (("alone", 1, 4), ("fleet", 16, 4), ("back_to_back", 8, None))  # (name, robots, every k ticks)
 SERVERS = ("before", "sequential", "batched")
-BEFORE = "d13472a"  # the last commit before continuous batching (issue 17's starting point)
+BEFORE = "d13472a"  # the last commit before continuous batching
+# what the docs call that server (the revision stays in the results file, "before_rev")
+BEFORE_LABEL = "before batching"
 
 
 def snapshot(rev: str) -> Path:
@@ -67,7 +69,7 @@ def compute_limit(policy, batches=(1, 8), delay: int = 2, horizon: int = 4, repe
     """The model's own bound on requests/s, in this process (one torch thread): per batch size B,
     B requests in lockstep, one batched backbone pass and then the ``steps`` batched expert passes
     of one FASTER request (HAS, d = ``delay``, early stop at s = ``horizon``); the fastest of
-    ``repeats`` (a bound: this VM's timing jitters by tens of percent), and B over its time.
+    ``repeats`` (a bound: a shared machine's timing jitters by tens of percent), and B over its time.
     Nothing of the server is in it: no wire, no frames, no Euler bookkeeping."""
     import time
 
@@ -97,6 +99,11 @@ def compute_limit(policy, batches=(1, 8), delay: int = 2, horizon: int = 4, repe
     return out
 
 
+def _before(result: dict) -> str:
+    """The earlier server's name in tables and plots: its label, else its revision."""
+    return result.get("before_label") or f"before ({result['before_rev']})"
+
+
 def measure(
     duration: float = 10.0,
     max_batch: int = 16,
@@ -106,7 +113,7 @@ def measure(
     pin: bool = False,
 ) -> dict:
     """The servers, the three runs each, ``repeats`` times (the servers in turn each time, so a
-    slow spell of this VM falls on all of them): ``{"sequential": {run: summary}, "batched": ...,
+    slow spell of the machine falls on all of them): ``{"sequential": {run: summary}, "batched": ...,
     "before": ...}`` (:func:`merge`; every repeat's :func:`~faster.serving.loadtest.fleet_test`
     in ``"repeats"``) plus the ratios the targets read (:func:`verdict`). ``before``: a git
     revision whose server (one request at a time in a worker thread: the server before
@@ -116,6 +123,7 @@ def measure(
     do not take the server's CPU), where the machine has two; ``"placement"`` says where."""
     import contextlib
 
+    from faster._machine import machine
     from faster.policy import load_policy
     from faster.runtime.affinity import pin_process, pinned, split_cpus
     from faster.serving.loadtest import fleet_test
@@ -128,6 +136,8 @@ def measure(
         "checkpoint": checkpoint,
         "max_batch": max_batch,
         "before_rev": before,
+        "before_label": BEFORE_LABEL,
+        "machine": machine(),
     }
     servers = [("sequential", ["--max-batch", "1"], None), ("batched", ["--max-batch", str(max_batch)], None)]
     if before is not None:
@@ -209,7 +219,7 @@ def table(result: dict) -> str:
     for name, _, _ in RUNS:
         for server in (k for k in SERVERS if k in result):
             r = result[server][name]
-            label = f"before ({result['before_rev']})" if server == "before" else server
+            label = _before(result) if server == "before" else server
             rows.append(
                 f"| {labels[name]} | {label} | {r['requests_per_s']:.1f} | {r['ttfa_p50_ms']:.1f} ms | "
                 f"{r['ttfa_p90_ms']:.1f} ms | {r['ttfa_p90_worst_ms']:.1f} ms | {r['late_actions']} / {r['overruns']} |"
@@ -237,7 +247,8 @@ def targets(result: dict) -> str:
     if "throughput_over_before" in v:
         lines.append(
             (
-                f"8 back to back: >= 3x the requests/s of the server before batching ({result['before_rev']})",
+                "8 back to back: >= 3x the requests/s of the server before batching (one request at a time in a "
+                "worker thread)",
                 v["throughput_over_before"],
                 v["throughput_over_before"] >= 3.0,
             )
@@ -250,7 +261,7 @@ def targets(result: dict) -> str:
             f"\n- the model's own bound ({limit['steps_per_request']} expert steps a request, no server): "
             f"{b1['requests_per_s']:.0f} requests/s one at a time ({b1['request_ms']:.2f} ms a request), "
             f"{b8['requests_per_s']:.0f} at batch 8 ({b8['request_ms']:.2f} ms for 8): batching can give at most "
-            f"{v['compute_limit_ratio']:.2f}x on this CPU; the batched server runs at "
+            f"{v['compute_limit_ratio']:.2f}x on the machine; the batched server runs at "
             f"{v['batched_of_limit']:.0%} of its bound"
         )
     return text
@@ -270,7 +281,7 @@ def plot(result: dict, path: Path) -> None:
     width = 0.8 / len(shown)
     for k, (server, color) in enumerate(shown):
         p90 = [r["ttfa_p90_ms"] for r in result[server]["fleet"]["per_robot"]]
-        label = f"before ({result['before_rev']})" if server == "before" else f"{server} server"
+        label = _before(result) if server == "before" else f"{server} server"
         ax.bar(np.arange(len(p90)) + (k - (len(shown) - 1) / 2) * width, p90, width, color=color, label=label)
     alone = result["batched"]["alone"]["ttfa_p90_ms"]
     ax.axhline(1.5 * alone, color="#d1495b", lw=1.5, label=f"1.5x one robot alone ({1.5 * alone:.1f} ms)")

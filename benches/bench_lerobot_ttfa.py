@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import re
 import time
 from pathlib import Path
@@ -29,6 +28,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 import torch  # noqa: E402
 
 from bench_ttfa import bench_policy, plot  # noqa: E402
+from faster import _machine  # noqa: E402
 from faster.integrations.lerobot import tiny, wrap  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -42,16 +42,6 @@ def parse_shape(text: str) -> tuple[int, int, int, int]:
             f"a shape is VLM_WIDTH/EXPERT_WIDTH xDEPTH @IMAGE, e.g. 512/256x18@224; got {text!r}"
         )
     return tuple(int(g) for g in m.groups())
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def main() -> None:
@@ -82,8 +72,7 @@ def main() -> None:
             flush=True,
         )
         del policy
-    machine = {"cpu": cpu_model(), "cores": os.cpu_count(), "torch": torch.__version__, "threads": 1,
-               "date": time.strftime("%Y-%m-%d")}  # fmt: skip
+    machine = _machine.machine(torch=torch.__version__, threads=1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"machine": machine, "rows": rows}, indent=1) + "\n")
     print(f"wrote {args.out}")

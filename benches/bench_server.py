@@ -25,7 +25,7 @@ the mean and the fraction of actions under each bucket bound).
 
 Prints a table and writes benches/results/server.json and server.png. ``make bench``
 (``benches/report.py``) runs the same measurement (:func:`measure`) as its section 4 and keeps it in
-``report.json``'s ``"delivery"``, the layout of ``server.json``: the README's delivery tables are
+``report.json``'s ``"delivery"``, the layout of ``server.json``: docs/serving.md's delivery tables are
 rendered from there, so they come from one run.
 """
 

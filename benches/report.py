@@ -1,4 +1,4 @@
-"""One benchmark report: every speed figure of the README, each measured side by side in one run
+"""One benchmark report: every speed figure of docs/benchmarks.md, each measured side by side in one run
 and given as a ratio (issue 7).
 
     make bench          # cargo bench (criterion) first, then this report
@@ -13,9 +13,9 @@ Sections (``benches/results/report.md`` and ``report.png``; the JSON beside them
    the same run);
 3. TTFA, HAS vs constant, per preset, against the ideal ratio (``bench_ttfa.py``); each row also
    keeps the preset's architecture and backbone / expert parameter counts, so that this section's
-   t_VLM and t_AE give the README's presets table too (``docs/build_readme.py``);
+   t_VLM and t_AE give docs/policy.md's presets table too (``docs/build_readme.py``);
 4. per-action websocket delivery, p50 / p99 against the control period, one robot client and
-   8 clients under load (``bench_server.measure``, ``server.json``'s layout: the README's
+   8 clients under load (``bench_server.measure``, ``server.json``'s layout: docs/serving.md's
    "Delivery latency and load" table is this section);
 5. action-buffer throughput across two threads: Python (``bench_bookkeeping.py``) and the
    criterion median of ``cargo bench`` (read from ``target/criterion`` when it exists);
@@ -40,6 +40,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
+
+from faster import _machine  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "benches" / "results"
@@ -185,15 +187,16 @@ def markdown(r: dict) -> str:
 
 def run_line(r: dict) -> str:
     """The run's line: full or quick, its date, torch, the threads and the CPUs of the machine it ran on."""
+    cpu = f"{r['machine']['cpu']}, " if "machine" in r else ""
     return (
         f"`make bench` ({'quick' if r['quick'] else 'full'} run, {r['date']}, torch {r['torch']}, one torch "
-        f"thread, {r['cpus']} CPUs). Medians after warm-up; ratios between numbers of this run."
+        f"thread, {cpu}{r['cpus']} CPUs). Medians after warm-up; ratios between numbers of this run."
     )
 
 
 def sections(r: dict, level: int = 2) -> str:
     """Sections 0-6 of the report, each a heading of ``level`` and its table, from the result of
-    :func:`main` or the ``report.json`` it wrote (the README's "Benchmarks": ``docs/build_readme.py``)."""
+    :func:`main` or the ``report.json`` it wrote (docs/benchmarks.md: ``docs/build_readme.py``)."""
     h = "#" * level
     L = []
     if r["criterion"]:
@@ -332,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
         "date": time.strftime("%Y-%m-%d"),
         "torch": torch.__version__,
         "cpus": os.cpu_count(),
+        "machine": _machine.machine(),
     }
     for name, fn in tqdm(steps, desc="bench report"):
         result[name] = fn()

@@ -671,7 +671,103 @@ def report() -> str:
 
 
 # marker key -> renderer, in the README's order
+METHOD_LABELS = {
+    "sync": "sync",
+    "async": "naive async",
+    "ttrtc": "Training-time RTC",
+    "faster": "FASTER",
+    **PEER_LABELS,
+}
+
+
+def _methods_by_cell() -> dict[str, list[dict]]:
+    """The methods benchmark's rows (``pareto.json``) that ran, by cell (``TASK:PROFILE``)."""
+    cells: dict[str, list[dict]] = {}
+    for r in _load("pareto.json"):
+        if "infeasible" not in r:
+            cells.setdefault(r["cell"], []).append(r)
+    return cells
+
+
+def headline() -> str:
+    """The README's results: per study cell FASTER against the best other method there (its
+    score, the paired difference over the same seeds, the behavioural reaction times), from
+    ``pareto.json`` and the ``eval_latency.json`` summary; the study page has every method."""
+    paired = _summary("eval_latency.json")
+    lines = _head("cell", "FASTER", "best other method", "FASTER minus it (paired 95% CI)",
+                  "arm responds to the launch: FASTER / it")  # fmt: skip
+    for cell, rows in _methods_by_cell().items():
+        task, profile = cell.split(":")
+        faster = next(r for r in rows if r["mode"] == "faster")
+        best = max((r for r in rows if r["mode"] != "faster"), key=lambda r: r["score"])
+        react = "-"
+        if faster["reaction_behaviour_ms"] is not None:
+            react = f"{faster['reaction_behaviour_ms']:.0f} ms / {best['reaction_behaviour_ms']:.0f} ms"
+        lines.append(
+            _row(
+                _cell_label(task, profile),
+                f"{_score(faster['score'])} {_ci(*faster['ci'])}",
+                f"{METHOD_LABELS[best['mode']]} {_score(best['score'])}",
+                _diff(paired[(task, profile)]["faster_minus"][best["mode"]], bold=True),
+                react,
+            )
+        )
+    return "\n".join(lines)
+
+
+def headline_methods() -> str:
+    """The methods benchmark in one line per method (``pareto.json``): the cells it runs in, its
+    mean score over them and FASTER's over the same cells, how often no other method scores as well
+    with at most its expert compute (the frontier), and its expert forward passes per executed
+    action (range)."""
+    by_mode: dict[str, list[dict]] = {}
+    faster: dict[str, float] = {}
+    for cell, rows in _methods_by_cell().items():
+        for r in rows:
+            by_mode.setdefault(r["mode"], []).append(r)
+            if r["mode"] == "faster":
+                faster[cell] = r["score"]
+    lines = _head("method", "cells it runs in", "its mean score there", "FASTER's there", "on the frontier",
+                  "expert passes per action")  # fmt: skip
+    for mode, rows in by_mode.items():
+        cost = [r["expert_per_action"] for r in rows]
+        label = METHOD_LABELS[mode]
+        lines.append(
+            _row(
+                f"**{label}**" if mode == "faster" else label,
+                len(rows),
+                f"{sum(r['score'] for r in rows) / len(rows):.2f}",
+                "" if mode == "faster" else f"{sum(faster[r['cell']] for r in rows) / len(rows):.2f}",
+                f"{sum(r['frontier'] for r in rows)} of {len(rows)}",
+                f"{min(cost):.2f}-{max(cost):.2f}",
+            )
+        )
+    return "\n".join(lines)
+
+
+def headline_serving() -> str:
+    """Serving in one line (``batching.json``, benches/bench_batching.py): 16 robots on one server,
+    batched against one request at a time."""
+    b = _load("batching.json")
+    fleet, seq, alone = b["batched"]["fleet"], b["sequential"]["fleet"], b["batched"]["alone"]
+    return (
+        f"One server, {fleet['robots']} robots at {fleet['control_rate']:.0f} Hz: the worst robot's time to first "
+        f"action (p90) is {fleet['ttfa_p90_worst_ms']:.1f} ms batched against {alone['ttfa_p90_ms']:.1f} ms for one "
+        f"robot alone, with {fleet['late_actions']} late actions; served one request at a time, "
+        f"{seq['ttfa_p90_worst_ms']:.0f} ms and {seq['late_actions']} late actions.\n"
+    )
+
+
+# The README's own regions.
 TABLES: dict[str, Callable[[], str]] = {
+    "benches/results/pareto.json#headline": headline,
+    "benches/results/pareto.json#methods": headline_methods,
+    "benches/results/batching.json#headline": headline_serving,
+}
+
+
+# Every renderer of a generated region, by its marker key; each key lives on one page (PAGES).
+RENDERERS: dict[str, Callable[[], str]] = {
     "benches/results/report.json#presets": presets,
     "benches/results/eval_sync.json": eval_sync,
     "benches/results/openloop_*.json": openloop,
@@ -718,7 +814,29 @@ VALUES: dict[str, Callable[[str | None], str]] = {
     "train_minutes": lambda steps: f"{int(steps) * _train_s_per_step() / 60:.0f}",
     "bench_run": lambda _: _bench("report").run_line(_load("report.json")),
     "sync_tuning": lambda name: _sync_tuning(name),
+    "ttfa_ratio": lambda preset: _ttfa_ratio(preset),
+    "machine": lambda path: _describe_machine(path),
+    "ttfa_pi05_range": lambda _: _ttfa_pi05_range(),
 }
+
+
+def _describe_machine(path: str) -> str:
+    """The machine a results file's timings were measured on (its ``machine``), in words."""
+    from faster._machine import describe
+
+    return describe(_load(path)["machine"])
+
+
+def _ttfa_ratio(preset: str) -> str:
+    """A preset's measured TTFA ratio, HAS over constant (``report.json``, section 3)."""
+    row = next(r for r in _load("report.json")["ttfa"]["rows"] if r["preset"] == preset)
+    return f"{row['measured']:.1f}x"
+
+
+def _ttfa_pi05_range() -> str:
+    """The measured TTFA ratios of the wrapped pi05 at its two large shapes (``ttfa_pi05.json``)."""
+    ratios = [r["measured"] for r in _load("ttfa_pi05.json")["rows"] if r["params"] > 1e8]
+    return f"{min(ratios):.1f}-{max(ratios):.1f}x"
 
 
 def _sync_tuning(name: str) -> str:
@@ -833,8 +951,61 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
 
 
 # The pages of docs/ with generated regions, each with its own table keys (rendered as the README's).
+def _on_page(*keys: str) -> dict[str, Callable[[], str]]:
+    """The renderers of ``keys`` (of :data:`RENDERERS`), for one page of :data:`PAGES`."""
+    return {key: RENDERERS[key] for key in keys}
+
+
 PAGES: dict[str, dict[str, Callable[[], str]]] = {
+    "docs/policy.md": _on_page(
+        "benches/results/report.json#presets",
+    ),
+    "docs/policies.md": _on_page(
+        "benches/results/eval_sync.json",
+        "benches/results/openloop_*.json",
+        "benches/results/finetune/eval_sync.json",
+        "benches/results/finetune/eval_latency.json",
+        "benches/results/prefix_remedies_reaction.json",
+        "benches/results/long/eval_sync*.json",
+        "benches/results/long/eval_latency.json",
+        "benches/results/norm/eval_sync*.json",
+        "benches/results/norm/eval_latency.json",
+        "benches/results/norm-agg/eval_sync*.json",
+        "benches/results/norm-agg/eval_latency.json",
+        "benches/results/norm-agg/diag/tuning_*.json",
+        "benches/results/live/final_tokens.json",
+        "benches/results/live/tuning/*.json",
+        "benches/results/live/diag/tuning_*.json",
+        "benches/results/lag/tuning/*.json",
+    ),
+    "docs/study.md": _on_page(
+        "benches/results/eval_latency/*.json",
+        "benches/results/eval_latency.json#paired",
+        "benches/results/eval_latency.json",
+        "benches/results/horizon/summary.json",
+        "benches/results/eval_wall.json",
+        "benches/results/pareto.json",
+    ),
+    "docs/serving.md": _on_page(
+        "benches/results/demo/demo.json",
+        "benches/results/batching.json",
+        "benches/results/report.json#delivery",
+        "benches/results/ab_delivery.json",
+    ),
+    "docs/pilot.md": _on_page(
+        "benches/results/study/pilot_*.json#straightness",
+        "benches/results/study/pilot_*.json#deviation",
+    ),
+    "docs/ablations.md": _on_page(
+        "benches/results/ablation.json",
+        "benches/results/ablation_finetune.json",
+    ),
+    "docs/benchmarks.md": _on_page(
+        "benches/results/report.json",
+    ),
     "docs/lerobot.md": {"benches/results/ttfa_pi05.json": ttfa_pi05},
+    # pages with no table: their inline values are rendered, and a stray marker is refused
+    **{f"docs/{name}.md": {} for name in ("guide", "core", "training", "sim", "design", "results")},
 }
 
 

@@ -1,5 +1,5 @@
-"""The documentation: the API reference is built from the docstrings, the README's results tables
-from benches/results; neither may go stale."""
+"""The documentation: the API reference is built from the docstrings, the README's and the docs pages'
+results tables from benches/results; neither may go stale."""
 
 import importlib.util
 import re
@@ -39,12 +39,61 @@ def test_the_docs_pages_tables_are_rendered_from_their_results_files():
         assert builder.build(committed, page=page) == committed, f"{page} is stale: run `python docs/build_readme.py`"
 
 
+def test_every_renderer_has_one_page_and_every_page_of_docs_is_checked():
+    builder = _builder("build_readme")
+    placed = [key for renderers in builder.PAGES.values() for key in renderers]
+    assert sorted(placed) == sorted(set(placed)), "a table is on two pages"
+    assert set(builder.RENDERERS) <= set(placed), sorted(set(builder.RENDERERS) - set(placed))
+    pages = {f"docs/{p.name}" for p in (ROOT / "docs").glob("*.md")} - {"docs/api.md"}  # api.md: build_api
+    assert pages == set(builder.PAGES), sorted(pages ^ set(builder.PAGES))
+
+
+def test_the_docs_hold_no_issue_numbers_commit_hashes_or_machine_asides():
+    """The README and docs are for a stranger: no tracker history, no revisions (a results file
+    keeps its revision), no "this VM"; a measurement names its machine from its results file."""
+    texts = {"README.md": (ROOT / "README.md").read_text()}
+    texts |= {f"docs/{p.name}": p.read_text() for p in (ROOT / "docs").glob("*.md")}
+    for name, text in texts.items():
+        for pattern in (r"\bissues? \d+", r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b", r"\bthis VM\b",
+                        r"\bsession\b", r"\bstop \d+\b"):  # fmt: skip
+            found = re.findall(pattern, text, flags=re.IGNORECASE)
+            assert not found, (name, pattern, found[:5])
+
+
+def _anchors(text: str) -> set[str]:
+    """GitHub's anchors of a markdown page's headings (outside code blocks)."""
+    out, code = set(), False
+    for line in text.splitlines():
+        code ^= line.startswith("```")
+        if not code and re.match(r"#{1,6} ", line):
+            title = line.lstrip("#").strip().lower()
+            out.add(re.sub(r"[^\w\- ]", "", title).replace(" ", "-"))
+    return out
+
+
+def test_every_relative_link_of_the_docs_resolves():
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+    broken = []
+    for page in pages:
+        text = page.read_text()
+        for target in re.findall(r"\]\(([^)\s]+)\)", text):
+            if re.match(r"[a-z]+://", target):
+                continue
+            path, _, anchor = target.partition("#")
+            file = (page.parent / path).resolve() if path else page
+            if not file.exists():
+                broken.append(f"{page.name}: {target} (no file)")
+            elif anchor and file.suffix == ".md" and anchor not in _anchors(file.read_text()):
+                broken.append(f"{page.name}: {target} (no heading)")
+    assert not broken, broken
+
+
 def test_the_open_loop_renderer_has_the_readme_table_s_layout():
-    """The open-loop table's renderer on ``faster openloop --json`` results built from the README's
-    own numbers gives the README's table: the same header, rows and cells, the ratios within the
+    """The open-loop table's renderer on ``faster openloop --json`` results built from the
+    page's own numbers gives the page's table: the same header, rows and cells, the ratios within the
     rounding of the shown values (a check of the renderer apart from the committed files)."""
     builder = _builder("build_readme")
-    lines = (ROOT / "README.md").read_text().splitlines()
+    lines = (ROOT / "docs" / "policies.md").read_text().splitlines()
     start = next(i for i, line in enumerate(lines) if line.startswith("| action index |"))
     shown = lines[start : start + 2 + 3 * len(builder.TASKS)]
     cells = [[c.strip() for c in line.strip("|").split("|")] for line in shown]

@@ -64,7 +64,7 @@ def test_each_shipped_checkpoint_is_what_its_make_rule_trains(name):
     assert recorded.split() == rule
 
 
-# what a variant may set itself (the table of README "The shipped policies"); all else is shared
+# what a variant may set itself (the table of docs/policies.md "The shipped policies"); all else is shared
 VARIANT_OPTIONS = {
     "mix_p",
     "max_delay",

@@ -19,7 +19,7 @@ With torch (imported on first use, so the core above stays light)::
     faster.PolicyConfig, faster.policy_config(preset, ...) # presets: tiny, default, vlm-heavy, ae-heavy
     faster.training.train.train(TrainConfig(...))          # mixed-schedule training (Alg. 1)
 
-Subpackages, by layer (each imports only the ones before it; README, "Layout")::
+Subpackages, by layer (each imports only the ones before it; README, "Layout"; docs/design.md section 2)::
 
     faster.policy     the torch VLA, its samplers, checkpoints, load_policy
     faster.runtime    the robot side of the closed loop: client, delay, backends, latency, plans

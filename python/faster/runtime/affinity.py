@@ -4,7 +4,7 @@ On one machine (a lab PC with its GPU, or this repository's CPU benchmarks) the 
 Euler steps back to back while the robot's receiver thread waits for their frames. When a frame
 is written, Linux often wakes the receiver on the CPU that wrote it, the one still busy with the
 next step, and the receiver waits there for the writer's time slice: a few milliseconds at p99,
-several times the cost of the frame itself (README, "Where the time goes"). Pinning the two
+several times the cost of the frame itself (docs/serving.md, "Where the time goes"). Pinning the two
 processes to disjoint CPUs removes that wait. ``faster serve --cpus`` pins the server;
 :func:`pin_process` (or ``taskset``) pins the robot's process.
 

@@ -1,4 +1,4 @@
-"""The server's Prometheus metrics (issue 17, observability): ``GET /metrics`` on the server's port.
+"""The server's Prometheus metrics: ``GET /metrics`` on the server's port.
 
 Each :class:`~faster.serving.server.PolicyServer` has its own registry (two servers in one process
 do not share counts). The names, all prefixed ``faster_``:

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from .._extras import requires
+from .._machine import machine
 from ..errors import InvalidArgumentError, ServerError
 from .video import Pane, StateRecorder, compose_side_by_side, save_gif
 
@@ -302,6 +303,7 @@ def main(
     )
     t0 = time.perf_counter()
     result = run_demo(modes, episodes, profile, seed, out, video, progress)
+    result["machine"] = machine()
     print(format_table(result))
     print("\nOver the websocket (per action: finalized on the server -> in the client's buffer):")
     print(format_network(result))

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from .._extras import requires
+from .._machine import machine
 from ..errors import InvalidArgumentError, ShapeError
 from ..runtime.client import ClientConfig, RobotClient, drive
 from ..runtime.latency import LatencyProfile
@@ -608,6 +609,7 @@ def evaluate(cfg: EvalConfig) -> dict[str, Any]:
     config = {**asdict(cfg), "modes": list(run)}
     return {
         "config": config,
+        "machine": machine(),  # what a wall-clock run's timings depend on
         "profile": asdict(prof),
         "dt_ctrl": 1 / 30,
         "modes": {
