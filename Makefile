@@ -31,6 +31,11 @@ $(DEPS): requirements-dev.txt requirements-assets.txt | $(PY)
 venv: $(DEPS)
 
 develop: $(DEPS)
+	@# The extension is built for the stable ABI (_core.abi3.so): a _core.cpython-3XX-*.so left by an
+	@# older build would shadow it (Python prefers the version-specific suffix). The distribution was
+	@# called faster before faster-vla: an older checkout's editable install of it goes first.
+	rm -f python/faster/_core.cpython-*.so
+	@if ls $(VENV)/lib/python*/site-packages/faster.pth >/dev/null 2>&1; then $(PY) -m pip uninstall --quiet --yes faster; fi
 	. $(VENV)/bin/activate && maturin develop --release --quiet
 
 demo: develop
@@ -55,7 +60,7 @@ docs: develop
 	$(PY) docs/build_readme.py
 
 # The ablations of the paper's Tables 5-6 on pick (benches/results/ablation.*; 6 x 3000 training
-# steps, about 80 minutes of one core at README Benchmarks 6's rate, two at a time, then the
+# steps, about 80 minutes of one core at docs/benchmarks.md section 6's rate, two at a time, then the
 # evaluations; the runs stay in runs/ablation, uncommitted). Needs `make data`.
 ablation: develop data
 	$(PY) benches/ablation.py --jobs 2
@@ -66,14 +71,14 @@ ablation-ft: develop data | $(RUNS)/base
 	$(PY) benches/ablation.py --init $(RUNS)/base --steps 2000 --jobs 2
 
 # The benchmark report (benches/results/report.{md,png,json}): criterion first (its medians feed
-# the report's buffer row), then every Python-side figure side by side; also the README's presets
+# the report's buffer row), then every Python-side figure side by side; also docs/policy.md's presets
 # and delivery tables (docs/build_readme.py). About 15 minutes.
 bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/report.py
 	$(PY) docs/build_readme.py
 
-# The measurements in the README with the shipped policies: synchronous scores, 100 seeds (about
+# The measurements in docs/ with the shipped policies: synchronous scores, 100 seeds (about
 # 30 min), and issue 14's closed-loop study under latency, six cells x five modes x 100 seeds
 # (about 2 hours), on 2 cores.
 # (every mode of the registry: pi-R^2's policy and BID's weak one come from `make policies-peers`,
@@ -86,7 +91,7 @@ study: develop policies-peers
 
 # The demonstrations (about 15 minutes of collection, 2 workers), then the policies: from scratch
 # (`make policies-scratch`, the first recipe: 6 x 6000 training steps at H = 24; the time per step:
-# README "Benchmarks" 6) and the fine-tuning stages 1-9 below. `make policies` (at the end) copies
+# docs/benchmarks.md section 6) and the fine-tuning stages 1-9 below. `make policies` (at the end) copies
 # the shipped ones out of those stages into python/faster/checkpoints.
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
@@ -139,7 +144,7 @@ $(RUNS)/scratch/pick/%: | data/pick/dataset.json
 
 
 # `make policies-ft`: issue 14's recipe, the paper's Alg. 1: pretrain, then fine-tune (runs/ft; not shipped:
-# at this budget it scores below the shipped policies, see the README's "Pretrain, fine-tune, aggregate").
+# at this budget it scores below the shipped policies, see docs/policies.md).
 # 1. runs/base: ONE policy pretrained with the constant schedule and no prefix on both tasks (told
 #    apart by their prompts), H = 30.
 # 2. runs/r0/TASK/VARIANT: each variant fine-tuned from the base on its task's demonstrations
@@ -158,7 +163,7 @@ $(RUNS)/scratch/pick/%: | data/pick/dataset.json
 # prefix is lagged by U{0..d_max} steps plus noise of scale U(0, 0.3) (train.py docstring).
 # About 25 minutes of collection (2 workers), ~4 minutes per aggregation round (3), and 20,000
 # training steps: the 5000-step base, 6 fine-tunes of 2000 and 3 x 1000 on the aggregates (the time
-# per step: README "Benchmarks" 6, measured alone at H = 24; H = 30 and two jobs at once are slower;
+# per step: docs/benchmarks.md section 6, measured alone at H = 24; H = 30 and two jobs at once are slower;
 # `make -j2 policies-ft` runs two at a time).
 H := 30
 FT_COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress
@@ -298,7 +303,7 @@ $(RUNS)/live-agg/pick/%: | $(RUNS)/agg-live/pick/%
 #    demonstration (--stale-prefix), all else equal (the noise, the aggregate, the budget): the
 #    best remedy of benches/prefix_remedies.py on tuning seeds. plain has no prefix: unchanged.
 #    Each prefix variant ships the one of the two prefix models that is better on the mean of its
-#    own tuning cells (benches/results/lag/tuning, README): rtc-train this one (+0.06), faster
+#    own tuning cells (benches/results/lag/tuning, docs/policies.md): rtc-train this one (+0.06), faster
 #    stage 8's lagged demonstration (this one -0.035). About 25 minutes on the 2 cores
 #    (`make -j2 policies-lag`).
 lag_prefix = $(subst --stale-prefix,--perception-lag,$(1))
@@ -345,7 +350,7 @@ $(RUNS)/peers/pick/bid-weak: | $(RUNS)/base
 
 # The shipped policies (python/faster/checkpoints/TASK/VARIANT): the weights and config of the
 # stage each comes from, copied (the training state stays in runs/). Every variant of a task has
-# the same base, demonstrations, budget, seeds and aggregation round (the README's "The shipped
+# the same base, demonstrations, budget, seeds and aggregation round (docs/policies.md "The shipped
 # policies" states the recipe per variant). `make -j2 policies` runs the whole chain from `make
 # data`: about 2.5 hours on the 2 cores.
 SHIP_reaction/faster := $(RUNS)/live/reaction/faster
@@ -394,10 +399,15 @@ $(LR)/pick/%: | $(LR)/pick/init
 
 lr_policies = --policy sync=lerobot:$(LR)/$(1)/plain --policy async=lerobot:$(LR)/$(1)/plain \
   --policy ttrtc=lerobot:$(LR)/$(1)/rtc-train --policy faster=lerobot:$(LR)/$(1)/faster
+# Each cell runs the d and s of the own VLA's cell (benches/results/eval_latency/TASK-PROFILE.json,
+# its config's execution_horizons: tuned on the own study's tuning seeds), so that the two models
+# differ in nothing else; a cell the own study lacks (pick under xvla-4060) runs the defaults.
+LR_HORIZONS := pick-pi05-4060:faster=14
 lerobot-study: lerobot-policies
 	mkdir -p benches/results/lerobot
 	for t in pick reaction; do for p in $(LR_PROFILES); do f=benches/results/lerobot/$${t}_$$p.json; \
-	  [ -f $$f ] || $(FASTER) eval --task $$t --modes sync,async,ttrtc,faster $(call lr_policies,$$t) --profile $$p \
+	  s=$$(for c in $(LR_HORIZONS); do [ $${c%%:*} = $$t-$$p ] && echo --execution-horizon $${c#*:}; done); \
+	  [ -f $$f ] || $(FASTER) eval --task $$t --modes sync,async,ttrtc,faster $(call lr_policies,$$t) --profile $$p $$s \
 	    --episodes 100 --seed 1000 --jobs 2 --json $$f --no-progress || exit 1; \
 	done; done
 

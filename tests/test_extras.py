@@ -38,7 +38,7 @@ def _check(err: MissingExtraError, feature: str, extra: str, package: str) -> No
     assert isinstance(err, FasterError) and isinstance(err, ImportError)
     assert (err.feature, err.extra, err.name) == (feature, extra, package)
     assert str(err) == (
-        f"{feature} needs the '{extra}' extra: pip install 'faster[{extra}]' (no module named '{package}')"
+        f"{feature} needs the '{extra}' extra: pip install 'faster-vla[{extra}]' (no module named '{package}')"
     )
 
 
@@ -78,7 +78,8 @@ def test_the_command_line_names_the_command_and_the_extra_in_one_line(monkeypatc
     assert faster.cli.main(["serve", "--port", "0"]) == 2
     err = capsys.readouterr().err
     assert err == (
-        "faster: error: faster serve needs the 'serve' extra: pip install 'faster[serve]' (no module named 'msgpack')\n"
+        "faster: error: faster serve needs the 'serve' extra: "
+        "pip install 'faster-vla[serve]' (no module named 'msgpack')\n"
     )
 
 

@@ -1,4 +1,4 @@
-"""The optional dependencies: which ``pip install 'faster[EXTRA]'`` brings which import.
+"""The optional dependencies: which ``pip install 'faster-vla[EXTRA]'`` brings which import.
 
 The core (schedules, the Rust sampling run, the action buffer) needs only numpy. A module that
 needs more imports it inside :func:`requires`, so that a missing package is reported as a

@@ -87,12 +87,13 @@ class CancelledError(FasterError):
 
 class MissingExtraError(FasterError, ImportError):
     """A feature needs an optional dependency that is not installed; ``extra`` names the
-    ``pip install 'faster[EXTRA]'`` that brings it, ``name`` the module that is missing (see
+    ``pip install 'faster-vla[EXTRA]'`` that brings it, ``name`` the module that is missing (see
     ``[project.optional-dependencies]`` in pyproject.toml)."""
 
     def __init__(self, feature: str, extra: str, name: str):
         super().__init__(
-            f"{feature} needs the {extra!r} extra: pip install 'faster[{extra}]' (no module named {name!r})", name=name
+            f"{feature} needs the {extra!r} extra: pip install 'faster-vla[{extra}]' (no module named {name!r})",
+            name=name,
         )
         self.feature = feature
         self.extra = extra

@@ -1,4 +1,4 @@
-"""The policy: a flow-matching VLA and its samplers (torch, the ``faster[policy]`` extra).
+"""The policy: a flow-matching VLA and its samplers (torch, the ``faster-vla[policy]`` extra).
 
 - :mod:`~faster.policy.config`: :class:`PolicyConfig`, the presets, the training configuration
 - :mod:`~faster.policy.model`: the network (VLM backbone + action expert, one flow time per token)

@@ -1,4 +1,4 @@
-"""Serving a policy over websockets (the ``faster[serve]`` extra): the wire format
+"""Serving a policy over websockets (the ``faster-vla[serve]`` extra): the wire format
 (:mod:`~faster.serving.protocol`, openpi's, extended for streaming), the server
 (:mod:`~faster.serving.server`, ``faster serve``), its clients (:mod:`~faster.serving.ws_client`:
 ``PolicyClient`` and the robot's ``WebsocketBackend``) and a load test

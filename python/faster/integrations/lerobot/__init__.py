@@ -5,7 +5,7 @@
     for event in fp.stream(batch, delay=2, prefix=committed, horizon=5):
         ...
 
-Needs the ``lerobot`` extra (``pip install 'faster[lerobot]'``; lerobot 0.7 needs Python >= 3.12).
+Needs the ``lerobot`` extra (``pip install 'faster-vla[lerobot]'``; lerobot 0.7 needs Python >= 3.12).
 :mod:`.policy` wraps, :mod:`.experts` holds the per-architecture calls, :mod:`.tiny` builds
 tiny offline models for tests and experiments.
 """
