@@ -1,6 +1,17 @@
-# The two entry points: `make demo` (the main job) and `make test` (every Rust and Python test).
+# faster: what to run.
+#   make demo               the main job: policy servers drive the MuJoCo arm in real time (sync, async, FASTER)
+#   make test               every Rust and Python test (lint, cargo test, pytest)
+#   make bench              the speed benchmarks (criterion, then benches/report.py)      docs/benchmarks.md
+#   make data               the demonstrations of both tasks, and the held-out ones
+#   make policies           the six shipped policies, from `make data` (one pipeline)     docs/policies.md
+#   make study              the closed-loop study with the shipped policies                docs/study.md
+#   make ablation[-ft]      the paper's Tables 5-6 on pick                                 docs/ablations.md
+#   make lerobot-study      LeRobot's SmolVLA, shrunk, in the same study                   docs/lerobot.md
+#   make docs               the API reference and every rendered table of README and docs/
 # Each creates .venv if missing, installs the pinned requirements, builds the extension with
 # `maturin develop`, and is safe to rerun.
+help:
+	@sed -n '2,10p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# //'
 
 # The venv's Python: 3.12 or newer, which lerobot (the [lerobot] integration, its tests) needs; the
 # package itself supports 3.10+. The first of python3.12 / python3.13 that runs, then pyenv's
@@ -12,7 +23,7 @@ PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 RUNS := runs
 
-.PHONY: demo test lint test-rust test-python bench develop venv clean data policies policies-ft policies-long policies-norm policies-norm-agg policies-live policies-lag policies-peers policies-scratch study docs ablation ablation-ft lerobot-policies lerobot-study
+.PHONY: help demo test lint test-rust test-python bench develop venv clean data policies policies-peers stage study docs ablation ablation-ft lerobot-policies lerobot-study
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -65,7 +76,7 @@ docs: develop
 ablation: develop data
 	$(PY) benches/ablation.py --jobs 2
 
-# The same rows as fine-tuning from the base (issue 14; benches/results/ablation_finetune.*): 6 x 2000
+# The same rows as fine-tuning from the base (benches/results/ablation_finetune.*): 6 x 2000
 # steps with the shipped pick recipe, about 40 minutes on the 2 cores with the evaluations.
 ablation-ft: develop data | $(RUNS)/base
 	$(PY) benches/ablation.py --init $(RUNS)/base --steps 2000 --jobs 2
@@ -79,7 +90,7 @@ bench: develop
 	$(PY) docs/build_readme.py
 
 # The measurements in docs/ with the shipped policies: synchronous scores, 100 seeds (about
-# 30 min), and issue 14's closed-loop study under latency, six cells x five modes x 100 seeds
+# 30 min), and the closed-loop study under latency, six cells x every mode x 100 seeds
 # (about 2 hours), on 2 cores.
 # (every mode of the registry: pi-R^2's policy and BID's weak one come from `make policies-peers`,
 # which links the shipped variants into runs/peers beside them)
@@ -89,14 +100,16 @@ study: develop policies-peers
 	$(PY) benches/eval_latency.py --jobs 2 --horizons benches/results/horizon/choice.json --checkpoints $(RUNS)/peers
 	$(PY) docs/build_readme.py
 
-# The demonstrations (about 15 minutes of collection, 2 workers), then the policies: from scratch
-# (`make policies-scratch`, the first recipe: 6 x 6000 training steps at H = 24; the time per step:
-# docs/benchmarks.md section 6) and the fine-tuning stages 1-9 below. `make policies` (at the end) copies
-# the shipped ones out of those stages into python/faster/checkpoints.
+# ------------------------------------------------------------------------------------------------
+# The demonstrations, then the policies (docs/policies.md): ONE pipeline. A training run is a row
+# of the table below through one rule (train_run): runs/STAGE/TASK/VARIANT is `faster train --init
+# INIT --data data/TASK [--aggregate AGG] --out runs/STAGE/TASK/VARIANT OPTIONS`, and an on-policy
+# round (dagger_run) is `faster dagger` of a run in the variant's own mode under the task's
+# profiles. The stage names are those the shipped checkpoints record in their commands
+# (tests/test_shipped.py holds each shipped file to its row). `make -n policies` shows the chain;
+# `make stage STAGE=NAME` builds every run of one stage of the recipe's history.
 FASTER := $(VENV)/bin/faster
 CKPT := python/faster/checkpoints
-TRAIN := --preset default --steps 6000 --batch-size 32 --lr 1e-3 --warmup-steps 200 --horizon 24 --save-dtype float16 \
-	--seed 0 --num-threads 1 --no-progress
 
 # A dataset is made once (its dataset.json is written last); delete its directory to collect again.
 # An interrupted collection leaves the episodes it finished: `make data` again collects the rest.
@@ -115,66 +128,26 @@ EPISODES_pick := 200
 DART_reaction := --noise 0.02 --event-lag 6
 DART_pick :=
 
-# FASTER: the mixed schedule (p = 0.5) with action prefixes; the baselines: p = 0 with prefixes
-# (Training-time RTC) and p = 0 without (the plain policy of sync / naive async / RTC).
-# Reaction: prefixes up to d = 12, the largest delay of the latency profiles (X-VLA on a 4060
-# runs Training-time RTC at d = ceil(399.5 / 33.3) = 12), drawn with P(d) ~ exp(-4 d / 12): the
-# loss is masked on the prefix, so index i learns only when d <= i, and a uniform d leaves the
-# first indices (what a d = 0 robot executes) trained on 1 sample in 13. The prefix is the
-# demonstration lagged by U{0..12} steps plus noise of scale U(0, 0.3) (train.py docstring): a
-# model trained on exact prefixes followed its own stale plan in closed loop.
-# Pick keeps the first recipe (d ~ U{0..10}, exact prefixes).
-SCRATCH_POLICIES := $(foreach t,reaction pick,$(RUNS)/scratch/$(t)/faster $(RUNS)/scratch/$(t)/rtc-train $(RUNS)/scratch/$(t)/plain)
-PREFIX_reaction := --max-delay 12 --delay-dist exp --stale-prefix 12 --prefix-noise 0.3
-PREFIX_pick := --max-delay 10
-VARIANT_reaction_faster := --mix-p 0.5 $(PREFIX_reaction)
-VARIANT_reaction_rtc-train := --mix-p 0 $(PREFIX_reaction)
-VARIANT_pick_faster := --mix-p 0.5 $(PREFIX_pick)
-VARIANT_pick_rtc-train := --mix-p 0 $(PREFIX_pick)
-VARIANT_reaction_plain := --mix-p 0 --max-delay 0
-VARIANT_pick_plain := --mix-p 0 --max-delay 0
-
-policies-scratch: $(SCRATCH_POLICIES)
-
-$(RUNS)/scratch/reaction/%: | data/reaction/dataset.json
-	$(FASTER) train --data data/reaction --out $@ $(TRAIN) $(VARIANT_reaction_$*)
-
-$(RUNS)/scratch/pick/%: | data/pick/dataset.json
-	$(FASTER) train --data data/pick --out $@ $(TRAIN) $(VARIANT_pick_$*)
-
-
-# `make policies-ft`: issue 14's recipe, the paper's Alg. 1: pretrain, then fine-tune (runs/ft; not shipped:
-# at this budget it scores below the shipped policies, see docs/policies.md).
-# 1. runs/base: ONE policy pretrained with the constant schedule and no prefix on both tasks (told
-#    apart by their prompts), H = 30.
-# 2. runs/r0/TASK/VARIANT: each variant fine-tuned from the base on its task's demonstrations
-#    (FT_STEPS steps, a fresh optimizer).
-# 3. reaction: runs/agg/reaction/VARIANT: one round of on-policy aggregation (faster dagger): the
-#    r0 policy runs in its own mode (faster: FASTER, rtc-train: Training-time RTC, plain: naive
-#    async) under each latency profile, on seeds 300000+ (never evaluated); each request's
-#    observation and exact prefix is recorded and labelled by the expert from that state after
-#    the prefix. runs/ft/reaction/VARIANT is r0 trained on for DAGGER_FT steps on the demonstrations
-#    plus its aggregate (half of each batch).
-# 4. pick: runs/ft/pick/VARIANT is the r0 recipe (no aggregation round: pick's scripted expert
-#    cannot take over after the grasp, see faster/training/dagger.py), for all three variants alike.
-# Every variant of a task: the same base, demonstrations, budget, seeds and rounds. Prefix variants
-# (faster: p = 0.5, rtc-train: p = 0) draw d from exp weights mixed half and half with a uniform
-# draw over the delays their cells run (--run-delays: each gets >= 1/(d_max + 1)); the demonstration
-# prefix is lagged by U{0..d_max} steps plus noise of scale U(0, 0.3) (train.py docstring).
-# About 25 minutes of collection (2 workers), ~4 minutes per aggregation round (3), and 20,000
-# training steps: the 5000-step base, 6 fine-tunes of 2000 and 3 x 1000 on the aggregates (the time
-# per step: docs/benchmarks.md section 6, measured alone at H = 24; H = 30 and two jobs at once are slower;
-# `make -j2 policies-ft` runs two at a time).
+# The budgets. Every variant of a task gets the same base, demonstrations, steps, learning rates,
+# seeds and on-policy rounds; only its own options (`variant`) differ.
 H := 30
 FT_COMMON := --preset default --batch-size 32 --horizon $(H) --save-dtype float16 --seed 0 --num-threads 1 --no-progress
-# Stages 2-5 were trained (and measured) with the base's normalization; stage 6 recomputes it per task.
 OLD_NORM := --init-normalization init
 BASE_TRAIN := $(FT_COMMON) --steps 5000 --lr 1e-3 --warmup-steps 200 --mix-p 0 --max-delay 0
 FT := $(FT_COMMON) $(OLD_NORM) --steps 2000 --lr 5e-4 --warmup-steps 100
 DAGGER_FT := $(FT_COMMON) $(OLD_NORM) --steps 1000 --lr 3e-4 --warmup-steps 50
+LONG_pick := $(FT_COMMON) $(OLD_NORM) --steps 6000 --lr 1e-3 --warmup-steps 200
+LONG_reaction := $(FT_COMMON) $(OLD_NORM) --steps 3000 --lr 5e-4 --warmup-steps 100 --aggregate-fraction 0.25
+NORM_COMMON := $(FT_COMMON) --init-normalization data --lr 1e-3 --warmup-steps 200
+NORM_pick := $(NORM_COMMON) --steps 6000
+NORM_reaction := $(NORM_COMMON) --steps 4000 --aggregate-fraction 0.25
+NORM_AGG := $(FT_COMMON) $(OLD_NORM) --steps 2000 --lr 3e-4 --warmup-steps 50 --aggregate-fraction 0.25
 
-# The delays each variant's cells run (faster.runtime.plan.plan_mode at H = 30; 0 is the synchronous
-# evaluation): reaction under pi05-4090, pi05-4060, xvla-4090, xvla-4060; pick under the pi0.5 two.
+# The variants: faster (p = 0.5, prefixes), rtc-train (p = 0, prefixes: Training-time RTC), plain
+# (p = 0, no prefix: sync, naive async, inference-time RTC). Prefixes: d <= d_max (the largest delay
+# a cell of the task runs), drawn half from exp(-4 d / d_max) and half uniformly over the delays the
+# variant's own cells run (faster.runtime.plan.plan_mode at H = 30; 0 is the synchronous
+# evaluation); the demonstration lagged by U{0..d_max} steps plus noise of scale U(0, 0.3).
 DMAX_reaction := 12
 DMAX_pick := 10
 RUN_reaction_faster := 0,2,5,8
@@ -187,172 +160,76 @@ MODE_faster := faster
 MODE_rtc-train := ttrtc
 MODE_plain := async
 DAGGER_EPISODES := 40
-
-FT_POLICIES := $(foreach t,reaction pick,$(RUNS)/ft/$(t)/faster $(RUNS)/ft/$(t)/rtc-train $(RUNS)/ft/$(t)/plain)
+VARIANTS := faster rtc-train plain
 prefix = --max-delay $(DMAX_$(1)) --delay-dist exp --run-delays $(RUN_$(1)_$(2)) --stale-prefix $(DMAX_$(1)) --prefix-noise 0.3
 variant = $(if $(filter plain,$(2)),--mix-p 0 --max-delay 0,$(if $(filter faster,$(2)),--mix-p 0.5,--mix-p 0) $(call prefix,$(1),$(2)))
-task_of = $(word 1,$(subst /, ,$(1)))
-variant_of = $(word 2,$(subst /, ,$(1)))
+# The finalized tokens out of the loss (HAS rows only: for p = 0 it changes nothing).
+LIVE := --no-final-token-loss
+# Perception-lagged expert prefixes in place of the lagged demonstration.
+lag_prefix = $(subst --stale-prefix,--perception-lag,$(1))
+# pi-R^2's fine-tuning (its staircase of flow times, no prefix remedies) and BID's weak policy.
+PIR2 := --mix-p 0 --staircase-p 0.8 --staircase-jitter 0.05 --delay-dist uniform
 
-policies-ft: $(FT_POLICIES)
+# train_run: OUT, INIT, TASK, AGGREGATE (empty: none), OPTIONS; dagger_run: OUT, POLICY, TASK, VARIANT.
+define train_run
+TRAINED += $(RUNS)/$(1)
+$(RUNS)/$(1): | $(RUNS)/$(2) $(if $(4),$(RUNS)/$(4)) data/$(3)/dataset.json
+	$$(FASTER) train --init $(RUNS)/$(2) --data data/$(3) $(if $(4),--aggregate $(RUNS)/$(4)) --out $$@ $(5)
+endef
+define dagger_run
+TRAINED += $(RUNS)/$(1)
+$(RUNS)/$(1): | $(RUNS)/$(2)
+	$$(FASTER) dagger --task $(3) --policy $(RUNS)/$(2) --mode $(MODE_$(4)) --profiles $(PROFILES_$(3)) \
+	  --episodes $(DAGGER_EPISODES) --seed 300000 --out $$@ --no-progress
+endef
+row = $(eval $(call train_run,$(1),$(2),$(3),$(4),$(5)))
+round = $(eval $(call dagger_run,$(1),$(2),$(3),$(4)))
 
-# The intermediate runs stay (make would delete what a pattern rule made on the way).
-.PRECIOUS: $(RUNS)/base $(RUNS)/r0/% $(RUNS)/agg/% $(RUNS)/ft/%
-
+# The base: one policy pretrained on both tasks (told apart by their prompts), constant schedule, no prefix.
 $(RUNS)/base: | data/reaction/dataset.json data/pick/dataset.json
 	$(FASTER) train --data data/reaction,data/pick --out $@ $(BASE_TRAIN)
 
-$(RUNS)/r0/%: | $(RUNS)/base
-	$(FASTER) train --init $(RUNS)/base --data data/$(call task_of,$*) --out $@ $(FT) $(call variant,$(call task_of,$*),$(call variant_of,$*))
+# The recipe, in the order it was found (docs/policies.md, "How the shipped recipe was found"). Per
+# variant v: r0 = 2000 steps from the base; reaction's on-policy round of r0 (agg) and ft = r0 on
+# with it; long = ft on; norm = from the base with the task's own normalization (reaction with its
+# round at a quarter); pick's round of norm (agg-pick) and norm-agg = norm on with it; live = norm
+# with the finalized tokens out of the loss, and pick's round of it; lag = reaction's with
+# perception-lagged prefixes.
+$(foreach t,reaction pick,$(foreach v,$(VARIANTS),\
+  $(call row,r0/$(t)/$(v),base,$(t),,$(FT) $(call variant,$(t),$(v)))\
+  $(call row,norm/$(t)/$(v),base,$(t),$(if $(filter reaction,$(t)),agg/reaction/$(v)),$(NORM_$(t)) $(call variant,$(t),$(v)))))
+$(foreach v,$(VARIANTS),\
+  $(call round,agg/reaction/$(v),r0/reaction/$(v),reaction,$(v))\
+  $(call row,ft/reaction/$(v),r0/reaction/$(v),reaction,agg/reaction/$(v),$(DAGGER_FT) $(call variant,reaction,$(v)))\
+  $(call row,ft/pick/$(v),base,pick,,$(FT) $(call variant,pick,$(v)))\
+  $(call row,long/reaction/$(v),ft/reaction/$(v),reaction,agg/reaction/$(v),$(LONG_reaction) $(call variant,reaction,$(v)))\
+  $(call row,long/pick/$(v),ft/pick/$(v),pick,,$(LONG_pick) $(call variant,pick,$(v)))\
+  $(call round,agg-pick/$(v),norm/pick/$(v),pick,$(v))\
+  $(call row,norm-agg/pick/$(v),norm/pick/$(v),pick,agg-pick/$(v),$(NORM_AGG) $(call variant,pick,$(v))))
+$(call row,live/reaction/faster,base,reaction,agg/reaction/faster,$(NORM_reaction) $(call variant,reaction,faster) $(LIVE))
+$(call row,live/pick/faster,base,pick,,$(NORM_pick) $(call variant,pick,faster) $(LIVE))
+$(call round,agg-live/pick/faster,live/pick/faster,pick,faster)
+$(call row,live-agg/pick/faster,live/pick/faster,pick,agg-live/pick/faster,$(NORM_AGG) $(call variant,pick,faster) $(LIVE))
+$(call row,lag/reaction/faster,base,reaction,agg/reaction/faster,$(NORM_reaction) $(call lag_prefix,$(call variant,reaction,faster)) $(LIVE))
+$(call row,lag/reaction/rtc-train,base,reaction,agg/reaction/rtc-train,$(NORM_reaction) $(call lag_prefix,$(call variant,reaction,rtc-train)))
+# The other real-time methods' policies (not shipped: the committed binaries' 20 MB budget): pi-R^2
+# on FASTER's recipe of the task with its own schedule; BID's weak policy, the plain variant's run
+# stopped at a third of its steps (its learning-rate schedule unchanged).
+$(call row,peers/reaction/pir2,base,reaction,agg/reaction/faster,$(NORM_reaction) $(PIR2) --max-delay $(DMAX_reaction))
+$(call row,peers/pick-base/pir2,base,pick,,$(NORM_pick) $(PIR2) --max-delay $(DMAX_pick))
+$(call row,peers/pick/pir2,peers/pick-base/pir2,pick,agg-live/pick/faster,$(NORM_AGG) $(PIR2) --max-delay $(DMAX_pick))
+$(call row,peers/reaction/bid-weak,base,reaction,agg/reaction/plain,$(NORM_reaction) $(call variant,reaction,plain) --stop-at 1333)
+$(call row,peers/pick/bid-weak,base,pick,,$(NORM_pick) $(call variant,pick,plain) --stop-at 2000)
 
-$(RUNS)/agg/%: | $(RUNS)/r0/%
-	$(FASTER) dagger --task $(call task_of,$*) --policy $(RUNS)/r0/$* --mode $(MODE_$(call variant_of,$*)) \
-	  --profiles $(PROFILES_$(call task_of,$*)) --episodes $(DAGGER_EPISODES) --seed 300000 --out $@ --no-progress
+# Every run stays (make would delete what it made on the way to another).
+.PRECIOUS: $(RUNS)/base $(TRAINED)
+stage:
+	@test -n "$(filter $(RUNS)/$(STAGE)/%,$(TRAINED))" || { echo "make stage STAGE=r0|ft|long|norm|norm-agg|live|lag|peers"; exit 1; }
+	$(MAKE) $(filter $(RUNS)/$(STAGE)/%,$(TRAINED))
 
-$(RUNS)/ft/reaction/%: | $(RUNS)/agg/reaction/%
-	$(FASTER) train --init $(RUNS)/r0/reaction/$* --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(DAGGER_FT) $(call variant,reaction,$*)
-
-$(RUNS)/ft/pick/%: | $(RUNS)/base
-	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(FT) $(call variant,pick,$*)
-
-# 5. runs/long/TASK/VARIANT: the ft policy trained on (a fresh optimizer, cosine) until the pick
-#    variants have about the steps per task of a from-scratch policy: pick LONG_pick steps at the
-#    from-scratch learning rate; reaction LONG_reaction steps on the demonstrations plus its
-#    aggregate at a quarter of each batch (the DAgger round cost synchronous quality at half).
-LONG_POLICIES := $(foreach t,reaction pick,$(RUNS)/long/$(t)/faster $(RUNS)/long/$(t)/rtc-train $(RUNS)/long/$(t)/plain)
-LONG_pick := $(FT_COMMON) $(OLD_NORM) --steps 6000 --lr 1e-3 --warmup-steps 200
-LONG_reaction := $(FT_COMMON) $(OLD_NORM) --steps 3000 --lr 5e-4 --warmup-steps 100 --aggregate-fraction 0.25
-.PRECIOUS: $(RUNS)/long/%
-policies-long: $(LONG_POLICIES)
-
-$(RUNS)/long/reaction/%: | $(RUNS)/ft/reaction/%
-	$(FASTER) train --init $(RUNS)/ft/reaction/$* --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(LONG_reaction) $(call variant,reaction,$*)
-
-$(RUNS)/long/pick/%: | $(RUNS)/ft/pick/%
-	$(FASTER) train --init $(RUNS)/ft/pick/$* --data data/pick --out $@ $(LONG_pick) $(call variant,pick,$*)
-
-# 6. runs/norm/TASK/VARIANT: every variant fine-tuned from the base once more, with the task's own
-#    normalization (--init-normalization data; stages 2-5 kept the base's multi-task statistics,
-#    which squash a task's range: pick's joint 1 action std 2.1x, a cube coordinate's state std 17x
-#    its own) at the from-scratch learning rate: pick NORM_pick steps on the demonstrations;
-#    reaction NORM_reaction steps on the demonstrations plus the variant's own aggregate (stage 3,
-#    collected in its own mode) at a quarter of each batch. 30,000 steps in all: about 75 minutes
-#    on the 2 cores, two at a time (`make -j2 policies-norm`).
-NORM_POLICIES := $(foreach t,reaction pick,$(RUNS)/norm/$(t)/faster $(RUNS)/norm/$(t)/rtc-train $(RUNS)/norm/$(t)/plain)
-NORM_COMMON := $(FT_COMMON) --init-normalization data --lr 1e-3 --warmup-steps 200
-NORM_pick := $(NORM_COMMON) --steps 6000
-NORM_reaction := $(NORM_COMMON) --steps 4000 --aggregate-fraction 0.25
-.PRECIOUS: $(RUNS)/norm/%
-policies-norm: $(NORM_POLICIES)
-
-$(RUNS)/norm/reaction/%: | $(RUNS)/agg/reaction/%
-	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(NORM_reaction) $(call variant,reaction,$*)
-
-$(RUNS)/norm/pick/%: | $(RUNS)/base
-	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(NORM_pick) $(call variant,pick,$*)
-
-# 7. pick: runs/agg-pick/VARIANT: one round of on-policy aggregation for pick (faster dagger), which
-#    stages 2-6 did not have: the runs/norm policy runs in its own mode under pick's two profiles
-#    on seeds 300000+ (never evaluated); requests are recorded until the cube is first touched,
-#    labelled by the expert re-entering its script where the arm is (PickEnv.expert_takeover).
-#    runs/norm-agg/pick/VARIANT is the runs/norm policy trained on for NORM_AGG steps on the
-#    demonstrations plus that aggregate at a quarter of each batch, keeping its normalization.
-#    The same round, budget and seeds for every variant.
-NORM_AGG_POLICIES := $(foreach v,faster rtc-train plain,$(RUNS)/norm-agg/pick/$(v))
-NORM_AGG := $(FT_COMMON) $(OLD_NORM) --steps 2000 --lr 3e-4 --warmup-steps 50 --aggregate-fraction 0.25
-.PRECIOUS: $(RUNS)/agg-pick/% $(RUNS)/norm-agg/%
-policies-norm-agg: $(NORM_AGG_POLICIES)
-
-$(RUNS)/agg-pick/%: | $(RUNS)/norm/pick/%
-	$(FASTER) dagger --task pick --policy $(RUNS)/norm/pick/$* --mode $(MODE_$*) \
-	  --profiles $(PROFILES_pick) --episodes $(DAGGER_EPISODES) --seed 300000 --out $@ --no-progress
-
-$(RUNS)/norm-agg/pick/%: | $(RUNS)/agg-pick/%
-	$(FASTER) train --init $(RUNS)/norm/pick/$* --data data/pick --aggregate $(RUNS)/agg-pick/$* --out $@ $(NORM_AGG) $(call variant,pick,$*)
-
-# 8. runs/live/TASK/VARIANT, runs/live-agg/pick/VARIANT: stages 6 and 7 again with the finalized
-#    tokens (HAS rows, tau_i = 0 after their hit time) masked out of the loss (--no-final-token-loss,
-#    faster/training/train.py): their target is unpredictable noise, about 0.23 of the HAS loss,
-#    and the sampler never uses their velocity. Constant-schedule rows have no such token, so for
-#    rtc-train and plain this would reproduce runs/norm and runs/norm-agg bit for bit (the loss,
-#    the draws and the data are the same; tests/test_train.py checks it); only faster is trained
-#    anew. About 35 minutes on the 2 cores (`make -j2 policies-live`). Chosen on tuning seeds
-#    (5000..5039; benches/results/live/tuning): level on pick, better on reaction.
-LIVE := --no-final-token-loss
-LIVE_POLICIES := $(RUNS)/live/reaction/faster $(RUNS)/live-agg/pick/faster
-.PRECIOUS: $(RUNS)/live/reaction/% $(RUNS)/live/pick/% $(RUNS)/agg-live/pick/% $(RUNS)/live-agg/pick/%
-policies-live: $(LIVE_POLICIES)
-
-$(RUNS)/live/reaction/%: | $(RUNS)/agg/reaction/%
-	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(NORM_reaction) $(call variant,reaction,$*) $(LIVE)
-
-$(RUNS)/live/pick/%: | $(RUNS)/base
-	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(NORM_pick) $(call variant,pick,$*) $(LIVE)
-
-$(RUNS)/agg-live/pick/%: | $(RUNS)/live/pick/%
-	$(FASTER) dagger --task pick --policy $(RUNS)/live/pick/$* --mode $(MODE_$*) \
-	  --profiles $(PROFILES_pick) --episodes $(DAGGER_EPISODES) --seed 300000 --out $@ --no-progress
-
-$(RUNS)/live-agg/pick/%: | $(RUNS)/agg-live/pick/%
-	$(FASTER) train --init $(RUNS)/live/pick/$* --data data/pick --aggregate $(RUNS)/agg-live/pick/$* --out $@ $(NORM_AGG) $(call variant,pick,$*) $(LIVE)
-
-# 9. reaction: runs/lag/reaction/VARIANT for the two prefix variants: the stage they ship from (6 for
-#    rtc-train, 8 for faster) with perception-lagged expert prefixes (--perception-lag DMAX: the plan
-#    the expert would have made from an observation U{0..d_max} steps older; on reaction the
-#    pre-launch hold while that observation predates the launch) in place of the lagged
-#    demonstration (--stale-prefix), all else equal (the noise, the aggregate, the budget): the
-#    best remedy of benches/prefix_remedies.py on tuning seeds. plain has no prefix: unchanged.
-#    Each prefix variant ships the one of the two prefix models that is better on the mean of its
-#    own tuning cells (benches/results/lag/tuning, docs/policies.md): rtc-train this one (+0.06), faster
-#    stage 8's lagged demonstration (this one -0.035). About 25 minutes on the 2 cores
-#    (`make -j2 policies-lag`).
-lag_prefix = $(subst --stale-prefix,--perception-lag,$(1))
-LAG_POLICIES := $(RUNS)/lag/reaction/faster $(RUNS)/lag/reaction/rtc-train
-.PRECIOUS: $(RUNS)/lag/reaction/%
-policies-lag: $(LAG_POLICIES)
-
-$(RUNS)/lag/reaction/%: | $(RUNS)/agg/reaction/%
-	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/$* --out $@ $(NORM_reaction) $(call lag_prefix,$(call variant,reaction,$*)) $(if $(filter faster,$*),$(LIVE))
-
-# 10. The other real-time methods' policies (issue 16; not shipped: the committed binaries' 20 MB
-#    budget; runs/peers/TASK/VARIANT, where `benches/eval_latency.py --checkpoints runs/peers` and
-#    `faster eval --policy MODE=DIR` find them; `make policies-peers` makes them and links the shipped
-#    variants beside them).
-#    - pir2 (pi-R^2's fine-tuning): FASTER's shipped recipe of the task (the same base, data, aggregate
-#      and steps) with its own schedule in place of FASTER's: 80% staircase rows (d ~ U{0..d_max},
-#      flow-time jitter U(-0.05, 0.05)), 20% plain flow matching; no prefix remedies (its authors
-#      train on the demonstration's own prefix). reaction: stage 8's one run; pick: stage 8's two
-#      (6000 steps from the base, then 2000 on the demonstrations plus FASTER's pick aggregate).
-#    - bid-weak (BID's weak policy: an earlier checkpoint of the same model, as its authors take it):
-#      the plain variant's stage-6 run stopped at a third of its steps (--stop-at), its learning-rate
-#      schedule unchanged. reaction 1333 of 4000, pick 2000 of 6000.
-#    About 75 minutes on the 2 cores (`make -j2 policies-peers`).
-PIR2 := --mix-p 0 --staircase-p 0.8 --staircase-jitter 0.05 --delay-dist uniform
-PEER_POLICIES := $(RUNS)/peers/reaction/pir2 $(RUNS)/peers/pick/pir2 $(RUNS)/peers/reaction/bid-weak $(RUNS)/peers/pick/bid-weak
-.PRECIOUS: $(RUNS)/peers/%
-policies-peers: $(PEER_POLICIES)
-	for n in $(SHIPPED); do mkdir -p $(RUNS)/peers/$$(dirname $$n) && ln -sfn $(abspath $(CKPT))/$$n $(RUNS)/peers/$$n; done
-
-$(RUNS)/peers/reaction/pir2: | $(RUNS)/agg/reaction/faster
-	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/faster --out $@ $(NORM_reaction) $(PIR2) --max-delay $(DMAX_reaction)
-
-$(RUNS)/peers/pick-base/pir2: | $(RUNS)/base
-	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(NORM_pick) $(PIR2) --max-delay $(DMAX_pick)
-
-$(RUNS)/peers/pick/pir2: | $(RUNS)/peers/pick-base/pir2 $(RUNS)/agg-live/pick/faster
-	$(FASTER) train --init $(RUNS)/peers/pick-base/pir2 --data data/pick --aggregate $(RUNS)/agg-live/pick/faster --out $@ $(NORM_AGG) $(PIR2) --max-delay $(DMAX_pick)
-
-$(RUNS)/peers/reaction/bid-weak: | $(RUNS)/agg/reaction/plain
-	$(FASTER) train --init $(RUNS)/base --data data/reaction --aggregate $(RUNS)/agg/reaction/plain --out $@ $(NORM_reaction) $(call variant,reaction,plain) --stop-at 1333
-
-$(RUNS)/peers/pick/bid-weak: | $(RUNS)/base
-	$(FASTER) train --init $(RUNS)/base --data data/pick --out $@ $(NORM_pick) $(call variant,pick,plain) --stop-at 2000
-
-# The shipped policies (python/faster/checkpoints/TASK/VARIANT): the weights and config of the
-# stage each comes from, copied (the training state stays in runs/). Every variant of a task has
-# the same base, demonstrations, budget, seeds and aggregation round (docs/policies.md "The shipped
-# policies" states the recipe per variant). `make -j2 policies` runs the whole chain from `make
-# data`: about 2.5 hours on the 2 cores.
+# The shipped policies (python/faster/checkpoints/TASK/VARIANT): each variant's run, copied (the
+# weights and config; the training state stays in runs/). `make -j2 policies` runs the whole chain
+# from `make data`: about 2.5 hours on 2 cores.
 SHIP_reaction/faster := $(RUNS)/live/reaction/faster
 SHIP_reaction/rtc-train := $(RUNS)/lag/reaction/rtc-train
 SHIP_reaction/plain := $(RUNS)/norm/reaction/plain
@@ -362,6 +239,11 @@ SHIP_pick/plain := $(RUNS)/norm-agg/pick/plain
 SHIPPED := reaction/faster reaction/rtc-train reaction/plain pick/faster pick/rtc-train pick/plain
 policies: $(addprefix $(CKPT)/,$(SHIPPED))
 $(foreach n,$(SHIPPED),$(eval $(CKPT)/$(n): | $(SHIP_$(n)) ; mkdir -p $$@ && cp $(SHIP_$(n))/model.safetensors $(SHIP_$(n))/config.json $$@/))
+
+# pi-R^2's policy and BID's weak one, with the shipped variants linked beside them (runs/peers: where
+# `benches/eval_latency.py --checkpoints runs/peers` and `faster eval --policy MODE=DIR` find them).
+policies-peers: $(filter $(RUNS)/peers/%,$(TRAINED))
+	for n in $(SHIPPED); do mkdir -p $(RUNS)/peers/$$(dirname $$n) && ln -sfn $(abspath $(CKPT))/$$n $(RUNS)/peers/$$n; done
 
 # The LeRobot study (docs/lerobot.md): lerobot's own SmolVLA, shrunk (benches/lerobot_study.py init:
 # a 128-wide, 4-layer SmolVLM, every weight trained, H = 30), fine-tuned with `faster train --init

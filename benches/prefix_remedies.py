@@ -20,8 +20,8 @@ unless it says otherwise):
 - ``scratch``: ``stale-noise`` trained from scratch (no base; lr 1e-3 and 200 warm-up steps, as
   the earlier from-scratch recipe), the same steps: what the base buys.
 
-Needs `make policies-ft` (the base, r0 and the aggregated runs); the runs it adds
-stay in runs/remedies (uncommitted; ``scratch`` too: runs/scratch is `make policies-scratch`'s).
+Needs `make stage STAGE=ft` (the base, r0 and the aggregated runs); the runs it adds
+stay in runs/remedies (uncommitted; ``scratch`` too).
 Writes benches/results/prefix_remedies_TASK.{json,png} and
 prints the table: per remedy and cell the score with its 95% CI, the behavioural reaction time
 and the fraction of episodes whose arm responded, and the synchronous (d = 0) score.
@@ -63,7 +63,7 @@ def make_variables(task: str) -> dict[str, str]:
 def remedy_commands(task: str) -> dict[str, list[str] | None]:
     """The `faster train` arguments of each remedy this script trains, ``--out`` its
     :func:`checkpoint` (relative to the repository, where they run); None for the runs `make
-    policies-ft` trains (``stale-noise``: runs/r0, ``dagger``: runs/ft)."""
+    stage STAGE=ft` trains (``stale-noise``: runs/r0, ``dagger``: runs/ft)."""
     base = make_variables(task)["command"].split()[1:]  # drop the faster executable
     out = {}
     exact = [a for a in base]
@@ -188,7 +188,7 @@ def main() -> None:
         if cmds[name] is not None:
             train(args.task, name, cmds[name])
         if not (checkpoint(args.task, name) / "config.json").is_file():
-            raise SystemExit(f"{checkpoint(args.task, name)} is missing: run `make policies-ft` first")
+            raise SystemExit(f"{checkpoint(args.task, name)} is missing: run `make stage STAGE=ft` first")
     path = RESULTS / f"prefix_remedies_{args.task}.json"
     report = json.loads(path.read_text()) if path.is_file() else {"task": args.task, "remedies": {}}
     report.update(episodes=args.episodes, seed=args.seed)
