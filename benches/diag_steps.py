@@ -3,7 +3,7 @@ tuning-seed diagnostic: is it HAS's few-step near actions that cost FASTER on pi
 
     .venv/bin/python benches/diag_steps.py --task pick --checkpoint runs/norm-agg/pick/faster \\
         --profile pi05-4060 --steps 20 --episodes 40 --seed 5000 \\
-        --json benches/results/norm-agg/diag/tuning_pick_faster_n20.json
+        --json benches/results/recipe/norm-agg/diag/tuning_pick_faster_n20.json
 
 The policy samples with ``HorizonAwareSchedule(H, N, alpha, (N - 1) / N)`` (and the constant
 schedule of N steps), the checkpoint's alpha kept. The virtual clock charges every step (an action

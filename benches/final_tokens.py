@@ -1,7 +1,7 @@
 """The flow-matching loss of a checkpoint on held-out demonstrations, split by token kind (issue 14).
 
     .venv/bin/python benches/final_tokens.py --checkpoint runs/norm/pick/faster --data data/pick-heldout \
-        [--checkpoint ... --data ...] --json benches/results/live/final_tokens.json
+        [--checkpoint ... --data ...] --json benches/results/recipe/live/final_tokens.json
 
 Eq. supp5 on the same chunks, draws (rho, d, eps) and seed for every checkpoint, three ways: the
 HAS rows over every token i >= d (``has_all``, the loss as the paper writes it and as

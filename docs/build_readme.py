@@ -218,7 +218,7 @@ def factors() -> str:
 
 def finetune() -> str:
     """runs/ft in closed loop: FASTER minus each baseline (``finetune/eval_latency.json``)."""
-    cells = _summary("finetune/eval_latency.json")
+    cells = _summary("recipe/ft/eval_latency.json")
     lines = _head(
         "cell",
         "FASTER",
@@ -465,14 +465,14 @@ def tuning_diagnostics(pattern: str) -> Callable[[], str]:
 
 # issue 14's stage 8, on tuning seeds: (task, cell, the finalized tokens in the loss, out of it)
 LIVE_PAIRS = (
-    ("reaction", "none", "norm/tuning_reaction_faster_has.json", "live/tuning/sync_reaction_live.json"),
+    ("reaction", "none", "recipe/norm/tuning_reaction_faster_has.json", "recipe/live/tuning/sync_reaction_live.json"),
     *(
-        ("reaction", p, f"live/tuning/reaction_{p}_norm.json", f"live/tuning/reaction_{p}_live.json")
+        ("reaction", p, f"recipe/live/tuning/reaction_{p}_norm.json", f"recipe/live/tuning/reaction_{p}_live.json")
         for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060")
     ),
-    ("pick", "none", "norm-agg/diag/sync_pick_faster_has.json", "live/tuning/sync_pick_live.json"),
-    ("pick", "pi05-4090", "live/tuning/pick_pi05-4090_norm-agg.json", "live/tuning/pick_pi05-4090_live-agg.json"),
-    ("pick", "pi05-4060", "norm-agg/diag/tuning_pick_faster_policy.json", "live/tuning/pick_pi05-4060_live.json"),
+    ("pick", "none", "recipe/norm-agg/diag/sync_pick_faster_has.json", "recipe/live/tuning/sync_pick_live.json"),
+    ("pick", "pi05-4090", "recipe/live/tuning/pick_pi05-4090_norm-agg.json", "recipe/live/tuning/pick_pi05-4090_live-agg.json"),
+    ("pick", "pi05-4060", "recipe/norm-agg/diag/tuning_pick_faster_policy.json", "recipe/live/tuning/pick_pi05-4060_live.json"),
 )
 
 
@@ -490,19 +490,19 @@ def _faster_run(path: str) -> tuple[list[float], int]:
 LAG_PROFILES = ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060")
 # (variant, cell, its shipped stage's file, the stage-9 file), under benches/results
 LAG_PAIRS = (
-    ("faster", "none", "live/tuning/sync_reaction_live.json", "lag/tuning/sync_reaction_faster_lag.json"),
+    ("faster", "none", "recipe/live/tuning/sync_reaction_live.json", "recipe/lag/tuning/sync_reaction_faster_lag.json"),
     *(
-        ("faster", p, f"live/tuning/reaction_{p}_live.json", f"lag/tuning/reaction_{p}_faster_lag.json")
+        ("faster", p, f"recipe/live/tuning/reaction_{p}_live.json", f"recipe/lag/tuning/reaction_{p}_faster_lag.json")
         for p in LAG_PROFILES
     ),
     (
         "rtc-train",
         "none",
-        "lag/tuning/sync_reaction_rtc-train_norm.json",
-        "lag/tuning/sync_reaction_rtc-train_lag.json",
+        "recipe/lag/tuning/sync_reaction_rtc-train_norm.json",
+        "recipe/lag/tuning/sync_reaction_rtc-train_lag.json",
     ),
     *(
-        ("rtc-train", p, f"lag/tuning/reaction_{p}_ttrtc_norm.json", f"lag/tuning/reaction_{p}_ttrtc_lag.json")
+        ("rtc-train", p, f"recipe/lag/tuning/reaction_{p}_ttrtc_norm.json", f"recipe/lag/tuning/reaction_{p}_ttrtc_lag.json")
         for p in LAG_PROFILES
     ),
 )
@@ -549,7 +549,7 @@ def live_tuning() -> str:
 def final_tokens() -> str:
     """Eq. supp5 on held-out demonstrations split by token kind (``benches/final_tokens.py``)."""
     lines = _head("checkpoint", "finalized tokens", "HAS, every token i >= d", "HAS, tokens with tau > 0", "constant")
-    for r in _load("live/final_tokens.json")["rows"]:
+    for r in _load("recipe/live/final_tokens.json")["rows"]:
         kept = "in the loss" if r["final_token_loss"] else "out of the loss"
         lines.append(
             _row(f"`{r['checkpoint']}`", kept, f"{r['has_all']:.4f}", f"{r['has_live']:.4f}", f"{r['constant']:.4f}")
@@ -627,7 +627,7 @@ def batching() -> str:
 
 
 def _pilot(policy: str) -> dict:
-    return _load(f"study/pilot_{policy}_constant.json")
+    return _load(f"pilot/pilot_{policy}_constant.json")
 
 
 def pilot_straightness() -> str:
@@ -775,28 +775,28 @@ RENDERERS: dict[str, Callable[[], str]] = {
     "benches/results/eval_latency.json": factors,
     "benches/results/eval_latency.json#paired": run_latency("."),
     "benches/results/eval_wall.json": eval_wall,
-    "benches/results/finetune/eval_sync.json": run_sync("finetune"),
-    "benches/results/finetune/eval_latency.json": finetune,
+    "benches/results/recipe/ft/eval_sync.json": run_sync("recipe/ft"),
+    "benches/results/recipe/ft/eval_latency.json": finetune,
     "benches/results/prefix_remedies_reaction.json": prefix_remedies,
-    "benches/results/long/eval_sync*.json": run_sync("long"),
-    "benches/results/long/eval_latency.json": run_latency("long"),
-    "benches/results/norm/eval_sync*.json": run_sync("norm"),
-    "benches/results/norm/eval_latency.json": run_latency("norm"),
-    "benches/results/norm-agg/eval_sync*.json": run_sync("norm-agg"),
-    "benches/results/norm-agg/eval_latency.json": run_latency("norm-agg"),
-    "benches/results/norm-agg/diag/tuning_*.json": tuning_diagnostics("norm-agg/diag/tuning_*.json"),
-    "benches/results/live/tuning/*.json": live_tuning,
-    "benches/results/live/final_tokens.json": final_tokens,
-    "benches/results/lag/tuning/*.json": lag_tuning,
+    "benches/results/recipe/long/eval_sync*.json": run_sync("recipe/long"),
+    "benches/results/recipe/long/eval_latency.json": run_latency("recipe/long"),
+    "benches/results/recipe/norm/eval_sync*.json": run_sync("recipe/norm"),
+    "benches/results/recipe/norm/eval_latency.json": run_latency("recipe/norm"),
+    "benches/results/recipe/norm-agg/eval_sync*.json": run_sync("recipe/norm-agg"),
+    "benches/results/recipe/norm-agg/eval_latency.json": run_latency("recipe/norm-agg"),
+    "benches/results/recipe/norm-agg/diag/tuning_*.json": tuning_diagnostics("recipe/norm-agg/diag/tuning_*.json"),
+    "benches/results/recipe/live/tuning/*.json": live_tuning,
+    "benches/results/recipe/live/final_tokens.json": final_tokens,
+    "benches/results/recipe/lag/tuning/*.json": lag_tuning,
     "benches/results/horizon/summary.json": horizon_tuning,
     "benches/results/pareto.json": peers,
-    "benches/results/live/diag/tuning_*.json": tuning_diagnostics("live/diag/tuning_*.json"),
+    "benches/results/recipe/live/diag/tuning_*.json": tuning_diagnostics("recipe/live/diag/tuning_*.json"),
     "benches/results/demo/demo.json": demo,
     "benches/results/report.json#delivery": delivery,
     "benches/results/ab_delivery.json": ab_delivery,
     "benches/results/batching.json": batching,
-    "benches/results/study/pilot_*.json#straightness": pilot_straightness,
-    "benches/results/study/pilot_*.json#deviation": pilot_deviation,
+    "benches/results/pilot/pilot_*.json#straightness": pilot_straightness,
+    "benches/results/pilot/pilot_*.json#deviation": pilot_deviation,
     "benches/results/ablation.json": ablation(),
     "benches/results/ablation_finetune.json": ablation("ablation_finetune"),
     "benches/results/report.json": report,
@@ -963,20 +963,20 @@ PAGES: dict[str, dict[str, Callable[[], str]]] = {
     "docs/policies.md": _on_page(
         "benches/results/eval_sync.json",
         "benches/results/openloop_*.json",
-        "benches/results/finetune/eval_sync.json",
-        "benches/results/finetune/eval_latency.json",
+        "benches/results/recipe/ft/eval_sync.json",
+        "benches/results/recipe/ft/eval_latency.json",
         "benches/results/prefix_remedies_reaction.json",
-        "benches/results/long/eval_sync*.json",
-        "benches/results/long/eval_latency.json",
-        "benches/results/norm/eval_sync*.json",
-        "benches/results/norm/eval_latency.json",
-        "benches/results/norm-agg/eval_sync*.json",
-        "benches/results/norm-agg/eval_latency.json",
-        "benches/results/norm-agg/diag/tuning_*.json",
-        "benches/results/live/final_tokens.json",
-        "benches/results/live/tuning/*.json",
-        "benches/results/live/diag/tuning_*.json",
-        "benches/results/lag/tuning/*.json",
+        "benches/results/recipe/long/eval_sync*.json",
+        "benches/results/recipe/long/eval_latency.json",
+        "benches/results/recipe/norm/eval_sync*.json",
+        "benches/results/recipe/norm/eval_latency.json",
+        "benches/results/recipe/norm-agg/eval_sync*.json",
+        "benches/results/recipe/norm-agg/eval_latency.json",
+        "benches/results/recipe/norm-agg/diag/tuning_*.json",
+        "benches/results/recipe/live/final_tokens.json",
+        "benches/results/recipe/live/tuning/*.json",
+        "benches/results/recipe/live/diag/tuning_*.json",
+        "benches/results/recipe/lag/tuning/*.json",
     ),
     "docs/study.md": _on_page(
         "benches/results/eval_latency/*.json",
@@ -993,8 +993,8 @@ PAGES: dict[str, dict[str, Callable[[], str]]] = {
         "benches/results/ab_delivery.json",
     ),
     "docs/pilot.md": _on_page(
-        "benches/results/study/pilot_*.json#straightness",
-        "benches/results/study/pilot_*.json#deviation",
+        "benches/results/pilot/pilot_*.json#straightness",
+        "benches/results/pilot/pilot_*.json#deviation",
     ),
     "docs/ablations.md": _on_page(
         "benches/results/ablation.json",
