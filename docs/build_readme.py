@@ -471,8 +471,18 @@ LIVE_PAIRS = (
         for p in ("pi05-4090", "pi05-4060", "xvla-4090", "xvla-4060")
     ),
     ("pick", "none", "recipe/norm-agg/diag/sync_pick_faster_has.json", "recipe/live/tuning/sync_pick_live.json"),
-    ("pick", "pi05-4090", "recipe/live/tuning/pick_pi05-4090_norm-agg.json", "recipe/live/tuning/pick_pi05-4090_live-agg.json"),
-    ("pick", "pi05-4060", "recipe/norm-agg/diag/tuning_pick_faster_policy.json", "recipe/live/tuning/pick_pi05-4060_live.json"),
+    (
+        "pick",
+        "pi05-4090",
+        "recipe/live/tuning/pick_pi05-4090_norm-agg.json",
+        "recipe/live/tuning/pick_pi05-4090_live-agg.json",
+    ),
+    (
+        "pick",
+        "pi05-4060",
+        "recipe/norm-agg/diag/tuning_pick_faster_policy.json",
+        "recipe/live/tuning/pick_pi05-4060_live.json",
+    ),
 )
 
 
@@ -502,7 +512,12 @@ LAG_PAIRS = (
         "recipe/lag/tuning/sync_reaction_rtc-train_lag.json",
     ),
     *(
-        ("rtc-train", p, f"recipe/lag/tuning/reaction_{p}_ttrtc_norm.json", f"recipe/lag/tuning/reaction_{p}_ttrtc_lag.json")
+        (
+            "rtc-train",
+            p,
+            f"recipe/lag/tuning/reaction_{p}_ttrtc_norm.json",
+            f"recipe/lag/tuning/reaction_{p}_ttrtc_lag.json",
+        )
         for p in LAG_PROFILES
     ),
 )
@@ -921,13 +936,16 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
         own_path = RESULTS / f"eval_latency/{task}-{profile}.json"  # the own VLA's study has pick under pi05 only
         own = json.loads(own_path.read_text())["modes"] if own_path.exists() else {}
         lines = _head("mode", "SmolVLA variant", "d", "s", "stalls", "score", "FASTER minus mode (paired)",
-                      "own VLA: d, s", "own VLA: score")  # fmt: skip
+                      "own VLA: d, s", "own VLA: score", "own VLA: FASTER minus mode")  # fmt: skip
         m = ours["modes"]
         for mode, r in m.items():
             diff = (
                 "" if mode == "faster" else _diff(list(paired_bootstrap_ci(m["faster"]["scores"], r["scores"])), True)
             )
             mine = own.get(mode)
+            mine_diff = ""
+            if mine is not None and mode != "faster":
+                mine_diff = _diff(list(paired_bootstrap_ci(own["faster"]["scores"], mine["scores"])), True)
             lines.append(
                 _row(
                     mode,
@@ -939,6 +957,7 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
                     diff,
                     "" if mine is None else f"{mine['d']}, {mine['s']}",
                     "" if mine is None else f"{_score(mine['score_mean'])} {_ci(*mine['score_ci'])}",
+                    mine_diff,
                 )
             )
         n = len(m["faster"]["scores"])
