@@ -925,6 +925,15 @@ def ttfa_pi05() -> str:
 LEROBOT_VARIANTS = {"sync": "plain", "async": "plain", "ttrtc": "rtc-train", "faster": "faster"}
 
 
+def _responds(r: dict) -> str:
+    """A mode's behavioural reaction: the mean ms from the launch until the arm leaves its
+    no-launch course, over the episodes it did (their share in brackets when not all); "-" on pick."""
+    if r.get("reaction_behaviour_mean_ms") is None:
+        return "-"
+    share = r["responded_fraction"]
+    return f"{r['reaction_behaviour_mean_ms']:.0f} ms" + ("" if share == 1 else f" ({share:.2f})")
+
+
 def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
     """The LeRobot study's cell (``make lerobot-study``: benches/results/lerobot/TASK_PROFILE.json)
     beside this project's own VLA in the same cell (benches/results/eval_latency): per mode its
@@ -935,8 +944,9 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
         ours = _load(f"lerobot/{task}_{profile}.json")
         own_path = RESULTS / f"eval_latency/{task}-{profile}.json"  # the own VLA's study has pick under pi05 only
         own = json.loads(own_path.read_text())["modes"] if own_path.exists() else {}
-        lines = _head("mode", "SmolVLA variant", "d", "s", "stalls", "score", "FASTER minus mode (paired)",
-                      "own VLA: d, s", "own VLA: score", "own VLA: FASTER minus mode")  # fmt: skip
+        lines = _head("mode", "SmolVLA variant", "d", "s", "stalls", "arm responds", "score",
+                      "FASTER minus mode (paired)", "own VLA: d, s", "own VLA: arm responds", "own VLA: score",
+                      "own VLA: FASTER minus mode")  # fmt: skip
         m = ours["modes"]
         for mode, r in m.items():
             diff = (
@@ -953,9 +963,11 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
                     r["d"],
                     r["s"],
                     _stalls(r["stall_fraction"]),
+                    _responds(r),
                     f"{_score(r['score_mean'])} {_ci(*r['score_ci'])}",
                     diff,
                     "" if mine is None else f"{mine['d']}, {mine['s']}",
+                    "" if mine is None else _responds(mine),
                     "" if mine is None else f"{_score(mine['score_mean'])} {_ci(*mine['score_ci'])}",
                     mine_diff,
                 )
@@ -967,6 +979,22 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
         return "\n".join(lines) + "\n"
 
     return render
+
+
+def lerobot_diag() -> str:
+    """The LeRobot study's diagnostics on tuning seeds (``benches/results/lerobot/diag/*.json``,
+    each a ``faster eval --json``): per run and mode the policy, the profile, d, s and the score."""
+    lines = _head("policy", "mode", "profile", "d", "s", "score", "seeds")
+    for path in sorted((RESULTS / "lerobot" / "diag").glob("*.json")):
+        doc = json.loads(path.read_text())
+        cfg = doc["config"]
+        for mode, r in doc["modes"].items():
+            label = PROFILE_LABELS.get(cfg["profile"], cfg["profile"])
+            seeds = f"{cfg['episodes']} from {cfg['seed']}"
+            policy = r["checkpoint"].removeprefix("lerobot:runs/lerobot/")
+            score = f"{_score(r['score_mean'])} {_ci(*r['score_ci'])}"
+            lines.append(_row(policy, mode, label, r["d"], r["s"], score, seeds))
+    return "\n".join(lines)
 
 
 # The pages of docs/ with generated regions, each with its own table keys (rendered as the README's).
@@ -1022,7 +1050,15 @@ PAGES: dict[str, dict[str, Callable[[], str]]] = {
     "docs/benchmarks.md": _on_page(
         "benches/results/report.json",
     ),
-    "docs/lerobot.md": {"benches/results/ttfa_pi05.json": ttfa_pi05},
+    "docs/lerobot.md": {
+        "benches/results/ttfa_pi05.json": ttfa_pi05,
+        **{
+            f"benches/results/lerobot/{task}_{profile}.json": lerobot_cell(task, profile)
+            for task in TASKS[::-1]
+            for profile in ("pi05-4060", "xvla-4060")
+        },
+        "benches/results/lerobot/diag/*.json": lerobot_diag,
+    },
     # pages with no table: their inline values are rendered, and a stray marker is refused
     **{f"docs/{name}.md": {} for name in ("guide", "core", "training", "sim", "design", "results")},
 }
