@@ -461,6 +461,19 @@ def build_parser() -> argparse.ArgumentParser:
         "per step boundary and one expert pass per Euler step (1: one request at a time)",
     )
     p.add_argument(
+        "--no-warmup",
+        dest="warmup",
+        action="store_false",
+        help="ready (GET /readyz) once listening, without first sampling each policy's example observation",
+    )
+    p.add_argument(
+        "--drain-timeout",
+        type=float,
+        default=5.0,
+        help="on SIGTERM: seconds the requests in flight may run on before they are cancelled and every "
+        "connection closes with 1001 (going away)",
+    )
+    p.add_argument(
         "--log-json",
         action="store_true",
         help="log as JSON lines on stderr: each request served (ttfa_ms, total_ms, queue_ms, steps), "

@@ -36,6 +36,12 @@ streaming mode, in which each action goes out the moment its Euler step makes it
   wall-clock time: each request's step j runs no earlier than t_VLM + (j - 1) t_AE after its
   start and its frames go out at :func:`faster.runtime.inference.padded_time` (a GPU on which a
   small batch costs what one request does).
+- ``GET /healthz`` says the process is alive; ``GET /readyz`` that it is ready for traffic (every
+  policy loaded and, with ``warmup``, sampled once; not draining): 503 otherwise, with the reason.
+- SIGTERM (``faster serve``) or :meth:`PolicyServer.drain`: a graceful drain. The server takes
+  no new connection (503) and no new request (``queue_full``), lets the requests in flight run
+  for up to ``drain_timeout`` seconds, cancels the rest, and closes every connection with 1001
+  (going away), so that a client reconnects to another replica at once.
 - ``GET /metrics``: the Prometheus text exposition of :mod:`faster.serving.metrics` (requests,
   time to first action, queue depth, per-action delivery, errors by code); it asks for the
   token when the server has one.
@@ -104,7 +110,10 @@ class ServerConfig:
     requests in flight at once, sharing their passes (continuous batching; 1: one at a time);
     ``yield_after_write``: seconds the model gives its CPU up after writing frames, before its
     next round, so that a receiver on this machine (loopback) woken on this CPU runs first
-    (0: never; across machines it only costs)."""
+    (0: never; across machines it only costs). ``warmup``: each policy samples its example
+    observation once before ``GET /readyz`` says ready (`faster serve` does; off, it is ready once
+    listening). ``drain_timeout``: seconds a draining
+    server (SIGTERM, :meth:`PolicyServer.drain`) lets its requests run before it cancels them."""
 
     host: str = "127.0.0.1"
     port: int = 8000
@@ -119,6 +128,8 @@ class ServerConfig:
     max_batch: int = 16
     yield_after_write: float = 1e-4
     seed: int = 0
+    warmup: bool = False
+    drain_timeout: float = 5.0
 
     def __post_init__(self) -> None:
         if not 0 <= self.port <= 65535:
@@ -137,6 +148,8 @@ class ServerConfig:
                 raise InvalidArgumentError(f"{name} must be > 0 or None, got {v}")
         if self.token is not None and not self.token:
             raise InvalidArgumentError("token must be a non-empty string or None")
+        if not self.drain_timeout >= 0:
+            raise InvalidArgumentError(f"drain_timeout must be >= 0 s, got {self.drain_timeout}")
 
 
 @dataclass
@@ -361,12 +374,34 @@ class PolicyServer:
         self._stop: asyncio.Event | None = None
         self._ready = threading.Event()
         self._failure: BaseException | None = None
+        self._connections: set[_Connection] = set()
+        self._server = None  # the websockets server while listening
+        self.warm = threading.Event()  # every policy has sampled once: GET /readyz says ready
+        self.warmup_error: str | None = None
+        self.draining = False
+        self._drain_task: asyncio.Task | None = None
 
     # ------------------------------------------------------------------------------ running
     def run(self, on_listening=None) -> None:
-        """Serves until interrupted (Ctrl-C) or :meth:`stop`; ``on_listening(port)`` once bound."""
+        """Serves until interrupted (Ctrl-C), :meth:`stop`, or drained (SIGTERM: :meth:`drain`);
+        ``on_listening(port)`` once bound."""
         with contextlib.suppress(KeyboardInterrupt):
-            asyncio.run(self._main(on_listening))
+            asyncio.run(self._main(on_listening, signals=True))
+
+    def drain(self, timeout: float | None = None) -> None:
+        """Stops the server gracefully (what SIGTERM does to :meth:`run`): it stops accepting
+        connections and requests at once (``GET /readyz`` answers 503, a new request gets
+        ``queue_full``), lets the requests in flight run for up to ``config.drain_timeout``
+        seconds, cancels those still running (each gets its final frame), then closes every
+        connection with code 1001 (going away), so that a client reconnects elsewhere at once.
+        Returns when the server has stopped (``timeout``: at most that long)."""
+        if self._loop is None or self._stop is None:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop has ended
+            self._loop.call_soon_threadsafe(self._begin_drain)
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
 
     def start(self, timeout: float = 30.0) -> PolicyServer:
         """Serves in a background thread; returns once the port is bound."""
@@ -405,9 +440,13 @@ class PolicyServer:
             self._failure = exc
             self._ready.set()
 
-    async def _main(self, on_listening) -> None:
+    async def _main(self, on_listening, signals: bool = False) -> None:
         cfg = self.config
         self._loop = asyncio.get_running_loop()
+        if signals and threading.current_thread() is threading.main_thread():
+            import signal
+
+            self._loop.add_signal_handler(signal.SIGTERM, self._begin_drain)
         self._stop = asyncio.Event()
         self._queue = _FairQueue()  # its wake event belongs to this loop
         self._scheduled: list[float] = []  # the due times of the padded frames not yet out (a heap)
@@ -425,6 +464,7 @@ class PolicyServer:
             compression=None,
             max_queue=64,
         ) as server:
+            self._server = server
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             if on_listening is not None:
@@ -432,11 +472,51 @@ class PolicyServer:
             await self._stop.wait()
         model.cancel()
 
+    # ------------------------------------------------------------------------- drain
+    def _begin_drain(self) -> None:
+        """On the loop: starts :meth:`_drain` once."""
+        if self._drain_task is None and self._stop is not None and not self._stop.is_set():
+            self._drain_task = asyncio.ensure_future(self._drain())
+
+    def _in_flight(self) -> bool:
+        return any(c.queued > 0 or c.timers > 0 or not c.out.empty() for c in self._connections)
+
+    async def _drain(self) -> None:
+        self.draining = True
+        log.info("draining", extra={"fields": {"event": "draining", "connections": len(self._connections)}})
+        deadline = time.perf_counter() + self.config.drain_timeout
+        while self._in_flight() and time.perf_counter() < deadline:
+            await asyncio.sleep(0.005)
+        for conn in list(self._connections):  # what is still running stops at its next step
+            for job in self._queue.drop(conn):
+                job.cancel.set()
+                self.stats.add("cancelled")
+            for job in list(conn.jobs):
+                job.cancel.set()
+        self._queue.wake.set()
+        while self._in_flight() and time.perf_counter() < deadline + 1.0:  # their final frames out
+            await asyncio.sleep(0.005)
+        await asyncio.gather(
+            *(c.ws.close(1001, "the server is draining: reconnect") for c in list(self._connections)),
+            return_exceptions=True,
+        )
+        self._stop.set()
+
     # ------------------------------------------------------------------------- handshake
     def _process_request(self, connection, request):
         path = urlsplit(request.path).path
         if path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.draining and path != "/readyz":  # a draining server takes no new connection
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "the server is draining\n")
+        if path == "/readyz":  # ready: every policy loaded and warmed, and not draining
+            if self.draining:
+                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "draining\n")
+            if self.warmup_error is not None:
+                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, self.warmup_error + "\n")
+            if not self.warm.is_set():
+                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "warming up\n")
+            return connection.respond(http.HTTPStatus.OK, "ready\n")
         token = self.config.token
         if token is None:
             return self._metrics_response(connection) if path == "/metrics" else None
@@ -459,6 +539,7 @@ class PolicyServer:
     # ------------------------------------------------------------------------ connections
     async def _handler(self, ws) -> None:
         conn = _Connection(next(self._conn_ids), asyncio.Queue(), ws, self.metrics.delivery)
+        self._connections.add(conn)
         self.stats.add("connections")
         self.metrics.open_connections.inc()
         log.info("connected", extra={"fields": {"event": "connected", "connection": conn.id}})
@@ -479,6 +560,7 @@ class PolicyServer:
             self._queue.wake.set()
             conn.out.put_nowait(None)
             await sender
+            self._connections.discard(conn)
             self.metrics.open_connections.dec()
             log.info("disconnected", extra={"fields": {"event": "disconnected", "connection": conn.id}})
 
@@ -538,7 +620,9 @@ class PolicyServer:
         except ProtocolError as exc:
             return self._refuse(conn, exc.code, exc.message, request_id)
         full = None  # admission control: the connection's bound, then the server's
-        if conn.queued >= cfg.max_queued:
+        if self.draining:
+            full = "the server is draining: reconnect to another replica"
+        elif conn.queued >= cfg.max_queued:
             full = f"{conn.queued} requests of this connection are unfinished (at most {cfg.max_queued})"
         elif self._queue.pending >= cfg.max_pending:
             full = f"{self._queue.pending} requests are waiting on this server (at most {cfg.max_pending})"
@@ -551,6 +635,17 @@ class PolicyServer:
         self._queue.put(job)
 
     # ----------------------------------------------------------------------------- model
+    def _warm_up(self) -> None:
+        """Each policy samples its example observation once (in a worker thread: the loop keeps
+        answering /healthz and handshakes; requests wait for the model loop meanwhile)."""
+        for name, policy in self.policies.items():
+            try:
+                policy.infer(policy.example_observation(), schedule=policy.default_schedule, seed=0)
+            except Exception as exc:  # noqa: BLE001 - reported by /readyz; requests get `internal`
+                self.warmup_error = f"the model {name!r} failed its warm-up: {type(exc).__name__}: {exc}"
+                log.error(self.warmup_error)
+                return
+
     def _model_ended(self, task: asyncio.Task) -> None:
         """A model loop that ended other than by the server's stop is a bug: logged, and the
         server stops rather than accept requests it would never answer."""
@@ -568,6 +663,10 @@ class PolicyServer:
         loop send the round's frames and read new requests before the next round. One thread
         does both, so a frame leaves the moment its round ends, with no hand-off between threads
         and no wait for the GIL; a request that arrives during a round joins at the next."""
+        if self.config.warmup:  # each policy samples once (allocations, kernels) before it is ready
+            await asyncio.to_thread(self._warm_up)
+        if self.warmup_error is None:
+            self.warm.set()
         engine = BatchEngine(self.config.max_batch)
         queue, pad = self._queue, self._pad
         lookahead = 0.0 if pad is None else pad.t_ae  # rows within a step of their pace share it
@@ -888,6 +987,8 @@ def run_cli(args) -> int:
         max_pending=args.max_pending,
         max_batch=args.max_batch,
         seed=args.seed,
+        warmup=getattr(args, "warmup", True),
+        drain_timeout=getattr(args, "drain_timeout", 5.0),
     )
     server = PolicyServer(policies, config, name=name)
     if args.log_json:  # one JSON object per line: every request served, error frame, connection
