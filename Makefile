@@ -267,17 +267,15 @@ lerobot-policies: $(LR_POLICIES)
 data/%-v3/meta/info.json: | data/%/dataset.json
 	$(FASTER) export-lerobot --data data/$* --out data/$*-v3 --images --no-progress
 
-# A static pattern rule: the implicit rule $(LR)/TASK/% below would otherwise take TASK/init (its stem is shorter).
 $(LR)/reaction/init $(LR)/pick/init: $(LR)/%/init: | data/%-v3/meta/info.json
 	$(PY) benches/lerobot_study.py init --data data/$*-v3 --out $@
 
-$(LR)/reaction/%: | $(LR)/reaction/init
-	$(FASTER) train --init lerobot:$(LR)/reaction/init --data lerobot:data/reaction-v3 --out $@ $(LR_TRAIN) \
-	  $(call variant,reaction,$*) $(if $(filter faster,$*),$(LIVE))
-
-$(LR)/pick/%: | $(LR)/pick/init
-	$(FASTER) train --init lerobot:$(LR)/pick/init --data lerobot:data/pick-v3 --out $@ $(LR_TRAIN) \
-	  $(call variant,pick,$*) $(if $(filter faster,$*),$(LIVE))
+define lerobot_run
+$(LR)/$(1)/$(2): | $(LR)/$(1)/init
+	$$(FASTER) train --init lerobot:$(LR)/$(1)/init --data lerobot:data/$(1)-v3 --out $$@ $(LR_TRAIN) \
+	  $(call variant,$(1),$(2)) $(if $(filter faster,$(2)),$(LIVE))
+endef
+$(foreach t,reaction pick,$(foreach v,$(VARIANTS),$(eval $(call lerobot_run,$(t),$(v)))))
 
 lr_policies = --policy sync=lerobot:$(LR)/$(1)/plain --policy async=lerobot:$(LR)/$(1)/plain \
   --policy ttrtc=lerobot:$(LR)/$(1)/rtc-train --policy faster=lerobot:$(LR)/$(1)/faster

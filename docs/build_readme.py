@@ -781,43 +781,6 @@ TABLES: dict[str, Callable[[], str]] = {
 }
 
 
-# Every renderer of a generated region, by its marker key; each key lives on one page (PAGES).
-RENDERERS: dict[str, Callable[[], str]] = {
-    "benches/results/report.json#presets": presets,
-    "benches/results/eval_sync.json": eval_sync,
-    "benches/results/openloop_*.json": openloop,
-    "benches/results/eval_latency/*.json": study,
-    "benches/results/eval_latency.json": factors,
-    "benches/results/eval_latency.json#paired": run_latency("."),
-    "benches/results/eval_wall.json": eval_wall,
-    "benches/results/recipe/ft/eval_sync.json": run_sync("recipe/ft"),
-    "benches/results/recipe/ft/eval_latency.json": finetune,
-    "benches/results/prefix_remedies_reaction.json": prefix_remedies,
-    "benches/results/recipe/long/eval_sync*.json": run_sync("recipe/long"),
-    "benches/results/recipe/long/eval_latency.json": run_latency("recipe/long"),
-    "benches/results/recipe/norm/eval_sync*.json": run_sync("recipe/norm"),
-    "benches/results/recipe/norm/eval_latency.json": run_latency("recipe/norm"),
-    "benches/results/recipe/norm-agg/eval_sync*.json": run_sync("recipe/norm-agg"),
-    "benches/results/recipe/norm-agg/eval_latency.json": run_latency("recipe/norm-agg"),
-    "benches/results/recipe/norm-agg/diag/tuning_*.json": tuning_diagnostics("recipe/norm-agg/diag/tuning_*.json"),
-    "benches/results/recipe/live/tuning/*.json": live_tuning,
-    "benches/results/recipe/live/final_tokens.json": final_tokens,
-    "benches/results/recipe/lag/tuning/*.json": lag_tuning,
-    "benches/results/horizon/summary.json": horizon_tuning,
-    "benches/results/pareto.json": peers,
-    "benches/results/recipe/live/diag/tuning_*.json": tuning_diagnostics("recipe/live/diag/tuning_*.json"),
-    "benches/results/demo/demo.json": demo,
-    "benches/results/report.json#delivery": delivery,
-    "benches/results/ab_delivery.json": ab_delivery,
-    "benches/results/batching.json": batching,
-    "benches/results/pilot/pilot_*.json#straightness": pilot_straightness,
-    "benches/results/pilot/pilot_*.json#deviation": pilot_deviation,
-    "benches/results/ablation.json": ablation(),
-    "benches/results/ablation_finetune.json": ablation("ablation_finetune"),
-    "benches/results/report.json": report,
-}
-
-
 def _train_s_per_step() -> float:
     """Benchmarks section 6: the default preset's seconds per training step (``report.json``)."""
     return 1.0 / _load("report.json")["training"]["default"]
@@ -940,6 +903,12 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
     d, s, stalls, score with its 95% CI and FASTER minus the mode, paired over the same seeds."""
     from faster.sim.rollout import paired_bootstrap_ci
 
+    def faster_minus(modes: dict, mode: str) -> str:
+        """FASTER's score minus ``mode``'s, paired over the same seeds (bold: the CI above 0)."""
+        if mode == "faster":
+            return ""
+        return _diff(list(paired_bootstrap_ci(modes["faster"]["scores"], modes[mode]["scores"])), True)
+
     def render() -> str:
         ours = _load(f"lerobot/{task}_{profile}.json")
         own_path = RESULTS / f"eval_latency/{task}-{profile}.json"  # the own VLA's study has pick under pi05 only
@@ -949,13 +918,7 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
                       "own VLA: FASTER minus mode")  # fmt: skip
         m = ours["modes"]
         for mode, r in m.items():
-            diff = (
-                "" if mode == "faster" else _diff(list(paired_bootstrap_ci(m["faster"]["scores"], r["scores"])), True)
-            )
             mine = own.get(mode)
-            mine_diff = ""
-            if mine is not None and mode != "faster":
-                mine_diff = _diff(list(paired_bootstrap_ci(own["faster"]["scores"], mine["scores"])), True)
             lines.append(
                 _row(
                     mode,
@@ -965,11 +928,11 @@ def lerobot_cell(task: str, profile: str) -> Callable[[], str]:
                     _stalls(r["stall_fraction"]),
                     _responds(r),
                     f"{_score(r['score_mean'])} {_ci(*r['score_ci'])}",
-                    diff,
+                    faster_minus(m, mode),
                     "" if mine is None else f"{mine['d']}, {mine['s']}",
                     "" if mine is None else _responds(mine),
                     "" if mine is None else f"{_score(mine['score_mean'])} {_ci(*mine['score_ci'])}",
-                    mine_diff,
+                    "" if mine is None else faster_minus(own, mode),
                 )
             )
         n = len(m["faster"]["scores"])
@@ -998,58 +961,53 @@ def lerobot_diag() -> str:
 
 
 # The pages of docs/ with generated regions, each with its own table keys (rendered as the README's).
-def _on_page(*keys: str) -> dict[str, Callable[[], str]]:
-    """The renderers of ``keys`` (of :data:`RENDERERS`), for one page of :data:`PAGES`."""
-    return {key: RENDERERS[key] for key in keys}
-
-
 PAGES: dict[str, dict[str, Callable[[], str]]] = {
-    "docs/policy.md": _on_page(
-        "benches/results/report.json#presets",
-    ),
-    "docs/policies.md": _on_page(
-        "benches/results/eval_sync.json",
-        "benches/results/openloop_*.json",
-        "benches/results/recipe/ft/eval_sync.json",
-        "benches/results/recipe/ft/eval_latency.json",
-        "benches/results/prefix_remedies_reaction.json",
-        "benches/results/recipe/long/eval_sync*.json",
-        "benches/results/recipe/long/eval_latency.json",
-        "benches/results/recipe/norm/eval_sync*.json",
-        "benches/results/recipe/norm/eval_latency.json",
-        "benches/results/recipe/norm-agg/eval_sync*.json",
-        "benches/results/recipe/norm-agg/eval_latency.json",
-        "benches/results/recipe/norm-agg/diag/tuning_*.json",
-        "benches/results/recipe/live/final_tokens.json",
-        "benches/results/recipe/live/tuning/*.json",
-        "benches/results/recipe/live/diag/tuning_*.json",
-        "benches/results/recipe/lag/tuning/*.json",
-    ),
-    "docs/study.md": _on_page(
-        "benches/results/eval_latency/*.json",
-        "benches/results/eval_latency.json#paired",
-        "benches/results/eval_latency.json",
-        "benches/results/horizon/summary.json",
-        "benches/results/eval_wall.json",
-        "benches/results/pareto.json",
-    ),
-    "docs/serving.md": _on_page(
-        "benches/results/demo/demo.json",
-        "benches/results/batching.json",
-        "benches/results/report.json#delivery",
-        "benches/results/ab_delivery.json",
-    ),
-    "docs/pilot.md": _on_page(
-        "benches/results/pilot/pilot_*.json#straightness",
-        "benches/results/pilot/pilot_*.json#deviation",
-    ),
-    "docs/ablations.md": _on_page(
-        "benches/results/ablation.json",
-        "benches/results/ablation_finetune.json",
-    ),
-    "docs/benchmarks.md": _on_page(
-        "benches/results/report.json",
-    ),
+    "docs/policy.md": {
+        "benches/results/report.json#presets": presets,
+    },
+    "docs/policies.md": {
+        "benches/results/eval_sync.json": eval_sync,
+        "benches/results/openloop_*.json": openloop,
+        "benches/results/recipe/ft/eval_sync.json": run_sync("recipe/ft"),
+        "benches/results/recipe/ft/eval_latency.json": finetune,
+        "benches/results/prefix_remedies_reaction.json": prefix_remedies,
+        "benches/results/recipe/long/eval_sync*.json": run_sync("recipe/long"),
+        "benches/results/recipe/long/eval_latency.json": run_latency("recipe/long"),
+        "benches/results/recipe/norm/eval_sync*.json": run_sync("recipe/norm"),
+        "benches/results/recipe/norm/eval_latency.json": run_latency("recipe/norm"),
+        "benches/results/recipe/norm-agg/eval_sync*.json": run_sync("recipe/norm-agg"),
+        "benches/results/recipe/norm-agg/eval_latency.json": run_latency("recipe/norm-agg"),
+        "benches/results/recipe/norm-agg/diag/tuning_*.json": tuning_diagnostics("recipe/norm-agg/diag/tuning_*.json"),
+        "benches/results/recipe/live/final_tokens.json": final_tokens,
+        "benches/results/recipe/live/tuning/*.json": live_tuning,
+        "benches/results/recipe/live/diag/tuning_*.json": tuning_diagnostics("recipe/live/diag/tuning_*.json"),
+        "benches/results/recipe/lag/tuning/*.json": lag_tuning,
+    },
+    "docs/study.md": {
+        "benches/results/eval_latency/*.json": study,
+        "benches/results/eval_latency.json#paired": run_latency("."),
+        "benches/results/eval_latency.json": factors,
+        "benches/results/horizon/summary.json": horizon_tuning,
+        "benches/results/eval_wall.json": eval_wall,
+        "benches/results/pareto.json": peers,
+    },
+    "docs/serving.md": {
+        "benches/results/demo/demo.json": demo,
+        "benches/results/batching.json": batching,
+        "benches/results/report.json#delivery": delivery,
+        "benches/results/ab_delivery.json": ab_delivery,
+    },
+    "docs/pilot.md": {
+        "benches/results/pilot/pilot_*.json#straightness": pilot_straightness,
+        "benches/results/pilot/pilot_*.json#deviation": pilot_deviation,
+    },
+    "docs/ablations.md": {
+        "benches/results/ablation.json": ablation(),
+        "benches/results/ablation_finetune.json": ablation("ablation_finetune"),
+    },
+    "docs/benchmarks.md": {
+        "benches/results/report.json": report,
+    },
     "docs/lerobot.md": {
         "benches/results/ttfa_pi05.json": ttfa_pi05,
         **{

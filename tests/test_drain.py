@@ -101,7 +101,7 @@ def test_drain_finishes_the_request_in_flight_then_closes_with_going_away(tiny, 
             final = rest[-1]
             assert final["type"] == "final" and final["valid"] == tiny.config.horizon  # it ran to the end
             streamed = sorted(int(i) for f in [first, *rest[:-1]] for i in np.atleast_1d(f["indices"]))
-            assert streamed == list(range(tiny.config.horizon))  # every action once, in order of steps
+            assert streamed == list(range(tiny.config.horizon))  # every action of the chunk, each once
             for conn in (ws, other):
                 with pytest.raises(ConnectionClosed) as closed:
                     conn.recv(timeout=10)

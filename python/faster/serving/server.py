@@ -375,7 +375,6 @@ class PolicyServer:
         self._ready = threading.Event()
         self._failure: BaseException | None = None
         self._connections: set[_Connection] = set()
-        self._server = None  # the websockets server while listening
         self.warm = threading.Event()  # every policy has sampled once: GET /readyz says ready
         self.warmup_error: str | None = None
         self.draining = False
@@ -464,7 +463,6 @@ class PolicyServer:
             compression=None,
             max_queue=64,
         ) as server:
-            self._server = server
             self.port = server.sockets[0].getsockname()[1]
             self._ready.set()
             if on_listening is not None:
@@ -488,11 +486,7 @@ class PolicyServer:
         while self._in_flight() and time.perf_counter() < deadline:
             await asyncio.sleep(0.005)
         for conn in list(self._connections):  # what is still running stops at its next step
-            for job in self._queue.drop(conn):
-                job.cancel.set()
-                self.stats.add("cancelled")
-            for job in list(conn.jobs):
-                job.cancel.set()
+            self._cancel_all(conn)
         self._queue.wake.set()
         while self._in_flight() and time.perf_counter() < deadline + 1.0:  # their final frames out
             await asyncio.sleep(0.005)
@@ -552,11 +546,7 @@ class PolicyServer:
             pass
         finally:
             conn.closed = True
-            for job in self._queue.drop(conn):
-                job.cancel.set()
-                self.stats.add("cancelled")
-            for job in list(conn.jobs):  # the running one stops at its next step
-                job.cancel.set()
+            self._cancel_all(conn)
             self._queue.wake.set()
             conn.out.put_nowait(None)
             await sender
@@ -576,6 +566,15 @@ class PolicyServer:
             finally:
                 conn.sending = False
             conn.delivered(finalized, actions)
+
+    def _cancel_all(self, conn: _Connection) -> None:
+        """Drops the connection's waiting requests (counted cancelled) and cancels its running one
+        (it stops at its next Euler step)."""
+        for job in self._queue.drop(conn):
+            job.cancel.set()
+            self.stats.add("cancelled")
+        for job in list(conn.jobs):
+            job.cancel.set()
 
     def _refuse(self, conn: _Connection, code: ErrorCode, message: str, request_id: Any = None) -> None:
         self.stats.add(ErrorCode(code).value)
