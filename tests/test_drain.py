@@ -53,9 +53,16 @@ def test_readyz_waits_for_the_warm_up_while_healthz_answers_at_once(tiny, wait_u
     with PolicyServer(tiny, ServerConfig(port=0, warmup=True)) as srv:
         assert _get(srv.port, "/healthz") == (200, "OK\n")
         assert _get(srv.port, "/readyz") == (503, "warming up\n")
+        with pytest.raises(InvalidStatus) as refused:  # not ready: no websocket either (a balancer moves on)
+            connect(srv.uri, open_timeout=5)
+        assert refused.value.response.status_code == 503
+        assert b"not ready: warming up" in refused.value.response.body
+        assert _get(srv.port, "/metrics")[0] == 200  # metrics are read while it warms up
         gate.set()
         wait_until(lambda: _get(srv.port, "/readyz")[0] == 200, 10, "the warmed server to be ready")
         assert _get(srv.port, "/readyz") == (200, "ready\n")
+        with connect(srv.uri, open_timeout=5) as ws:  # ready: the handshake goes through
+            assert unpackb(ws.recv(timeout=5))["horizon"] == tiny.config.horizon  # the metadata frame
 
 
 def test_a_failed_warm_up_is_not_ready_and_names_the_model(tiny_policy, wait_until):
@@ -93,19 +100,24 @@ def test_drain_finishes_the_request_in_flight_then_closes_with_going_away(tiny, 
             with pytest.raises(InvalidStatus) as refused_handshake:  # a new connection is refused
                 connect(srv.uri, open_timeout=5)
             assert refused_handshake.value.response.status_code == 503
-            other.send(packb(wire_request(_obs(tiny), 7, schedule="constant")))
-            refused = unpackb(other.recv(timeout=10))
-            assert refused["type"] == "error" and refused["error"]["code"] == "queue_full"
+            with pytest.raises(ConnectionClosed) as closed:  # the idle connection goes at once, no frame
+                other.recv(timeout=10)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
+            ws.send(packb(wire_request(_obs(tiny), 7, schedule="constant")))  # a new request: refused
+            rest = []
+            while not rest or rest[-1]["type"] != "final":
+                rest.append(unpackb(ws.recv(timeout=10)))
+            (refused,) = [f for f in rest if f["type"] == "error"]
+            assert refused["request_id"] == 7 and refused["error"]["code"] == "queue_full"
             assert "draining" in refused["error"]["message"]
-            rest = _frames_until_final(ws)
             final = rest[-1]
-            assert final["type"] == "final" and final["valid"] == tiny.config.horizon  # it ran to the end
-            streamed = sorted(int(i) for f in [first, *rest[:-1]] for i in np.atleast_1d(f["indices"]))
+            assert final["request_id"] == 1 and final["valid"] == tiny.config.horizon  # it ran to the end
+            partial = [first, *(f for f in rest if f["type"] == "partial")]
+            streamed = sorted(int(i) for f in partial for i in np.atleast_1d(f["indices"]))
             assert streamed == list(range(tiny.config.horizon))  # every action of the chunk, each once
-            for conn in (ws, other):
-                with pytest.raises(ConnectionClosed) as closed:
-                    conn.recv(timeout=10)
-                assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
+            with pytest.raises(ConnectionClosed) as closed:  # then the busy one goes too
+                ws.recv(timeout=10)
+            assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
             drainer.join(10)
             assert not drainer.is_alive()
         with pytest.raises(OSError):  # nothing listens any more

@@ -1,5 +1,5 @@
-"""The `faster` command. Subcommands: ``demo``, ``serve``, ``study``, ``schedule-demo``, ``schedule``, ``train``,
-``presets``, ``collect``, ``export-lerobot``, ``rollout``, ``eval``, ``sim view``, ``openloop``, ``presets``."""
+"""The `faster` command. Subcommands: ``demo``, ``serve``, ``balance``, ``study``, ``schedule-demo``, ``schedule``,
+``train``, ``presets``, ``collect``, ``export-lerobot``, ``rollout``, ``eval``, ``sim view``, ``openloop``."""
 
 from __future__ import annotations
 
@@ -133,6 +133,27 @@ def _serve(args: argparse.Namespace) -> int:
     from .serving import server
 
     return server.run_cli(args)
+
+
+def _balance(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from .serving.balancer import Balancer, nginx_config
+
+    if args.print_config:
+        print(nginx_config(args.replica, args.port, args.host), end="")
+        return 0
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with Balancer(args.replica, args.port, args.host, directory=args.dir, check_interval=args.check_interval) as lb:
+        print(f"nginx on {lb.uri} in front of {', '.join(args.replica)} (configuration: {lb.conf})", flush=True)
+        try:
+            while not stop.wait(1.0):
+                pass
+        except KeyboardInterrupt:
+            pass
+    return 0
 
 
 def _schedule_demo(args: argparse.Namespace) -> int:
@@ -480,6 +501,21 @@ def build_parser() -> argparse.ArgumentParser:
         "each error frame (code), each connection",
     )
     p.set_defaults(func=_serve)
+
+    p = sub.add_parser(
+        "balance",
+        help="nginx in front of several `faster serve` replicas (websockets, readiness-checked)",
+        description="Runs nginx (Debian: apt-get install nginx-light) as the websocket load balancer in front of "
+        "the replicas: a robot goes to the replica with the fewest connections; one that is not ready (GET /readyz) "
+        "gets none; /replicas/I/metrics reaches replica I. --print-config prints the configuration for a system nginx.",
+    )
+    p.add_argument("--replica", action="append", required=True, help="HOST:PORT of a replica (repeat)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000, help="where robots connect")
+    p.add_argument("--dir", default=None, help="folder for the configuration, pid and logs (default: a temporary one)")
+    p.add_argument("--check-interval", type=float, default=0.25, help="seconds between readiness checks")
+    p.add_argument("--print-config", action="store_true", help="print the nginx configuration and exit")
+    p.set_defaults(func=_balance)
 
     p = sub.add_parser(
         "study",

@@ -108,12 +108,14 @@ class ClientConfig:
 
 @dataclass
 class TickResult:
-    """What one tick did: the action (None: hold, a stall) and the capture time of the
-    observation it was computed from; ``triggered``: the request started this tick, if any."""
+    """What one tick did: the action (None: hold, a stall), the capture time of the
+    observation it was computed from and the id of the request that made it; ``triggered``: the
+    request started this tick, if any."""
 
     action: np.ndarray | None
     obs_time: float | None
     triggered: Request | None = None
+    request_id: int | None = None
 
 
 @dataclass
@@ -196,7 +198,9 @@ class RobotClient:
         if source is not None and source[1] != self._last_request_run:
             self._last_request_run = source[1]
             self.stats.chunk_switches.append(step)
-        return TickResult(action, None if source is None else source[0], triggered)
+        return TickResult(
+            action, None if source is None else source[0], triggered, None if source is None else source[1]
+        )
 
     # ---------------------------------------------------------------------------- internals
     def _should_trigger(self, step: int, now: float) -> bool:
@@ -320,13 +324,15 @@ def drive(
     pace: Callable[[int], int] | None = None,
     each: Callable[[int], Any] | None = None,
     max_ticks: int | None = None,
+    record: Callable[[int, TickResult], Any] | None = None,
 ) -> Driven:
     """Runs one episode of ``env`` (a :mod:`faster.sim` environment, reset to ``seed``) under
     ``client``. ``start()`` runs once after the reset (a real-time backend's t = 0); then every
     tick k = 0, 1, ...: ``pace(k)`` (the wall clock: wait for tick k's time; it returns the
     overruns to count), ``client.tick`` with the observation and the hold command, the step
     (the hold on a stall, with the observation time of the action), the next observation, then
-    ``each(k)`` (true: stop after this tick). Until the episode is done, or ``max_ticks`` ticks."""
+    ``each(k)`` (true: stop after this tick). Until the episode is done, or ``max_ticks`` ticks.
+    ``record(k, result)``: sees each tick's :class:`TickResult` as it happens."""
     obs = env.reset(seed)
     if start is not None:
         start()
@@ -336,6 +342,8 @@ def drive(
             overruns += pace(k)
         hold = env.hold_action()
         r = client.tick(k, obs, hold=hold)
+        if record is not None:
+            record(k, r)
         env.step(hold if r.action is None else r.action, obs_time=r.obs_time)
         obs = env.observe()
         stop = each is not None and each(k)

@@ -447,6 +447,8 @@ class PolicyServer:
 
             self._loop.add_signal_handler(signal.SIGTERM, self._begin_drain)
         self._stop = asyncio.Event()
+        if not cfg.warmup:  # ready once listening
+            self.warm.set()
         self._queue = _FairQueue()  # its wake event belongs to this loop
         self._scheduled: list[float] = []  # the due times of the padded frames not yet out (a heap)
         self._written = False  # a frame went out since the last round
@@ -476,24 +478,39 @@ class PolicyServer:
         if self._drain_task is None and self._stop is not None and not self._stop.is_set():
             self._drain_task = asyncio.ensure_future(self._drain())
 
+    @staticmethod
+    def _busy(conn: _Connection) -> bool:
+        return conn.queued > 0 or conn.timers > 0 or not conn.out.empty()
+
     def _in_flight(self) -> bool:
-        return any(c.queued > 0 or c.timers > 0 or not c.out.empty() for c in self._connections)
+        return any(self._busy(c) for c in self._connections)
 
     async def _drain(self) -> None:
+        """Each connection is closed (1001) the moment it has nothing in flight, so an idle robot
+        moves to another replica at once and a busy one as soon as its request is done."""
         self.draining = True
         log.info("draining", extra={"fields": {"event": "draining", "connections": len(self._connections)}})
+        closing: dict[_Connection, asyncio.Future] = {}
+
+        def close_idle(everyone: bool = False) -> None:
+            for c in list(self._connections):
+                if c not in closing and (everyone or not self._busy(c)):
+                    closing[c] = asyncio.ensure_future(c.ws.close(1001, "the server is draining: reconnect"))
+
         deadline = time.perf_counter() + self.config.drain_timeout
-        while self._in_flight() and time.perf_counter() < deadline:
+        while True:
+            close_idle()
+            if not self._in_flight() or time.perf_counter() >= deadline:
+                break
             await asyncio.sleep(0.005)
         for conn in list(self._connections):  # what is still running stops at its next step
             self._cancel_all(conn)
         self._queue.wake.set()
         while self._in_flight() and time.perf_counter() < deadline + 1.0:  # their final frames out
+            close_idle()
             await asyncio.sleep(0.005)
-        await asyncio.gather(
-            *(c.ws.close(1001, "the server is draining: reconnect") for c in list(self._connections)),
-            return_exceptions=True,
-        )
+        close_idle(everyone=True)
+        await asyncio.gather(*closing.values(), return_exceptions=True)
         self._stop.set()
 
     # ------------------------------------------------------------------------- handshake
@@ -501,16 +518,13 @@ class PolicyServer:
         path = urlsplit(request.path).path
         if path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
-        if self.draining and path != "/readyz":  # a draining server takes no new connection
-            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "the server is draining\n")
+        not_ready = self.not_ready()
         if path == "/readyz":  # ready: every policy loaded and warmed, and not draining
-            if self.draining:
-                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "draining\n")
-            if self.warmup_error is not None:
-                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, self.warmup_error + "\n")
-            if not self.warm.is_set():
-                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "warming up\n")
+            if not_ready is not None:
+                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, not_ready + "\n")
             return connection.respond(http.HTTPStatus.OK, "ready\n")
+        if not_ready is not None and path != "/metrics":  # a replica not ready takes no connection
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, f"the server is not ready: {not_ready}\n")
         token = self.config.token
         if token is None:
             return self._metrics_response(connection) if path == "/metrics" else None
@@ -523,6 +537,18 @@ class PolicyServer:
             return self._metrics_response(connection) if path == "/metrics" else None
         self.stats.add("unauthorized")
         return connection.respond(http.HTTPStatus.UNAUTHORIZED, "a valid token is required\n")
+
+    def not_ready(self) -> str | None:
+        """Why ``GET /readyz`` answers 503 (draining, a failed warm-up naming the model, warming
+        up), or None when the server is ready. A server that is not ready also refuses websocket
+        handshakes with 503, so a balancer (``proxy_next_upstream http_503``) tries another replica."""
+        if self.draining:
+            return "draining"
+        if self.warmup_error is not None:
+            return self.warmup_error
+        if not self.warm.is_set():
+            return "warming up"
+        return None
 
     def _metrics_response(self, connection):
         response = connection.respond(http.HTTPStatus.OK, self.metrics.render().decode())
@@ -664,8 +690,8 @@ class PolicyServer:
         and no wait for the GIL; a request that arrives during a round joins at the next."""
         if self.config.warmup:  # each policy samples once (allocations, kernels) before it is ready
             await asyncio.to_thread(self._warm_up)
-        if self.warmup_error is None:
-            self.warm.set()
+            if self.warmup_error is None:
+                self.warm.set()
         engine = BatchEngine(self.config.max_batch)
         queue, pad = self._queue, self._pad
         lookahead = 0.0 if pad is None else pad.t_ae  # rows within a step of their pace share it

@@ -7,10 +7,12 @@
 - :class:`WebsocketBackend`: the robot's side. An inference backend for
   :class:`~faster.runtime.client.RobotClient` whose receiver (an asyncio thread) writes each
   streamed action into the client's :class:`~faster.ActionBuffer` the moment it arrives, keyed by
-  its absolute control step, while the control thread keeps its period. It reconnects with
-  exponential backoff after a lost connection or a late server, gives up a request whose connection
-  was lost or that saw no frame for ``request_timeout`` (the client then holds and asks again), and
-  ties every reply to its request id, so a late reply is never executed as a fresh chunk.
+  its absolute control step, while the control thread keeps its period. After a connection that
+  was up goes away (a drained replica's 1001, a killed one's reset) it reconnects at once, so that a
+  load balancer hands it to another replica; then, while connecting fails (a late server), with
+  exponential backoff. It gives up a request whose connection was lost or that saw no frame for
+  ``request_timeout`` (the client then holds and asks again), and ties every reply to its request
+  id, so a late reply is never executed as a fresh chunk.
 
 Both read every frame through :func:`~faster.serving.protocol.decode_server_frame` and build
 their requests as :class:`~faster.serving.protocol.RequestFrame`: a malformed reply is a
@@ -198,7 +200,10 @@ class WebsocketBackend(EpisodeClock):
     :class:`~faster.runtime.wall_clock.WallClockBackend`; drive the loop with
     :func:`faster.runtime.wall_clock.pace`. ``reports``: per request, the TTFA and finish measured
     on the client (seconds after submit); ``delivery_latency``: per action, its arrival here minus
-    the server's ``finalized_at`` (seconds; both clocks are this machine's on loopback).
+    the server's ``finalized_at`` (seconds; both clocks are this machine's on loopback);
+    ``transitions``: ``(clock time, "up" | "down")`` each time the connection came up or went away.
+    ``log_deliveries``: keep every delivery with its arrival time (``clock``) in ``deliveries``, to
+    check afterwards what ran against what arrived.
     """
 
     def __init__(
@@ -211,6 +216,7 @@ class WebsocketBackend(EpisodeClock):
         backoff: tuple[float, float] = (0.05, 1.0),
         connect_timeout: float | None = 30.0,
         clock: Callable[[], float] = time.perf_counter,
+        log_deliveries: bool = False,
     ):
         from ..runtime.modes import get_mode
 
@@ -239,6 +245,8 @@ class WebsocketBackend(EpisodeClock):
             "sink_errors": 0,
         }
         self.last_error: str | None = None
+        self.transitions: list[tuple[float, str]] = []
+        self.deliveries: list[tuple[float, Delivery]] | None = [] if log_deliveries else None
         self._connected = threading.Event()
         self._closing = False
         self._ws = None
@@ -328,6 +336,8 @@ class WebsocketBackend(EpisodeClock):
 
     # ------------------------------------------------------------------ receiver thread
     def _deliver(self, delivery: Delivery) -> None:
+        if self.deliveries is not None:
+            self.deliveries.append((self.clock(), delivery))
         if self._sink is None:
             self._ready.append(delivery)
             return
@@ -423,6 +433,7 @@ class WebsocketBackend(EpisodeClock):
     async def _run(self) -> None:
         watchdog = asyncio.create_task(self._watchdog())
         wait = self.backoff[0]
+        at_once = float("-inf")  # the last reconnection made without a wait
         while not self._closing:
             try:
                 async with connect_async(
@@ -437,6 +448,7 @@ class WebsocketBackend(EpisodeClock):
                     self.metadata_frame = _metadata(_decode(await ws.recv()))
                     self._ws = ws
                     self.counts["connects"] += 1
+                    self.transitions.append((self.clock(), "up"))
                     self._connected.set()
                     wait = self.backoff[0]
                     async for message in ws:
@@ -444,14 +456,19 @@ class WebsocketBackend(EpisodeClock):
             except Exception as exc:  # noqa: BLE001 - refused, reset, closed, 401: retry with backoff
                 self.last_error = f"{type(exc).__name__}: {exc}"
             finally:
-                if self._connected.is_set() and not self._closing:  # lost, not closed by us
+                lost = self._connected.is_set() and not self._closing  # lost, not closed by us
+                if lost:
                     self.counts["disconnects"] += 1
+                    self.transitions.append((self.clock(), "down"))
                 self._ws = None
                 self._connected.clear()
                 for rid in list(self._pending):
                     self._fail(rid, "disconnected")
             if self._closing:
                 break
+            if lost and self.clock() - at_once > 1.0:  # it was up: another replica may take us now
+                at_once = self.clock()  # (a balancer's next pick); once a second at most, then backoff
+                continue
             await asyncio.sleep(wait)
             wait = min(2 * wait, self.backoff[1])
         watchdog.cancel()

@@ -28,6 +28,8 @@ import select
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +96,21 @@ class ServerProcess:
         self.info = json.loads(line)
         self.port = int(self.info["port"])
         self.uri = f"ws://127.0.0.1:{self.port}"
+        while (why := self.not_ready()) is not None:  # listening; ready once it has warmed up
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.kill()
+                raise ServerError("unreachable", f"`{' '.join(cmd)}` did not get ready: {why}")
+            time.sleep(0.05)
+
+    def not_ready(self) -> str | None:
+        """None once ``GET /readyz`` answers 200; else why not (its 503 text, or the error)."""
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/readyz", timeout=5):
+                return None
+        except urllib.error.HTTPError as exc:
+            return exc.read().decode().strip()
+        except OSError as exc:
+            return str(exc)
 
     def kill(self) -> None:
         if self.proc.poll() is None:
