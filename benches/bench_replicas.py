@@ -72,7 +72,7 @@ def plot(result: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = result["failover"]
+    runs = result["failover"][0]
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), sharey=True)
     for ax, key, title in ((axes[0], "baseline", "no fault"), (axes[1], "faults", "kill, then drain")):
         run = runs[key]
@@ -82,10 +82,14 @@ def plot(result: dict, path: Path) -> None:
             if f["time"] is None:
                 continue
             ax.axvline(f["time"], color="k", lw=1, ls="--" if f["kind"] == "drain" else "-")
-            ax.text(f["time"], run["robots"] - 0.4, f" {f['kind']} {f['replica']}", fontsize=8)
+            ax.text(f["time"], -0.9, f" {f['kind']} of replica {f['replica']}", fontsize=8)
             if f["back"] is not None:
                 ax.axvline(f["back"], color="C2", lw=1, ls=":")
-        ax.set_title(f"{title}: held ticks (red), replica back (green)", fontsize=9)
+                ax.text(f["back"], run["robots"] - 0.8, " back", fontsize=8, color="C2")
+        ax.set_title(f"{title}: each robot's held ticks", fontsize=9)
+        ax.set_xlim(0, run["duration_s"])
+        ax.set_ylim(-1.2, run["robots"] - 0.5)
+        ax.set_yticks(range(run["robots"]))
         ax.set_xlabel("s since the robots started")
     axes[0].set_ylabel("robot")
     fig.tight_layout()
@@ -99,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="seconds of the failover run")
     ap.add_argument("--profile", default="xvla-4060", help="the latency profile of the failover run's replicas")
     ap.add_argument("--fleet-duration", type=float, default=5.0, help="seconds of each fleet size in run 1")
+    ap.add_argument("--repeats", type=int, default=3, help="failover runs (each with its baseline)")
     ap.add_argument("--skip-capacity", action="store_true", help="run 2 only (keeps run 1 of an earlier file)")
     ap.add_argument("--out", type=Path, default=RESULTS / "replicas.json")
     args = ap.parse_args(argv)
@@ -109,15 +114,19 @@ def main(argv: list[str] | None = None) -> int:
     old = json.loads(args.out.read_text()) if args.out.exists() else {}
     result = {"machine": machine(), "command": "benches/bench_replicas.py " + " ".join(argv or sys.argv[1:])}
     result["capacity"] = old.get("capacity") if args.skip_capacity else capacity(args.fleet_duration)
-    runs = {}
-    for key, faults in (("baseline", []), ("faults", None)):
-        runs[key] = failover_run(robots=args.robots, duration=args.duration, faults=faults, profile=args.profile)
-    result["failover"] = runs
+    result["failover"] = [
+        {
+            key: failover_run(robots=args.robots, duration=args.duration, faults=faults, profile=args.profile)
+            for key, faults in (("baseline", []), ("faults", None))
+        }
+        for _ in range(args.repeats)
+    ]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     plot(result, args.out.with_suffix(".png"))
     print(render_capacity(result))
     print(render_failover(result))
+    print(render_repeats(result))
     return 0
 
 
@@ -142,28 +151,73 @@ def render_capacity(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _fmt_ms(ms) -> str:
+    return "-" if ms is None else f"{ms:.0f} ms"
+
+
 def render_failover(result: dict) -> str:
-    """Run 2's table, per robot, with the baseline beside (docs/deployment.md renders it)."""
-    runs = result["failover"]
-    base, run = runs["baseline"], runs["faults"]
-    kinds = [f"{f['kind']} of replica {f['replica']} at {f['time']:.1f} s" for f in run["faults"] if f["time"]]
-    lines = [
-        "| robot | held ticks, no fault | held ticks, faults | of them from a fault to its first new action "
-        f"| first new action after the {' / the '.join(kinds)} | late / out of order | episodes, no fault / faults |",
-        "|---|---|---|---|---|---|---|",
+    """Run 2's table, per robot, with the baseline beside (docs/deployment.md renders it): held
+    ticks in all, and in the seconds a replica was down (from a fault to the replica's return; the
+    baseline over the same seconds of its run); per fault that took the robot's connection, the
+    held ticks and the time from the fault to its first action from a new request."""
+    base, run = result["failover"][0]["baseline"], result["failover"][0]["faults"]
+    faults = [f for f in run["faults"] if f["time"] is not None]
+    windows = [(f["time"], f["back"] if f["back"] is not None else run["duration_s"]) for f in faults]
+
+    def down(row) -> int:
+        return sum(any(a <= t <= b for a, b in windows) for t in row["held_at_s"])
+
+    head = [
+        "robot",
+        "held ticks: no fault / faults",
+        "of them while a replica was down",
+        *(f"{f['kind']} of replica {f['replica']} at {f['time']:.1f} s: held, first new action" for f in faults),
+        "late / out of order",
+        "episodes: no fault / faults",
     ]
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     for b, r in zip(base["per_robot"], run["per_robot"]):
-        after = " / ".join("-" if ms is None else f"{ms:.0f} ms" for ms in r["first_action_after_fault_ms"])
+        per_fault = [
+            "not on it" if not hit else f"{held}, {_fmt_ms(ms)}"
+            for hit, held, ms in zip(r["hit"], r["held_in_fault"], r["first_action_after_fault_ms"])
+        ]
         lines.append(
-            f"| {r['robot']} | {b['held']} of {b['ticks']} | {r['held']} of {r['ticks']} | {r['held_in_fault']} "
-            f"| {after} | {r['late']} / {r['out_of_order']} | {b['episodes']} / {r['episodes']} |"
+            f"| {r['robot']} | {b['held']} / {r['held']} | {down(b)} / {down(r)} | {' | '.join(per_fault)} "
+            f"| {r['late']} / {r['out_of_order']} | {b['episodes']} / {r['episodes']} |"
         )
     t, tb = run["totals"], base["totals"]
-    median, worst = t["first_action_after_fault_ms_median"], t["first_action_after_fault_ms_max"]
+    per_fault = []
+    for j in range(len(faults)):
+        after = [r["first_action_after_fault_ms"][j] for r in run["per_robot"] if r["hit"][j]]
+        known = [ms for ms in after if ms is not None]
+        worst = _fmt_ms(max(known)) if known else "-"
+        per_fault.append(f"{t['robots_hit'][j]} robots: {t['held_in_fault'][j]}, max {worst}")
+    down_base, down_run = sum(map(down, base["per_robot"])), sum(map(down, run["per_robot"]))
     lines.append(
-        f"| all | {tb['held']} | {t['held']} | {t['held_in_fault']} | median {median:.0f} ms, max {worst:.0f} ms "
-        f"| {t['late']} / {t['out_of_order']} | {tb['episodes']} / {t['episodes']} |"
+        f"| all | {tb['held']} / {t['held']} | {down_base} / {down_run} "
+        f"| {' | '.join(per_fault)} | {t['late']} / {t['out_of_order']} | {tb['episodes']} / {t['episodes']} |"
     )
+    return "\n".join(lines)
+
+
+def render_repeats(result: dict) -> str:
+    """Every failover run's totals, each beside its baseline (docs/deployment.md renders it)."""
+    lines = [
+        "| run | held ticks: no fault / faults | robots the kill / the drain took | their held ticks: kill / drain "
+        "| first new action, max: kill / drain | reconnected, max | late / out of order |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for i, pair in enumerate(result["failover"]):
+        base, run = pair["baseline"], pair["faults"]
+        t, rows = run["totals"], run["per_robot"]
+        per = [[r["first_action_after_fault_ms"][j] for r in rows if r["hit"][j]] for j in range(len(t["robots_hit"]))]
+        first = " / ".join(_fmt_ms(max(v)) if v and None not in v else "-" for v in per)
+        reconnect = max((ms for r in rows for ms in r["reconnected_after_ms"] if ms is not None), default=None)
+        lines.append(
+            f"| {i + 1} | {base['totals']['held']} / {t['held']} | {' / '.join(map(str, t['robots_hit']))} "
+            f"| {' / '.join(map(str, t['held_in_fault']))} | {first} | {_fmt_ms(reconnect)} "
+            f"| {t['late']} / {t['out_of_order']} |"
+        )
     return "\n".join(lines)
 
 

@@ -60,6 +60,7 @@ LAYERS = [
             ("faster.serving.metrics", "the server's Prometheus metrics (`GET /metrics`)"),
             ("faster.serving.ws_client", "websocket clients"),
             ("faster.serving.loadtest", "the server load test"),
+            ("faster.serving.balancer", "nginx in front of replicas (`faster balance`)"),
         ],
     ),
     (
@@ -88,6 +89,7 @@ LAYERS = [
         [
             ("faster.studies.evaluation", "closed-loop evaluation (`faster eval`)"),
             ("faster.studies.demo", "`faster demo`"),
+            ("faster.studies.failover", "failover through nginx in closed loop (`benches/bench_replicas.py`)"),
             ("faster.studies.video", "the demo's side-by-side episode video"),
             ("faster.studies.pilot", "the pilot study (`faster study`)"),
             ("faster.studies.openloop", "open-loop error"),

@@ -641,6 +641,29 @@ def batching() -> str:
     return bench.table(result) + "\n\n" + bench.targets(result)
 
 
+def nginx_example() -> str:
+    """The nginx configuration ``faster balance --print-config`` writes for two replicas."""
+    from faster.serving.balancer import nginx_config
+
+    text = nginx_config(["10.0.0.11:8000", "10.0.0.12:8000"], 8000, host="0.0.0.0")
+    return "```nginx\n" + text + "```"
+
+
+def replicas_capacity() -> str:
+    """Robots per replica at the paper's profiles (``benches/bench_replicas.py`` run 1)."""
+    return _bench("bench_replicas").render_capacity(_load("replicas.json"))
+
+
+def replicas_failover() -> str:
+    """What a fault costs each robot (``benches/bench_replicas.py`` run 2)."""
+    return _bench("bench_replicas").render_failover(_load("replicas.json"))
+
+
+def replicas_repeats() -> str:
+    """Every failover run's totals (``benches/bench_replicas.py --repeats``)."""
+    return _bench("bench_replicas").render_repeats(_load("replicas.json"))
+
+
 def _pilot(policy: str) -> dict:
     return _load(f"pilot/pilot_{policy}_constant.json")
 
@@ -996,6 +1019,12 @@ PAGES: dict[str, dict[str, Callable[[], str]]] = {
         "benches/results/batching.json": batching,
         "benches/results/report.json#delivery": delivery,
         "benches/results/ab_delivery.json": ab_delivery,
+    },
+    "docs/deployment.md": {
+        "nginx.conf": nginx_example,
+        "benches/results/replicas.json#capacity": replicas_capacity,
+        "benches/results/replicas.json#failover": replicas_failover,
+        "benches/results/replicas.json#repeats": replicas_repeats,
     },
     "docs/pilot.md": {
         "benches/results/pilot/pilot_*.json#straightness": pilot_straightness,

@@ -29,6 +29,7 @@ a delivery) for ``WebsocketBackend``.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import itertools
 import threading
@@ -297,8 +298,9 @@ class WebsocketBackend(EpisodeClock):
         try:
             asyncio.run_coroutine_threadsafe(shut(), self._loop).result(5)
             self._main.result(5)
-        except Exception:  # noqa: BLE001 - closing anyway
-            pass
+        except Exception:  # noqa: BLE001 - closing anyway; a connection attempt still waiting is stopped
+            self._main.cancel()
+            concurrent.futures.wait([self._main], timeout=2)
         self._loop.call_soon_threadsafe(self._loop.stop)
         self._thread.join(5)
 

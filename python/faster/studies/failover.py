@@ -9,12 +9,14 @@ replicas are ``faster serve`` processes (:class:`~faster.studies.demo.ServerProc
 ``profile``. What is measured, per robot:
 
 - ``held``: ticks the arm held for want of an action, after each episode's start-up (the stalls),
-  and ``held_in_fault``: those from a fault to the robot's first action from a request it sent
-  after the fault took its connection;
+  ``held_at_s`` their times, and ``held_in_fault``: per fault that took the robot's connection,
+  those from the fault to the robot's first action from a request it sent after that;
 - ``hit``: per fault, whether it took the robot's connection; ``first_action_after_fault_ms``: for
   those, the time from the fault to the first action the robot executed from a request sent after
   the fault took its connection (the reconnection, a new replica's inference and its delivery;
-  None: none before the run ended);
+  None: none before the run ended); ``connection_lost_after_ms``: from the fault to the moment the
+  client saw its connection go, ``reconnected_after_ms``: from then to the next connection up (a
+  robot between episodes reconnects with its next episode);
 - ``late`` and ``out_of_order``: executed actions checked against what arrived, independently of
   the client's own bookkeeping: each executed action must be, bit for bit, the action of its
   request's index ``k - step`` that arrived before the tick took it (else it is late, or stale),
@@ -69,6 +71,7 @@ class _Robot:
     requests: dict[tuple[int, int], tuple[float, int]] = field(default_factory=dict)  # (episode, id) -> sent, step
     arrivals: dict[tuple[int, int, int], tuple[float, np.ndarray]] = field(default_factory=dict)
     downs: list[float] = field(default_factory=list)
+    ups: list[float] = field(default_factory=list)  # every connection up, the first of each episode included
     episodes: int = 0
     startup_ticks: set[tuple[int, int]] = field(default_factory=set)  # (episode, k) before the first action
     overruns: int = 0
@@ -117,6 +120,7 @@ def _robot(
             out.overruns += driven.overruns
             out.episodes += env.info.done
             out.downs += [t for t, what in backend.transitions if what == "down"]
+            out.ups += [t for t, what in backend.transitions if what == "up"]
             for t, d in backend.deliveries or []:
                 for i, a in zip(np.asarray(d.indices).tolist(), np.asarray(d.actions)):
                     out.arrivals.setdefault((episode, d.request_id, int(i)), (t, np.array(a, np.float32)))
@@ -164,7 +168,13 @@ def _after_fault(robot: _Robot, t_fault: float, until: float) -> dict[str, Any] 
         for t, ep, _, action, step in robot.ticks
         if action is None and t_fault <= t <= (first or float("inf")) and (ep, step) not in robot.startup_ticks
     )
-    return {"first_action_ms": None if first is None else (first - t_fault) * 1e3, "held": held}
+    up = next((t for t in sorted(robot.ups) if t > down), None)
+    return {
+        "first_action_ms": None if first is None else (first - t_fault) * 1e3,
+        "held": held,
+        "lost_ms": (down - t_fault) * 1e3,
+        "reconnect_ms": None if up is None else (up - down) * 1e3,
+    }
 
 
 def _open_connections(port: int) -> float:
@@ -304,9 +314,11 @@ def failover_run(
                     for t, ep, _, a, step in st.ticks
                     if a is None and (ep, step) not in st.startup_ticks
                 ],
-                "held_in_fault": sum(h["held"] for h in hits if h is not None),
+                "held_in_fault": [None if h is None else h["held"] for h in hits],
                 "hit": [h is not None for h in hits],  # the fault took this robot's connection
                 "first_action_after_fault_ms": [None if h is None else h["first_action_ms"] for h in hits],
+                "connection_lost_after_ms": [None if h is None else h["lost_ms"] for h in hits],
+                "reconnected_after_ms": [None if h is None else h["reconnect_ms"] for h in hits],
                 "late": late,
                 "out_of_order": disorder,
                 "episodes": st.episodes,
@@ -335,7 +347,7 @@ def failover_run(
         "per_robot": rows,
         "totals": {
             "held": sum(r["held"] for r in rows),
-            "held_in_fault": sum(r["held_in_fault"] for r in rows),
+            "held_in_fault": [sum(r["held_in_fault"][j] or 0 for r in rows) for j in range(len(faults))],
             "late": sum(r["late"] for r in rows),
             "out_of_order": sum(r["out_of_order"] for r in rows),
             "episodes": sum(r["episodes"] for r in rows),
