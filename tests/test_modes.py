@@ -29,11 +29,12 @@ H = 32  # long enough for every mode under every profile (xvla-4060 async: d + s
 
 
 def test_the_registry_holds_the_papers_modes():
-    assert MODES == ("sync", "async", "rtc", "rtc-sg", "ttrtc", "faster", "pir2", "bid") == tuple(REGISTRY)
+    assert MODES == ("sync", "async", "rtc", "rtc-sg", "ttrtc", "faster", "pir2", "bid", "deadline") == tuple(REGISTRY)
     table = {
         m.name: (m.schedule, m.streamed, m.prefix, m.early_stop, m.switch, m.policy, m.stride, m.weak_policy)
         for m in REGISTRY.values()
     }
+    assert [m.name for m in REGISTRY.values() if m.timed] == ["deadline"]
     assert table == {
         "sync": ("constant", False, Prefix.NONE, False, Switch.WAIT, "plain", False, None),
         "async": ("constant", False, Prefix.NONE, False, Switch.TAKEOVER, "plain", False, None),
@@ -43,6 +44,7 @@ def test_the_registry_holds_the_papers_modes():
         "faster": ("has", True, Prefix.CONDITION, True, Switch.TAKEOVER, "faster", False, None),
         "pir2": ("pir2", True, Prefix.CONDITION, False, Switch.TAKEOVER, "pir2", True, None),
         "bid": ("bid", False, Prefix.GUIDE, False, Switch.TAKEOVER, "plain", False, "bid-weak"),
+        "deadline": ("deadline", True, Prefix.CONDITION, True, Switch.TAKEOVER, "faster", False, None),
     }
     # the default modes are those the shipped checkpoints run alone
     assert modes.DEFAULT_MODES == ("sync", "async", "rtc", "rtc-sg", "ttrtc", "faster")
@@ -112,7 +114,8 @@ def test_plan_mode_follows_the_attributes(name, profile):
 def test_the_client_does_what_the_mode_says(name, scripted_backend, run_ticks):
     m = get_mode(name)
     d, s, h = (0 if m.waits else 3), 3, 12
-    cfg = ClientConfig(name, d, s, action_dim=2, prefix_length=m.prefix_length(h, s))
+    timing = {"t_vlm": 0.05, "t_ae": 0.01, "margin": 0.002} if m.timed else None
+    cfg = ClientConfig(name, d, s, action_dim=2, prefix_length=m.prefix_length(h, s), timing=timing)
     assert cfg.spec is m and cfg.prefix_rows(d) == (
         0 if not m.sends_prefix else max(d, h - s) if m.prefix is Prefix.GUIDE else d
     )
@@ -125,6 +128,7 @@ def test_the_client_does_what_the_mode_says(name, scripted_backend, run_ticks):
             assert len(r.prefix) == cfg.prefix_rows(d)
         assert r.horizon == (s if m.sends_horizon else None)
         assert r.delay == d
+        assert r.timing == (None if timing is None else {**timing, "dt_ctrl": DT})
     if m.waits:  # infer, wait (hold), run s actions from index 0 at the tick the chunk lands, infer again
         assert got == [None, None, None, 0, 1, 2, None, None, None, 600, 601, 602, None, None]
         assert [r.step for r in reqs] == [0, 6, 12]
@@ -136,12 +140,21 @@ def test_the_client_does_what_the_mode_says(name, scripted_backend, run_ticks):
             ClientConfig(name, 1, s, 2)
         with pytest.raises(InvalidArgumentError, match="no delay to estimate"):
             ClientConfig(name, 0, s, 2, adapt_delay=DelayEstimatorConfig())
+    with pytest.raises(InvalidArgumentError, match="timed mode"):  # a timing goes with a timed mode only
+        ClientConfig(name, d, s, 2, timing=None if m.timed else {"t_vlm": 0.05, "t_ae": 0.01, "margin": 0.0})
+    if m.timed:
+        for bad in ({"t_vlm": 0.05, "t_ae": 0.01}, {"t_vlm": -0.05, "t_ae": 0.01, "margin": 0.0}):
+            with pytest.raises(InvalidArgumentError, match="seconds >= 0"):
+                ClientConfig(name, d, s, 2, timing=bad)
 
 
 @pytest.mark.parametrize("name", MODES)
 def test_the_request_and_the_client_config_follow_the_attributes(name):
     m = get_mode(name)
     prefix = np.ones((5, 2), np.float32)
+    timing = {"dt_ctrl": DT, "t_vlm": 0.05, "t_ae": 0.01, "margin": 0.002}
+    args = mode_arguments(name, Request(0, 4, 4 * DT, {}, 2, prefix, 6, timing))
+    assert args["timing"] == (timing if m.timed else None)
     args = mode_arguments(name, Request(0, 4, 4 * DT, {}, 2, prefix, 6))
     assert args["schedule"] == m.schedule and args["streamed"] == m.streamed
     assert (args["prefix"] is prefix) == m.sends_prefix and args["delay"] == (2 if m.sends_prefix else 0)
@@ -160,6 +173,16 @@ def test_the_request_and_the_client_config_follow_the_attributes(name):
     assert cfg.prefix_length == (H - plan.execution_horizon if m.prefix is Prefix.GUIDE else None)
     assert (cfg.adapt_delay is None) == m.waits
     assert client_config(plan, policy, dt_ctrl=0.05).dt_ctrl == 0.05
+    prof = PROFILES["pi05-4090"]
+    assert cfg.timing == plan.timing == ({"t_vlm": prof.t_vlm, "t_ae": prof.t_ae, "margin": 0.002} if m.timed else None)
+    if m.timed:  # planned as FASTER: the same d and s
+        faster_plan = plan_mode("faster", prof, HorizonAwareSchedule(H, 10))
+        assert (plan.delay, plan.execution_horizon, plan.ttfa) == (
+            faster_plan.delay,
+            faster_plan.execution_horizon,
+            faster_plan.ttfa,
+        )
+        assert plan_mode(name, prof, HorizonAwareSchedule(H, 10), margin=0.01).timing["margin"] == 0.01
 
 
 def test_an_unknown_mode_is_refused_everywhere_with_the_registry(capsys):

@@ -300,6 +300,9 @@ def test_every_malformed_server_frame_is_refused_with_its_code(name):
     assert err.value.message  # a message that says what is wrong
 
 
+DEADLINE_TIMING = {"dt_ctrl": 1 / 30, "t_vlm": 0.1, "t_ae": 0.02, "margin": 0.002}
+
+
 def _client_cases():
     good = RequestFrame.of(_obs(), 5).to_map()
     return {
@@ -319,6 +322,12 @@ def _client_cases():
         "bad_shape:prefix": (packb({**good, "delay": 1, "action_prefix": np.zeros(A, np.float32)}), 5),
         "non_finite:prefix": (packb({**good, "delay": 1, "action_prefix": np.full((1, A), np.inf, np.float32)}), 5),
         "bad_type:time": (packb({**good, "time": "now"}), 5),
+        "bad_argument:timing": (packb({**good, "timing": {"dt_ctrl": 0.033, "t_vlm": 0.1}}), 5),
+        "bad_argument:timing_list": (packb({**good, "timing": [0.033, 0.1, 0.01, 0.0]}), 5),
+        "bad_type:timing": (packb({**good, "timing": {**DEADLINE_TIMING, "t_ae": "fast"}}), 5),
+        "non_finite:timing": (packb({**good, "timing": {**DEADLINE_TIMING, "t_vlm": float("nan")}}), 5),
+        "bad_argument:timing_negative": (packb({**good, "timing": {**DEADLINE_TIMING, "margin": -0.001}}), 5),
+        "bad_argument:timing_period": (packb({**good, "timing": {**DEADLINE_TIMING, "dt_ctrl": 0.0}}), 5),
         "bad_type:cancel": (packb({"cancel": [5]}), None),
     }
 
@@ -340,7 +349,7 @@ def test_what_needs_the_policy_is_checked_against_it():
             horizon, action_dim, state_dim, num_cameras, image_size, max_prompt_tokens = H, A, 4, 1, 16, 16
 
         default_schedule = "has"
-        schedules = ("has", "constant")
+        schedules = ("has", "constant", "deadline")
 
         @classmethod
         def check_observation(cls, observation):
@@ -358,7 +367,14 @@ def test_what_needs_the_policy_is_checked_against_it():
     assert refused(delay=2) == "bad_delay"  # a delay needs its prefix
     assert refused(delay=2, action_prefix=np.zeros((2, A), np.float32), horizon=H - 1) == "bad_argument"
     assert refused(schedule="rtc") == "bad_argument"  # a schedule the policy does not run, by name
-    assert "'rtc'" in refused.message and "['has', 'constant']" in refused.message
+    assert "'rtc'" in refused.message and "['has', 'constant', 'deadline']" in refused.message
+    assert refused(schedule="deadline", horizon=4) == "bad_argument"  # a deadline needs its timing ...
+    assert "needs a timing" in refused.message
+    assert refused(schedule="deadline", timing=DEADLINE_TIMING) == "bad_argument"  # ... and its s
+    assert refused(schedule="has", timing=DEADLINE_TIMING) == "bad_argument"  # a timing goes with 'deadline' only
+    assert "deadline' only" in refused.message
+    req = parse_request(RequestFrame.of(_obs(), 1, schedule="deadline", horizon=4, timing=DEADLINE_TIMING), Policy)
+    assert (req.schedule, req.horizon, req.timing) == ("deadline", 4, DEADLINE_TIMING)
     req = parse_request(RequestFrame.of(_obs(), 1, delay=2, prefix=np.zeros((2, A)), horizon=H - 2), Policy)
     assert (req.schedule, req.delay, req.horizon, req.prefix.shape) == ("has", 2, H - 2, (2, A))
 

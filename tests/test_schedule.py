@@ -122,3 +122,67 @@ def test_torch_cpu_tensors_are_accepted():
     s = faster.HorizonAwareSchedule(8, 10)
     tau, _ = s.training_timesteps(torch.tensor([0.2, 0.9]), torch.tensor([0, 3]), torch.tensor([True, False]))
     np.testing.assert_allclose(tau, s.training_timesteps([0.2, 0.9], [0, 3], [True, False])[0])
+
+
+# ------------------------------------------------------------------ hit times from deadlines
+def _steps_by_search(i, s, n, dt, t_vlm, t_ae, margin):
+    """The Euler steps index i can take and still be final by its due tick (and by the next
+    request, s ticks on), found by trying each count in turn: the spec, by another route than
+    the core's floor."""
+    due = min(i, s) * dt
+    return max([0] + [j for j in range(1, n + 1) if t_vlm + j * t_ae + margin <= due + 1e-12])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_deadline_steps_are_the_most_each_due_tick_allows_and_never_fewer_than_has(data):
+    h = data.draw(st.integers(2, 40))
+    n = data.draw(st.integers(1, 16))
+    d = data.draw(st.integers(0, h - 2))
+    s = data.draw(st.integers(1, h - d))
+    dt = data.draw(st.sampled_from([1 / 30, 1 / 50, 0.1]))
+    t_vlm, t_ae, margin = (data.draw(st.floats(lo, hi)) for lo, hi in ((0, 0.4), (0.001, 0.05), (0, 0.01)))
+    sched = faster.DeadlineSchedule(
+        h, n, 0.6, None, dt_ctrl=dt, t_vlm=t_vlm, t_ae=t_ae, margin=margin, execution_horizon=s
+    )
+    has = faster.HorizonAwareSchedule(h, n, 0.6)
+    k_has = ref.finalize_steps(ref.timestep_table(ref.hit_times(h, n, 0.6, None, d), n, d), d)
+    want = [0] * d + [max(int(k_has[i]), _steps_by_search(i, s, n, dt, t_vlm, t_ae, margin)) for i in range(d, h)]
+    got = sched.finalize_steps(d)
+    # a count found by search and one by the floor may differ where a step ends exactly on a tick
+    close = [abs(t_vlm + want[i] * t_ae + margin - min(i, s) * dt) < 1e-9 for i in range(h)]
+    assert all(g == w or c for g, w, c in zip(got, want, close)), (list(got), want)
+    u = sched.hit_times(d)
+    assert all(u[i] >= u[i + 1] for i in range(d, h - 1))  # hit times fall with the index
+    np.testing.assert_array_equal(ref.finalize_steps(ref.timestep_table(u, n, d), d), got)  # table agrees
+    assert sched.steps_to_finalize(d, s) == max(got[d : d + s])
+    assert all(g >= k for g, k in zip(got[d:], has.finalize_steps(d)[d:]))
+
+
+def test_deadline_schedule_worked_example_and_its_limits():
+    # pi0.5 on an RTX 4060 as the profile has it (t_VLM 224.45 ms, t_AE 14.15 ms), FASTER's d = 8,
+    # s = 10, N = 10, a 2 ms margin: index 8 is due at 266.7 ms, (266.7 - 226.45) / 14.15 = 2.8 ->
+    # 2 steps (HAS: 1); index 9 at 300 ms -> 5 (HAS: 3); from index 10 on the next request at
+    # s = 10 ticks caps them: (333.3 - 226.45) / 14.15 = 7.6 -> 7
+    timing = dict(dt_ctrl=1 / 30, t_vlm=0.22445, t_ae=0.01415, margin=0.002, execution_horizon=10)
+    sched = faster.DeadlineSchedule(30, 10, **timing)
+    f = sched.finalize_steps(8)
+    assert list(f[8:18]) == [2, 5, 7, 7, 7, 7, 7, 7, 7, 7]
+    assert list(faster.HorizonAwareSchedule(30, 10).finalize_steps(8)[8:10]) == [1, 3]
+    assert sched.kind == "deadline" and sched.timing == timing and sched.alpha == 0.6 and sched.u0 == 0.9
+    assert "DeadlineSchedule(horizon=30" in repr(sched)
+    # no slack: HAS exactly; unlimited slack: the constant schedule (from d = 1 on)
+    none = faster.DeadlineSchedule(30, 10, **{**timing, "t_vlm": 5.0})
+    np.testing.assert_array_equal(none.timestep_table(8), faster.HorizonAwareSchedule(30, 10).timestep_table(8))
+    free = faster.DeadlineSchedule(30, 10, **{**timing, "t_ae": 0.0, "t_vlm": 0.0, "margin": 0.0})
+    np.testing.assert_array_equal(free.timestep_table(1), faster.ConstantSchedule(30, 10).timestep_table(1))
+    # training rows with the flag take the deadline table
+    tau, mask = sched.training_timesteps([0.5], [8], [True])
+    np.testing.assert_array_equal(tau[0], sched.local_timesteps(0.5, 8))
+    for bad in ({"dt_ctrl": 0.0}, {"t_ae": -1.0}, {"margin": float("nan")}, {"execution_horizon": 0}):
+        with pytest.raises(faster.InvalidArgumentError):
+            faster.DeadlineSchedule(30, 10, **{**timing, **bad})
+    with pytest.raises(faster.InvalidArgumentError, match="takes no timing"):
+        faster.Schedule("has", 30, 10, t_vlm=0.1)
+    with pytest.raises(faster.InvalidArgumentError, match="needs dt_ctrl"):
+        faster.Schedule("deadline", 30, 10, t_vlm=0.1)

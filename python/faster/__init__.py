@@ -4,6 +4,7 @@ Public API::
 
     faster.HorizonAwareSchedule(horizon, steps, alpha=0.6, u0=None)
     faster.ConstantSchedule(horizon, steps)
+    faster.DeadlineSchedule(horizon, steps, dt_ctrl=..., t_vlm=..., t_ae=..., margin=..., execution_horizon=...)
     faster.SamplingRun(schedule, delay=0, horizon=None)   # Alg. 2 bookkeeping, one call
     faster.ActionBuffer(action_dim, capacity=1024)         # receiver -> control thread
     faster.euler_step(x, v, dtau, prefix=None)
@@ -51,11 +52,12 @@ from .errors import (  # re-exported: errors.__all__ is part of __all__
     ShapeError as ShapeError,
     StateError as StateError,
 )
-from .schedule import ConstantSchedule, HorizonAwareSchedule, Schedule
+from .schedule import ConstantSchedule, DeadlineSchedule, HorizonAwareSchedule, Schedule
 
 __all__ = [
     "HorizonAwareSchedule",
     "ConstantSchedule",
+    "DeadlineSchedule",
     "Schedule",
     "SamplingRun",
     "ActionBuffer",

@@ -1,6 +1,7 @@
-"""Timestep schedules: the Horizon-Aware Schedule (paper eq. 5 / supp2) and the constant one.
+"""Timestep schedules: the Horizon-Aware Schedule (paper eq. 5 / supp2), the constant one, and
+the deadline schedule (HAS, each index then given every Euler step its due tick allows).
 
-Both are the Rust core's ``faster._core.Schedule``; this module gives them their public names
+All three are the Rust core's ``faster._core.Schedule``; this module gives them their public names
 and turns the training-batch inputs of Alg. 1 into the typed arrays the core takes.
 
 Conventions: ``tau = 1`` is noise, ``tau = 0`` the clean action; step ``j = 1..N`` starts at
@@ -18,7 +19,16 @@ from . import _core
 from ._arrays import batch_vector
 from .errors import InvalidArgumentError
 
-__all__ = ["HorizonAwareSchedule", "ConstantSchedule", "Schedule", "SCHEDULES", "SamplingSchedule", "sampling_schedule"]
+__all__ = [
+    "HorizonAwareSchedule",
+    "ConstantSchedule",
+    "DeadlineSchedule",
+    "Schedule",
+    "SCHEDULES",
+    "TIMING_KEYS",
+    "SamplingSchedule",
+    "sampling_schedule",
+]
 
 Schedule = _core.Schedule
 
@@ -33,6 +43,9 @@ class SamplingSchedule:
     and each step needs the expert's vector-Jacobian product (the latency model's ``rtc_factor``)
     unless ``vjp`` is False: the stop-gradient correction (``RTCSampler(stop_gradient=True)``),
     one expert call per step like unguided sampling.
+
+    ``timesteps="deadline"``: the table is built per request from its timing (``Policy.stream(timing=...)``,
+    :class:`DeadlineSchedule`), on the policy's HAS.
 
     ``sampler`` names what ``Policy.stream`` runs: ``"stream"`` (:class:`~faster.policy.sampler.
     StreamingSampler`), ``"rtc"`` (:class:`~faster.policy.rtc.RTCSampler`), ``"staircase"``
@@ -66,6 +79,7 @@ _SAMPLING = {
     s.name: s
     for s in (
         SamplingSchedule("has", "has"),
+        SamplingSchedule("deadline", "deadline"),
         SamplingSchedule("constant", "constant"),
         SamplingSchedule("rtc", "constant", guided=True, sampler="rtc"),
         SamplingSchedule("rtc-sg", "constant", guided=True, vjp=False, sampler="rtc"),
@@ -115,6 +129,47 @@ class HorizonAwareSchedule(_TrainingMixin, _core.Schedule):
 
     def __new__(cls, horizon: int, steps: int, alpha: float = 0.6, u0: float | None = None):
         return super().__new__(cls, "has", horizon, steps, alpha, u0)
+
+
+#: The timing a deadline schedule plans with (seconds after the observation's capture): the
+#: control period, the backbone pass, one expert step, and the margin for the wire and the jitter.
+TIMING_KEYS = ("dt_ctrl", "t_vlm", "t_ae", "margin")
+
+
+class DeadlineSchedule(_TrainingMixin, _core.Schedule):
+    """Hit times from deadlines: the HAS of :class:`HorizonAwareSchedule` (``alpha``, ``u0``),
+    then each index ``i`` gets every Euler step that still ends before its due tick ``i dt``
+    (and before the next request, ``s`` ticks on):
+    ``k_i = max(k_i^HAS, min(N, floor((min(i, s) dt - t_vlm - margin) / t_ae)))``. With no slack it
+    is HAS, so FASTER's reaction time is kept; with unlimited slack (from ``d = 1`` on) the
+    constant schedule, so no action is made final early for nothing."""
+
+    def __new__(
+        cls,
+        horizon: int,
+        steps: int,
+        alpha: float = 0.6,
+        u0: float | None = None,
+        *,
+        dt_ctrl: float,
+        t_vlm: float,
+        t_ae: float,
+        margin: float = 0.0,
+        execution_horizon: int,
+    ):
+        return super().__new__(
+            cls,
+            "deadline",
+            horizon,
+            steps,
+            alpha,
+            u0,
+            dt_ctrl=dt_ctrl,
+            t_vlm=t_vlm,
+            t_ae=t_ae,
+            margin=margin,
+            execution_horizon=execution_horizon,
+        )
 
 
 class ConstantSchedule(_TrainingMixin, _core.Schedule):

@@ -31,7 +31,14 @@ with requires("policy", __name__):
 
 from .._checks import check_delay, check_execution_horizon, check_prefix, check_prefix_given
 from ..errors import CancelledError, CheckpointError, InvalidArgumentError, ShapeError
-from ..schedule import SCHEDULES, ConstantSchedule, HorizonAwareSchedule, sampling_schedule
+from ..schedule import (
+    SCHEDULES,
+    TIMING_KEYS,
+    ConstantSchedule,
+    DeadlineSchedule,
+    HorizonAwareSchedule,
+    sampling_schedule,
+)
 from .bid import BID_SAMPLES, bid_choice
 from .checkpoint import load_checkpoint
 from .config import PolicyConfig, policy_config
@@ -122,8 +129,32 @@ class Policy:
         """The network's :class:`~faster.policy.config.PolicyConfig`."""
         return self.model.cfg
 
-    def schedule(self, kind: str = "has"):
-        return self._schedules[sampling_schedule(kind).timesteps]
+    def schedule(self, kind: str = "has", timing: Mapping[str, float] | None = None, horizon: int | None = None):
+        """The timestep schedule of sampling schedule ``kind``. ``"deadline"`` is built from a
+        request's ``timing`` (:data:`~faster.schedule.TIMING_KEYS`) and execution horizon s
+        (:class:`~faster.schedule.DeadlineSchedule`, on this policy's HAS); without a timing it is
+        that HAS, the floor it plans from (what :func:`~faster.runtime.plan.plan_mode` takes)."""
+        timesteps = sampling_schedule(kind).timesteps
+        if timesteps != "deadline":
+            return self._schedules[timesteps]
+        has = self._schedules["has"]
+        if timing is None:
+            return has
+        if not isinstance(timing, Mapping) or set(timing) != set(TIMING_KEYS):
+            raise InvalidArgumentError(f"timing must be a map of exactly {list(TIMING_KEYS)}, got {timing!r}")
+        if horizon is None:
+            raise InvalidArgumentError(
+                "schedule 'deadline' needs the execution horizon s (it plans up to the next request)"
+            )
+        key = (tuple(float(timing[k]) for k in TIMING_KEYS), int(horizon))
+        cache = self.__dict__.setdefault("_deadline_schedules", {})
+        if key not in cache:
+            if len(cache) > 64:  # a client's measured timing drifts: keep the recent ones
+                cache.clear()
+            cache[key] = DeadlineSchedule(
+                has.horizon, has.steps, has.alpha, has.u0, **dict(zip(TIMING_KEYS, key[0])), execution_horizon=key[1]
+            )
+        return cache[key]
 
     def _action_stats(self) -> tuple[np.ndarray, np.ndarray]:
         """The action normalization as float32 numpy (cached until the buffers change)."""
@@ -245,6 +276,7 @@ class Policy:
         seed: int | None = None,
         cancel: Any = None,
         carry: Any = None,
+        timing: Mapping[str, float] | None = None,
     ) -> Stream:
         """Runs the backbone once, then streams the chunk's actions as they become final.
 
@@ -260,13 +292,25 @@ class Policy:
         the warm call, a whole chunk);
         ``schedule="bid"`` (:mod:`faster.policy.bid`): the chunk BID chooses among K samples of
         this policy and K of :attr:`weak_policy`, the prefix its prior (the previous plan's
-        overlap); its stream yields no events, only ``chunk()``.
+        overlap); its stream yields no events, only ``chunk()``;
+        ``schedule="deadline"``: HAS with every Euler step each index's due tick allows, from
+        ``timing`` (:data:`~faster.schedule.TIMING_KEYS`, seconds) and ``horizon`` s
+        (:class:`~faster.schedule.DeadlineSchedule`).
         """
         t0 = time.perf_counter()  # TTFA counts from here: checks, backbone, first expert step
         spec = sampling_schedule(schedule)
         if spec.sampler in ("stream", "rtc"):
             opened = self.open(
-                observation, delay, prefix, horizon, schedule, noise=noise, seed=seed, cancel=cancel, start_time=t0
+                observation,
+                delay,
+                prefix,
+                horizon,
+                schedule,
+                noise=noise,
+                seed=seed,
+                cancel=cancel,
+                start_time=t0,
+                timing=timing,
             )
             t_enc = time.perf_counter()
             opened.attach(self._encode(opened.arrays, opened.grad_ready))
@@ -305,6 +349,7 @@ class Policy:
         seed: int | None = None,
         cancel: Any = None,
         start_time: float | None = None,
+        timing: Mapping[str, float] | None = None,
     ) -> OpenStream:
         """:meth:`stream` up to the backbone pass, for the schedules whose sampler steps one
         velocity call at a time (``has``, ``constant``, ``rtc``, ``rtc-sg``): everything is checked
@@ -315,6 +360,8 @@ class Policy:
         if spec.sampler not in ("stream", "rtc"):
             raise InvalidArgumentError(f"schedule {schedule!r} runs whole in stream(); open() takes has, constant, rtc")
         prep = self._prepare(observation, delay, prefix, horizon, spec, noise, seed)
+        if (spec.timesteps == "deadline") != (timing is not None):
+            raise InvalidArgumentError(f"schedule {schedule!r}: a timing goes with 'deadline' and only with it")
         # The sampler is set up (and checks its inputs) before the backbone runs; its velocity
         # function reads the cache through a slot that attach() fills.
         slot: dict[str, Any] = {}
@@ -327,7 +374,7 @@ class Policy:
                 velocity, self._schedules[spec.timesteps], beta=self.rtc_beta, stop_gradient=not spec.vjp
             )
         else:
-            sampler = StreamingSampler(velocity, self._schedules[spec.timesteps])
+            sampler = StreamingSampler(velocity, self.schedule(schedule, timing, prep.horizon))
         stream = sampler.stream(
             prep.noise, prep.delay, prep.prefix, prep.horizon, start_time=t0, action_map=prep.unnormalize
         )

@@ -138,6 +138,7 @@ class BatchEngine:
         carry: Carry | None = None,
         step: int = 0,
         pace: Any = None,
+        timing: Any = None,
     ) -> None:
         """Queues a request (the arguments of :func:`~faster.runtime.inference.generate`); it
         joins at the next round, where its errors (a bad prefix, ...) come out as its
@@ -146,7 +147,7 @@ class BatchEngine:
         the rounds before leave it out)."""
         if self.free <= 0:
             raise InvalidArgumentError(f"the batch is full ({self.max_batch} requests in flight)")
-        args = dict(schedule=schedule, delay=delay, prefix=prefix, horizon=horizon, seed=seed)
+        args = dict(schedule=schedule, delay=delay, prefix=prefix, horizon=horizon, seed=seed, timing=timing)
         row = _Row(key, policy, request_id, observation, args, streamed, cancel, carry, step, pace=pace)
         self._joining.append(row)
 

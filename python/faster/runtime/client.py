@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, NamedTuple
 
@@ -63,6 +63,7 @@ from ..errors import InvalidArgumentError
 from .delay import DelayEstimator, DelayEstimatorConfig
 from .messages import Delivery, InferenceBackend, Request
 from .modes import MODES, ExecutionMode, get_mode
+from .timing import TimingEstimator, TimingEstimatorConfig
 
 __all__ = ["MODES", "ClientConfig", "RobotClient", "TickResult", "Driven", "drive"]
 
@@ -72,7 +73,11 @@ class ClientConfig:
     """``delay`` d (the initial one, with ``adapt_delay``), ``execution_horizon`` s, the control
     period in seconds; ``prefix_length``: rows of the current plan sent with a request (default
     d; ``rtc`` guides over the previous chunk's whole overlap, H - s rows); ``adapt_delay``:
-    estimate d online (None: d stays fixed; not for ``sync``, whose d is 0).
+    estimate d online (None: d stays fixed; not for ``sync``, whose d is 0). ``timing``: for a
+    timed mode (``deadline``), ``t_vlm``, ``t_ae`` and ``margin`` in seconds, which each request
+    carries with ``dt_ctrl`` (:data:`faster.schedule.TIMING_KEYS`); ``adapt_timing``: estimate it
+    online from the requests served (:class:`~faster.runtime.timing.TimingEstimator`, ``timing``
+    the start; the wall clock and a server).
     ``mode`` is a name of :data:`faster.runtime.modes.REGISTRY`."""
 
     mode: str
@@ -82,6 +87,8 @@ class ClientConfig:
     dt_ctrl: float = 1.0 / 30.0
     prefix_length: int | None = None
     adapt_delay: DelayEstimatorConfig | None = None
+    timing: Mapping[str, float] | None = None
+    adapt_timing: TimingEstimatorConfig | None = None
 
     @property
     def spec(self) -> ExecutionMode:
@@ -104,6 +111,25 @@ class ClientConfig:
             raise InvalidArgumentError(f"dt_ctrl must be > 0, got {self.dt_ctrl}")
         if spec.waits and self.adapt_delay is not None:
             raise InvalidArgumentError(f"{self.mode} waits for its chunk: it has no delay to estimate")
+        if spec.timed != (self.timing is not None):
+            raise InvalidArgumentError(
+                f"{self.mode}: a timing (t_vlm, t_ae, margin) goes with a timed mode and only with it"
+            )
+        if self.timing is not None:
+            keys = ("t_vlm", "t_ae", "margin")
+            if set(self.timing) != set(keys) or not all(
+                math.isfinite(float(self.timing[k])) and float(self.timing[k]) >= 0 for k in keys
+            ):
+                raise InvalidArgumentError(f"timing must map {list(keys)} to seconds >= 0, got {dict(self.timing)}")
+
+        if self.adapt_timing is not None and self.timing is None:
+            raise InvalidArgumentError(f"{self.mode}: adapt_timing estimates a timed mode's timing; it has none")
+
+    def request_timing(self) -> dict[str, float] | None:
+        """What a request of a timed mode carries: :attr:`timing` and the control period."""
+        return (
+            None if self.timing is None else {**{k: float(v) for k, v in self.timing.items()}, "dt_ctrl": self.dt_ctrl}
+        )
 
 
 @dataclass
@@ -150,6 +176,11 @@ class RobotClient:
                     )
                 est = replace(est, max_delay=max(0, int(horizon) - config.execution_horizon))
             self.estimator = DelayEstimator(config.delay, est)
+        self._timing = config.request_timing()  # a timed mode's (its estimate's, with adapt_timing)
+        self.timing_estimator = (
+            None if config.adapt_timing is None else TimingEstimator(config.timing, config.adapt_timing)
+        )
+        self._reports_seen = 0  # backend reports the timing estimator has taken
         self._failures = 0  # requests given up in a row (a backoff for the next one)
         self._lock = threading.Lock()
         self._requests: dict[int, tuple[Request, int | None]] = {}  # id -> (request, step of its index 0)
@@ -224,8 +255,22 @@ class RobotClient:
             prefix = np.stack(rows)
         # FASTER stops early once [d, d + s) are final; RTC guides softly over the overlap after s
         horizon = cfg.execution_horizon if self._spec.sends_horizon else None
+        if self.timing_estimator is not None:  # the requests served since the last one
+            reports = getattr(self.backend, "reports", [])
+            for r in reports[self._reports_seen :]:
+                if r.get("t_vlm") is not None and r.get("t_ae") is not None:
+                    self.timing_estimator.add(r["t_vlm"], r["t_ae"])
+            self._reports_seen = len(reports)
+            self._timing = {**self.timing_estimator.timing, "dt_ctrl": cfg.dt_ctrl}
         request = Request(
-            self._ids, step, float(observation.get("time", step * cfg.dt_ctrl)), observation, d, prefix, horizon
+            self._ids,
+            step,
+            float(observation.get("time", step * cfg.dt_ctrl)),
+            observation,
+            d,
+            prefix,
+            horizon,
+            self._timing,
         )
         self._ids += 1
         self.stats.requests += 1

@@ -79,6 +79,7 @@ def carried_stream(
     cancel: threading.Event | None = None,
     carry: Carry | None = None,
     step: int = 0,
+    timing: Mapping[str, float] | None = None,
 ) -> tuple[Any, bool]:
     """``policy.stream`` for one request, given what the client's :class:`Carry` holds for it
     when its schedule continues the previous call's buffer (pi-R^2; ``step`` its control step).
@@ -86,15 +87,16 @@ def carried_stream(
     leaves nothing to carry) and the caller keeps ``stream.carry()`` once the stream has run."""
     keys = getattr(policy, "observation_keys", _OBS_KEYS)  # the model's inputs (None: all of them)
     obs = dict(observation) if keys is None else {k: observation[k] for k in keys if k in observation}
-    extra = {}
-    if carry is not None and sampling_schedule(schedule).carried:
+    extra: dict[str, Any] = {} if timing is None else {"timing": timing}
+    carries = carry is not None and sampling_schedule(schedule).carried
+    if carries:
         extra["carry"] = carry.rows_for(step, delay)
     stream = policy.stream(
         obs, delay=delay, prefix=prefix, horizon=horizon, schedule=schedule, seed=seed, cancel=cancel, **extra
     )
-    if extra:
+    if carries:
         carry.forget()
-    return stream, bool(extra)
+    return stream, carries
 
 
 def generate(
@@ -111,13 +113,15 @@ def generate(
     cancel: threading.Event | None = None,
     carry: Carry | None = None,
     step: int = 0,
+    timing: Mapping[str, float] | None = None,
 ) -> Iterator[Produced]:
     """Runs one request lazily: each :class:`Produced` comes out when computed, the last one
     with ``delivery.done``. Streamed: one delivery per final action, then an empty one that is
     done. Not streamed: one delivery with the chunk's final actions (all ``H`` rows, or
     ``[0, d + s)`` after an early stop). ``carry``: the client's :class:`Carry` for a schedule
     that continues its previous call's buffer (pi-R^2), with ``step`` the request's control
-    step. Raises :class:`~faster.errors.CancelledError` when ``cancel`` is set."""
+    step; ``timing``: a deadline schedule's (``Policy.stream``). Raises
+    :class:`~faster.errors.CancelledError` when ``cancel`` is set."""
     stream, carried = carried_stream(
         policy,
         observation,
@@ -129,6 +133,7 @@ def generate(
         cancel=cancel,
         carry=carry,
         step=step,
+        timing=timing,
     )
     report = stream.report
     if streamed:

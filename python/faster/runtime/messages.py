@@ -23,7 +23,8 @@ class Request:
     """One inference: the observation of tick ``step`` (captured at ``time``), the delay, the
     prefix [d, D] (None for no conditioning; RTC: the previous chunk's overlap) and the
     execution horizon s (FASTER: stop early once [d, d + s) are final; RTC: where its soft
-    guidance ends; None for the other modes)."""
+    guidance ends; None for the other modes); ``timing``: what a deadline schedule plans with
+    (:data:`faster.schedule.TIMING_KEYS`; None for the other modes)."""
 
     id: int
     step: int
@@ -32,6 +33,7 @@ class Request:
     delay: int
     prefix: np.ndarray | None
     horizon: int | None
+    timing: dict[str, float] | None = None
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,11 @@ docs/guide.md, "Adding an execution mode").
 | faster   | has      | yes      | condition | yes        | takeover | faster    |
 | pir2     | pir2     | yes      | condition | s = d      | takeover | pir2      |
 | bid      | bid      | no       | guide     | no         | takeover | plain + bid-weak |
+| deadline | deadline | yes      | condition | yes        | takeover | faster    |
+
+``deadline`` is this project's extension of FASTER (not the paper's): FASTER's plan, its requests
+carrying the timing by which :class:`~faster.schedule.DeadlineSchedule` gives each index every
+Euler step its due tick allows.
 
 How a plan follows from the attributes (:func:`~faster.runtime.plan.plan_mode`): the TTFA is the
 stream's first action (``t_vlm + t_ae + network``) for a streamed mode, else the whole chunk's
@@ -80,7 +85,10 @@ class ExecutionMode:
     (``TASK/<policy>``: ``plain``, ``rtc-train`` or ``faster`` ship; ``pir2`` is made by
     ``make policies-peers``). ``stride``: s = d, each call finishes the d actions the robot runs
     during the next (pi-R^2). ``weak_policy``: the variant of a second, weaker checkpoint the
-    sampler also runs (BID's), found beside ``policy``'s directory."""
+    sampler also runs (BID's), found beside ``policy``'s directory. ``timed``: each request
+    carries the timing its schedule plans with (``deadline``: t_vlm, t_ae, the margin and the
+    control period, :data:`faster.schedule.TIMING_KEYS`), and its plan is FASTER's (the schedule's
+    HAS floor)."""
 
     name: str
     label: str
@@ -92,6 +100,7 @@ class ExecutionMode:
     policy: str
     stride: bool = False
     weak_policy: str | None = None
+    timed: bool = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.prefix, Prefix) or not isinstance(self.switch, Switch):
@@ -143,6 +152,7 @@ class ExecutionMode:
             "delay": request.delay if prefix is not None else 0,
             "prefix": prefix,
             "horizon": request.horizon if self.sends_horizon else None,
+            "timing": request.timing if self.timed else None,
         }
 
 
@@ -231,6 +241,17 @@ _REGISTRY: dict[str, ExecutionMode] = {
             policy="plain",
             weak_policy="bid-weak",
         ),
+        ExecutionMode(
+            "deadline",
+            "FASTER (deadline)",
+            "deadline",
+            streamed=True,
+            prefix=Prefix.CONDITION,
+            early_stop=True,
+            switch=Switch.TAKEOVER,
+            policy="faster",
+            timed=True,
+        ),
     )
 }
 
@@ -244,10 +265,11 @@ SHIPPED_VARIANTS: tuple[str, ...] = ("plain", "rtc-train", "faster")
 """The checkpoint variants that ship with the package (``faster/checkpoints/TASK/VARIANT``)."""
 
 DEFAULT_MODES: tuple[str, ...] = tuple(
-    m.name for m in _REGISTRY.values() if m.policy in SHIPPED_VARIANTS and m.weak_policy is None
+    m.name for m in _REGISTRY.values() if m.policy in SHIPPED_VARIANTS and m.weak_policy is None and not m.timed
 )
-"""The modes that run on the shipped checkpoints alone (what ``faster eval`` runs by default);
-the others (pi-R^2, BID) need ``make policies-peers``."""
+"""The paper's modes that run on the shipped checkpoints alone (what ``faster eval`` runs by
+default); the others (pi-R^2, BID) need ``make policies-peers``; ``deadline`` runs on the shipped
+FASTER policy when named (``--modes deadline``)."""
 
 
 def get_mode(name: str) -> ExecutionMode:

@@ -25,8 +25,13 @@ from .client import ClientConfig
 from .delay import DelayEstimatorConfig
 from .latency import LatencyProfile
 from .modes import ExecutionMode, get_mode
+from .timing import TimingEstimatorConfig
 
-__all__ = ["ModePlan", "plan_mode", "streamed_on_time", "client_config", "compute_per_action"]
+__all__ = ["ModePlan", "plan_mode", "streamed_on_time", "client_config", "compute_per_action", "DEADLINE_MARGIN"]
+
+#: The deadline schedule's default safety margin (s) on top of the profile's network delay: what an
+#: action's delivery may take beyond its Euler step (the wire, the jitter).
+DEADLINE_MARGIN = 0.002
 
 
 @dataclass(frozen=True)
@@ -34,7 +39,9 @@ class ModePlan:
     """What a mode runs with: ``ttfa`` (s), the client's ``delay`` (leading actions that cannot
     arrive in time, ``ceil(ttfa / dt)``), ``delay_paper`` (``floor(ttfa / dt)``, the paper's
     count from the next tick), ``execution_horizon`` s; the analytic model's ``t_infer`` is
-    the TTFA and ``t_exec = s * dt_ctrl``."""
+    the TTFA and ``t_exec = s * dt_ctrl``. ``timing``: a timed mode's (``deadline``) t_vlm, t_ae
+    and margin, from the profile it was planned for (the margin: the profile's network delay plus
+    ``plan_mode``'s ``margin``)."""
 
     mode: str
     ttfa: float
@@ -42,6 +49,7 @@ class ModePlan:
     delay_paper: int
     execution_horizon: int
     dt_ctrl: float
+    timing: dict[str, float] | None = None
 
     @property
     def spec(self) -> ExecutionMode:
@@ -95,6 +103,7 @@ def plan_mode(
     dt_ctrl: float = 1 / 30,
     delay: int | None = None,
     execution_horizon: int | None = None,
+    margin: float = DEADLINE_MARGIN,
 ) -> ModePlan:
     """d and s by the paper's rules: d = the first index that can arrive in time
     (``ceil(TTFA / dt)``; 0 for a mode that waits, whatever ``delay`` says), s = s_min(t_infer).
@@ -109,6 +118,8 @@ def plan_mode(
     For a stride mode (pi-R^2) s = d whatever ``execution_horizon`` says: its d actions are all
     final after the call's one step, at the TTFA, so ``d = ceil(TTFA / dt)`` has them on time.
     ``mode``: a name of :data:`faster.runtime.modes.REGISTRY` (an unknown one is refused).
+    A timed mode (``deadline``) is planned as FASTER, on ``schedule`` (its HAS floor), and its
+    plan carries the profile's timing with ``margin`` added to the network delay.
     """
     spec = get_mode(mode)
     ttfa = spec.first_action_latency(profile)
@@ -155,7 +166,8 @@ def plan_mode(
         )
     if spec.waits and s > h:
         raise InvalidArgumentError(f"{mode}: s = {s} exceeds the horizon {h}")
-    return ModePlan(mode, ttfa, d, 0 if spec.waits else analysis.delay(ttfa, dt_ctrl), s, dt_ctrl)
+    timing = {"t_vlm": profile.t_vlm, "t_ae": profile.t_ae, "margin": profile.network + margin} if spec.timed else None
+    return ModePlan(mode, ttfa, d, 0 if spec.waits else analysis.delay(ttfa, dt_ctrl), s, dt_ctrl, timing)
 
 
 def streamed_on_time(
@@ -168,12 +180,17 @@ def streamed_on_time(
 
 
 def client_config(
-    plan: ModePlan, policy, dt_ctrl: float | None = None, adapt_delay: DelayEstimatorConfig | None = None
+    plan: ModePlan,
+    policy,
+    dt_ctrl: float | None = None,
+    adapt_delay: DelayEstimatorConfig | None = None,
+    adapt_timing: TimingEstimatorConfig | None = None,
 ) -> ClientConfig:
     """The :class:`~faster.runtime.client.ClientConfig` that runs ``plan`` with ``policy`` (for
     its horizon H and action size): the plan's d and s, the mode's prefix length (RTC: the
     overlap, ``H - s``), the control period (default the plan's) and ``adapt_delay`` (dropped
-    for a mode that waits: its d is 0)."""
+    for a mode that waits: its d is 0) and ``adapt_timing`` (kept for a timed mode only: the plan's
+    timing is then the start of the online estimate)."""
     spec = plan.spec
     return ClientConfig(
         plan.mode,
@@ -183,6 +200,8 @@ def client_config(
         dt_ctrl=plan.dt_ctrl if dt_ctrl is None else dt_ctrl,
         prefix_length=spec.prefix_length(policy.config.horizon, plan.execution_horizon),
         adapt_delay=None if spec.waits else adapt_delay,
+        timing=plan.timing,
+        adapt_timing=adapt_timing if spec.timed else None,
     )
 
 

@@ -19,6 +19,7 @@ from typing import Any
 from .inference import Carry, run_request
 from .messages import Delivery, Request
 from .modes import get_mode
+from .timing import timing_sample
 
 __all__ = ["EpisodeClock", "WallClockBackend", "pace"]
 
@@ -92,6 +93,8 @@ class WallClockBackend(EpisodeClock):
         while (request := self._jobs.get()) is not None:
             start = float("nan")
             first = None
+            first_step = None
+            nfe = 0
             done = False
             try:
                 start = self.now()
@@ -100,12 +103,13 @@ class WallClockBackend(EpisodeClock):
                 ):
                     t = self.now()
                     if first is None and len(produced.delivery.indices):
-                        first = t - start
+                        first, first_step = t - start, produced.step
+                    nfe = produced.nfe
                     with self._lock:  # the last delivery and "not busy" become visible together
                         self._ready.append((t, produced.delivery))
                         if produced.delivery.done:
                             done = True
-                            self._end(request, start, first, t)
+                            self._end(request, start, first, t, first_step, nfe)
             except BaseException as exc:  # handed to the control loop by poll()
                 with self._lock:
                     self._error = exc
@@ -113,11 +117,18 @@ class WallClockBackend(EpisodeClock):
                 with self._lock:
                     self._end(request, start, first, self.now() if self._t0 is not None else start)
 
-    def _end(self, request: Request, start: float, first: float | None, end: float) -> None:
-        """Marks the request finished (call with the lock held)."""
+    def _end(
+        self, request: Request, start: float, first: float | None, end: float, first_step=None, nfe: int = 0
+    ) -> None:
+        """Marks the request finished (call with the lock held); a streamed request's report
+        also has the ``t_vlm`` and ``t_ae`` it measured (:func:`~faster.runtime.timing.timing_sample`)."""
         self._finish = end
         self._in_flight = False
-        self.reports.append({"request": request.id, "step": request.step, "ttfa": first, "finish": end - start})
+        report = {"request": request.id, "step": request.step, "ttfa": first, "finish": end - start}
+        sample = None if first is None or first_step is None else timing_sample(first, end - start, nfe, first_step)
+        if sample is not None:
+            report["t_vlm"], report["t_ae"] = sample
+        self.reports.append(report)
 
 
 def pace(backend: EpisodeClock, step: int, dt_ctrl: float) -> bool:

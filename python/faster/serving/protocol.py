@@ -88,7 +88,18 @@ __all__ = [
 # 2: the metadata lists the served policies; a request may name one. 3: each policy lists its
 # schedules, and a request's observation keys are its policy's (observation_spec).
 PROTOCOL = "faster/3"
-CONTROL_FIELDS = ("stream", "delay", "action_prefix", "horizon", "schedule", "request_id", "seed", "policy", "step")
+CONTROL_FIELDS = (
+    "stream",
+    "delay",
+    "action_prefix",
+    "horizon",
+    "schedule",
+    "request_id",
+    "seed",
+    "policy",
+    "step",
+    "timing",
+)
 _REFUSED_KINDS = "OVc"  # object, void (structured/raw) and complex: as openpi
 
 
@@ -499,21 +510,36 @@ def _plain_partial(data: bytes | bytearray | memoryview) -> PartialFrame | None:
 class ReplyTiming:
     """A final frame's ``timing``, measured on the server: ``ttfa_ms`` (time to first action,
     None if none was final), ``total_ms``, ``queue_ms`` (waiting for the model), ``steps``
-    (Euler steps run, the NFE) and ``early_stopped`` (Section 3.3)."""
+    (Euler steps run, the NFE) and ``early_stopped`` (Section 3.3). A streamed request's also
+    has, where its steps tell them apart, ``backbone_ms`` (from joining the batch to its first
+    Euler step) and ``expert_ms`` (one Euler step): what a deadline schedule's client plans with
+    (:class:`faster.runtime.timing.TimingEstimator`); absent from the map when None."""
 
     ttfa_ms: float | None
     total_ms: float
     queue_ms: float
     steps: int
     early_stopped: bool
+    backbone_ms: float | None = None
+    expert_ms: float | None = None
+
+    OPTIONAL = ("backbone_ms", "expert_ms")
 
     def to_map(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        for key in self.OPTIONAL:
+            if out[key] is None:
+                del out[key]
+        return out
 
     @classmethod
     def from_map(cls, msg: Any) -> ReplyTiming:
         k = "final frame's timing"
-        _check_map(msg, "timing", tuple(f.name for f in fields(cls)))
+        required = tuple(f.name for f in fields(cls) if f.name not in cls.OPTIONAL)
+        _check_map(msg, "timing", required, cls.OPTIONAL)
+        for key in cls.OPTIONAL:
+            if key in msg:
+                _want(k, key, msg[key], _is_number(msg[key]) and msg[key] >= 0, "a number >= 0")
         _want(k, "ttfa_ms", msg["ttfa_ms"], msg["ttfa_ms"] is None or _is_number(msg["ttfa_ms"]), "a number or nil")
         for key in ("total_ms", "queue_ms"):
             _want(k, key, msg[key], _is_number(msg[key]), "a number")
@@ -682,7 +708,9 @@ class RequestFrame:
     ``delay`` d and ``action_prefix`` [d, A]: prefix conditioning (Appendix C); ``horizon``:
     the execution horizon s of the early stop (Section 3.3); ``policy``: which of the server's
     policies; ``step``: the robot's control step, by which a carrying schedule (pi-R^2) continues
-    the connection's previous call. :func:`parse_request` checks one against the served policy."""
+    the connection's previous call; ``timing``: what schedule ``deadline`` plans with, a map of
+    :data:`faster.schedule.TIMING_KEYS` to seconds. :func:`parse_request` checks one against the
+    served policy."""
 
     observation: dict[str, Any]
     request_id: Any = None
@@ -694,6 +722,7 @@ class RequestFrame:
     seed: int | None = None
     policy: str | None = None
     step: int | None = None
+    timing: dict[str, float] | None = None
 
     @classmethod
     def of(
@@ -709,6 +738,7 @@ class RequestFrame:
         seed: int | None = None,
         policy: str | None = None,
         step: int | None = None,
+        timing: Mapping[str, float] | None = None,
     ) -> RequestFrame:
         """A request for ``observation`` (every key of it: the served policy's spec says which it
         takes; a torch tensor goes as its numpy array): ``delay`` travels only with its
@@ -727,13 +757,14 @@ class RequestFrame:
             None if seed is None else int(seed),
             policy,
             None if step is None else int(step),
+            None if timing is None else {k: float(v) for k, v in timing.items()},
         )
 
     def to_map(self) -> dict[str, Any]:
         out = dict(self.observation)
         out["request_id"] = self.request_id
         out["stream"] = self.stream
-        for key in ("schedule", "delay", "action_prefix", "horizon", "seed", "policy", "step"):
+        for key in ("schedule", "delay", "action_prefix", "horizon", "seed", "policy", "step", "timing"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
         return out
@@ -799,8 +830,34 @@ class RequestFrame:
         if policy is not None and not isinstance(policy, str):
             raise ProtocolError(ErrorCode.BAD_TYPE, f"policy must be a string (a name), got {type(policy).__name__}")
         step = _int(msg.get("step"), "step", 0)
+        timing = _timing(msg.get("timing"))
         observation = {k: msg[k] for k in keys if k in msg}
-        return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed, policy, step)
+        return cls(observation, request_id, stream, schedule, delay, prefix, horizon, seed, policy, step, timing)
+
+
+def _timing(value: Any) -> dict[str, float] | None:
+    """A request's ``timing``: None, or a map of exactly :data:`~faster.schedule.TIMING_KEYS` to
+    finite numbers >= 0 (``dt_ctrl`` > 0)."""
+    from ..schedule import TIMING_KEYS
+
+    if value is None:
+        return None
+    if not isinstance(value, dict) or set(value) != set(TIMING_KEYS):
+        got = sorted(value) if isinstance(value, dict) else type(value).__name__
+        raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"timing must be a map of exactly {list(TIMING_KEYS)}, got {got}")
+    out = {}
+    for k in TIMING_KEYS:
+        v = value[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ProtocolError(ErrorCode.BAD_TYPE, f"timing[{k!r}] must be a number (seconds), got {type(v).__name__}")
+        if not np.isfinite(v):
+            raise ProtocolError(ErrorCode.NON_FINITE, f"timing[{k!r}] must be finite, got {v}")
+        if v < 0 or (k == "dt_ctrl" and v == 0):
+            raise ProtocolError(
+                ErrorCode.BAD_ARGUMENT, f"timing[{k!r}] must be {'> 0' if k == 'dt_ctrl' else '>= 0'}, got {v}"
+            )
+        out[k] = float(v)
+    return out
 
 
 def _plain(value: Any) -> Any:
@@ -875,6 +932,7 @@ class InferenceRequest:
     seed: int | None
     policy: str | None = None  # the name the request gave (None: the server's default)
     step: int | None = None  # the robot's control step (a carrying schedule, pi-R^2, continues from it)
+    timing: dict[str, float] | None = None  # schedule "deadline": what it plans with
 
 
 def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
@@ -905,6 +963,13 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
     horizon = _refuse(
         ErrorCode.BAD_ARGUMENT, check_execution_horizon, _int(frame.horizon, "horizon"), delay, cfg.horizon
     )
+    timed = sampling_schedule(schedule).timesteps == "deadline"
+    if timed and (frame.timing is None or horizon is None):
+        raise ProtocolError(
+            ErrorCode.BAD_ARGUMENT, "schedule 'deadline' needs a timing (dt_ctrl, t_vlm, t_ae, margin) and a horizon s"
+        )
+    if not timed and frame.timing is not None:
+        raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"a timing goes with schedule 'deadline' only, not {schedule!r}")
     try:
         policy.check_observation(frame.observation)
     except InvalidArgumentError as exc:
@@ -920,6 +985,7 @@ def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
         frame.seed,
         frame.policy,
         frame.step,
+        frame.timing,
     )
 
 

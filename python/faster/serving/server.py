@@ -253,6 +253,7 @@ class _Job:
     cancel: threading.Event = field(default_factory=threading.Event)
     start: float = 0.0  # when it joined the batch
     ttfa: float | None = None
+    first_step: int | None = None  # the Euler step that made its first action final
     sent: int = 0
     last_due: float = 0.0  # when its last frame may go out
 
@@ -721,6 +722,7 @@ class PolicyServer:
                     carry=None if req.step is None else job.conn.carries.setdefault(req.policy or self.name, Carry()),
                     step=req.step or 0,
                     pace=None if pad is None else functools.partial(_paced, pad, job.start),
+                    timing=req.timing,
                 )
             ready, now = engine.ready_at(), time.perf_counter()
             if ready is None or ready > now:  # nothing to run now: wait for a job, a release or a pace
@@ -778,6 +780,7 @@ class PolicyServer:
         job.last_due = due
         if job.ttfa is None:
             job.ttfa = due - job.start
+            job.first_step = made[0].step
         if len(made) == 1:
             indices, actions = made[0].delivery.indices, made[0].delivery.actions
         else:
@@ -808,12 +811,18 @@ class PolicyServer:
                 job.ttfa = due - job.start
             report = produced.report
             total = due - job.start
+            expert = backbone = None
+            if job.ttfa is not None and job.first_step is not None and produced.nfe > job.first_step:
+                expert = (total - job.ttfa) / (produced.nfe - job.first_step)  # the steps after the first action
+                backbone = max(0.0, job.ttfa - job.first_step * expert)
             timing = ReplyTiming(
                 ttfa_ms=None if job.ttfa is None else job.ttfa * 1e3,
                 total_ms=total * 1e3,
                 queue_ms=(job.start - job.received) * 1e3,
                 steps=produced.nfe,
                 early_stopped=bool(report is not None and report.early_stopped),
+                backbone_ms=None if backbone is None else backbone * 1e3,
+                expert_ms=None if expert is None else expert * 1e3,
             )
             if req.stream:
                 final = FinalFrame(req.request_id, job.sent, timing, infer_ms=total * 1e3)

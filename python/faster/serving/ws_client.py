@@ -81,6 +81,7 @@ def wire_request(
     seed: int | None = None,
     policy: str | None = None,
     step: int | None = None,
+    timing: Mapping[str, float] | None = None,
 ) -> dict:
     """The request map: the observation's keys plus the control fields that are set
     (:meth:`RequestFrame.of <faster.serving.protocol.RequestFrame.of>`, as a map)."""
@@ -95,6 +96,7 @@ def wire_request(
         seed=seed,
         policy=policy,
         step=step,
+        timing=timing,
     ).to_map()
 
 
@@ -327,6 +329,7 @@ class WebsocketBackend(EpisodeClock):
             horizon=args["horizon"],
             seed=self.seed * 1_000_003 + request.id,
             step=request.step,
+            timing=args["timing"],
         ).encode()  # packed here, on the control thread
         self._loop.call_soon_threadsafe(self._send, request.id, frame, self.clock())
 
@@ -400,14 +403,18 @@ class WebsocketBackend(EpisodeClock):
             info["ttfa"] = arrived - info["submitted"]
         if isinstance(frame, FinalFrame):
             self._pending.pop(rid, None)
-            self.reports.append(
-                {
-                    "request": rid,
-                    "ttfa": info["ttfa"],
-                    "finish": arrived - info["submitted"],
-                    "server": frame.timing.to_map(),
-                }
-            )
+            report = {
+                "request": rid,
+                "ttfa": info["ttfa"],
+                "finish": arrived - info["submitted"],
+                "server": frame.timing.to_map(),
+            }
+            t = frame.timing
+            if t.backbone_ms is not None and t.expert_ms is not None and t.ttfa_ms is not None and info["ttfa"]:
+                # the timing a deadline schedule plans with, as this client sees it: the wire added
+                report["t_vlm"] = (t.queue_ms + t.backbone_ms) / 1e3 + max(0.0, info["ttfa"] - t.ttfa_ms / 1e3)
+                report["t_ae"] = t.expert_ms / 1e3
+            self.reports.append(report)
             actions = frame.actions if frame.chunk else np.zeros((0, 0), np.float32)
             self._deliver(Delivery(rid, indices, actions, done=True))
         else:

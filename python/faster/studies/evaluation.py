@@ -60,6 +60,7 @@ from ..runtime.client import ClientConfig, RobotClient, drive
 from ..runtime.latency import LatencyProfile
 from ..runtime.modes import DEFAULT_MODES, REGISTRY, get_mode
 from ..runtime.plan import ModePlan, client_config, compute_per_action, plan_mode
+from ..runtime.timing import TimingEstimatorConfig
 from ..runtime.virtual_clock import VirtualClockBackend
 
 __all__ = [
@@ -209,7 +210,9 @@ def run_closed_loop_episode(
     ``frames``: a list that gets a rendered frame of every other tick (for a video)."""
     from ..runtime.wall_clock import WallClockBackend, pace
 
-    cfg = client_config(plan, policy, dt_ctrl=dt_ctrl, adapt_delay=adapt_delay)
+    # a deadline schedule plans with the timing measured online on the wall clock
+    online = TimingEstimatorConfig() if (clock == "wall" or server is not None) else None
+    cfg = client_config(plan, policy, dt_ctrl=dt_ctrl, adapt_delay=adapt_delay, adapt_timing=online)
     if server is not None:
         from ..serving.ws_client import WebsocketBackend
 

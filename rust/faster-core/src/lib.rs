@@ -27,5 +27,5 @@ pub use buffer::{action_buffer, ActionConsumer, ActionProducer};
 pub use error::{Error, Result};
 pub use euler::{apply_prefix, euler_step, euler_step_batch, BatchPrefix};
 pub use sampling::{SamplingPlan, SamplingRun};
-pub use schedule::{Schedule, ScheduleKind, HIT_TOLERANCE, MAX_TABLE};
+pub use schedule::{DeadlineTiming, Schedule, ScheduleKind, HIT_TOLERANCE, MAX_TABLE};
 pub use staircase::Staircase;

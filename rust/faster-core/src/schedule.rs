@@ -10,6 +10,14 @@
 //! * Local timesteps (eq. supp4): `tau_i = 0` for `i < d`, else `max(0, (rho - u_i) / (1 - u_i))`.
 //! * The constant schedule is the same formula with `u_i = 0` for every `i >= d`, i.e.
 //!   `tau_i = rho` beyond the prefix. One code path serves both.
+//! * The deadline schedule ([`Schedule::deadline`]) gives each index the Euler steps its due tick
+//!   allows. Index `i` of a chunk runs `i` control periods after the observation. If it is final
+//!   after `k` steps, it is final `t_vlm + k t_ae` after the observation. The step count is
+//!   `k_i = max(k_i^HAS, min(N, floor((min(i, s) dt - t_vlm - margin) / t_ae)))`. Here `s` is the
+//!   execution horizon, since the next request goes out `s` ticks after this one and the call
+//!   must be over by then. Its hit time is HAS's where `k_i` is HAS's count, else the grid point
+//!   `(N - k_i) / N`. With no slack it is HAS; with unlimited slack (`k_i = N`, `u_i = 0`) it is
+//!   the constant schedule.
 //!
 //! # The finalization rule and its tolerance
 //!
@@ -47,6 +55,69 @@ pub enum ScheduleKind {
     },
     /// The conventional schedule: every non-prefix action has hit time 0 (`tau_i = rho`).
     Constant,
+    /// Hit times from deadlines (see the module docs): HAS with `alpha` and `u0`, then each
+    /// index gets the Euler steps its due tick allows under `timing`.
+    Deadline {
+        /// Shape exponent of the HAS curve underneath.
+        alpha: f64,
+        /// `u_d` of the HAS curve underneath.
+        u0: f64,
+        /// The timing the deadlines are planned with.
+        timing: DeadlineTiming,
+    },
+}
+
+/// The timing a deadline schedule plans with, in seconds after the observation's capture.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DeadlineTiming {
+    /// The control period `dt`: index `i` runs at `i dt`.
+    pub dt_ctrl: f64,
+    /// The backbone pass (and whatever precedes the first expert step).
+    pub t_vlm: f64,
+    /// One expert (Euler) step.
+    pub t_ae: f64,
+    /// What an action's delivery needs beyond its step: the wire, the jitter.
+    pub margin: f64,
+    /// The execution horizon `s`: the next request goes out `s` ticks after this one.
+    pub execution_horizon: usize,
+}
+
+impl DeadlineTiming {
+    /// Checks the timing: `dt > 0`; `t_vlm`, `t_ae` and `margin` finite and `>= 0`; `s >= 1`.
+    pub fn check(&self) -> Result<()> {
+        let Self { dt_ctrl, t_vlm, t_ae, margin, execution_horizon } = *self;
+        if !(dt_ctrl.is_finite() && dt_ctrl > 0.0) {
+            return invalid(format!("the control period must be a finite number > 0, got {dt_ctrl}"));
+        }
+        for (name, v) in [("t_vlm", t_vlm), ("t_ae", t_ae), ("margin", margin)] {
+            if !(v.is_finite() && v >= 0.0) {
+                return invalid(format!("{name} must be a finite number >= 0, got {v}"));
+            }
+        }
+        if execution_horizon == 0 {
+            return invalid("the execution horizon s must be >= 1");
+        }
+        Ok(())
+    }
+
+    /// The most Euler steps (of `n`) after which index `i` can still be final before its due
+    /// tick and before the next request (`min(i, s)` periods after the observation); 0 if none.
+    pub fn steps_allowed(&self, i: usize, n: usize) -> usize {
+        let slack = i.min(self.execution_horizon) as f64 * self.dt_ctrl - self.t_vlm - self.margin;
+        if slack < 0.0 {
+            return 0;
+        }
+        if self.t_ae == 0.0 {
+            return n;
+        }
+        // the same tolerance as a hit time on a grid point: a step that ends on the tick fits
+        let k = (slack / self.t_ae + HIT_TOLERANCE).floor();
+        if k >= n as f64 {
+            n
+        } else {
+            k as usize
+        }
+    }
 }
 
 /// A timestep schedule for chunks of `horizon` actions sampled in `steps` Euler steps.
@@ -87,6 +158,15 @@ impl Schedule {
         Ok(Self { horizon, steps, kind: ScheduleKind::Constant })
     }
 
+    /// The deadline schedule (module docs): the HAS of [`Schedule::horizon_aware`] with `alpha`
+    /// and `u0`, each index then given every Euler step its due tick allows under `timing`.
+    pub fn deadline(horizon: usize, steps: usize, alpha: f64, u0: Option<f64>, timing: DeadlineTiming) -> Result<Self> {
+        let base = Self::horizon_aware(horizon, steps, alpha, u0)?;
+        timing.check()?;
+        let ScheduleKind::HorizonAware { alpha, u0 } = base.kind else { unreachable!("built as HAS") };
+        Ok(Self { horizon, steps, kind: ScheduleKind::Deadline { alpha, u0, timing } })
+    }
+
     /// Prediction horizon `H`.
     pub fn horizon(&self) -> usize {
         self.horizon
@@ -118,31 +198,56 @@ impl Schedule {
         Ok(())
     }
 
-    /// Hit time `u_i` of index `i` under delay `d` (eq. supp2); 1 for prefix indices, 0 for every
-    /// non-prefix index under the constant schedule. Caller guarantees `i < H` and `d < H`.
+    /// Calls `f(i, u_i)` for every index `i` in `d..H` with its hit time (eq. supp2; 0 for
+    /// the constant schedule; the deadline rule of the module docs, kept non-increasing in `i`
+    /// by a running minimum, which moves no index's finalize step). Prefix indices are the
+    /// caller's. Caller guarantees `d < H`.
     #[inline]
-    fn hit_time_unchecked(&self, i: usize, delay: usize) -> f64 {
-        if i < delay {
-            return 1.0;
-        }
-        match self.kind {
-            ScheduleKind::Constant => 0.0,
-            ScheduleKind::HorizonAware { alpha, u0 } => {
-                if i == delay {
-                    u0
-                } else {
-                    let span = (self.horizon - 1 - delay).max(1) as f64;
-                    let x = (i - delay) as f64 / span;
-                    (1.0 - x.powf(alpha)) * u0
+    fn for_each_hit_time(&self, delay: usize, mut f: impl FnMut(usize, f64)) {
+        let mut prev = f64::INFINITY;
+        for i in delay..self.horizon {
+            let u = match self.kind {
+                ScheduleKind::Constant => 0.0,
+                ScheduleKind::HorizonAware { alpha, u0 } => self.has_hit_time(i, delay, alpha, u0),
+                ScheduleKind::Deadline { alpha, u0, timing } => {
+                    let has = self.has_hit_time(i, delay, alpha, u0);
+                    let k_has = self.finalize_step_for(has);
+                    let k = timing.steps_allowed(i, self.steps).max(k_has);
+                    let u = if k == k_has { has } else { (self.steps - k) as f64 / self.steps as f64 };
+                    u.min(prev)
                 }
-            }
+            };
+            prev = u;
+            f(i, u);
         }
+    }
+
+    /// HAS's hit time of index `i >= delay` (eq. supp2).
+    #[inline]
+    fn has_hit_time(&self, i: usize, delay: usize, alpha: f64, u0: f64) -> f64 {
+        if i == delay {
+            u0
+        } else {
+            let span = (self.horizon - 1 - delay).max(1) as f64;
+            let x = (i - delay) as f64 / span;
+            (1.0 - x.powf(alpha)) * u0
+        }
+    }
+
+    /// The Euler step (1-based) after which an index with hit time `u` is final (module docs).
+    #[inline]
+    fn finalize_step_for(&self, u: f64) -> usize {
+        // floor(N * (u + tol)) grid points lie at or below u; they are passed after step N - k.
+        let below = (self.steps as f64 * (u + HIT_TOLERANCE)).floor().max(0.0) as usize;
+        self.steps.saturating_sub(below).clamp(1, self.steps)
     }
 
     /// Hit times `u` for every index, `[H]` (eq. supp2).
     pub fn hit_times(&self, delay: usize) -> Result<Vec<f64>> {
         self.check_delay(delay)?;
-        Ok((0..self.horizon).map(|i| self.hit_time_unchecked(i, delay)).collect())
+        let mut u = vec![1.0; self.horizon];
+        self.for_each_hit_time(delay, |i, ui| u[i] = ui);
+        Ok(u)
     }
 
     /// Local timestep for hit time `u` at global progress `rho` (eq. supp4, non-prefix branch),
@@ -161,9 +266,8 @@ impl Schedule {
         check_rho(rho)?;
         self.check_delay(delay)?;
         crate::error::check_len("local timesteps output", out.len(), self.horizon)?;
-        for (i, t) in out.iter_mut().enumerate() {
-            *t = if i < delay { 0.0 } else { Self::tau_for(self.hit_time_unchecked(i, delay), rho) as f32 };
-        }
+        out[..delay].fill(0.0);
+        self.for_each_hit_time(delay, |i, u| out[i] = Self::tau_for(u, rho) as f32);
         Ok(())
     }
 
@@ -190,24 +294,12 @@ impl Schedule {
         Ok(table)
     }
 
-    /// The Euler step (1-based) after which index `i` is final; 0 for prefix indices.
-    /// Caller guarantees `i < H` and `d < H`. See the module docs for the rule.
-    #[inline]
-    fn finalize_step_unchecked(&self, i: usize, delay: usize) -> usize {
-        if i < delay {
-            return 0;
-        }
-        let n = self.steps as f64;
-        let u = self.hit_time_unchecked(i, delay);
-        // floor(N * (u + tol)) grid points lie at or below u; they are passed after step N - k.
-        let below = (n * (u + HIT_TOLERANCE)).floor().max(0.0) as usize;
-        self.steps.saturating_sub(below).clamp(1, self.steps)
-    }
-
     /// For every index, the Euler step after which it is final (`[H]`, 0 for prefix indices).
     pub fn finalize_steps(&self, delay: usize) -> Result<Vec<usize>> {
         self.check_delay(delay)?;
-        Ok((0..self.horizon).map(|i| self.finalize_step_unchecked(i, delay)).collect())
+        let mut f = vec![0; self.horizon];
+        self.for_each_hit_time(delay, |i, u| f[i] = self.finalize_step_for(u));
+        Ok(f)
     }
 
     /// Checks an execution horizon `s` against delay `d`: `1 <= s <= H - d`.
@@ -227,10 +319,13 @@ impl Schedule {
     /// `[d, d + s - 1]` is final (Alg. 2, "Early stopping").
     pub fn steps_to_finalize(&self, delay: usize, execution_horizon: usize) -> Result<usize> {
         self.check_execution_horizon(delay, execution_horizon)?;
-        Ok((delay..delay + execution_horizon)
-            .map(|i| self.finalize_step_unchecked(i, delay))
-            .max()
-            .unwrap_or(self.steps))
+        let mut most = 0;
+        self.for_each_hit_time(delay, |i, u| {
+            if i < delay + execution_horizon {
+                most = most.max(self.finalize_step_for(u));
+            }
+        });
+        Ok(most)
     }
 
     /// Training timesteps for a batch (Alg. 1): for each sample `b`, given its global timestep
@@ -260,15 +355,14 @@ impl Schedule {
         }
         let rows = tau_out.chunks_exact_mut(h).zip(mask_out.chunks_exact_mut(h));
         for (((taus, masks), &r), (&d, &has)) in rows.zip(rho).zip(delay.iter().zip(use_has)) {
-            for i in 0..h {
-                masks[i] = i >= d;
-                taus[i] = if i < d {
-                    0.0
-                } else if has {
-                    Self::tau_for(self.hit_time_unchecked(i, d), r) as f32
-                } else {
-                    Self::tau_for(0.0, r) as f32
-                };
+            for (i, m) in masks.iter_mut().enumerate() {
+                *m = i >= d;
+            }
+            taus[..d].fill(0.0);
+            if has {
+                self.for_each_hit_time(d, |i, u| taus[i] = Self::tau_for(u, r) as f32);
+            } else {
+                taus[d..].fill(Self::tau_for(0.0, r) as f32);
             }
         }
         Ok(())
@@ -305,6 +399,69 @@ mod tests {
 
     fn has(h: usize, n: usize) -> Schedule {
         Schedule::horizon_aware(h, n, 0.6, None).unwrap()
+    }
+
+    fn timing(dt: f64, t_vlm: f64, t_ae: f64, margin: f64, s: usize) -> DeadlineTiming {
+        DeadlineTiming { dt_ctrl: dt, t_vlm, t_ae, margin, execution_horizon: s }
+    }
+
+    #[test]
+    fn deadline_gives_each_index_the_steps_its_tick_allows() {
+        // pi0.5 on an RTX 4060: t_VLM = 231.4 ms, t_AE = 7.2 ms; FASTER's d = 8, s = 10, N = 10.
+        // Index 8 is due at 266.7 ms: 35.3 ms after the backbone, 4 steps of 7.2 ms (HAS: 1).
+        // Index 9 is due at 300 ms: 68.6 ms, 9 steps. Index 10 and on are capped by the next
+        // request at s = 10 ticks (333.3 ms: 14 steps) and by N: 10.
+        let t = timing(1.0 / 30.0, 0.2314, 0.0072, 0.0, 10);
+        let s = Schedule::deadline(30, 10, 0.6, None, t).unwrap();
+        let f = s.finalize_steps(8).unwrap();
+        assert_eq!(&f[..8], &[0; 8]);
+        assert_eq!(&f[8..11], &[4, 9, 10]);
+        assert!(f[11..].iter().all(|&k| k == 10));
+        let plain = has(30, 10).finalize_steps(8).unwrap();
+        assert_eq!(plain[8], 1);
+        assert_eq!(s.steps_to_finalize(8, 10).unwrap(), 10);
+        // on the grid: index 8's hit time is (N - 4) / N, index 9's (N - 9) / N
+        let u = s.hit_times(8).unwrap();
+        assert!((u[8] - 0.6).abs() < 1e-12 && (u[9] - 0.1).abs() < 1e-12 && u[10] == 0.0);
+        // a 5 ms margin costs index 8 a step: floor(30.3 / 7.2) = 4 -> floor((35.3 - 5) / 7.2) = 4; 15 ms: 2
+        let tight = Schedule::deadline(30, 10, 0.6, None, timing(1.0 / 30.0, 0.2314, 0.0072, 0.015, 10)).unwrap();
+        assert_eq!(tight.finalize_steps(8).unwrap()[8], 2);
+    }
+
+    #[test]
+    fn deadline_without_slack_is_has_and_with_unlimited_slack_is_constant() {
+        for d in [0, 3, 7] {
+            let none = Schedule::deadline(16, 10, 0.6, None, timing(1.0 / 30.0, 10.0, 0.01, 0.0, 8)).unwrap();
+            assert_eq!(none.hit_times(d).unwrap(), has(16, 10).hit_times(d).unwrap());
+            assert_eq!(none.timestep_table(d).unwrap(), has(16, 10).timestep_table(d).unwrap());
+        }
+        // index i is due i ticks after the observation, so with d = 0 index 0 has no time at
+        // all: unlimited slack makes the constant schedule from d = 1 on
+        for d in [1, 3, 7] {
+            let all = Schedule::deadline(16, 10, 0.6, None, timing(10.0, 0.0, 0.01, 0.0, 8)).unwrap();
+            let constant = Schedule::constant(16, 10).unwrap();
+            assert_eq!(all.timestep_table(d).unwrap(), constant.timestep_table(d).unwrap());
+            assert_eq!(all.finalize_steps(d).unwrap(), constant.finalize_steps(d).unwrap());
+            let free = Schedule::deadline(16, 10, 0.6, None, timing(1.0 / 30.0, 0.0, 0.0, 0.0, 8)).unwrap();
+            assert_eq!(free.timestep_table(d).unwrap(), constant.timestep_table(d).unwrap());
+            // t_ae = 0
+        }
+    }
+
+    #[test]
+    fn deadline_rejects_bad_timing() {
+        let ok = timing(1.0 / 30.0, 0.1, 0.01, 0.0, 4);
+        for bad in [
+            DeadlineTiming { dt_ctrl: 0.0, ..ok },
+            DeadlineTiming { dt_ctrl: f64::NAN, ..ok },
+            DeadlineTiming { t_vlm: -0.1, ..ok },
+            DeadlineTiming { t_ae: f64::INFINITY, ..ok },
+            DeadlineTiming { margin: -1e-3, ..ok },
+            DeadlineTiming { execution_horizon: 0, ..ok },
+        ] {
+            assert!(matches!(Schedule::deadline(8, 4, 0.6, None, bad), Err(Error::InvalidArgument(_))), "{bad:?}");
+        }
+        assert!(Schedule::deadline(8, 4, -1.0, None, ok).is_err()); // HAS's own checks hold too
     }
 
     #[test]

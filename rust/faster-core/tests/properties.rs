@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use faster_core::{action_buffer, SamplingPlan, SamplingRun, Schedule, ScheduleKind};
+use faster_core::{action_buffer, DeadlineTiming, SamplingPlan, SamplingRun, Schedule, ScheduleKind};
 use proptest::prelude::*;
 
 /// (H, N, alpha, u0 or default, d); N = 1 with the default u0 = (N-1)/N = 0 included.
@@ -15,7 +15,64 @@ fn grid(n: usize) -> impl Iterator<Item = f64> {
     (0..=4 * n).map(move |k| k as f64 / (4 * n) as f64)
 }
 
+/// (H, N, alpha, d, s, timing): a deadline schedule's inputs, with timings from no slack to a lot.
+fn deadline_config() -> impl Strategy<Value = (usize, usize, f64, usize, usize, DeadlineTiming)> {
+    (2usize..48, 1usize..16, 0.1f64..2.0).prop_flat_map(|(h, n, a)| {
+        (Just(h), Just(n), Just(a), 0..h - 1).prop_flat_map(|(h, n, a, d)| {
+            let timing = (0.01f64..0.1, 0.0f64..0.5, 0.0f64..0.05, 0.0f64..0.02);
+            (Just(h), Just(n), Just(a), Just(d), 1..=h - d, timing).prop_map(|(h, n, a, d, s, (dt, vlm, ae, m))| {
+                (h, n, a, d, s, DeadlineTiming { dt_ctrl: dt, t_vlm: vlm, t_ae: ae, margin: m, execution_horizon: s })
+            })
+        })
+    })
+}
+
 proptest! {
+    #[test]
+    fn deadline_never_fewer_steps_than_has_monotone_and_on_time((h, n, alpha, d, s, t) in deadline_config()) {
+        let dl = Schedule::deadline(h, n, alpha, None, t).unwrap();
+        let has = Schedule::horizon_aware(h, n, alpha, None).unwrap();
+        let (k, k_has) = (dl.finalize_steps(d).unwrap(), has.finalize_steps(d).unwrap());
+        prop_assert_eq!(&k[..d], &k_has[..d]);
+        prop_assert!(k[d..].iter().zip(&k_has[d..]).all(|(a, b)| a >= b && *a <= n), "never fewer: {:?} {:?}", k, k_has);
+        prop_assert!(k[d..].windows(2).all(|w| w[0] <= w[1]), "monotone: {:?}", k);
+        let u = dl.hit_times(d).unwrap();
+        prop_assert!(u[d..].windows(2).all(|w| w[0] >= w[1]), "hit times fall: {:?}", u);
+        for i in d..d + s {
+            // every step beyond HAS's ends by the index's due tick and by the next request
+            let done = t.t_vlm + k[i] as f64 * t.t_ae + t.margin;
+            let due = i.min(s) as f64 * t.dt_ctrl;
+            prop_assert!(k[i] == k_has[i] || done <= due + 1e-9, "index {} final at {} > {}", i, done, due);
+            // and no step more would have
+            if k[i] < n {
+                let more = t.t_vlm + (k[i] + 1) as f64 * t.t_ae + t.margin;
+                prop_assert!(more > due - 1e-9 || t.t_ae == 0.0, "index {} could take step {}", i, k[i] + 1);
+            }
+        }
+        // the table and the finalize steps agree, as for HAS
+        let table = dl.timestep_table(d).unwrap();
+        for i in d..h {
+            prop_assert_eq!(table[k[i] * h + i], 0.0);
+            prop_assert!(table[(k[i] - 1) * h + i] > 0.0);
+        }
+        prop_assert_eq!(dl.steps_to_finalize(d, s).unwrap(), k[d..d + s].iter().copied().max().unwrap());
+    }
+
+    #[test]
+    fn deadline_is_has_without_slack_and_constant_with_unlimited((h, n, alpha, d, s, t) in deadline_config()) {
+        let none = DeadlineTiming { t_vlm: 1e6, ..t };
+        let dl = Schedule::deadline(h, n, alpha, None, none).unwrap();
+        let has = Schedule::horizon_aware(h, n, alpha, None).unwrap();
+        prop_assert_eq!(dl.timestep_table(d).unwrap(), has.timestep_table(d).unwrap());
+        let unlimited = DeadlineTiming { dt_ctrl: 1e6, t_vlm: 0.0, margin: 0.0, execution_horizon: s, ..t };
+        let dl = Schedule::deadline(h, n, alpha, None, unlimited).unwrap();
+        let constant = Schedule::constant(h, n).unwrap();
+        let d = d.max(1); // index 0 is due at the observation's own tick
+        if d < h {
+            prop_assert_eq!(dl.timestep_table(d).unwrap(), constant.timestep_table(d).unwrap());
+        }
+    }
+
     #[test]
     fn tau_in_unit_interval_and_monotone((h, n, alpha, u0, d) in has_config()) {
         let s = Schedule::horizon_aware(h, n, alpha, u0).unwrap();

@@ -12,8 +12,8 @@ use crate::errors::{raise, ErrorKind, OrRaise};
 /// `(tau float32 [B, H], loss_mask bool [B, H])` of a training batch (Alg. 1).
 type TrainingTimesteps<'py> = (Bound<'py, PyArray2<f32>>, Bound<'py, PyArray2<bool>>);
 
-/// A timestep schedule (eq. 5 / supp2 / supp4). Construct it as `faster.HorizonAwareSchedule`
-/// or `faster.ConstantSchedule`.
+/// A timestep schedule (eq. 5 / supp2 / supp4). Construct it as `faster.HorizonAwareSchedule`,
+/// `faster.ConstantSchedule` or `faster.DeadlineSchedule`.
 #[pyclass(subclass, frozen, module = "faster._core")]
 pub(crate) struct Schedule {
     pub(crate) inner: core::Schedule,
@@ -22,18 +22,48 @@ pub(crate) struct Schedule {
 #[pymethods]
 impl Schedule {
     #[new]
-    #[pyo3(signature = (kind, horizon, steps, alpha=0.6, u0=None))]
-    fn new(py: Python<'_>, kind: &str, horizon: i64, steps: i64, alpha: f64, u0: Option<f64>) -> PyResult<Self> {
+    #[pyo3(signature = (kind, horizon, steps, alpha=0.6, u0=None, *, dt_ctrl=None, t_vlm=None, t_ae=None, margin=0.0, execution_horizon=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        kind: &str,
+        horizon: i64,
+        steps: i64,
+        alpha: f64,
+        u0: Option<f64>,
+        dt_ctrl: Option<f64>,
+        t_vlm: Option<f64>,
+        t_ae: Option<f64>,
+        margin: f64,
+        execution_horizon: Option<i64>,
+    ) -> PyResult<Self> {
         let h = usize_arg(py, horizon, "horizon")?;
         let n = usize_arg(py, steps, "steps")?;
+        let timed = [dt_ctrl.is_some(), t_vlm.is_some(), t_ae.is_some(), execution_horizon.is_some()];
         let inner = match kind {
+            "has" | "constant" if timed.iter().any(|&t| t) => {
+                return Err(raise(py, ErrorKind::InvalidArgument, format!("a {kind:?} schedule takes no timing")))
+            }
             "has" => core::Schedule::horizon_aware(h, n, alpha, u0),
             "constant" => core::Schedule::constant(h, n),
+            "deadline" => {
+                let (Some(dt_ctrl), Some(t_vlm), Some(t_ae), Some(s)) = (dt_ctrl, t_vlm, t_ae, execution_horizon)
+                else {
+                    return Err(raise(
+                        py,
+                        ErrorKind::InvalidArgument,
+                        "a 'deadline' schedule needs dt_ctrl, t_vlm, t_ae and execution_horizon",
+                    ));
+                };
+                let s = usize_arg(py, s, "execution_horizon")?;
+                let timing = core::DeadlineTiming { dt_ctrl, t_vlm, t_ae, margin, execution_horizon: s };
+                core::Schedule::deadline(h, n, alpha, u0, timing)
+            }
             other => {
                 return Err(raise(
                     py,
                     ErrorKind::InvalidArgument,
-                    format!("schedule kind must be 'has' or 'constant', got {other:?}"),
+                    format!("schedule kind must be 'has', 'constant' or 'deadline', got {other:?}"),
                 ))
             }
         }
@@ -51,29 +81,42 @@ impl Schedule {
     fn steps(&self) -> usize {
         self.inner.steps()
     }
-    /// "has" or "constant".
+    /// "has", "constant" or "deadline".
     #[getter]
     fn kind(&self) -> &'static str {
         match self.inner.kind() {
             core::ScheduleKind::HorizonAware { .. } => "has",
             core::ScheduleKind::Constant => "constant",
+            core::ScheduleKind::Deadline { .. } => "deadline",
         }
     }
     /// HAS shape exponent alpha (None for the constant schedule).
     #[getter]
     fn alpha(&self) -> Option<f64> {
         match self.inner.kind() {
-            core::ScheduleKind::HorizonAware { alpha, .. } => Some(alpha),
+            core::ScheduleKind::HorizonAware { alpha, .. } | core::ScheduleKind::Deadline { alpha, .. } => Some(alpha),
             core::ScheduleKind::Constant => None,
         }
     }
-    /// Hit time of the first valid action, u_d (None for the constant schedule).
+    /// Hit time of the first valid action under HAS, u_d (None for the constant schedule).
     #[getter]
     fn u0(&self) -> Option<f64> {
         match self.inner.kind() {
-            core::ScheduleKind::HorizonAware { u0, .. } => Some(u0),
+            core::ScheduleKind::HorizonAware { u0, .. } | core::ScheduleKind::Deadline { u0, .. } => Some(u0),
             core::ScheduleKind::Constant => None,
         }
+    }
+    /// A deadline schedule's timing as a dict (dt_ctrl, t_vlm, t_ae, margin, execution_horizon); None otherwise.
+    #[getter]
+    fn timing<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, pyo3::types::PyDict>>> {
+        let core::ScheduleKind::Deadline { timing: t, .. } = self.inner.kind() else { return Ok(None) };
+        let d = pyo3::types::PyDict::new(py);
+        d.set_item("dt_ctrl", t.dt_ctrl)?;
+        d.set_item("t_vlm", t.t_vlm)?;
+        d.set_item("t_ae", t.t_ae)?;
+        d.set_item("margin", t.margin)?;
+        d.set_item("execution_horizon", t.execution_horizon)?;
+        Ok(Some(d))
     }
 
     /// Global progress rho^j = (N - j + 1) / N for j = 1..N+1.
@@ -154,6 +197,17 @@ impl Schedule {
             core::ScheduleKind::Constant => {
                 format!("ConstantSchedule(horizon={}, steps={})", self.inner.horizon(), self.inner.steps())
             }
+            core::ScheduleKind::Deadline { alpha, u0, timing: t } => format!(
+                "DeadlineSchedule(horizon={}, steps={}, alpha={alpha}, u0={u0}, dt_ctrl={}, t_vlm={}, t_ae={}, \
+                 margin={}, execution_horizon={})",
+                self.inner.horizon(),
+                self.inner.steps(),
+                t.dt_ctrl,
+                t.t_vlm,
+                t.t_ae,
+                t.margin,
+                t.execution_horizon
+            ),
         }
     }
 }

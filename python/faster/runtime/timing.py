@@ -1,0 +1,96 @@
+"""The timing a deadline schedule plans with, estimated online from the requests served.
+
+On the virtual clock the latency profile is the timing (:func:`faster.runtime.plan.plan_mode`
+puts it in the plan). On the wall clock the client measures it: each finished streamed request
+gives a sample
+
+- ``t_ae``: one Euler step, ``(finish - ttfa) / (nfe - k)``, where ``k`` is the step that made
+  the first action final (the steps after it, timed at their ends);
+- ``t_vlm``: all that comes before the first step as this client sees it, ``ttfa - k t_ae``: the
+  wire, the server's queue and its backbone pass.
+
+:class:`~faster.serving.ws_client.WebsocketBackend` takes both from the server's ``backbone_ms``
+and ``expert_ms``, adding the difference between the TTFA it measured and the server's (the wire);
+:class:`~faster.runtime.wall_clock.WallClockBackend` from its own stream's report. The estimate
+is a high percentile of each over a sliding window, like the delay estimator's
+(:mod:`faster.runtime.delay`); the first ``warmup`` samples are left out (a model's first calls
+are slow), and until a sample is in the initial timing stands.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InvalidArgumentError
+
+__all__ = ["TimingEstimatorConfig", "TimingEstimator", "timing_sample"]
+
+
+def timing_sample(ttfa: float, finish: float, nfe: int, first_step: int) -> tuple[float, float] | None:
+    """``(t_vlm, t_ae)`` from one request (seconds after it was sent: its TTFA and its end; its
+    Euler steps, and the step of its first final action), or None when no step came after the
+    first action (nothing to time a step by)."""
+    if nfe <= first_step or not (math.isfinite(ttfa) and math.isfinite(finish)):
+        return None
+    t_ae = max(0.0, (finish - ttfa) / (nfe - first_step))
+    return max(0.0, ttfa - first_step * t_ae), t_ae
+
+
+@dataclass(frozen=True)
+class TimingEstimatorConfig:
+    """``window``: samples kept; ``percentile`` of them taken (a high one: a step later than
+    planned makes its action late); ``warmup``: samples left out at the start; ``margin``: the
+    margin (s) every estimate carries, for the jitter beyond the percentile."""
+
+    window: int = 16
+    percentile: float = 90.0
+    warmup: int = 2
+    margin: float = 0.002
+
+    def __post_init__(self) -> None:
+        if self.window < 1 or not 0 < self.percentile <= 100 or self.warmup < 0:
+            raise InvalidArgumentError(f"need window >= 1, 0 < percentile <= 100, warmup >= 0; got {self}")
+        if not (math.isfinite(self.margin) and self.margin >= 0):
+            raise InvalidArgumentError(f"margin must be a finite number >= 0, got {self.margin}")
+
+
+class TimingEstimator:
+    """The online timing (see the module): ``initial`` (``t_vlm``, ``t_ae``, ``margin``) until
+    samples are in, then the percentile of the window with the configured margin."""
+
+    def __init__(self, initial: Mapping[str, float], config: TimingEstimatorConfig | None = None):
+        self.config = config or TimingEstimatorConfig()
+        self.initial = {k: float(initial[k]) for k in ("t_vlm", "t_ae", "margin")}
+        self._vlm: deque[float] = deque(maxlen=self.config.window)
+        self._ae: deque[float] = deque(maxlen=self.config.window)
+        self._seen = 0
+
+    def add(self, t_vlm: float, t_ae: float) -> None:
+        """One request's sample (seconds); the first ``warmup`` are left out."""
+        self._seen += 1
+        if self._seen <= self.config.warmup:
+            return
+        self._vlm.append(float(t_vlm))
+        self._ae.append(float(t_ae))
+
+    @property
+    def samples(self) -> int:
+        """Samples in the window."""
+        return len(self._vlm)
+
+    @property
+    def timing(self) -> dict[str, float]:
+        """``t_vlm``, ``t_ae`` and ``margin`` (seconds) a request plans with now."""
+        if not self._vlm:
+            return dict(self.initial)
+        q = self.config.percentile
+        return {
+            "t_vlm": float(np.percentile(self._vlm, q)),
+            "t_ae": float(np.percentile(self._ae, q)),
+            "margin": self.config.margin,
+        }
