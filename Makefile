@@ -23,7 +23,7 @@ PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 RUNS := runs
 
-.PHONY: help demo test lint test-rust test-python bench develop venv clean data policies policies-peers stage study docs ablation ablation-ft lerobot-policies lerobot-study
+.PHONY: help demo test lint test-rust test-python bench develop venv clean data policies policies-peers stage study docs ablation ablation-ft lerobot-policies lerobot-study deadline-policies deadline-study
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -290,6 +290,40 @@ lerobot-study: lerobot-policies
 	  [ -f $$f ] || $(FASTER) eval --task $$t --modes sync,async,ttrtc,faster $(call lr_policies,$$t) --profile $$p $$s \
 	    --episodes 100 --seed 1000 --jobs 2 --json $$f --no-progress || exit 1; \
 	done; done
+
+# Hit times from deadlines (docs/deadline.md): the deadline mode in the study's six cells, first
+# with the shipped FASTER policy as it is, then with the shipped policy fine-tuned 1000 more steps
+# on its task's demonstrations two ways from the same start, with the same data, budget, seed and
+# options (the shipped variant's: `variant` above, its final tokens out of the loss): faster (as
+# it was trained) and deadline (a half of its HAS rows take the deadline table of one of the
+# task's cells, DL_CELLS_TASK: PROFILE:S). runs/deadline-ft/deadline-policy/TASK/faster links the
+# deadline run under the variant name its mode loads (benches/eval_latency.py --checkpoints).
+# About 7 minutes a training with two at once; the evaluations about 40 minutes.
+DL := $(RUNS)/deadline-ft
+DL_FT := $(FT_COMMON) $(OLD_NORM) --steps 1000 --lr 3e-4 --warmup-steps 50 $(LIVE)
+DL_CELLS_pick := pi05-4060:14,pi05-4090:7
+DL_CELLS_reaction := pi05-4090:3,pi05-4060:10,xvla-4090:2,xvla-4060:9
+DL_EVAL := --horizons benches/results/deadline/horizons.json --jobs 2
+DL_OUT := benches/results/deadline
+.PRECIOUS: $(DL)/%/faster $(DL)/%/deadline
+$(DL)/%/faster: | data/%/dataset.json
+	$(FASTER) train --init $(CKPT)/$*/faster --data data/$* --out $@ $(DL_FT) $(call variant,$*,faster)
+$(DL)/%/deadline: | data/%/dataset.json
+	$(FASTER) train --init $(CKPT)/$*/faster --data data/$* --out $@ $(DL_FT) $(call variant,$*,faster) \
+	  --deadline-p 0.5 --deadline-cells $(DL_CELLS_$*)
+deadline-policies: $(foreach t,reaction pick,$(DL)/$(t)/faster $(DL)/$(t)/deadline)
+	for t in reaction pick; do mkdir -p $(DL)/deadline-policy/$$t && ln -sfn $(abspath $(DL))/$$t/deadline $(DL)/deadline-policy/$$t/faster; done
+deadline-study: deadline-policies
+	$(PY) benches/eval_latency.py --modes deadline $(DL_EVAL) --out $(DL_OUT)
+	$(PY) benches/eval_latency.py --modes faster $(DL_EVAL) --checkpoints $(DL) --out $(DL_OUT)/control
+	$(PY) benches/eval_latency.py --modes deadline $(DL_EVAL) --checkpoints $(DL)/deadline-policy --out $(DL_OUT)/trained
+	$(PY) benches/eval_latency.py --modes deadline $(DL_EVAL) --checkpoints $(DL) --out $(DL_OUT)/control-deadline \
+	  --cells pick:pi05-4060
+	$(PY) benches/eval_latency.py --modes faster $(DL_EVAL) --checkpoints $(DL)/deadline-policy --out $(DL_OUT)/trained-faster \
+	  --cells pick:pi05-4060
+	$(PY) benches/deadline_openloop.py
+	$(PY) benches/deadline_wall.py
+	$(PY) benches/deadline_study.py
 
 clean:
 	rm -rf $(VENV) target

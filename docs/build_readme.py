@@ -664,6 +664,21 @@ def replicas_repeats() -> str:
     return _bench("bench_replicas").render_repeats(_load("replicas.json"))
 
 
+def deadline_cells(key: str) -> Callable[[], str]:
+    """The deadline mode in the study's cells (``benches/deadline_study.py``), ``key``: ``as_is``
+    (the shipped FASTER policy) or ``trained`` (the fine-tuned pair)."""
+
+    def render() -> str:
+        return _bench("deadline_study").table(_load("deadline/summary.json")[key])
+
+    return render
+
+
+def deadline_openloop() -> str:
+    """Open-loop error per index at each cell's d, HAS / deadline / constant (``benches/deadline_openloop.py``)."""
+    return _bench("deadline_openloop").table(_load("deadline/openloop.json"))
+
+
 def _pilot(policy: str) -> dict:
     return _load(f"pilot/pilot_{policy}_constant.json")
 
@@ -1025,6 +1040,15 @@ PAGES: dict[str, dict[str, Callable[[], str]]] = {
         "benches/results/replicas.json#capacity": replicas_capacity,
         "benches/results/replicas.json#failover": replicas_failover,
         "benches/results/replicas.json#repeats": replicas_repeats,
+    },
+    "docs/deadline.md": {
+        "benches/results/deadline/summary.json#as_is": deadline_cells("as_is"),
+        "benches/results/deadline/summary.json#trained": deadline_cells("trained"),
+        "benches/results/deadline/summary.json#crossed": lambda: _bench("deadline_study").crossed_table(
+            _load("deadline/summary.json")["crossed"]
+        ),
+        "benches/results/deadline/openloop.json": deadline_openloop,
+        "benches/results/deadline/wall.json": lambda: _bench("deadline_wall").table(_load("deadline/wall.json")),
     },
     "docs/pilot.md": {
         "benches/results/pilot/pilot_*.json#straightness": pilot_straightness,

@@ -79,13 +79,15 @@ def test_on_the_virtual_clock_deadline_keeps_fasters_plan_and_every_action_is_on
 
 
 def test_the_timing_estimator_takes_a_high_percentile_after_its_warm_up():
-    from faster.runtime.timing import TimingEstimator, TimingEstimatorConfig, timing_sample
+    from faster.runtime.timing import NO_SLACK, TimingEstimator, TimingEstimatorConfig, timing_sample
 
     # a request sent at 0: its first action final after step 2 at 0.07 s, its last (step 6) at 0.11 s
     assert timing_sample(0.07, 0.11, 6, 2) == pytest.approx((0.05, 0.01))
     assert timing_sample(0.07, 0.07, 2, 2) is None  # no step after the first action: nothing to time
-    est = TimingEstimator({"t_vlm": 0.2, "t_ae": 0.02, "margin": 0.004}, TimingEstimatorConfig(window=4, warmup=1))
-    assert est.timing == {"t_vlm": 0.2, "t_ae": 0.02, "margin": 0.004}  # the initial timing until a sample
+    initial = {"t_vlm": 0.2, "t_ae": 0.02, "margin": 0.004}
+    assert TimingEstimator(initial, TimingEstimatorConfig(cautious=False)).timing == initial
+    est = TimingEstimator(initial, TimingEstimatorConfig(window=4, warmup=1))
+    assert est.timing == {**initial, "t_vlm": NO_SLACK}  # no slack until a sample: HAS exactly
     est.add(9.0, 9.0)  # the warm-up: left out
     assert est.samples == 0
     for v in (0.05, 0.06, 0.07, 0.08, 0.09):  # the window keeps the last 4
@@ -95,6 +97,10 @@ def test_the_timing_estimator_takes_a_high_percentile_after_its_warm_up():
     assert got["t_ae"] == pytest.approx(np.percentile([0.006, 0.007, 0.008, 0.009], 90)) and got["margin"] == 0.002
     with pytest.raises(InvalidArgumentError):
         TimingEstimatorConfig(percentile=0)
+    no_slack = faster.DeadlineSchedule(
+        30, 10, dt_ctrl=1 / 30, t_vlm=NO_SLACK, t_ae=0.02, margin=0.0, execution_horizon=9
+    )
+    np.testing.assert_array_equal(no_slack.timestep_table(5), faster.HorizonAwareSchedule(30, 10).timestep_table(5))
 
 
 @pytest.mark.slow

@@ -253,6 +253,47 @@ def test_the_independent_schedule_draws_a_flow_time_per_token_and_keeps_the_pref
     assert result["history"][-1]["val_has"] < result["history"][0]["val_has"]
 
 
+def test_deadline_rows_take_their_cells_deadline_table_and_the_others_keep_theirs(tmp_path):
+    from faster.policy.config import deadline_cells
+    from faster.runtime.latency import PROFILES
+    from faster.training.train import _Trainer as Trainer
+
+    cfg = tiny_config(
+        tmp_path, steps=2, max_delay=4, mix_p=0.5, deadline_p=0.5, deadline_cells="pi05-4060:6,xvla-4090:2"
+    )
+    trainer = Trainer(cfg)
+    h = trainer.pcfg.horizon
+    draws = draw_training_times(np.random.default_rng(0), 4000, cfg, horizon=h)
+    dl, cell = draws["deadline"], draws["deadline_cell"]
+    assert not (dl & ~draws["use_has"]).any()  # only HAS rows take a deadline table
+    assert abs(dl.mean() - 0.25) < 0.03 and abs((cell[dl] == 1).mean() - 0.5) < 0.05  # p * mix_p; cells uniform
+    tau, _ = trainer._timesteps(draws)
+    scheds = trainer.deadline_schedules
+    p = PROFILES["pi05-4060"]
+    assert scheds[0].timing == {
+        "dt_ctrl": 1 / 30,
+        "t_vlm": p.t_vlm,
+        "t_ae": p.t_ae,
+        "margin": 0.002,
+        "execution_horizon": 6,
+    }
+    for b in range(300):
+        rho, d = draws["rho"][b], draws["delay"][b]
+        sched = scheds[cell[b]] if dl[b] else trainer.schedule if draws["use_has"][b] else None
+        want = sched.local_timesteps(rho, d) if sched else np.where(np.arange(h) < d, 0.0, rho)
+        np.testing.assert_allclose(tau[b].numpy(), want, rtol=1e-6, atol=1e-7)
+    val, _ = trainer._timesteps(draws, np.ones(4000, bool))  # validation: the plain HAS rows
+    np.testing.assert_allclose(val[0].numpy(), trainer.schedule.local_timesteps(draws["rho"][0], draws["delay"][0]))
+    without = draw_training_times(np.random.default_rng(0), 4000, tiny_config(tmp_path, max_delay=4), horizon=h)
+    assert "deadline" not in without and np.array_equal(without["rho"], draws["rho"])  # no draw moves
+    assert deadline_cells("pi05-4060:14, xvla-4060:9") == [("pi05-4060", 14), ("xvla-4060", 9)]
+    for bad in ("pi05-4060", "gpu:3", "pi05-4060:0"):
+        with pytest.raises(InvalidArgumentError, match="PROFILE:S"):
+            tiny_config(tmp_path, mix_p=0.5, deadline_p=0.5, deadline_cells=bad)
+    with pytest.raises(InvalidArgumentError, match="needs HAS rows"):
+        tiny_config(tmp_path, mix_p=0.0, deadline_p=0.5, deadline_cells="pi05-4060:6")
+
+
 def test_dataset_round_trip_and_chunks(tmp_path):
     eps = synthetic_episodes(3, state_dim=6, action_dim=4, image_size=32, length=10, seed=1)
     write_dataset(tmp_path / "ds", eps, meta={"task": "toy"})

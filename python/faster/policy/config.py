@@ -322,6 +322,11 @@ class TrainConfig:
     # scale staircase_jitter, the rest plain flow matching (shared rho, no prefix); mix_p unused
     staircase_p: float = 0.0
     staircase_jitter: float = 0.05
+    # The deadline schedule's patterns (faster.schedule.DeadlineSchedule): a share deadline_p of the
+    # HAS rows takes the deadline table of one of deadline_cells ("PROFILE:S,...": a latency
+    # profile's timing and the execution horizon s its cell runs), drawn uniformly
+    deadline_p: float = 0.0
+    deadline_cells: str = ""
     num_steps: int = 10  # N, fixes the default u0 = (N - 1)/N
     rho_dist: str = "beta"  # "beta" (official code) or "uniform" (the paper's text)
     val_fraction: float = 0.1
@@ -358,6 +363,13 @@ class TrainConfig:
             "stale_prefix and perception_lag are two models of the same prefix: set one of them",
         )
         need(0.0 <= self.staircase_p <= 1.0, f"staircase_p must be in [0, 1], got {self.staircase_p}")
+        need(0.0 <= self.deadline_p <= 1.0, f"deadline_p must be in [0, 1], got {self.deadline_p}")
+        need(
+            not self.deadline_p or (self.mix_p > 0 and bool(self.deadline_cells)),
+            "deadline_p needs HAS rows (mix_p > 0) and the cells whose timing they take (deadline_cells)",
+        )
+        if self.deadline_cells:
+            deadline_cells(self.deadline_cells)  # names a profile and an s >= 1 each
         need(
             math.isfinite(self.staircase_jitter) and 0.0 <= self.staircase_jitter <= 0.5,
             f"staircase_jitter must be in [0, 0.5], got {self.staircase_jitter}",
@@ -411,6 +423,22 @@ def _int_list(text: str) -> tuple[int, ...]:
         return tuple(sorted({int(v) for v in str(text).split(",") if v.strip()}))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+
+
+def deadline_cells(spec: str) -> list[tuple[str, int]]:
+    """``"PROFILE:S,..."`` (``TrainConfig.deadline_cells``) as ``[(profile name, s), ...]``;
+    refuses an unknown profile or an s below 1, naming them."""
+    from ..runtime.latency import PROFILES
+
+    out = []
+    for part in spec.split(","):
+        name, sep, s = part.strip().partition(":")
+        if name not in PROFILES or not sep or not s.isdigit() or int(s) < 1:
+            raise InvalidArgumentError(
+                f"deadline_cells is PROFILE:S,... with PROFILE one of {sorted(PROFILES)} and S >= 1, got {part!r}"
+            )
+        out.append((name, int(s)))
+    return out
 
 
 def add_train_arguments(parser) -> None:

@@ -14,7 +14,10 @@ and ``expert_ms``, adding the difference between the TTFA it measured and the se
 :class:`~faster.runtime.wall_clock.WallClockBackend` from its own stream's report. The estimate
 is a high percentile of each over a sliding window, like the delay estimator's
 (:mod:`faster.runtime.delay`); the first ``warmup`` samples are left out (a model's first calls
-are slow), and until a sample is in the initial timing stands.
+are slow). Until a sample is in, the requests plan with no slack at all (``t_vlm`` of
+:data:`NO_SLACK`: the deadline schedule is then HAS exactly), unless ``cautious`` is off and the
+initial timing (the profile's) stands: on the wall clock the wire and the queue come on top of a
+profile's t_vlm (2-4 ms here), so its first requests would plan steps that end late.
 """
 
 from __future__ import annotations
@@ -24,11 +27,12 @@ from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-import numpy as np
-
 from ..errors import InvalidArgumentError
 
-__all__ = ["TimingEstimatorConfig", "TimingEstimator", "timing_sample"]
+__all__ = ["TimingEstimatorConfig", "TimingEstimator", "timing_sample", "NO_SLACK"]
+
+#: A ``t_vlm`` (seconds) past any tick: the deadline schedule gives no index a step beyond HAS's.
+NO_SLACK = 3600.0
 
 
 def timing_sample(ttfa: float, finish: float, nfe: int, first_step: int) -> tuple[float, float] | None:
@@ -45,12 +49,14 @@ def timing_sample(ttfa: float, finish: float, nfe: int, first_step: int) -> tupl
 class TimingEstimatorConfig:
     """``window``: samples kept; ``percentile`` of them taken (a high one: a step later than
     planned makes its action late); ``warmup``: samples left out at the start; ``margin``: the
-    margin (s) every estimate carries, for the jitter beyond the percentile."""
+    margin (s) every estimate carries, for the jitter beyond the percentile; ``cautious``: no slack
+    until a sample is in (else the initial timing)."""
 
     window: int = 16
     percentile: float = 90.0
     warmup: int = 2
     margin: float = 0.002
+    cautious: bool = True
 
     def __post_init__(self) -> None:
         if self.window < 1 or not 0 < self.percentile <= 100 or self.warmup < 0:
@@ -87,10 +93,17 @@ class TimingEstimator:
     def timing(self) -> dict[str, float]:
         """``t_vlm``, ``t_ae`` and ``margin`` (seconds) a request plans with now."""
         if not self._vlm:
-            return dict(self.initial)
+            return {**self.initial, "t_vlm": NO_SLACK} if self.config.cautious else dict(self.initial)
         q = self.config.percentile
-        return {
-            "t_vlm": float(np.percentile(self._vlm, q)),
-            "t_ae": float(np.percentile(self._ae, q)),
-            "margin": self.config.margin,
-        }
+        return {"t_vlm": _percentile(self._vlm, q), "t_ae": _percentile(self._ae, q), "margin": self.config.margin}
+
+
+def _percentile(values, q: float) -> float:
+    """numpy's linear percentile of a few values, in plain Python: this runs on the control
+    thread before each request, and numpy's first ``percentile`` call costs about 14 ms (measured:
+    a request sent that late had its deadline steps end after their ticks)."""
+    s = sorted(values)
+    pos = (len(s) - 1) * q / 100.0
+    lo = int(pos)
+    hi = min(lo + 1, len(s) - 1)
+    return float(s[lo] + (s[hi] - s[lo]) * (pos - lo))

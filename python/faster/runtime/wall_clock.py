@@ -126,8 +126,8 @@ class WallClockBackend(EpisodeClock):
         self._in_flight = False
         report = {"request": request.id, "step": request.step, "ttfa": first, "finish": end - start}
         sample = None if first is None or first_step is None else timing_sample(first, end - start, nfe, first_step)
-        if sample is not None:
-            report["t_vlm"], report["t_ae"] = sample
+        if sample is not None:  # t_vlm from the observation's capture: the wait for the worker too
+            report["t_vlm"], report["t_ae"] = sample[0] + max(0.0, start - request.time), sample[1]
         self.reports.append(report)
 
 

@@ -331,7 +331,10 @@ class WebsocketBackend(EpisodeClock):
             step=request.step,
             timing=args["timing"],
         ).encode()  # packed here, on the control thread
-        self._loop.call_soon_threadsafe(self._send, request.id, frame, self.clock())
+        now = self.clock()
+        # how long after its observation's capture the request goes (the tick's own work, a late tick)
+        lag = 0.0 if self._t0 is None else max(0.0, now - (self._t0 + request.time))
+        self._loop.call_soon_threadsafe(self._send, request.id, frame, now, lag)
 
     def poll(self, now: float) -> list[Delivery]:
         out = []
@@ -360,8 +363,8 @@ class WebsocketBackend(EpisodeClock):
         self.reports.append({"request": request_id, "ttfa": info["ttfa"], "finish": None, "failed": why})
         self._deliver(Delivery(request_id, np.zeros(0, np.int64), np.zeros((0, 0), np.float32), done=True, failed=True))
 
-    def _send(self, request_id: int, frame: bytes, submitted: float) -> None:
-        self._pending[request_id] = {"submitted": submitted, "last": submitted, "ttfa": None}
+    def _send(self, request_id: int, frame: bytes, submitted: float, lag: float = 0.0) -> None:
+        self._pending[request_id] = {"submitted": submitted, "last": submitted, "ttfa": None, "lag": lag}
         if self._ws is None:
             self.counts["failed_sends"] += 1
             return self._fail(request_id, "disconnected")
@@ -411,8 +414,11 @@ class WebsocketBackend(EpisodeClock):
             }
             t = frame.timing
             if t.backbone_ms is not None and t.expert_ms is not None and t.ttfa_ms is not None and info["ttfa"]:
-                # the timing a deadline schedule plans with, as this client sees it: the wire added
-                report["t_vlm"] = (t.queue_ms + t.backbone_ms) / 1e3 + max(0.0, info["ttfa"] - t.ttfa_ms / 1e3)
+                # the timing a deadline schedule plans with, from the observation's capture: the
+                # request's lag behind it, the wire, the server's queue and backbone pass
+                wire = max(0.0, info["ttfa"] - t.ttfa_ms / 1e3)
+                report["t_vlm"] = info["lag"] + (t.queue_ms + t.backbone_ms) / 1e3 + wire
+                report["lag"] = info["lag"]
                 report["t_ae"] = t.expert_ms / 1e3
             self.reports.append(report)
             actions = frame.actions if frame.chunk else np.zeros((0, 0), np.float32)

@@ -58,6 +58,8 @@ RESUME_FIXED = (
     "independent",
     "staircase_p",
     "staircase_jitter",
+    "deadline_p",
+    "deadline_cells",
     "max_delay",
     "delay_dist",
     "prefix_noise",

@@ -139,6 +139,8 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
     ablation of the paper's Table 6); with ``cfg.staircase_p`` the ``tau_tokens`` of pi-R^2's
     fine-tuning: its staircase ``clamp((i - d) / (H - 2d), 0, 1)`` plus U(-j, j) jitter on a
     share staircase_p of the rows, the rest plain flow matching (tau = rho, d = 0).
+    With ``cfg.deadline_p`` also ``deadline`` [B] (the HAS rows that take the deadline table
+    instead) and ``deadline_cell`` [B] (which of ``cfg.deadline_cells``).
     The prefix i < d gets tau 0 and no loss either way (:meth:`_Trainer._timesteps`)."""
 
     def draw_rho(size):
@@ -154,6 +156,10 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
         d = rng.choice(d_max + 1, size=batch, p=delay_probabilities(cfg, horizon))
     use_has = rng.random(batch) < cfg.mix_p
     draws = {"rho": rho, "delay": d, "use_has": use_has}
+    if cfg.deadline_p:  # a share of the HAS rows takes a deadline table, each of a cell drawn uniformly
+        cells = cfg.deadline_cells.count(",") + 1
+        draws["deadline"] = use_has & (rng.random(batch) < cfg.deadline_p)
+        draws["deadline_cell"] = rng.integers(0, cells, size=batch)
     if cfg.independent:
         draws["tau_tokens"] = draw_rho((batch, horizon))
     if cfg.staircase_p:
@@ -164,6 +170,34 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
         jitter = rng.uniform(-cfg.staircase_jitter, cfg.staircase_jitter, size=(batch, horizon))
         draws.update(delay=np.where(stair, d, 0), use_has=np.zeros(batch, bool), stair=stair, jitter=jitter)
     return draws
+
+
+def deadline_training_schedules(has, cells: str) -> list:
+    """The :class:`~faster.schedule.DeadlineSchedule` of each of ``cells`` (``TrainConfig.
+    deadline_cells``) on the HAS ``has``: the profile's timing as the cell's plan takes it (its
+    t_vlm, its t_ae, its network delay plus the default margin) and the cell's s."""
+    from ..policy.config import deadline_cells
+    from ..runtime.latency import PROFILES
+    from ..runtime.plan import DEADLINE_MARGIN
+    from ..schedule import DeadlineSchedule
+
+    out = []
+    for name, s in deadline_cells(cells) if cells else []:
+        p = PROFILES[name]
+        out.append(
+            DeadlineSchedule(
+                has.horizon,
+                has.steps,
+                has.alpha,
+                has.u0,
+                dt_ctrl=1 / 30,
+                t_vlm=p.t_vlm,
+                t_ae=p.t_ae,
+                margin=p.network + DEADLINE_MARGIN,
+                execution_horizon=s,
+            )
+        )
+    return out
 
 
 def staircase_tokens(draws: dict[str, np.ndarray], horizon: int) -> np.ndarray:
@@ -393,6 +427,7 @@ class _Trainer:
         )
         self.ema = {k: p.detach().clone() for k, p in self.net.named_parameters()} if cfg.ema_decay > 0 else None
         self.schedule = HorizonAwareSchedule(self.pcfg.horizon, cfg.num_steps, cfg.alpha, cfg.u0)
+        self.deadline_schedules = deadline_training_schedules(self.schedule, cfg.deadline_cells)
         rank_seed = cfg.seed + 7919 * self.dd.rank
         events = None
         if cfg.perception_lag:
@@ -454,6 +489,11 @@ class _Trainer:
             tau, mask = self.schedule.training_timesteps(
                 draws["rho"], draws["delay"], draws["use_has"] if use_has is None else use_has
             )
+            if use_has is None and "deadline" in draws:  # those rows' deadline tables (validation: none)
+                for c, sched in enumerate(self.deadline_schedules):
+                    rows = np.flatnonzero(draws["deadline"] & (draws["deadline_cell"] == c))
+                    if len(rows):
+                        tau[rows] = sched.training_timesteps(draws["rho"][rows], draws["delay"][rows], True)[0]
             tau, mask = torch.from_numpy(tau), torch.from_numpy(mask)
         keep = self.cfg.final_token_loss if final_token_loss is None else final_token_loss
         return tau.to(self.device), loss_mask(tau, mask, keep).to(self.device)
