@@ -8,8 +8,9 @@ robot client in this process at 30 Hz over a websocket, ``--ticks`` ticks per ru
 deadline in turn, ``--repeats`` times. The deadline client measures its timing online
 (:class:`faster.runtime.timing.TimingEstimator`, the default 2 ms margin). Per run it reports stalls
 after the start-up, actions dropped late (in after their tick: never executed), and the jitter: how
-far each request's ``t_vlm + k t_ae`` (k = 6, the most steps an index gets here) lay beyond the plan
-from the window's 90th percentiles. Prints a table and writes benches/results/deadline/wall.json.
+far each request's ``t_vlm + k t_ae`` (k = 6, the most steps an index gets here) lay beyond what
+the estimate planned it with (the largest of the 16 requests before it, the estimator's default),
+and beyond the window's 90th percentiles. Prints a table and writes benches/results/deadline/wall.json.
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ def run(mode: str, profile: str, ticks: int) -> dict:
     vlm = np.array([r["t_vlm"] for r in served]) * 1e3
     ae = np.array([r["t_ae"] for r in served]) * 1e3
     beyond = (vlm + 6 * ae) - (np.percentile(vlm, 90) + 6 * np.percentile(ae, 90))
+    w = 16  # the estimator's window: each request against the plan from the ones before it
+    over_plan = [vlm[i] + 6 * ae[i] - (vlm[i - w : i].max() + 6 * ae[i - w : i].max()) for i in range(w, len(vlm))]
     return {
         "mode": mode,
         "delay": plan.delay,
@@ -65,6 +68,7 @@ def run(mode: str, profile: str, ticks: int) -> dict:
         "t_vlm_ms": {q: float(np.percentile(vlm, q)) for q in (50, 90, 99, 100)},
         "t_ae_ms": {q: float(np.percentile(ae, q)) for q in (50, 90, 99, 100)},
         "beyond_p90_ms_max": float(beyond.max()),
+        "beyond_plan_ms_max": float(max(over_plan)) if over_plan else None,
     }
 
 
@@ -72,15 +76,15 @@ def table(result: dict) -> str:
     """The runs' table (docs/deadline.md renders it)."""
     lines = [
         "| run | mode | d, s | requests | stalls | dropped late | t_vlm p50 / p90 / max | t_ae p90 "
-        "| beyond the p90 plan, max |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| beyond the window's p90, max | beyond the plan, max |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for i, r in enumerate(result["runs"]):
         v = r["t_vlm_ms"]
         lines.append(
             f"| {i // 2 + 1} | {r['mode']} | {r['delay']}, {r['execution_horizon']} | {r['requests']} | {r['stalls']} "
             f"| {r['dropped_late']} | {v['50']:.1f} / {v['90']:.1f} / {v['100']:.1f} ms | {r['t_ae_ms']['90']:.1f} ms "
-            f"| {r['beyond_p90_ms_max']:.2f} ms |"
+            f"| {r['beyond_p90_ms_max']:.2f} ms | {r['beyond_plan_ms_max']:+.2f} ms |"
         )
     return "\n".join(lines)
 

@@ -35,9 +35,9 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
 
     def producer():
         try:
-            for step in range(n):
+            for step in range(n + 1):  # step n: a single write, so that every step < n has a next one
                 # A first (provisional) write, then the replacement; both carry the step number.
-                for version in (0.25, 0.5):
+                for version in (0.25, 0.5) if step < n else (0.5,):
                     a = np.full(dim, step + version, np.float32)
                     while True:
                         try:
@@ -52,16 +52,18 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
     def consumer():
         t = 0
         while t < n:
-            a = buf.take(t)
-            if a is None:
+            early = buf.peek(t)  # racing the rewrite: either version, never a mix
+            if early is not None and (not (early == early[0]).all() or early[0] not in (t + 0.25, t + 0.5)):
+                errors.append(AssertionError(f"torn or foreign action at step {t}: {early}"))
+            if buf.peek(t + 1) is None:  # step t + 1 comes after both writes of step t
                 if errors or time.monotonic() > deadline:  # the producer gave up, or time is up
-                    errors.append(TimeoutError(f"step {t} never came"))
+                    errors.append(TimeoutError(f"step {t + 1} never came"))
                     return
                 continue
-            if not (a == a[0]).all():
-                errors.append(AssertionError(f"torn action at step {t}: {a}"))
-            if int(a[0]) != t:
-                errors.append(AssertionError(f"step {t} got the action of step {a[0]}"))
+            a = buf.take(t)
+            if a is None or not (a == a[0]).all():
+                errors.append(AssertionError(f"step {t} missing or torn: {a}"))
+                return
             seen[t] = float(a[0])
             t += 1
         final_state["floor"] = buf.floor()
@@ -75,8 +77,11 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
     assert not any(th.is_alive() for th in threads), "threads did not finish"
     assert not errors, errors[:3]
     assert sorted(seen) == list(range(n)), "every step was delivered"
-    # Older steps are gone once the consumer has moved on: only the last step is still held.
-    assert final_state == {"floor": n - 1, "pending": 1}
+    # the later write wins: taken after step t + 1 was in, step t holds its replacement
+    wrong = {t: v for t, v in seen.items() if v != t + 0.5}
+    assert not wrong, f"{len(wrong)} steps kept their first write, e.g. {list(wrong.items())[:3]}"
+    # Older steps are gone once the consumer has moved on: the last taken and the sentinel remain.
+    assert final_state == {"floor": n - 1, "pending": 2}
 
 
 def test_older_steps_are_dropped_after_take():

@@ -160,7 +160,7 @@ def test_each_sampling_schedule_says_its_table_and_whether_it_guides(tiny):
     from faster.runtime.latency import profile
     from faster.schedule import SCHEDULES, sampling_schedule
 
-    # has, constant, rtc, rtc-sg, pir2, bid: which guide, and which pay a VJP per step
+    # has, constant, rtc, rtc-sg, pir2, bid, deadline: which guide, and which pay a VJP per step
     assert [
         (sampling_schedule(s).guided, sampling_schedule(s).guided and sampling_schedule(s).vjp) for s in SCHEDULES
     ] == [
@@ -170,8 +170,9 @@ def test_each_sampling_schedule_says_its_table_and_whether_it_guides(tiny):
         (True, False),
         (False, False),
         (True, False),
+        (False, False),
     ]
-    assert [sampling_schedule(s).expert_factor for s in SCHEDULES] == [1, 1, 3, 1, 1, 30]  # the compute count
+    assert [sampling_schedule(s).expert_factor for s in SCHEDULES] == [1, 1, 3, 1, 1, 30, 1]  # the compute count
     for s in SCHEDULES:  # the policy's timestep table of each
         assert tiny.schedule(s) is tiny.schedule(sampling_schedule(s).timesteps)
     with pytest.raises(InvalidArgumentError, match="schedule must be one of"):

@@ -86,7 +86,7 @@ def test_the_timing_estimator_takes_a_high_percentile_after_its_warm_up():
     assert timing_sample(0.07, 0.07, 2, 2) is None  # no step after the first action: nothing to time
     initial = {"t_vlm": 0.2, "t_ae": 0.02, "margin": 0.004}
     assert TimingEstimator(initial, TimingEstimatorConfig(cautious=False)).timing == initial
-    est = TimingEstimator(initial, TimingEstimatorConfig(window=4, warmup=1))
+    est = TimingEstimator(initial, TimingEstimatorConfig(window=4, warmup=1, percentile=90))
     assert est.timing == {**initial, "t_vlm": NO_SLACK}  # no slack until a sample: HAS exactly
     est.add(9.0, 9.0)  # the warm-up: left out
     assert est.samples == 0
@@ -134,8 +134,9 @@ def test_on_the_wall_clock_the_client_measures_the_timing_it_plans_with(tiny):
     est = client.timing_estimator.timing
     served = [r for r in backend.reports if "server" in r]  # (not the one in flight at the close)
     kept = [r for r in served if r.get("t_ae") is not None][1:][-16:]  # after the warm-up, the window
-    assert est["t_ae"] == pytest.approx(np.percentile([r["server"]["expert_ms"] / 1e3 for r in kept], 90))
-    assert est["t_vlm"] == pytest.approx(np.percentile([r["t_vlm"] for r in kept], 90))
+    q = cfg.adapt_timing.percentile
+    assert est["t_ae"] == pytest.approx(np.percentile([r["server"]["expert_ms"] / 1e3 for r in kept], q))
+    assert est["t_vlm"] == pytest.approx(np.percentile([r["t_vlm"] for r in kept], q))
     for r in kept:  # the padded pace is a floor of what the client measures; the wire adds to t_vlm
         t = r["server"]
         assert t["expert_ms"] >= prof.t_ae * 1e3 * 0.99 and r["t_vlm"] >= (t["queue_ms"] + t["backbone_ms"]) / 1e3

@@ -570,9 +570,13 @@ def test_exp_delays_draw_the_small_delays_most_often(policies):
     *_, delay = draw_timesteps(policies["pi05"], 20000, cfg, np.random.default_rng(0))
     freq = np.bincount(delay, minlength=9) / len(delay)
     w = np.exp(-4.0 * np.arange(9) / 8)
-    np.testing.assert_allclose(freq, w / w.sum(), atol=0.01)
+
+    def binomially_close(f, p, n):  # each bin within 4.5 standard errors (the tail bins are ~0.01)
+        assert np.all(np.abs(f - p) < 4.5 * np.sqrt(p * (1 - p) / n)), (f, p)
+
+    binomially_close(freq, w / w.sum(), len(delay))
     *_, uniform = draw_timesteps(policies["pi05"], 20000, FasterLossConfig(max_delay=8), np.random.default_rng(0))
-    np.testing.assert_allclose(np.bincount(uniform, minlength=9) / 20000, np.full(9, 1 / 9), atol=0.01)
+    binomially_close(np.bincount(uniform, minlength=9) / 20000, np.full(9, 1 / 9), 20000)
 
 
 def test_the_studys_init_is_a_smolvla_for_the_dataset_in_the_robots_units(tmp_path):

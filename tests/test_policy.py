@@ -459,7 +459,8 @@ def test_half_precision_checkpoint_loads_as_float32(tmp_path, tiny):
     torch.testing.assert_close(loaded.model.action_std, tiny.model.action_std, rtol=0, atol=0)
     obs = tiny.example_observation()
     noise = torch.randn(tiny.config.horizon, tiny.config.action_dim)
-    np.testing.assert_allclose(loaded.infer(obs, noise=noise), tiny.infer(obs, noise=noise), atol=0.05)
+    # float16 weights move a chunk by about 5e-4 (measured on 5 noises); a few times that, not 0.05
+    np.testing.assert_allclose(loaded.infer(obs, noise=noise), tiny.infer(obs, noise=noise), rtol=0, atol=2e-3)
 
 
 def test_relative_actions_come_back_in_robot_units(tiny_policy):

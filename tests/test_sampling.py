@@ -25,8 +25,7 @@ def test_run_matches_reference_step_by_step(h, n, alpha, dim, data):
     run = faster.SamplingRun(sched, delay=d, horizon=s_exec)
     assert run.num_steps == expected_steps
     prefix = rng.standard_normal((d, dim)).astype(np.float32)
-    x = rng.standard_normal((h, dim)).astype(np.float32)
-    x[:d] = prefix
+    x = rng.standard_normal((h, dim)).astype(np.float32)  # x[:d] is not the prefix: the step must write it
     x_ref = x.copy()
     dispatched = []
     while not run.done:
@@ -36,6 +35,7 @@ def test_run_matches_reference_step_by_step(h, n, alpha, dim, data):
         new = run.step(x, v, prefix if d else None)
         x_ref = ref.euler_step(x_ref, v, dtaus[j - 1], prefix if d else None)
         np.testing.assert_array_equal(x, x_ref)
+        np.testing.assert_array_equal(x[:d], prefix)  # every prefix row held, whatever x had there
         assert new == ref.newly_final(fin, j, d)
         dispatched += new
     assert sorted(set(dispatched)) == dispatched
@@ -65,10 +65,14 @@ def test_batched_step_and_device_style_advance(rng):
 def test_euler_step_function(rng):
     x = rng.standard_normal((6, 3)).astype(np.float32)
     v = rng.standard_normal((6, 3)).astype(np.float32)
-    dtau = np.linspace(0, -0.5, 6).astype(np.float32)
-    expected = ref.euler_step(x, v, dtau, x[:1].copy())
-    faster.euler_step(x, v, dtau, x[:1].copy())
+    dtau = np.linspace(-0.1, -0.5, 6).astype(np.float32)  # no zero step: an unheld prefix row would move
+    prefix = rng.standard_normal((2, 3)).astype(np.float32)  # and differs from x[:2]
+    x0 = x.copy()
+    expected = ref.euler_step(x, v, dtau, prefix)
+    faster.euler_step(x, v, dtau, prefix)
     np.testing.assert_array_equal(x, expected)
+    np.testing.assert_array_equal(x[:2], prefix)  # both prefix rows held
+    np.testing.assert_array_equal(x[2:], (x0[2:] + v[2:] * dtau[2:, None]).astype(np.float32))  # eq. 3 beyond
 
 
 def test_first_action_after_one_velocity_call():

@@ -13,7 +13,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from faster.errors import InvalidArgumentError  # noqa: E402
+from faster.errors import CheckpointError, InvalidArgumentError  # noqa: E402
 from faster.policy import load_policy  # noqa: E402
 from faster.policy.config import TrainConfig, policy_config  # noqa: E402
 from faster.policy.model import PolicyNet  # noqa: E402
@@ -226,7 +226,8 @@ def test_exp_delays_favour_small_d_so_the_first_indices_train():
     assert d.min() == 0 and d.max() == 10
     assert np.all(np.diff(freq) < 0)  # strictly decreasing weights
     w = np.exp(-0.4 * np.arange(11))
-    np.testing.assert_allclose(freq, w / w.sum(), atol=0.01)
+    p = w / w.sum()  # 0.33 down to 0.006: each bin held to 4.5 binomial standard errors, not 0.01
+    assert np.all(np.abs(freq - p) < 4.5 * np.sqrt(p * (1 - p) / d.size)), (freq, p)
     # chunk index 0 gets a loss in about a third of the samples, not one in eleven
     assert 0.3 < (d == 0).mean() < 0.37
     with pytest.raises(InvalidArgumentError, match="delay_dist"):
@@ -287,9 +288,11 @@ def test_deadline_rows_take_their_cells_deadline_table_and_the_others_keep_their
     without = draw_training_times(np.random.default_rng(0), 4000, tiny_config(tmp_path, max_delay=4), horizon=h)
     assert "deadline" not in without and np.array_equal(without["rho"], draws["rho"])  # no draw moves
     assert deadline_cells("pi05-4060:14, xvla-4060:9") == [("pi05-4060", 14), ("xvla-4060", 9)]
-    for bad in ("pi05-4060", "gpu:3", "pi05-4060:0"):
+    for bad in ("pi05-4060", "pi05-4060:0", ":3"):
         with pytest.raises(InvalidArgumentError, match="PROFILE:S"):
             tiny_config(tmp_path, mix_p=0.5, deadline_p=0.5, deadline_cells=bad)
+    with pytest.raises(InvalidArgumentError, match="unknown profile 'gpu'"):
+        Trainer(tiny_config(tmp_path, "gpu", mix_p=0.5, deadline_p=0.5, deadline_cells="gpu:3"))
     with pytest.raises(InvalidArgumentError, match="needs HAS rows"):
         tiny_config(tmp_path, mix_p=0.0, deadline_p=0.5, deadline_cells="pi05-4060:6")
 
@@ -388,7 +391,7 @@ def test_same_seed_same_run_and_exact_resume(tmp_path):
     resumed = train(tiny_config(tmp_path, "c", **{**kw, "resume": True}))
     assert resumed["resumed_from"] == 6 and resumed["steps"] == 12 and a["resumed_from"] is None
     assert resumed["history"] == a["history"]  # including the train loss averaged across the resume
-    with pytest.raises(Exception, match="cannot resume"):
+    with pytest.raises(CheckpointError, match="cannot resume .*mix_p was 0.5, now 0.0"):
         train(tiny_config(tmp_path, "c", **{**kw, "resume": True, "steps": 14, "mix_p": 0.0}))
     pa, pc = load_policy(a["out"]), load_policy(resumed["out"])
     for (k, va), (_, vc) in zip(pa.model.state_dict().items(), pc.model.state_dict().items()):

@@ -73,18 +73,19 @@ class SamplingSchedule:
 
 
 # HAS (FASTER), constant (the plain flow model, Training-time RTC), inference-time RTC (with the
-# VJP, and with a stop-gradient), pi-R^2's staircase and BID (K = 15 samples per policy, as its
-# authors' PushT evaluation); a new schedule is one entry here (and its sampler in Policy.stream)
+# VJP, and with a stop-gradient), pi-R^2's staircase, BID (K = 15 samples per policy, as its
+# authors' PushT evaluation) and the deadline schedule (HAS with each index's deadline steps, its
+# table built per request); a new schedule is one entry here (and its sampler in Policy.stream)
 _SAMPLING = {
     s.name: s
     for s in (
         SamplingSchedule("has", "has"),
-        SamplingSchedule("deadline", "deadline"),
         SamplingSchedule("constant", "constant"),
         SamplingSchedule("rtc", "constant", guided=True, sampler="rtc"),
         SamplingSchedule("rtc-sg", "constant", guided=True, vjp=False, sampler="rtc"),
         SamplingSchedule("pir2", "constant", sampler="staircase", carried=True),
         SamplingSchedule("bid", "constant", guided=True, vjp=False, sampler="bid", samples=15, models=2),
+        SamplingSchedule("deadline", "deadline"),
     )
 }
 SCHEDULES = tuple(_SAMPLING)

@@ -427,16 +427,13 @@ def _int_list(text: str) -> tuple[int, ...]:
 
 def deadline_cells(spec: str) -> list[tuple[str, int]]:
     """``"PROFILE:S,..."`` (``TrainConfig.deadline_cells``) as ``[(profile name, s), ...]``;
-    refuses an unknown profile or an s below 1, naming them."""
-    from ..runtime.latency import PROFILES
-
+    refuses a part that is not ``NAME:S`` with ``S >= 1``. (The trainer checks the names against
+    the latency profiles: this layer does not know them.)"""
     out = []
     for part in spec.split(","):
         name, sep, s = part.strip().partition(":")
-        if name not in PROFILES or not sep or not s.isdigit() or int(s) < 1:
-            raise InvalidArgumentError(
-                f"deadline_cells is PROFILE:S,... with PROFILE one of {sorted(PROFILES)} and S >= 1, got {part!r}"
-            )
+        if not name or not sep or not s.isdigit() or int(s) < 1:
+            raise InvalidArgumentError(f"deadline_cells is PROFILE:S,... with S >= 1, got {part!r}")
         out.append((name, int(s)))
     return out
 

@@ -12,7 +12,7 @@ gives a sample
 :class:`~faster.serving.ws_client.WebsocketBackend` takes both from the server's ``backbone_ms``
 and ``expert_ms``, adding the difference between the TTFA it measured and the server's (the wire);
 :class:`~faster.runtime.wall_clock.WallClockBackend` from its own stream's report. The estimate
-is a high percentile of each over a sliding window, like the delay estimator's
+is a high percentile (by default the largest) of each over a sliding window, like the delay estimator's
 (:mod:`faster.runtime.delay`); the first ``warmup`` samples are left out (a model's first calls
 are slow). Until a sample is in, the requests plan with no slack at all (``t_vlm`` of
 :data:`NO_SLACK`: the deadline schedule is then HAS exactly), unless ``cautious`` is off and the
@@ -47,13 +47,15 @@ def timing_sample(ttfa: float, finish: float, nfe: int, first_step: int) -> tupl
 
 @dataclass(frozen=True)
 class TimingEstimatorConfig:
-    """``window``: samples kept; ``percentile`` of them taken (a high one: a step later than
-    planned makes its action late); ``warmup``: samples left out at the start; ``margin``: the
+    """``window``: samples kept; ``percentile`` of them taken (by default the largest: a step
+    later than planned makes its action late, and on a loaded machine the 90th percentile with a
+    2 ms margin let actions through late where FASTER's own plan had the slack); ``warmup``:
+    samples left out at the start; ``margin``: the
     margin (s) every estimate carries, for the jitter beyond the percentile; ``cautious``: no slack
     until a sample is in (else the initial timing)."""
 
     window: int = 16
-    percentile: float = 90.0
+    percentile: float = 100.0
     warmup: int = 2
     margin: float = 0.002
     cautious: bool = True

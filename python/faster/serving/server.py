@@ -812,9 +812,13 @@ class PolicyServer:
             report = produced.report
             total = due - job.start
             expert = backbone = None
-            if job.ttfa is not None and job.first_step is not None and produced.nfe > job.first_step:
-                expert = (total - job.ttfa) / (produced.nfe - job.first_step)  # the steps after the first action
-                backbone = max(0.0, job.ttfa - job.first_step * expert)
+            if job.ttfa is not None and job.first_step is not None:
+                if produced.nfe > job.first_step:  # timed by the steps after the first action
+                    expert = (total - job.ttfa) / (produced.nfe - job.first_step)
+                elif self._pad is not None:  # none came after it (an early stop there): the pace's
+                    expert = self._pad.t_ae
+                if expert is not None:
+                    backbone = max(0.0, job.ttfa - job.first_step * expert)
             timing = ReplyTiming(
                 ttfa_ms=None if job.ttfa is None else job.ttfa * 1e3,
                 total_ms=total * 1e3,

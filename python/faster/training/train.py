@@ -183,6 +183,8 @@ def deadline_training_schedules(has, cells: str) -> list:
 
     out = []
     for name, s in deadline_cells(cells) if cells else []:
+        if name not in PROFILES:
+            raise InvalidArgumentError(f"deadline_cells: unknown profile {name!r}; choose among {sorted(PROFILES)}")
         p = PROFILES[name]
         out.append(
             DeadlineSchedule(

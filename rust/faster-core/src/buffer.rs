@@ -290,6 +290,24 @@ mod tests {
     }
 
     #[test]
+    fn a_batch_that_starts_below_the_floor_keeps_its_steps_numbered() {
+        // 0 < skip < n: the first rows are behind the consumer and skipped, the others keep
+        // the step of their row (numbered from first_step + skip, not from first_step)
+        let (mut tx, mut rx) = action_buffer(1, 8).unwrap();
+        let mut out = [0.0];
+        tx.put_many(0, &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0]).unwrap();
+        // the floor is now 5; then steps 3..=10: step 10 is beyond the producer's cached window,
+        // so it reads the floor
+        assert!(rx.take(5, &mut out).unwrap());
+        let rows = [103.0, 104.0, 105.0, 106.0, 107.0, 108.0, 109.0, 110.0];
+        assert_eq!(tx.put_many(3, &rows).unwrap(), 6, "steps 3 and 4 are behind the consumer");
+        for step in 5..=10 {
+            assert!(rx.take(step, &mut out).unwrap(), "step {step}");
+            assert_eq!(out[0], 100.0 + step as f32, "step {step} holds its own row");
+        }
+    }
+
+    #[test]
     fn later_write_replaces_and_older_steps_drop() {
         let (mut tx, mut rx) = action_buffer(2, 8).unwrap();
         let mut out = [0.0; 2];
