@@ -362,23 +362,34 @@ mod tests {
 
     #[test]
     fn two_threads_lose_nothing_and_never_tear() {
+        use std::time::{Duration, Instant};
         const N: u64 = 200_000;
+        // Both sides spin, but only until this deadline: a lost action fails the test instead of
+        // hanging it (the clock is read every 1024 spins, so the interleaving stays fine).
+        let deadline = Instant::now() + Duration::from_secs(120);
         let (mut tx, mut rx) = action_buffer(4, 64).unwrap();
         let producer = std::thread::spawn(move || {
             for step in 0..N {
                 let a = [step as f32; 4];
+                let mut spins = 0u32;
                 while let Err(e) = tx.put(step, &a) {
                     assert!(matches!(e, Error::BufferFull { .. } | Error::StepTooFarAhead { .. }));
+                    spins = spins.wrapping_add(1);
+                    assert!(spins % 1024 != 0 || Instant::now() < deadline, "the buffer stayed full at step {step}");
                     std::hint::spin_loop();
                 }
             }
         });
         let mut out = [0.0; 4];
         let mut t = 0;
+        let mut spins = 0u32;
         while t < N {
             if rx.take(t, &mut out).unwrap() {
                 assert!(out.iter().all(|&v| v == t as f32), "torn or wrong action at {t}: {out:?}");
                 t += 1;
+            } else {
+                spins = spins.wrapping_add(1);
+                assert!(spins % 1024 != 0 || Instant::now() < deadline, "step {t} never came: an action was lost");
             }
         }
         producer.join().unwrap();
