@@ -186,3 +186,71 @@ def test_deadline_schedule_worked_example_and_its_limits():
         faster.Schedule("has", 30, 10, t_vlm=0.1)
     with pytest.raises(faster.InvalidArgumentError, match="needs dt_ctrl"):
         faster.Schedule("deadline", 30, 10, t_vlm=0.1)
+
+
+# Worked by hand from the paper's eq. supp2 (hit times), eq. supp4 (local timesteps) and the
+# finalization rule (index i is final after step N - floor(N u_i)), not from faster.reference:
+# (H, N, d, alpha, u0, hit times, finalize steps, {s: early-stop steps}, (j, tau at rho^j))
+HAND = [
+    # span H - 1 - d = 4, alpha = 1: u_i = (1 - i / 4) * 3/4; N u = 3, 2.25, 1.5, 0.75, 0
+    (
+        5,
+        4,
+        0,
+        1.0,
+        None,
+        [0.75, 0.5625, 0.375, 0.1875, 0.0],
+        [1, 2, 3, 4, 4],
+        {1: 1, 2: 2, 3: 3, 5: 4},
+        # rho^2 = 3/4: (3/4 - u) / (1 - u) = 0, 3/7, 3/5, 9/13, 3/4
+        (2, [0.0, 3 / 7, 0.6, 9 / 13, 0.75]),
+    ),
+    # span 3, alpha = 2, u0 = 9/10: u = 0.9, (8/9) 0.9, (5/9) 0.9, 0 = 0.9, 0.8, 0.5, 0; N u = 9, 8, 5, 0
+    (
+        6,
+        10,
+        2,
+        2.0,
+        None,
+        [1.0, 1.0, 0.9, 0.8, 0.5, 0.0],
+        [0, 0, 1, 2, 5, 10],
+        {1: 1, 2: 2, 3: 5, 4: 10},
+        # rho^3 = 8/10: prefix 0; 0.8 <= 0.9 and 0.8 <= 0.8 are final; (0.8 - 0.5) / 0.5 = 0.6; 0.8
+        (3, [0.0, 0.0, 0.0, 0.0, 0.6, 0.8]),
+    ),
+    # span 3, alpha = 1/2: u = 0.75, 0.75 (1 - sqrt(1/3)), 0.75 (1 - sqrt(2/3)), 0; N u = 3, 1.27, 0.55, 0
+    (
+        5,
+        4,
+        1,
+        0.5,
+        None,
+        [1.0, 0.75, 0.75 * (1 - 3**-0.5), 0.75 * (1 - (2 / 3) ** 0.5), 0.0],
+        [0, 1, 3, 4, 4],
+        {1: 1, 2: 3, 4: 4},
+        # rho^2 = 3/4: index 1 is final; (0.75 - u) / (1 - u) for the others
+        (
+            2,
+            [
+                0.0,
+                0.0,
+                (0.75 - 0.75 * (1 - 3**-0.5)) / (1 - 0.75 * (1 - 3**-0.5)),
+                (0.75 - 0.75 * (1 - (2 / 3) ** 0.5)) / (1 - 0.75 * (1 - (2 / 3) ** 0.5)),
+                0.75,
+            ],
+        ),
+    ),
+]
+
+
+@pytest.mark.parametrize("case", HAND, ids=[f"H{c[0]}-N{c[1]}-d{c[2]}-a{c[3]}" for c in HAND])
+def test_has_against_hand_worked_values(case):
+    h, n, d, alpha, u0, hits, steps, early, (j, tau) = case
+    s = faster.HorizonAwareSchedule(h, n, alpha=alpha, u0=u0)
+    np.testing.assert_allclose(s.hit_times(d), hits, rtol=0, atol=1e-12)
+    assert list(s.finalize_steps(d)) == steps
+    for horizon, k in early.items():
+        assert s.steps_to_finalize(d, horizon) == k
+    assert s.rho(j) == (n - j + 1) / n
+    np.testing.assert_allclose(s.local_timesteps(s.rho(j), d), tau, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(s.timestep_table(d)[j - 1], tau, rtol=0, atol=1e-6)  # row j - 1 is tau^j

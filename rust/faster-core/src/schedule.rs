@@ -405,6 +405,68 @@ mod tests {
         DeadlineTiming { dt_ctrl: dt, t_vlm, t_ae, margin, execution_horizon: s }
     }
 
+    /// (H, N, d, alpha, hit times, finalize steps, [(s, early-stop steps)], j, tau at rho^j), worked
+    /// by hand from eq. supp2, eq. supp4 and the finalization rule (`tests/test_schedule.py`
+    /// holds the same values against the Python side).
+    type Hand = (usize, usize, usize, f64, Vec<f64>, Vec<usize>, Vec<(usize, usize)>, usize, Vec<f64>);
+
+    fn hand_worked() -> Vec<Hand> {
+        let (a, b) = (0.75 * (1.0 - (1.0f64 / 3.0).sqrt()), 0.75 * (1.0 - (2.0f64 / 3.0).sqrt()));
+        vec![
+            // span 4, alpha 1: u = (1 - i/4) 3/4; at rho^2 = 3/4: 0, 3/7, 3/5, 9/13, 3/4
+            (
+                5,
+                4,
+                0,
+                1.0,
+                vec![0.75, 0.5625, 0.375, 0.1875, 0.0],
+                vec![1, 2, 3, 4, 4],
+                vec![(1, 1), (2, 2), (3, 3), (5, 4)],
+                2,
+                vec![0.0, 3.0 / 7.0, 0.6, 9.0 / 13.0, 0.75],
+            ),
+            // span 3, alpha 2, u0 9/10: u = 0.9, 0.8, 0.5, 0; at rho^3 = 0.8: 0, 0, 0, 0, 0.6, 0.8
+            (
+                6,
+                10,
+                2,
+                2.0,
+                vec![1.0, 1.0, 0.9, 0.8, 0.5, 0.0],
+                vec![0, 0, 1, 2, 5, 10],
+                vec![(1, 1), (2, 2), (3, 5), (4, 10)],
+                3,
+                vec![0.0, 0.0, 0.0, 0.0, 0.6, 0.8],
+            ),
+            // span 3, alpha 1/2: u = 0.75, 0.75 (1 - sqrt(1/3)), 0.75 (1 - sqrt(2/3)), 0
+            (
+                5,
+                4,
+                1,
+                0.5,
+                vec![1.0, 0.75, a, b, 0.0],
+                vec![0, 1, 3, 4, 4],
+                vec![(1, 1), (2, 3), (4, 4)],
+                2,
+                vec![0.0, 0.0, (0.75 - a) / (1.0 - a), (0.75 - b) / (1.0 - b), 0.75],
+            ),
+        ]
+    }
+
+    #[test]
+    fn has_matches_values_worked_by_hand() {
+        for (h, n, d, alpha, hits, steps, early, j, tau) in hand_worked() {
+            let s = Schedule::horizon_aware(h, n, alpha, None).unwrap();
+            let u = s.hit_times(d).unwrap();
+            assert!(u.iter().zip(&hits).all(|(a, b)| (a - b).abs() < 1e-12), "{u:?} against {hits:?}");
+            assert_eq!(s.finalize_steps(d).unwrap(), steps);
+            for (horizon, k) in early {
+                assert_eq!(s.steps_to_finalize(d, horizon).unwrap(), k, "H = {h}, d = {d}, s = {horizon}");
+            }
+            let got = s.local_timesteps(s.rho(j).unwrap(), d).unwrap();
+            assert!(got.iter().zip(&tau).all(|(a, b)| (*a as f64 - b).abs() < 1e-6), "{got:?} against {tau:?}");
+        }
+    }
+
     #[test]
     fn deadline_gives_each_index_the_steps_its_tick_allows() {
         // pi0.5 on an RTX 4060: t_VLM = 231.4 ms, t_AE = 7.2 ms; FASTER's d = 8, s = 10, N = 10.
