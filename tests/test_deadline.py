@@ -84,6 +84,7 @@ def test_the_timing_estimator_takes_a_high_percentile_after_its_warm_up():
     # a request sent at 0: its first action final after step 2 at 0.07 s, its last (step 6) at 0.11 s
     assert timing_sample(0.07, 0.11, 6, 2) == pytest.approx((0.05, 0.01))
     assert timing_sample(0.07, 0.07, 2, 2) is None  # no step after the first action: nothing to time
+    assert timing_sample(0.07, 0.07, 2, 2, t_ae=0.01) == pytest.approx((0.05, 0.01))  # ... but a known step
     initial = {"t_vlm": 0.2, "t_ae": 0.02, "margin": 0.004}
     assert TimingEstimator(initial, TimingEstimatorConfig(cautious=False)).timing == initial
     est = TimingEstimator(initial, TimingEstimatorConfig(window=4, warmup=1, percentile=90))

@@ -63,7 +63,7 @@ from ..errors import InvalidArgumentError
 from .delay import DelayEstimator, DelayEstimatorConfig
 from .messages import Delivery, InferenceBackend, Request
 from .modes import MODES, ExecutionMode, get_mode
-from .timing import TimingEstimator, TimingEstimatorConfig
+from .timing import PLAN_KEYS, TimingEstimator, TimingEstimatorConfig
 
 __all__ = ["MODES", "ClientConfig", "RobotClient", "TickResult", "Driven", "drive"]
 
@@ -115,13 +115,11 @@ class ClientConfig:
             raise InvalidArgumentError(
                 f"{self.mode}: a timing (t_vlm, t_ae, margin) goes with a timed mode and only with it"
             )
-        if self.timing is not None:
-            keys = ("t_vlm", "t_ae", "margin")
-            if set(self.timing) != set(keys) or not all(
-                math.isfinite(float(self.timing[k])) and float(self.timing[k]) >= 0 for k in keys
-            ):
-                raise InvalidArgumentError(f"timing must map {list(keys)} to seconds >= 0, got {dict(self.timing)}")
-
+        if self.timing is not None and (
+            set(self.timing) != set(PLAN_KEYS)
+            or not all(math.isfinite(float(self.timing[k])) and float(self.timing[k]) >= 0 for k in PLAN_KEYS)
+        ):
+            raise InvalidArgumentError(f"timing must map {list(PLAN_KEYS)} to seconds >= 0, got {dict(self.timing)}")
         if self.adapt_timing is not None and self.timing is None:
             raise InvalidArgumentError(f"{self.mode}: adapt_timing estimates a timed mode's timing; it has none")
 

@@ -25,13 +25,9 @@ from .client import ClientConfig
 from .delay import DelayEstimatorConfig
 from .latency import LatencyProfile
 from .modes import ExecutionMode, get_mode
-from .timing import TimingEstimatorConfig
+from .timing import DEADLINE_MARGIN, TimingEstimatorConfig
 
 __all__ = ["ModePlan", "plan_mode", "streamed_on_time", "client_config", "compute_per_action", "DEADLINE_MARGIN"]
-
-#: The deadline schedule's default safety margin (s) on top of the profile's network delay: what an
-#: action's delivery may take beyond its Euler step (the wire, the jitter).
-DEADLINE_MARGIN = 0.002
 
 
 @dataclass(frozen=True)

@@ -29,19 +29,33 @@ from dataclasses import dataclass
 
 from ..errors import InvalidArgumentError
 
-__all__ = ["TimingEstimatorConfig", "TimingEstimator", "timing_sample", "NO_SLACK"]
+__all__ = ["TimingEstimatorConfig", "TimingEstimator", "timing_sample", "NO_SLACK", "DEADLINE_MARGIN", "PLAN_KEYS"]
 
 #: A ``t_vlm`` (seconds) past any tick: the deadline schedule gives no index a step beyond HAS's.
 NO_SLACK = 3600.0
 
+#: The deadline schedule's default safety margin (s): what an action's delivery may take beyond
+#: its Euler step (the wire, the jitter); a plan adds the profile's network delay to it.
+DEADLINE_MARGIN = 0.002
 
-def timing_sample(ttfa: float, finish: float, nfe: int, first_step: int) -> tuple[float, float] | None:
+#: What a client plans a deadline with (seconds); a request adds the control period
+#: (:data:`faster.schedule.TIMING_KEYS`).
+PLAN_KEYS = ("t_vlm", "t_ae", "margin")
+
+
+def timing_sample(
+    ttfa: float, finish: float, nfe: int, first_step: int, t_ae: float | None = None
+) -> tuple[float, float] | None:
     """``(t_vlm, t_ae)`` from one request (seconds after it was sent: its TTFA and its end; its
-    Euler steps, and the step of its first final action), or None when no step came after the
-    first action (nothing to time a step by)."""
-    if nfe <= first_step or not (math.isfinite(ttfa) and math.isfinite(finish)):
+    Euler steps, and the step of its first final action). A step is timed by the steps after the
+    first action; where none came after it (an early stop at that step), by ``t_ae`` if given
+    (a pace, or the steps' own times), else None (nothing to time a step by)."""
+    if not (math.isfinite(ttfa) and math.isfinite(finish)):
         return None
-    t_ae = max(0.0, (finish - ttfa) / (nfe - first_step))
+    if nfe > first_step:
+        t_ae = max(0.0, (finish - ttfa) / (nfe - first_step))
+    elif t_ae is None:
+        return None
     return max(0.0, ttfa - first_step * t_ae), t_ae
 
 
@@ -57,7 +71,7 @@ class TimingEstimatorConfig:
     window: int = 16
     percentile: float = 100.0
     warmup: int = 2
-    margin: float = 0.002
+    margin: float = DEADLINE_MARGIN
     cautious: bool = True
 
     def __post_init__(self) -> None:
@@ -73,7 +87,7 @@ class TimingEstimator:
 
     def __init__(self, initial: Mapping[str, float], config: TimingEstimatorConfig | None = None):
         self.config = config or TimingEstimatorConfig()
-        self.initial = {k: float(initial[k]) for k in ("t_vlm", "t_ae", "margin")}
+        self.initial = {k: float(initial[k]) for k in PLAN_KEYS}
         self._vlm: deque[float] = deque(maxlen=self.config.window)
         self._ae: deque[float] = deque(maxlen=self.config.window)
         self._seen = 0

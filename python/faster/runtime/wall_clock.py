@@ -94,7 +94,6 @@ class WallClockBackend(EpisodeClock):
             start = float("nan")
             first = None
             first_step = None
-            nfe = 0
             done = False
             try:
                 start = self.now()
@@ -104,13 +103,11 @@ class WallClockBackend(EpisodeClock):
                     t = self.now()
                     if first is None and len(produced.delivery.indices):
                         first, first_step = t - start, produced.step
-                    nfe = produced.nfe
-                    step_times = produced.report.step_times if produced.report is not None else []
                     with self._lock:  # the last delivery and "not busy" become visible together
                         self._ready.append((t, produced.delivery))
                         if produced.delivery.done:
                             done = True
-                            self._end(request, start, first, t, first_step, nfe, step_times)
+                            self._end(request, start, first, t, first_step, produced)
             except BaseException as exc:  # handed to the control loop by poll()
                 with self._lock:
                     self._error = exc
@@ -118,25 +115,19 @@ class WallClockBackend(EpisodeClock):
                 with self._lock:
                     self._end(request, start, first, self.now() if self._t0 is not None else start)
 
-    def _end(
-        self,
-        request: Request,
-        start: float,
-        first: float | None,
-        end: float,
-        first_step=None,
-        nfe: int = 0,
-        step_times=(),
-    ) -> None:
+    def _end(self, request: Request, start: float, first: float | None, end: float, first_step=None, last=None) -> None:
         """Marks the request finished (call with the lock held); a streamed request's report
-        also has the ``t_vlm`` and ``t_ae`` it measured (:func:`~faster.runtime.timing.timing_sample`)."""
+        (``last``: its last :class:`~faster.runtime.inference.Produced`) also has the ``t_vlm`` and
+        ``t_ae`` it measured (:func:`~faster.runtime.timing.timing_sample`; a step timed by the
+        stream's own step times where none came after the first action)."""
         self._finish = end
         self._in_flight = False
         report = {"request": request.id, "step": request.step, "ttfa": first, "finish": end - start}
-        sample = None if first is None or first_step is None else timing_sample(first, end - start, nfe, first_step)
-        if sample is None and first is not None and first_step and step_times:  # no step after the first action
-            t_ae = sum(step_times) / len(step_times)
-            sample = (max(0.0, first - first_step * t_ae), t_ae)
+        sample = None
+        if first is not None and first_step is not None and last is not None:
+            times = last.report.step_times if last.report is not None else []
+            step = sum(times) / len(times) if times else None
+            sample = timing_sample(first, end - start, last.nfe, first_step, t_ae=step)
         if sample is not None:  # t_vlm from the observation's capture: the wait for the worker too
             report["t_vlm"], report["t_ae"] = sample[0] + max(0.0, start - request.time), sample[1]
         self.reports.append(report)

@@ -39,9 +39,10 @@ streaming mode, in which each action goes out the moment its Euler step makes it
 - ``GET /healthz`` says the process is alive; ``GET /readyz`` that it is ready for traffic (every
   policy loaded and, with ``warmup``, sampled once; not draining): 503 otherwise, with the reason.
 - SIGTERM (``faster serve``) or :meth:`PolicyServer.drain`: a graceful drain. The server takes
-  no new connection (503) and no new request (``queue_full``), lets the requests in flight run
-  for up to ``drain_timeout`` seconds, cancels the rest, and closes every connection with 1001
-  (going away), so that a client reconnects to another replica at once.
+  no new connection (503) and no new request (``queue_full``), closes each connection with 1001
+  (going away) the moment it has nothing in flight, so that its client reconnects to another
+  replica at once, lets the requests in flight run for up to ``drain_timeout`` seconds, and
+  cancels the rest.
 - ``GET /metrics``: the Prometheus text exposition of :mod:`faster.serving.metrics` (requests,
   time to first action, queue depth, per-action delivery, errors by code); it asks for the
   token when the server has one.
@@ -81,6 +82,7 @@ with requires("serve", __name__):
 from ..errors import CancelledError, FasterError, InvalidArgumentError
 from ..runtime.batching import BatchEngine
 from ..runtime.inference import Carry, padded_time
+from ..runtime.timing import timing_sample
 from .metrics import CONTENT_TYPE, COUNTERS, JsonFormatter, ServerMetrics
 from .protocol import (
     CancelFrame,
@@ -391,9 +393,10 @@ class PolicyServer:
     def drain(self, timeout: float | None = None) -> None:
         """Stops the server gracefully (what SIGTERM does to :meth:`run`): it stops accepting
         connections and requests at once (``GET /readyz`` answers 503, a new request gets
-        ``queue_full``), lets the requests in flight run for up to ``config.drain_timeout``
-        seconds, cancels those still running (each gets its final frame), then closes every
-        connection with code 1001 (going away), so that a client reconnects elsewhere at once.
+        ``queue_full``), closes each connection with code 1001 (going away) the moment it has
+        nothing in flight, so that its client reconnects elsewhere at once, lets the requests in
+        flight run for up to ``config.drain_timeout`` seconds, and cancels those still running
+        (each gets its final frame) before closing the rest.
         Returns when the server has stopped (``timeout``: at most that long)."""
         if self._loop is None or self._stop is None:
             return
@@ -811,14 +814,11 @@ class PolicyServer:
                 job.ttfa = due - job.start
             report = produced.report
             total = due - job.start
-            expert = backbone = None
+            sample = None  # (backbone, expert): where none came after the first action, the pace's step
             if job.ttfa is not None and job.first_step is not None:
-                if produced.nfe > job.first_step:  # timed by the steps after the first action
-                    expert = (total - job.ttfa) / (produced.nfe - job.first_step)
-                elif self._pad is not None:  # none came after it (an early stop there): the pace's
-                    expert = self._pad.t_ae
-                if expert is not None:
-                    backbone = max(0.0, job.ttfa - job.first_step * expert)
+                pace_step = None if self._pad is None else self._pad.t_ae
+                sample = timing_sample(job.ttfa, total, produced.nfe, job.first_step, t_ae=pace_step)
+            backbone, expert = (None, None) if sample is None else sample
             timing = ReplyTiming(
                 ttfa_ms=None if job.ttfa is None else job.ttfa * 1e3,
                 total_ms=total * 1e3,

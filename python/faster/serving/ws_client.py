@@ -418,7 +418,6 @@ class WebsocketBackend(EpisodeClock):
                 # request's lag behind it, the wire, the server's queue and backbone pass
                 wire = max(0.0, info["ttfa"] - t.ttfa_ms / 1e3)
                 report["t_vlm"] = info["lag"] + (t.queue_ms + t.backbone_ms) / 1e3 + wire
-                report["lag"] = info["lag"]
                 report["t_ae"] = t.expert_ms / 1e3
             self.reports.append(report)
             actions = frame.actions if frame.chunk else np.zeros((0, 0), np.float32)

@@ -28,8 +28,6 @@ import select
 import subprocess
 import sys
 import time
-import urllib.error
-import urllib.request
 from pathlib import Path
 from typing import Any
 
@@ -104,13 +102,9 @@ class ServerProcess:
 
     def not_ready(self) -> str | None:
         """None once ``GET /readyz`` answers 200; else why not (its 503 text, or the error)."""
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{self.port}/readyz", timeout=5):
-                return None
-        except urllib.error.HTTPError as exc:
-            return exc.read().decode().strip()
-        except OSError as exc:
-            return str(exc)
+        from ..serving.balancer import replica_ready
+
+        return replica_ready(f"127.0.0.1:{self.port}", timeout=5)
 
     def kill(self) -> None:
         if self.proc.poll() is None:

@@ -78,9 +78,7 @@ class _Robot:
     errors: list[str] = field(default_factory=list)
 
 
-def _robot(
-    k: int, uri: str, checkpoint: str, task: str, plan, policy, seed: int, t_end: float, render: bool, out: _Robot
-):
+def _robot(k: int, uri: str, task: str, plan, policy, seed: int, t_end: float, render: bool, out: _Robot):
     from ..runtime.client import RobotClient, drive
     from ..runtime.plan import client_config
     from ..runtime.wall_clock import pace
@@ -253,7 +251,7 @@ def failover_run(
             workers = [
                 threading.Thread(
                     target=_robot,
-                    args=(k, lb.uri, checkpoint, task, plan, policy, seed, t_end, render, states[k]),
+                    args=(k, lb.uri, task, plan, policy, seed, t_end, render, states[k]),
                     daemon=True,
                 )
                 for k in range(robots)
