@@ -203,20 +203,21 @@ def test_the_batched_server_serves_what_one_request_at_a_time_serves(tiny):
 def test_a_flooding_client_gets_queue_full_while_another_is_served_at_once(tiny, wait_until):
     """A connection's requests run one at a time; another connection's joins the batch at the
     next step boundary, whatever the flooder has waiting."""
-    from faster.runtime.latency import LatencyProfile
     from faster.serving.metrics import scrape
     from faster.serving.protocol import packb, unpackb
     from faster.serving.server import PolicyServer, ServerConfig
     from faster.serving.ws_client import PolicyClient, wire_request
 
-    slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.03, t_full=0.4)
     obs = dict(tiny.example_observation(0), time=0.0)
-    with PolicyServer(tiny, ServerConfig(port=0, max_queued=4, max_batch=8), pad=slow) as srv:
+    with PolicyServer(tiny, ServerConfig(port=0, max_queued=4, max_batch=8)) as srv:
+        srv.hold(rounds=1)  # the flooder's first request stays in flight until the honest one is in
         flooder, honest = PolicyClient(srv.uri), PolicyClient(srv.uri)
         for rid in range(10):
             flooder._ws.send(packb(wire_request(obs, rid, schedule="constant")))
         wait_until(lambda: srv.stats.errors["queue_full"] == 6, 10, "the flood beyond max_queued to be refused")
         honest._ws.send(packb(wire_request(obs, 0, schedule="constant")))
+        wait_until(lambda: srv.stats.requests == 5, 10, "the honest request to be accepted")
+        srv.release()
         order = []
         lock = threading.Lock()
 

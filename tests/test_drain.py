@@ -12,12 +12,9 @@ import pytest
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from faster.runtime.latency import LatencyProfile
 from faster.serving.protocol import packb, unpackb
 from faster.serving.server import PolicyServer, ServerConfig
 from faster.serving.ws_client import wire_request
-
-SLOW = LatencyProfile("slow", t_vlm=0.05, t_ae=0.03, t_full=0.4)  # a request takes about 0.35 s
 
 
 def _get(port: int, path: str) -> tuple[int, str]:
@@ -85,7 +82,8 @@ def test_without_warm_up_the_server_is_ready_once_it_listens(tiny, wait_until):
 
 
 def test_drain_finishes_the_request_in_flight_then_closes_with_going_away(tiny, wait_until):
-    srv = PolicyServer(tiny, ServerConfig(port=0, drain_timeout=10.0), pad=SLOW).start()
+    srv = PolicyServer(tiny, ServerConfig(port=0, drain_timeout=10.0)).start()
+    srv.hold(rounds=1)  # the request stays in flight (its first action out) until released
     try:
         with connect(srv.uri, max_size=None) as ws, connect(srv.uri, max_size=None) as other:
             ws.recv(timeout=10), other.recv(timeout=10)  # the metadata frames
@@ -104,6 +102,7 @@ def test_drain_finishes_the_request_in_flight_then_closes_with_going_away(tiny, 
                 other.recv(timeout=10)
             assert closed.value.rcvd is not None and closed.value.rcvd.code == 1001
             ws.send(packb(wire_request(_obs(tiny), 7, schedule="constant")))  # a new request: refused
+            srv.release()  # and the one in flight runs on
             rest = []
             while not rest or rest[-1]["type"] != "final":
                 rest.append(unpackb(ws.recv(timeout=10)))
@@ -127,13 +126,22 @@ def test_drain_finishes_the_request_in_flight_then_closes_with_going_away(tiny, 
 
 
 def test_a_drain_past_its_timeout_cancels_what_still_runs(tiny, wait_until):
-    srv = PolicyServer(tiny, ServerConfig(port=0, drain_timeout=0.0), pad=SLOW).start()
+    srv = PolicyServer(tiny, ServerConfig(port=0, drain_timeout=0.0)).start()
+    srv.hold(rounds=1)  # the request has made one Euler step when the drain comes
     try:
         with connect(srv.uri, max_size=None) as ws:
             ws.recv(timeout=10)
             ws.send(packb(wire_request(_obs(tiny), 1, stream=True, schedule="constant", seed=3)))
             wait_until(lambda: srv.stats.requests >= 1, 5, "the request to be admitted")
-            srv.drain(timeout=10)
+            assert srv.held.wait(10)
+            (conn,) = srv._connections
+            (job,) = conn.jobs
+            drainer = threading.Thread(target=srv.drain, kwargs={"timeout": 10}, daemon=True)
+            drainer.start()
+            wait_until(job.cancel.is_set, 10, "the drain to cancel the request past its timeout")
+            srv.release()
+            drainer.join(10)
+            assert not drainer.is_alive()
             frames = []
             with pytest.raises(ConnectionClosed) as closed:
                 while True:

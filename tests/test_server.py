@@ -233,16 +233,27 @@ def test_the_protocol_round_trips_numpy_and_refuses_object_arrays():
 
 
 # ------------------------------------------------------------------------ queueing, faults
-SLOW = LatencyProfile("slow", t_vlm=0.05, t_ae=0.03, t_full=0.4)
+# These tests keep a request in flight with PolicyServer.hold (the model stalls until release),
+# not with a padded latency that a slow machine could outlast: each waits for the event it needs.
+def _jobs(srv):
+    """The jobs (waiting or running) of the server's one connection, by request id."""
+    (conn,) = srv._connections
+    return sorted(conn.jobs, key=lambda job: job.request.request_id)
 
 
 def test_a_client_that_leaves_mid_stream_cancels_its_generation(tiny, wait_until):
-    with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv:
+    with PolicyServer(tiny, ServerConfig(port=0)) as srv:
         obs = _obs(tiny)
+        srv.hold(rounds=1)  # one Euler step: HAS's first action is final, the rest are not
         leaver = PolicyClient(srv.uri)
         events = leaver.stream(obs, schedule="has")
-        next(events)  # the first action is out; the rest are still being denoised
+        first = next(events)
+        assert first[0] == 0  # the first action is out; the rest are still being denoised
+        assert srv.held.wait(10)
+        (job,) = _jobs(srv)
         leaver.close()
+        wait_until(job.cancel.is_set, 10, "the server to see the client leave")
+        srv.release()
         with PolicyClient(srv.uri) as c:
             assert c.infer(obs, schedule="constant")["valid"] == tiny.config.horizon
         wait_until(lambda: srv.stats.cancelled >= 1, 10, "the server to cancel the left stream")
@@ -250,40 +261,53 @@ def test_a_client_that_leaves_mid_stream_cancels_its_generation(tiny, wait_until
 
 
 def test_a_stale_reply_is_never_taken_for_the_next_one(tiny):
-    with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv, PolicyClient(srv.uri) as c:
+    with PolicyServer(tiny, ServerConfig(port=0)) as srv, PolicyClient(srv.uri) as c:
         obs = _obs(tiny)
+        srv.hold()
         with pytest.raises(TimeoutError):
             c.infer(obs, timeout=0.05, schedule="constant", seed=1)  # its reply comes later ...
+        srv.release()
         reply = c.infer(obs, schedule="constant", seed=2)  # ... and is not this one's
         assert reply["request_id"] == 1
         np.testing.assert_array_equal(reply["actions"], tiny.infer(obs, schedule="constant", seed=2))
 
 
 def test_a_cancel_frame_stops_a_request(tiny, wait_until):
-    with PolicyServer(tiny, ServerConfig(port=0), pad=SLOW) as srv, PolicyClient(srv.uri) as c:
+    with PolicyServer(tiny, ServerConfig(port=0)) as srv, PolicyClient(srv.uri) as c:
         obs = _obs(tiny)
+        srv.hold(rounds=1)  # 0 has made one Euler step when the cancellations come
         for rid in (0, 1):  # 1 waits behind 0
             c._ws.send(packb(wire_request(obs, rid, schedule="constant")))
         wait_until(lambda: srv.stats.requests >= 2, 10, "the server to take both requests")
+        assert srv.held.wait(10)
+        jobs = _jobs(srv)
         c._ws.send(packb({"cancel": 1}))
         c._ws.send(packb({"cancel": 0}))
+        wait_until(lambda: all(job.cancel.is_set() for job in jobs), 10, "the server to read both cancellations")
+        srv.release()
         assert c.infer(obs, schedule="constant")["request_id"] == 0  # PolicyClient's own ids start at 0 ...
         # ... and no frame of the two cancelled requests came before its reply
         assert srv.stats.cancelled == 2 and srv.stats.completed == 1
 
 
 def test_requests_of_several_clients_are_served_round_robin(tiny, wait_until):
-    with PolicyServer(tiny, ServerConfig(port=0, max_queued=4), pad=SLOW) as srv:
+    with PolicyServer(tiny, ServerConfig(port=0, max_queued=4)) as srv:
         obs = _obs(tiny)
+        srv.hold(rounds=1)  # a's first request has begun when b's comes
         a, b = PolicyClient(srv.uri), PolicyClient(srv.uri)
         for rid in range(3):  # a pipelines three requests
             a._ws.send(packb(wire_request(obs, rid, schedule="constant")))
         wait_until(lambda: srv.stats.requests >= 3, 10, "the server to take a's three requests")
+        assert srv.held.wait(10)
         b._ws.send(packb(wire_request(obs, 0, schedule="constant")))
+        wait_until(lambda: srv.stats.requests >= 4, 10, "the server to take b's request")
+        srv.release()
         done_a = [unpackb(a._ws.recv(timeout=30))["finalized_at"] for _ in range(3)]
         done_b = unpackb(b._ws.recv(timeout=30))["finalized_at"]
         a.close(), b.close()
-    assert done_a[0] < done_b < done_a[1] < done_a[2]  # b's one request does not wait for all of a's
+    # b's request joins a's first one step later: done after it, before a's second (a connection's
+    # requests run one at a time), so it does not wait for all of a's
+    assert done_a[0] < done_b < done_a[1] < done_a[2]
 
 
 def test_a_late_server_is_waited_for(tiny):
@@ -394,17 +418,23 @@ def test_a_server_slower_than_the_control_period_stalls_the_robot_safely(tiny):
 
 
 def test_a_request_that_times_out_is_cancelled_and_a_late_reply_never_runs(tiny, wait_until):
-    slow = LatencyProfile("slow", t_vlm=0.05, t_ae=0.05, t_full=0.6)
     from faster.runtime.client import ClientConfig, RobotClient
     from faster.serving.ws_client import WebsocketBackend
 
     h, dim = tiny.config.horizon, tiny.config.action_dim
-    with PolicyServer(tiny, ServerConfig(port=0), pad=slow) as srv:
+    with PolicyServer(tiny, ServerConfig(port=0)) as srv:
         backend = WebsocketBackend(srv.uri, "async", request_timeout=0.2)
         client = RobotClient(ClientConfig("async", 1, 4, dim), backend)
         try:
             backend.start()
+            wait_until(lambda: backend.connected, 10, "the connection")
+            srv.hold()  # the model stalls: request 0 outlasts its timeout however fast the machine
             client.tick(0, _obs(tiny), hold=None)  # triggers request 0
+            wait_until(lambda: srv.stats.requests >= 1, 10, "the server to take the request")
+            wait_until(lambda: backend.counts["timeouts"] >= 1, 10, "the request to time out")
+            (job,) = _jobs(srv)
+            wait_until(job.cancel.is_set, 10, "the server to read the cancellation")
+            srv.release()
             wait_until(lambda: srv.stats.cancelled >= 1, 10, "the server to cancel the timed-out request")
             assert backend.counts["timeouts"] == 1 and client.stats.failed_requests == 1
             assert srv.stats.cancelled == 1 and srv.stats.completed == 0  # the server stopped it too
@@ -518,7 +548,8 @@ def test_the_json_log_has_one_event_per_request_error_and_connection(tiny, caplo
 def test_admission_control_refuses_beyond_the_servers_bound_and_serves_the_rest(tiny, wait_until):
     obs = _obs(tiny)
     cfg = ServerConfig(port=0, max_queued=2, max_pending=3, max_batch=1)  # one in flight: the rest wait
-    with PolicyServer(tiny, cfg, pad=SLOW) as srv:
+    with PolicyServer(tiny, cfg) as srv:
+        srv.hold(rounds=1)  # a's first request stays in flight until the refusal is in
         a, b, c = PolicyClient(srv.uri), PolicyClient(srv.uri), PolicyClient(srv.uri)
 
         def send(client, rid):
@@ -535,6 +566,7 @@ def test_admission_control_refuses_beyond_the_servers_bound_and_serves_the_rest(
         refused = unpackb(c._ws.recv(timeout=30))
         assert refused["error"]["code"] == "queue_full" and refused["request_id"] == 0
         assert "on this server" in refused["error"]["message"]
+        srv.release()
         replies = [unpackb(x._ws.recv(timeout=30)) for x in (a, a, b, b)]
         assert all("actions" in r for r in replies)  # the admitted ones are all served
         assert c.infer(obs, schedule="constant")["valid"] == tiny.config.horizon  # and c once there is room

@@ -382,6 +382,8 @@ class PolicyServer:
         self.warmup_error: str | None = None
         self.draining = False
         self._drain_task: asyncio.Task | None = None
+        self._hold_rounds: int | None = None  # fault injection (hold / release): rounds left before a hold
+        self.held = threading.Event()  # the model loop waits at a hold
 
     # ------------------------------------------------------------------------------ running
     def run(self, on_listening=None) -> None:
@@ -424,6 +426,26 @@ class PolicyServer:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+
+    def hold(self, rounds: int = 0) -> None:
+        """Fault injection, a GPU that stalls: the model runs at most ``rounds`` more rounds (Euler
+        steps of the batch), then waits until :meth:`release`; :attr:`held` is set while it waits.
+        Meanwhile the server still reads requests and cancellations, refuses what its bounds
+        refuse and notices a client that leaves; a cancelled request stops at the round after the
+        release. Tests use it to keep a request in flight for as long as they need, instead of
+        padding its latency beyond what a slow machine might take."""
+        self._hold_rounds = rounds
+        self._wake()
+
+    def release(self) -> None:
+        """Ends :meth:`hold`: the model runs on."""
+        self._hold_rounds = None
+        self._wake()
+
+    def _wake(self) -> None:
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):  # the loop has ended
+                self._loop.call_soon_threadsafe(self._queue.wake.set)
 
     def __enter__(self) -> PolicyServer:
         return self.start()
@@ -745,6 +767,14 @@ class PolicyServer:
                 # on this busy CPU (same machine, loopback), where it would wait out the next round.
                 self._written = False
                 time.sleep(self.config.yield_after_write)
+            if self._hold_rounds is not None:
+                if self._hold_rounds <= 0:  # held (fault injection): wait for a release or a new job
+                    self.held.set()
+                    queue.wake.clear()
+                    await queue.wake.wait()
+                    continue
+                self._hold_rounds -= 1
+            self.held.clear()
             t_round = time.perf_counter()
             # each row's new actions go out the moment its step is done, before the next row's
             outcomes = engine.step(lookahead, made=self._made)
