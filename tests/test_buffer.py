@@ -87,7 +87,7 @@ def test_producer_and_consumer_threads_lose_nothing_and_never_tear():
 def test_older_steps_are_dropped_after_take():
     buf = faster.ActionBuffer(1, capacity=8)
     buf.put_many(0, np.arange(8, dtype=np.float32)[:, None])
-    assert buf.take(5) is not None
+    np.testing.assert_array_equal(buf.take(5), [5.0])
     assert buf.pending() == 3  # steps 5, 6, 7
     buf.put(4, np.zeros(1, np.float32))  # late: the consumer drops it
     assert buf.pending() == 3

@@ -64,6 +64,33 @@ def test_prefix_pieces():
         check_prefix_finite(False)
 
 
+def test_the_refusals_state_the_bounds_and_the_shapes_they_want():
+    with pytest.raises(
+        InvalidArgumentError, match=rf"^delay must be an int in \[0, {H - 1}\] \(horizon {H}\), got {H}$"
+    ):
+        check_delay(H, H)
+    with pytest.raises(InvalidArgumentError, match=rf"in \[1, {H - 3}\] for delay 3, got {H}$"):
+        check_execution_horizon(H, 3, H)
+    with pytest.raises(ShapeError, match=rf"^prefix: expected shape \[2, {D}\], got \[2, {D - 1}\]$"):
+        check_prefix_shape((2, D - 1), D, delay=2)
+    with pytest.raises(ShapeError, match=rf"expected shape \[2, {D}\] or \[4, 2, {D}\], got \[3, 2, {D}\]$"):
+        check_prefix_shape((3, 2, D), D, batch=4, delay=2)
+
+
+def test_a_shape_off_in_any_direction_is_refused():
+    # fewer action dims, a smaller batch, a batched prefix with fewer dims, too few rows: each a
+    # ShapeError (never an IndexError, never accepted)
+    for shape, batch in (((2, D - 1), None), ((3, 2, D), 4), ((4, 2, D - 1), 4), ((4, D + 1), 4), ((4,), 4)):
+        with pytest.raises(ShapeError, match="prefix"):
+            check_prefix_shape(shape, D, batch=batch)
+    with pytest.raises(ShapeError, match="must equal the delay 2"):
+        check_prefix_rows(1, 2)
+    with pytest.raises(TypeError):  # the options are keyword-only
+        check_prefix_shape((4, 2, D), D, 4)
+    with pytest.raises(TypeError):
+        check_prefix(np.zeros((4, 2, D)), 2, D, 4)
+
+
 def test_check_prefix_in_order():
     check_prefix(None, 0, D)
     check_prefix(np.zeros((2, D)), 2, D)

@@ -172,7 +172,7 @@ def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actio
     import faster.sim as sim
     from faster.runtime.latency import measured_profile
     from faster.runtime.plan import plan_mode
-    from faster.studies.evaluation import run_closed_loop_episode
+    from faster.studies.evaluation import MAX_REACTION_S, run_closed_loop_episode
 
     pol = tiny_sim
     prof = measured_profile(pol, repeats=5)
@@ -182,7 +182,8 @@ def test_a_wall_clock_episode_runs_in_real_time_and_executes_only_computed_actio
     row = run_closed_loop_episode(env, 7, plan, pol, prof, clock="wall")
     wall = time.perf_counter() - t0
     assert wall >= (row["ticks"] - 1) * DT  # paced: it cannot run faster than the control rate
-    assert row["requests"] >= 1 and row["reaction"] is not None
+    # measured: after the launch, within the episode and the time it runs on to time a reaction
+    assert row["requests"] >= 1 and 0.0 < row["reaction"] <= row["ticks"] * DT + MAX_REACTION_S
     assert row["reaction_behaviour"] is None and row["responded"] is None  # not repeatable: not measured
     assert row["behaviour_ticks"] == 0
     for e in env.executed:  # an action never runs before the observation it was computed from
@@ -438,7 +439,7 @@ def test_the_counterfactual_of_a_real_policy_is_the_same_episode_until_the_launc
     env = sim.make("reaction", image_size=pol.config.image_size)
     row = run_closed_loop_episode(env, 3, plan, pol, prof)  # a twin made (and closed) for the call
     assert row["behaviour_pre_event_deviation"] == 0.0 and row["behaviour_ticks"] > 0
-    assert row["responded"] is not None
+    assert isinstance(row["responded"], bool)  # measured: the twin ran
     if row["responded"]:
         assert row["reaction_behaviour"] >= row["reaction"] - 1e-9
     env.close()

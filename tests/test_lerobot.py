@@ -67,9 +67,21 @@ def test_the_constant_schedule_chunk_is_predict_action_chunk(policies, arch):
     ours = wrap(policy).sample(batch, schedule="constant", noise=noise)
     assert ours.shape == stock.shape == (2, policy.config.chunk_size, A)
     np.testing.assert_allclose(ours.numpy(), stock.numpy(), atol=1e-5, rtol=1e-5)
-    # the HAS chunk is another one (the schedule reaches the model)
+    # the HAS chunk is eq. 3 stepped by hand with the reference's HAS table and the expert's
+    # per-token velocity: the schedule reaches the model, index by index
     has = wrap(policy).sample(batch, schedule="has", noise=noise)
-    assert not np.allclose(has.numpy(), stock.numpy(), atol=1e-4)
+    sched = wrap(policy).schedule("has")
+    h, n = sched.horizon, sched.steps
+    table = reference.timestep_table(reference.hit_times(h, n, sched.alpha, sched.u0), n)
+    ex = expert_for(policy)
+    with torch.inference_mode():
+        kv = ex.encode(batch)
+        x = noise.clone()
+        for j in range(n):
+            v = ex.velocity(kv, x, torch.from_numpy(table[j])[None].expand(2, h))
+            x = x + v * torch.from_numpy(reference.dtau_table(table)[j])[None, :, None]
+    np.testing.assert_allclose(has.numpy(), x[..., :A].numpy(), atol=1e-5, rtol=1e-5)
+    assert np.abs(has.numpy() - stock.numpy()).max() > 1e-3  # and it differs from the constant chunk
 
 
 def test_the_loss_is_lerobots_own_for_a_uniform_time_and_no_prefix(policies):

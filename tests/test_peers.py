@@ -88,7 +88,9 @@ def test_the_carry_serves_only_the_call_it_was_made_for():
     assert carry.rows_for(5, 2) is None
     rows = np.arange(12, dtype=np.float32).reshape(6, 2)
     carry.keep(10, 2, ("staircase", rows))
-    assert carry.rows_for(12, 2)[0] == "staircase" and carry.rows_for(12, 2)[1] is not None
+    kind, kept = carry.rows_for(12, 2)
+    assert kind == "staircase"
+    np.testing.assert_array_equal(kept, rows)  # the rows as kept, for the call d steps later
     assert carry.rows_for(13, 2) is None and carry.rows_for(12, 3) is None  # late, or another d: warm start
     carry.keep(10, 2, ("clean", rows))  # a warm call's chunk: slid to wherever the next call starts
     kind, slid = carry.rows_for(13, 2)
