@@ -283,6 +283,11 @@ mod tests {
         assert!(rx.take(3, &mut out).unwrap()); // still there for take
         assert_eq!(out, [1.0, 1.5]);
         assert!(!rx.peek(2, &mut out).unwrap()); // below the floor
+        assert!(rx.peek(3, &mut out).unwrap(), "the floor step itself is still there");
+        assert!(rx.take(4, &mut out).unwrap());
+        // step 3 is still in its slot, but below the floor now: gone for peek as for take
+        assert!(!rx.peek(3, &mut out).unwrap());
+        rx.take(3, &mut out).unwrap_err();
         tx.put(4, &[9.0, 9.5]).unwrap(); // a later write replaces what peek sees
         assert!(rx.peek(4, &mut out).unwrap());
         assert_eq!(out, [9.0, 9.5]);
@@ -305,6 +310,63 @@ mod tests {
             assert!(rx.take(step, &mut out).unwrap(), "step {step}");
             assert_eq!(out[0], 100.0 + step as f32, "step {step} holds its own row");
         }
+    }
+
+    #[test]
+    fn sizes_and_floor_are_reported_on_both_sides() {
+        let (mut tx, mut rx) = action_buffer(3, 5).unwrap();
+        assert_eq!((tx.action_dim(), tx.capacity()), (3, 5));
+        assert_eq!((rx.action_dim(), rx.capacity(), rx.floor()), (3, 5, 0));
+        // the ring holds one message per step of the window, each D + 2 words
+        assert_eq!(tx.free_slots(), 5);
+        tx.put_many(0, &[0.0; 6]).unwrap();
+        assert_eq!(tx.free_slots(), 3, "two messages wait in the ring");
+        let mut out = [0.0; 3];
+        assert!(rx.take(1, &mut out).unwrap());
+        assert_eq!((rx.floor(), tx.free_slots()), (1, 5), "take drains the ring");
+    }
+
+    #[test]
+    fn capacity_and_dimension_bounds_are_exact() {
+        assert!(matches!(action_buffer(0, 4), Err(Error::InvalidArgument(_))));
+        assert!(matches!(action_buffer(1, 0), Err(Error::InvalidArgument(_))));
+        assert!(matches!(action_buffer(1, (1 << 24) + 1), Err(Error::InvalidArgument(_))));
+        // words = (D + 2) * capacity must stay within 2^30
+        assert!(matches!(action_buffer((1 << 28) - 1, 4), Err(Error::InvalidArgument(_))));
+        assert!(action_buffer(1, 1).is_ok());
+    }
+
+    #[test]
+    #[cfg_attr(miri, ignore)] // 16M steps: about 0.7 GB, mostly untouched pages
+    fn the_largest_capacity_is_accepted() {
+        let (tx, rx) = action_buffer(1, 1 << 24).unwrap();
+        assert_eq!((tx.capacity(), rx.capacity()), (1 << 24, 1 << 24));
+    }
+
+    #[test]
+    fn steps_past_two_to_the_32_keep_their_high_word() {
+        // the step travels as two f32 words: low, then high
+        let (mut tx, mut rx) = action_buffer(1, 8).unwrap();
+        let mut out = [0.0];
+        let base = (1u64 << 32) + 7;
+        assert!(!rx.take(base, &mut out).unwrap()); // the floor jumps there
+        tx.put_many(base, &[1.0, 2.0]).unwrap(); // beyond the cached window: reloads the floor
+        assert!(rx.take(base, &mut out).unwrap());
+        assert_eq!(out[0], 1.0);
+        assert!(rx.take(base + 1, &mut out).unwrap());
+        assert_eq!(out[0], 2.0);
+    }
+
+    #[test]
+    fn the_reserved_last_step_is_refused() {
+        let (mut tx, mut rx) = action_buffer(1, 8).unwrap();
+        let mut out = [0.0];
+        // a batch whose last step would be u64::MAX (the empty marker) overflows
+        let err = tx.put_many(u64::MAX - 1, &[1.0, 2.0]).unwrap_err();
+        assert!(matches!(err, Error::InvalidArgument(ref m) if m.contains("overflows")), "{err:?}");
+        assert!(matches!(tx.put_many(u64::MAX, &[1.0]), Err(Error::InvalidArgument(_))));
+        assert!(matches!(rx.take(u64::MAX, &mut out), Err(Error::InvalidArgument(_))));
+        assert!(matches!(rx.peek(u64::MAX, &mut out), Err(Error::InvalidArgument(_))));
     }
 
     #[test]
@@ -364,8 +426,10 @@ mod tests {
     fn two_threads_lose_nothing_and_never_tear() {
         use std::time::{Duration, Instant};
         const N: u64 = 200_000;
-        // Both sides spin, but only until this deadline: a lost action fails the test instead of
-        // hanging it (the clock is read every 1024 spins, so the interleaving stays fine).
+        // Both sides retry, but only until this deadline: a lost action fails the test instead of
+        // hanging it (the clock is read every 1024 tries, so the interleaving stays fine). Each
+        // retry yields its core: on a loaded machine a spinning side would otherwise burn the
+        // time slice the other side needs, and the test would take seconds instead of a fraction.
         let deadline = Instant::now() + Duration::from_secs(120);
         let (mut tx, mut rx) = action_buffer(4, 64).unwrap();
         let producer = std::thread::spawn(move || {
@@ -376,7 +440,7 @@ mod tests {
                     assert!(matches!(e, Error::BufferFull { .. } | Error::StepTooFarAhead { .. }));
                     spins = spins.wrapping_add(1);
                     assert!(spins % 1024 != 0 || Instant::now() < deadline, "the buffer stayed full at step {step}");
-                    std::hint::spin_loop();
+                    std::thread::yield_now();
                 }
             }
         });
@@ -390,6 +454,7 @@ mod tests {
             } else {
                 spins = spins.wrapping_add(1);
                 assert!(spins % 1024 != 0 || Instant::now() < deadline, "step {t} never came: an action was lost");
+                std::thread::yield_now();
             }
         }
         producer.join().unwrap();

@@ -84,3 +84,25 @@ pub fn check_finite(what: &'static str, values: &[f32]) -> Result<()> {
         Some(index) => Err(Error::NonFinite { what, index }),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn check_finite_finds_any_number_of_bad_values() {
+        assert!(check_finite("x", &[0.0, 1.0, -3.5, f32::MAX, f32::MIN_POSITIVE / 2.0]).is_ok());
+        // one, two or three non-finite values: each pass names the first (an even count must not
+        // cancel out in the branch-free pass)
+        for (values, first) in [
+            (vec![0.0, f32::NAN, 1.0], 1),
+            (vec![f32::INFINITY, 0.0, f32::NAN], 0),
+            (vec![0.0, 1.0, f32::NEG_INFINITY, f32::NAN, f32::INFINITY], 2),
+        ] {
+            assert!(
+                matches!(check_finite("x", &values), Err(Error::NonFinite { what: "x", index }) if index == first),
+                "{values:?}"
+            );
+        }
+    }
+}

@@ -58,7 +58,7 @@ impl SamplingPlan {
         if horizon < 1 || delay >= horizon {
             return invalid(format!("need 0 <= d < H, got d = {delay}, H = {horizon}"));
         }
-        if table.is_empty() || table.len() % horizon != 0 || table.len() / horizon < 2 {
+        if table.len() % horizon != 0 || table.len() / horizon < 2 {
             return invalid(format!("the table must be [N+1 >= 2, H = {horizon}], got {} entries", table.len()));
         }
         let n = table.len() / horizon - 1;
@@ -261,6 +261,71 @@ mod tests {
             assert!(SamplingPlan::from_table(3, 1, table, finalize, steps).is_err());
         }
         assert!(SamplingPlan::from_table(3, 3, vec![0.0; 6], vec![0, 0, 0], 1).is_err(), "d < H");
+    }
+
+    /// The message of a refused table (it must be an `InvalidArgument` or a `Shape`).
+    fn refusal(plan: Result<SamplingPlan>) -> String {
+        match plan {
+            Err(Error::InvalidArgument(m)) => m,
+            Err(e @ Error::Shape { .. }) => e.to_string(),
+            Err(e) => panic!("another error: {e}"),
+            Ok(_) => panic!("accepted"),
+        }
+    }
+
+    #[test]
+    fn each_refusal_of_a_table_names_its_reason() {
+        let good = || vec![0.0, 0.5, 1.0, 0.0, 0.0, 0.5];
+        for (h, d, table, finalize, steps, reason) in [
+            (0, 0, vec![], vec![], 1, "need 0 <= d < H"),
+            (3, 3, vec![0.0; 6], vec![0, 0, 0], 1, "need 0 <= d < H"),
+            (3, 1, vec![], vec![0, 1, 2], 1, "the table must be"),
+            (3, 1, vec![0.0; 7], vec![0, 1, 2], 1, "the table must be"),
+            (3, 1, vec![0.0, 0.5, 1.0], vec![0, 1, 2], 1, "the table must be"),
+            (3, 1, good(), vec![0, 1, 2], 0, "num_steps must lie in 1..=1"),
+            (3, 1, good(), vec![0, 1, 2], 2, "num_steps must lie in 1..=1"),
+            (3, 1, good(), vec![0, 1], 1, "finalize steps"),
+            (3, 1, vec![0.0, 0.5, 1.0, 0.0, 0.0, 1.5], vec![0, 1, 2], 1, "finite and in [0, 1]"),
+            (3, 1, good(), vec![0, 0, 2], 1, "index 1: the prefix"),
+            (3, 1, good(), vec![1, 1, 2], 1, "index 0: the prefix"),
+            (3, 1, vec![0.1, 0.5, 1.0, 0.0, 0.0, 0.5], vec![0, 1, 2], 1, "index 0: the prefix"),
+            (3, 1, vec![0.0, 0.5, 1.0, 0.1, 0.0, 0.5], vec![0, 1, 2], 1, "index 0: the prefix"),
+        ] {
+            let got = refusal(SamplingPlan::from_table(h, d, table, finalize, steps));
+            assert!(got.contains(reason), "{reason:?} not in {got:?}");
+        }
+        // the edges that are fine: H = 1, and any num_steps in 1..=N
+        let one = SamplingPlan::from_table(1, 0, vec![1.0, 0.0], vec![1], 1).unwrap();
+        assert_eq!((one.horizon(), one.delay(), one.num_steps()), (1, 0, 1));
+        let three = vec![1.0, 1.0, 0.5, 0.5, 0.0, 0.25, 0.0, 0.0];
+        let plan = SamplingPlan::from_table(2, 0, three, vec![2, 3], 2).unwrap();
+        assert_eq!((plan.num_steps(), plan.schedule_steps(), plan.execution_horizon()), (2, 3, None));
+    }
+
+    #[test]
+    fn the_current_rows_follow_the_run_and_end_with_it() {
+        let s = Schedule::horizon_aware(6, 4, 0.6, None).unwrap();
+        let table = s.timestep_table(1).unwrap();
+        let mut run = SamplingRun::new(SamplingPlan::new(&s, 1, None).unwrap());
+        for j in 1..=4 {
+            assert_eq!(run.current_tau().unwrap(), &table[(j - 1) * 6..j * 6], "tau^{j}");
+            let dtau: Vec<f32> =
+                (0..6).map(|i| (f64::from(table[j * 6 + i]) - f64::from(table[(j - 1) * 6 + i])) as f32).collect();
+            assert_eq!(run.current_dtau().unwrap(), dtau.as_slice(), "step {j}");
+            run.advance().unwrap();
+        }
+        assert!(matches!(run.current_tau(), Err(Error::InvalidState(_))));
+        assert!(matches!(run.current_dtau(), Err(Error::InvalidState(_))));
+    }
+
+    #[test]
+    fn a_plan_reports_what_it_was_made_with() {
+        let s = Schedule::horizon_aware(8, 4, 0.6, None).unwrap();
+        let plan = SamplingPlan::new(&s, 2, Some(3)).unwrap();
+        assert_eq!((plan.horizon(), plan.delay(), plan.execution_horizon()), (8, 2, Some(3)));
+        assert_eq!(plan.num_steps(), s.steps_to_finalize(2, 3).unwrap());
+        let full = SamplingPlan::new(&s, 0, None).unwrap();
+        assert_eq!((full.delay(), full.execution_horizon(), full.num_steps()), (0, None, 4));
     }
 
     #[test]

@@ -511,6 +511,24 @@ mod tests {
     }
 
     #[test]
+    fn steps_allowed_at_its_edges() {
+        // values exact in binary: index 1 has 0.5 - 0.25 = 0.25 s after the backbone, exactly
+        // two steps of 0.125 s: a step that ends on the tick fits
+        let t = timing(0.5, 0.25, 0.125, 0.0, 8);
+        assert_eq!((t.steps_allowed(0, 10), t.steps_allowed(1, 10), t.steps_allowed(2, 10)), (0, 2, 6));
+        assert_eq!(t.steps_allowed(3, 4), 4, "capped at N");
+        // t_ae = 0: every step fits once the backbone is done, none before it; no slack at all
+        // (on the tick) still fits every step
+        let free = timing(0.5, 0.25, 0.0, 0.0, 8);
+        assert_eq!((free.steps_allowed(0, 10), free.steps_allowed(1, 10)), (0, 10));
+        let on_the_tick = timing(0.5, 0.5, 0.0, 0.0, 8);
+        assert_eq!(on_the_tick.steps_allowed(1, 10), 10);
+        // the next request caps the deadline at s ticks
+        let short = timing(0.5, 0.25, 0.125, 0.0, 1);
+        assert_eq!(short.steps_allowed(5, 10), 2);
+    }
+
+    #[test]
     fn deadline_rejects_bad_timing() {
         let ok = timing(1.0 / 30.0, 0.1, 0.01, 0.0, 4);
         for bad in [

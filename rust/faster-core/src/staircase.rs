@@ -103,8 +103,10 @@ mod tests {
     #[test]
     fn refuses_a_staircase_without_a_ramp() {
         assert!(Staircase::new(8, 4).is_err());
-        assert!(Staircase::new(9, 4).is_ok());
+        let ok = Staircase::new(9, 4).unwrap();
+        assert_eq!((ok.horizon(), ok.stride()), (9, 4));
         assert!(Staircase::new(9, 0).unwrap().plan().is_err(), "a call needs d >= 1");
+        assert_eq!(Staircase::new(3, 1).unwrap().plan().unwrap().finalize_steps(), &[0, 1, 2], "d = 1 is a call");
         assert!(Staircase::new(usize::MAX, usize::MAX / 2 + 1).is_err());
     }
 
