@@ -80,7 +80,8 @@ def test_the_refusals_state_the_bounds_and_the_shapes_they_want():
 def test_a_shape_off_in_any_direction_is_refused():
     # fewer action dims, a smaller batch, a batched prefix with fewer dims, too few rows: each a
     # ShapeError (never an IndexError, never accepted)
-    for shape, batch in (((2, D - 1), None), ((3, 2, D), 4), ((4, 2, D - 1), 4), ((4, D + 1), 4), ((4,), 4)):
+    cases = [((2, D - 1), None), ((2, D, D), None), ((3, 2, D), 4), ((4, 2, D - 1), 4), ((4, 2, D + 1), 4)]
+    for shape, batch in cases + [((4, D + 1), 4), ((4,), 4)]:
         with pytest.raises(ShapeError, match="prefix"):
             check_prefix_shape(shape, D, batch=batch)
     with pytest.raises(ShapeError, match="must equal the delay 2"):

@@ -254,3 +254,14 @@ def test_has_against_hand_worked_values(case):
     assert s.rho(j) == (n - j + 1) / n
     np.testing.assert_allclose(s.local_timesteps(s.rho(j), d), tau, rtol=0, atol=1e-6)
     np.testing.assert_allclose(s.timestep_table(d)[j - 1], tau, rtol=0, atol=1e-6)  # row j - 1 is tau^j
+    # the reference, too, with its defaults where d = 0 (delay 0)
+    at_d = {"delay": d} if d else {}
+    u = ref.hit_times(h, n, alpha, u0, **at_d)
+    np.testing.assert_allclose(u, hits, rtol=0, atol=1e-12)
+    table = ref.timestep_table(u, n, **at_d)
+    finalize = ref.finalize_steps(table, **at_d)
+    assert list(finalize) == steps
+    assert {horizon: ref.steps_to_finalize(finalize, d, horizon) for horizon in early} == early
+    np.testing.assert_allclose(table[j - 1], tau, rtol=0, atol=1e-6)
+    for k in range(1, n + 1):  # step k hands out the indices its table row made final, in order
+        assert ref.newly_final(finalize, k, **at_d) == [i for i in range(d, h) if steps[i] == k]
