@@ -265,3 +265,20 @@ def test_has_against_hand_worked_values(case):
     np.testing.assert_allclose(table[j - 1], tau, rtol=0, atol=1e-6)
     for k in range(1, n + 1):  # step k hands out the indices its table row made final, in order
         assert ref.newly_final(finalize, k, **at_d) == [i for i in range(d, h) if steps[i] == k]
+
+
+def test_the_reference_defaults_are_the_schedules():
+    """The reference's defaults (alpha = 0.6, u0 = (N - 1) / N, delay 0) are those of the schedule."""
+    s = faster.HorizonAwareSchedule(12, 10)
+    np.testing.assert_allclose(ref.hit_times(12, 10), s.hit_times(), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(ref.timestep_table(ref.hit_times(12, 10), 10), s.timestep_table())
+
+
+def test_a_gap_within_the_tolerance_counts_as_reached():
+    """rho - u_i <= HIT_TOLERANCE gives tau exactly 0 (eq. supp4's max with a tolerance), in both."""
+    s = faster.HorizonAwareSchedule(6, 4)
+    assert s.hit_times()[-1] == 0.0
+    for rho in (ref.HIT_TOLERANCE, 0.0):
+        assert s.local_timesteps(rho)[-1] == 0.0 and ref.local_timesteps(np.zeros(1), rho)[0] == 0.0
+    rho = 4 * ref.HIT_TOLERANCE  # beyond it: tau = rho / (1 - 0)
+    assert s.local_timesteps(rho)[-1] == np.float32(rho) == ref.local_timesteps(np.zeros(1), rho)[0]
