@@ -222,8 +222,9 @@ def test_nan_from_the_model_is_reported_and_never_streamed(bad_step):
 def test_bad_arguments_raise_named_errors():
     sched = HorizonAwareSchedule(H, N)
     s = StreamingSampler(exact_field(torch.zeros(H, D)), sched)
-    with pytest.raises(ShapeError, match="noise"):
-        s.stream(torch.randn(H + 1, D))
+    for rows in (H + 1, H - 1):  # refused when the stream is made, not at its first step
+        with pytest.raises(ShapeError, match="noise"):
+            s.stream(torch.randn(rows, D))
     with pytest.raises(DTypeError, match="noise"):
         s.stream(torch.zeros(H, D, dtype=torch.int64))
     with pytest.raises(NonFiniteError, match="noise"):
@@ -244,6 +245,22 @@ def test_bad_arguments_raise_named_errors():
         StreamingSampler(exact_field(torch.zeros(H, D)), "has")
     with pytest.raises(InvalidArgumentError):
         StreamingSampler(exact_field(torch.zeros(H, D)), sched, update="gpu")
+
+
+def test_a_stream_reports_nothing_before_its_first_step_and_its_state_only_after_its_last():
+    target = torch.randn(H, D, generator=torch.Generator().manual_seed(2))
+    stream = StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N)).stream(torch.randn(H, D))
+    r = stream.report
+    assert (r.ttfa, r.nfe, r.total, r.step_times, r.finished) == (None, 0, 0.0, [], False)
+    with pytest.raises(StateError, match="not finished"):
+        stream.state()
+    with pytest.raises(StateError, match="not finished"):
+        stream.chunk()
+    stream.run()
+    state = stream.state()
+    np.testing.assert_array_equal(state.numpy(), stream.chunk())  # no early stop: every row is final
+    state += 1  # a copy: the stream's buffer is not the caller's
+    np.testing.assert_array_equal(stream.state().numpy(), stream.chunk())
 
 
 def test_bad_velocity_outputs_raise():
@@ -270,3 +287,7 @@ def test_cuda_tensors_update_on_the_device():
     assert events and all(isinstance(e.action, np.ndarray) for e in events)
     for e in events:
         np.testing.assert_allclose(e.action, target[e.index].cpu().numpy(), atol=2e-5)
+    with pytest.raises(InvalidArgumentError, match="update='rust' needs CPU tensors"):
+        StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N), update="rust").stream(
+            torch.randn(H, D, device="cuda")
+        )
