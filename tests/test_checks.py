@@ -57,6 +57,8 @@ def test_prefix_pieces():
     with pytest.raises(ShapeError, match="at least the delay 2"):
         check_prefix_rows(1, 2, at_least=True)
     check_prefix_given(False, 0)
+    with pytest.raises(InvalidArgumentError, match="delay=1 needs prefix"):
+        check_prefix_given(False, 1)
     with pytest.raises(InvalidArgumentError, match="action_prefix"):
         check_prefix_given(False, 2, D, "action_prefix")
     check_prefix_finite(True)

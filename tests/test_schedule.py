@@ -282,3 +282,5 @@ def test_a_gap_within_the_tolerance_counts_as_reached():
         assert s.local_timesteps(rho)[-1] == 0.0 and ref.local_timesteps(np.zeros(1), rho)[0] == 0.0
     rho = 4 * ref.HIT_TOLERANCE  # beyond it: tau = rho / (1 - 0)
     assert s.local_timesteps(rho)[-1] == np.float32(rho) == ref.local_timesteps(np.zeros(1), rho)[0]
+    for r in (1.0, 0.75, 0.5, 0.25, rho):  # the whole row, with the reference's default delay 0
+        np.testing.assert_allclose(ref.local_timesteps(s.hit_times(), r), s.local_timesteps(r), rtol=0, atol=1e-7)
