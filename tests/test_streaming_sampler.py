@@ -291,3 +291,66 @@ def test_cuda_tensors_update_on_the_device():
         StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N), update="rust").stream(
             torch.randn(H, D, device="cuda")
         )
+
+
+def test_the_update_runs_where_it_is_asked_to():
+    """On CPU tensors, ``auto`` and ``rust`` update in Rust on the buffer's memory, ``torch`` in torch."""
+    field = exact_field(torch.zeros(H, D))
+    for update, in_rust in (("auto", True), ("rust", True), ("torch", False)):
+        stream = StreamingSampler(field, HorizonAwareSchedule(H, N), update=update).stream(torch.randn(H, D))
+        assert stream._on_cpu is in_rust, update
+
+
+def test_emit_from_leaves_out_the_indices_before_it():
+    target = torch.randn(H, D, generator=torch.Generator().manual_seed(4))
+    s = StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N))
+    prefix = target[:2]
+    assert [e.index for e in s.stream(torch.randn(H, D), delay=2, prefix=prefix)] == list(range(2, H))
+    events = list(s.stream(torch.randn(H, D), delay=2, prefix=prefix, emit_from=4))
+    assert [e.index for e in events] == list(range(4, H))
+    assert [e.index for e in s.stream(torch.randn(H, D), emit_from=H - 1)] == [H - 1]
+    for bad in (1, H):  # before the prefix ends, or past the chunk
+        with pytest.raises(InvalidArgumentError, match="emit_from"):
+            s.stream(torch.randn(H, D), delay=2, prefix=prefix, emit_from=bad)
+
+
+def test_a_batched_prefix_needs_batched_noise():
+    s = StreamingSampler(exact_field(torch.zeros(H, D)), HorizonAwareSchedule(H, N))
+    with pytest.raises(ShapeError, match="prefix"):
+        s.stream(torch.randn(H, D), delay=2, prefix=torch.zeros(H, 2, D))
+    s.stream(torch.randn(4, H, D), delay=2, prefix=torch.zeros(4, 2, D))  # batched: fine
+
+
+def test_a_float64_velocity_is_taken_as_float32():
+    target = torch.randn(H, D, generator=torch.Generator().manual_seed(5))
+    noise = torch.randn(H, D, generator=torch.Generator().manual_seed(6))
+    field = exact_field(target)
+    chunks = []
+    for dtype in (torch.float32, torch.float64):
+        for update in ("auto", "torch"):
+            velocity = lambda x, tau, t=dtype: field(x, tau).to(t)  # noqa: E731
+            stream = StreamingSampler(velocity, HorizonAwareSchedule(H, N), update=update).stream(noise)
+            stream.run()
+            chunks.append(stream.chunk())
+    for c in chunks[1:]:
+        np.testing.assert_allclose(c, chunks[0], rtol=0, atol=1e-6)
+    assert all(c.dtype == np.float32 for c in chunks)
+
+
+def test_a_done_stream_refuses_another_step_and_its_report_adds_up():
+    import time
+
+    s = StreamingSampler(exact_field(torch.zeros(H, D)), HorizonAwareSchedule(H, N))
+    t0 = time.perf_counter()
+    stream = s.stream(torch.randn(H, D), start_time=t0)
+    assert stream.report.as_dict()["step_time_median"] is None  # no step yet
+    stream.run()
+    elapsed = time.perf_counter() - t0
+    with pytest.raises(StateError, match="^the stream has no step left$"):
+        stream.step()
+    r = stream.report
+    assert len(r.step_times) == r.nfe == N and r.finished
+    # every time is measured from the call's start on one clock: none exceeds the call itself
+    assert all(t >= 0 for t in r.step_times) and sum(r.step_times) <= r.total <= elapsed
+    assert 0 <= r.ttfa <= r.total
+    assert r.as_dict()["step_time_median"] == float(np.median(r.step_times))

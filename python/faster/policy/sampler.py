@@ -69,7 +69,7 @@ class StreamReport:
     """
 
     num_steps: int
-    num_steps_full: int = 0
+    num_steps_full: int
     ttfa: float | None = None
     step_times: list[float] = field(default_factory=list)
     nfe: int = 0
@@ -241,26 +241,20 @@ class Stream(Iterator[StreamEvent]):
         on_cpu: bool,
         emit_from: int,
         action_map: Callable[[np.ndarray], np.ndarray] | None = None,
-        steps_before: int = 0,
     ):
         """Built by :meth:`StreamingSampler.stream`, which checks the arguments: ``run`` the
         core's ``SamplingRun``, ``x`` the float32 contiguous live buffer (noise with the prefix
         rows set), ``prefix`` the d held rows (None for d = 0), ``on_cpu`` whether the update
-        runs in Rust on ``x``'s memory. ``steps_before``: Euler steps the same call ran before
-        this stream (pi-R^2's warm start): counted in the NFE and in each event's ``step``."""
+        runs in Rust on ``x``'s memory."""
         self.velocity_fn = velocity_fn
         self.schedule = schedule
-        self.report = StreamReport(
-            num_steps=run.num_steps + steps_before, num_steps_full=run.schedule_steps + steps_before, nfe=steps_before
-        )
-        self._steps_before = steps_before
+        self.report = StreamReport(num_steps=run.num_steps, num_steps_full=run.schedule_steps)
         self._run, self._x, self._prefix = run, x, prefix
         self._t0, self._on_cpu, self._first, self._action_map = start_time, on_cpu, emit_from, action_map
         self._x_np = x.numpy() if on_cpu else None
         self._prefix_np = None if prefix is None or not on_cpu else prefix.cpu().numpy()
-        # tau^j for every step at once (row j - 1), moved to the device once per call.
-        table = torch.from_numpy(run.timestep_table())
-        self._table = table if x.device.type == "cpu" else table.to(x.device, non_blocking=True)
+        # tau^j for every step at once (row j - 1), moved to the device once per call (on the CPU: no copy).
+        self._table = torch.from_numpy(run.timestep_table()).to(x.device, non_blocking=True)
         self._queued: collections.deque[StreamEvent] = collections.deque()
         self._failed = False
 
@@ -354,7 +348,7 @@ class Stream(Iterator[StreamEvent]):
             action = row.copy() if self._action_map is None else self._action_map(row)
             if self.report.ttfa is None:
                 self.report.ttfa = now
-            out.append(StreamEvent(index=i, action=action, step=j + self._steps_before, time=now))
+            out.append(StreamEvent(index=i, action=action, step=j, time=now))
         return out
 
     def __iter__(self) -> Stream:
@@ -388,6 +382,6 @@ class Stream(Iterator[StreamEvent]):
             raise StateError("the stream has not finished; iterate it to the end first")
         rows = self._x.detach().cpu().numpy().copy()  # a copy also where x.cpu() is x itself
         rows = rows if self._action_map is None else self._action_map(rows)
-        not_final = self._run.finalize_steps() > self.report.nfe - self._steps_before  # prefix rows (0): the prefix
+        not_final = self._run.finalize_steps() > self.report.nfe  # prefix rows (0): the prefix
         rows[..., not_final, :] = np.nan  # never hand out an action that is not final
         return rows
