@@ -92,6 +92,8 @@ def test_a_shape_off_in_any_direction_is_refused():
         check_prefix_shape((4, 2, D), D, 4)
     with pytest.raises(TypeError):
         check_prefix(np.zeros((4, 2, D)), 2, D, 4)
+    with pytest.raises(TypeError):
+        check_prefix_rows(5, 2, True)
 
 
 def test_check_prefix_in_order():
