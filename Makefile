@@ -8,10 +8,11 @@
 #   make ablation[-ft]      the paper's Tables 5-6 on pick                                 docs/ablations.md
 #   make lerobot-study      LeRobot's SmolVLA, shrunk, in the same study                   docs/lerobot.md
 #   make docs               the API reference and every rendered table of README and docs/
+#   make mutants            mutation testing of faster-core and of the Python core         docs/testing.md
 # Each creates .venv if missing, installs the pinned requirements, builds the extension with
 # `maturin develop`, and is safe to rerun.
 help:
-	@sed -n '2,10p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# //'
+	@sed -n '2,11p' $(firstword $(MAKEFILE_LIST)) | sed 's/^# //'
 
 # The venv's Python: 3.12 or newer, which lerobot (the [lerobot] integration, its tests) needs; the
 # package itself supports 3.10+. The first of python3.12 / python3.13 that runs, then pyenv's
@@ -23,7 +24,7 @@ PY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-installed
 RUNS := runs
 
-.PHONY: help demo test lint test-rust test-python bench develop venv clean data policies policies-peers stage study docs ablation ablation-ft lerobot-policies lerobot-study deadline-policies deadline-study
+.PHONY: help mutants demo test lint test-rust test-python bench develop venv clean data policies policies-peers stage study docs ablation ablation-ft lerobot-policies lerobot-study deadline-policies deadline-study
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -88,6 +89,14 @@ bench: develop
 	cargo bench --locked -p faster-core
 	$(PY) benches/report.py
 	$(PY) docs/build_readme.py
+
+# Mutation testing (docs/testing.md): every mutant of faster-core (cargo-mutants, installed from
+# crates.io when missing) and of faster/reference.py, faster/_checks.py and the streaming sampler
+# (cosmic-ray, in a copy of the tree), against their tests; writes benches/results/mutation/.
+# About 75 minutes on 2 cores.
+mutants: develop
+	$(PY) -m pip install --quiet -r requirements-mutation.txt
+	$(PY) benches/mutation.py
 
 # The measurements in docs/ with the shipped policies: synchronous scores, 100 seeds (about
 # 30 min), and the closed-loop study under latency, six cells x every mode x 100 seeds

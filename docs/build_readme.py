@@ -1061,6 +1061,12 @@ PAGES: dict[str, dict[str, Callable[[], str]]] = {
     "docs/benchmarks.md": {
         "benches/results/report.json": report,
     },
+    "docs/testing.md": {
+        "benches/results/mutation/faster-core.json": lambda: _bench("mutation").report_text(
+            _load("mutation/faster-core.json")
+        ),
+        "benches/results/mutation/python.json": lambda: _bench("mutation").report_text(_load("mutation/python.json")),
+    },
     "docs/lerobot.md": {
         "benches/results/ttfa_pi05.json": ttfa_pi05,
         **{
