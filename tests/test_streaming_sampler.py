@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -101,15 +103,18 @@ def test_a_failed_step_ends_the_stream():
         calls["n"] += 1
         return good(x, tau) * (float("nan") if calls["n"] == 2 else 1.0)
 
-    stream = StreamingSampler(field, HorizonAwareSchedule(H, N)).stream(torch.randn(H, D))
+    t0 = time.perf_counter()
+    stream = StreamingSampler(field, HorizonAwareSchedule(H, N)).stream(torch.randn(H, D), start_time=t0)
     first = stream.step()
     assert first and not stream.done
     with pytest.raises(NonFiniteError, match="step 2"):
         stream.step()
     assert stream.done and not stream.report.finished and stream.report.nfe == 2
+    assert stream.report.step_times[0] <= stream.report.total <= time.perf_counter() - t0  # timed to the failure
     assert list(stream) == [] and calls["n"] == 2  # no step runs after the failure
-    with pytest.raises(StateError, match="a step failed"):
-        stream.step()
+    for call in (stream.step, stream.velocity_input):
+        with pytest.raises(StateError, match=r"^the stream has no step left \(a step failed\)$"):
+            call()
     with pytest.raises(StateError):
         stream.chunk()
 
@@ -251,7 +256,7 @@ def test_a_stream_reports_nothing_before_its_first_step_and_its_state_only_after
     target = torch.randn(H, D, generator=torch.Generator().manual_seed(2))
     stream = StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N)).stream(torch.randn(H, D))
     r = stream.report
-    assert (r.ttfa, r.nfe, r.total, r.step_times, r.finished) == (None, 0, 0.0, [], False)
+    assert (r.ttfa, r.nfe, r.total, r.encode_time, r.step_times, r.finished) == (None, 0, 0.0, 0.0, [], False)
     with pytest.raises(StateError, match="not finished"):
         stream.state()
     with pytest.raises(StateError, match="not finished"):
@@ -265,8 +270,9 @@ def test_a_stream_reports_nothing_before_its_first_step_and_its_state_only_after
 
 def test_bad_velocity_outputs_raise():
     sched = HorizonAwareSchedule(H, N)
-    with pytest.raises(ShapeError, match="velocity_fn returned shape"):
-        next(StreamingSampler(lambda x, t: x[:-1], sched).stream(torch.randn(H, D)))
+    for wrong in (lambda x, t: x[:-1], lambda x, t: torch.cat([x, x[:1]])):  # a row short, a row long
+        with pytest.raises(ShapeError, match="velocity_fn returned shape"):
+            next(StreamingSampler(wrong, sched).stream(torch.randn(H, D)))
     with pytest.raises(DTypeError, match="torch tensor"):
         next(StreamingSampler(lambda x, t: x.numpy(), sched).stream(torch.randn(H, D)))
 
@@ -310,8 +316,10 @@ def test_emit_from_leaves_out_the_indices_before_it():
     assert [e.index for e in events] == list(range(4, H))
     assert [e.index for e in s.stream(torch.randn(H, D), emit_from=H - 1)] == [H - 1]
     for bad in (1, H):  # before the prefix ends, or past the chunk
-        with pytest.raises(InvalidArgumentError, match="emit_from"):
+        with pytest.raises(InvalidArgumentError, match=rf"^emit_from must be in \[2, {H - 1}\], got {bad}$"):
             s.stream(torch.randn(H, D), delay=2, prefix=prefix, emit_from=bad)
+    with pytest.raises(TypeError):  # the options after the execution horizon are keyword-only
+        s.stream(torch.randn(H, D), 0, None, None, 0.0)
 
 
 def test_a_batched_prefix_needs_batched_noise():
@@ -338,16 +346,15 @@ def test_a_float64_velocity_is_taken_as_float32():
 
 
 def test_a_done_stream_refuses_another_step_and_its_report_adds_up():
-    import time
-
     s = StreamingSampler(exact_field(torch.zeros(H, D)), HorizonAwareSchedule(H, N))
     t0 = time.perf_counter()
     stream = s.stream(torch.randn(H, D), start_time=t0)
     assert stream.report.as_dict()["step_time_median"] is None  # no step yet
     stream.run()
     elapsed = time.perf_counter() - t0
-    with pytest.raises(StateError, match="^the stream has no step left$"):
-        stream.step()
+    for call in (stream.step, stream.velocity_input):
+        with pytest.raises(StateError, match="^the stream has no step left$"):
+            call()
     r = stream.report
     assert len(r.step_times) == r.nfe == N and r.finished
     # every time is measured from the call's start on one clock: none exceeds the call itself
