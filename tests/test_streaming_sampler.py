@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -315,7 +316,7 @@ def test_emit_from_leaves_out_the_indices_before_it():
     events = list(s.stream(torch.randn(H, D), delay=2, prefix=prefix, emit_from=4))
     assert [e.index for e in events] == list(range(4, H))
     assert [e.index for e in s.stream(torch.randn(H, D), emit_from=H - 1)] == [H - 1]
-    for bad in (1, H):  # before the prefix ends, or past the chunk
+    for bad in (1, H, H + 1):  # before the prefix ends, or past the chunk
         with pytest.raises(InvalidArgumentError, match=rf"^emit_from must be in \[2, {H - 1}\], got {bad}$"):
             s.stream(torch.randn(H, D), delay=2, prefix=prefix, emit_from=bad)
     with pytest.raises(TypeError):  # the options after the execution horizon are keyword-only
@@ -361,3 +362,17 @@ def test_a_done_stream_refuses_another_step_and_its_report_adds_up():
     assert all(t >= 0 for t in r.step_times) and sum(r.step_times) <= r.total <= elapsed
     assert 0 <= r.ttfa <= r.total
     assert r.as_dict()["step_time_median"] == float(np.median(r.step_times))
+
+
+def test_non_contiguous_noise_streams_like_its_contiguous_copy():
+    target = torch.randn(H, D, generator=torch.Generator().manual_seed(7))
+    noise = torch.randn(D, H, generator=torch.Generator().manual_seed(8)).T  # [H, D], not contiguous
+    assert not noise.is_contiguous()
+    chunks = []
+    for n in (noise, noise.contiguous()):
+        stream = StreamingSampler(exact_field(target), HorizonAwareSchedule(H, N)).stream(n, delay=2, prefix=target[:2])
+        events = list(stream)
+        chunks.append(stream.chunk())
+    np.testing.assert_array_equal(chunks[0], chunks[1])
+    with pytest.raises(dataclasses.FrozenInstanceError):  # an event handed out cannot be changed
+        events[0].index = 5
