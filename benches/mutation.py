@@ -182,6 +182,127 @@ _PYTHON_EXPLAINED = [
 ]
 EXPLAINED.update({f"python/faster/{m}: {old} -> {new}": why for m, old, new, why in _PYTHON_EXPLAINED})
 
+#: The sampler's, by the line they change: why each of its mutants survives.
+_SAMPLER_WHY = {
+    'if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():': (
+        "the Rust finiteness check is a fast path: on a CPU tensor either route gives the same answer (no"
+        ' torch device type sorts before "cpu"); a variant that sends a GPU tensor to it fails where '
+        "there is a GPU (test_cuda_tensors_update_on_the_device)"
+    ),
+    'if self.update == "rust" and device.type != "cpu":': (
+        "GPU only: the refusal of update='rust' needs a tensor off the CPU; "
+        "test_cuda_tensors_update_on_the_device checks it where there is a GPU"
+    ),
+    'on_cpu=device.type == "cpu" and self.update != "torch",': (
+        'on CPU tensors every variant picks the same update (no torch device type sorts before "cpu"; of '
+        'the three updates only "torch" is not below "torch"); one that sends a GPU tensor to the Rust '
+        "update fails where there is a GPU (test_cuda_tensors_update_on_the_device)"
+    ),
+    "None if d == 0 else prefix_t,": (
+        "equivalent: with or without the held rows the prefix stays put, since its local timestep is 0 at"
+        " every step (dtau = 0 there; the velocity is checked finite), and at d = 0 the prefix is None or"
+        " has no rows"
+    ),
+    "self._prefix_np = None if prefix is None or not on_cpu else prefix.cpu().numpy()": (
+        "equivalent: without the held rows the prefix stays put in the Rust update as well (its dtau is 0"
+        " at every step)"
+    ),
+    "*,": "equivalent: Stream is built by StreamingSampler.stream only, which passes these by keyword",
+    "x.add_(v * dtau.unsqueeze(-1))": "equivalent: dtau is 1-D, where unsqueeze(1) is unsqueeze(-1)",
+    "batched = noise_t.ndim == 3": "equivalent: the noise is checked to be 2-D or 3-D just before",
+    "return x, tau.expand(x.shape[0], x.shape[1]) if x.ndim == 3 else tau": "equivalent: the buffer is 2-D or 3-D",
+    "return self.finished and self.nfe < self.num_steps_full": (
+        "equivalent: a run never takes more steps than the schedule has"
+    ),
+    "self._table = torch.from_numpy(run.timestep_table()).to(x.device, non_blocking=True)": (
+        "equivalent on the CPU (no copy at all); on a GPU only the overlap of the copy changes, not its result"
+    ),
+    "dtau = torch.from_numpy(run.dtau()).to(x.device, non_blocking=True)": (
+        "equivalent: the torch update's copy of dtau, blocking or not, gives the same values"
+    ),
+}
+_SAMPLER_MISSED = [
+    ("*,", "/,"),
+    ("None if d == 0 else prefix_t,", "None if d != 0 else prefix_t,"),
+    ("None if d == 0 else prefix_t,", "None if d < 0 else prefix_t,"),
+    ("None if d == 0 else prefix_t,", "None if d <= 0 else prefix_t,"),
+    ("None if d == 0 else prefix_t,", "None if d == -1 else prefix_t,"),
+    ("None if d == 0 else prefix_t,", "None if d == 1 else prefix_t,"),
+    ("None if d == 0 else prefix_t,", "None if d > 0 else prefix_t,"),
+    ("None if d == 0 else prefix_t,", "None if d >= 0 else prefix_t,"),
+    ("None if d == 0 else prefix_t,", "None if not d == 0 else prefix_t,"),
+    ("batched = noise_t.ndim == 3", "batched = noise_t.ndim >= 3"),
+    (
+        "dtau = torch.from_numpy(run.dtau()).to(x.device, non_blocking=True)",
+        "dtau = torch.from_numpy(run.dtau()).to(x.device, non_blocking=False)",
+    ),
+    ('if self.update == "rust" and device.type != "cpu":', 'if not self.update == "rust" and device.type != "cpu":'),
+    ('if self.update == "rust" and device.type != "cpu":', 'if self.update != "rust" and device.type != "cpu":'),
+    ('if self.update == "rust" and device.type != "cpu":', 'if self.update < "rust" and device.type != "cpu":'),
+    ('if self.update == "rust" and device.type != "cpu":', 'if self.update <= "rust" and device.type != "cpu":'),
+    ('if self.update == "rust" and device.type != "cpu":', 'if self.update == "rust" and device.type < "cpu":'),
+    ('if self.update == "rust" and device.type != "cpu":', 'if self.update == "rust" and device.type > "cpu":'),
+    ('if self.update == "rust" and device.type != "cpu":', 'if self.update > "rust" and device.type != "cpu":'),
+    ('if self.update == "rust" and device.type != "cpu":', 'if self.update >= "rust" and device.type != "cpu":'),
+    (
+        'if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+        'if not t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+    ),
+    (
+        'if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+        'if t.device.type != "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+    ),
+    (
+        'if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+        'if t.device.type < "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+    ),
+    (
+        'if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+        'if t.device.type <= "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+    ),
+    (
+        'if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+        'if t.device.type > "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+    ),
+    (
+        'if t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+        'if t.device.type >= "cpu" and t.dtype == torch.float32 and t.is_contiguous():',
+    ),
+    (
+        'on_cpu=device.type == "cpu" and self.update != "torch",',
+        'on_cpu=device.type <= "cpu" and self.update != "torch",',
+    ),
+    (
+        'on_cpu=device.type == "cpu" and self.update != "torch",',
+        'on_cpu=device.type == "cpu" and self.update < "torch",',
+    ),
+    (
+        'on_cpu=device.type == "cpu" and self.update != "torch",',
+        'on_cpu=device.type >= "cpu" and self.update != "torch",',
+    ),
+    (
+        "return self.finished and self.nfe < self.num_steps_full",
+        "return self.finished and self.nfe != self.num_steps_full",
+    ),
+    (
+        "return x, tau.expand(x.shape[0], x.shape[1]) if x.ndim == 3 else tau",
+        "return x, tau.expand(x.shape[0], x.shape[1]) if x.ndim >= 3 else tau",
+    ),
+    (
+        "self._prefix_np = None if prefix is None or not on_cpu else prefix.cpu().numpy()",
+        "self._prefix_np = None if prefix is None or  on_cpu else prefix.cpu().numpy()",
+    ),
+    (
+        "self._table = torch.from_numpy(run.timestep_table()).to(x.device, non_blocking=True)",
+        "self._table = torch.from_numpy(run.timestep_table()).to(x.device, non_blocking=False)",
+    ),
+    ("x.add_(v * dtau.unsqueeze(-1))", "x.add_(v * dtau.unsqueeze(+1))"),
+    ("x.add_(v * dtau.unsqueeze(-1))", "x.add_(v * dtau.unsqueeze(1))"),
+]
+EXPLAINED.update(
+    {f"python/faster/policy/sampler.py: {old} -> {new}": _SAMPLER_WHY[old] for old, new in _SAMPLER_MISSED}
+)
+
 
 def _strip_position(name: str) -> str:
     """``rust/x.rs:12:5: replace a with b in f`` -> ``rust/x.rs: replace a with b in f``."""
@@ -367,7 +488,14 @@ def _missed(rows: list[dict]) -> str:
 
 def report_text(rows: list[dict]) -> str:
     """The score table, then every missed mutant with its explanation (docs/testing.md)."""
-    return f"{_table(rows)}\n\nMissed mutants:\n\n{_missed(rows)}"
+    reran = [f"`{r['target']}`" for r in rows if r.get("missed_rerun")]
+    note = (
+        f"\n\nThe whole run, then its missed mutants again after tests were added (`--rerun-missed`): "
+        f"{', '.join(reran)}."
+        if reran
+        else ""
+    )
+    return f"{_table(rows)}{note}\n\nMissed mutants:\n\n{_missed(rows)}"
 
 
 def _key(mutant: str) -> str:
