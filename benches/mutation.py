@@ -366,7 +366,6 @@ def rerun_rust_missed(jobs: int, saved: dict) -> dict:
 def _summary(what: str, tool: str, counts, missed: list[dict], reran: bool = False) -> dict:
     caught = counts["caught"] + counts["timeout"]
     viable = caught + counts["missed"]
-    explained = sum(m["why"] is not None for m in missed)
     return {
         "target": what,
         "tool": tool,
@@ -374,8 +373,7 @@ def _summary(what: str, tool: str, counts, missed: list[dict], reran: bool = Fal
         "viable": viable,
         "caught": caught,
         "score": caught / viable if viable else None,
-        "score_with_explained": (caught + explained) / viable if viable else None,
-        "missed": missed,
+        "missed": missed,  # explained, and scored with the explanations, by explain()
         "missed_rerun": reran,  # the missed mutants of the whole run were run again after tests were added
     }
 
@@ -488,6 +486,7 @@ def _missed(rows: list[dict]) -> str:
 
 def report_text(rows: list[dict]) -> str:
     """The score table, then every missed mutant with its explanation (docs/testing.md)."""
+    rows = explain(rows)
     reran = [f"`{r['target']}`" for r in rows if r.get("missed_rerun")]
     note = (
         f"\n\nThe whole run, then its missed mutants again after tests were added (`--rerun-missed`): "
@@ -515,11 +514,11 @@ def explain(rows: list[dict]) -> list[dict]:
 
 
 def write_report(name: str, rows: list[dict]) -> None:
-    rows = explain(rows)
+    text = report_text(rows)  # explains the rows too
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / f"{name}.json").write_text(json.dumps(rows, indent=1) + "\n")
-    (OUT / f"{name}.md").write_text(report_text(rows) + "\n")
-    print(report_text(rows))
+    (OUT / f"{name}.md").write_text(text + "\n")
+    print(text)
 
 
 def main() -> None:

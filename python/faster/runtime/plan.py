@@ -27,7 +27,15 @@ from .latency import LatencyProfile
 from .modes import ExecutionMode, get_mode
 from .timing import DEADLINE_MARGIN, TimingEstimatorConfig
 
-__all__ = ["ModePlan", "plan_mode", "streamed_on_time", "client_config", "compute_per_action", "DEADLINE_MARGIN"]
+__all__ = [
+    "ModePlan",
+    "plan_mode",
+    "plan_timing",
+    "streamed_on_time",
+    "client_config",
+    "compute_per_action",
+    "DEADLINE_MARGIN",
+]
 
 
 @dataclass(frozen=True)
@@ -90,6 +98,12 @@ class ModePlan:
     def expected_reaction_client(self) -> float:
         """The same model with t_infer = :attr:`t_first`, the tick the fresh action runs."""
         return analysis.expected_reaction_time(self.mode, self.t_first, self.t_exec)
+
+
+def plan_timing(profile: LatencyProfile, margin: float = DEADLINE_MARGIN) -> dict[str, float]:
+    """The timing a deadline plan takes from a latency profile (:data:`~faster.runtime.timing.PLAN_KEYS`):
+    its ``t_vlm`` and ``t_ae``, and ``margin`` on top of its network delay."""
+    return {"t_vlm": profile.t_vlm, "t_ae": profile.t_ae, "margin": profile.network + margin}
 
 
 def plan_mode(
@@ -162,7 +176,7 @@ def plan_mode(
         )
     if spec.waits and s > h:
         raise InvalidArgumentError(f"{mode}: s = {s} exceeds the horizon {h}")
-    timing = {"t_vlm": profile.t_vlm, "t_ae": profile.t_ae, "margin": profile.network + margin} if spec.timed else None
+    timing = plan_timing(profile, margin) if spec.timed else None
     return ModePlan(mode, ttfa, d, 0 if spec.waits else analysis.delay(ttfa, dt_ctrl), s, dt_ctrl, timing)
 
 

@@ -772,9 +772,9 @@ class PolicyServer:
                     self.held.set()
                     queue.wake.clear()
                     await queue.wake.wait()
+                    self.held.clear()  # set again at once if the hold still stands
                     continue
                 self._hold_rounds -= 1
-            self.held.clear()
             t_round = time.perf_counter()
             # each row's new actions go out the moment its step is done, before the next row's
             outcomes = engine.step(lookahead, made=self._made)

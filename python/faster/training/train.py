@@ -89,7 +89,7 @@ with requires("policy", __name__):
 from .. import _core
 from ..errors import CheckpointError, InvalidArgumentError
 from ..policy.checkpoint import CONFIG_FILE
-from ..policy.config import PolicyConfig, TrainConfig, config_from_args, policy_config
+from ..policy.config import PolicyConfig, TrainConfig, config_from_args, deadline_cells, policy_config
 from ..policy.model import PolicyNet
 from ..schedule import HorizonAwareSchedule
 from .data import NO_EVENT, ChunkLoader, EpisodeDataset, load_datasets, synthetic_episodes
@@ -157,7 +157,7 @@ def draw_training_times(rng: np.random.Generator, batch: int, cfg: TrainConfig, 
     use_has = rng.random(batch) < cfg.mix_p
     draws = {"rho": rho, "delay": d, "use_has": use_has}
     if cfg.deadline_p:  # a share of the HAS rows takes a deadline table, each of a cell drawn uniformly
-        cells = cfg.deadline_cells.count(",") + 1
+        cells = len(deadline_cells(cfg.deadline_cells))
         draws["deadline"] = use_has & (rng.random(batch) < cfg.deadline_p)
         draws["deadline_cell"] = rng.integers(0, cells, size=batch)
     if cfg.independent:
@@ -176,28 +176,17 @@ def deadline_training_schedules(has, cells: str) -> list:
     """The :class:`~faster.schedule.DeadlineSchedule` of each of ``cells`` (``TrainConfig.
     deadline_cells``) on the HAS ``has``: the profile's timing as the cell's plan takes it (its
     t_vlm, its t_ae, its network delay plus the default margin) and the cell's s."""
-    from ..policy.config import deadline_cells
     from ..runtime.latency import PROFILES
-    from ..runtime.plan import DEADLINE_MARGIN
+    from ..runtime.plan import plan_timing
     from ..schedule import DeadlineSchedule
 
     out = []
     for name, s in deadline_cells(cells) if cells else []:
         if name not in PROFILES:
             raise InvalidArgumentError(f"deadline_cells: unknown profile {name!r}; choose among {sorted(PROFILES)}")
-        p = PROFILES[name]
+        timing = plan_timing(PROFILES[name])
         out.append(
-            DeadlineSchedule(
-                has.horizon,
-                has.steps,
-                has.alpha,
-                has.u0,
-                dt_ctrl=1 / 30,
-                t_vlm=p.t_vlm,
-                t_ae=p.t_ae,
-                margin=p.network + DEADLINE_MARGIN,
-                execution_horizon=s,
-            )
+            DeadlineSchedule(has.horizon, has.steps, has.alpha, has.u0, dt_ctrl=1 / 30, **timing, execution_horizon=s)
         )
     return out
 
