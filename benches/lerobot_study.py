@@ -2,6 +2,8 @@
 
     .venv/bin/python benches/lerobot_study.py init --data data/pick-v3 --out runs/lerobot/pick/init
 
+(`--type faster_smolvla`: the same policy, weight for weight, as the plugin's type, for
+lerobot-train's `--policy.path`: the SO-101 study's two inits, `make so101-study`.)
 (`make lerobot-policies` runs it per task, then fine-tunes the variants from it: the Makefile's
 "LeRobot study" rules.) The policy is lerobot's own ``SmolVLAPolicy`` on a tiny SmolVLM written
 into ``OUT/vlm`` (faster.integrations.lerobot.tiny: ``--width`` wide, ``--layers`` deep, one
@@ -27,7 +29,7 @@ from faster.integrations.lerobot import tiny  # noqa: E402
 from faster.integrations.lerobot.dataset import read_dataset  # noqa: E402
 
 
-def init(data: Path, out: Path, width: int, layers: int, horizon: int, seed: int) -> Path:
+def init(data: Path, out: Path, width: int, layers: int, horizon: int, seed: int, policy_type: str = "smolvla") -> Path:
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
@@ -47,6 +49,7 @@ def init(data: Path, out: Path, width: int, layers: int, horizon: int, seed: int
         chunk_size=horizon,
         image_size=size,
         seed=seed,
+        policy_type=policy_type,
         train_expert_only=False,  # no pretrained VLM here: it is trained with the expert
         freeze_vision_encoder=False,
         num_vlm_layers=layers,
@@ -59,7 +62,8 @@ def init(data: Path, out: Path, width: int, layers: int, horizon: int, seed: int
     pre.save_pretrained(out)
     post.save_pretrained(out)
     n = sum(p.numel() for p in policy.parameters())
-    record = {"data": str(data), "width": width, "layers": layers, "horizon": horizon, "seed": seed, "parameters": n}
+    record = {"data": str(data), "type": policy_type, "width": width, "layers": layers, "horizon": horizon}
+    record.update(seed=seed, parameters=n)
     (out / "init.json").write_text(json.dumps(record, indent=1) + "\n")
     print(
         f"wrote {out}: SmolVLA of {n:,} parameters for {data} "
@@ -78,9 +82,15 @@ def main() -> None:
     p.add_argument("--layers", type=int, default=4)
     p.add_argument("--horizon", type=int, default=30, help="the chunk H (the shipped VLA's)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--type",
+        default="smolvla",
+        choices=["smolvla", "faster_smolvla"],
+        help="LeRobot's type (faster_smolvla: the plugin's; the same seed gives the same weights)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
-    init(args.data, args.out, args.width, args.layers, args.horizon, args.seed)
+    init(args.data, args.out, args.width, args.layers, args.horizon, args.seed, args.type)
 
 
 if __name__ == "__main__":
