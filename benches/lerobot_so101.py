@@ -87,6 +87,42 @@ def lerobot_eval(ckpt: Path, seed: int, episodes: int, cache: Path) -> list[dict
     return eps
 
 
+def open_loop(ckpt: Path, data: Path, frames: int, horizon: int) -> dict:
+    """Each type's sampled actions against the expert's on held-out demonstrations (``data``: a v3
+    export the policies never saw): the squared error per chunk index of the first ``horizon``
+    actions (the ones lerobot-eval executes), in the policy's normalized units, over ``frames``
+    frames drawn with one seed, the same noise for both types (faster_smolvla with its early stop)."""
+    import lerobot_policy_faster  # noqa: F401  (the types)
+    import numpy as np
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    from faster.integrations.lerobot.dataset import read_dataset
+
+    torch.set_num_threads(1)
+    cfg = PreTrainedConfig.from_pretrained(ckpt)
+    policy = get_policy_class(cfg.type).from_pretrained(ckpt).eval()
+    pre, _ = make_pre_post_processors(cfg, pretrained_path=str(ckpt))
+    ds = read_dataset(data, horizon=cfg.chunk_size)
+    picks = np.random.default_rng(0).choice(len(ds), min(frames, len(ds)), replace=False)
+    errors = []
+    for k, i in enumerate(picks):
+        batch = pre({key: (v.unsqueeze(0) if torch.is_tensor(v) else [v]) for key, v in ds[int(i)].items()})
+        noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(k))
+        with torch.no_grad():
+            if cfg.type == "faster_smolvla":
+                chunk = policy.faster_chunk(batch, noise=noise, execution_horizon=horizon)
+            else:
+                chunk = policy.predict_action_chunk(batch, noise=noise)
+        a = batch["action"].shape[-1]
+        gone = batch["action_is_pad"][0, :horizon]
+        err = ((chunk[0, :horizon, :a] - batch["action"][0, :horizon]) ** 2).mean(-1)
+        errors.append(torch.where(gone, torch.nan, err).numpy())
+    per_index = np.nanmean(np.stack(errors), 0)
+    return {"per_index": [float(x) for x in per_index], "mean": float(np.nanmean(per_index)), "frames": len(picks)}
+
+
 def rate(eps: list[dict]) -> dict:
     from faster.sim.rollout import bootstrap_ci
 
@@ -107,6 +143,8 @@ def plot(doc: dict, path: Path) -> Path:
         if pts:
             a.plot(*zip(*pts), marker="o", label=t)
     a.set_xscale("log", base=2)
+    a.set_xticks(GRID, [str(b) for b in GRID])
+    a.minorticks_off()
     a.set_xlabel("lerobot-train steps")
     a.set_ylabel(f"success, {TUNING[1]} tuning seeds")
     a.set_ylim(-0.02, 1.02)
@@ -142,6 +180,14 @@ def table(doc: dict) -> str:
             f"\nfaster_smolvla - smolvla on the {REPORT[1]} report seeds, paired by seed: "
             f"{d['mean']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}]"
         )
+    ol = doc.get("open_loop")
+    if ol:
+        lines.append("")
+        lines.append("| open loop, held-out demos | " + " | ".join(f"a{i}" for i in range(10)) + " | mean |")
+        lines.append("|---" * 12 + "|")
+        for t in TYPES:
+            cells = " | ".join(f"{x:.3f}" for x in ol[t]["per_index"])
+            lines.append(f"| {t} (squared error, normalized) | {cells} | {ol[t]['mean']:.3f} |")
     return "\n".join(lines)
 
 
@@ -152,6 +198,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tolerance", type=float, default=0.03)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--no-report", action="store_true", help="the tuning curves only")
+    ap.add_argument(
+        "--heldout", type=Path, default=ROOT / "data" / "so101-pick-place-heldout-v3", help="held-out demos (v3)"
+    )
+    ap.add_argument("--frames", type=int, default=64, help="held-out frames of the open-loop error")
     args = ap.parse_args(argv)
     from faster.sim.rollout import paired_bootstrap_ci
 
@@ -193,6 +243,10 @@ def main(argv: list[str] | None = None) -> int:
         assert [e["seed"] for e in eps[TYPES[0]]] == [e["seed"] for e in eps[TYPES[1]]]
         m, lo, hi = paired_bootstrap_ci(a, p)
         doc["paired"] = {"mean": m, "lo": lo, "hi": hi}
+        if args.heldout.is_dir():
+            doc["open_loop"] = {
+                t: open_loop(checkpoint(args.runs, t, doc["budget"][t]), args.heldout, args.frames, 10) for t in TYPES
+            }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "so101.json").write_text(json.dumps(doc, indent=1) + "\n")
     png = plot(doc, args.out / "so101.png")

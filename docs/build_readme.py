@@ -1090,6 +1090,7 @@ PAGES: dict[str, dict[str, Callable[[], str]]] = {
         "benches/results/lerobot/engine_latency.json": lambda: _bench("lerobot_engine").table(
             _load("lerobot/engine_latency.json")
         ),
+        "benches/results/lerobot/so101.json": lambda: _bench("lerobot_so101").table(_load("lerobot/so101.json")),
     },
     # pages with no table: their inline values are rendered, and a stray marker is refused
     **{f"docs/{name}.md": {} for name in ("guide", "core", "training", "sim", "design", "results")},

@@ -193,6 +193,8 @@ def collect(
         bar = tqdm(total=episodes, desc="so101 demos", unit="episode", disable=not progress)
         done = 0
         while done < episodes:
+            if tried >= 2 * episodes + 10:
+                raise InvalidArgumentError(f"the scripted expert solved {done} of {tried} episodes: is the env broken?")
             tried += 1
             obs, _ = env.reset(seed=s)
             ctl = PickPlaceController(action_scale=ACTION_SCALE)
