@@ -251,6 +251,7 @@ def test_a_flooding_client_gets_queue_full_while_another_is_served_at_once(tiny,
 
 
 def test_one_server_serves_several_policies_by_name(tiny, tiny_policy):
+    from faster.errors import ProtocolError
     from faster.serving.server import PolicyServer, ServerConfig
     from faster.serving.ws_client import PolicyClient, ServerError
 
@@ -265,8 +266,9 @@ def test_one_server_serves_several_policies_by_name(tiny, tiny_policy):
             np.testing.assert_allclose(got, policy.infer(obs, schedule="constant", seed=3), atol=1e-5)
         prefix = np.zeros((9, tiny.config.action_dim), np.float32)  # d = 9: fits H = 12, not H = 8
         assert len(list(c.stream(obs, delay=9, prefix=prefix, policy="long"))) == 12 - 9
-        with pytest.raises(ServerError, match="bad_delay"):
+        with pytest.raises(ProtocolError, match="horizon 8") as err:  # refused by the client, as the server would
             list(c.stream(obs, delay=9, prefix=prefix, policy="small"))
+        assert err.value.code == "bad_delay"
         with pytest.raises(ServerError, match="unknown policy 'nope'"):
             c.infer(obs, policy="nope")
     with pytest.raises(InvalidArgumentError, match="non-empty mapping"):

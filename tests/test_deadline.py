@@ -51,8 +51,9 @@ def test_the_server_runs_a_deadline_request_from_its_timing(tiny):
             )
         ]
         assert got[:s] == list(range(d, d + s)) and client.last_final.timing.steps == steps
-        with pytest.raises(faster.ServerError, match="needs a timing"):
+        with pytest.raises(faster.ProtocolError, match="needs a timing") as err:  # the client checks it first
             list(client.stream(_obs(tiny), schedule="deadline", delay=d, prefix=prefix, horizon=s))
+        assert err.value.code == "bad_argument"
 
 
 def test_on_the_virtual_clock_deadline_keeps_fasters_plan_and_every_action_is_on_time(tiny):

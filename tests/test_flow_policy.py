@@ -14,9 +14,10 @@ pytest.importorskip("torch")
 import torch
 
 import faster
-from faster.errors import InvalidArgumentError, ServerError
+from faster.errors import InvalidArgumentError, ProtocolError, ServerError
+from faster.serving.protocol import packb
 from faster.serving.server import PolicyServer, ServerConfig
-from faster.serving.ws_client import PolicyClient
+from faster.serving.ws_client import PolicyClient, wire_request
 
 H, A, S = 8, 3, 4
 
@@ -136,15 +137,20 @@ def test_faster_serve_serves_a_policy_factory_and_refuses_what_the_policy_does_n
             assert set(m["observation_spec"]) == {"state", "prompt", "time"}
             prefix = np.full((2, A), 0.1, np.float32)
             got = list(c.stream(_obs(), delay=2, prefix=prefix, horizon=3, seed=7))
-            with pytest.raises(ServerError, match="does not run schedule 'rtc'") as err:
+            # refused by the client before sending, with the server's code (its checks, the policy's metadata)
+            with pytest.raises(ProtocolError, match="does not run schedule 'rtc'") as err:
                 c.infer(_obs(), schedule="rtc", delay=2, prefix=np.zeros((3, A), np.float32))
             assert err.value.code == "bad_argument"
-            with pytest.raises(ServerError) as err:
+            with pytest.raises(ProtocolError) as err:
                 c.infer({"state": np.zeros(S, np.float32), "images": np.zeros((1, 8, 8, 3), np.uint8)})
             assert err.value.code == "unknown_field"
-            with pytest.raises(ServerError) as err:
+            with pytest.raises(ProtocolError) as err:
                 c.infer({"prompt": "go"})
             assert err.value.code == "missing_field"
+            # and by the server, sent as they are
+            assert c.send_raw(packb(wire_request(_obs(), 5, schedule="rtc")))["error"]["code"] == "bad_argument"
+            unknown = wire_request({**_obs(), "images": np.zeros((1, 8, 8, 3), np.uint8)}, 6)
+            assert c.send_raw(packb(unknown))["error"]["code"] == "unknown_field"
     want = toy.make().stream(_obs(), delay=2, prefix=prefix, horizon=3, seed=7).run()
     assert [i for i, _, _ in got] == [e.index for e in want] == [2, 3, 4]
     np.testing.assert_allclose(np.stack([a for _, a, _ in got]), np.stack([e.action for e in want]), atol=1e-5)
@@ -197,9 +203,11 @@ def test_a_lerobot_policy_is_served_and_streams_what_it_streams_in_process(tmp_p
         assert c.metadata["observation_spec"]["observation.language.tokens"]["dtype"] == "int64"
         assert c.metadata["schedule"] == "constant"  # a stock policy, never trained on HAS times
         got = list(c.stream(batch, delay=2, prefix=prefix, horizon=4, seed=9, schedule="has"))
-        with pytest.raises(ServerError) as err:
-            c.infer({k: v for k, v in batch.items() if k != "observation.state"})
+        missing = {k: v for k, v in batch.items() if k != "observation.state"}
+        with pytest.raises(ProtocolError) as err:  # the client checks the policy's spec before sending
+            c.infer(missing)
         assert err.value.code == "missing_field" and "observation.state" in str(err.value)
+        assert c.send_raw(packb(wire_request(missing, 1)))["error"]["code"] == "missing_field"  # as the server
     want = policy.stream(batch, delay=2, prefix=prefix, horizon=4, seed=9, schedule="has").run()
     assert [i for i, _, _ in got] == [e.index for e in want] == [2, 3, 4, 5]
     np.testing.assert_allclose(np.stack([a for _, a, _ in got]), np.stack([e.action for e in want]), atol=1e-5)

@@ -141,9 +141,14 @@ def test_each_frame_puts_on_the_wire_the_bytes_the_hand_built_maps_did():
                 "policy": "pick",
             },
         ),
-        "request (no prefix: no delay)": (
-            RequestFrame.of(obs, 9, delay=3).encode(),
+        "request (no prefix, delay 0: the server's default, left out)": (
+            RequestFrame.of(obs, 9, delay=0).encode(),
             {**obs, "request_id": 9, "stream": False},
+        ),
+        # no silent fix: a delay without its prefix travels, for the server (or the client) to refuse
+        "request (no prefix, delay 3)": (
+            RequestFrame.of(obs, 9, delay=3).encode(),
+            {**obs, "request_id": 9, "stream": False, "delay": 3},
         ),
         "metadata": (
             _metadata().encode(),

@@ -192,6 +192,45 @@ def test_every_bad_frame_gets_an_error_frame_and_the_server_keeps_serving(server
             assert other.infer(obs)["valid"] == tiny.config.horizon
 
 
+def test_the_client_refuses_what_the_server_would_refuse_before_sending(server, tiny):
+    """No silent fixes: a delay without its prefix, a negative or non-integer delay, a prefix of the
+    wrong length or width, a schedule the policy does not run, an execution horizon out of range
+    raise the server's own error (code and message) in PolicyClient, and nothing is sent; the same
+    control fields sent raw get that error from the server."""
+    from faster.errors import ProtocolError
+
+    cfg, obs = tiny.config, _obs(tiny)
+    cases = {
+        "delay without its prefix": dict(delay=3),
+        "a negative delay": dict(delay=-1),
+        "a negative delay with a prefix": dict(delay=-1, prefix=_prefix(tiny, 2)),
+        "a non-integer delay": dict(delay=2.5, prefix=_prefix(tiny, 2)),
+        "a prefix shorter than the delay": dict(delay=3, prefix=_prefix(tiny, 2)),
+        "a prefix of the wrong width": dict(delay=2, prefix=np.zeros((2, cfg.action_dim + 1), np.float32)),
+        "a delay past H": dict(delay=cfg.horizon, prefix=_prefix(tiny, cfg.horizon)),
+        "a schedule the policy does not run": dict(schedule="no-such-schedule"),
+        "an execution horizon of 0": dict(horizon=0),
+        "a non-integer execution horizon": dict(horizon=2.5),
+        "a non-integer seed": dict(seed=0.5),
+        "an execution horizon past H - d": dict(delay=2, prefix=_prefix(tiny, 2), horizon=cfg.horizon - 1),
+    }
+    with PolicyClient(server.uri) as c:
+        sent = []
+        send = c._ws.send
+        c._ws.send = lambda data: (sent.append(data), send(data))[1]
+        for name, control in cases.items():
+            with pytest.raises(ProtocolError) as refused:
+                c.infer(obs, **control)
+            with pytest.raises(ProtocolError):
+                next(c.stream(obs, **control))
+            assert sent == [], name  # refused before sending
+            reply = c.send_raw(packb(wire_request(obs, 99, **control)))["error"]
+            sent.clear()
+            assert (refused.value.code, refused.value.message) == (reply["code"], reply["message"]), name
+        assert c.infer(obs)["valid"] == cfg.horizon  # the connection is fine
+        assert c.infer(obs, delay=2, prefix=_prefix(tiny, 2))["valid"] == cfg.horizon  # and a good delay runs
+
+
 def test_time_and_prompt_may_be_0d_arrays_as_the_observation_spec_says(server, tiny):
     from faster.errors import ProtocolError
     from faster.serving.protocol import parse_request

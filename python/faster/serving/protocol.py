@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -83,6 +83,7 @@ __all__ = [
     "CONTROL_FIELDS",
     "POLICY_FIELDS",
     "SCHEDULES",
+    "check_control",
 ]
 
 # 2: the metadata lists the served policies; a request may name one. 3: each policy lists its
@@ -741,22 +742,28 @@ class RequestFrame:
         timing: Mapping[str, float] | None = None,
     ) -> RequestFrame:
         """A request for ``observation`` (every key of it: the served policy's spec says which it
-        takes; a torch tensor goes as its numpy array): ``delay`` travels only with its
-        ``prefix``; numpy scalars for ``time`` go as floats, the prefix as float32."""
+        takes; a torch tensor goes as its numpy array): ``delay``, ``horizon``, ``seed`` and
+        ``step`` as given (numpy ints as ints; a delay of 0 without a prefix is left out, as the
+        server's default), never rounded or dropped, so that the server, or the client's check
+        before it, refuses one that is no int or a delay without its prefix rather than running
+        something else; numpy scalars for ``time`` go as floats, the prefix as float32."""
         obs = {k: _plain(v) for k, v in observation.items()}
         if isinstance(obs.get("time"), (np.floating, np.integer)):
             obs["time"] = float(obs["time"])
+        delay, horizon, seed, step = (int(v) if isinstance(v, np.integer) else v for v in (delay, horizon, seed, step))
+        if prefix is None and type(delay) is int and delay == 0:
+            delay = None
         return cls(
             obs,
             request_id,
             bool(stream),
             schedule,
-            None if prefix is None else int(delay),
+            delay,
             None if prefix is None else np.asarray(prefix, np.float32),
-            None if horizon is None else int(horizon),
-            None if seed is None else int(seed),
+            horizon,
+            seed,
             policy,
-            None if step is None else int(step),
+            step,
             None if timing is None else {k: float(v) for k, v in timing.items()},
         )
 
@@ -935,41 +942,58 @@ class InferenceRequest:
     timing: dict[str, float] | None = None  # schedule "deadline": what it plans with
 
 
+def check_control(
+    frame: RequestFrame, *, action_dim: int, horizon: int, schedules: Sequence[str], default_schedule: str
+) -> tuple[str, np.ndarray | None, int, int | None]:
+    """The control fields of a request (its schedule, ``delay``, ``action_prefix``, ``horizon`` s,
+    ``timing``) against a policy's action dimension, H (``horizon``) and schedules, as the server
+    checks them: ``(schedule, prefix, delay, s)``. Every refusal is a :class:`ProtocolError` with
+    the code the server answers; :class:`~faster.serving.ws_client.PolicyClient` runs the same
+    checks before it sends, against the metadata of the policy the request names."""
+    schedule = default_schedule if frame.schedule is None else frame.schedule
+    if schedule not in schedules:
+        raise ProtocolError(
+            ErrorCode.BAD_ARGUMENT,
+            f"this policy does not run schedule {schedule!r}; it runs {list(schedules)}",
+        )
+    guided = sampling_schedule(schedule).overlap_prefix  # the prefix may hold more than d rows
+    prefix = frame.action_prefix
+    if prefix is not None:
+        _refuse(ErrorCode.BAD_SHAPE, check_prefix_shape, prefix.shape, action_dim, name="action_prefix")
+        if not guided:
+            _refuse(ErrorCode.BAD_DELAY, check_delay, len(prefix), horizon, "the delay (action_prefix rows)")
+    delay = _int(frame.delay, "delay")
+    if delay is None:
+        delay = 0 if prefix is None or guided else len(prefix)
+    delay = _refuse(ErrorCode.BAD_DELAY, check_delay, delay, horizon)
+    _refuse(ErrorCode.BAD_DELAY, check_prefix_given, prefix is not None, delay, action_dim, "action_prefix")
+    if prefix is not None:
+        _refuse(ErrorCode.BAD_DELAY, check_prefix_rows, len(prefix), delay, at_least=guided, name="action_prefix")
+    s = _refuse(ErrorCode.BAD_ARGUMENT, check_execution_horizon, _int(frame.horizon, "horizon"), delay, horizon)
+    timed = sampling_schedule(schedule).timesteps == "deadline"
+    if timed and (frame.timing is None or s is None):
+        raise ProtocolError(
+            ErrorCode.BAD_ARGUMENT, "schedule 'deadline' needs a timing (dt_ctrl, t_vlm, t_ae, margin) and a horizon s"
+        )
+    if not timed and frame.timing is not None:
+        raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"a timing goes with schedule 'deadline' only, not {schedule!r}")
+    return schedule, prefix, delay, s
+
+
 def parse_request(msg: RequestFrame | Any, policy) -> InferenceRequest:
     """Checks a request (a :class:`RequestFrame`, or a decoded map, checked by
     :meth:`RequestFrame.from_map` first) against the policy's H and action dimension; every
     refusal is a :class:`ProtocolError`."""
     frame = msg if isinstance(msg, RequestFrame) else RequestFrame.from_map(msg, policy.observation_spec())
     cfg = policy.config
-    schedule = policy.default_schedule if frame.schedule is None else frame.schedule
-    if schedule not in policy.schedules:
-        raise ProtocolError(
-            ErrorCode.BAD_ARGUMENT,
-            f"this policy does not run schedule {schedule!r}; it runs {list(policy.schedules)}",
-        )
-    guided = sampling_schedule(schedule).overlap_prefix  # the prefix may hold more than d rows
-    prefix = frame.action_prefix
-    if prefix is not None:
-        _refuse(ErrorCode.BAD_SHAPE, check_prefix_shape, prefix.shape, cfg.action_dim, name="action_prefix")
-        if not guided:
-            _refuse(ErrorCode.BAD_DELAY, check_delay, len(prefix), cfg.horizon, "the delay (action_prefix rows)")
-    delay = _int(frame.delay, "delay")
-    if delay is None:
-        delay = 0 if prefix is None or guided else len(prefix)
-    delay = _refuse(ErrorCode.BAD_DELAY, check_delay, delay, cfg.horizon)
-    _refuse(ErrorCode.BAD_DELAY, check_prefix_given, prefix is not None, delay, cfg.action_dim, "action_prefix")
-    if prefix is not None:
-        _refuse(ErrorCode.BAD_DELAY, check_prefix_rows, len(prefix), delay, at_least=guided, name="action_prefix")
-    horizon = _refuse(
-        ErrorCode.BAD_ARGUMENT, check_execution_horizon, _int(frame.horizon, "horizon"), delay, cfg.horizon
+    schedule, prefix, delay, horizon = check_control(
+        frame,
+        action_dim=cfg.action_dim,
+        horizon=cfg.horizon,
+        schedules=policy.schedules,
+        default_schedule=policy.default_schedule,
     )
-    timed = sampling_schedule(schedule).timesteps == "deadline"
-    if timed and (frame.timing is None or horizon is None):
-        raise ProtocolError(
-            ErrorCode.BAD_ARGUMENT, "schedule 'deadline' needs a timing (dt_ctrl, t_vlm, t_ae, margin) and a horizon s"
-        )
-    if not timed and frame.timing is not None:
-        raise ProtocolError(ErrorCode.BAD_ARGUMENT, f"a timing goes with schedule 'deadline' only, not {schedule!r}")
+    guided = sampling_schedule(schedule).overlap_prefix
     try:
         policy.check_observation(frame.observation)
     except InvalidArgumentError as exc:

@@ -58,6 +58,7 @@ from .protocol import (
     PartialFrame,
     RequestFrame,
     ServerFrame,
+    check_control,
     decode_server_frame,
     unpackb,
 )
@@ -166,12 +167,41 @@ class PolicyClient:
             elif frame.request_id == rid:
                 return frame
 
+    def _request(self, observation: Mapping[str, Any], stream: bool, control: Mapping[str, Any]) -> tuple[int, bytes]:
+        """The request's id and frame, checked first as the server checks it: its fields and
+        types (:meth:`RequestFrame.from_map <faster.serving.protocol.RequestFrame.from_map>` with
+        the policy's observation spec) and its control fields
+        (:func:`~faster.serving.protocol.check_control`, against the metadata of the policy it
+        names). A delay without its prefix, a delay that is negative, no int or past H, a prefix
+        of the wrong length or width, a schedule the policy does not run, an execution horizon out
+        of range raise :class:`~faster.errors.ProtocolError` with the server's code and message,
+        and nothing is sent. (A policy the metadata does not list goes to the server, which
+        answers for it.)"""
+        rid = next(self._ids)
+        frame = RequestFrame.of(observation, rid, stream=stream, **control)
+        meta = self.metadata_frame
+        served = meta.policies.get(meta.model if frame.policy is None else frame.policy)
+        if served is None and frame.policy is None:
+            served = {"action_dim": meta.action_dim, "horizon": meta.horizon, "schedule": meta.schedule}
+            served["schedules"] = meta.schedules
+        if served is not None:
+            spec = served.get("observation_spec") or meta.observation_spec or None
+            check_control(
+                RequestFrame.from_map(frame.to_map(), spec),
+                action_dim=int(served["action_dim"]),
+                horizon=int(served["horizon"]),
+                schedules=tuple(served["schedules"]),
+                default_schedule=str(served["schedule"]),
+            )
+        return rid, frame.encode()
+
     def infer(self, observation: Mapping[str, Any], timeout: float = 60.0, **control: Any) -> dict:
         """Chunk mode: the reply map, as openpi's client returns it (``actions`` [n, A] final
         actions, ``valid``, ``timing``; :meth:`FinalFrame.to_map
-        <faster.serving.protocol.FinalFrame.to_map>`); the frame itself is kept in :attr:`last_final`."""
-        rid = next(self._ids)
-        self._ws.send(RequestFrame.of(observation, rid, stream=False, **control).encode())
+        <faster.serving.protocol.FinalFrame.to_map>`); the frame itself is kept in :attr:`last_final`.
+        Control fields the server would refuse are refused here, before sending (:meth:`_request`)."""
+        rid, data = self._request(observation, False, control)
+        self._ws.send(data)
         frame = self._reply(rid, timeout)
         while not isinstance(frame, FinalFrame):  # a partial frame: a faster server sends none in chunk mode
             frame = self._reply(rid, timeout)
@@ -183,10 +213,11 @@ class PolicyClient:
     ) -> Iterator[tuple[int, np.ndarray, float]]:
         """Streaming mode: yields ``(index, action, finalized_at)`` as each final action
         arrives; the final frame (:class:`~faster.serving.protocol.FinalFrame`) is kept in
-        :attr:`last_final`."""
-        rid = next(self._ids)
+        :attr:`last_final`. Control fields the server would refuse are refused here, before
+        sending (:meth:`_request`)."""
+        rid, data = self._request(observation, True, control)
         self.last_final = None
-        self._ws.send(RequestFrame.of(observation, rid, stream=True, **control).encode())
+        self._ws.send(data)
         while True:
             frame = self._reply(rid, timeout)
             if isinstance(frame, FinalFrame):
