@@ -169,7 +169,8 @@ def test_sigterm_drains_faster_serve_and_it_exits_cleanly(wait_until):
                 "prompt": "return the ball",
                 "time": 0.0,
             }
-            ws.send(packb(wire_request(obs, 1, stream=True, schedule="has", delay=2, horizon=4)))
+            prefix = np.zeros((2, meta["action_dim"]), np.float32)  # d = 2 travels with its 2 actions
+            ws.send(packb(wire_request(obs, 1, stream=True, schedule="has", delay=2, prefix=prefix, horizon=4)))
             assert unpackb(ws.recv(timeout=30))["type"] == "partial"
             server.proc.send_signal(signal.SIGTERM)
             final = _frames_until_final(ws)[-1]
